@@ -1,0 +1,162 @@
+"""What a running job sees: its row, storage, progress, artifacts, checkpoints."""
+
+from __future__ import annotations
+
+import io
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from storage import jobs as jobrepo
+from storage.blobs import FileBlobStore
+from storage.db import Database
+from storage.models import Job
+
+if TYPE_CHECKING:
+    from collections.abc import Iterable
+
+
+@dataclass(frozen=True)
+class WorkerConfig:
+    """What a worker needs to run jobs; sent with every task so workers need no env."""
+
+    database_url: str
+    data_dir: str
+    heartbeat_s: float
+    progress_interval_s: float
+    retry_backoff_s: float
+    job_modules: tuple[str, ...] = ()
+    colmap_threads: int = 2
+
+    def to_dict(self) -> dict[str, Any]:
+        return {**self.__dict__, "job_modules": list(self.job_modules)}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> WorkerConfig:
+        return cls(**{**d, "job_modules": tuple(d.get("job_modules", ()))})
+
+
+class JobContext:
+    def __init__(self, job: Job, attempt: int, cfg: WorkerConfig, db: Database, worker: str) -> None:
+        self.job_id = job.id
+        self.kind = job.kind
+        self.params: dict[str, Any] = dict(job.params or {})
+        self.inputs: dict[str, Any] = dict(job.inputs or {})
+        self.capture_id = job.capture_id
+        self.attempt = attempt
+        self.worker = worker
+        self.cfg = cfg
+        self.db = db
+        self.data_dir = Path(cfg.data_dir)
+        self.blobs = FileBlobStore(self.data_dir / "blobs")
+        self._checkpoint_sha = job.checkpoint
+        self._artifacts: dict[str, jobrepo.ArtifactSpec] = {}
+        self._last_write = 0.0
+        self._stop = threading.Event()
+        self.cancel_requested = False
+        self.lease_lost = False
+        self._hb = threading.Thread(target=self._heartbeat, name=f"hb-{job.id}", daemon=True)
+
+    # -- lease -----------------------------------------------------------------------
+    def start(self) -> None:
+        self._hb.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._hb.is_alive():
+            self._hb.join(timeout=5)
+
+    def _heartbeat(self) -> None:
+        while not self._stop.wait(self.cfg.heartbeat_s):
+            try:
+                held, cancel = jobrepo.heartbeat(self.db, self.job_id, self.attempt)
+            except Exception:  # a DB hiccup: try again next beat
+                continue
+            self.lease_lost = not held
+            self.cancel_requested = self.cancel_requested or cancel
+            if not held:
+                return
+
+    # -- progress & cancellation -------------------------------------------------------
+    def check(self) -> None:
+        """Raise JobCancelled if the job was cancelled or this attempt lost its lease."""
+        from service.jobs import JobCancelled
+
+        if self.lease_lost:
+            raise JobCancelled("lease lost: another attempt owns this job")
+        if self.cancel_requested:
+            raise JobCancelled("cancelled")
+
+    def progress(self, fraction: float, message: str = "", *, force: bool = False) -> None:
+        """Report progress (throttled into the database) and check for cancellation."""
+        now = time.monotonic()
+        if force or now - self._last_write >= self.cfg.progress_interval_s:
+            self._last_write = now
+            held, cancel = jobrepo.report_progress(
+                self.db, self.job_id, self.attempt, fraction, message
+            )
+            self.lease_lost = self.lease_lost or not held
+            self.cancel_requested = self.cancel_requested or cancel
+        self.check()
+
+    # -- outputs -----------------------------------------------------------------------
+    def put_artifact(
+        self,
+        name: str,
+        data: bytes | Path | Iterable[bytes],
+        *,
+        media_type: str = "application/octet-stream",
+        meta: dict[str, Any] | None = None,
+    ) -> jobrepo.ArtifactSpec:
+        """Store bytes as a blob and stage it as an output published with the result."""
+        if isinstance(data, bytes):
+            ref = self.blobs.put_bytes(data)
+        elif isinstance(data, Path):
+            ref = self.blobs.put_stream(_file_chunks(data))
+        else:
+            ref = self.blobs.put_stream(data)
+        spec = jobrepo.ArtifactSpec(name, ref.sha256, ref.size, media_type, dict(meta or {}))
+        self._artifacts[name] = spec
+        return spec
+
+    @property
+    def artifacts(self) -> list[jobrepo.ArtifactSpec]:
+        return list(self._artifacts.values())
+
+    def parent_outputs(self) -> list[dict[str, Any]]:
+        """Result and artifacts of each parent job, in creation order."""
+        with self.db.session() as s:
+            parents = jobrepo.parents_of(s, [self.job_id])[self.job_id]
+            out = []
+            for pid in parents:
+                p = jobrepo.get_job(s, pid)
+                arts = {a.name: {"sha256": a.sha256, "size": a.size, "meta": a.meta}
+                        for a in jobrepo.artifacts_of(s, pid)}
+                out.append({"id": p.id, "kind": p.kind, "result": p.result, "artifacts": arts,
+                            "created_at": p.created_at})
+        out.sort(key=lambda d: d["created_at"])
+        return out
+
+    # -- checkpoints -------------------------------------------------------------------
+    def save_checkpoint(self, arrays: dict[str, np.ndarray]) -> None:
+        buf = io.BytesIO()
+        np.savez(buf, **arrays)
+        ref = self.blobs.put_bytes(buf.getvalue())
+        if jobrepo.set_checkpoint(self.db, self.job_id, self.attempt, ref.sha256):
+            self._checkpoint_sha = ref.sha256
+
+    def load_checkpoint(self) -> dict[str, np.ndarray] | None:
+        if not self._checkpoint_sha or not self.blobs.exists(self._checkpoint_sha):
+            return None
+        with self.blobs.open(self._checkpoint_sha) as f, np.load(f, allow_pickle=False) as z:
+            return {k: z[k] for k in z.files}
+
+
+def _file_chunks(path: Path, size: int = 1 << 20) -> Iterable[bytes]:
+    with open(path, "rb") as f:
+        while chunk := f.read(size):
+            yield chunk

@@ -1,0 +1,86 @@
+"""The task Dask runs: claim a job's row, run its function, publish or record failure."""
+
+from __future__ import annotations
+
+import os
+import socket
+import traceback
+from typing import Any
+
+from storage import jobs as jobrepo
+from storage.db import Database
+
+
+def worker_identity() -> str:
+    try:
+        from distributed import get_worker
+
+        return str(get_worker().address)
+    except (ImportError, ValueError):
+        return f"{socket.gethostname()}:{os.getpid()}"
+
+
+def error_summary(exc: BaseException, limit: int = 8) -> str:
+    """``Type: message`` and the innermost frames of the traceback."""
+    tb = traceback.extract_tb(exc.__traceback__)[-limit:]
+    frames = "".join(traceback.format_list(tb))
+    return f"{type(exc).__name__}: {exc}\nTraceback (innermost last):\n{frames}".rstrip()
+
+
+def execute_job(job_id: str, expected_attempts: int, cfg_dict: dict[str, Any]) -> dict[str, Any]:
+    """Run one attempt of a job. Safe to run twice: only one attempt can claim the row."""
+    from service.jobs import (
+        JobCancelled,
+        JobContext,
+        JobInputError,
+        RetryableError,
+        get_kind,
+        load_kinds,
+    )
+    from service.jobs.context import WorkerConfig
+
+    cfg = WorkerConfig.from_dict(cfg_dict)
+    load_kinds(cfg.job_modules)
+    db = Database(cfg.database_url)
+    me = worker_identity()
+    attempt = jobrepo.claim(db, job_id, expected_attempts, me)
+    if attempt is None:
+        return {"status": "not-claimed"}
+    with db.session() as s:
+        job = jobrepo.get_job(s, job_id)
+    ctx = JobContext(job, attempt, cfg, db, me)
+    fn = get_kind(job.kind)
+    if fn is None:
+        jobrepo.finish_failed(db, job_id, attempt, f"unknown job kind {job.kind!r}",
+                              error_kind="input", retryable=False, backoff_s=0)
+        return {"status": "failed"}
+    ctx.start()
+    try:
+        result = fn(ctx)
+        ctx.check()
+    except JobCancelled as exc:
+        ctx.stop()
+        if ctx.lease_lost:
+            return {"status": "lease-lost"}
+        jobrepo.finish_cancelled(db, job_id, attempt)
+        return {"status": "cancelled", "reason": str(exc)}
+    except JobInputError as exc:
+        ctx.stop()
+        jobrepo.finish_failed(db, job_id, attempt, f"bad input: {exc}", error_kind="input",
+                              retryable=False, backoff_s=0)
+        return {"status": "failed"}
+    except (RetryableError, ConnectionError, TimeoutError) as exc:
+        ctx.stop()
+        state = jobrepo.finish_failed(db, job_id, attempt, error_summary(exc), error_kind="retryable",
+                                      retryable=True, backoff_s=cfg.retry_backoff_s)
+        return {"status": state or "lease-lost"}
+    except Exception as exc:
+        ctx.stop()
+        jobrepo.finish_failed(db, job_id, attempt, error_summary(exc), error_kind="error",
+                              retryable=False, backoff_s=0)
+        return {"status": "failed"}
+    ctx.stop()
+    if not isinstance(result, dict):
+        result = {"value": result}
+    ok = jobrepo.finish_succeeded(db, job_id, attempt, result, ctx.artifacts)
+    return {"status": "succeeded" if ok else "lease-lost"}

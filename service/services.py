@@ -1,0 +1,107 @@
+"""The service's long-lived parts, built once at start-up and shared by the routes."""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from typing import Any
+
+from service.events import JobEvents
+from service.executor import DaskExecutor
+from service.jobs import load_kinds
+from service.runner import JobRunner
+from service.settings import Settings
+from storage import jobs as jobrepo
+from storage import migrate
+from storage.blobs import FileBlobStore
+from storage.db import Database
+from storage.models import Job
+
+log = logging.getLogger("matacq")
+
+
+def render_job(job: Job, parents: list[str] | None = None,
+               artifacts: list[Any] | None = None) -> dict[str, Any]:
+    from service.schemas import ArtifactPublic, JobPublic
+
+    pub = JobPublic.model_validate(job, from_attributes=True)
+    pub.parents = parents or []
+    pub.artifacts = [ArtifactPublic.model_validate(a, from_attributes=True) for a in artifacts or []]
+    return pub.model_dump(mode="json")
+
+
+@dataclass
+class Services:
+    settings: Settings
+    db: Database
+    blobs: FileBlobStore
+    executor: DaskExecutor | None = None
+    runner: JobRunner | None = None
+    events: JobEvents | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @classmethod
+    def open(cls, settings: Settings, *, executor: bool = True) -> Services:
+        settings.data_dir.mkdir(parents=True, exist_ok=True)
+        migrate.upgrade(settings.db_url)
+        load_kinds(settings.extra_job_modules)
+        db = Database(settings.db_url)
+        blobs = FileBlobStore(settings.blob_dir)
+        blobs.sweep_tmp()
+        svc = cls(settings=settings, db=db, blobs=blobs)
+        if executor:
+            svc.executor = DaskExecutor(
+                settings.dask_scheduler,
+                n_workers=settings.dask_workers,
+                threads_per_worker=settings.dask_threads_per_worker,
+                local_directory=str((settings.data_dir / "dask").resolve()),
+            )
+            svc.runner = JobRunner(settings, db, svc.executor)
+            svc.runner.start()
+        return svc
+
+    def close(self) -> None:
+        if self.runner is not None:
+            self.runner.stop()
+        if self.executor is not None:
+            self.executor.close()
+
+    def submit(self, kind: str, **kw: Any) -> Job:
+        """Create a job row (the row exists before anything runs) and wake the runner."""
+        kw.setdefault("max_attempts", self.settings.job_max_attempts)
+        with self.db.session() as s:
+            job = jobrepo.create_job(s, kind, **kw)
+        if self.runner is not None:
+            self.runner.wake()
+        return job
+
+    def health(self) -> dict[str, dict[str, str]]:
+        checks: dict[str, dict[str, str]] = {}
+        try:
+            from sqlalchemy import text
+
+            with self.db.session() as s:
+                s.execute(text("SELECT 1"))
+            rev = migrate.current_revision(self.settings.db_url)
+            head = migrate.head_revision()
+            ok = rev == head
+            checks["database"] = {
+                "status": "ok" if ok else "error",
+                "detail": f"{self.db.dialect}, schema {rev}" + ("" if ok else f" (head is {head})"),
+            }
+        except Exception as exc:
+            checks["database"] = {"status": "error", "detail": str(exc)[:300]}
+        try:
+            self.blobs.check()
+            checks["storage"] = {"status": "ok", "detail": str(self.blobs.root)}
+        except Exception as exc:
+            checks["storage"] = {"status": "error", "detail": str(exc)[:300]}
+        if self.executor is None:
+            checks["executor"] = {"status": "error", "detail": "no executor in this process"}
+        else:
+            h = self.executor.health()
+            if self.runner is not None and (self.runner._thread is None
+                                            or not self.runner._thread.is_alive()):
+                h = {"status": "error", "detail": "job runner thread is not running"}
+            checks["executor"] = {"status": h["status"], "detail": h["detail"]}
+        return checks

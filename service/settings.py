@@ -1,0 +1,119 @@
+"""Settings: environment variables with the ``MATACQ_`` prefix, checked at start-up."""
+
+from __future__ import annotations
+
+from functools import cached_property
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field, ValidationError, field_validator, model_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from storage.db import sqlite_url
+
+GiB = 1 << 30
+
+
+class SettingsError(SystemExit):
+    """Raised for bad settings: the message names each offending variable."""
+
+
+class Settings(BaseSettings):
+    """Every setting of matacq. The README's table is generated from these docs."""
+
+    model_config = SettingsConfigDict(env_prefix="MATACQ_", extra="ignore", frozen=True)
+
+    data_dir: Path = Field(Path("data"), description="Folder for the SQLite database, blobs and uploads.")
+    database_url: str = Field(
+        "",
+        description="SQLAlchemy URL; empty = SQLite at $MATACQ_DATA_DIR/matacq.db. "
+        "PostgreSQL: postgresql+psycopg://user@host/db.",
+    )
+    dask_scheduler: str = Field(
+        "", description="Dask scheduler address (tcp://host:8786); empty = start a LocalCluster."
+    )
+    dask_workers: int = Field(2, ge=1, le=256, description="Worker processes of the LocalCluster.")
+    dask_threads_per_worker: int = Field(1, ge=1, le=64, description="Threads per LocalCluster worker.")
+    host: str = Field("127.0.0.1", description="Address the HTTP server binds.")
+    port: int = Field(8000, ge=1, le=65535, description="Port the HTTP server binds.")
+    max_upload_bytes: int = Field(
+        64 * GiB, ge=1, description="Largest single file a capture may declare or upload."
+    )
+    max_capture_bytes: int = Field(512 * GiB, ge=1, description="Largest total size of one capture.")
+    max_archive_entries: int = Field(100_000, ge=1, description="Most entries one archive upload may hold.")
+    max_archive_ratio: float = Field(
+        200.0, gt=1, description="Largest uncompressed/compressed ratio of an archive entry (bomb guard)."
+    )
+    job_max_attempts: int = Field(3, ge=1, le=100, description="Default attempts of a job before it fails.")
+    job_retry_backoff_s: float = Field(2.0, ge=0, description="Backoff before retry n is n × this.")
+    job_heartbeat_s: float = Field(2.0, gt=0, description="How often a running job renews its lease.")
+    job_lease_timeout_s: float = Field(
+        20.0, gt=0, description="A running job whose lease is older than this is presumed lost."
+    )
+    runner_poll_s: float = Field(0.5, gt=0, description="How often the runner looks for runnable jobs.")
+    progress_interval_s: float = Field(
+        0.5, ge=0, description="Least time between two progress writes of one job."
+    )
+    job_modules: str = Field(
+        "",
+        description="Comma-separated extra Python modules that register job kinds "
+        "(imported by the runner and by every worker).",
+    )
+    colmap_threads: int = Field(2, ge=1, le=256, description="Threads pycolmap may use per job.")
+    admin_token: str = Field(
+        "", description="If set, an admin API token with this value is ensured at start-up."
+    )
+    log_level: Literal["debug", "info", "warning", "error"] = Field("info", description="Log level.")
+
+    @field_validator("dask_scheduler")
+    @classmethod
+    def _scheduler(cls, v: str) -> str:
+        if v and "://" not in v:
+            raise ValueError("must look like tcp://host:port (or be empty for a LocalCluster)")
+        return v
+
+    @field_validator("database_url")
+    @classmethod
+    def _db(cls, v: str) -> str:
+        if v and not (v.startswith("sqlite") or v.startswith("postgresql")):
+            raise ValueError("only sqlite:/// and postgresql+psycopg:// URLs are supported")
+        if v.startswith("postgresql://"):
+            v = "postgresql+psycopg://" + v[len("postgresql://") :]
+        return v
+
+    @model_validator(mode="after")
+    def _lease(self) -> Settings:
+        if self.job_lease_timeout_s <= 2 * self.job_heartbeat_s:
+            raise ValueError(
+                "MATACQ_JOB_LEASE_TIMEOUT_S must be more than twice MATACQ_JOB_HEARTBEAT_S"
+            )
+        return self
+
+    @cached_property
+    def db_url(self) -> str:
+        return self.database_url or sqlite_url(self.data_dir)
+
+    @property
+    def blob_dir(self) -> Path:
+        return self.data_dir / "blobs"
+
+    @property
+    def upload_dir(self) -> Path:
+        return self.data_dir / "uploads"
+
+    @property
+    def extra_job_modules(self) -> list[str]:
+        return [m.strip() for m in self.job_modules.split(",") if m.strip()]
+
+
+def load_settings(**overrides: object) -> Settings:
+    """Settings from the environment; bad values exit with a message naming the variable."""
+    try:
+        return Settings(**overrides)  # type: ignore[arg-type]
+    except ValidationError as exc:
+        lines = []
+        for err in exc.errors():
+            loc = err.get("loc") or ()
+            name = f"MATACQ_{str(loc[0]).upper()}" if loc else "settings"
+            lines.append(f"  {name}: {err['msg']} (got {err.get('input')!r})")
+        raise SettingsError("invalid matacq settings:\n" + "\n".join(lines)) from None

@@ -1,0 +1,248 @@
+"""Content-addressed blob store.
+
+A blob is named by the sha256 of its bytes. Writes stream into a temporary file
+in the store's own ``tmp/`` folder (same file system), are fsynced, and only
+then renamed to their real name, so a crash at any moment leaves either the
+whole blob or nothing under ``sha256/``; stale temporaries are swept by
+:meth:`FileBlobStore.sweep_tmp`. Two writers of the same content both succeed:
+the rename is atomic and the bytes are identical.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import mmap
+import os
+import re
+import tempfile
+import time
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import BinaryIO, Protocol
+
+CHUNK = 1 << 20
+_HEX64 = re.compile(r"^[0-9a-f]{64}$")
+
+
+class BlobError(Exception):
+    """Base class of blob store errors."""
+
+
+class DigestMismatch(BlobError):
+    def __init__(self, expected: str, actual: str) -> None:
+        super().__init__(f"sha256 mismatch: expected {expected}, got {actual}")
+        self.expected = expected
+        self.actual = actual
+
+
+class SizeLimitExceeded(BlobError):
+    def __init__(self, limit: int) -> None:
+        super().__init__(f"blob exceeds the size limit of {limit} bytes")
+        self.limit = limit
+
+
+class BlobNotFound(BlobError, KeyError):
+    pass
+
+
+@dataclass(frozen=True)
+class BlobRef:
+    sha256: str
+    size: int
+
+
+def check_digest(sha256: str) -> str:
+    digest = sha256.lower()
+    if not _HEX64.match(digest):
+        raise ValueError(f"not a sha256 hex digest: {sha256!r}")
+    return digest
+
+
+class BlobStore(Protocol):
+    """What the rest of matacq needs from blob storage."""
+
+    def put_stream(
+        self, chunks: Iterable[bytes], expected_sha256: str | None = None, max_size: int | None = None
+    ) -> BlobRef: ...
+
+    def put_bytes(self, data: bytes) -> BlobRef: ...
+
+    def put_file(self, path: Path, expected_sha256: str | None = None) -> BlobRef: ...
+
+    def exists(self, sha256: str) -> bool: ...
+
+    def size(self, sha256: str) -> int: ...
+
+    def open(self, sha256: str) -> BinaryIO: ...
+
+    def iter_chunks(self, sha256: str, chunk_size: int = CHUNK) -> Iterator[bytes]: ...
+
+    def delete(self, sha256: str) -> bool: ...
+
+    def check(self) -> None: ...
+
+
+class BlobWriter:
+    """Incremental writer: ``write()`` chunks, then ``commit()``; ``abort()`` on failure."""
+
+    def __init__(self, store: FileBlobStore, max_size: int | None = None) -> None:
+        self._store = store
+        self._max = max_size
+        fd, name = tempfile.mkstemp(dir=store.tmp_dir, prefix="w-", suffix=".part")
+        self._file = os.fdopen(fd, "wb")
+        self.tmp_path = Path(name)
+        self._hash = hashlib.sha256()
+        self.size = 0
+        self._done = False
+
+    def write(self, data: bytes | memoryview) -> None:
+        self.size += len(data)
+        if self._max is not None and self.size > self._max:
+            self.abort()
+            raise SizeLimitExceeded(self._max)
+        self._hash.update(data)
+        self._file.write(data)
+
+    def commit(self, expected_sha256: str | None = None) -> BlobRef:
+        digest = self._hash.hexdigest()
+        if expected_sha256 is not None and check_digest(expected_sha256) != digest:
+            self.abort()
+            raise DigestMismatch(expected_sha256.lower(), digest)
+        self._file.flush()
+        os.fsync(self._file.fileno())
+        self._file.close()
+        self._store._install(self.tmp_path, digest)
+        self._done = True
+        return BlobRef(digest, self.size)
+
+    def abort(self) -> None:
+        if self._done:
+            return
+        self._done = True
+        with contextlib.suppress(OSError):
+            self._file.close()
+        with contextlib.suppress(FileNotFoundError):
+            self.tmp_path.unlink()
+
+    def __enter__(self) -> BlobWriter:
+        return self
+
+    def __exit__(self, exc_type: object, *_: object) -> None:
+        if not self._done:
+            self.abort()
+
+
+class FileBlobStore:
+    """Blobs as files under ``root/sha256/ab/cd/<digest>``."""
+
+    def __init__(self, root: Path) -> None:
+        self.root = Path(root)
+        self.tmp_dir = self.root / "tmp"
+        self.objects = self.root / "sha256"
+        self.tmp_dir.mkdir(parents=True, exist_ok=True)
+        self.objects.mkdir(parents=True, exist_ok=True)
+
+    def path(self, sha256: str) -> Path:
+        d = check_digest(sha256)
+        return self.objects / d[:2] / d[2:4] / d
+
+    def writer(self, max_size: int | None = None) -> BlobWriter:
+        return BlobWriter(self, max_size)
+
+    def _install(self, tmp: Path, digest: str) -> None:
+        dest = self.path(digest)
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        os.replace(tmp, dest)
+        _fsync_dir(dest.parent)
+
+    def put_stream(
+        self, chunks: Iterable[bytes], expected_sha256: str | None = None, max_size: int | None = None
+    ) -> BlobRef:
+        with self.writer(max_size) as w:
+            for chunk in chunks:
+                w.write(chunk)
+            return w.commit(expected_sha256)
+
+    def put_bytes(self, data: bytes) -> BlobRef:
+        return self.put_stream([data])
+
+    def put_file(self, path: Path, expected_sha256: str | None = None) -> BlobRef:
+        """Hash ``path`` and move it into the store (it must be on the same file system)."""
+        h = hashlib.sha256()
+        size = 0
+        with open(path, "rb") as f:
+            while chunk := f.read(CHUNK):
+                h.update(chunk)
+                size += len(chunk)
+            os.fsync(f.fileno())
+        digest = h.hexdigest()
+        if expected_sha256 is not None and check_digest(expected_sha256) != digest:
+            raise DigestMismatch(expected_sha256.lower(), digest)
+        self._install(Path(path), digest)
+        return BlobRef(digest, size)
+
+    def exists(self, sha256: str) -> bool:
+        return self.path(sha256).is_file()
+
+    def size(self, sha256: str) -> int:
+        try:
+            return self.path(sha256).stat().st_size
+        except FileNotFoundError:
+            raise BlobNotFound(sha256) from None
+
+    def open(self, sha256: str) -> BinaryIO:
+        try:
+            return open(self.path(sha256), "rb")
+        except FileNotFoundError:
+            raise BlobNotFound(sha256) from None
+
+    def iter_chunks(self, sha256: str, chunk_size: int = CHUNK) -> Iterator[bytes]:
+        with self.open(sha256) as f:
+            while chunk := f.read(chunk_size):
+                yield chunk
+
+    @contextlib.contextmanager
+    def mmap(self, sha256: str) -> Iterator[mmap.mmap]:
+        """A read-only memory map of a blob (empty blobs cannot be mapped)."""
+        with self.open(sha256) as f:
+            mm = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
+            try:
+                yield mm
+            finally:
+                mm.close()
+
+    def delete(self, sha256: str) -> bool:
+        try:
+            self.path(sha256).unlink()
+            return True
+        except FileNotFoundError:
+            return False
+
+    def sweep_tmp(self, older_than_s: float = 3600.0) -> int:
+        """Remove temporaries left by crashed writers; returns how many were removed."""
+        cutoff = time.time() - older_than_s
+        removed = 0
+        for p in self.tmp_dir.iterdir():
+            with contextlib.suppress(FileNotFoundError):
+                if p.stat().st_mtime < cutoff:
+                    p.unlink()
+                    removed += 1
+        return removed
+
+    def check(self) -> None:
+        """Raise if the store cannot be written (used by /healthz)."""
+        with self.writer() as w:
+            w.write(b"")
+            w.abort()
+        if not os.access(self.objects, os.W_OK):
+            raise BlobError(f"{self.objects} is not writable")
+
+
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)

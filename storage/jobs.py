@@ -1,0 +1,450 @@
+"""Job rows and their state machine.
+
+``queued → running → succeeded | failed | cancelled``. The database is the
+source of truth; Dask only executes. An attempt *claims* its job by
+compare-and-set on ``(state='queued', attempts=n)`` and from then on holds a
+lease identified by ``attempts = n + 1``: every later write of that attempt
+(heartbeat, progress, result) is conditional on it, so an attempt whose lease
+was taken away (its worker presumed dead, the job requeued) can no longer
+change the row, and its outputs never become visible.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+from sqlalchemy import and_, func, or_, select, update
+from sqlalchemy.orm import Session, aliased
+
+from storage.db import Database
+from storage.models import FINAL_STATES, JOB_STATES, Artifact, Job, JobParent, utcnow
+
+
+class JobNotFound(LookupError):
+    pass
+
+
+class InvalidTransition(ValueError):
+    pass
+
+
+@dataclass(frozen=True)
+class ArtifactSpec:
+    name: str
+    sha256: str
+    size: int
+    media_type: str = "application/octet-stream"
+    meta: dict[str, Any] = field(default_factory=dict)
+
+
+def _bump() -> dict[str, Any]:
+    return {"version": Job.version + 1, "updated_at": utcnow()}
+
+
+def create_job(
+    session: Session,
+    kind: str,
+    *,
+    params: dict[str, Any] | None = None,
+    inputs: dict[str, Any] | None = None,
+    capture_id: str | None = None,
+    parents: Sequence[str] = (),
+    max_attempts: int = 3,
+) -> Job:
+    job = Job(
+        kind=kind,
+        params=dict(params or {}),
+        inputs=dict(inputs or {}),
+        capture_id=capture_id,
+        max_attempts=max_attempts,
+        message="queued",
+    )
+    session.add(job)
+    session.flush()
+    for pid in dict.fromkeys(parents):
+        if session.get(Job, pid) is None:
+            raise JobNotFound(pid)
+        session.add(JobParent(job_id=job.id, parent_id=pid))
+    session.flush()
+    return job
+
+
+def get_job(session: Session, job_id: str) -> Job:
+    job = session.get(Job, job_id)
+    if job is None:
+        raise JobNotFound(job_id)
+    return job
+
+
+def parents_of(session: Session, job_ids: Iterable[str]) -> dict[str, list[str]]:
+    ids = list(job_ids)
+    out: dict[str, list[str]] = {i: [] for i in ids}
+    if not ids:
+        return out
+    rows = session.execute(
+        select(JobParent.job_id, JobParent.parent_id).where(JobParent.job_id.in_(ids))
+    )
+    for jid, pid in rows:
+        out[jid].append(pid)
+    return out
+
+
+def list_jobs(
+    session: Session,
+    *,
+    state: str | None = None,
+    kind: str | None = None,
+    capture_id: str | None = None,
+    limit: int = 50,
+    offset: int = 0,
+) -> tuple[list[Job], int]:
+    cond = []
+    if state is not None:
+        cond.append(Job.state == state)
+    if kind is not None:
+        cond.append(Job.kind == kind)
+    if capture_id is not None:
+        cond.append(Job.capture_id == capture_id)
+    where = and_(*cond) if cond else None
+    q = select(Job).order_by(Job.created_at.desc(), Job.id)
+    c = select(func.count()).select_from(Job)
+    if where is not None:
+        q = q.where(where)
+        c = c.where(where)
+    total = int(session.scalar(c) or 0)
+    return list(session.scalars(q.limit(limit).offset(offset))), total
+
+
+def artifacts_of(session: Session, job_id: str) -> list[Artifact]:
+    return list(session.scalars(select(Artifact).where(Artifact.job_id == job_id).order_by(Artifact.name)))
+
+
+# --- the attempt's side (runs on a worker) -------------------------------------------
+
+
+def claim(db: Database, job_id: str, expected_attempts: int, worker: str) -> int | None:
+    """Claim a queued job for one attempt; returns the attempt number, or None if lost."""
+    now = utcnow()
+    with db.session() as s:
+        res = s.execute(
+            update(Job)
+            .where(Job.id == job_id, Job.state == "queued", Job.attempts == expected_attempts)
+            .values(
+                state="running",
+                attempts=expected_attempts + 1,
+                worker=worker,
+                started_at=now,
+                heartbeat_at=now,
+                message="running",
+                error=None,
+                error_kind=None,
+                **_bump(),
+            )
+        )
+        return expected_attempts + 1 if res.rowcount == 1 else None  # type: ignore[attr-defined]
+
+
+def _held(job_id: str, attempt: int) -> Any:
+    return and_(Job.id == job_id, Job.attempts == attempt, Job.state == "running")
+
+
+def heartbeat(db: Database, job_id: str, attempt: int) -> tuple[bool, bool]:
+    """Renew the lease. Returns (still held, cancel requested)."""
+    with db.session() as s:
+        res = s.execute(update(Job).where(_held(job_id, attempt)).values(heartbeat_at=utcnow()))
+        if res.rowcount != 1:  # type: ignore[attr-defined]
+            return False, False
+        cancel = s.scalar(select(Job.cancel_requested).where(Job.id == job_id))
+        return True, bool(cancel)
+
+
+def report_progress(
+    db: Database, job_id: str, attempt: int, progress: float, message: str
+) -> tuple[bool, bool]:
+    """Write progress (and renew the lease). Returns (still held, cancel requested)."""
+    p = min(max(float(progress), 0.0), 1.0)
+    with db.session() as s:
+        res = s.execute(
+            update(Job)
+            .where(_held(job_id, attempt))
+            .values(progress=p, message=message[:2000], heartbeat_at=utcnow(), **_bump())
+        )
+        if res.rowcount != 1:  # type: ignore[attr-defined]
+            return False, False
+        cancel = s.scalar(select(Job.cancel_requested).where(Job.id == job_id))
+        return True, bool(cancel)
+
+
+def set_checkpoint(db: Database, job_id: str, attempt: int, sha256: str) -> bool:
+    with db.session() as s:
+        res = s.execute(update(Job).where(_held(job_id, attempt)).values(checkpoint=sha256))
+        return res.rowcount == 1  # type: ignore[attr-defined]
+
+
+def finish_succeeded(
+    db: Database,
+    job_id: str,
+    attempt: int,
+    result: dict[str, Any],
+    artifacts: Sequence[ArtifactSpec] = (),
+) -> bool:
+    """Publish the attempt's result and artifacts atomically, only if it still holds the lease."""
+    now = utcnow()
+    with db.session() as s:
+        res = s.execute(
+            update(Job)
+            .where(_held(job_id, attempt))
+            .values(
+                state="succeeded",
+                progress=1.0,
+                message="done",
+                result=result,
+                finished_at=now,
+                heartbeat_at=None,
+                **_bump(),
+            )
+        )
+        if res.rowcount != 1:  # type: ignore[attr-defined]
+            s.rollback()
+            return False
+        for a in artifacts:
+            s.add(
+                Artifact(
+                    job_id=job_id,
+                    attempt=attempt,
+                    name=a.name,
+                    sha256=a.sha256,
+                    size=a.size,
+                    media_type=a.media_type,
+                    meta=a.meta,
+                )
+            )
+        return True
+
+
+def finish_failed(
+    db: Database,
+    job_id: str,
+    attempt: int,
+    error: str,
+    *,
+    error_kind: str,
+    retryable: bool,
+    backoff_s: float,
+) -> str | None:
+    """Record a failure of an attempt. Retryable failures requeue while attempts remain.
+
+    Returns the new state, or None if the attempt no longer held the lease.
+    """
+    now = utcnow()
+    with db.session() as s:
+        job = s.get(Job, job_id)
+        if job is None or job.state != "running" or job.attempts != attempt:
+            return None
+        again = retryable and attempt < job.max_attempts
+        values: dict[str, Any] = {"error": error[:20000], "error_kind": error_kind, "heartbeat_at": None}
+        if again:
+            values.update(
+                state="queued",
+                message=f"attempt {attempt} failed; retrying",
+                not_before=now + dt.timedelta(seconds=backoff_s * attempt),
+                worker=None,
+            )
+        else:
+            values.update(state="failed", message="failed", finished_at=now)
+        res = s.execute(update(Job).where(_held(job_id, attempt)).values(**values, **_bump()))
+        if res.rowcount != 1:  # type: ignore[attr-defined]
+            return None
+        return str(values["state"])
+
+
+def finish_cancelled(db: Database, job_id: str, attempt: int) -> bool:
+    with db.session() as s:
+        res = s.execute(
+            update(Job)
+            .where(_held(job_id, attempt))
+            .values(state="cancelled", message="cancelled", finished_at=utcnow(),
+                    heartbeat_at=None, **_bump())
+        )
+        return res.rowcount == 1  # type: ignore[attr-defined]
+
+
+# --- the operator's side (API, CLI) ---------------------------------------------------
+
+
+def request_cancel(db: Database, job_id: str) -> Job:
+    """Cancel a queued job at once; ask a running one to stop at its next check."""
+    with db.session() as s:
+        job = get_job(s, job_id)
+        if job.state in FINAL_STATES:
+            raise InvalidTransition(f"job {job_id} is already {job.state}")
+        if job.state == "queued":
+            s.execute(
+                update(Job)
+                .where(Job.id == job_id, Job.state == "queued")
+                .values(state="cancelled", cancel_requested=True, message="cancelled",
+                        finished_at=utcnow(), **_bump())
+            )
+        else:
+            s.execute(
+                update(Job)
+                .where(Job.id == job_id)
+                .values(cancel_requested=True, message="cancelling", **_bump())
+            )
+    with db.session() as s:
+        return get_job(s, job_id)
+
+
+def retry(db: Database, job_id: str, extra_attempts: int) -> Job:
+    """Requeue a failed or cancelled job, and the descendants that ended because of it."""
+    with db.session() as s:
+        job = get_job(s, job_id)
+        if job.state not in ("failed", "cancelled"):
+            raise InvalidTransition(f"only failed or cancelled jobs can be retried (job is {job.state})")
+        todo = [job_id]
+        seen: set[str] = set()
+        while todo:
+            jid = todo.pop()
+            if jid in seen:
+                continue
+            seen.add(jid)
+            j = get_job(s, jid)
+            if jid != job_id and j.error_kind not in ("parent", "cancelled-parent"):
+                continue
+            if j.state not in ("failed", "cancelled"):
+                continue
+            s.execute(
+                update(Job)
+                .where(Job.id == jid)
+                .values(state="queued", cancel_requested=False, error=None, error_kind=None,
+                        message="queued (retry)", finished_at=None, not_before=None, worker=None,
+                        max_attempts=j.attempts + extra_attempts, **_bump())
+            )
+            todo.extend(s.scalars(select(JobParent.job_id).where(JobParent.parent_id == jid)))
+    with db.session() as s:
+        return get_job(s, job_id)
+
+
+# --- the runner's side ----------------------------------------------------------------
+
+
+def runnable(db: Database, limit: int = 100) -> list[tuple[str, int]]:
+    """Queued jobs whose parents all succeeded and whose backoff has passed: (id, attempts)."""
+    now = utcnow()
+    parent = aliased(Job)
+    blocked = (
+        select(JobParent.job_id)
+        .join(parent, parent.id == JobParent.parent_id)
+        .where(parent.state != "succeeded")
+    )
+    q = (
+        select(Job.id, Job.attempts)
+        .where(Job.state == "queued", or_(Job.not_before.is_(None), Job.not_before <= now))
+        .where(Job.id.not_in(blocked))
+        .order_by(Job.created_at)
+        .limit(limit)
+    )
+    with db.session() as s:
+        return [(i, a) for i, a in s.execute(q)]
+
+
+def fail_orphans(db: Database) -> list[str]:
+    """Queued jobs with a failed or cancelled parent end too, saying which parent."""
+    parent = aliased(Job)
+    q = (
+        select(Job.id, parent.id, parent.state)
+        .join(JobParent, JobParent.job_id == Job.id)
+        .join(parent, parent.id == JobParent.parent_id)
+        .where(Job.state == "queued", parent.state.in_(("failed", "cancelled")))
+    )
+    ended = []
+    with db.session() as s:
+        for jid, pid, pstate in s.execute(q).all():
+            cancelled = pstate == "cancelled"
+            res = s.execute(
+                update(Job)
+                .where(Job.id == jid, Job.state == "queued")
+                .values(
+                    state="cancelled" if cancelled else "failed",
+                    error=f"parent job {pid} {pstate}",
+                    error_kind="cancelled-parent" if cancelled else "parent",
+                    message=f"parent {pstate}",
+                    finished_at=utcnow(),
+                    **_bump(),
+                )
+            )
+            if res.rowcount == 1:  # type: ignore[attr-defined]
+                ended.append(jid)
+    return ended
+
+
+def requeue_lost(
+    db: Database,
+    *,
+    job_id: str | None = None,
+    attempt: int | None = None,
+    lease_timeout_s: float | None = None,
+    dead_workers: Iterable[str] | None = None,
+    backoff_s: float = 0.0,
+    reason: str = "worker lost",
+) -> list[str]:
+    """Requeue running jobs presumed lost (stale lease, dead worker, or one given attempt).
+
+    Each is a compare-and-set on its attempt, so a job that finished meanwhile is left alone.
+    Jobs out of attempts fail with ``reason``.
+    """
+    now = utcnow()
+    cond: list[Any] = [Job.state == "running"]
+    if job_id is not None:
+        cond.append(Job.id == job_id)
+    if attempt is not None:
+        cond.append(Job.attempts == attempt)
+    alts: list[Any] = []
+    if lease_timeout_s is not None:
+        alts.append(Job.heartbeat_at < now - dt.timedelta(seconds=lease_timeout_s))
+    if dead_workers is not None:
+        alts.append(Job.worker.in_(list(dead_workers)))
+    if alts:
+        cond.append(or_(*alts))
+    elif job_id is None:
+        return []
+    moved = []
+    with db.session() as s:
+        rows = s.execute(select(Job.id, Job.attempts, Job.max_attempts, Job.worker).where(*cond)).all()
+        for jid, att, max_att, worker in rows:
+            again = att < max_att
+            values: dict[str, Any] = {
+                "error": f"attempt {att}: {reason} ({worker})",
+                "error_kind": "lost",
+                "heartbeat_at": None,
+                "worker": None,
+            }
+            if again:
+                values.update(state="queued", message=f"{reason}; requeued",
+                              not_before=now + dt.timedelta(seconds=backoff_s * att))
+            else:
+                values.update(state="failed", message=f"{reason}; out of attempts", finished_at=now)
+            res = s.execute(
+                update(Job).where(Job.id == jid, Job.attempts == att, Job.state == "running")
+                .values(**values, **_bump())
+            )
+            if res.rowcount == 1:  # type: ignore[attr-defined]
+                moved.append(jid)
+    return moved
+
+
+def changed_since(db: Database, since: dt.datetime, limit: int = 500) -> list[Job]:
+    with db.session() as s:
+        q = select(Job).where(Job.updated_at >= since).order_by(Job.updated_at).limit(limit)
+        return list(s.scalars(q))
+
+
+def counts_by_state(db: Database) -> dict[str, int]:
+    with db.session() as s:
+        rows = s.execute(select(Job.state, func.count()).group_by(Job.state)).all()
+    out = dict.fromkeys(JOB_STATES, 0)
+    out.update({st: int(n) for st, n in rows})
+    return out
