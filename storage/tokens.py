@@ -31,10 +31,10 @@ def grants(scopes: Iterable[str], needed: str) -> bool:
 
 def create_token(session: Session, scopes: Iterable[str], name: str = "",
                  secret: str | None = None) -> tuple[Token, str]:
-    scope_list = sorted(set(scopes), key=_RANK.__getitem__)
-    bad = [s for s in scope_list if s not in _RANK]
-    if bad or not scope_list:
-        raise ValueError(f"scopes must be among {list(SCOPES)}, got {list(scopes)}")
+    wanted = set(scopes)
+    if not wanted or not wanted <= set(_RANK):
+        raise ValueError(f"scopes must be among {list(SCOPES)}, got {sorted(wanted)}")
+    scope_list = sorted(wanted, key=_RANK.__getitem__)
     secret = secret or PREFIX + secrets.token_urlsafe(32)
     tok = Token(name=name, secret_sha256=hash_secret(secret), scopes=scope_list)
     session.add(tok)

@@ -1,0 +1,16 @@
+# The two commands of the README. Both run the same idempotent set-up first.
+.PHONY: serve test setup lint bench openapi
+
+serve:            ## set up, then run the service on its embedded default
+	scripts/setup.sh
+	.venv/bin/matacq serve
+
+test:             ## set up, then run lint, type checks and the whole test suite
+	scripts/setup.sh --test
+	scripts/test.sh
+
+setup:
+	scripts/setup.sh --test
+
+openapi:          ## regenerate docs/openapi.json from the code
+	.venv/bin/matacq openapi > docs/openapi.json

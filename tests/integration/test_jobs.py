@@ -1,0 +1,185 @@
+"""The job system on both deployments, through the real HTTP API and real processes."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from storage import jobs as jobrepo
+from storage.db import Database
+from storage.models import Job, utcnow
+from tests.integration.conftest import Deployment, sse_events, wait_for
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module", params=["embedded", pytest.param("scaled", marks=pytest.mark.postgres)])
+def dep(request: pytest.FixtureRequest) -> Deployment:
+    return request.getfixturevalue(request.param)  # type: ignore[no-any-return]
+
+
+def test_lifecycle_with_progress_over_sse(dep: Deployment) -> None:
+    job = dep.submit("test.sleep", params={"steps": 6, "delay": 0.25, "force": True})
+    with dep.client() as c:
+        events = sse_events(c, f"/v1/jobs/{job['id']}/events", lambda n, d: n == "end")
+    names = [n for n, _ in events]
+    assert names[0] == "snapshot" and names[-1] == "end"
+    states = [d["state"] for n, d in events if n in ("snapshot", "job")]
+    assert "running" in states and states[-1] == "succeeded"
+    progress = [d["progress"] for n, d in events if n == "job" and d["state"] == "running"]
+    inner = [p for p in progress if 0 < p < 1]
+    assert len(set(inner)) >= 2 and inner == sorted(inner), progress
+    final = dep.job(job["id"])
+    assert final["result"]["steps"] == 6 and final["attempts"] == 1
+
+
+def test_global_event_stream_sees_every_change(dep: Deployment) -> None:
+    ids: list[str] = []
+
+    def submit() -> None:
+        ids.append(dep.submit("test.sleep", params={"steps": 2, "delay": 0.1})["id"])
+
+    with dep.client() as c:
+        events = sse_events(
+            c, "/v1/jobs/events",
+            lambda n, d: n == "job" and bool(ids) and d["id"] == ids[0] and d["state"] == "succeeded",
+            on_open=submit,
+        )
+    assert events[0][0] == "snapshot" and isinstance(events[0][1], list)
+    mine = [d["state"] for n, d in events if n == "job" and d["id"] == ids[0]]
+    assert mine[-1] == "succeeded" and "running" in mine
+
+
+def test_cancel_queued_job_never_runs(dep: Deployment) -> None:
+    blocker = dep.submit("test.sleep", params={"steps": 10, "delay": 0.2})
+    child = dep.submit("test.sleep", params={"steps": 1}, parents=[blocker["id"]])
+    with dep.client() as c:
+        r = c.post(f"/v1/jobs/{child['id']}/cancel")
+        assert r.status_code == 200 and r.json()["state"] == "cancelled"
+        assert c.post(f"/v1/jobs/{child['id']}/cancel").status_code == 409
+    dep.wait_state(blocker["id"], {"succeeded"})
+    assert dep.job(child["id"])["attempts"] == 0
+
+
+def test_cancel_running_job(dep: Deployment) -> None:
+    job = dep.submit("test.sleep", params={"steps": 400, "delay": 0.05})
+    dep.wait_state(job["id"], {"running"})
+    with dep.client() as c:
+        r = c.post(f"/v1/jobs/{job['id']}/cancel")
+        assert r.status_code == 200 and r.json()["cancel_requested"]
+    final = dep.wait_state(job["id"], {"cancelled", "succeeded"}, timeout=30)
+    assert final["state"] == "cancelled" and final["result"] is None
+
+
+def test_raising_job_fails_with_traceback_summary(dep: Deployment) -> None:
+    job = dep.submit("test.fail", max_attempts=3)
+    final = dep.wait_state(job["id"], {"failed", "succeeded"})
+    assert final["state"] == "failed" and final["attempts"] == 1  # a bug does not fix itself
+    assert final["error"].startswith("ValueError: boom in")
+    assert "in inner" in final["error"] and "jobkinds.py" in final["error"]
+
+
+def test_bad_input_fails_at_once(dep: Deployment) -> None:
+    job = dep.submit("test.bad_input", max_attempts=5)
+    final = dep.wait_state(job["id"], {"failed", "succeeded"})
+    assert final["attempts"] == 1 and final["error"] == "bad input: image 3 has no exposure time"
+    assert final["error_kind"] == "input"
+
+
+def test_retryable_error_runs_again(dep: Deployment) -> None:
+    job = dep.submit("test.flaky", params={"fail_times": 2}, max_attempts=3)
+    final = dep.wait_state(job["id"], {"failed", "succeeded"})
+    assert final["state"] == "succeeded" and final["attempts"] == 3 and final["result"]["attempt"] == 3
+
+
+def test_retry_resumes_from_checkpoint(dep: Deployment) -> None:
+    job = dep.submit("test.checkpoint", params={"n": 5}, max_attempts=2)
+    final = dep.wait_state(job["id"], {"failed", "succeeded"})
+    assert final["state"] == "succeeded"
+    assert final["result"] == {"resumed_from": 2, "attempt": 2}
+
+
+def test_manual_retry_of_failed_job(dep: Deployment) -> None:
+    job = dep.submit("test.flaky", params={"fail_times": 1}, max_attempts=1)
+    assert dep.wait_state(job["id"], {"failed", "succeeded"})["state"] == "failed"
+    with dep.client() as c:
+        r = c.post(f"/v1/jobs/{job['id']}/retry")
+        assert r.status_code == 200 and r.json()["state"] == "queued"
+    assert dep.wait_state(job["id"], {"failed", "succeeded"})["state"] == "succeeded"
+
+
+def test_hundred_concurrent_jobs_run_exactly_once(dep: Deployment, tmp_path: Path) -> None:
+    log = tmp_path / "runs.log"
+    log.touch()
+
+    def post(_: int) -> str:
+        return str(dep.submit("test.record", params={"log": str(log)})["id"])
+
+    with ThreadPoolExecutor(8) as pool:
+        ids = list(pool.map(post, range(100)))
+    assert len(set(ids)) == 100
+
+    def all_done() -> bool:
+        with dep.client() as c:
+            r = c.get("/v1/jobs", params={"kind": "test.record", "state": "succeeded", "limit": 1})
+            return int(r.json()["total"]) >= len(set(ids) | done_before)
+
+    done_before: set[str] = set()
+    with Database(dep.services.settings.db_url).session() as s:
+        from sqlalchemy import select
+
+        done_before = set(s.scalars(select(Job.id).where(Job.kind == "test.record",
+                                                           Job.state == "succeeded")))
+    wait_for(all_done, 180, interval=0.5, what="100 jobs")
+    runs = [json.loads(line) for line in log.read_text().splitlines()]
+    assert sorted(r["job"] for r in runs) == sorted(ids)  # each ran exactly once
+    with Database(dep.services.settings.db_url).session() as s:
+        for jid in ids:
+            arts = jobrepo.artifacts_of(s, jid)
+            assert [a.name for a in arts] == ["out.json"]
+
+
+def test_kill_minus_nine_worker_mid_job(dep: Deployment, tmp_path: Path) -> None:
+    log = tmp_path / "kill.log"
+    job = dep.submit("test.record", params={"log": str(log), "delay": 6.0}, max_attempts=3)
+    running = dep.wait_state(job["id"], {"running"})
+    wait_for(log.exists, 20, what="the job to start")
+    victim = running["worker"]
+    pid = dep.worker_pids()[victim]
+    os.kill(pid, signal.SIGKILL)
+    final = dep.wait_state(job["id"], {"succeeded", "failed"}, timeout=120)
+    assert final["state"] == "succeeded", final
+    assert final["attempts"] == 2
+    runs = [json.loads(line) for line in log.read_text().splitlines()]
+    assert [r["attempt"] for r in runs] == [1, 2] and runs[0]["pid"] == pid
+    assert [(a["name"]) for a in final["artifacts"]] == ["out.json"]  # published once
+    with Database(dep.services.settings.db_url).session() as s:
+        assert [a.attempt for a in jobrepo.artifacts_of(s, job["id"])] == [2]
+    if dep.restart_worker is not None:  # keep two workers for the tests after this one
+        dep.restart_worker()
+    wait_for(lambda: len(dep.worker_pids()) == 2, 60, what="two workers again")
+
+
+def test_restart_with_queued_and_orphaned_jobs(dep: Deployment, tmp_path: Path) -> None:
+    dep.stop()
+    db = Database(dep.services.settings.db_url)
+    with db.session() as s:
+        queued = [jobrepo.create_job(s, "test.sleep", params={"steps": 2, "delay": 0.05}).id
+                  for _ in range(3)]
+        orphan = jobrepo.create_job(s, "test.sleep", params={"steps": 1}, max_attempts=3)
+        orphan.state, orphan.attempts, orphan.worker = "running", 1, "tcp://127.0.0.1:9"
+        orphan.heartbeat_at = utcnow()
+        orphan_id = orphan.id
+    dep.start()
+    for jid in queued:
+        assert dep.wait_state(jid, {"succeeded", "failed"})["state"] == "succeeded"
+    final = dep.wait_state(orphan_id, {"succeeded", "failed"})
+    assert final["state"] == "succeeded" and final["attempts"] == 2
+
+

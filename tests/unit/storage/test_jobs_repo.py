@@ -1,0 +1,159 @@
+"""The job state machine on SQLite and on the real PostgreSQL."""
+
+from __future__ import annotations
+
+import datetime as dt
+
+import pytest
+from sqlalchemy import update
+
+from storage import jobs as jobrepo
+from storage import tokens as tokrepo
+from storage.db import Database
+from storage.models import Job, utcnow
+
+
+def make(db: Database, kind: str = "k", **kw):  # type: ignore[no-untyped-def]
+    with db.session() as s:
+        return jobrepo.create_job(s, kind, **kw)
+
+
+def test_row_exists_before_anything_runs(db: Database) -> None:
+    job = make(db, params={"rank": 4}, inputs={"capture": "c"})
+    with db.session() as s:
+        j = jobrepo.get_job(s, job.id)
+        assert (j.state, j.attempts, j.params, j.progress) == ("queued", 0, {"rank": 4}, 0.0)
+        assert j.created_at.tzinfo is not None
+
+
+def test_claim_is_compare_and_set(db: Database) -> None:
+    job = make(db)
+    assert jobrepo.claim(db, job.id, 0, "w1") == 1
+    assert jobrepo.claim(db, job.id, 0, "w2") is None  # never run twice at the same time
+    assert jobrepo.claim(db, job.id, 1, "w2") is None  # not queued
+
+
+def test_lifecycle_publishes_result_and_artifacts_atomically(db: Database) -> None:
+    job = make(db)
+    att = jobrepo.claim(db, job.id, 0, "w")
+    assert att == 1
+    assert jobrepo.report_progress(db, job.id, att, 0.5, "half") == (True, False)
+    arts = [jobrepo.ArtifactSpec("a.bin", "0" * 64, 3)]
+    assert jobrepo.finish_succeeded(db, job.id, att, {"ok": 1}, arts)
+    with db.session() as s:
+        j = jobrepo.get_job(s, job.id)
+        assert (j.state, j.progress, j.result) == ("succeeded", 1.0, {"ok": 1})
+        assert [a.name for a in jobrepo.artifacts_of(s, job.id)] == ["a.bin"]
+        assert j.version >= 4
+
+
+def test_zombie_attempt_cannot_publish(db: Database) -> None:
+    job = make(db, max_attempts=3)
+    att1 = jobrepo.claim(db, job.id, 0, "tcp://dead:1")
+    assert att1 == 1
+    assert jobrepo.requeue_lost(db, dead_workers=["tcp://dead:1"]) == [job.id]
+    att2 = jobrepo.claim(db, job.id, 1, "tcp://alive:2")
+    assert att2 == 2
+    # the first attempt wakes up and tries to report and publish
+    assert jobrepo.report_progress(db, job.id, att1, 0.9, "zombie") == (False, False)
+    assert not jobrepo.finish_succeeded(db, job.id, att1, {"who": "zombie"},
+                                        [jobrepo.ArtifactSpec("z", "1" * 64, 1)])
+    assert jobrepo.finish_succeeded(db, job.id, att2, {"who": "second"})
+    with db.session() as s:
+        assert jobrepo.get_job(s, job.id).result == {"who": "second"}
+        assert jobrepo.artifacts_of(s, job.id) == []
+
+
+def test_retryable_failure_requeues_with_backoff_until_out_of_attempts(db: Database) -> None:
+    job = make(db, max_attempts=2)
+    att = jobrepo.claim(db, job.id, 0, "w")
+    assert jobrepo.finish_failed(db, job.id, att, "flaky", error_kind="retryable",
+                                 retryable=True, backoff_s=60) == "queued"
+    assert jobrepo.runnable(db) == []  # backoff not over
+    with db.session() as s:
+        s.execute(update(Job).where(Job.id == job.id).values(not_before=utcnow()))
+    assert jobrepo.runnable(db) == [(job.id, 1)]
+    att = jobrepo.claim(db, job.id, 1, "w")
+    assert att == 2
+    assert jobrepo.finish_failed(db, job.id, att, "flaky again", error_kind="retryable",
+                                 retryable=True, backoff_s=0) == "failed"
+
+
+def test_input_error_fails_at_once(db: Database) -> None:
+    job = make(db, max_attempts=5)
+    att = jobrepo.claim(db, job.id, 0, "w")
+    assert jobrepo.finish_failed(db, job.id, att, "bad input: x", error_kind="input",
+                                 retryable=False, backoff_s=0) == "failed"
+
+
+def test_parents_gate_runnability_and_failures_propagate(db: Database) -> None:
+    a = make(db, "a")
+    b = make(db, "b", parents=[a.id])
+    assert [j for j, _ in jobrepo.runnable(db)] == [a.id]
+    att = jobrepo.claim(db, a.id, 0, "w")
+    jobrepo.finish_failed(db, a.id, att, "x", error_kind="error", retryable=False, backoff_s=0)
+    assert jobrepo.fail_orphans(db) == [b.id]
+    with db.session() as s:
+        jb = jobrepo.get_job(s, b.id)
+        assert jb.state == "failed" and a.id in (jb.error or "")
+    # retrying the parent requeues the child it stopped
+    jobrepo.retry(db, a.id, 3)
+    with db.session() as s:
+        assert jobrepo.get_job(s, b.id).state == "queued"
+    assert [j for j, _ in jobrepo.runnable(db)] == [a.id]
+
+
+def test_cancel_queued_and_running(db: Database) -> None:
+    q = make(db)
+    assert jobrepo.request_cancel(db, q.id).state == "cancelled"
+    with pytest.raises(jobrepo.InvalidTransition):
+        jobrepo.request_cancel(db, q.id)
+    r = make(db)
+    att = jobrepo.claim(db, r.id, 0, "w")
+    j = jobrepo.request_cancel(db, r.id)
+    assert j.state == "running" and j.cancel_requested
+    assert jobrepo.heartbeat(db, r.id, att) == (True, True)
+    assert jobrepo.finish_cancelled(db, r.id, att)
+
+
+def test_stale_lease_is_requeued(db: Database) -> None:
+    job = make(db)
+    jobrepo.claim(db, job.id, 0, "w")
+    with db.session() as s:
+        s.execute(update(Job).where(Job.id == job.id)
+                  .values(heartbeat_at=utcnow() - dt.timedelta(seconds=100)))
+    assert jobrepo.requeue_lost(db, lease_timeout_s=30) == [job.id]
+    with db.session() as s:
+        j = jobrepo.get_job(s, job.id)
+        assert j.state == "queued" and j.error_kind == "lost"
+
+
+def test_list_filters_and_pagination(db: Database) -> None:
+    for i in range(7):
+        make(db, "even" if i % 2 == 0 else "odd")
+    with db.session() as s:
+        items, total = jobrepo.list_jobs(s, kind="even", limit=3)
+        assert total == 4 and len(items) == 3
+        items2, _ = jobrepo.list_jobs(s, kind="even", limit=3, offset=3)
+        assert len(items2) == 1 and items2[0].id not in {i.id for i in items}
+    assert jobrepo.counts_by_state(db)["queued"] == 7
+
+
+def test_unknown_parent(db: Database) -> None:
+    with pytest.raises(jobrepo.JobNotFound), db.session() as s:
+        jobrepo.create_job(s, "k", parents=["nope"])
+
+
+def test_tokens_hashed_and_scoped(db: Database) -> None:
+    with db.session() as s:
+        tok, secret = tokrepo.create_token(s, ["upload"], "rig 1")
+        assert secret not in str(tok.secret_sha256) and tok.secret_sha256 == tokrepo.hash_secret(secret)
+    with db.session() as s:
+        t = tokrepo.verify(s, secret)
+        assert t is not None and tokrepo.grants(t.scopes, "read") and not tokrepo.grants(t.scopes, "admin")
+        assert tokrepo.verify(s, secret + "x") is None
+        tokrepo.revoke(s, tok.id)
+    with db.session() as s:
+        assert tokrepo.verify(s, secret) is None
+    with pytest.raises(ValueError), db.session() as s:
+        tokrepo.create_token(s, ["root"])
