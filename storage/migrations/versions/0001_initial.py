@@ -1,7 +1,7 @@
 """initial schema: captures, files, jobs, artifacts
 
 Revision ID: 0001
-Revises: 
+Revises:
 Create Date: 2026-12-13 16:40:47.225898
 """
 

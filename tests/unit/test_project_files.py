@@ -1,0 +1,56 @@
+"""The README, docs and deployment files stay true to the code."""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+import yaml
+
+from service.settings import Settings
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def test_readme_lists_every_setting() -> None:
+    readme = (ROOT / "README.md").read_text()
+    table = readme.split("<!-- settings:start -->")[1].split("<!-- settings:end -->")[0]
+    listed = set(re.findall(r"`(MATACQ_[A-Z0-9_]+)`", table))
+    assert listed == {f"MATACQ_{n.upper()}" for n in Settings.model_fields}
+
+
+def test_readme_states_the_two_commands() -> None:
+    readme = (ROOT / "README.md").read_text()
+    assert "`make serve`" in readme and "`make test`" in readme
+    ci = (ROOT / ".ci" / "run").read_text()
+    assert "make test" in ci
+
+
+def test_openapi_copy_is_current() -> None:
+    from service.app import openapi_schema
+
+    assert json.loads((ROOT / "docs" / "openapi.json").read_text()) == json.loads(
+        json.dumps(openapi_schema())
+    ), "docs/openapi.json is stale: run `make openapi`"
+
+
+def test_compose_file_matches_the_native_deployment() -> None:
+    compose = yaml.safe_load((ROOT / "docker" / "compose.yaml").read_text())
+    services = compose["services"]
+    assert {"api", "scheduler", "worker1", "worker2", "db"} <= set(services)
+    settings = {f"MATACQ_{n.upper()}" for n in Settings.model_fields}
+    for name, svc in services.items():
+        for var in svc.get("environment", {}):
+            assert not var.startswith("MATACQ_") or var in settings, (name, var)
+    assert services["api"]["environment"]["MATACQ_DASK_SCHEDULER"] == "tcp://scheduler:8786"
+    assert services["scheduler"]["environment"]["DASK_DISTRIBUTED__SCHEDULER__ALLOWED_FAILURES"] == "0"
+    assert services["worker1"]["volumes"] == services["api"]["volumes"]  # shared blobs
+    assert services["api"]["command"] == ["matacq", "serve"]
+
+
+def test_dockerfile_copies_only_what_exists() -> None:
+    text = (ROOT / "docker" / "Dockerfile").read_text()
+    for src in re.findall(r"^COPY (?!--from)(\S+)", text, flags=re.M):
+        assert (ROOT / src).exists(), src
+    assert "USER matacq" in text and "libusb-1.0-0" in text
