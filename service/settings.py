@@ -40,6 +40,7 @@ class Settings(BaseSettings):
         64 * GiB, ge=1, description="Largest single file a capture may declare or upload."
     )
     max_capture_bytes: int = Field(512 * GiB, ge=1, description="Largest total size of one capture.")
+    max_manifest_bytes: int = Field(16 << 20, ge=1024, description="Largest manifest or rig calibration body.")
     max_archive_entries: int = Field(100_000, ge=1, description="Most entries one archive upload may hold.")
     max_archive_ratio: float = Field(
         200.0, gt=1, description="Largest uncompressed/compressed ratio of an archive entry (bomb guard)."

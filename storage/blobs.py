@@ -183,6 +183,15 @@ class FileBlobStore:
         self._install(Path(path), digest)
         return BlobRef(digest, size)
 
+    def adopt(self, path: Path, sha256: str) -> BlobRef:
+        """Move a file whose digest the caller has just computed while writing it."""
+        digest = check_digest(sha256)
+        size = Path(path).stat().st_size
+        with open(path, "rb") as f:
+            os.fsync(f.fileno())
+        self._install(Path(path), digest)
+        return BlobRef(digest, size)
+
     def exists(self, sha256: str) -> bool:
         return self.path(sha256).is_file()
 

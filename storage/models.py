@@ -62,6 +62,9 @@ class Capture(Base):
     rig_kind: Mapped[str] = mapped_column(String(16))
     state: Mapped[str] = mapped_column(String(16), default="uploading")
     manifest: Mapped[dict[str, Any]] = mapped_column(default=dict)
+    rig_id: Mapped[str | None] = mapped_column(String(128), default=None)
+    rig_version: Mapped[int | None] = mapped_column(Integer, default=None)
+    total_bytes: Mapped[int] = mapped_column(BigInteger, default=0)
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
     updated_at: Mapped[dt.datetime] = mapped_column(default=utcnow, onupdate=utcnow)
 
@@ -82,9 +85,30 @@ class CaptureFile(Base):
     sha256: Mapped[str] = mapped_column(String(64))
     received: Mapped[int] = mapped_column(BigInteger, default=0)
     state: Mapped[str] = mapped_column(String(16), default="pending")
+    problems: Mapped[list[Any]] = mapped_column(default=list)
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+    completed_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime, default=None)
 
     capture: Mapped[Capture] = relationship(back_populates="files")
+
+
+class Rig(Base):
+    """A fixed rig; its calibrations are immutable, numbered versions."""
+
+    __tablename__ = "rigs"
+
+    id: Mapped[str] = mapped_column(String(128), primary_key=True)
+    kind: Mapped[str] = mapped_column(String(16))
+    created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+
+
+class RigVersion(Base):
+    __tablename__ = "rig_versions"
+
+    rig_id: Mapped[str] = mapped_column(ForeignKey("rigs.id", ondelete="CASCADE"), primary_key=True)
+    version: Mapped[int] = mapped_column(Integer, primary_key=True)
+    calibration: Mapped[dict[str, Any]] = mapped_column(default=dict)
+    created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
 
 
 JOB_STATES = ("queued", "running", "succeeded", "failed", "cancelled")

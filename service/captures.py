@@ -1,0 +1,284 @@
+"""Capture ingest: manifests in, files streamed to the blob store, validated, committed.
+
+Every declared file is checked as soon as its last byte arrives (size, sha256,
+and for images: decodable, size matches its sensor, no NaN/Inf), so ``commit``
+only gathers what is already known and answers quickly even for big captures.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import hashlib
+import os
+import shutil
+import threading
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path, PurePosixPath
+from typing import Any
+
+from acquisition.imageio import inspect_image
+from acquisition.manifest import (
+    CaptureManifest,
+    Problem,
+    RigCalibration,
+    manifest_problems,
+    parse_manifest,
+)
+from service.errors import ProblemError
+from service.services import Services
+from storage import captures as caprepo
+from storage.models import Capture, CaptureFile
+
+PIPELINE = ("validate",)  # the job chain a commit queues; later stages append here
+
+
+@dataclass(frozen=True)
+class ImageCheck:
+    field: str
+    size: tuple[int, int] | None
+    sensor: str | None
+
+
+def load_rig(services: Services, manifest: CaptureManifest) -> RigCalibration | None:
+    ref = manifest.rig.calibration
+    if ref is None:
+        return None
+    with services.db.session() as s:
+        try:
+            rv = caprepo.get_rig_version(s, ref.id, ref.version)
+        except caprepo.NotFound:
+            return None
+        return RigCalibration.model_validate(rv.calibration)
+
+
+def image_checks(manifest: CaptureManifest, rig: RigCalibration | None) -> dict[str, ImageCheck]:
+    sensors = {s.id: s for s in [*(rig.sensors if rig else []), *manifest.sensors]}
+    views = {v.id: v for v in [*(rig.views if rig else []), *manifest.views]}
+    out: dict[str, ImageCheck] = {}
+    entries = [(f"images[{i}].file", im.file, im.view) for i, im in enumerate(manifest.images)]
+    entries += [(f"registration_images[{i}].file", r.file, r.view)
+                for i, r in enumerate(manifest.registration_images)]
+    for where, path, view_id in entries:
+        view = views.get(view_id)
+        sensor = sensors.get(view.sensor) if view else None
+        out.setdefault(path, ImageCheck(where, (sensor.width, sensor.height) if sensor else None,
+                                        sensor.id if sensor else None))
+    return out
+
+
+def file_roles(manifest: CaptureManifest) -> dict[str, str]:
+    roles = {f.path: f.role or "other" for f in manifest.files}
+    for im in manifest.images:
+        roles[im.file] = "image"
+    for r in manifest.registration_images:
+        roles[r.file] = "registration"
+    if manifest.geometry is not None:
+        roles[manifest.geometry.file] = "geometry"
+    for p in manifest.colmap_sparse or []:
+        roles[p] = "colmap"
+    if manifest.colour.response_curve:
+        roles[manifest.colour.response_curve] = "response_curve"
+    return roles
+
+
+def parse_and_check(services: Services, body: bytes) -> tuple[CaptureManifest, RigCalibration | None]:
+    manifest, problems = parse_manifest(body)
+    if manifest is None:
+        raise ProblemError(422, "invalid capture manifest", problems)
+    rig = load_rig(services, manifest)
+    problems = manifest_problems(manifest, rig)
+    if problems:
+        raise ProblemError(422, "invalid capture manifest", problems)
+    limit = services.settings.max_upload_bytes
+    big = [Problem(file=f.path, field=f"files[{i}].size",
+                   reason=f"{f.size} bytes is over the limit of {limit} bytes per file")
+           for i, f in enumerate(manifest.files) if f.size > limit]
+    total = sum(f.size for f in manifest.files)
+    if total > services.settings.max_capture_bytes:
+        big.append(Problem(field="files", reason=f"capture totals {total} bytes, over the limit of "
+                           f"{services.settings.max_capture_bytes}"))
+    if big:
+        raise ProblemError(413, "capture too large", big)
+    return manifest, rig
+
+
+def create_capture(services: Services, body: bytes) -> Capture:
+    manifest, rig = parse_and_check(services, body)
+    roles = file_roles(manifest)
+    files = [{"path": f.path, "size": f.size, "sha256": f.sha256, "role": roles[f.path]}
+             for f in manifest.files]
+    with services.db.session() as s:
+        cap = caprepo.create_capture(
+            s, name=manifest.name or "", rig_kind=manifest.rig.kind,
+            manifest=manifest.model_dump(mode="json", exclude_none=True), files=files,
+            rig_id=rig.id if rig else None, rig_version=rig.version if rig else None)
+        cap_id = cap.id
+    # content already stored (another capture uploaded the same bytes) needs no upload
+    checks = image_checks(manifest, rig)
+    with services.db.session() as s:
+        cap = caprepo.get_capture(s, cap_id)
+        for row in cap.files:
+            if services.blobs.exists(row.sha256) and services.blobs.size(row.sha256) == row.size:
+                probs = _inspect_blob(services, row, checks.get(row.path))
+                caprepo.complete_file(s, row.id, probs)
+    with services.db.session() as s:
+        cap = caprepo.get_capture(s, cap_id)
+        _ = cap.files
+        return cap
+
+
+def _inspect_path(path: Path, rel: str, check: ImageCheck | None) -> list[dict[str, Any]]:
+    if check is None:
+        return []
+    return [p.model_dump() for p in inspect_image(path, check.size, file=rel, field=check.field,
+                                                  sensor=check.sensor)]
+
+
+def _inspect_blob(services: Services, row: CaptureFile, check: ImageCheck | None) -> list[dict[str, Any]]:
+    if check is None:
+        return []
+    # the decoders pick the format by suffix: look at the blob through a named link
+    d = upload_dir(services, row.capture_id)
+    link = d / f"inspect-{row.id}{PurePosixPath(row.path).suffix.lower()}"
+    with contextlib.suppress(FileNotFoundError):
+        link.unlink()
+    os.symlink(services.blobs.path(row.sha256), link)
+    try:
+        return _inspect_path(link, row.path, check)
+    finally:
+        link.unlink()
+
+
+def upload_dir(services: Services, capture_id: str) -> Path:
+    d = services.settings.upload_dir / capture_id
+    d.mkdir(parents=True, exist_ok=True)
+    return d
+
+
+def part_path(services: Services, row: CaptureFile) -> Path:
+    return upload_dir(services, row.capture_id) / f"{row.id}{PurePosixPath(row.path).suffix.lower()}"
+
+
+def manifest_of(cap: Capture) -> CaptureManifest:
+    return CaptureManifest.model_validate(cap.manifest)
+
+
+def finish_file(services: Services, capture_id: str, file_id: int, local: Path, digest: str) -> list[dict[str, Any]]:
+    """A file's bytes are all in ``local`` with sha256 ``digest``: verify, inspect, store."""
+    with services.db.session() as s:
+        row = caprepo.get_file(s, capture_id, file_id)
+        cap = caprepo.get_capture(s, capture_id)
+        manifest = manifest_of(cap)
+    if digest != row.sha256:
+        local.unlink(missing_ok=True)
+        with services.db.session() as s:
+            caprepo.set_received(s, file_id, 0)
+        raise ProblemError(460, "sha256 of the uploaded bytes does not match the manifest; "
+                           "the upload was reset to offset 0",
+                           [Problem(file=row.path, field="sha256",
+                                    reason=f"declared {row.sha256}, received {digest}")])
+    checks = image_checks(manifest, load_rig(services, manifest))
+    problems = _inspect_path(local, row.path, checks.get(row.path))
+    services.blobs.adopt(local, digest)
+    with services.db.session() as s:
+        caprepo.complete_file(s, file_id, problems)
+    return problems
+
+
+# --- resumable upload state ------------------------------------------------------------
+
+_hashers: dict[int, tuple[int, Any]] = {}
+_hashers_lock = threading.Lock()
+
+
+def hasher_at(file_id: int, path: Path, offset: int) -> Any:
+    """A sha256 of the first ``offset`` bytes of ``path``: kept from the last PATCH if it
+    ended there, else recomputed from disk (after a restart, or another process)."""
+    with _hashers_lock:
+        kept = _hashers.pop(file_id, None)
+    if kept is not None and kept[0] == offset:
+        return kept[1]
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        remaining = offset
+        while remaining:
+            chunk = f.read(min(remaining, 1 << 22))
+            if not chunk:
+                break
+            h.update(chunk)
+            remaining -= len(chunk)
+    return h
+
+
+def keep_hasher(file_id: int, offset: int, h: Any) -> None:
+    with _hashers_lock:
+        _hashers[file_id] = (offset, h)
+
+
+@contextlib.contextmanager
+def locked_part(path: Path) -> Iterator[Any]:
+    """Open (creating) a part file under an exclusive lock, or raise 409 if it is busy."""
+    f = open(path, "r+b" if path.exists() else "w+b")
+    try:
+        try:
+            fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise ProblemError(409, "another upload of this file is in progress") from None
+        yield f
+    finally:
+        f.close()
+
+
+# --- commit and delete -------------------------------------------------------------------
+
+
+def commit_problems(cap: Capture, manifest: CaptureManifest, rig: RigCalibration | None) -> list[dict[str, Any]]:
+    problems = [p.model_dump() for p in manifest_problems(manifest, rig)]
+    if cap.rig_id and rig is None:
+        problems.append({"file": None, "field": "rig.calibration",
+                         "reason": f"rig {cap.rig_id} version {cap.rig_version} no longer exists"})
+    index = {f.path: i for i, f in enumerate(manifest.files)}
+    for row in cap.files:
+        if row.state != "complete":
+            problems.append({"file": row.path, "field": f"files[{index.get(row.path, '?')}]",
+                             "reason": f"not uploaded (received {row.received} of {row.size} bytes)"})
+        problems.extend(row.problems or [])
+    return problems
+
+
+def commit(services: Services, capture_id: str) -> tuple[Capture, list[str]]:
+    with services.db.session() as s:
+        cap = caprepo.get_capture(s, capture_id)
+        if cap.state != "uploading":
+            raise ProblemError(409, f"capture is already {cap.state}")
+        manifest = manifest_of(cap)
+        problems = commit_problems(cap, manifest, load_rig(services, manifest))
+    if problems:
+        raise ProblemError(422, f"capture has {len(problems)} problem(s); nothing was committed",
+                           problems)
+    with services.db.session() as s:
+        try:
+            caprepo.set_state(s, capture_id, "committed", expect="uploading")
+        except caprepo.Conflict:
+            raise ProblemError(409, "capture was committed concurrently") from None
+    jobs: list[str] = []
+    for kind in PIPELINE:
+        job = services.submit(kind, capture_id=capture_id, parents=jobs[-1:])
+        jobs.append(job.id)
+    shutil.rmtree(services.settings.upload_dir / capture_id, ignore_errors=True)
+    with services.db.session() as s:
+        cap = caprepo.get_capture(s, capture_id)
+        _ = cap.files
+        return cap, jobs
+
+
+def delete(services: Services, capture_id: str) -> int:
+    """Delete a capture and the blobs no other capture (or job output) uses."""
+    with services.db.session() as s:
+        digests = caprepo.delete_capture(s, capture_id)
+        keep = caprepo.blobs_used_elsewhere(s, capture_id, digests)
+    removed = sum(services.blobs.delete(d) for d in set(digests) - keep)
+    shutil.rmtree(services.settings.upload_dir / capture_id, ignore_errors=True)
+    return removed

@@ -1,0 +1,101 @@
+from __future__ import annotations
+
+import asyncio
+from typing import Any
+
+from fastapi import APIRouter, HTTPException, Request, status
+from pydantic import BaseModel
+
+from acquisition.manifest import parse_rig_calibration, rig_schema
+from service.auth import ReadToken, UploadToken
+from service.deps import ServicesDep
+from service.errors import ProblemError
+from service.routes.captures import PROBLEMS, read_limited, require_json
+from storage import captures as caprepo
+
+router = APIRouter(prefix="/v1/rigs", tags=["rigs"])
+
+
+class RigVersionPublic(BaseModel):
+    id: str
+    version: int
+    kind: str
+    created_at: str
+    calibration: dict[str, Any]
+
+
+class RigPublic(BaseModel):
+    id: str
+    kind: str
+    latest_version: int
+    versions: list[int] = []
+
+
+def _version_public(rv: Any, kind: str) -> dict[str, Any]:
+    return {"id": rv.rig_id, "version": rv.version, "kind": kind,
+            "created_at": rv.created_at.isoformat(), "calibration": rv.calibration}
+
+
+@router.post(
+    "",
+    status_code=status.HTTP_201_CREATED,
+    response_model=RigVersionPublic,
+    summary="Store a rig calibration as the next immutable version of its rig",
+    responses={**PROBLEMS, 409: {"description": "version is not the next one, or kind changed"}},
+    openapi_extra={"requestBody": {"required": True, "content": {"application/json": {
+        "schema": {"$ref": "#/components/schemas/RigCalibration"}}}}},
+)
+async def create_rig_version(request: Request, services: ServicesDep, _: UploadToken) -> dict[str, Any]:
+    require_json(request)
+    body = await read_limited(request, services.settings.max_manifest_bytes)
+    rig, problems = parse_rig_calibration(body)
+    if rig is None:
+        raise ProblemError(422, "invalid rig calibration", problems)
+
+    def store() -> dict[str, Any]:
+        with services.db.session() as s:
+            try:
+                rv = caprepo.add_rig_version(s, rig.id, rig.kind, rig.model_dump(
+                    mode="json", exclude_none=True), rig.version)
+            except caprepo.Conflict as exc:
+                raise ProblemError(409, str(exc)) from None
+            return _version_public(rv, rig.kind)
+
+    return await asyncio.to_thread(store)
+
+
+@router.get("", response_model=list[RigPublic], summary="List rigs with their latest version")
+def list_rigs(services: ServicesDep, _: ReadToken) -> list[dict[str, Any]]:
+    with services.db.session() as s:
+        return [{"id": r.id, "kind": r.kind, "latest_version": v} for r, v in caprepo.list_rigs(s)]
+
+
+@router.get("/{rig_id}", response_model=RigPublic, summary="One rig and its versions",
+            responses={404: {"description": "no such rig"}})
+def get_rig(rig_id: str, services: ServicesDep, _: ReadToken) -> dict[str, Any]:
+    with services.db.session() as s:
+        versions = caprepo.rig_versions(s, rig_id)
+        if not versions:
+            raise HTTPException(404, f"no rig {rig_id}")
+        kind = versions[0].calibration.get("kind", "")
+        return {"id": rig_id, "kind": kind, "latest_version": versions[-1].version,
+                "versions": [v.version for v in versions]}
+
+
+@router.get("/{rig_id}/versions/{version}", response_model=RigVersionPublic,
+            summary="One version of a rig calibration", responses={404: {"description": "not found"}})
+def get_rig_version(rig_id: str, version: int, services: ServicesDep, _: ReadToken) -> dict[str, Any]:
+    with services.db.session() as s:
+        try:
+            rv = caprepo.get_rig_version(s, rig_id, version)
+        except caprepo.NotFound as exc:
+            raise HTTPException(404, str(exc)) from None
+        return _version_public(rv, rv.calibration.get("kind", ""))
+
+
+schema_router = APIRouter(prefix="/v1/schemas", tags=["rigs"])
+
+
+@schema_router.get("/rig", summary="JSON Schema of a rig calibration (public)")
+def schema_rig() -> dict[str, Any]:
+    return rig_schema()

@@ -1,0 +1,155 @@
+"""Captures, their declared files, and versioned rig calibrations."""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from typing import Any
+
+from sqlalchemy import func, select, update
+from sqlalchemy.orm import Session
+
+from storage.models import Artifact, Capture, CaptureFile, Job, Rig, RigVersion, utcnow
+
+
+class NotFound(LookupError):
+    pass
+
+
+class Conflict(ValueError):
+    pass
+
+
+def get_capture(session: Session, capture_id: str) -> Capture:
+    cap = session.get(Capture, capture_id)
+    if cap is None:
+        raise NotFound(f"no capture {capture_id}")
+    return cap
+
+
+def list_captures(session: Session, *, limit: int = 50, offset: int = 0,
+                  state: str | None = None) -> tuple[list[Capture], int]:
+    q = select(Capture).order_by(Capture.created_at.desc(), Capture.id)
+    c = select(func.count()).select_from(Capture)
+    if state is not None:
+        q, c = q.where(Capture.state == state), c.where(Capture.state == state)
+    return list(session.scalars(q.limit(limit).offset(offset))), int(session.scalar(c) or 0)
+
+
+def create_capture(session: Session, *, name: str, rig_kind: str, manifest: dict[str, Any],
+                   files: Iterable[dict[str, Any]], rig_id: str | None = None,
+                   rig_version: int | None = None) -> Capture:
+    cap = Capture(name=name, rig_kind=rig_kind, manifest=manifest, rig_id=rig_id,
+                  rig_version=rig_version)
+    rows = [CaptureFile(**f) for f in files]
+    cap.files = rows
+    cap.total_bytes = sum(int(f.size) for f in rows)
+    session.add(cap)
+    session.flush()
+    return cap
+
+
+def get_file(session: Session, capture_id: str, file_id: int) -> CaptureFile:
+    row = session.get(CaptureFile, file_id)
+    if row is None or row.capture_id != capture_id:
+        raise NotFound(f"capture {capture_id} has no file {file_id}")
+    return row
+
+
+def file_by_path(session: Session, capture_id: str, path: str) -> CaptureFile | None:
+    return session.scalar(
+        select(CaptureFile).where(CaptureFile.capture_id == capture_id, CaptureFile.path == path)
+    )
+
+
+def set_received(session: Session, file_id: int, received: int) -> None:
+    state = "partial" if received else "pending"
+    session.execute(update(CaptureFile).where(CaptureFile.id == file_id, CaptureFile.state != "complete")
+                    .values(received=received, state=state))
+
+
+def complete_file(session: Session, file_id: int, problems: list[dict[str, Any]]) -> None:
+    row = session.get(CaptureFile, file_id)
+    assert row is not None
+    row.received = row.size
+    row.state = "complete"
+    row.problems = problems
+    row.completed_at = utcnow()
+
+
+def set_state(session: Session, capture_id: str, state: str, *, expect: str | None = None) -> None:
+    q = update(Capture).where(Capture.id == capture_id)
+    if expect is not None:
+        q = q.where(Capture.state == expect)
+    res = session.execute(q.values(state=state, updated_at=utcnow()))
+    if res.rowcount != 1:  # type: ignore[attr-defined]
+        raise Conflict(f"capture {capture_id} is not {expect}")
+
+
+def blobs_used_elsewhere(session: Session, capture_id: str, digests: Iterable[str]) -> set[str]:
+    ds = list(set(digests))
+    if not ds:
+        return set()
+    in_files = session.scalars(select(CaptureFile.sha256).where(
+        CaptureFile.sha256.in_(ds), CaptureFile.capture_id != capture_id,
+        CaptureFile.state == "complete"))
+    in_artifacts = session.scalars(select(Artifact.sha256).where(Artifact.sha256.in_(ds)))
+    return set(in_files) | set(in_artifacts)
+
+
+def delete_capture(session: Session, capture_id: str) -> list[str]:
+    """Delete a capture's rows; returns the digests of its completed files."""
+    cap = get_capture(session, capture_id)
+    digests = [f.sha256 for f in cap.files if f.state == "complete"]
+    session.execute(update(Job).where(Job.capture_id == capture_id,
+                                      Job.state.in_(("queued", "running")))
+                    .values(cancel_requested=True))
+    session.execute(update(Job).where(Job.capture_id == capture_id, Job.state == "queued")
+                    .values(state="cancelled", message="capture deleted", finished_at=utcnow(),
+                            version=Job.version + 1, updated_at=utcnow()))
+    session.delete(cap)
+    return digests
+
+
+# --- rigs --------------------------------------------------------------------------------
+
+
+def add_rig_version(session: Session, rig_id: str, kind: str, calibration: dict[str, Any],
+                    version: int | None = None) -> RigVersion:
+    rig = session.get(Rig, rig_id)
+    if rig is None:
+        rig = Rig(id=rig_id, kind=kind)
+        session.add(rig)
+        session.flush()
+    elif rig.kind != kind:
+        raise Conflict(f"rig {rig_id} is a {rig.kind} rig, not {kind}")
+    latest = session.scalar(select(func.max(RigVersion.version)).where(RigVersion.rig_id == rig_id))
+    nxt = (latest or 0) + 1
+    if version is not None and version != nxt:
+        raise Conflict(f"rig {rig_id} is at version {latest or 0}: the next version is {nxt}, "
+                       f"not {version} (calibrations are immutable)")
+    rv = RigVersion(rig_id=rig_id, version=nxt, calibration={**calibration, "version": nxt})
+    session.add(rv)
+    session.flush()
+    return rv
+
+
+def get_rig_version(session: Session, rig_id: str, version: int | None = None) -> RigVersion:
+    q = select(RigVersion).where(RigVersion.rig_id == rig_id)
+    q = q.where(RigVersion.version == version) if version is not None else q.order_by(
+        RigVersion.version.desc()).limit(1)
+    rv = session.scalar(q)
+    if rv is None:
+        raise NotFound(f"no rig {rig_id}" + (f" version {version}" if version else ""))
+    return rv
+
+
+def list_rigs(session: Session) -> list[tuple[Rig, int]]:
+    rows = session.execute(
+        select(Rig, func.max(RigVersion.version)).join(RigVersion, RigVersion.rig_id == Rig.id)
+        .group_by(Rig.id).order_by(Rig.id))
+    return [(r, int(v)) for r, v in rows]
+
+
+def rig_versions(session: Session, rig_id: str) -> list[RigVersion]:
+    return list(session.scalars(select(RigVersion).where(RigVersion.rig_id == rig_id)
+                                .order_by(RigVersion.version)))
