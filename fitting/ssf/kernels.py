@@ -1,0 +1,353 @@
+"""Per-chunk kernels of the SSF fit: pure functions of (state, chunk of samples).
+
+These are the map side of the scale-out seam (see the package docstring). Each
+one reads a chunk once, in blocks of ``block_size`` samples so that its
+temporaries stay O(block · C), and returns a small result whose sum (or
+concatenation) over chunks is what the driver needs.
+
+Notation (ALGORITHMS.md §2): sample ``s`` with texel ``t_s``, weight ``w_s``,
+value ``v_s`` (RGB), angles ``a_s`` and ``cos θi_s``; factor values
+``F_{s,c,d} = f_{c,d}(a_{s,d})``; ``Φ_{s,c} = Π_d F_{s,c,d}``.
+
+Angular normal equations for dimension ``d``. With ``g_{s,k,c} = √w_s cos θi_s
+S[t_s,c,k] Π_{d'≠d} F_{s,c,d'}`` the model is ``Σ_c g_{s,k,c} ((1−α_s) x_{c,lo_s}
++ α_s x_{c,hi_s})`` in the unknown knot values ``x`` of dimension ``d``. The
+row of sample ``s``, channel ``k`` has its 2C non-zeros at the columns
+``(c, lo_s)`` and ``(c, hi_s)``, so samples that share an interval ``lo`` share
+their column set: after a stable (radix) sort by ``lo``, each interval's
+contribution is one dense (2C × 2C) Gram ``YᵀY`` of its rows ``Y = [(1−α) g,
+α g]`` — a BLAS call — and the blocks are scattered into the (C·K)² matrix
+with one ``bincount``.
+
+Spatial normal equations: per texel ``H_t = Σ_{s∈t} w_s cos² θi_s Φ_s Φ_sᵀ``
+(C × C, shared by the three channels) and ``r_t = Σ_{s∈t} w_s cos θi_s Φ_s v_sᵀ``
+(C × 3), summed per texel over texel-sorted samples by a sparse 0/1 segment
+matrix product.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse
+from numpy.typing import NDArray
+
+from fitting.samples import Samples
+from fitting.ssf.angles import Axis, half_difference
+
+F64 = NDArray[np.float64]
+DEFAULT_BLOCK = 32768
+DEFAULT_RIDGE = 1e-6
+
+
+@dataclass(frozen=True)
+class SSFState:
+    """What a chunk kernel needs: axes, angular factors and spatial coefficients.
+
+    ``factors[d]`` is (C, K_d); ``coefficients`` is (T, C, 3). Small enough to
+    ship to every worker once per ALS step (O(T·C)).
+    """
+
+    axes: tuple[Axis, ...]
+    factors: tuple[F64, ...]
+    coefficients: F64
+    _st: F64 = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        c = self.coefficients.shape[1]
+        if self.coefficients.ndim != 3 or self.coefficients.shape[2] != 3:
+            raise ValueError(f"coefficients must be (T, C, 3), got {self.coefficients.shape}")
+        if len(self.factors) != len(self.axes):
+            raise ValueError("one factor array per axis")
+        for ax, f in zip(self.axes, self.factors, strict=True):
+            if f.shape != (c, ax.knots):
+                raise ValueError(f"factor {ax.name} must be ({c}, {ax.knots}), got {f.shape}")
+        # (T, 3, C) copy: the layout the angular kernel gathers from
+        object.__setattr__(
+            self, "_st", np.ascontiguousarray(self.coefficients.transpose(0, 2, 1))
+        )
+
+    @property
+    def anisotropic(self) -> bool:
+        return len(self.axes) == 4
+
+    @property
+    def components(self) -> int:
+        return int(self.coefficients.shape[1])
+
+    @property
+    def n_texels(self) -> int:
+        return int(self.coefficients.shape[0])
+
+
+def blocks(n: int, block_size: int) -> Iterator[slice]:
+    for start in range(0, n, block_size):
+        yield slice(start, min(n, start + block_size))
+
+
+def _taps(
+    axes: tuple[Axis, ...], wi: NDArray[np.floating], wo: NDArray[np.floating]
+) -> tuple[list[tuple[NDArray[np.intp], NDArray[np.intp], NDArray[np.floating]]], F64]:
+    ang = half_difference(wi, wo, len(axes) == 4)
+    taps = [ax.taps(a) for ax, a in zip(axes, ang[:-1], strict=True)]
+    return taps, np.asarray(ang[-1], dtype=np.float64)
+
+
+def _values(
+    factor: F64, tap: tuple[NDArray[np.intp], NDArray[np.intp], NDArray[np.floating]]
+) -> F64:
+    """Factor values at the samples, (n, C): ``(1−α) f[lo] + α f[hi]``."""
+    lo, hi, alpha = tap
+    ft = factor.T  # (K, C)
+    a = alpha.astype(np.float64)[:, None]
+    flo = ft[lo]
+    return flo + a * (ft[hi] - flo)
+
+
+def component_values(
+    state: SSFState, wi: NDArray[np.floating], wo: NDArray[np.floating]
+) -> tuple[F64, F64]:
+    """``Φ`` (n, C) and ``cos θi`` (n,) for direction pairs."""
+    taps, cos_i = _taps(state.axes, wi, wo)
+    phi = _values(state.factors[0], taps[0])
+    for f, tap in zip(state.factors[1:], taps[1:], strict=True):
+        phi *= _values(f, tap)
+    return phi, cos_i
+
+
+def predict_values(
+    state: SSFState,
+    texel: NDArray[np.integer],
+    wi: NDArray[np.floating],
+    wo: NDArray[np.floating],
+    *,
+    brdf: bool = False,
+    block_size: int = DEFAULT_BLOCK,
+) -> F64:
+    """Model value ``cos θi · ρ̃(t, a)`` (or ``ρ̃`` when ``brdf``) per sample, (n, 3)."""
+    texel = np.asarray(texel)
+    n = texel.shape[0]
+    out = np.empty((n, 3), dtype=np.float64)
+    for b in blocks(n, block_size):
+        phi, cos_i = component_values(state, wi[b], wo[b])
+        if not brdf:
+            phi *= cos_i[:, None]
+        out[b] = np.einsum("nc,nck->nk", phi, state.coefficients[texel[b]])
+    return out
+
+
+@dataclass(frozen=True)
+class ChunkSummary:
+    """First pass over a chunk: texel range, totals and Lambertian albedo sums."""
+
+    texel_lo: int
+    texel_hi: int  # one past the largest texel
+    n: int
+    weight_sum: float
+    value_power: float  # Σ w ‖v‖²
+    texels: NDArray[np.int64]  # unique texels of the chunk
+    albedo_num: F64  # (u, 3) Σ w cos v
+    albedo_den: F64  # (u,) Σ w cos²
+    count: NDArray[np.int64]  # (u,) samples with weight > 0
+
+
+def _sorted_by_texel(texel: NDArray[np.integer]) -> NDArray[np.intp] | None:
+    """Permutation that sorts the texels (None when already sorted)."""
+    if texel.shape[0] < 2 or bool(np.all(texel[1:] >= texel[:-1])):
+        return None
+    return np.argsort(texel, kind="stable")
+
+
+def _segments(texel: NDArray[np.integer]) -> tuple[NDArray[np.int64], NDArray[np.intp]]:
+    """Unique values and segment starts of a sorted texel array."""
+    starts = np.flatnonzero(np.concatenate(([True], texel[1:] != texel[:-1])))
+    return texel[starts].astype(np.int64), starts
+
+
+def _segment_matrix(starts: NDArray[np.intp], n: int) -> scipy.sparse.csr_matrix:
+    """(segments × n) 0/1 CSR matrix: ``seg @ x`` sums the rows of each segment.
+
+    Ten times faster than ``np.add.reduceat`` on (n, C²) rows, whose inner
+    loop is only C² long.
+    """
+    indptr = np.append(starts, n)
+    return scipy.sparse.csr_matrix(
+        (np.ones(n), np.arange(n), indptr), shape=(starts.shape[0], n)
+    )
+
+
+def chunk_summary(chunk: Samples) -> ChunkSummary:
+    n = len(chunk)
+    if n == 0:
+        e = np.zeros(0)
+        return ChunkSummary(0, 0, 0, 0.0, 0.0, np.zeros(0, np.int64), e.reshape(0, 3), e, e.astype(np.int64))
+    order = _sorted_by_texel(chunk.texel)
+    take = (lambda x: x) if order is None else (lambda x: x[order])
+    texel = take(chunk.texel)
+    w = take(chunk.weight).astype(np.float64)
+    v = take(chunk.value).astype(np.float64)
+    cos_i = np.maximum(take(chunk.wi[:, 2]).astype(np.float64), 0.0)
+    uniq, starts = _segments(texel)
+    wc = w * cos_i
+    num = np.add.reduceat(wc[:, None] * v, starts, axis=0)
+    den = np.add.reduceat(wc * cos_i, starts)
+    cnt = np.add.reduceat((w > 0).astype(np.int64), starts)
+    return ChunkSummary(
+        texel_lo=int(texel[0]),
+        texel_hi=int(texel[-1]) + 1,
+        n=n,
+        weight_sum=float(w.sum()),
+        value_power=float((w[:, None] * v * v).sum()),
+        texels=uniq,
+        albedo_num=num,
+        albedo_den=den,
+        count=cnt,
+    )
+
+
+def angular_normal_equations(
+    state: SSFState, chunk: Samples, d: int, *, block_size: int = DEFAULT_BLOCK
+) -> tuple[F64, F64]:
+    """Normal equations ``(A, b)`` of the C·K_d knot values of dimension ``d``.
+
+    ``A`` is (C·K_d, C·K_d), ``b`` is (C·K_d,), index ``c·K_d + j``. The data
+    term of the chunk is ``Σ w‖v‖² − 2 xᵀb + xᵀAx``; sums over chunks add.
+    """
+    axis = state.axes[d]
+    c = state.components
+    k = axis.knots
+    ni = axis.intervals
+    blk_a = np.zeros((ni, 2 * c, 2 * c))
+    blk_b = np.zeros((ni, 2 * c))
+    for b in blocks(len(chunk), block_size):
+        taps, cos_i = _taps(state.axes, chunk.wi[b], chunk.wo[b])
+        sw = np.sqrt(chunk.weight[b].astype(np.float64))
+        scale = sw * cos_i
+        p: F64 | None = None
+        for dd, (f, tap) in enumerate(zip(state.factors, taps, strict=True)):
+            if dd != d:
+                vals = _values(f, tap)
+                p = vals if p is None else p * vals
+        lo, _, alpha = taps[d]
+        order = np.argsort(lo.astype(np.int16), kind="stable")
+        lo_s = lo[order]
+        pw = scale[order, None] if p is None else p[order] * scale[order, None]
+        g = state._st[chunk.texel[b][order]] * pw[:, None, :]  # (n, 3, C)
+        y = np.empty((g.shape[0], 3, 2 * c))
+        np.multiply(g, alpha.astype(np.float64)[order, None, None], out=y[:, :, c:])
+        np.subtract(g, y[:, :, c:], out=y[:, :, :c])
+        rhs = chunk.value[b][order].astype(np.float64) * sw[order, None]  # (n, 3)
+        counts = np.bincount(lo_s, minlength=ni)
+        bounds = np.concatenate(([0], np.cumsum(counts)))
+        for i in np.flatnonzero(counts):
+            yi = y[bounds[i] : bounds[i + 1]].reshape(-1, 2 * c)
+            blk_a[i] += yi.T @ yi
+            blk_b[i] += yi.T @ rhs[bounds[i] : bounds[i + 1]].reshape(-1)
+    return _assemble(blk_a, blk_b, axis, c, k)
+
+
+def _assemble(blk_a: F64, blk_b: F64, axis: Axis, c: int, k: int) -> tuple[F64, F64]:
+    """Scatter per-interval (2C × 2C) blocks into the (C·K)² normal matrix."""
+    lo = np.arange(axis.intervals)
+    hi = (lo + 1) % k
+    comp = np.arange(c) * k
+    cols = np.concatenate((comp[None, :] + lo[:, None], comp[None, :] + hi[:, None]), axis=1)
+    flat = (cols[:, :, None] * (c * k) + cols[:, None, :]).ravel()
+    a: F64 = np.bincount(flat, weights=blk_a.ravel(), minlength=(c * k) ** 2).astype(np.float64)
+    rhs: F64 = np.bincount(cols.ravel(), weights=blk_b.ravel(), minlength=c * k).astype(np.float64)
+    return a.reshape(c * k, c * k), rhs
+
+
+@dataclass(frozen=True)
+class SpatialSystem:
+    """Per-texel normal equations of the spatial coefficients of one chunk."""
+
+    texels: NDArray[np.int64]  # (u,) unique
+    gram: F64  # (u, C, C)
+    rhs: F64  # (u, C, 3)
+
+
+def spatial_normal_equations(
+    state: SSFState, chunk: Samples, *, block_size: int = DEFAULT_BLOCK
+) -> SpatialSystem:
+    """``H_t`` and ``r_t`` for the texels of a chunk (texels may repeat across chunks: add)."""
+    c = state.components
+    order = _sorted_by_texel(chunk.texel)
+    parts_t: list[NDArray[np.int64]] = []
+    parts_h: list[F64] = []
+    parts_r: list[F64] = []
+    for b in blocks(len(chunk), block_size):
+        idx = np.arange(b.start, b.stop) if order is None else order[b]
+        texel = chunk.texel[idx]
+        phi, cos_i = component_values(state, chunk.wi[idx], chunk.wo[idx])
+        w = chunk.weight[idx].astype(np.float64)
+        q = phi * (w * cos_i)[:, None]  # √w cos Φ times √w
+        uniq, starts = _segments(texel)
+        outer = q[:, :, None] * (phi * cos_i[:, None])[:, None, :]
+        seg = _segment_matrix(starts, texel.shape[0])
+        parts_h.append((seg @ outer.reshape(-1, c * c)).reshape(-1, c, c))
+        rv = q[:, :, None] * chunk.value[idx].astype(np.float64)[:, None, :]
+        parts_r.append((seg @ rv.reshape(-1, c * 3)).reshape(-1, c, 3))
+        parts_t.append(uniq)
+    if not parts_t:
+        return SpatialSystem(np.zeros(0, np.int64), np.zeros((0, c, c)), np.zeros((0, c, 3)))
+    texels = np.concatenate(parts_t)
+    gram = np.concatenate(parts_h)
+    rhs = np.concatenate(parts_r)
+    if len(parts_t) > 1:  # a texel may straddle two blocks
+        uniq, starts = _segments(texels)
+        if uniq.shape[0] != texels.shape[0]:
+            gram = np.add.reduceat(gram, starts, axis=0)
+            rhs = np.add.reduceat(rhs, starts, axis=0)
+            texels = uniq
+    return SpatialSystem(texels, gram, rhs)
+
+
+def solve_texels(gram: F64, rhs: F64, ridge: float = DEFAULT_RIDGE) -> F64:
+    """Batched per-texel solves ``(H_t + ε_t I) S_t = r_t``, ``ε_t = ridge · trace(H_t) / C``.
+
+    The relative ridge bounds each texel's condition number, which keeps
+    near-collinear components (the CP degeneracy of sparse texels) from
+    cancelling with large coefficients.
+    """
+    c = gram.shape[-1]
+    if gram.shape[0] == 0:
+        return np.zeros((0, c, 3))
+    eps = ridge * np.trace(gram, axis1=1, axis2=2) / c + 1e-30
+    h = gram + eps[:, None, None] * np.eye(c)
+    return np.linalg.solve(h, rhs)
+
+
+@dataclass(frozen=True)
+class SpatialBlock:
+    """Coefficients solved locally for texels ``texel_lo .. texel_lo + len − 1``."""
+
+    texel_lo: int
+    coefficients: F64  # (hi − lo, C, 3)
+
+
+def spatial_update_chunk(
+    state: SSFState,
+    chunk: Samples,
+    texel_range: tuple[int, int] | None = None,
+    *,
+    ridge: float = DEFAULT_RIDGE,
+    block_size: int = DEFAULT_BLOCK,
+) -> SpatialBlock:
+    """Spatial update without the spatial term, solved where the chunk lives.
+
+    Valid when every sample of the texels in ``texel_range`` (default: the
+    chunk's own range) is in this chunk. Texels of the range without samples
+    get zero coefficients, as in the gathered solve.
+    """
+    system = spatial_normal_equations(state, chunk, block_size=block_size)
+    if texel_range is None:
+        lo = int(system.texels[0]) if system.texels.size else 0
+        hi = int(system.texels[-1]) + 1 if system.texels.size else 0
+    else:
+        lo, hi = texel_range
+    out = np.zeros((hi - lo, state.components, 3))
+    out[system.texels - lo] = solve_texels(system.gram, system.rhs, ridge)
+    return SpatialBlock(lo, out)
