@@ -32,10 +32,10 @@ def _base() -> dict[str, Any]:
                   {"id": "v1", "sensor": "cam", "pose": "known", "cam_from_world": POSE}],
         "lights": [{"id": "l0", "position": [0.0, 0.0, 1.0], "intensity": [1.0, 1.0, 1.0]},
                    {"id": "l1", "position": [1.0, 0.0, 1.0], "intensity": [1.0, 0.9, 0.8]}],
-        "files": [{"path": f"images/v{v}_l{l}.exr", "size": 100, "sha256": SHA,
-                   "role": "image"} for v in range(2) for l in range(2)],
-        "images": [{"file": f"images/v{v}_l{l}.exr", "view": f"v{v}", "light": f"l{l}",
-                    "exposure_s": 1.0} for v in range(2) for l in range(2)],
+        "files": [{"path": f"images/v{v}_l{k}.exr", "size": 100, "sha256": SHA,
+                   "role": "image"} for v in range(2) for k in range(2)],
+        "images": [{"file": f"images/v{v}_l{k}.exr", "view": f"v{v}", "light": f"l{k}",
+                    "exposure_s": 1.0} for v in range(2) for k in range(2)],
     }
 
 

@@ -1,0 +1,1 @@
+"""Captures: manifest format, image I/O, synthetic capture renderer."""
