@@ -188,6 +188,33 @@ def tokens_revoke(token_id: str) -> None:
 
 
 @app.command()
+def synth(
+    rig: Annotated[str, typer.Option(help="dome, coaxial or planar")],
+    out: Annotated[str, typer.Option(help="Folder to write the capture into")],
+    size: Annotated[str, typer.Option(help="tiny, small or medium")] = "tiny",
+    seed: int = 0,
+    noise: Annotated[float, typer.Option(help="Gaussian pixel noise, relative")] = 0.0,
+    brackets: Annotated[str, typer.Option(help="LDR exposure times, e.g. 0.0625,0.25,1")] = "",
+    poses: Annotated[str, typer.Option(help="known, approximate or unknown (coaxial)")] = "known",
+    geometry: Annotated[str, typer.Option(help="none, rig or unknown: also upload the mesh")] = "none",
+    views: Annotated[int | None, typer.Option(help="Override the number of views")] = None,
+    lights: Annotated[int | None, typer.Option(help="Override the number of lights")] = None,
+) -> None:
+    """Render a synthetic capture of a known material (manifest + images + ground_truth/)."""
+    from acquisition.synthetic import SIZES, render_capture
+
+    if rig not in ("dome", "coaxial", "planar"):
+        raise typer.BadParameter("--rig must be dome, coaxial or planar")
+    if size not in SIZES:
+        raise typer.BadParameter(f"--size must be one of {sorted(SIZES)}")
+    br = tuple(float(x) for x in brackets.split(",") if x.strip()) or None
+    path = render_capture(rig, out, size=size, seed=seed, noise=noise, brackets=br,
+                          poses=poses, geometry=geometry, n_views=views,  # type: ignore[arg-type]
+                          n_lights=lights)
+    typer.echo(str(path))
+
+
+@app.command()
 def openapi() -> None:
     """Print the OpenAPI schema (JSON)."""
     from service.app import openapi_schema
@@ -203,3 +230,7 @@ def main() -> None:
     except Exception as exc:  # settings errors and the like: a message, not a trace
         typer.echo(f"matacq: {exc}", err=True)
         sys.exit(1)
+
+
+if __name__ == "__main__":
+    main()

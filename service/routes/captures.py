@@ -386,32 +386,43 @@ async def tus_patch(capture_id: str, file_id: int, request: Request, services: S
         chunk_hash = CHECKSUMS[checksum[0]]() if checksum else None
         f.seek(offset)
         written = 0
-        buf = bytearray()
+        pending: list[bytes] = []
+        pending_bytes = 0
 
-        def flush(data: bytes) -> None:
-            f.write(data)
-            hasher.update(data)
-            if chunk_hash is not None:
-                chunk_hash.update(data)
+        def flush(chunks: list[bytes]) -> None:
+            for data in chunks:
+                f.write(data)
+                hasher.update(data)
+                if chunk_hash is not None:
+                    chunk_hash.update(data)
 
+        # double buffering: the next batch is received while the last one is written/hashed
+        inflight: asyncio.Task[None] | None = None
         disconnected = False
         try:
             async for chunk in request.stream():
-                if offset + written + len(buf) + len(chunk) > row.size:
+                if offset + written + pending_bytes + len(chunk) > row.size:
+                    if inflight is not None:
+                        await inflight
                     f.truncate(offset)
                     raise ProblemError(413, f"more bytes than the declared {row.size}",
                                        headers=TUS_HEADERS)
-                buf += chunk
-                if len(buf) >= WRITE_BUFFER:
-                    data = bytes(buf)
-                    buf.clear()
-                    await asyncio.to_thread(flush, data)
-                    written += len(data)
+                pending.append(chunk)
+                pending_bytes += len(chunk)
+                if pending_bytes >= WRITE_BUFFER:
+                    if inflight is not None:
+                        await inflight
+                    batch, pending = pending, []
+                    inflight = asyncio.create_task(asyncio.to_thread(flush, batch))
+                    written += pending_bytes
+                    pending_bytes = 0
         except ClientDisconnect:
             disconnected = True
-        if buf:
-            await asyncio.to_thread(flush, bytes(buf))
-            written += len(buf)
+        if inflight is not None:
+            await inflight
+        if pending:
+            await asyncio.to_thread(flush, pending)
+            written += pending_bytes
         end = offset + written
         if checksum and (disconnected or chunk_hash is None or chunk_hash.digest() != checksum[1]):
             f.truncate(offset)  # a chunk that cannot be verified is discarded whole
