@@ -11,7 +11,7 @@ from fastapi import FastAPI
 
 from service import __version__, errors
 from service.events import JobEvents
-from service.routes import captures, health, jobs, rigs, tokens
+from service.routes import captures, health, jobs, materials, rigs, tokens
 from service.services import Services, render_job
 from service.settings import Settings, load_settings
 from storage import tokens as tokrepo
@@ -56,15 +56,14 @@ def create_app(settings: Settings | None = None, *, executor: bool = True) -> Fa
             {"name": "captures", "description": "Manifests, resumable uploads (tus 1.0), archives, commit."},
             {"name": "rigs", "description": "Versioned rig calibrations."},
             {"name": "tokens", "description": "API tokens and their scopes."},
+            {"name": "materials", "description": "Fitted materials, their packages and share links."},
         ],
     )
-    app.include_router(health.router)
-    app.include_router(jobs.router)
-    app.include_router(captures.router)
-    app.include_router(captures.schemas_router)
-    app.include_router(rigs.router)
-    app.include_router(rigs.schema_router)
-    app.include_router(tokens.router)
+    routers = [health.router, jobs.router, captures.router, captures.schemas_router, rigs.router,
+               rigs.schema_router, tokens.router, materials.router, materials.shared]
+    for r in routers:
+        app.include_router(r)
+    app.state.routers = routers
     errors.install(app)
     _document_wire_formats(app)
     return app
@@ -80,6 +79,7 @@ def _document_wire_formats(app: FastAPI) -> None:
 
             spec = get_openapi(title=app.title, version=app.version, description=app.description,
                                routes=app.routes, tags=app.openapi_tags)
+            _document_scopes(app, spec)
             comps = spec.setdefault("components", {}).setdefault("schemas", {})
             for model in (CaptureManifest, RigCalibration):
                 sch = model.model_json_schema(ref_template="#/components/schemas/{model}")
@@ -89,6 +89,39 @@ def _document_wire_formats(app: FastAPI) -> None:
         return app.openapi_schema
 
     app.openapi = openapi  # type: ignore[method-assign]
+
+
+def route_scope(route: Any) -> str:
+    """The scope a route needs (``public`` when it takes no token)."""
+    from fastapi.dependencies.models import Dependant
+
+    def walk(dep: Dependant) -> str | None:
+        name = getattr(dep.call, "__name__", "")
+        if name.startswith("require_"):
+            return name.removeprefix("require_")
+        for sub in dep.dependencies:
+            found = walk(sub)
+            if found:
+                return found
+        return None
+
+    return walk(route.dependant) or "public"
+
+
+def _document_scopes(app: FastAPI, spec: dict[str, Any]) -> None:
+    from fastapi.routing import APIRoute
+
+    for route in (r for router in app.state.routers for r in router.routes):
+        if not isinstance(route, APIRoute):
+            continue
+        scope = route_scope(route)
+        for method in route.methods:
+            op = spec["paths"].get(route.path_format, {}).get(method.lower())
+            if op is not None:
+                op["x-matacq-scope"] = scope
+                note = ("No token needed." if scope == "public"
+                        else f"Needs a token with the `{scope}` scope.")
+                op["description"] = (op.get("description", "") + "\n\n" + note).strip()
 
 
 def ensure_first_admin_token(services: Services) -> str | None:

@@ -123,6 +123,40 @@ class JobContext:
         self._artifacts[name] = spec
         return spec
 
+    def attempt_dir(self, name: str) -> Path:
+        """A folder private to this attempt (``jobs/<id>/a<n>/<name>`` under the data dir).
+
+        Outputs too big or too structured for one blob (zarr stores) are written here and
+        published with :meth:`put_tree`; a zombie attempt writes only under its own number,
+        so it can never touch what a newer attempt published."""
+        d = self.data_dir / "jobs" / self.job_id / f"a{self.attempt}" / name
+        d.mkdir(parents=True, exist_ok=True)
+        return d
+
+    def put_tree(self, name: str, path: Path, *, meta: dict[str, Any] | None = None) -> jobrepo.ArtifactSpec:
+        """Stage a folder written under :meth:`attempt_dir` as an output."""
+        import hashlib
+
+        h = hashlib.sha256()
+        total = 0
+        for p in sorted(path.rglob("*")):
+            if p.is_file():
+                size = p.stat().st_size
+                total += size
+                h.update(f"{p.relative_to(path).as_posix()}\t{size}\n".encode())
+        rel = path.resolve().relative_to(self.data_dir.resolve()).as_posix()
+        spec = jobrepo.ArtifactSpec(name, h.hexdigest(), total, "application/x-directory",
+                                    {"path": rel, **(meta or {})})
+        self._artifacts[name] = spec
+        return spec
+
+    def tree_path(self, artifact: dict[str, Any]) -> Path:
+        """The folder of a tree artifact of a parent (see :meth:`parent_outputs`)."""
+        return self.data_dir / artifact["meta"]["path"]
+
+    def blob_path(self, artifact: dict[str, Any]) -> Path:
+        return self.blobs.path(artifact["sha256"])
+
     @property
     def artifacts(self) -> list[jobrepo.ArtifactSpec]:
         return list(self._artifacts.values())

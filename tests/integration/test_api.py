@@ -114,3 +114,33 @@ def test_openapi_documents_every_route_with_examples(embedded: Deployment) -> No
     schemas = spec["components"]["schemas"]
     assert schemas["JobPublic"]["examples"] and schemas["HealthPublic"]["examples"]
     assert "HTTPBearer" in spec["components"]["securitySchemes"]
+
+
+PUBLIC = {"/healthz", "/v1/schemas/capture", "/v1/schemas/rig", "/v1/shared/{secret}",
+          "/v1/shared/{secret}/package", "/v1/captures/{capture_id}/files/{file_id}:OPTIONS"}
+
+
+def _operations(spec: dict) -> list[tuple[str, str, dict]]:  # type: ignore[type-arg]
+    return [(path, method.upper(), op) for path, ops in spec["paths"].items()
+            for method, op in ops.items()]
+
+
+def test_every_operation_declares_its_scope(embedded: Deployment) -> None:
+    with embedded.client(token=None) as c:
+        spec = c.get("/openapi.json").json()
+    for path, method, op in _operations(spec):
+        scope = op.get("x-matacq-scope")
+        assert scope in ("public", "read", "upload", "admin"), (path, method)
+        public = path in PUBLIC or f"{path}:{method}" in PUBLIC
+        assert (scope == "public") == public, (path, method, scope)
+
+
+def test_every_non_public_operation_answers_401_without_a_token(embedded: Deployment) -> None:
+    with embedded.client(token=None) as c:
+        spec = c.get("/openapi.json").json()
+        for path, method, op in _operations(spec):
+            if op["x-matacq-scope"] == "public":
+                continue
+            url = path.replace("{", "").replace("}", "")  # any id: auth comes first
+            r = c.request(method, url)
+            assert r.status_code == 401, (method, path, r.status_code)

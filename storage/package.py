@@ -1,0 +1,123 @@
+"""The material package: what the viewer downloads (ALGORITHMS.md §5).
+
+Layout, all little-endian::
+
+    b"MTQM" | u32 format version | u32 header length | header (UTF-8 JSON) | pad to 16
+    | array 0 | pad to 16 | array 1 | …
+
+The header names the model, its JSON-able parameters, the colour space, and
+for every array its dtype (``<f2``, ``<f4``, ``<i4`` …), shape and byte
+offset from the start of the data section. Arrays are written in the order
+given (coarse first), so a viewer can start rendering before the rest arrives.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import struct
+from collections.abc import Mapping, Sequence
+from typing import Any, BinaryIO
+
+import numpy as np
+from numpy.typing import NDArray
+
+MAGIC = b"MTQM"
+VERSION = 1
+ALIGN = 16
+FLOAT_DTYPES = {"float16": "<f2", "float32": "<f4"}
+
+
+class PackageError(ValueError):
+    pass
+
+
+def _pad(n: int) -> int:
+    return (-n) % ALIGN
+
+
+def write_package(
+    out: BinaryIO,
+    *,
+    model: str,
+    arrays: Mapping[str, NDArray[Any]],
+    meta: Mapping[str, Any] | None = None,
+    order: Sequence[str] | None = None,
+    float_dtype: str = "float32",
+    colour_space: str = "linear-srgb",
+) -> int:
+    """Write a package; returns its size in bytes. Floats are stored as ``float_dtype``."""
+    if float_dtype not in FLOAT_DTYPES:
+        raise PackageError(f"float_dtype must be one of {sorted(FLOAT_DTYPES)}")
+    names = list(order or arrays)
+    missing = set(arrays) - set(names)
+    names += sorted(missing)
+    entries, blobs, offset = [], [], 0
+    for name in names:
+        a = np.asarray(arrays[name])
+        if a.dtype.kind == "f":
+            a = a.astype(FLOAT_DTYPES[float_dtype])
+        elif a.dtype.kind in "iu":
+            a = a.astype(a.dtype.newbyteorder("<"))
+        elif a.dtype.kind == "b":
+            a = a.astype("u1")
+        else:
+            raise PackageError(f"array {name!r} has unsupported dtype {a.dtype}")
+        raw = np.ascontiguousarray(a).tobytes()
+        entries.append({"name": name, "dtype": a.dtype.str, "shape": list(a.shape),
+                        "offset": offset, "nbytes": len(raw)})
+        blobs.append(raw)
+        offset += len(raw) + _pad(len(raw))
+    header = json.dumps({"format": "matacq.material", "format_version": VERSION, "model": model,
+                         "colour_space": colour_space, "meta": dict(meta or {}),
+                         "arrays": entries}, separators=(",", ":"), allow_nan=False).encode()
+    head = MAGIC + struct.pack("<II", VERSION, len(header)) + header
+    out.write(head + b"\0" * _pad(len(head)))
+    total = len(head) + _pad(len(head))
+    for raw in blobs:
+        out.write(raw + b"\0" * _pad(len(raw)))
+        total += len(raw) + _pad(len(raw))
+    return total
+
+
+def package_bytes(**kw: Any) -> bytes:
+    buf = io.BytesIO()
+    write_package(buf, **kw)
+    return buf.getvalue()
+
+
+def read_header(data: bytes | memoryview) -> tuple[dict[str, Any], int]:
+    """The header and the offset of the data section."""
+    mv = memoryview(data)
+    if bytes(mv[:4]) != MAGIC:
+        raise PackageError("not a matacq material package")
+    version, n = struct.unpack("<II", mv[4:12])
+    if version != VERSION:
+        raise PackageError(f"package format version {version} is not supported")
+    header = json.loads(bytes(mv[12: 12 + n]))
+    start = 12 + n
+    return header, start + _pad(start)
+
+
+def read_package(data: bytes | memoryview) -> tuple[dict[str, Any], dict[str, NDArray[Any]]]:
+    header, base = read_header(data)
+    mv = memoryview(data)
+    arrays = {}
+    for e in header["arrays"]:
+        lo = base + e["offset"]
+        arrays[e["name"]] = np.frombuffer(mv[lo: lo + e["nbytes"]], dtype=e["dtype"]).reshape(e["shape"])
+    return header, arrays
+
+
+def split_model_arrays(d: Mapping[str, Any]) -> tuple[dict[str, NDArray[Any]], dict[str, Any]]:
+    """Split a model's ``to_arrays()`` dict into arrays and JSON-able metadata."""
+    arrays: dict[str, NDArray[Any]] = {}
+    meta: dict[str, Any] = {}
+    for k, v in d.items():
+        if isinstance(v, np.ndarray) and v.ndim > 0:
+            arrays[k] = v
+        elif isinstance(v, np.ndarray | np.generic):
+            meta[k] = v.item()
+        else:
+            meta[k] = v
+    return arrays, meta

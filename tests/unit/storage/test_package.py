@@ -1,0 +1,46 @@
+from __future__ import annotations
+
+import io
+
+import numpy as np
+import pytest
+
+from storage.package import (
+    PackageError,
+    read_header,
+    read_package,
+    split_model_arrays,
+    write_package,
+)
+
+
+def test_round_trip_order_alignment_and_float16() -> None:
+    rng = np.random.default_rng(0)
+    arrays = {"coarse": rng.random((4, 3)), "detail": rng.random((100, 8, 3)).astype(np.float32),
+              "index": np.arange(7, dtype=np.int64), "mask": np.array([True, False, True])}
+    buf = io.BytesIO()
+    size = write_package(buf, model="ssf", arrays=arrays, meta={"axes": ["theta_h"]},
+                         order=["coarse", "detail"], float_dtype="float16")
+    data = buf.getvalue()
+    assert size == len(data) and len(data) % 16 == 0
+    header, got = read_package(data)
+    assert [e["name"] for e in header["arrays"]] == ["coarse", "detail", "index", "mask"]
+    assert all(e["offset"] % 16 == 0 for e in header["arrays"])
+    assert header["meta"] == {"axes": ["theta_h"]} and header["model"] == "ssf"
+    assert got["detail"].dtype == np.dtype("<f2")
+    np.testing.assert_allclose(got["detail"], arrays["detail"], rtol=1e-3)
+    np.testing.assert_array_equal(got["index"], arrays["index"])
+    np.testing.assert_array_equal(got["mask"].astype(bool), arrays["mask"])
+
+
+def test_rejects_foreign_bytes_and_bad_dtypes() -> None:
+    with pytest.raises(PackageError):
+        read_header(b"PNG\0" + b"\0" * 20)
+    with pytest.raises(PackageError):
+        write_package(io.BytesIO(), model="x", arrays={"s": np.array(["a"])})
+
+
+def test_split_model_arrays() -> None:
+    arrays, meta = split_model_arrays({"a": np.ones(3), "rank": np.int64(4), "name": "pca",
+                                       "scalar": np.array(2.0)})
+    assert list(arrays) == ["a"] and meta == {"rank": 4, "name": "pca", "scalar": 2.0}
