@@ -1,5 +1,5 @@
 # The two commands of the README. Both run the same idempotent set-up first.
-.PHONY: serve test setup lint bench openapi
+.PHONY: serve test setup docs
 
 serve:            ## set up, then run the service on its embedded default
 	scripts/setup.sh
@@ -12,5 +12,5 @@ test:             ## set up, then run lint, type checks and the whole test suite
 setup:
 	scripts/setup.sh --test
 
-openapi:          ## regenerate docs/openapi.json from the code
-	.venv/bin/matacq openapi > docs/openapi.json
+docs:             ## regenerate docs/openapi.json and the endpoint table of docs/api.md
+	.venv/bin/python scripts/gen_docs.py

@@ -27,12 +27,15 @@ def test_readme_states_the_two_commands() -> None:
     assert "make test" in ci
 
 
-def test_openapi_copy_is_current() -> None:
+def test_openapi_copy_and_endpoint_table_are_current() -> None:
+    from scripts.gen_docs import endpoint_table
     from service.app import openapi_schema
 
-    assert json.loads((ROOT / "docs" / "openapi.json").read_text()) == json.loads(
-        json.dumps(openapi_schema())
-    ), "docs/openapi.json is stale: run `make openapi`"
+    spec = json.loads(json.dumps(openapi_schema()))
+    assert json.loads((ROOT / "docs" / "openapi.json").read_text()) == spec, (
+        "docs/openapi.json is stale: run `make docs`")
+    assert endpoint_table(spec) in (ROOT / "docs" / "api.md").read_text(), (
+        "docs/api.md's endpoint table is stale: run `make docs`")
 
 
 def test_compose_file_matches_the_native_deployment() -> None:
