@@ -20,34 +20,60 @@ PG_ADMIN_URL = os.environ.get(
 )
 
 
-@pytest.fixture(scope="session")
-def pg_url() -> Iterator[str]:
-    """A fresh PostgreSQL database for this run, dropped afterwards.
+class PgDatabases:
+    """Creates fresh PostgreSQL databases for this run on the real local server; drops
+    them all at the end. Each user (unit tests, the scaled deployment) gets its own."""
 
-    The server on 127.0.0.1:5432 is real. Set MATACQ_TEST_POSTGRES=skip to run
-    without it (never in CI: there the PostgreSQL tests must run).
-    """
-    if os.environ.get("MATACQ_TEST_POSTGRES") == "skip":
-        pytest.skip("MATACQ_TEST_POSTGRES=skip")
-    from sqlalchemy import create_engine, text
+    def __init__(self) -> None:
+        from sqlalchemy import create_engine
 
-    name = f"matacq_test_{uuid.uuid4().hex[:10]}"
-    admin = create_engine(PG_ADMIN_URL, isolation_level="AUTOCOMMIT")
-    with admin.connect() as c:
-        c.execute(text(f'CREATE DATABASE "{name}"'))
-    url = PG_ADMIN_URL.rsplit("/", 1)[0] + f"/{name}"
-    try:
-        yield url
-    finally:
+        self.admin = create_engine(PG_ADMIN_URL, isolation_level="AUTOCOMMIT")
+        self.run = uuid.uuid4().hex[:8]
+        self.urls: dict[str, str] = {}
+
+    def get(self, purpose: str) -> str:
+        from sqlalchemy import text
+
+        if purpose not in self.urls:
+            name = f"matacq_test_{self.run}_{purpose}"
+            with self.admin.connect() as c:
+                c.execute(text(f'CREATE DATABASE "{name}"'))
+            self.urls[purpose] = PG_ADMIN_URL.rsplit("/", 1)[0] + f"/{name}"
+        return self.urls[purpose]
+
+    def drop_all(self) -> None:
+        from sqlalchemy import text
+
         from storage.db import dispose_engine
 
-        dispose_engine(url)
-        with admin.connect() as c:
-            c.execute(text(
-                "SELECT pg_terminate_backend(pid) FROM pg_stat_activity "
-                "WHERE datname = :n AND pid <> pg_backend_pid()"), {"n": name})
-            c.execute(text(f'DROP DATABASE IF EXISTS "{name}"'))
-        admin.dispose()
+        for url in self.urls.values():
+            dispose_engine(url)
+            name = url.rsplit("/", 1)[1]
+            with self.admin.connect() as c:
+                c.execute(text(
+                    "SELECT pg_terminate_backend(pid) FROM pg_stat_activity "
+                    "WHERE datname = :n AND pid <> pg_backend_pid()"), {"n": name})
+                c.execute(text(f'DROP DATABASE IF EXISTS "{name}"'))
+        self.admin.dispose()
+
+
+@pytest.fixture(scope="session")
+def pg() -> Iterator[PgDatabases]:
+    """The real PostgreSQL server on 127.0.0.1:5432. Set MATACQ_TEST_POSTGRES=skip to run
+    without it (never in CI: there the PostgreSQL tests must run)."""
+    if os.environ.get("MATACQ_TEST_POSTGRES") == "skip":
+        pytest.skip("MATACQ_TEST_POSTGRES=skip")
+    dbs = PgDatabases()
+    try:
+        yield dbs
+    finally:
+        dbs.drop_all()
+
+
+@pytest.fixture(scope="session")
+def pg_url(pg: PgDatabases) -> str:
+    """A PostgreSQL database for the unit tests (emptied by ``db_url`` before each)."""
+    return pg.get("unit")
 
 
 def _clean_pg(url: str) -> None:

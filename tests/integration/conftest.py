@@ -27,6 +27,8 @@ import httpx
 import pytest
 import uvicorn
 
+from tests.conftest import PgDatabases
+
 ADMIN = "test-admin-secret"
 VENV_BIN = Path(sys.executable).parent
 
@@ -155,10 +157,8 @@ def embedded(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Deployment]:
 
 
 @pytest.fixture(scope="session")
-def scaled(tmp_path_factory: pytest.TempPathFactory, pg_url: str) -> Iterator[Deployment]:
-    from tests.conftest import _clean_pg
-
-    _clean_pg(pg_url)
+def scaled(tmp_path_factory: pytest.TempPathFactory, pg: PgDatabases) -> Iterator[Deployment]:
+    pg_url = pg.get("scaled")
     root = tmp_path_factory.mktemp("scaled")
     sched_file = root / "scheduler.json"
     dask_env = {**os.environ, "DASK_DISTRIBUTED__SCHEDULER__ALLOWED_FAILURES": "0"}
