@@ -1,6 +1,10 @@
 """Benchmark: one SSF ALS sweep over N samples against a streaming roofline.
 
     .venv/bin/python bench/ssf.py [--samples 10000000] [--texels 100000] [--components 8]
+                                  [--backends numba,numpy] [--threads N]
+
+Each backend of the sample passes (``fitting.ssf.kernels``: fused numba
+kernels, or the numpy reference) runs the same sweep; one column each.
 
 A sweep reads every sample D + 1 times (one spatial pass, one per angular
 dimension). The roofline is the time numpy needs to stream the same sample
@@ -22,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from fitting.samples import Samples
+from fitting.ssf import kernels
 from fitting.ssf.als import angular_step, reduce_summaries, sequential_map, spatial_step
 from fitting.ssf.angles import make_axes
 from fitting.ssf.estimator import split_samples
@@ -69,7 +74,12 @@ def main() -> None:
     ap.add_argument("--chunk", type=int, default=1 << 20, help="samples per chunk")
     ap.add_argument("--block", type=int, default=DEFAULT_BLOCK, help="samples per vectorised block")
     ap.add_argument("--profile", action="store_true", help="print the top of a cProfile of the sweep")
+    ap.add_argument("--backends", default="numba,numpy", help="comma-separated, columns in this order")
+    ap.add_argument("--threads", type=int, default=None, help="numba backend worker threads")
     args = ap.parse_args()
+    backends = [b.strip() for b in args.backends.split(",") if b.strip()]
+    if args.threads is not None:
+        kernels.set_threads(args.threads)
 
     rng = np.random.default_rng(0)
     samples = make_samples(args.samples, args.texels, rng)
@@ -83,42 +93,56 @@ def main() -> None:
         rng.random((args.texels, c, 3)),
     )
     passes = len(axes) + 1
-    sweep(state, chunks[:1], totals, args.block)  # warm-up (imports, BLAS threads)
+    for b in backends:  # warm-up (imports, numba compilation or cache load, BLAS threads)
+        with kernels.use_backend(b):
+            sweep(state, chunks[:1], totals, args.block)
     roof = roofline(chunks, passes)
 
-    if args.profile:
-        prof = cProfile.Profile()
-        prof.enable()
-        sweep(state, chunks, totals, args.block)
-        prof.disable()
-        pstats.Stats(prof).sort_stats("tottime").print_stats(12)
-
-    t0 = time.perf_counter()
-    sweep(state, chunks, totals, args.block)
-    seconds = time.perf_counter() - t0
-    tracemalloc.start()
-    sweep(state, chunks, totals, args.block)
-    _, peak = tracemalloc.get_traced_memory()
-    tracemalloc.stop()
+    results: dict[str, tuple[float, int]] = {}
+    for b in backends:
+        with kernels.use_backend(b):
+            if args.profile:
+                prof = cProfile.Profile()
+                prof.enable()
+                sweep(state, chunks, totals, args.block)
+                prof.disable()
+                print(f"--- {b}")
+                pstats.Stats(prof).sort_stats("tottime").print_stats(12)
+            t0 = time.perf_counter()
+            sweep(state, chunks, totals, args.block)
+            seconds = time.perf_counter() - t0
+            tracemalloc.start()
+            sweep(state, chunks, totals, args.block)
+            _, peak = tracemalloc.get_traced_memory()
+            tracemalloc.stop()
+        results[b] = (seconds, peak)
 
     mib = 2.0**20
     tc = args.texels * c * 3 * 8
-    rows = [
+    common = [
         ("samples N", f"{args.samples:,}"),
         ("texels T / components C / D", f"{args.texels:,} / {c} / {len(axes)}"),
         ("chunk / block", f"{args.chunk:,} / {args.block:,}"),
-        ("sweep seconds", f"{seconds:.2f}"),
-        ("samples/s", f"{args.samples / seconds:,.0f}"),
+        ("numba threads", f"{kernels._threads}"),
         (f"roofline seconds ({passes} passes)", f"{roof:.3f}"),
-        ("ratio to roofline", f"{seconds / roof:.1f}x"),
         ("sample arrays MiB", f"{samples.nbytes / mib:.0f}"),
-        ("peak extra during sweep MiB", f"{peak / mib:.0f}"),
         ("T*C*3 float64 MiB (for scale)", f"{tc / mib:.0f}"),
     ]
+    per = [
+        ("sweep seconds", lambda r: f"{r[0]:.2f}"),
+        ("samples/s", lambda r: f"{args.samples / r[0]:,.0f}"),
+        ("ratio to roofline", lambda r: f"{r[0] / roof:.1f}x"),
+        ("peak extra during sweep MiB", lambda r: f"{r[1] / mib:.0f}"),
+    ]
+    rows = [(k, [v] * len(backends)) for k, v in common[:4]]
+    rows += [(k, [f(results[b]) for b in backends]) for k, f in per]
+    rows += [(k, [v] * len(backends)) for k, v in common[4:]]
     width = max(len(k) for k, _ in rows)
-    print(f"| {'quantity'.ljust(width)} | value |\n|{'-' * (width + 2)}|-------|")
-    for k, v in rows:
-        print(f"| {k.ljust(width)} | {v} |")
+    cols = [max(len(b), *(len(v[i]) for _, v in rows)) for i, b in enumerate(backends)]
+    print("| " + "quantity".ljust(width) + " | " + " | ".join(b.ljust(w) for b, w in zip(backends, cols, strict=True)) + " |")
+    print("|" + "-" * (width + 2) + "|" + "|".join("-" * (w + 2) for w in cols) + "|")
+    for k, vals in rows:
+        print("| " + k.ljust(width) + " | " + " | ".join(v.ljust(w) for v, w in zip(vals, cols, strict=True)) + " |")
 
 
 if __name__ == "__main__":

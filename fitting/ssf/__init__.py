@@ -11,8 +11,9 @@ ALS (``als``) minimising
     Σ_s w_s ‖v_s − cos θi_s ρ̃(t_s, a_s)‖² + angular smoothness + non-local spatial term
 
 (``affinity``). Modules: ``angles`` (parameterisation, knots, 2-tap
-interpolation), ``kernels`` (per-chunk passes), ``affinity`` (Nyström
-affinity, CG), ``als`` (the solver), ``estimator`` (``SSF``).
+interpolation), ``kernels`` (per-chunk passes, numba or numpy backend),
+``fused`` (the numba kernels), ``affinity`` (Nyström affinity, CG), ``als``
+(the solver), ``estimator`` (``SSF``).
 
 Scale-out seam
 --------------

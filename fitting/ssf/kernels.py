@@ -23,12 +23,27 @@ Spatial normal equations: per texel ``H_t = Σ_{s∈t} w_s cos² θi_s Φ_s Φ_s
 (C × C, shared by the three channels) and ``r_t = Σ_{s∈t} w_s cos θi_s Φ_s v_sᵀ``
 (C × 3), summed per texel over texel-sorted samples by a sparse 0/1 segment
 matrix product.
+
+Backends. The description above is the numpy reference implementation
+(``"numpy"``). The default, ``"numba"`` when numba imports, runs the same
+passes through the fused kernels of ``fused``: per sample, the taps, factor
+values and the Gram contribution ``(1−α, α)⊗(1−α, α) ⊗ (q qᵀ ∘ S_t S_tᵀ)`` are
+accumulated straight into the per-interval blocks (no n × 2C rows, no sort),
+and ``H_t``/``r_t`` straight into their texel. A chunk is split into a fixed
+number of parts run on ``set_threads`` worker threads (the kernels release the
+GIL), so results do not depend on the thread count; the backends agree up to
+summation order (~1e-15 relative). Select with ``set_backend`` /
+``use_backend`` or ``MATACQ_SSF_BACKEND``; the public signatures are the same.
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+import os
+from collections.abc import Callable, Iterator
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 from dataclasses import dataclass, field
+from typing import TypeVar
 
 import numpy as np
 import scipy.sparse
@@ -37,9 +52,79 @@ from numpy.typing import NDArray
 from fitting.samples import Samples
 from fitting.ssf.angles import Axis, half_difference
 
+try:
+    from fitting.ssf import fused as _fused
+except ImportError:  # pragma: no cover - numba is a dependency; numpy is the fallback
+    _fused = None  # type: ignore[assignment]
+
 F64 = NDArray[np.float64]
+R = TypeVar("R")
 DEFAULT_BLOCK = 32768
 DEFAULT_RIDGE = 1e-6
+
+BACKENDS = ("numba", "numpy")
+_backend = "numpy" if _fused is None or os.environ.get("MATACQ_SSF_BACKEND") == "numpy" else "numba"
+
+
+def get_backend() -> str:
+    """The backend of the sample passes: ``"numba"`` (fused kernels) or ``"numpy"``."""
+    return _backend
+
+
+def set_backend(name: str) -> str:
+    """Select the backend of the sample passes for this process; returns the previous one.
+
+    ``"numpy"`` is the reference implementation (and the fallback without
+    numba); ``"numba"`` (the default when numba imports) runs the fused
+    kernels of ``fused``. Results agree up to floating-point rounding. The
+    environment variable ``MATACQ_SSF_BACKEND`` sets the default, e.g. for
+    worker processes.
+    """
+    global _backend
+    if name not in BACKENDS:
+        raise ValueError(f"backend must be one of {BACKENDS}, got {name!r}")
+    if name == "numba" and _fused is None:
+        raise RuntimeError("the numba backend needs numba installed")
+    previous, _backend = _backend, name
+    return previous
+
+
+_threads = max(1, int(os.environ.get("MATACQ_SSF_THREADS", os.cpu_count() or 1)))
+_pool: ThreadPoolExecutor | None = None
+
+
+def set_threads(n: int) -> int:
+    """Worker threads of one numba pass (default: the CPU count, or ``MATACQ_SSF_THREADS``).
+
+    A pass splits its chunk into a fixed number of parts (``fused.PARTS``),
+    so the result does not depend on this. Returns the previous value.
+    """
+    global _threads, _pool
+    previous, _threads = _threads, max(1, int(n))
+    if _pool is not None and previous != _threads:
+        _pool.shutdown(wait=True)
+        _pool = None
+    return previous
+
+
+def _map_parts(fn: Callable[[int], R], parts: int) -> list[R]:
+    """``[fn(p) for p in range(parts)]``, on the worker threads (the kernels release the GIL)."""
+    global _pool
+    if _threads == 1 or parts == 1:
+        return [fn(p) for p in range(parts)]
+    if _pool is None:
+        _pool = ThreadPoolExecutor(_threads, thread_name_prefix="ssf")
+    return list(_pool.map(fn, range(parts)))
+
+
+@contextmanager
+def use_backend(name: str) -> Iterator[str]:
+    """``with use_backend("numpy"): ...`` runs the passes on that backend, then restores."""
+    previous = set_backend(name)
+    try:
+        yield name
+    finally:
+        set_backend(previous)
 
 
 @dataclass(frozen=True)
@@ -215,6 +300,101 @@ def angular_normal_equations(
     ``A`` is (C·K_d, C·K_d), ``b`` is (C·K_d,), index ``c·K_d + j``. The data
     term of the chunk is ``Σ w‖v‖² − 2 xᵀb + xᵀAx``; sums over chunks add.
     """
+    if _backend == "numba":
+        return _angular_numba(state, chunk, d, block_size)
+    return _angular_numpy(state, chunk, d, block_size)
+
+
+class _FusedChunk:
+    """A chunk's columns as the fused kernels take them, and per-block angle terms.
+
+    Columns are C order; ``wi``/``wo`` in their common float dtype (what numpy
+    computes the angles in), other columns float32 or float64. A copy is made
+    only for unusual layouts or dtypes (e.g. Fortran-order columns).
+    """
+
+    def __init__(self, chunk: Samples, axes: tuple[Axis, ...], block_size: int) -> None:
+        assert _fused is not None
+        dtype = np.result_type(chunk.wi.dtype, chunk.wo.dtype)
+        if dtype not in (np.float32, np.float64):
+            dtype = np.dtype(np.float64)
+        self.texel = np.ascontiguousarray(chunk.texel, dtype=np.int64)
+        self.wi = np.ascontiguousarray(chunk.wi, dtype=dtype)
+        self.wo = np.ascontiguousarray(chunk.wo, dtype=dtype)
+        self.value = self._column(chunk.value)
+        self.weight = self._column(chunk.weight)
+        self.n = int(self.texel.shape[0])
+        self.anisotropic = len(axes) == 4
+        self.block_size = max(1, int(block_size))
+        self.cst = _fused.scalars(dtype)
+        self.kinds, self.consts, self.knots = _fused.axis_arrays(axes, dtype)
+        self.dtype = dtype
+
+    @staticmethod
+    def _column(x: NDArray[np.generic]) -> NDArray[np.floating]:
+        if x.dtype not in (np.float32, np.float64):
+            x = x.astype(np.float64)
+        return np.ascontiguousarray(x)
+
+    def buffer(self) -> NDArray[np.floating]:
+        """Scratch for ``angles`` (one per worker)."""
+        assert _fused is not None
+        return np.empty(_fused.TERMS * min(self.n, self.block_size), dtype=self.dtype)
+
+    def angles(
+        self, buf: NDArray[np.floating], order: NDArray[np.int64], start: int, stop: int
+    ) -> NDArray[np.floating]:
+        """(TERMS, stop − start): θh, θd, atan2 of φd (unfolded), dy, atan2 of φh, cx, cos θi."""
+        assert _fused is not None
+        out = buf[: _fused.TERMS * (stop - start)].reshape(_fused.TERMS, stop - start)
+        _fused.direction_terms(self.wi, self.wo, order, start, stop, self.cst, out)
+        # numpy's SIMD arccos/arctan2: fast, and the very ones half_difference calls
+        np.arccos(out[0], out=out[0])
+        np.arccos(out[1], out=out[1])
+        np.arctan2(out[3], out[2], out=out[2])
+        if self.anisotropic:
+            np.arctan2(out[4], out[5], out=out[4])
+        return out
+
+
+_NO_ORDER = np.zeros(0, dtype=np.int64)
+
+
+def _angular_numba(state: SSFState, chunk: Samples, d: int, block_size: int) -> tuple[F64, F64]:
+    assert _fused is not None
+    axis = state.axes[d]
+    c = state.components
+    k = axis.knots
+    ni = axis.intervals
+    n = len(chunk)
+    parts = max(1, min(_fused.PARTS, -(-n // block_size)))
+    blk_a = np.zeros((parts, ni, 2 * c, 2 * c))
+    blk_b = np.zeros((parts, ni, 2 * c))
+    if n:
+        fc = _FusedChunk(chunk, state.axes, block_size)
+        coefficients = np.ascontiguousarray(state.coefficients, dtype=np.float64)
+        factors = _fused.pack_factors(state.factors)
+
+        def part(p: int) -> None:
+            assert _fused is not None
+            buf = fc.buffer()
+            lo, hi = p * n // parts, (p + 1) * n // parts
+            for start in range(lo, hi, fc.block_size):
+                stop = min(hi, start + fc.block_size)
+                ang = fc.angles(buf, _NO_ORDER, start, stop)
+                _fused.angular_accumulate(
+                    ang, start, fc.texel, fc.value, fc.weight, coefficients, factors,
+                    fc.cst, fc.kinds, fc.consts, fc.knots, d, blk_a[p], blk_b[p],
+                )  # fmt: skip
+
+        _map_parts(part, parts)
+    a_sum = blk_a.sum(axis=0)
+    a_sum[:, c:, :c] = a_sum[:, :c, c:]  # the lower-left block is the upper-right one (symmetric)
+    return _assemble(a_sum, blk_b.sum(axis=0), axis, c, k)
+
+
+def _angular_numpy(state: SSFState, chunk: Samples, d: int, block_size: int) -> tuple[F64, F64]:
+    """The reference implementation: per-interval BLAS Grams of materialised rows."""
     axis = state.axes[d]
     c = state.components
     k = axis.knots
@@ -273,6 +453,48 @@ def spatial_normal_equations(
     state: SSFState, chunk: Samples, *, block_size: int = DEFAULT_BLOCK
 ) -> SpatialSystem:
     """``H_t`` and ``r_t`` for the texels of a chunk (texels may repeat across chunks: add)."""
+    if _backend == "numba":
+        return _spatial_numba(state, chunk, block_size)
+    return _spatial_numpy(state, chunk, block_size)
+
+
+def _spatial_numba(state: SSFState, chunk: Samples, block_size: int) -> SpatialSystem:
+    assert _fused is not None
+    c = state.components
+    n = len(chunk)
+    if n == 0:
+        return SpatialSystem(np.zeros(0, np.int64), np.zeros((0, c, c)), np.zeros((0, c, 3)))
+    fc = _FusedChunk(chunk, state.axes, block_size)
+    perm = _sorted_by_texel(fc.texel)
+    order = _NO_ORDER if perm is None else perm.astype(np.int64)
+    uniq, starts = _segments(fc.texel if perm is None else fc.texel[perm])
+    bounds = np.append(starts, n).astype(np.int64)
+    factors = _fused.pack_factors(state.factors)
+    u = uniq.shape[0]
+    gram = np.zeros((u, c, c))
+    rhs = np.zeros((u, c, 3))
+    parts = max(1, min(_fused.PARTS, u, -(-n // fc.block_size)))
+
+    def part(p: int) -> None:  # whole texels: parts write disjoint rows
+        assert _fused is not None
+        buf = fc.buffer()
+        g_lo, g_hi = p * u // parts, (p + 1) * u // parts
+        for start in range(int(bounds[g_lo]), int(bounds[g_hi]), fc.block_size):
+            stop = min(int(bounds[g_hi]), start + fc.block_size)
+            ang = fc.angles(buf, order, start, stop)
+            g0 = int(np.searchsorted(bounds, start, side="right")) - 1
+            g1 = int(np.searchsorted(bounds, stop - 1, side="right"))
+            _fused.spatial_accumulate(
+                ang, start, fc.value, fc.weight, order, bounds, g0, g1, factors,
+                fc.cst, fc.kinds, fc.consts, fc.knots, gram, rhs,
+            )  # fmt: skip
+
+    _map_parts(part, parts)
+    return SpatialSystem(uniq, gram, rhs)
+
+
+def _spatial_numpy(state: SSFState, chunk: Samples, block_size: int) -> SpatialSystem:
+    """The reference implementation: sparse segment sums of materialised outer products."""
     c = state.components
     order = _sorted_by_texel(chunk.texel)
     parts_t: list[NDArray[np.int64]] = []
