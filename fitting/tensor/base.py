@@ -1,0 +1,209 @@
+"""The one estimator interface shared by every tensor model.
+
+A model is built from plain-data hyper-parameters (``__init__`` stores them and
+does nothing else), learns state named with a trailing underscore in ``fit``,
+and afterwards offers:
+
+- ``decompress()`` — the whole approximated tensor (float32, or float64 where
+  the stored dtype is float64);
+- ``decompress_at(indices)`` — values at given entries without forming the
+  tensor (``indices``: a tuple of integer arrays, one per mode and broadcast
+  together, or an ``(n, ndim)`` integer array); equals ``decompress()[indices]``
+  (for the array form: ``decompress()[tuple(indices.T)]``);
+- ``nbytes`` — the bytes of the stored state in its stated ``dtype`` (float32
+  by default, ``"float16"`` on request; index arrays use the smallest unsigned
+  integer type that holds them, so sparse codes count as value + index);
+- ``to_arrays()`` / ``from_arrays(arrays, params)`` — a flat ``dict[str, ndarray]``
+  plus the JSON-able ``get_params()``;
+- ``fit(X, mask=None, callback=None)`` where ``callback(iteration, info)`` may
+  return True to stop (a cancelled job); ``info`` holds at least ``"error"``,
+  the relative residual ``‖M⊙(X − X̃)‖ / ‖M⊙X‖`` the model tracks.
+
+Fitting computes in float64; the learnt arrays are cast to ``dtype`` once at the
+end, so the reported size and the decompressed values agree.
+"""
+
+from __future__ import annotations
+
+import copy
+import inspect
+from collections.abc import Callable
+from typing import Any, ClassVar, Self
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from .ops import as_mask, as_tensor, index_shape, normalize_indices
+
+Callback = Callable[[int, dict[str, Any]], "bool | None"]
+
+STORAGE_DTYPES: dict[str, type[np.floating[Any]]] = {
+    "float16": np.float16,
+    "float32": np.float32,
+    "float64": np.float64,
+}
+
+
+def index_dtype(n: int) -> type[np.unsignedinteger[Any]]:
+    """Smallest unsigned integer type that can index ``n`` items."""
+    if n <= 1 << 8:
+        return np.uint8
+    if n <= 1 << 16:
+        return np.uint16
+    return np.uint32
+
+
+def notify(callback: Callback | None, iteration: int, **info: Any) -> bool:
+    """Call the progress callback; True means the caller must stop."""
+    return bool(callback(iteration, info)) if callback is not None else False
+
+
+class NotFittedError(RuntimeError):
+    """The model has no learnt state yet."""
+
+
+class TensorModel:
+    """Base class: parameter handling, storage dtype, serialisation, index checks."""
+
+    name: ClassVar[str] = ""
+    #: names of learnt attributes (without the trailing underscore); each is an
+    #: array or a list of arrays
+    _state: ClassVar[tuple[str, ...]] = ()
+    #: True for models that accept a mask with missing entries
+    handles_missing: ClassVar[bool] = False
+
+    dtype: str
+
+    # ---------------------------------------------------------------- params
+    def get_params(self) -> dict[str, Any]:
+        """The constructor arguments as plain data (a job's parameter record)."""
+        sig = inspect.signature(type(self).__init__)
+        return {
+            k: copy.deepcopy(getattr(self, k)) for k in sig.parameters if k != "self"
+        }
+
+    def __repr__(self) -> str:
+        args = ", ".join(f"{k}={v!r}" for k, v in self.get_params().items())
+        return f"{type(self).__name__}({args})"
+
+    # ------------------------------------------------------------------- fit
+    def fit(
+        self, X: ArrayLike, mask: ArrayLike | None = None, callback: Callback | None = None
+    ) -> Self:
+        """Fit the model to ``X`` (entries where ``mask`` is 0 are unknown)."""
+        T = as_tensor(X)
+        M = as_mask(mask, T.shape)
+        if M is not None and not self.handles_missing:
+            raise ValueError(
+                f"model {self.name!r} fits complete tensors; use a completion model "
+                "(wcp, wtucker, halrtc, em-tucker, em-cp, halfdiff) for missing entries"
+            )
+        if self.dtype not in STORAGE_DTYPES:
+            raise ValueError(f"dtype must be one of {sorted(STORAGE_DTYPES)}, got {self.dtype!r}")
+        self.shape_ = T.shape
+        self._fit(T, M, callback)
+        self._cast()
+        self._loaded()
+        return self
+
+    def _fit(self, X: NDArray[np.float64], mask: NDArray[np.bool_] | None, callback: Callback | None) -> None:
+        raise NotImplementedError
+
+    def _cast(self) -> None:
+        """Cast the learnt float arrays to the storage dtype."""
+        dt = STORAGE_DTYPES[self.dtype]
+        for key in self._state:
+            v = getattr(self, key + "_")
+            if isinstance(v, list):
+                setattr(self, key + "_", [_cast(a, dt) for a in v])
+            else:
+                setattr(self, key + "_", _cast(v, dt))
+
+    # ------------------------------------------------------------ decompress
+    @property
+    def compute_dtype(self) -> type[np.floating[Any]]:
+        return np.float64 if self.dtype == "float64" else np.float32
+
+    def decompress(self) -> NDArray[np.floating[Any]]:
+        """The whole approximated tensor."""
+        self._check_fitted()
+        return self._decompress()
+
+    def _decompress(self) -> NDArray[np.floating[Any]]:
+        raise NotImplementedError
+
+    def decompress_at(self, indices: ArrayLike | tuple[ArrayLike, ...]) -> NDArray[np.floating[Any]]:
+        """Values at the given entries, without forming the whole tensor."""
+        self._check_fitted()
+        idx = normalize_indices(indices, self.shape_)
+        vals = self._gather(idx)
+        return vals.reshape(index_shape(indices))
+
+    def _gather(self, idx: tuple[NDArray[np.intp], ...]) -> NDArray[np.floating[Any]]:
+        raise NotImplementedError
+
+    # --------------------------------------------------------------- storage
+    @property
+    def nbytes(self) -> int:
+        """Bytes of the stored state (floats in ``dtype``; indices as small unsigned ints)."""
+        return int(sum(a.nbytes for k, a in self.to_arrays().items() if k != "shape"))
+
+    def to_arrays(self) -> dict[str, NDArray[Any]]:
+        """The learnt state as a flat dict of arrays (lists become ``name.0``, ``name.1``…)."""
+        self._check_fitted()
+        out: dict[str, NDArray[Any]] = {"shape": np.asarray(self.shape_, dtype=np.int64)}
+        for key in self._state:
+            v = getattr(self, key + "_")
+            if isinstance(v, list):
+                out[f"{key}.n"] = np.asarray(len(v), dtype=np.int64)
+                for i, a in enumerate(v):
+                    out[f"{key}.{i}"] = a
+            else:
+                out[key] = v
+        return out
+
+    @classmethod
+    def from_arrays(cls, arrays: dict[str, NDArray[Any]], params: dict[str, Any]) -> Self:
+        """Rebuild a fitted model from :meth:`to_arrays` and :meth:`get_params`."""
+        params = {k: v for k, v in params.items() if k != "model"}
+        obj = cls(**params)
+        obj.shape_ = tuple(int(s) for s in np.asarray(arrays["shape"]))
+        for key in cls._state:
+            if f"{key}.n" in arrays:
+                n = int(arrays[f"{key}.n"])
+                setattr(obj, key + "_", [np.asarray(arrays[f"{key}.{i}"]) for i in range(n)])
+            else:
+                setattr(obj, key + "_", np.asarray(arrays[key]))
+        obj._loaded()
+        return obj
+
+    def _loaded(self) -> None:
+        """Hook: derive cached quantities from the stored state (after fit and load)."""
+
+    def _check_fitted(self) -> None:
+        if not hasattr(self, "shape_"):
+            raise NotFittedError(f"{type(self).__name__} is not fitted")
+
+
+def _cast(a: NDArray[Any], dt: type[np.floating[Any]]) -> NDArray[Any]:
+    a = np.asarray(a)
+    if np.issubdtype(a.dtype, np.floating):
+        return np.ascontiguousarray(a, dtype=dt)
+    return a
+
+
+def observed_error(
+    X: NDArray[np.float64], Xh: NDArray[np.float64], mask: NDArray[np.bool_] | None
+) -> float:
+    """Relative residual ‖M⊙(X − X̃)‖ / ‖M⊙X‖ (all entries when ``mask`` is None)."""
+    if mask is None:
+        num = float(np.sum((X - Xh) ** 2))
+        den = float(np.sum(X**2))
+    else:
+        num = float(np.sum(((X - Xh) ** 2)[mask]))
+        den = float(np.sum(X[mask] ** 2))
+    return float(np.sqrt(num / den)) if den > 0 else float(np.sqrt(num))
+
+
+def as_generator(seed: int | None) -> np.random.Generator:
+    return np.random.default_rng(seed)

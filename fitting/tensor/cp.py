@@ -1,0 +1,211 @@
+"""CP (CANDECOMP/PARAFAC) decomposition by alternating least squares.
+
+``X ≈ Σ_r λ_r u_{1,r} ∘ u_{2,r} ∘ … ∘ u_{N,r}``. With the package's C-order
+unfolding, ``X_(n) ≈ U_n diag(λ) K_nᵀ`` where ``K_n = khatri_rao([U_m, m≠n])``;
+the ALS update is ``U_n ← X_(n) K_n (⊛_{m≠n} U_mᵀU_m)⁻¹`` (the MTTKRP
+``X_(n) K_n`` is computed by successive contractions, never forming ``K_n``),
+followed by column normalisation into ``λ``. The error uses
+``‖X − X̃‖² = ‖X‖² − 2⟨X, X̃⟩ + ‖X̃‖²`` from quantities ALS already has.
+
+Optional line search (Bro's extrapolation, as TensorLy does): after sweep
+``it`` the factors are extrapolated by ``it^{1/3}`` times the last step and
+the extrapolation is kept when it lowers the error.
+
+Random access costs ``N·R`` multiply-adds per entry.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .base import Callback, TensorModel, notify
+from .ops import khatri_rao, leading_left_singular_vectors, unfold
+
+Array = NDArray[np.float64]
+
+
+def mttkrp(X: Array, factors: Sequence[Array], n: int) -> Array:
+    """``X_(n) · khatri_rao([U_m, m≠n])`` by successive contractions, shape ``(I_n, R)``."""
+    R = factors[0].shape[1]
+    others = sorted((m for m in range(X.ndim) if m != n), key=lambda m: -X.shape[m])
+    m0 = others[0]
+    T = np.tensordot(factors[m0].T, X, axes=(1, m0))  # (R, remaining modes)
+    axes = [m for m in range(X.ndim) if m != m0]
+    for m in others[1:]:
+        pos = axes.index(m) + 1
+        T = np.moveaxis(T, pos, 1)
+        shp = T.shape
+        T = np.matmul(factors[m].T[:, None, :], T.reshape(R, shp[1], -1)).reshape((R, *shp[2:]))
+        axes.remove(m)
+    return np.ascontiguousarray(T.T)
+
+
+def cp_to_tensor(weights: NDArray[Any], factors: Sequence[NDArray[Any]]) -> NDArray[Any]:
+    """Full tensor of a CP model, as one product ``KR(left modes) · KR(right modes)ᵀ``."""
+    shape = tuple(U.shape[0] for U in factors)
+    sizes = np.cumprod(shape)
+    split = int(np.argmin(np.maximum(sizes[:-1], sizes[-1] // sizes[:-1]))) + 1
+    left = khatri_rao([factors[0] * weights, *factors[1:split]])
+    right = khatri_rao(list(factors[split:]))
+    return (left @ right.T).reshape(shape)
+
+
+def cp_gather(weights: NDArray[Any], factors: Sequence[NDArray[Any]], idx: Sequence[NDArray[np.intp]]) -> NDArray[Any]:
+    """Entries of a CP tensor at flat index arrays."""
+    dt = np.result_type(weights.dtype, np.float32)
+    P = np.asarray(factors[0], dtype=dt)[idx[0]] * weights.astype(dt)
+    for U, i in zip(factors[1:], idx[1:], strict=True):
+        P *= np.asarray(U, dtype=dt)[i]
+    return P.sum(axis=1)
+
+
+def _grams(factors: Sequence[Array]) -> list[Array]:
+    return [U.T @ U for U in factors]
+
+
+def _normalise(factors: list[Array], weights: Array) -> tuple[list[Array], Array]:
+    for k, U in enumerate(factors):
+        nrm = np.linalg.norm(U, axis=0)
+        nrm[nrm == 0] = 1.0
+        factors[k] = U / nrm
+        weights = weights * nrm
+    return factors, weights
+
+
+def cp_error(norm2: float, X: Array, weights: Array, factors: Sequence[Array]) -> float:
+    """Relative error ‖X − X̃‖/‖X‖ of a CP model (one MTTKRP pass)."""
+    M = mttkrp(X, factors, X.ndim - 1)
+    inner = float(np.sum(M * factors[-1] * weights))
+    H = np.outer(weights, weights)
+    for G in _grams(factors):
+        H = H * G
+    res = max(norm2 - 2 * inner + float(H.sum()), 0.0)
+    return float(np.sqrt(res / norm2)) if norm2 > 0 else 0.0
+
+
+def cp_init(X: Array, rank: int, init: str, rng: np.random.Generator) -> list[Array]:
+    """``"svd"``: leading left singular vectors per mode, padded with random columns."""
+    factors = []
+    for n, s in enumerate(X.shape):
+        if init == "svd":
+            U = leading_left_singular_vectors(unfold(X, n), rank)
+            if U.shape[1] < rank:
+                U = np.hstack([U, rng.standard_normal((s, rank - U.shape[1]))])
+        elif init == "random":
+            U = rng.standard_normal((s, rank))
+        else:
+            raise ValueError(f"init must be 'svd' or 'random', got {init!r}")
+        factors.append(U)
+    return factors
+
+
+def cp_als(
+    X: Array,
+    rank: int,
+    n_iter: int = 100,
+    tol: float = 1e-8,
+    init: str | list[Array] = "svd",
+    rng: np.random.Generator | None = None,
+    line_search: bool = False,
+    callback: Callback | None = None,
+) -> tuple[Array, list[Array], list[float]]:
+    """CP-ALS; returns ``(weights, factors, errors)`` with unit-norm factor columns."""
+    rng = rng if rng is not None else np.random.default_rng(0)
+    factors = [np.array(U, dtype=np.float64) for U in init] if isinstance(init, list) else cp_init(X, rank, init, rng)
+    weights = np.ones(rank)
+    factors, weights = _normalise(factors, weights)
+    norm2 = float(np.sum(X * X))
+    N = X.ndim
+    errors: list[float] = []
+    for it in range(n_iter):
+        old = ([U.copy() for U in factors], weights.copy())
+        factors[0] = factors[0] * weights
+        weights = np.ones(rank)
+        grams = _grams(factors)
+        for n in range(N):
+            H = np.ones((rank, rank))
+            for m in range(N):
+                if m != n:
+                    H = H * grams[m]
+            M = mttkrp(X, factors, n)
+            factors[n] = np.asarray(np.linalg.lstsq(H, M.T, rcond=None)[0].T, dtype=np.float64)
+            grams[n] = factors[n].T @ factors[n]
+        # error from the last MTTKRP: <X, X~> = sum(M * U_N)
+        inner = float(np.sum(M * factors[-1]))
+        res = max(norm2 - 2 * inner + float((H * grams[-1]).sum()), 0.0)
+        err = float(np.sqrt(res / norm2)) if norm2 > 0 else 0.0
+        factors, weights = _normalise(factors, weights)
+        if line_search and it > 1:
+            jump = it ** (1.0 / 3.0)
+            cand = [Uo + jump * (U - Uo) for U, Uo in zip(_scaled(factors, weights), _scaled(*old), strict=True)]
+            cw = np.ones(rank)
+            cand, cw = _normalise(cand, cw)
+            cerr = cp_error(norm2, X, cw, cand)
+            if cerr < err:
+                factors, weights, err = cand, cw, cerr
+        errors.append(err)
+        if notify(callback, it, error=err):
+            break
+        if len(errors) > 1 and abs(errors[-2] - errors[-1]) < tol:
+            break
+    return weights, factors, errors
+
+
+def _scaled(factors: list[Array], weights: Array) -> list[Array]:
+    """Absorb the weights into the first factor (so factors can be extrapolated)."""
+    return [factors[0] * weights, *factors[1:]]
+
+
+class CP(TensorModel):
+    """CP compression by ALS.
+
+    Parameters: ``rank``, ``n_iter``, ``tol`` (stop on an error change below it),
+    ``init`` ("svd" or "random"), ``line_search``, ``seed``, ``dtype``.
+    """
+
+    name = "cp"
+    _state = ("weights", "factors")
+
+    def __init__(
+        self,
+        rank: int = 10,
+        n_iter: int = 100,
+        tol: float = 1e-8,
+        init: str = "svd",
+        line_search: bool = False,
+        seed: int = 0,
+        dtype: str = "float32",
+    ) -> None:
+        self.rank = rank
+        self.n_iter = n_iter
+        self.tol = tol
+        self.init = init
+        self.line_search = line_search
+        self.seed = seed
+        self.dtype = dtype
+
+    weights_: NDArray[Any]
+    factors_: list[NDArray[Any]]
+
+    def _fit(self, X: Array, mask: NDArray[np.bool_] | None, callback: Callback | None) -> None:
+        if self.rank < 1:
+            raise ValueError(f"rank must be positive, got {self.rank}")
+        self.weights_, self.factors_, self.errors_ = cp_als(
+            X, self.rank, self.n_iter, self.tol, self.init, np.random.default_rng(self.seed),
+            self.line_search, callback,
+        )
+
+    def _refit(self, X: Array, n_iter: int) -> None:
+        init = _scaled([np.asarray(U, np.float64) for U in self.factors_], np.asarray(self.weights_, np.float64))
+        self.weights_, self.factors_, _ = cp_als(X, self.rank, n_iter, 0.0, init, None, self.line_search)
+
+    def _decompress(self) -> NDArray[Any]:
+        dt = self.compute_dtype
+        return cp_to_tensor(self.weights_.astype(dt), [U.astype(dt) for U in self.factors_])
+
+    def _gather(self, idx: tuple[NDArray[np.intp], ...]) -> NDArray[Any]:
+        return cp_gather(self.weights_, self.factors_, idx)

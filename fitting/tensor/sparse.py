@@ -1,0 +1,271 @@
+"""Sparse coding: batch OMP, K-SVD, and the sparse tensor decomposition (STD).
+
+**Batch OMP** (Rubinstein, Zibulevsky & Elad 2008). For unit-norm atoms ``D``
+(``d × n``) and signals ``Y`` (``d × S``), with ``G = DᵀD`` and ``α⁰ = DᵀY``,
+each signal greedily picks ``k`` atoms: ``j = argmax |α|`` over unchosen atoms,
+then ``γ = G_II⁻¹ α⁰_I`` and ``α = α⁰ − G_{:,sel} γ``. Only Gram quantities are
+used; ``G_II⁻¹`` grows by a rank-one block update (Schur complement). All
+signals of a chunk advance together, so each step is a handful of batched
+array operations.
+
+**K-SVD** (Aharon, Elad & Bruckstein 2006; the approximate atom update of
+Rubinstein et al.): alternate batch OMP with, per atom ``j`` and its users
+``ω``, ``E = R_ω + d_j x_{j,ω}``, ``d_j ← E x / ‖E x‖``, ``x_{j,ω} ← Eᵀ d_j``
+(one power iteration of the rank-one SVD of ``E``). Unused atoms are replaced
+by the worst-represented signal.
+
+**STD** (Ruiters & Klein 2009). The tensor is permuted to
+``(atom modes A, split mode B, signal modes C)`` and unfolded to
+``Y = T_{(AB) × C}``. Level 1: ``Y ≈ D₁ χ₁`` by K-SVD with ``k`` atoms per
+signal. Level 2 (when ``split_mode`` is given) repeats along mode B of the
+dictionary: ``D₁`` reshaped to ``A × (B·n₁)`` is ``≈ D₀ χ₂`` with ``k_2`` atoms
+per column, so ``T ≈ D₀_{a j₂} χ₂_{j₂ b j₁} χ₁_{j₁ c}`` with sparse ``χ``.
+After level 2 the signal codes are recomputed against the approximated
+dictionary. Codes are stored as values (``dtype``) plus atom indices (smallest
+unsigned type).
+
+Random access: ``k`` multiply-adds per entry against the level-1 dictionary;
+with two levels the level-1 dictionary is decoded once (``D₀ χ₂``, cached like
+a texture a renderer uploads; its size is ``decoded_nbytes``, not part of
+``nbytes``).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import scipy.sparse as sp
+from numpy.typing import NDArray
+
+from .base import Callback, TensorModel, index_dtype, notify
+
+Array = NDArray[np.float64]
+
+
+def batch_omp(D: Array, Y: Array, k: int, chunk: int = 1024) -> tuple[NDArray[np.int64], Array]:
+    """Sparse codes of the columns of ``Y`` over unit-norm atoms ``D``: ``(indices, values)`` (S × k)."""
+    d, n = D.shape
+    k = min(k, n, d)
+    G = D.T @ D
+    A0 = D.T @ Y  # (n, S)
+    S = Y.shape[1]
+    idx_out = np.zeros((S, k), dtype=np.int64)
+    val_out = np.zeros((S, k))
+    for c0 in range(0, S, chunk):
+        a0 = np.ascontiguousarray(A0[:, c0 : c0 + chunk].T)  # (b, n)
+        b = a0.shape[0]
+        rows = np.arange(b)
+        a = a0.copy()
+        sel = np.zeros((b, k), dtype=np.int64)
+        Ginv = np.zeros((b, k, k))
+        gamma = np.zeros((b, 0))
+        for s in range(k):
+            score = np.abs(a)
+            score[rows[:, None], sel[:, :s]] = -1.0
+            j = score.argmax(axis=1)
+            sel[:, s] = j
+            gjj = G[j, j]
+            if s == 0:
+                Ginv[:, 0, 0] = 1.0 / gjj
+            else:
+                g = G[sel[:, :s], j[:, None]]  # (b, s)
+                w = np.einsum("bij,bj->bi", Ginv[:, :s, :s], g)
+                delta = gjj - np.einsum("bi,bi->b", g, w)
+                # an atom in the span of the chosen ones (residual already zero) stays inert
+                inv = np.where(delta > 1e-10 * gjj, 1.0 / np.maximum(delta, 1e-300), 0.0)
+                Ginv[:, :s, :s] += w[:, :, None] * w[:, None, :] * inv[:, None, None]
+                Ginv[:, :s, s] = -w * inv[:, None]
+                Ginv[:, s, :s] = -w * inv[:, None]
+                Ginv[:, s, s] = inv
+            gamma = np.einsum("bij,bj->bi", Ginv[:, : s + 1, : s + 1], a0[rows[:, None], sel[:, : s + 1]])
+            a = a0 - np.einsum("bsn,bs->bn", G[sel[:, : s + 1]], gamma)
+        idx_out[c0 : c0 + b] = sel
+        val_out[c0 : c0 + b] = gamma
+    return idx_out, val_out
+
+
+def codes_matrix(idx: NDArray[np.integer[Any]], val: NDArray[np.floating[Any]], n_atoms: int) -> sp.csc_matrix:
+    """The sparse ``n_atoms × S`` code matrix of (indices, values) with ``k`` entries per column."""
+    S, k = idx.shape
+    return sp.csc_matrix(
+        (val.ravel(), idx.ravel().astype(np.int64), np.arange(0, S * k + 1, k)), shape=(n_atoms, S)
+    )
+
+
+def _apply(D: NDArray[Any], idx: NDArray[Any], val: NDArray[Any]) -> NDArray[Any]:
+    """``D @ X`` for sparse codes X."""
+    X = codes_matrix(idx, val, D.shape[1])
+    return np.asarray((X.T @ D.T).T)
+
+
+def ksvd(
+    Y: Array,
+    n_atoms: int,
+    k: int,
+    n_iter: int = 10,
+    init: str = "data",
+    rng: np.random.Generator | None = None,
+    callback: Callback | None = None,
+) -> tuple[Array, NDArray[np.int64], Array, list[float]]:
+    """K-SVD; returns ``(D, indices, values, errors)`` with unit-norm atoms."""
+    rng = rng if rng is not None else np.random.default_rng(0)
+    d, S = Y.shape
+    D = _init_dictionary(Y, n_atoms, init, rng)
+    n_atoms = D.shape[1]
+    ynorm2 = float(np.sum(Y * Y))
+    errors: list[float] = []
+    idx, val = batch_omp(D, Y, k)
+    for it in range(n_iter):
+        R = Y - _apply(D, idx, val)
+        flat = idx.ravel()
+        order = np.argsort(flat, kind="stable")
+        bounds = np.searchsorted(flat[order], np.arange(n_atoms + 1))
+        vflat = val.ravel()
+        for j in rng.permutation(n_atoms):
+            pos = order[bounds[j] : bounds[j + 1]]
+            if pos.size == 0:
+                worst = int(np.argmax(np.einsum("ij,ij->j", R, R)))
+                nrm = np.linalg.norm(R[:, worst])
+                D[:, j] = R[:, worst] / nrm if nrm > 0 else rng.standard_normal(d) / np.sqrt(d)
+                continue
+            sig = pos // idx.shape[1]
+            x = vflat[pos]
+            E = R[:, sig] + np.outer(D[:, j], x)
+            dj = E @ x
+            nrm = np.linalg.norm(dj)
+            if nrm == 0:
+                continue
+            dj /= nrm
+            x = E.T @ dj
+            R[:, sig] = E - np.outer(dj, x)
+            D[:, j] = dj
+            vflat[pos] = x
+        val = vflat.reshape(val.shape)
+        idx, val = batch_omp(D, Y, k)
+        err = float(np.sqrt(max(float(np.sum((Y - _apply(D, idx, val)) ** 2)), 0.0) / ynorm2))
+        errors.append(err)
+        if notify(callback, it, error=err):
+            break
+    return D, idx, val, errors
+
+
+def _init_dictionary(Y: Array, n_atoms: int, init: str, rng: np.random.Generator) -> Array:
+    d, S = Y.shape
+    if init == "svd":
+        U, s, Vt = np.linalg.svd(Y, full_matrices=False)
+        r = min(n_atoms, U.shape[1])
+        D = U[:, :r]
+        if r < n_atoms:
+            D = np.hstack([D, rng.standard_normal((d, n_atoms - r))])
+    elif init == "data":
+        D = Y[:, rng.choice(S, min(n_atoms, S), replace=False)]
+        if S < n_atoms:
+            D = np.hstack([D, rng.standard_normal((d, n_atoms - S))])
+    else:
+        raise ValueError(f"init must be 'data' or 'svd', got {init!r}")
+    nrm = np.linalg.norm(D, axis=0)
+    bad = nrm == 0
+    D[:, bad] = rng.standard_normal((d, int(bad.sum())))
+    return np.asarray(D / np.linalg.norm(D, axis=0))
+
+
+class STD(TensorModel):
+    """Sparse tensor decomposition (K-SVD dictionary + sparse codes, optionally two levels).
+
+    Parameters: ``signal_modes`` (modes indexing the signals, default the largest
+    mode), ``n_atoms`` and ``k`` (level-1 dictionary size and atoms per signal),
+    ``split_mode`` (mode of the dictionary split off at level 2; None = one level),
+    ``n_atoms_2`` and ``k_2`` (level-2 size and atoms per column), ``n_iter``
+    (K-SVD iterations per level), ``init`` ("data" or "svd"), ``seed``, ``dtype``.
+    """
+
+    name = "std"
+    _state = ("dictionary", "idx", "val", "idx2", "val2")
+
+    def __init__(
+        self, n_atoms: int = 64, k: int = 4, signal_modes: list[int] | None = None,
+        split_mode: int | None = None, n_atoms_2: int = 32, k_2: int = 4, n_iter: int = 10,
+        init: str = "data", seed: int = 0, dtype: str = "float32",
+    ) -> None:
+        self.n_atoms = n_atoms
+        self.k = k
+        self.signal_modes = signal_modes
+        self.split_mode = split_mode
+        self.n_atoms_2 = n_atoms_2
+        self.k_2 = k_2
+        self.n_iter = n_iter
+        self.init = init
+        self.seed = seed
+        self.dtype = dtype
+
+    dictionary_: NDArray[Any]  # level 1 (one level) or level 2 (D₀)
+    idx_: NDArray[Any]  # signal codes
+    val_: NDArray[Any]
+    idx2_: NDArray[Any]  # dictionary codes (two levels; empty otherwise)
+    val2_: NDArray[Any]
+
+    def _layout(self, shape: tuple[int, ...]) -> tuple[list[int], list[int], list[int]]:
+        nd = len(shape)
+        sig = list(self.signal_modes) if self.signal_modes is not None else [int(np.argmax(shape))]
+        split = [] if self.split_mode is None else [self.split_mode % nd]
+        if set(sig) & set(split) or not all(0 <= m < nd for m in sig) or len(set(sig)) != len(sig):
+            raise ValueError(f"bad signal_modes {sig} / split_mode {self.split_mode} for {nd} modes")
+        atoms = [m for m in range(nd) if m not in sig and m not in split]
+        if not atoms:
+            raise ValueError("no mode left for the dictionary atoms")
+        return atoms, split, sig
+
+    def _fit(self, X: Array, mask: NDArray[np.bool_] | None, callback: Callback | None) -> None:
+        atoms, split, sig = self._layout(X.shape)
+        rng = np.random.default_rng(self.seed)
+        a = int(np.prod([X.shape[m] for m in atoms]))
+        b = int(np.prod([X.shape[m] for m in split]))
+        Y = X.transpose(atoms + split + sig).reshape(a * b, -1)
+        D1, idx, val, errs = ksvd(Y, self.n_atoms, self.k, self.n_iter, self.init, rng, callback)
+        n1 = D1.shape[1]
+        if not split:
+            self.dictionary_, self.idx_, self.val_ = D1, idx, val
+            self.idx2_, self.val2_ = np.zeros((0, 0), np.int64), np.zeros((0, 0))
+        else:
+            Y2 = D1.reshape(a, b * n1)
+            D0, idx2, val2, _ = ksvd(Y2, self.n_atoms_2, self.k_2, self.n_iter, self.init, rng)
+            D1h = _apply(D0, idx2, val2).reshape(a * b, n1)
+            nrm = np.linalg.norm(D1h, axis=0)
+            nrm[nrm == 0] = 1.0
+            val2 = val2 / np.tile(nrm, b)[:, None]  # column (b, j1) of χ₂ scaled by 1/ν_{j1}
+            idx, val = batch_omp(D1h / nrm, Y, self.k)
+            self.dictionary_, self.idx_, self.val_, self.idx2_, self.val2_ = D0, idx, val, idx2, val2
+        self.idx_ = self.idx_.astype(index_dtype(n1))
+        self.idx2_ = self.idx2_.astype(index_dtype(max(self.dictionary_.shape[1], 1)))
+        self.errors_ = errs
+
+    def _loaded(self) -> None:
+        dt = self.compute_dtype
+        if self.idx2_.size:  # decode D₁ = D₀ χ₂, reshaped (A·B) × n₁
+            D1 = _apply(self.dictionary_.astype(dt), self.idx2_, self.val2_.astype(dt))
+            self._decoded = np.ascontiguousarray(D1.reshape(-1, self.n_atoms))
+        else:
+            self._decoded = np.ascontiguousarray(self.dictionary_.astype(dt))
+
+    @property
+    def decoded_nbytes(self) -> int:
+        """Bytes of the decoded level-1 dictionary used for decompression."""
+        return int(self._decoded.nbytes)
+
+    def _decompress(self) -> NDArray[Any]:
+        dt = self.compute_dtype
+        atoms, split, sig = self._layout(self.shape_)
+        Y = _apply(self._decoded, self.idx_, self.val_.astype(dt)).astype(dt, copy=False)
+        perm = atoms + split + sig
+        return Y.reshape([self.shape_[m] for m in perm]).transpose(np.argsort(perm))
+
+    def _gather(self, idx: tuple[NDArray[np.intp], ...]) -> NDArray[Any]:
+        dt = self.compute_dtype
+        atoms, split, sig = self._layout(self.shape_)
+        rowm = atoms + split
+        r = np.ravel_multi_index([idx[m] for m in rowm], [self.shape_[m] for m in rowm])
+        c = np.ravel_multi_index([idx[m] for m in sig], [self.shape_[m] for m in sig])
+        atoms_i = self.idx_[c].astype(np.intp)
+        V = self.val_[c].astype(dt)
+        return np.einsum("nk,nk->n", self._decoded[r[:, None], atoms_i], V)

@@ -1,0 +1,79 @@
+"""Batch OMP, K-SVD and the sparse tensor decomposition."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from fitting.metrics import ser
+from fitting.tensor import STD
+from fitting.tensor.sparse import batch_omp
+
+
+def _omp_reference(D: np.ndarray, y: np.ndarray, k: int) -> tuple[list[int], np.ndarray]:
+    support: list[int] = []
+    r = y.copy()
+    coef = np.zeros(0)
+    for _ in range(k):
+        score = np.abs(D.T @ r)
+        score[support] = -1
+        support.append(int(score.argmax()))
+        coef = np.linalg.lstsq(D[:, support], y, rcond=None)[0]
+        r = y - D[:, support] @ coef
+    return support, coef
+
+
+@pytest.mark.parametrize("k", [1, 3, 8])
+def test_batch_omp_matches_plain_omp(k: int) -> None:
+    rng = np.random.default_rng(k)
+    D = rng.standard_normal((20, 40))
+    D /= np.linalg.norm(D, axis=0)
+    Y = rng.standard_normal((20, 300))
+    idx, val = batch_omp(D, Y, k, chunk=64)  # several chunks
+    for i in range(0, 300, 7):
+        support, coef = _omp_reference(D, Y[:, i], k)
+        assert list(idx[i]) == support
+        np.testing.assert_allclose(val[i], coef, rtol=1e-8, atol=1e-10)
+
+
+@pytest.mark.parametrize(("init", "n_iter", "rel"), [("svd", 5, 1e-6), ("data", 100, 0.05)])
+def test_std_with_k_equal_dictionary_size_is_the_unconstrained_factorisation(
+    init: str, n_iter: int, rel: float
+) -> None:
+    # with no sparsity constraint K-SVD is alternating least squares for Y ≈ D X,
+    # whose optimum is the truncated SVD (Eckart–Young). From the SVD start the
+    # K-SVD sweeps must keep it (rel 1e-6); from data columns the approximate
+    # (one power iteration) atom update approaches it slowly: measured 17 % above
+    # after 30 sweeps, 3.3 % after 100.
+    rng = np.random.default_rng(0)
+    n = 6
+    A = rng.standard_normal((8 * 3, n)) @ rng.standard_normal((n, 40)) * 3
+    A += 0.05 * rng.standard_normal(A.shape)
+    X = A.reshape(8, 3, 40).transpose(0, 2, 1)  # (atoms 8, signals 40, atoms 3)
+    model = STD(n_atoms=n, k=n, signal_modes=[1], n_iter=n_iter, init=init, dtype="float64").fit(X)
+    Y = X.transpose(0, 2, 1).reshape(24, 40)
+    s = np.linalg.svd(Y, compute_uv=False)
+    best = float(np.sum(s[n:] ** 2)) / Y.size / float(np.mean(Y**2))
+    got = ser(model.decompress(), X)
+    assert best <= got <= best * (1 + rel)
+
+
+def test_sparse_codes_have_k_atoms_and_count_as_value_plus_index() -> None:
+    X = np.random.default_rng(1).standard_normal((6, 5, 50, 3))
+    model = STD(n_atoms=20, k=3, signal_modes=[2], n_iter=3).fit(X)
+    arrays = model.to_arrays()
+    assert arrays["idx"].shape == (50, 3) and arrays["idx"].dtype == np.uint8
+    assert arrays["val"].shape == (50, 3) and arrays["val"].dtype == np.float32
+    assert model.nbytes == 90 * 20 * 4 + 50 * 3 * (4 + 1)
+
+
+def test_two_level_std_is_better_than_its_budget_in_pca() -> None:
+    # a sanity bound, not a benchmark: two-level STD of a sparse-structured tensor
+    rng = np.random.default_rng(2)
+    atoms = rng.standard_normal((30, 12))
+    codes = np.zeros((12, 200))
+    for j in range(200):
+        codes[rng.choice(12, 2, replace=False), j] = rng.standard_normal(2)
+    X = (atoms @ codes).reshape(5, 6, 200)
+    model = STD(n_atoms=12, k=2, signal_modes=[2], split_mode=1, n_atoms_2=10, k_2=4, n_iter=20).fit(X)
+    assert ser(model.decompress(), X) < 0.05
