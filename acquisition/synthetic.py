@@ -657,6 +657,7 @@ def render_capture(
     distortion: Sequence[float] | None = None,
     view_step_deg: float = 18.0,
     half: bool = False,
+    albedo: Literal["textured", "uniform"] = "textured",
 ) -> Path:
     """Render a synthetic capture into ``out_dir``; returns the path of ``manifest.json``.
 
@@ -668,6 +669,8 @@ def render_capture(
     them and adds a baseline scale reference. ``geometry``: also upload the mesh as
     ``scan.ply``, in the rig frame or moved by a known rigid transform (``'unknown'``).
     ``distortion``: OPENCV (k1, k2, p1, p2) lens distortion of the sensor.
+    ``albedo='uniform'``: a constant grey albedo (a weakly textured object for SfM failure
+    tests); the material weights still vary.
     """
     if rig not in ("dome", "coaxial", "planar"):
         raise ValueError(f"unknown rig kind {rig!r} (dome, coaxial, planar)")
@@ -686,6 +689,10 @@ def render_capture(
     (out / "ground_truth").mkdir(exist_ok=True)
 
     gt = _build_ground_truth(rig, preset, texture, seed)
+    if albedo == "uniform":
+        gt.albedo[...] = np.float32(0.5)
+    elif albedo != "textured":
+        raise ValueError(f"unknown albedo {albedo!r} (textured, uniform)")
 
     # ---- cameras and lights
     if rig == "planar":

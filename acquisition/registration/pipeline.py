@@ -1,0 +1,382 @@
+"""The ``register`` job's core: a committed capture → cameras in the rig frame, a mesh with a
+UV atlas, the texel map and a JSON report. Pure: files come in through ``files`` (capture
+path → local path), results go out as a :class:`Registration`; :func:`write_outputs` writes
+``mesh.ply`` (with per-face UVs), ``texels.zarr``, ``report.json`` and ``cameras.json``.
+"""
+
+from __future__ import annotations
+
+import json
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import open3d as o3d
+from numpy.typing import NDArray
+
+from acquisition.manifest import ResolvedCapture
+from acquisition.registration import geometry as geo
+from acquisition.registration.atlas import atlas_coverage, texel_map, uv_atlas
+from acquisition.registration.errors import RegistrationError
+from acquisition.registration.images import FileMap, ViewImage, load_view_images
+from acquisition.registration.options import RegistrationOptions
+from acquisition.registration.sfm import (
+    SparseModel,
+    load_colmap_model,
+    run_sfm,
+    triangulate_known,
+)
+from acquisition.registration.similarity import known_centres, to_rig_frame
+from acquisition.registration.timing import Timer
+from acquisition.texels import TexelMap
+
+F64 = NDArray[np.float64]
+Progress = Callable[[float, str], None]
+REPORT_FORMAT = "matacq.registration/1"
+
+
+@dataclass
+class CameraResult:
+    view: str
+    sensor: str
+    model: str  # COLMAP camera model
+    params: F64  # COLMAP params (possibly refined)
+    K: F64  # 3×3, COLMAP convention (pixel centres at +0.5)
+    distortion: F64  # OpenCV coefficients
+    width: int
+    height: int
+    cam_from_world: F64 | None  # 3×4 in the rig frame; None if not registered
+    registered: bool
+    pose_source: str  # "manifest", "sfm", "colmap_model", "none"
+
+    def to_json(self) -> dict[str, Any]:
+        return {"view": self.view, "sensor": self.sensor, "model": self.model,
+                "params": self.params.tolist(), "K": self.K.tolist(),
+                "distortion": self.distortion.tolist(), "width": self.width,
+                "height": self.height, "registered": self.registered,
+                "pose_source": self.pose_source,
+                "cam_from_world": None if self.cam_from_world is None
+                else self.cam_from_world.tolist()}
+
+
+@dataclass
+class Registration:
+    cameras: dict[str, CameraResult]
+    mesh: geo.Mesh  # with triangle_uvs
+    texels: TexelMap
+    points: F64  # (N,3) sparse points in the rig frame
+    report: dict[str, Any] = field(default_factory=dict)
+
+
+def _k_and_distortion(model: str, params: F64) -> tuple[F64, F64]:
+    from acquisition.manifest import ResolvedSensor
+
+    s = ResolvedSensor("x", model, 1, 1, np.asarray(params, dtype=np.float64))
+    return s.K, s.distortion
+
+
+def _noop(_f: float, _s: str) -> None:
+    return None
+
+
+def register(capture: ResolvedCapture, files: FileMap,
+             options: RegistrationOptions | None = None,
+             progress: Progress | None = None, *, workdir: str | Path | None = None
+             ) -> Registration:
+    """Register ``capture``: cameras, mesh, UV atlas and texel map in the rig frame.
+
+    ``files`` maps a capture-relative path to a readable local file (suffix preserved);
+    ``progress(fraction, stage)`` is called from 0 to 1. Expected failures raise
+    :class:`RegistrationError`; ``workdir`` keeps pycolmap's database and models (default: a
+    temporary folder removed afterwards).
+    """
+    opts = options or RegistrationOptions()
+    opts.check()
+    prog = progress or _noop
+    if workdir is not None:
+        Path(workdir).mkdir(parents=True, exist_ok=True)
+        return _register(capture, files, opts, prog, Path(workdir))
+    with tempfile.TemporaryDirectory(prefix="matacq-register-") as tmp:
+        return _register(capture, files, opts, prog, Path(tmp))
+
+
+def _pose_strategy(capture: ResolvedCapture) -> str:
+    if capture.colmap_sparse:
+        return "colmap_model"
+    kinds = {v.pose for v in capture.views.values()}
+    if kinds == {"known"}:
+        return "known"
+    return "sfm"
+
+
+def _register(capture: ResolvedCapture, files: FileMap, opts: RegistrationOptions,
+              progress: Progress, work: Path) -> Registration:
+    timer = Timer()
+    warnings: list[str] = []
+    views = sorted(capture.views)
+    n = len(views)
+    strategy = _pose_strategy(capture)
+    if n < opts.min_views and strategy == "sfm":
+        raise RegistrationError(
+            f"too few views: the capture has {n} view(s) and structure from motion needs at "
+            f"least {opts.min_views} overlapping views (about 15–20° apart); shoot more views "
+            "or give the view poses in the manifest", reason="too_few_views", stage="input",
+            details={"views": n, "min_views": opts.min_views})
+    progress(0.0, "reading registration images")
+    with timer.stage("images"):
+        images = load_view_images(capture, views, files, opts.masks, opts.mask_threshold)
+    empty = [v for v, im in images.items() if not im.mask.any()]
+    if empty:
+        warnings.append(f"no object found against the background in views {empty[:8]}")
+
+    # ---- poses
+    if strategy == "known":
+        if opts.triangulate_known or opts.refine_intrinsics:
+            model = triangulate_known(capture, images, work, opts, timer, progress)
+        else:
+            model = SparseModel("rig", "known_poses",
+                                {v: np.asarray(capture.views[v].cam_from_world) for v in views},
+                                {}, np.zeros((0, 3)), np.zeros(0), np.zeros(0, dtype=np.int64))
+        alignment: dict[str, Any] = {"method": "known_poses", "scale": 1.0}
+    else:
+        if strategy == "colmap_model":
+            with timer.stage("mapping"), timer.lib():
+                model = load_colmap_model(capture, files, work)
+        else:
+            model = run_sfm(capture, images, work, opts, timer, progress)
+        progress(0.6, "similarity transform to the rig frame")
+        with timer.stage("similarity"):
+            model, alignment = to_rig_frame(model, capture, images)
+    warnings += model.warnings
+
+    # ---- cameras
+    cameras: dict[str, CameraResult] = {}
+    for v in views:
+        s = capture.sensor_of(v)
+        mname, params = model.intrinsics.get(s.id, (s.model, s.params))
+        k, dist = _k_and_distortion(mname, params)
+        pose = model.cam_from_world.get(v)
+        src = "none" if pose is None else (
+            "manifest" if model.source == "known_poses" else model.source)
+        cameras[v] = CameraResult(v, s.id, mname, np.asarray(params), k, dist, s.width,
+                                  s.height, pose, pose is not None, src)
+    cams = {v: geo.Camera(K=c.K, distortion=c.distortion, cam_from_world=c.cam_from_world,
+                          width=c.width, height=c.height)
+            for v, c in cameras.items() if c.cam_from_world is not None}
+
+    # ---- geometry
+    progress(0.62, "meshing")
+    mode = opts.geometry
+    if mode == "auto":
+        mode = "scan" if capture.geometry is not None else (
+            "plane" if capture.kind == "planar" else "hull")
+    geometry_info: dict[str, Any] = {"method": mode}
+    pts = geo.good_points(model)
+    with timer.stage("meshing"):
+        if mode == "scan":
+            if capture.geometry is None:
+                raise RegistrationError("geometry='scan' but the capture has no uploaded scan",
+                                        reason="bad_params", stage="meshing")
+            with timer.lib():
+                scan = geo.load_scan(files(capture.geometry.file))
+            if capture.geometry.frame == "rig":
+                geometry_info["frame"] = "rig (declared)"
+            else:
+                rims = geo.rim_samples(cams, images, model, opts.hull_resolution)
+                with timer.lib():
+                    rig_from_scan, info = geo.align_scan(scan, pts, opts.seed, opts.threads,
+                                                         hull_points=rims)
+                    scan = geo.transform_mesh(scan, rig_from_scan)
+                geometry_info.update(info)
+                geometry_info["rig_from_scan"] = rig_from_scan.tolist()
+            mesh = geo.Mesh.from_legacy(scan)
+            if pts.shape[0]:
+                with timer.lib():
+                    d = np.abs(mesh.scene().compute_distance(
+                        o3d.core.Tensor(pts.astype(np.float32))).numpy())
+                geometry_info["points_to_scan_m"] = {"mean": float(d.mean()),
+                                                     "median": float(np.median(d))}
+        elif mode == "hull":
+            mesh, info = geo.hull_mesh(cams, images, model, opts.hull_resolution,
+                                       opts.poisson_depth, opts.threads, timer)
+            geometry_info.update(info)
+        elif mode == "poisson":
+            with timer.lib():
+                mesh, info = geo.points_mesh(model, cams, opts.poisson_depth, opts.threads,
+                                             opts.poisson_density_quantile)
+            geometry_info.update(info)
+        else:
+            with timer.lib():
+                mesh, info = geo.plane_mesh(model, cams, images, opts.seed)
+            geometry_info.update(info)
+        if mode != "plane":
+            with timer.lib():
+                mesh = geo.simplify(mesh, opts.target_triangles)
+    progress(0.8, "UV atlas")
+
+    # ---- atlas and texels
+    with timer.stage("atlas"):
+        if mode == "plane":
+            assert mesh.triangle_uvs is not None
+            w_m, h_m = geometry_info["rectangle_m"]
+            res: tuple[int, int] = (max(1, round(opts.atlas_resolution * h_m / w_m)),
+                                    opts.atlas_resolution)
+            atlas_info: dict[str, Any] = {"method": "plane"}
+        else:
+            with timer.lib():
+                mesh, atlas_info = uv_atlas(mesh, opts.atlas_resolution, opts.atlas_partitions,
+                                            opts.atlas_gutter, opts.threads)
+            res = (opts.atlas_resolution, opts.atlas_resolution)
+    progress(0.92, "texel map")
+    with timer.stage("texels"):
+        with timer.lib():
+            texels = texel_map(mesh, res)
+    progress(0.96, "report")
+    with timer.stage("report"):
+        size = mesh.size
+        with timer.lib():
+            coverage = geo.view_coverage(mesh, cams)
+            support = geo.supported_fraction(mesh, cams, images, pts, opts.support_radius * size,
+                                             use_rims=mode in ("hull", "plane"))
+    if mode in ("hull", "poisson") and support["total"] < 0.8:
+        warnings.append(f"only {support['total']:.0%} of the surface is supported by data "
+                        "(SfM points or silhouettes); the rest is interpolated")
+    unseen = [v for v, c in coverage.items() if c == 0.0]
+    if unseen:
+        warnings.append(f"views that see none of the mesh: {unseen[:8]}")
+    report = _report(capture, model, cameras, mesh, texels, alignment, geometry_info,
+                     atlas_info, coverage, support, timer, warnings, opts, images)
+    progress(1.0, "done")
+    return Registration(cameras=cameras, mesh=mesh, texels=texels, points=model.points,
+                        report=report)
+
+
+def _report(capture: ResolvedCapture, model: SparseModel, cameras: dict[str, CameraResult],
+            mesh: geo.Mesh, texels: TexelMap, alignment: dict[str, Any],
+            geometry_info: dict[str, Any], atlas_info: dict[str, Any],
+            coverage: dict[str, float], support: dict[str, float], timer: Timer,
+            warnings: list[str], opts: RegistrationOptions,
+            images: dict[str, ViewImage]) -> dict[str, Any]:
+    n_reg = sum(c.registered for c in cameras.values())
+    known = known_centres(capture)
+    residuals = None
+    if model.source != "known_poses" and known:
+        res = [float(np.linalg.norm(-c.cam_from_world[:, :3].T @ c.cam_from_world[:, 3]
+                                    - known[v]))
+               for v, c in cameras.items() if c.cam_from_world is not None and v in known]
+        if res:
+            residuals = {"mean_m": float(np.mean(res)), "max_m": float(np.max(res))}
+    return _jsonable({
+        "format": REPORT_FORMAT,
+        "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "rig": capture.kind,
+        "poses": model.source,
+        "views": {"registered": n_reg, "total": len(cameras),
+                  "not_registered": sorted(v for v, c in cameras.items() if not c.registered)},
+        "reprojection_error_px": {"mean": model.mean_reprojection_error,
+                                  "median": model.median_reprojection_error},
+        "points3D": int(model.points.shape[0]),
+        "keypoints": model.keypoints,
+        "sfm_attempts": model.attempts,
+        "alignment": {**alignment, "camera_centre_residuals": residuals},
+        "geometry": geometry_info,
+        "mesh": {"vertices": int(mesh.vertices.shape[0]),
+                 "triangles": int(mesh.triangles.shape[0]),
+                 "area_m2": float(mesh.triangle_areas.sum()), "size_m": mesh.size},
+        "atlas": {**atlas_info, "resolution": list(texels.resolution), "texels": len(texels),
+                  "coverage": atlas_coverage(mesh, texels)},
+        "coverage": coverage,
+        "supported_fraction": support,
+        "registration_images": {v: im.file for v, im in images.items()},
+        "timings_s": timer.summary(),
+        "options": opts.to_params(),
+        "warnings": warnings,
+    })
+
+
+def _jsonable(x: Any) -> Any:
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _jsonable(x.tolist())
+    if isinstance(x, np.integer):
+        return int(x)
+    if isinstance(x, np.floating | float):
+        f = float(x)
+        return f if np.isfinite(f) else None
+    return x
+
+
+# ============================================================================ outputs
+
+
+def write_ply(path: Path, mesh: geo.Mesh) -> None:
+    """Binary little-endian PLY: vertices with normals, faces with ``texcoord`` (6 floats
+    per face: u0 v0 u1 v1 u2 v2, v up) when the mesh has UVs — MeshLab's convention."""
+    has_uv = mesh.triangle_uvs is not None
+    header = ("ply\nformat binary_little_endian 1.0\ncomment matacq registration, rig frame, m\n"
+              f"element vertex {mesh.vertices.shape[0]}\n"
+              "property float x\nproperty float y\nproperty float z\n"
+              "property float nx\nproperty float ny\nproperty float nz\n"
+              f"element face {mesh.triangles.shape[0]}\n"
+              "property list uchar int vertex_indices\n"
+              + ("property list uchar float texcoord\n" if has_uv else "") + "end_header\n")
+    vert = np.concatenate([mesh.vertices, mesh.vertex_normals], axis=1).astype("<f4")
+    dtype = [("n", "u1"), ("i", "<i4", (3,))]
+    if has_uv:
+        dtype += [("m", "u1"), ("uv", "<f4", (6,))]
+    face = np.zeros(mesh.triangles.shape[0], dtype=dtype)
+    face["n"] = 3
+    face["i"] = mesh.triangles
+    if has_uv:
+        assert mesh.triangle_uvs is not None
+        face["m"] = 6
+        face["uv"] = mesh.triangle_uvs.reshape(-1, 6)
+    with path.open("wb") as fh:
+        fh.write(header.encode("ascii"))
+        fh.write(vert.tobytes())
+        fh.write(face.tobytes())
+
+
+def read_ply(path: str | Path) -> geo.Mesh:
+    """Read back a :func:`write_ply` file (binary little-endian, as written here)."""
+    data = Path(path).read_bytes()
+    end = data.index(b"end_header\n") + len(b"end_header\n")
+    head = data[:end].decode("ascii").splitlines()
+    nv = int(next(h for h in head if h.startswith("element vertex")).split()[-1])
+    nf = int(next(h for h in head if h.startswith("element face")).split()[-1])
+    has_uv = any("texcoord" in h for h in head)
+    vert = np.frombuffer(data, dtype="<f4", count=nv * 6, offset=end).reshape(nv, 6)
+    dtype = [("n", "u1"), ("i", "<i4", (3,))] + ([("m", "u1"), ("uv", "<f4", (6,))]
+                                                  if has_uv else [])
+    face = np.frombuffer(data, dtype=np.dtype(dtype), count=nf, offset=end + nv * 24)
+    return geo.Mesh(vert[:, :3].astype(np.float64), face["i"].astype(np.int32),
+                    vert[:, 3:].astype(np.float64),
+                    face["uv"].reshape(-1, 3, 2).astype(np.float64) if has_uv else None)
+
+
+def write_outputs(reg: Registration, out_dir: str | Path) -> dict[str, Path]:
+    """Write ``mesh.ply``, ``texels.zarr``, ``report.json``, ``cameras.json`` and
+    ``points.ply`` (the sparse points) into ``out_dir``; returns their paths by name."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = {"mesh": out / "mesh.ply", "texels": out / "texels.zarr",
+             "report": out / "report.json", "cameras": out / "cameras.json",
+             "points": out / "points.ply"}
+    write_ply(paths["mesh"], reg.mesh)
+    reg.texels.save(paths["texels"])
+    paths["report"].write_text(json.dumps(reg.report, indent=2) + "\n")
+    paths["cameras"].write_text(json.dumps(
+        {"format": "matacq.cameras/1", "frame": "rig", "convention":
+         "COLMAP/OpenCV; cam_from_world 3x4 maps rig-frame points (m) to the camera; "
+         "K with pixel centres at +0.5",
+         "views": [c.to_json() for c in reg.cameras.values()]}, indent=2) + "\n")
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(reg.points.reshape(-1, 3)))
+    o3d.io.write_point_cloud(str(paths["points"]), pcd)
+    return paths

@@ -1,0 +1,55 @@
+"""Benchmark of the register job: time per stage for 12, 24 and 48 dome views.
+
+    PYTHONPATH=. .venv/bin/python bench/register.py [--views 12 24 48] [--image-size 256]
+
+Renders synthetic dome captures (approximate poses → the SfM path; 4 lights, tiny preset),
+runs :func:`acquisition.registration.register` with one thread, and prints the per-stage
+seconds and the share of wall time spent outside pycolmap and Open3D calls.
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+from pathlib import Path
+
+from acquisition.manifest import parse_manifest, resolve
+from acquisition.registration import RegistrationOptions, register
+from acquisition.synthetic import render_capture
+
+STAGES = ("images", "extraction", "matching", "mapping", "similarity", "meshing", "atlas",
+          "texels", "report")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--views", type=int, nargs="+", default=[12, 24, 48])
+    ap.add_argument("--image-size", type=int, default=256)
+    ap.add_argument("--lights", type=int, default=4)
+    ap.add_argument("--atlas", type=int, default=512)
+    ap.add_argument("--threads", type=int, default=1)
+    args = ap.parse_args()
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for n in args.views:
+            root = render_capture("dome", Path(tmp) / f"d{n}", size="tiny", seed=0, n_views=n,
+                                  n_lights=args.lights, image_size=args.image_size,
+                                  poses="approximate").parent
+            m, problems = parse_manifest((root / "manifest.json").read_text())
+            assert m is not None, problems
+            reg = register(resolve(m), lambda rel, r=root: r / rel,
+                           RegistrationOptions(atlas_resolution=args.atlas,
+                                               threads=args.threads))
+            t = reg.report["timings_s"]
+            rows.append((n, reg.report["views"]["registered"], t))
+    head = "| views | registered | " + " | ".join(STAGES) + " | total | outside libs |"
+    print(head)
+    print("|" + "---|" * (len(STAGES) + 4))
+    for n, r, t in rows:
+        cells = " | ".join(f"{t.get(s, 0.0):.2f}" for s in STAGES)
+        print(f"| {n} | {r} | {cells} | {t['total']:.2f} | "
+              f"{100 * t['outside_library_fraction']:.1f} % |")
+
+
+if __name__ == "__main__":
+    main()

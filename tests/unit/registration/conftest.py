@@ -1,0 +1,43 @@
+"""Tiny synthetic captures for the registration tests (rendered once per session)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+
+import pytest
+
+from acquisition.manifest import ResolvedCapture, parse_manifest, resolve
+from acquisition.synthetic import render_capture
+
+
+def load(manifest: Path) -> ResolvedCapture:
+    m, problems = parse_manifest(manifest.read_text())
+    assert m is not None, problems
+    return resolve(m)
+
+
+def files_of(root: Path, overrides: dict[str, Path] | None = None) -> Callable[[str], Path]:
+    over = overrides or {}
+    return lambda rel: over.get(rel, root / rel)
+
+
+@pytest.fixture(scope="session")
+def known_dome(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """8 views with known poses, 4 lights, the mesh uploaded in another frame."""
+    return render_capture("dome", tmp_path_factory.mktemp("known_dome"), size="tiny", seed=0,
+                          geometry="unknown").parent
+
+
+@pytest.fixture(scope="session")
+def sfm_dome(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """24 views with approximate poses (0.5° / 3 mm), 8 lights: the SfM path."""
+    return render_capture("dome", tmp_path_factory.mktemp("sfm_dome"), size="tiny", seed=0,
+                          n_views=24, n_lights=8, poses="approximate").parent
+
+
+@pytest.fixture(scope="session")
+def sfm_coaxial(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """8 coaxial views, poses unknown, a baseline scale reference."""
+    return render_capture("coaxial", tmp_path_factory.mktemp("sfm_coaxial"), size="tiny",
+                          seed=0, poses="unknown").parent
