@@ -31,7 +31,7 @@ from service.services import Services
 from storage import captures as caprepo
 from storage.models import Capture, CaptureFile
 
-PIPELINE = ("validate",)  # the job chain a commit queues; later stages append here
+PIPELINE = ("validate", "register", "extract")  # the chain a commit queues, then any fits
 
 
 @dataclass(frozen=True)
@@ -248,7 +248,21 @@ def commit_problems(cap: Capture, manifest: CaptureManifest, rig: RigCalibration
     return problems
 
 
-def commit(services: Services, capture_id: str) -> tuple[Capture, list[str]]:
+def commit(services: Services, capture_id: str, options: dict[str, Any] | None = None
+           ) -> tuple[Capture, list[str]]:
+    """Check everything, then queue validate → register → extract (→ fits).
+
+    ``options``: ``{"register": {...}, "extract": {...}, "fits": [{"model", "params"}]}``."""
+    from service.jobs.fits import check_spec
+
+    options = options or {}
+    fits = options.get("fits", [])
+    for i, f in enumerate(fits):
+        try:
+            check_spec(f["model"], f.get("params", {}))
+        except ValueError as exc:
+            raise ProblemError(422, "invalid fit request", [
+                {"file": None, "field": f"fits[{i}]", "reason": str(exc)}]) from None
     with services.db.session() as s:
         cap = caprepo.get_capture(s, capture_id)
         if cap.state != "uploading":
@@ -265,13 +279,24 @@ def commit(services: Services, capture_id: str) -> tuple[Capture, list[str]]:
             raise ProblemError(409, "capture was committed concurrently") from None
     jobs: list[str] = []
     for kind in PIPELINE:
-        job = services.submit(kind, capture_id=capture_id, parents=jobs[-1:])
+        job = services.submit(kind, capture_id=capture_id, parents=jobs[-1:],
+                              params=dict(options.get(kind, {})))
         jobs.append(job.id)
+    extract_id = jobs[-1]
+    for f in fits:
+        jobs.append(submit_fit(services, capture_id, extract_id, f["model"], f.get("params", {})))
     shutil.rmtree(services.settings.upload_dir / capture_id, ignore_errors=True)
     with services.db.session() as s:
         cap = caprepo.get_capture(s, capture_id)
         _ = cap.files
         return cap, jobs
+
+
+def submit_fit(services: Services, capture_id: str, extract_id: str, model: str,
+               params: dict[str, Any]) -> str:
+    job = services.submit("fit", capture_id=capture_id, parents=[extract_id],
+                          params={"model": model, "params": params})
+    return job.id
 
 
 def delete(services: Services, capture_id: str) -> int:

@@ -17,7 +17,7 @@ from typing import Any
 JobFunction = Callable[["JobContext"], dict[str, Any]]
 
 _REGISTRY: dict[str, JobFunction] = {}
-BUILTIN_MODULES = ("service.jobs.builtin",)
+BUILTIN_MODULES = ("service.jobs.builtin", "service.jobs.pipeline", "service.jobs.fits")
 
 
 class JobError(Exception):

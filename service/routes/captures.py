@@ -10,7 +10,7 @@ import uuid
 from typing import Annotated, Any
 
 from fastapi import APIRouter, HTTPException, Query, Request, Response, status
-from pydantic import BaseModel
+from pydantic import BaseModel, ConfigDict, Field
 from starlette.requests import ClientDisconnect
 
 from acquisition.manifest import capture_schema
@@ -54,6 +54,24 @@ class CapturePublic(BaseModel):
     updated_at: str
     files: list[FilePublic] | None = None
     jobs: list[str] | None = None
+
+
+class FitRequest(BaseModel):
+    model_config = ConfigDict(extra="forbid", json_schema_extra={
+        "examples": [{"model": "ssf", "params": {"components": 4, "lambda_spatial": 1.0}},
+                     {"model": "tucker", "params": {"ranks": [8, 8, 32, 3]}}]})
+    model: str = Field(description="ssf, or a dense-tensor model: pca, tucker, cp, cta, kcta, "
+                       "std, wcp, wtucker, halrtc, em, em-tucker, em-cp, halfdiff")
+    params: dict[str, Any] = {}
+
+
+class CommitOptions(BaseModel):
+    model_config = ConfigDict(extra="forbid", populate_by_name=True, json_schema_extra={"examples": [
+        {"register": {"atlas_resolution": 512}, "extract": {"holdout_fraction": 0.1},
+         "fits": [{"model": "ssf", "params": {"components": 4}}]}]})
+    register_: dict[str, Any] = Field({}, alias="register", description="Options of the register job")
+    extract: dict[str, Any] = Field({}, description="Options of the extract job")
+    fits: list[FitRequest] = Field([], description="Fits to queue after extraction")
 
 
 class CapturesPublic(BaseModel):
@@ -178,9 +196,11 @@ def delete_capture(capture_id: str, services: ServicesDep, _: UploadToken) -> Re
     responses={**NOT_FOUND, 409: {"description": "already committed"},
                422: {"model": ProblemsPublic, "description": "what must be fixed first"}},
 )
-async def commit_capture(capture_id: str, services: ServicesDep, _: UploadToken) -> dict[str, Any]:
+async def commit_capture(capture_id: str, services: ServicesDep, _: UploadToken,
+                         body: CommitOptions | None = None) -> dict[str, Any]:
+    opts = body.model_dump(by_alias=True) if body is not None else {}
     try:
-        cap, jobs = await asyncio.to_thread(captures.commit, services, capture_id)
+        cap, jobs = await asyncio.to_thread(captures.commit, services, capture_id, opts)
     except caprepo.NotFound:
         raise HTTPException(404, f"no capture {capture_id}") from None
     return capture_public(cap, jobs=jobs)

@@ -1,0 +1,237 @@
+"""The ``fit`` job: a material model fitted to a capture's samples, published as a package.
+
+``params = {"model": name, "params": {...}}``. ``ssf`` fits the irregular samples
+(on the Dask cluster: a map over sample chunks); every other name is a dense-tensor
+model of ``fitting.tensor`` (completion or compression) fitted to the capture's
+``X[view, light, texel, channel]``. Both report SER/RMS on training data and on the
+held-out images they never saw, and checkpoint so a retried job resumes.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from acquisition.samples_store import SampleStore
+from fitting.metrics import rms, ser
+from fitting.samples import Samples
+from service.jobs import JobContext, JobInputError, job_kind
+from storage.package import split_model_arrays, write_package
+
+SAMPLES = "samples.zarr"
+MAX_EVAL_SAMPLES = 500_000
+
+
+@dataclass(frozen=True)
+class StoreChunks:
+    """Loads chunk ``i`` of a sample store (training images only); picklable for Dask."""
+
+    path: str
+
+    def __call__(self, i: int) -> Samples:
+        return SampleStore.open(self.path).read_chunk(i, holdout=False)[0]
+
+
+def model_names() -> list[str]:
+    from fitting.tensor import REGISTRY
+
+    return ["ssf", *sorted(REGISTRY)]
+
+
+def check_spec(model: str, params: dict[str, Any]) -> None:
+    """Raise ValueError for an unknown model or parameters it does not take."""
+    if model == "ssf":
+        from fitting.ssf import SSF
+
+        try:
+            SSF(**params)
+        except TypeError as exc:
+            raise ValueError(f"bad parameters for model 'ssf': {exc}") from None
+        return
+    from fitting.tensor import make_model
+
+    make_model({"model": model, **params})
+
+
+def samples_store(ctx: JobContext) -> SampleStore:
+    for parent in reversed(ctx.parent_outputs()):
+        art = parent["artifacts"].get(SAMPLES)
+        if art is not None:
+            return SampleStore.open(ctx.tree_path(art))
+    raise JobInputError("no sample store among this job's parents: fit after an extract job")
+
+
+def _mapper(ctx: JobContext, loader: StoreChunks, n_chunks: int) -> tuple[Any, Any]:
+    """A Dask mapper when running on a worker with several chunks, else local."""
+    if n_chunks > 1:
+        try:
+            from distributed import get_worker, worker_client
+
+            get_worker()
+            from service.jobs.dask_map import DaskChunkMapper
+
+            cm = worker_client(separate_thread=True)
+            client = cm.__enter__()
+            return DaskChunkMapper(client, loader), cm
+        except (ImportError, ValueError):
+            pass
+
+    def local(fn: Any, chunks: Any) -> list[Any]:
+        return [fn(loader(c)) for c in chunks]
+
+    return local, None
+
+
+def fit_ssf(ctx: JobContext, store: SampleStore, params: dict[str, Any]) -> dict[str, Any]:
+    from fitting.ssf import SSF
+
+    params = {"seed": 0, **params}
+    try:
+        model = SSF(**params)
+    except TypeError as exc:
+        raise JobInputError(f"bad parameters for model 'ssf': {exc}") from None
+    chunks = list(range(len(store.chunks())))
+    if not chunks or store.n_samples == 0:
+        raise JobInputError("the sample store is empty: no texel was seen lit")
+    held, _ = store.read_all(holdout=True)
+    held = held.take(held.weight > 0)  # masked samples (saturated, invalid) carry no truth
+    if len(held) > MAX_EVAL_SAMPLES:
+        idx = np.random.default_rng(0).choice(len(held), MAX_EVAL_SAMPLES, replace=False)
+        held = held.take(np.sort(idx))
+    max_iter = int(model.max_iter)
+    t0 = time.perf_counter()
+
+    def callback(it: int, info: dict[str, Any]) -> bool:
+        ctx.save_checkpoint(info["checkpoint"]())
+        msg = f"sweep {it}/{max_iter}: train SER {info['ser']:.4g}"
+        if "eval_ser" in info:
+            msg += f", held-out SER {info['eval_ser']:.4g}"
+        ctx.progress(min(it / max_iter, 0.99), msg)
+        return False
+
+    mapper, cm = _mapper(ctx, StoreChunks(str(store.path)), len(chunks))
+    try:
+        model.fit(chunks, n_texels=store.n_texels, callback=callback, map_chunks=mapper,
+                  warm_start=ctx.load_checkpoint(), eval_set=held if len(held) else None)
+    finally:
+        if cm is not None:
+            cm.__exit__(None, None, None)
+    seconds = time.perf_counter() - t0
+    history = [{k: v for k, v in h.items() if isinstance(v, int | float | bool)}
+               for h in model.history_]
+    last = history[-1] if history else {}
+    report = {
+        "model": "ssf", "params": model.get_params(), "iterations": len(history),
+        "seconds": seconds, "nbytes": int(model.nbytes), "samples": store.n_samples,
+        "texels": store.n_texels,
+        "train": {"ser": last.get("ser"), "rms": last.get("rms")},
+        "heldout": {"ser": last.get("eval_ser"), "rms": last.get("eval_rms"),
+                    "samples": len(held), "images": store.holdout_images},
+        "history": history,
+    }
+    arrays, meta = split_model_arrays(model.to_arrays())
+    return _publish(ctx, "ssf", arrays, meta, report)
+
+
+def fit_tensor(ctx: JobContext, store: SampleStore, name: str, params: dict[str, Any]) -> dict[str, Any]:
+    from fitting.tensor import REGISTRY, make_model, model_spec
+
+    dense = store.dense()
+    if dense is None:
+        raise JobInputError(
+            f"model {name!r} needs a dense tensor, which only rigs with fixed cameras and lights "
+            "(dome, planar) give; fit 'ssf' to the irregular samples instead")
+    X, mask = dense.read()
+    hold = np.broadcast_to((dense.holdout_mask[:, :, None] & mask)[..., None], X.shape)
+    train = np.broadcast_to(mask[..., None], X.shape) & ~hold
+    spec: dict[str, Any] = {"model": name, **params}
+    if name == "halfdiff" and "wo" not in params:
+        wo, wi = dense.directions()
+        spec.update(wo=wo.mean(axis=1).tolist(), wi=wi.mean(axis=1).tolist())
+    cls = REGISTRY[name]
+    wrapped = not cls.handles_missing and not bool(train.all())
+    if wrapped:  # a compression model on a tensor with gaps: EM fills them
+        spec = {"model": "em", "inner": name, "inner_params": params}
+    try:
+        model = make_model(spec)
+    except ValueError as exc:
+        raise JobInputError(str(exc)) from None
+    t0 = time.perf_counter()
+
+    def callback(it: int, info: dict[str, Any]) -> bool:
+        ctx.progress(min(0.05 + 0.9 * it / max(int(getattr(model, "max_iter", 50)), 1), 0.99),
+                     f"iteration {it}")
+        return False
+
+    ctx.progress(0.02, f"fitting {name} to a {'×'.join(map(str, X.shape))} tensor")
+    try:
+        model.fit(X, mask=train, callback=callback)
+    except ValueError as exc:
+        raise JobInputError(f"{name}: {exc}") from None
+    seconds = time.perf_counter() - t0
+    Xh = model.decompress()
+    m3, h3 = train, hold
+    report = {
+        "model": name, "spec": model_spec(model), "em_wrapped": wrapped, "seconds": seconds,
+        "nbytes": int(model.nbytes), "shape": list(X.shape),
+        "raw_bytes": int(X.size) * 4,
+        "observed_fraction": float(mask.mean()),
+        "train": {"ser": ser(Xh[m3], X[m3]), "rms": rms(Xh[m3], X[m3])},
+        "heldout": ({"ser": ser(Xh[h3], X[h3]), "rms": rms(Xh[h3], X[h3]),
+                     "entries": int(hold.sum())} if hold.any() else None),
+        "ratio": float(X.size * 4 / max(int(model.nbytes), 1)),
+    }
+    arrays, meta = split_model_arrays(model.to_arrays())
+    meta["spec"] = model_spec(model)
+    meta["views"], meta["lights"] = dense.view_ids, dense.light_ids
+    return _publish(ctx, name, arrays, meta, report)
+
+
+def _publish(ctx: JobContext, model: str, arrays: dict[str, Any], meta: dict[str, Any],
+             report: dict[str, Any]) -> dict[str, Any]:
+    buf = io.BytesIO()
+    size = write_package(buf, model=model, arrays=arrays, meta=_jsonable(meta),
+                         float_dtype=str(ctx.params.get("package_dtype", "float32")))
+    ctx.put_artifact("material.mtqm", buf.getvalue(), media_type="application/vnd.matacq.material",
+                     meta={"model": model})
+    report["package_bytes"] = size
+    ctx.put_artifact("report.json", json.dumps(_jsonable(report), indent=1).encode(),
+                     media_type="application/json")
+    return _jsonable({k: report[k] for k in ("model", "train", "heldout", "nbytes",
+                                             "package_bytes", "seconds") if k in report})
+
+
+def _jsonable(x: Any) -> Any:
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if isinstance(x, np.generic):
+        return x.item()
+    if isinstance(x, float) and not np.isfinite(x):
+        return None
+    if isinstance(x, Path):
+        return str(x)
+    return x
+
+
+@job_kind("fit")
+def fit(ctx: JobContext) -> dict[str, Any]:
+    name = ctx.params.get("model")
+    params = ctx.params.get("params", {})
+    if not isinstance(name, str) or name not in model_names():
+        raise JobInputError(f"unknown model {name!r}; known: {model_names()}")
+    if not isinstance(params, dict):
+        raise JobInputError("params must be an object")
+    store = samples_store(ctx)
+    if name == "ssf":
+        return fit_ssf(ctx, store, params)
+    return fit_tensor(ctx, store, name, params)

@@ -1,0 +1,112 @@
+"""A synthetic capture end to end through the API and the job queue:
+commit → validate → register → extract → fits → materials → share links."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from acquisition.synthetic import render_capture
+from storage.package import read_package
+from tests.integration.conftest import Deployment
+from tests.support.captures import upload_all
+
+pytestmark = pytest.mark.slow
+
+
+def ingest(dep: Deployment, manifest_path: Path, options: dict[str, Any]) -> tuple[str, list[str]]:
+    manifest = json.loads(manifest_path.read_text())
+    with dep.client() as c:
+        cap = c.post("/v1/captures", json=manifest).json()
+        upload_all(c, cap, manifest_path.parent)
+        r = c.post(f"/v1/captures/{cap['id']}/commit", json=options)
+        assert r.status_code == 202, r.text
+        return cap["id"], r.json()["jobs"]
+
+
+def finish(dep: Deployment, jobs: list[str], timeout: float = 400) -> list[dict[str, Any]]:
+    out = []
+    for jid in jobs:
+        job = dep.wait_state(jid, {"succeeded", "failed", "cancelled"}, timeout=timeout)
+        assert job["state"] == "succeeded", f"{job['kind']}: {job['error']}"
+        out.append(job)
+    return out
+
+
+@pytest.fixture(scope="module")
+def planar(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return render_capture("planar", tmp_path_factory.mktemp("planar"), size="tiny", seed=4,
+                          n_views=4, n_lights=6)
+
+
+def test_planar_capture_to_shared_materials(embedded: Deployment, planar: Path) -> None:
+    fits = [{"model": "tucker", "params": {"ranks": [4, 6, 16, 3]}},
+            {"model": "ssf", "params": {"components": 3, "max_iter": 8}}]
+    cap_id, jobs = ingest(embedded, planar, {"register": {"atlas_resolution": 64},
+                                             "fits": fits})
+    done = finish(embedded, jobs)
+    assert [j["kind"] for j in done] == ["validate", "register", "extract", "fit", "fit"]
+    with embedded.client() as c:
+        rec = c.get(f"/v1/captures/{cap_id}/reconstruction").json()
+        assert rec["summary"]["views"]["registered"] == 4 and rec["report"]["rig"] == "planar"
+        mesh = c.get(f"/v1/captures/{cap_id}/reconstruction/mesh.ply")
+        assert mesh.status_code == 200 and mesh.content.startswith(b"ply")
+        smp = c.get(f"/v1/captures/{cap_id}/samples").json()
+        assert smp["summary"]["n_samples"] > 0 and smp["dense"] is not None
+        mats = c.get("/v1/materials", params={"capture_id": cap_id}).json()
+        assert mats["total"] == 2 and {m["model"] for m in mats["items"]} == {"tucker", "ssf"}
+        for m in mats["items"]:
+            assert m["report"]["heldout"] is not None, m
+            pkg = c.get(m["package_url"])
+            header, arrays = read_package(pkg.content)
+            assert header["model"] == m["model"] and arrays
+            assert all(np.isfinite(a).all() for a in arrays.values())
+        tucker = next(m for m in mats["items"] if m["model"] == "tucker")
+        assert tucker["report"]["train"]["ser"] < 0.05
+        share = c.post(f"/v1/materials/{tucker['id']}/shares").json()
+    with embedded.client(token=None) as anon:
+        got = anon.get(share["url"])
+        assert got.status_code == 200 and got.json()["id"] == tucker["id"]
+        assert anon.get(share["url"] + "/package").content == c_pkg(embedded, tucker["id"])
+        assert anon.get(f"/v1/materials/{tucker['id']}").status_code == 401
+    with embedded.client() as c:
+        assert c.delete(f"/v1/materials/{tucker['id']}/shares/{share['id']}").status_code == 204
+        r = c.post(f"/v1/captures/{cap_id}/fits", json={"model": "nope"})
+        assert r.status_code == 422 and "unknown model" in r.json()["problems"][0]["reason"]
+        r = c.post(f"/v1/captures/{cap_id}/fits", json={"model": "pca", "params": {"rank": 4}})
+        assert r.status_code == 202
+        extra = embedded.wait_state(r.json()["id"], {"succeeded", "failed"}, timeout=200)
+        assert extra["state"] == "succeeded", extra["error"]
+    with embedded.client(token=None) as anon:
+        assert anon.get(share["url"]).status_code == 404
+
+
+def c_pkg(dep: Deployment, material: str) -> bytes:
+    with dep.client() as c:
+        return c.get(f"/v1/materials/{material}/package").content
+
+
+def test_dome_with_known_poses_and_ssf(embedded: Deployment, tmp_path: Path) -> None:
+    path = render_capture("dome", tmp_path, size="tiny", seed=5, geometry="rig")
+    ssf = {"components": 4, "lambda_spatial": 1.0, "lambda_angular": 0.1}
+    cap_id, jobs = ingest(embedded, path, {"register": {"atlas_resolution": 128},
+                                           "fits": [{"model": "ssf", "params": ssf}]})
+    done = finish(embedded, jobs)
+    assert done[1]["result"]["poses"] == "known_poses"
+    report = done[-1]["result"]
+    # ~8 samples per texel on this tiny dome: the held-out images are the real test.
+    # Measured 0.15 (train 0.08); without the spatial and angular terms it is 0.38.
+    assert report["heldout"]["ser"] < 0.25, report
+    assert report["train"]["ser"] < 0.15, report
+    with embedded.client() as c:
+        # fixed cameras and lights: the dome also has a dense tensor (per-texel frames differ)
+        r = c.post(f"/v1/captures/{cap_id}/fits", json={"model": "wtucker",
+                                                       "params": {"ranks": [4, 4, 16, 3]}})
+        assert r.status_code == 202
+        job = embedded.wait_state(r.json()["id"], {"succeeded", "failed"}, timeout=200)
+    assert job["state"] == "succeeded", job["error"]
+    assert job["result"]["heldout"]["ser"] is not None
