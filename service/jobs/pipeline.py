@@ -53,7 +53,12 @@ def _parent_artifacts(ctx: JobContext, name: str) -> dict[str, Any]:
 
 @job_kind("register")
 def register_job(ctx: JobContext) -> dict[str, Any]:
-    from acquisition.registration import RegistrationError, RegistrationOptions, register, write_outputs
+    from acquisition.registration import (
+        RegistrationError,
+        RegistrationOptions,
+        register,
+        write_outputs,
+    )
 
     _cap, capture, files = _resolved(ctx)
     try:
