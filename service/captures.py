@@ -256,7 +256,15 @@ def commit(services: Services, capture_id: str, options: dict[str, Any] | None =
     from service.jobs.fits import check_spec
 
     options = options or {}
+    stages = list(options.get("stages") or PIPELINE)
+    if stages != list(PIPELINE[: len(stages)]) or not stages:
+        raise ProblemError(422, "invalid commit options", [{
+            "file": None, "field": "stages",
+            "reason": f"stages must be a non-empty prefix of {list(PIPELINE)}, got {stages}"}])
     fits = options.get("fits", [])
+    if fits and stages[-1] != "extract":
+        raise ProblemError(422, "invalid commit options", [{
+            "file": None, "field": "fits", "reason": "fits need the extract stage"}])
     for i, f in enumerate(fits):
         try:
             check_spec(f["model"], f.get("params", {}))
@@ -278,12 +286,12 @@ def commit(services: Services, capture_id: str, options: dict[str, Any] | None =
         except caprepo.Conflict:
             raise ProblemError(409, "capture was committed concurrently") from None
     jobs: list[str] = []
-    for kind in PIPELINE:
+    for kind in stages:
         job = services.submit(kind, capture_id=capture_id, parents=jobs[-1:],
                               params=dict(options.get(kind, {})))
         jobs.append(job.id)
     extract_id = jobs[-1]
-    for f in fits:
+    for f in fits:  # only with the extract stage (checked above)
         jobs.append(submit_fit(services, capture_id, extract_id, f["model"], f.get("params", {})))
     shutil.rmtree(services.settings.upload_dir / capture_id, ignore_errors=True)
     with services.db.session() as s:

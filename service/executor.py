@@ -39,7 +39,7 @@ class DaskExecutor:
                 n_workers=n_workers,
                 threads_per_worker=threads_per_worker,
                 processes=True,
-                dashboard_address=None,
+                dashboard_address=":0",  # never a fixed port: several services may share a host
                 local_directory=local_directory,
                 silence_logs=logging.WARNING,
             )

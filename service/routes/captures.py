@@ -69,6 +69,8 @@ class CommitOptions(BaseModel):
     model_config = ConfigDict(extra="forbid", populate_by_name=True, json_schema_extra={"examples": [
         {"register": {"atlas_resolution": 512}, "extract": {"holdout_fraction": 0.1},
          "fits": [{"model": "ssf", "params": {"components": 4}}]}]})
+    stages: list[str] = Field(["validate", "register", "extract"], description=(
+        "Which stages to queue: a prefix of validate, register, extract (e.g. only validate)"))
     register_: dict[str, Any] = Field({}, alias="register", description="Options of the register job")
     extract: dict[str, Any] = Field({}, description="Options of the extract job")
     fits: list[FitRequest] = Field([], description="Fits to queue after extraction")

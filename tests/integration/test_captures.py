@@ -18,7 +18,14 @@ from acquisition.imageio import write_exr
 from storage import tokens as tokrepo
 from storage.db import Database
 from tests.integration.conftest import Deployment, wait_for
-from tests.support.captures import refresh_files, sha256, tiny_capture, tus_upload, upload_all
+from tests.support.captures import (
+    VALIDATE_ONLY,
+    refresh_files,
+    sha256,
+    tiny_capture,
+    tus_upload,
+    upload_all,
+)
 
 
 def create(c: httpx.Client, manifest: dict[str, Any]) -> httpx.Response:
@@ -47,11 +54,11 @@ def test_upload_file_by_file_commit_and_validate(embedded: Deployment, tiny: tup
         upload_all(c, cap, root)
         got = c.get(f"/v1/captures/{cap['id']}").json()
         assert got["files_complete"] == 4 and got["received_bytes"] == got["total_bytes"]
-        r = c.post(f"/v1/captures/{cap['id']}/commit")
+        r = c.post(f"/v1/captures/{cap['id']}/commit", json=VALIDATE_ONLY)
         assert r.status_code == 202, r.text
         jobs = r.json()["jobs"]
         assert len(jobs) == 1
-        assert c.post(f"/v1/captures/{cap['id']}/commit").status_code == 409
+        assert c.post(f"/v1/captures/{cap['id']}/commit", json=VALIDATE_ONLY).status_code == 409
     job = embedded.wait_state(jobs[0], {"succeeded", "failed"})
     assert job["state"] == "succeeded", job["error"]
     assert job["kind"] == "validate" and job["result"]["images"] == 4
@@ -86,7 +93,7 @@ def test_resume_after_a_cut(embedded: Deployment, tmp_path: Path) -> None:
         assert r.status_code == 204 and int(r.headers["Upload-Offset"]) == len(data)
         head = c.head(url)
         assert head.headers["Upload-Offset"] == head.headers["Upload-Length"] == str(len(data))
-        assert c.post(f"/v1/captures/{cap['id']}/commit").status_code == 202
+        assert c.post(f"/v1/captures/{cap['id']}/commit", json=VALIDATE_ONLY).status_code == 202
 
 
 def test_tus_protocol_errors(embedded: Deployment, tiny: tuple[Path, dict]) -> None:
@@ -133,7 +140,7 @@ def test_wrong_digest_is_caught_at_completion(embedded: Deployment, tiny: tuple[
         assert problems(r) == [(first["path"], "sha256",
                                 f"declared {first['sha256']}, received {sha256_bytes(bytes(data))}")]
         assert c.head(url).headers["Upload-Offset"] == "0"
-        r = c.post(f"/v1/captures/{cap['id']}/commit")
+        r = c.post(f"/v1/captures/{cap['id']}/commit", json=VALIDATE_ONLY)
         assert r.status_code == 422
         assert any(p[0] == first["path"] and "not uploaded" in p[2] for p in problems(r))
 
@@ -162,7 +169,7 @@ def test_bad_images_are_reported_at_commit(embedded: Deployment, tmp_path: Path)
     with embedded.client() as c:
         cap = create(c, manifest).json()
         upload_all(c, cap, tmp_path)
-        r = c.post(f"/v1/captures/{cap['id']}/commit")
+        r = c.post(f"/v1/captures/{cap['id']}/commit", json=VALIDATE_ONLY)
     assert r.status_code == 422
     probs = {p[0]: p for p in problems(r)}
     assert "truncated or corrupt" in probs[truncated][2] and probs[truncated][1] == "images[0].file"
@@ -240,7 +247,7 @@ def test_archive_upload_tar_and_zip(embedded: Deployment, tiny: tuple[Path, dict
         assert r.status_code == 200, r.text
         assert sorted(r.json()["accepted"]) == sorted(names[2:])
         assert sorted(r.json()["already_present"]) == sorted(half)
-        assert c.post(f"/v1/captures/{cap['id']}/commit").status_code == 202
+        assert c.post(f"/v1/captures/{cap['id']}/commit", json=VALIDATE_ONLY).status_code == 202
 
 
 def _member(name: str, kind: bytes = tarfile.REGTYPE, size: int = 0, link: str = "") -> tarfile.TarInfo:
@@ -355,7 +362,7 @@ def test_rig_calibrations_are_versioned(embedded: Deployment, tiny: tuple[Path, 
         assert cap.status_code == 201, cap.text
         assert cap.json()["rig"] == {"id": "dome-1", "version": v1}
         upload_all(c, cap.json(), root)
-        assert c.post(f"/v1/captures/{cap.json()['id']}/commit").status_code == 202
+        assert c.post(f"/v1/captures/{cap.json()['id']}/commit", json=VALIDATE_ONLY).status_code == 202
         slim["rig"]["calibration"]["version"] = 99
         r = create(c, slim)
         assert r.status_code == 422 and "was not found" in problems(r)[0][2]
@@ -395,3 +402,19 @@ def test_tokens_endpoint_and_scopes(embedded: Deployment, tiny: tuple[Path, dict
     db = Database(embedded.services.settings.db_url)
     with db.session() as s:
         assert all(t.secret_sha256 != reader["token"] for t in tokrepo.list_tokens(s))
+
+
+def test_commit_options_are_checked(embedded: Deployment, tiny: tuple[Path, dict]) -> None:
+    root, manifest = tiny
+    with embedded.client() as c:
+        cap = create(c, manifest).json()
+        upload_all(c, cap, root)
+        url = f"/v1/captures/{cap['id']}/commit"
+        r = c.post(url, json={"stages": ["register"]})
+        assert r.status_code == 422 and "prefix of" in problems(r)[0][2]
+        r = c.post(url, json={"stages": ["validate"], "fits": [{"model": "ssf"}]})
+        assert r.status_code == 422 and problems(r)[0][1] == "fits"
+        r = c.post(url, json={"fits": [{"model": "ssf", "params": {"rank": 3}}]})
+        assert r.status_code == 422 and problems(r)[0][1] == "fits[0]"
+        assert c.post(url, json={"bogus": 1}).status_code == 422
+        assert c.get(f"/v1/captures/{cap['id']}").json()["state"] == "uploading"

@@ -11,7 +11,7 @@ import pytest
 
 from acquisition.synthetic import render_capture
 from tests.integration.conftest import Deployment
-from tests.support.captures import tus_upload, upload_all
+from tests.support.captures import VALIDATE_ONLY, tus_upload, upload_all
 
 pytestmark = pytest.mark.slow
 
@@ -44,7 +44,7 @@ def test_file_by_file_with_a_resumed_upload(embedded: Deployment, rendered: Path
         assert tus_upload(c, first["upload_url"], data, offset=offset).status_code == 204
         cap = c.get(f"/v1/captures/{cap['id']}").json()
         upload_all(c, cap, root)
-        r = c.post(f"/v1/captures/{cap['id']}/commit")
+        r = c.post(f"/v1/captures/{cap['id']}/commit", json=VALIDATE_ONLY)
         assert r.status_code == 202, r.text
         job = embedded.wait_state(r.json()["jobs"][0], {"succeeded", "failed"}, timeout=120)
     assert job["state"] == "succeeded", job["error"]
@@ -70,4 +70,4 @@ def test_as_one_archive(embedded: Deployment, rendered: Path, tmp_path: Path) ->
         assert r.status_code == 200, r.text
         body = r.json()
         assert sorted(body["accepted"]) == sorted(pending) and body["problems"] == []
-        assert c.post(f"/v1/captures/{cap['id']}/commit").status_code == 202
+        assert c.post(f"/v1/captures/{cap['id']}/commit", json=VALIDATE_ONLY).status_code == 202

@@ -104,3 +104,7 @@ def upload_all(client: httpx.Client, created: dict[str, Any], root: Path) -> Non
             continue
         r = tus_upload(client, f["upload_url"], (root / f["path"]).read_bytes())
         assert r.status_code == 204, r.text
+
+
+#: commit options for tests about ingest alone: queue only the validate job
+VALIDATE_ONLY = {"stages": ["validate"]}
