@@ -14,11 +14,9 @@ import os
 import shutil
 import threading
 from collections.abc import Iterator
-from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 from typing import Any
 
-from acquisition.imageio import inspect_image
 from acquisition.manifest import (
     CaptureManifest,
     Problem,
@@ -26,19 +24,13 @@ from acquisition.manifest import (
     manifest_problems,
     parse_manifest,
 )
+from acquisition.validate import ImageCheck, check_image, image_checks
 from service.errors import ProblemError
 from service.services import Services
 from storage import captures as caprepo
 from storage.models import Capture, CaptureFile
 
 PIPELINE = ("validate", "register", "extract")  # the chain a commit queues, then any fits
-
-
-@dataclass(frozen=True)
-class ImageCheck:
-    field: str
-    size: tuple[int, int] | None
-    sensor: str | None
 
 
 def load_rig(services: Services, manifest: CaptureManifest) -> RigCalibration | None:
@@ -51,21 +43,6 @@ def load_rig(services: Services, manifest: CaptureManifest) -> RigCalibration | 
         except caprepo.NotFound:
             return None
         return RigCalibration.model_validate(rv.calibration)
-
-
-def image_checks(manifest: CaptureManifest, rig: RigCalibration | None) -> dict[str, ImageCheck]:
-    sensors = {s.id: s for s in [*(rig.sensors if rig else []), *manifest.sensors]}
-    views = {v.id: v for v in [*(rig.views if rig else []), *manifest.views]}
-    out: dict[str, ImageCheck] = {}
-    entries = [(f"images[{i}].file", im.file, im.view) for i, im in enumerate(manifest.images)]
-    entries += [(f"registration_images[{i}].file", r.file, r.view)
-                for i, r in enumerate(manifest.registration_images)]
-    for where, path, view_id in entries:
-        view = views.get(view_id)
-        sensor = sensors.get(view.sensor) if view else None
-        out.setdefault(path, ImageCheck(where, (sensor.width, sensor.height) if sensor else None,
-                                        sensor.id if sensor else None))
-    return out
 
 
 def file_roles(manifest: CaptureManifest) -> dict[str, str]:
@@ -129,11 +106,8 @@ def create_capture(services: Services, body: bytes) -> Capture:
         return cap
 
 
-def _inspect_path(path: Path, rel: str, check: ImageCheck | None) -> list[dict[str, Any]]:
-    if check is None:
-        return []
-    return [p.model_dump() for p in inspect_image(path, check.size, file=rel, field=check.field,
-                                                  sensor=check.sensor)]
+def _inspect_path(path: Path, check: ImageCheck | None) -> list[dict[str, Any]]:
+    return [] if check is None else [p.model_dump() for p in check_image(path, check)]
 
 
 def _inspect_blob(services: Services, row: CaptureFile, check: ImageCheck | None) -> list[dict[str, Any]]:
@@ -146,7 +120,7 @@ def _inspect_blob(services: Services, row: CaptureFile, check: ImageCheck | None
         link.unlink()
     os.symlink(services.blobs.path(row.sha256), link)
     try:
-        return _inspect_path(link, row.path, check)
+        return _inspect_path(link, check)
     finally:
         link.unlink()
 
@@ -180,7 +154,7 @@ def finish_file(services: Services, capture_id: str, file_id: int, local: Path, 
                            [Problem(file=row.path, field="sha256",
                                     reason=f"declared {row.sha256}, received {digest}")])
     checks = image_checks(manifest, load_rig(services, manifest))
-    problems = _inspect_path(local, row.path, checks.get(row.path))
+    problems = _inspect_path(local, checks.get(row.path))
     services.blobs.adopt(local, digest)
     with services.db.session() as s:
         caprepo.complete_file(s, file_id, problems)

@@ -18,6 +18,7 @@ import numpy as np
 import open3d as o3d
 from numpy.typing import NDArray
 
+from acquisition.jsonable import jsonable
 from acquisition.manifest import ResolvedCapture
 from acquisition.registration import geometry as geo
 from acquisition.registration.atlas import atlas_coverage, texel_map, uv_atlas
@@ -270,7 +271,7 @@ def _report(capture: ResolvedCapture, model: SparseModel, cameras: dict[str, Cam
                for v, c in cameras.items() if c.cam_from_world is not None and v in known]
         if res:
             residuals = {"mean_m": float(np.mean(res)), "max_m": float(np.max(res))}
-    return _jsonable({
+    return jsonable({
         "format": REPORT_FORMAT,
         "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "rig": capture.kind,
@@ -296,21 +297,6 @@ def _report(capture: ResolvedCapture, model: SparseModel, cameras: dict[str, Cam
         "options": opts.to_params(),
         "warnings": warnings,
     })
-
-
-def _jsonable(x: Any) -> Any:
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return _jsonable(x.tolist())
-    if isinstance(x, np.integer):
-        return int(x)
-    if isinstance(x, np.floating | float):
-        f = float(x)
-        return f if np.isfinite(f) else None
-    return x
 
 
 # ============================================================================ outputs

@@ -13,11 +13,11 @@ import io
 import json
 import time
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from acquisition.jsonable import jsonable
 from acquisition.samples_store import SampleStore
 from fitting.metrics import rms, ser
 from fitting.samples import Samples
@@ -196,31 +196,15 @@ def fit_tensor(ctx: JobContext, store: SampleStore, name: str, params: dict[str,
 def _publish(ctx: JobContext, model: str, arrays: dict[str, Any], meta: dict[str, Any],
              report: dict[str, Any]) -> dict[str, Any]:
     buf = io.BytesIO()
-    size = write_package(buf, model=model, arrays=arrays, meta=_jsonable(meta),
+    size = write_package(buf, model=model, arrays=arrays, meta=jsonable(meta),
                          float_dtype=str(ctx.params.get("package_dtype", "float32")))
     ctx.put_artifact("material.mtqm", buf.getvalue(), media_type="application/vnd.matacq.material",
                      meta={"model": model})
     report["package_bytes"] = size
-    ctx.put_artifact("report.json", json.dumps(_jsonable(report), indent=1).encode(),
+    ctx.put_artifact("report.json", json.dumps(jsonable(report), indent=1).encode(),
                      media_type="application/json")
-    return _jsonable({k: report[k] for k in ("model", "train", "heldout", "nbytes",
+    return jsonable({k: report[k] for k in ("model", "train", "heldout", "nbytes",
                                              "package_bytes", "seconds") if k in report})
-
-
-def _jsonable(x: Any) -> Any:
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    if isinstance(x, np.generic):
-        return x.item()
-    if isinstance(x, float) and not np.isfinite(x):
-        return None
-    if isinstance(x, Path):
-        return str(x)
-    return x
 
 
 @job_kind("fit")
