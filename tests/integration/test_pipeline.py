@@ -44,12 +44,13 @@ def planar(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def test_planar_capture_to_shared_materials(embedded: Deployment, planar: Path) -> None:
-    fits = [{"model": "tucker", "params": {"ranks": [4, 6, 16, 3]}},
+    fits = [{"model": "tucker", "params": {"ranks": [4, 6, 16, 3]}},   # compression
+            {"model": "halrtc", "params": {"max_iter": 60}},              # completion
             {"model": "ssf", "params": {"components": 3, "max_iter": 8}}]
     cap_id, jobs = ingest(embedded, planar, {"register": {"atlas_resolution": 64},
                                              "fits": fits})
     done = finish(embedded, jobs)
-    assert [j["kind"] for j in done] == ["validate", "register", "extract", "fit", "fit"]
+    assert [j["kind"] for j in done] == ["validate", "register", "extract", "fit", "fit", "fit"]
     with embedded.client() as c:
         rec = c.get(f"/v1/captures/{cap_id}/reconstruction").json()
         assert rec["summary"]["views"]["registered"] == 4 and rec["report"]["rig"] == "planar"
@@ -58,8 +59,11 @@ def test_planar_capture_to_shared_materials(embedded: Deployment, planar: Path) 
         smp = c.get(f"/v1/captures/{cap_id}/samples").json()
         assert smp["summary"]["n_samples"] > 0 and smp["dense"] is not None
         mats = c.get("/v1/materials", params={"capture_id": cap_id}).json()
-        assert mats["total"] == 2 and {m["model"] for m in mats["items"]} == {"tucker", "ssf"}
+        assert mats["total"] == 3
+        assert {m["model"] for m in mats["items"]} == {"tucker", "halrtc", "ssf"}
         for m in mats["items"]:
+            print("planar", m["model"], json.dumps({k: m["report"].get(k) for k in
+                                                   ("train", "heldout", "nbytes", "seconds")}))
             assert m["report"]["heldout"] is not None, m
             pkg = c.get(m["package_url"])
             header, arrays = read_package(pkg.content)
@@ -67,6 +71,9 @@ def test_planar_capture_to_shared_materials(embedded: Deployment, planar: Path) 
             assert all(np.isfinite(a).all() for a in arrays.values())
         tucker = next(m for m in mats["items"] if m["model"] == "tucker")
         assert tucker["report"]["train"]["ser"] < 0.05
+        halrtc = next(m for m in mats["items"] if m["model"] == "halrtc")
+        # completion: the held-out images are missing entries it must fill in
+        assert halrtc["report"]["heldout"]["ser"] < 0.5, halrtc["report"]
         share = c.post(f"/v1/materials/{tucker['id']}/shares").json()
     with embedded.client(token=None) as anon:
         got = anon.get(share["url"])
@@ -98,6 +105,7 @@ def test_dome_with_known_poses_and_ssf(embedded: Deployment, tmp_path: Path) -> 
     done = finish(embedded, jobs)
     assert done[1]["result"]["poses"] == "known_poses"
     report = done[-1]["result"]
+    print("dome ssf", json.dumps(report))
     # ~8 samples per texel on this tiny dome: the held-out images are the real test.
     # Measured 0.15 (train 0.08); without the spatial and angular terms it is 0.38.
     assert report["heldout"]["ser"] < 0.25, report
