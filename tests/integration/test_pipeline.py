@@ -43,7 +43,13 @@ def planar(tmp_path_factory: pytest.TempPathFactory) -> Path:
                           n_views=4, n_lights=6)
 
 
-def test_planar_capture_to_shared_materials(embedded: Deployment, planar: Path) -> None:
+@pytest.fixture(params=["embedded", pytest.param("scaled", marks=pytest.mark.postgres)])
+def dep(request: pytest.FixtureRequest) -> Deployment:
+    return request.getfixturevalue(request.param)  # type: ignore[no-any-return]
+
+
+def test_planar_capture_to_shared_materials(dep: Deployment, planar: Path) -> None:
+    embedded = dep  # the same on both deployments: SQLite + LocalCluster, PostgreSQL + dask workers
     fits = [{"model": "tucker", "params": {"ranks": [4, 6, 16, 3]}},   # compression
             {"model": "halrtc", "params": {"max_iter": 60}},              # completion
             {"model": "ssf", "params": {"components": 3, "max_iter": 8}}]
@@ -56,6 +62,9 @@ def test_planar_capture_to_shared_materials(embedded: Deployment, planar: Path) 
         assert rec["summary"]["views"]["registered"] == 4 and rec["report"]["rig"] == "planar"
         mesh = c.get(f"/v1/captures/{cap_id}/reconstruction/mesh.ply")
         assert mesh.status_code == 200 and mesh.content.startswith(b"ply")
+        assert c.get(rec["report_url"]).json()["views"]["registered"] == 4
+        assert c.get(rec["mesh_url"]).content == mesh.content
+        assert c.get(f"/v1/jobs/{rec['job']}/artifacts/texels.zarr").status_code == 404
         smp = c.get(f"/v1/captures/{cap_id}/samples").json()
         assert smp["summary"]["n_samples"] > 0 and smp["dense"] is not None
         mats = c.get("/v1/materials", params={"capture_id": cap_id}).json()
@@ -78,7 +87,7 @@ def test_planar_capture_to_shared_materials(embedded: Deployment, planar: Path) 
     with embedded.client(token=None) as anon:
         got = anon.get(share["url"])
         assert got.status_code == 200 and got.json()["id"] == tucker["id"]
-        assert anon.get(share["url"] + "/package").content == c_pkg(embedded, tucker["id"])
+        assert anon.get(share["url"] + "/package").content == c_pkg(dep, tucker["id"])
         assert anon.get(f"/v1/materials/{tucker['id']}").status_code == 401
     with embedded.client() as c:
         assert c.delete(f"/v1/materials/{tucker['id']}/shares/{share['id']}").status_code == 204
