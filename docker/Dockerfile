@@ -8,6 +8,7 @@ COPY service service
 COPY storage storage
 COPY acquisition acquisition
 COPY fitting fitting
+COPY web web
 RUN python -m venv /opt/matacq && /opt/matacq/bin/pip install --no-cache-dir --upgrade pip \
     && /opt/matacq/bin/pip install --no-cache-dir .
 

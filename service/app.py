@@ -68,7 +68,21 @@ def create_app(settings: Settings | None = None, *, executor: bool = True) -> Fa
     app.state.routers = routers
     errors.install(app)
     _document_wire_formats(app)
+    _mount_web(app)
     return app
+
+
+def _mount_web(app: FastAPI) -> None:
+    from fastapi.responses import RedirectResponse
+    from fastapi.staticfiles import StaticFiles
+
+    from web import ROOT
+
+    app.mount("/dashboard", StaticFiles(directory=ROOT / "dashboard", html=True), name="dashboard")
+
+    @app.get("/", include_in_schema=False)
+    def index() -> RedirectResponse:
+        return RedirectResponse("/dashboard/")
 
 
 def _document_wire_formats(app: FastAPI) -> None:
