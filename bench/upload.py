@@ -19,13 +19,15 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from tests.support.captures import tiny_capture
-from tests.support.server import PeakSampler, ServeProcess, pattern, pattern_digest
+from tests.support.server import ADMIN, PeakSampler, ServeProcess, pattern, pattern_digest
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--gib", type=float, default=2.0)
     ap.add_argument("--chunk-mib", type=int, default=0, help="PATCH size; 0 = one request")
+    ap.add_argument("--client", choices=["httpx", "curl"], default="curl",
+                    help="who sends the bytes (curl: a C client, so the service is what is measured)")
     args = ap.parse_args()
     size = int(args.gib * (1 << 30))
     work = Path(tempfile.mkdtemp(prefix="matacq-bench-upload-", dir=Path.cwd() / "bench"))
@@ -65,6 +67,16 @@ def main() -> None:
                                 left -= len(b)
                                 yield b
 
+                    if args.client == "curl":  # streams the file with -T (one PATCH)
+                        assert step == size, "--client curl sends the whole file in one PATCH"
+                        out = subprocess.run(
+                            ["curl", "-sS", "-o", "/dev/null", "-w", "%{http_code}", "-X", "PATCH",
+                             "-T", str(src), "-H", f"Authorization: Bearer {ADMIN}",
+                             "-H", "Tus-Resumable: 1.0.0", "-H", "Upload-Offset: 0",
+                             "-H", "Content-Type: application/offset+octet-stream", "-H", "Expect:",
+                             srv.url + url], capture_output=True, text=True, check=True)
+                        assert out.stdout == "204", out
+                        continue
                     r = c.patch(url, content=body(), headers={
                         "Tus-Resumable": "1.0.0", "Upload-Offset": str(off),
                         "Content-Type": "application/offset+octet-stream"})
@@ -77,7 +89,7 @@ def main() -> None:
     mib = size / 2**20
     print(f"{'what':34} {'seconds':>8} {'MiB/s':>8} {'ratio':>6}")
     print(f"{'cp (baseline, same disk)':34} {t_cp:8.2f} {mib / t_cp:8.0f} {1.0:6.2f}")
-    print(f"{'tus PATCH over loopback':34} {t_up:8.2f} {mib / t_up:8.0f} {t_cp / t_up:6.2f}")
+    print(f"{'tus PATCH over loopback (' + args.client + ')':34} {t_up:8.2f} {mib / t_up:8.0f} {t_cp / t_up:6.2f}")
     print(f"service RSS: idle {idle / 2**20:.0f} MiB, peak {peak.peak / 2**20:.0f} MiB, "
           f"grew {(peak.peak - idle) / 2**20:.0f} MiB during a {args.gib:g} GiB upload (goal < 150)")
 
