@@ -10,15 +10,29 @@ A pass runs block by block (``block_size`` samples) in three steps:
    implementations are 10–30× faster than the scalar libm calls numba makes,
    and they are the ones the numpy reference uses, so the angles are
    bit-identical across backends;
-3. ``angular_accumulate`` / ``spatial_accumulate`` (numba): per sample the
-   2-tap knot indices and weights of every axis (``Axis.taps``, same dtype and
-   operations), the factor values and the contribution to the normal equations,
-   accumulated in float64 in registers and small per-thread arrays. Nothing of
-   size n × C is materialised; scratch is O(block) plus O(C²·K_d) per part.
+3. ``angular_accumulate`` / ``spatial_accumulate`` (numba), per sub-block of
+   ``SUB`` samples: the 2-tap knot indices and weights of every axis
+   (``block_taps``: ``Axis.taps``, same dtype and operations, strict IEEE,
+   one vectorised loop per axis); per sample the factor values, written as
+   float64 rows (sample index contiguous; for the angular pass in the order of
+   a counting sort by interval); then, per interval (angular) or texel
+   (spatial) and per matrix entry, sums over its samples, which LLVM
+   vectorises (``_interval_sums``, ``_segment_sums``). Scratch is
+   O(SUB · (C + D)) per part (``scratch``, ≈ 1.4 MB at C = 8, D = 3),
+   allocated by numpy; nothing of size n × C is materialised.
 
-What differs from the numpy reference is floating-point summation order only:
-the angular Gram of a sample is ``w q qᵀ ∘ (S_t S_tᵀ)`` (``S_t S_tᵀ`` once per
-run of equal texels) instead of a BLAS ``YᵀY`` over its rows, and ``kernels``
+Performance notes (measured, see ``bench/README-ssf.md``): numba bumps
+reference counts when a kernel passes a local array to a helper inside the
+hot loop (``_tap`` returns scalars for that reason); a loop over indices that
+may be negative, or over a row of a 2-D slice, compiles to gathers (loops run
+from 0 over 1-D row slices); rows a multiple of 4 KiB apart share L1 sets
+(``ROW`` pads them). The sums use ``fastmath={"reassoc", "contract"}``
+(vectorised reductions, FMAs); the taps do not.
+
+What differs from the numpy reference is floating-point summation order and
+rounding only (FMAs, vectorised partial sums): the angular Gram of an interval
+is ``Σ w_a Σ_k P_k P_kᵀ`` with ``P_k = q ∘ S_t[:, k]`` (so per sample
+``q qᵀ ∘ S_t S_tᵀ``) instead of a BLAS ``YᵀY`` over its rows, and ``kernels``
 sums a chunk in ``PARTS`` contiguous parts (run on worker threads; the kernels
 are serial and release the GIL), merged in a fixed order, so the result does
 not depend on the number of threads.
@@ -125,9 +139,58 @@ def direction_terms(
 
 
 @numba.njit(cache=True, fastmath=False, nogil=True, inline="always")
-def _taps(
+def _tap(
+    ang: FArr, j: int, d: int, cst: FArr, kinds: I64, consts: FArr, knots: I64
+) -> tuple[int, int, float]:
+    """``Axis.taps`` of block sample ``j`` on axis ``d``: ``(lo, hi, alpha)``.
+
+    ``ang`` rows 0, 1 are θh, θd; rows 2, 4 are the ``arctan2`` of φd, φh,
+    folded here as ``np.mod`` folds them. Scalars only: a helper that fills
+    arrays costs a reference-count round trip per call inside the hot loop.
+    """
+    zero, pi, two_pi = cst[3], cst[5], cst[6]
+    if d < 2:
+        a = ang[d, j]
+    elif d == 2:  # np.mod(atan2, π), atan2 in [−π, π]
+        a = ang[2, j]
+        if a >= pi or a <= -pi:
+            a = zero
+        elif a < zero:
+            a = a + pi
+    else:  # np.mod(atan2, 2π)
+        a = ang[4, j]
+        if a < zero:
+            a = a + two_pi
+    kind = kinds[d]
+    k = knots[d]
+    if kind == 0:
+        u = np.sqrt(min(max(a, zero), consts[d, 0]) * consts[d, 1]) * consts[d, 2]
+    elif kind == 1:
+        u = min(max(a, zero), consts[d, 0]) * consts[d, 1]
+    else:
+        u = a * consts[d, 1]
+    fl = np.floor(u)
+    al = np.float64(u - fl)
+    i = int(fl)
+    if kind == 2:
+        if i >= k:  # 0 <= u <= K: one subtraction is ``i % K``
+            i -= k
+        if i < 0 or i >= k:  # not reached for finite angles
+            i = i % k
+        ih = 0 if i + 1 == k else i + 1
+    else:
+        if i > k - 2:
+            i = k - 2
+            al = np.float64(1.0)
+        ih = i + 1
+    return i, ih, al
+
+
+@numba.njit(cache=True, fastmath=False, nogil=True)
+def block_taps(
     ang: FArr,
-    j: int,
+    s0: int,
+    nb: int,
     cst: FArr,
     kinds: I64,
     consts: FArr,
@@ -136,53 +199,101 @@ def _taps(
     hi: I64,
     alpha: F64,
 ) -> None:
-    """``Axis.taps`` of block sample ``j`` on every axis into ``lo``/``hi``/``alpha``.
+    """``Axis.taps`` of block samples ``s0 .. s0 + nb − 1`` on every axis into ``lo``/``hi``/``alpha`` (D, ≥ nb).
 
-    ``ang`` rows 0, 1 are θh, θd; rows 2, 4 are the ``arctan2`` of φd, φh,
-    folded here as ``np.mod`` folds them.
+    Strict IEEE arithmetic (no fast-math), the same float operations as
+    ``Axis.taps`` (and the fold of ``np.mod``), so the knot indices and weights
+    are those of the numpy reference. One branch-free loop per axis, which
+    LLVM vectorises; a periodic index outside ``0 .. K−1`` after one
+    subtraction (non-finite angles only) is clamped instead of taken mod K.
     """
     zero, pi, two_pi = cst[3], cst[5], cst[6]
+    one = np.float64(1.0)
     for d in range(kinds.shape[0]):
-        if d < 2:
-            a = ang[d, j]
-        elif d == 2:  # np.mod(atan2, π), atan2 in [−π, π]
-            a = ang[2, j]
-            if a >= pi or a <= -pi:
-                a = zero
-            elif a < zero:
-                a = a + pi
-        else:  # np.mod(atan2, 2π)
-            a = ang[4, j]
-            if a < zero:
-                a = a + two_pi
         kind = kinds[d]
         k = knots[d]
+        top = k - 2
+        c0 = consts[d, 0]
+        c1 = consts[d, 1]
+        c2 = consts[d, 2]
+        lo_d = lo[d]
+        hi_d = hi[d]
+        al_d = alpha[d]
         if kind == 0:
-            u = np.sqrt(min(max(a, zero), consts[d, 0]) * consts[d, 1]) * consts[d, 2]
+            a_d = ang[d, s0 : s0 + nb]
+            for j in range(nb):
+                u = np.sqrt(min(max(a_d[j], zero), c0) * c1) * c2
+                fl = np.floor(u)
+                i = int(fl)
+                al = np.float64(u - fl)
+                over = i > top
+                lo_d[j] = top if over else i
+                hi_d[j] = top + 1 if over else i + 1
+                al_d[j] = one if over else al
         elif kind == 1:
-            u = min(max(a, zero), consts[d, 0]) * consts[d, 1]
+            a_d = ang[d, s0 : s0 + nb]
+            for j in range(nb):
+                u = min(max(a_d[j], zero), c0) * c1
+                fl = np.floor(u)
+                i = int(fl)
+                al = np.float64(u - fl)
+                over = i > top
+                lo_d[j] = top if over else i
+                hi_d[j] = top + 1 if over else i + 1
+                al_d[j] = one if over else al
         else:
-            u = a * consts[d, 1]
-        fl = np.floor(u)
-        al = np.float64(u - fl)
-        i = int(fl)
-        if kind == 2:
-            if i >= k:  # 0 <= u <= K: one subtraction is ``i % K``
-                i -= k
-            if i < 0 or i >= k:  # not reached for finite angles
-                i = i % k
-            lo[d] = i
-            hi[d] = 0 if i + 1 == k else i + 1
-        else:
-            if i > k - 2:
-                i = k - 2
-                al = np.float64(1.0)
-            lo[d] = i
-            hi[d] = i + 1
-        alpha[d] = al
+            a_d = ang[2 if d == 2 else 4, s0 : s0 + nb]
+            half = d == 2  # φd: np.mod(atan2, π); φh: np.mod(atan2, 2π)
+            for j in range(nb):
+                a = a_d[j]
+                if half:
+                    a = zero if (a >= pi or a <= -pi) else (a + pi if a < zero else a)
+                else:
+                    a = a + two_pi if a < zero else a
+                u = a * c1
+                fl = np.floor(u)
+                i = int(fl)
+                al = np.float64(u - fl)
+                i = i - k if i >= k else i  # 0 <= u <= K: one subtraction is ``i % K``
+                i = min(max(i, 0), k - 1)
+                lo_d[j] = i
+                hi_d[j] = 0 if i + 1 == k else i + 1
+                al_d[j] = al
 
 
-@numba.njit(cache=True, fastmath=False, nogil=True)
+#: samples per sub-block of the accumulate kernels: their rows (≈ 4·C + 8
+#: float64 per sample, 1.3 MB at C = 8) stay in the L2 cache
+SUB = 4096
+#: row stride of the scratch rows, in float64: not a multiple of 4 KiB (rows
+#: SUB apart would share L1 sets and 4K-alias: ~4× slower), 5 lines apart
+ROW = SUB + 40
+#: fast-math of the accumulate kernels: reassociation lets LLVM vectorise the
+#: sums over samples, contraction gives FMAs. Only summation order and
+#: rounding change (taps come from the strict ``block_taps``).
+_FAST = {"reassoc", "contract"}
+
+
+Scratch = tuple[I64, I64, F64, F64, I64, I64, I64]
+
+
+def scratch(c: int, nd: int, n_intervals: int) -> Scratch:
+    """Scratch of one call of an accumulate kernel: O(``SUB`` · (D + C)), C-contiguous.
+
+    ``lo``, ``hi`` (D, ROW) int64, ``alpha`` (D, ROW), ``rows`` (3C + 8, ROW),
+    ``pos`` (SUB,), ``offs``, ``nxt`` (intervals + 2,) int64.
+    """
+    return (
+        np.empty((nd, ROW), dtype=np.int64),
+        np.empty((nd, ROW), dtype=np.int64),
+        np.empty((nd, ROW)),
+        np.empty((3 * c + 8, ROW)),
+        np.empty(SUB, dtype=np.int64),
+        np.empty(n_intervals + 2, dtype=np.int64),
+        np.empty(n_intervals + 2, dtype=np.int64),
+    )
+
+
+@numba.njit(cache=True, fastmath=_FAST, nogil=True)
 def angular_accumulate(
     ang: FArr,
     start: int,
@@ -198,76 +309,175 @@ def angular_accumulate(
     d: int,
     acc_a: F64,
     acc_b: F64,
+    scratch: Scratch,
 ) -> None:
     """Add samples ``start .. start + ang.shape[1]`` to the interval blocks of dimension ``d``.
 
-    ``acc_a`` (intervals, 2C, 2C), ``acc_b`` (intervals, 2C):
-    the upper-left, upper-right and lower-right C × C blocks
-    ``Σ (1−α)² M``, ``Σ α(1−α) M``, ``Σ α² M`` with ``M = q qᵀ ∘ S_t S_tᵀ``,
-    ``q = √w cos θi Π_{d'≠d} F_{d'}``; the lower-left block is left alone.
+    ``acc_a`` (intervals, 2C, 2C), ``acc_b`` (intervals, 2C): the upper-left,
+    upper-right and lower-right C × C blocks ``Σ (1−α)² M``, ``Σ α(1−α) M``,
+    ``Σ α² M`` with ``M = q qᵀ ∘ S_t S_tᵀ``, ``q = √w cos θi Π_{d'≠d} F_{d'}``
+    (all three symmetric, filled in full); the lower-left block is left alone.
+
+    Per sub-block of ``SUB`` samples: the taps (``block_taps``); a stable
+    counting sort of the samples by interval; per sample, its ``acc_b`` terms
+    and the rows ``P_k = q ∘ S_t[:, k]`` (k = 0..2, so ``M = Σ_k P_k P_kᵀ``)
+    and weights, written at its sorted position; then per interval and entry
+    ``(i, k ≥ i)`` three sums
+    over its samples, ``Σ w_a (P_0i P_0k + P_1i P_1k + P_2i P_2k)``, which
+    LLVM vectorises over the samples (loops from 0 over contiguous views, so
+    no negative-index wraparound gets in the way). ``scratch``: see ``scratch``.
     """
     nb = ang.shape[1]
     c = coefficients.shape[1]
     nd = kinds.shape[0]
-    lo = np.empty(nd, dtype=np.int64)
-    hi = np.empty(nd, dtype=np.int64)
-    alpha = np.empty(nd)
+    ni = acc_a.shape[0]
+    lo, hi, alpha, rows, pos, offs, nxt = scratch
     q = np.empty(c)
-    m = np.empty(c)
     st = np.empty((c, 3))
-    gram = np.empty((c, c))
-    last = -1
-    for j in range(nb):
-        s = start + j
-        t = texel[s]
-        if t != last:  # S_t S_tᵀ, once per run of equal texels
-            for i in range(c):
-                for k in range(3):
-                    st[i, k] = coefficients[t, i, k]
-            for i in range(c):
-                for k in range(c):
-                    gram[i, k] = st[i, 0] * st[k, 0] + st[i, 1] * st[k, 1] + st[i, 2] * st[k, 2]
-            last = t
-        _taps(ang, j, cst, kinds, consts, knots, lo, hi, alpha)
-        sw = np.sqrt(np.float64(weight[s]))
-        scale = sw * np.float64(ang[6, j])
-        for i in range(c):
-            q[i] = 1.0
-        for dd in range(nd):
-            if dd != d:
-                jl = lo[dd]
-                jh = hi[dd]
-                ad = alpha[dd]
+    for s0 in range(0, nb, SUB):
+        m = min(nb, s0 + SUB) - s0
+        block_taps(ang, s0, m, cst, kinds, consts, knots, lo, hi, alpha)
+        for g in range(ni + 1):
+            offs[g] = 0
+        for j in range(m):
+            offs[lo[d, j] + 1] += 1
+        for g in range(ni):
+            offs[g + 1] += offs[g]
+        for g in range(ni):
+            nxt[g] = offs[g]
+        for j in range(m):  # pos[j]: sample j's row among the rows sorted by interval
+            g = lo[d, j]
+            pos[j] = nxt[g]
+            nxt[g] += 1
+        last = -1
+        for j in range(m):
+            s = start + s0 + j
+            t = texel[s]
+            if t != last:
                 for i in range(c):
-                    f_lo = factors[dd, jl, i]
-                    q[i] *= f_lo + ad * (factors[dd, jh, i] - f_lo)
-        for i in range(c):
-            q[i] *= scale
-        j0 = lo[d]
-        al = alpha[d]
-        be = 1.0 - al
-        w0 = be * be
-        w1 = al * be
-        w2 = al * al
-        v0 = np.float64(value[s, 0]) * sw
-        v1 = np.float64(value[s, 1]) * sw
-        v2 = np.float64(value[s, 2]) * sw
-        for i in range(c):
-            qi = q[i]
-            r = qi * (st[i, 0] * v0 + st[i, 1] * v1 + st[i, 2] * v2)
-            acc_b[j0, i] += be * r
-            acc_b[j0, c + i] += al * r
-            for k in range(c):
-                m[k] = qi * q[k] * gram[i, k]
-            for k in range(c):
-                acc_a[j0, i, k] += w0 * m[k]
-            for k in range(c):
-                acc_a[j0, i, c + k] += w1 * m[k]
-            for k in range(c):
-                acc_a[j0, c + i, c + k] += w2 * m[k]
+                    for k in range(3):
+                        st[i, k] = coefficients[t, i, k]
+                last = t
+            sw = np.sqrt(np.float64(weight[s]))
+            scale = sw * np.float64(ang[6, s0 + j])
+            for i in range(c):
+                q[i] = scale
+            for dd in range(nd):
+                if dd != d:
+                    jl = lo[dd, j]
+                    jh = hi[dd, j]
+                    ad = alpha[dd, j]
+                    for i in range(c):
+                        f_lo = factors[dd, jl, i]
+                        q[i] *= f_lo + ad * (factors[dd, jh, i] - f_lo)
+            v0 = np.float64(value[s, 0]) * sw
+            v1 = np.float64(value[s, 1]) * sw
+            v2 = np.float64(value[s, 2]) * sw
+            al = alpha[d, j]
+            be = 1.0 - al
+            p = pos[j]
+            j0 = lo[d, j]
+            rows[0, p] = be * be
+            rows[1, p] = al * be
+            rows[2, p] = al * al
+            for i in range(c):
+                qi = q[i]
+                rows[3 + i, p] = qi * st[i, 0]
+                rows[3 + c + i, p] = qi * st[i, 1]
+                rows[3 + 2 * c + i, p] = qi * st[i, 2]
+                r = qi * (st[i, 0] * v0 + st[i, 1] * v1 + st[i, 2] * v2)
+                acc_b[j0, i] += be * r
+                acc_b[j0, c + i] += al * r
+        for g in range(ni):
+            b0 = offs[g]
+            b1 = offs[g + 1]
+            if b1 > b0:
+                _interval_sums(rows, b0, b1, c, acc_a[g])
 
 
-@numba.njit(cache=True, fastmath=False, nogil=True)
+@numba.njit(cache=True, fastmath=_FAST, nogil=True)
+def _interval_sums(rows: F64, b0: int, b1: int, c: int, acc_a: F64) -> None:
+    """Samples ``b0 .. b1−1`` of ``rows`` (one interval) into its block ``acc_a`` (2C, 2C).
+
+    Row slices ``rows[r, b0:b1]`` indexed from 0: unit-stride loads that LLVM
+    vectorises (a 2-D slice, or indices from ``b0``, give gathers). Entries
+    ``(i, k)``, ``(i, k + 1)`` share a loop (fewer loads per entry); the
+    second is dropped when ``k + 1 = C``.
+    """
+    n = b1 - b0
+    w0 = rows[0, b0:b1]
+    w1 = rows[1, b0:b1]
+    w2 = rows[2, b0:b1]
+    for i in range(c):
+        x0 = rows[3 + i, b0:b1]
+        x1 = rows[3 + c + i, b0:b1]
+        x2 = rows[3 + 2 * c + i, b0:b1]
+        for k in range(i, c, 2):
+            k2 = min(k + 1, c - 1)
+            y0 = rows[3 + k, b0:b1]
+            y1 = rows[3 + c + k, b0:b1]
+            y2 = rows[3 + 2 * c + k, b0:b1]
+            z0 = rows[3 + k2, b0:b1]
+            z1 = rows[3 + c + k2, b0:b1]
+            z2 = rows[3 + 2 * c + k2, b0:b1]
+            a0 = 0.0
+            a1 = 0.0
+            a2 = 0.0
+            e0 = 0.0
+            e1 = 0.0
+            e2 = 0.0
+            for p in range(n):
+                mm = x0[p] * y0[p] + x1[p] * y1[p] + x2[p] * y2[p]
+                mz = x0[p] * z0[p] + x1[p] * z1[p] + x2[p] * z2[p]
+                a0 += w0[p] * mm
+                a1 += w1[p] * mm
+                a2 += w2[p] * mm
+                e0 += w0[p] * mz
+                e1 += w1[p] * mz
+                e2 += w2[p] * mz
+            for kk, s0, s1, s2 in ((k, a0, a1, a2), (k + 1, e0, e1, e2)):
+                if kk < c:
+                    acc_a[i, kk] += s0
+                    acc_a[i, c + kk] += s1
+                    acc_a[c + i, c + kk] += s2
+                    if kk != i:
+                        acc_a[kk, i] += s0
+                        acc_a[kk, c + i] += s1
+                        acc_a[c + kk, c + i] += s2
+
+
+@numba.njit(cache=True, fastmath=_FAST, nogil=True)
+def _segment_sums(rows: F64, b0: int, b1: int, c: int, gram: F64, rhs: F64) -> None:
+    """Samples ``b0 .. b1−1`` of ``rows`` (w, v, ·, ``Z = cos θi Φ``; one texel) into ``gram`` (C, C), ``rhs`` (C, 3)."""
+    n = b1 - b0
+    w = rows[0, b0:b1]
+    v0 = rows[1, b0:b1]
+    v1 = rows[2, b0:b1]
+    v2 = rows[3, b0:b1]
+    for i in range(c):
+        zi = rows[8 + i, b0:b1]
+        r0 = 0.0
+        r1 = 0.0
+        r2 = 0.0
+        for p in range(n):
+            wz = w[p] * zi[p]
+            r0 += wz * v0[p]
+            r1 += wz * v1[p]
+            r2 += wz * v2[p]
+        rhs[i, 0] += r0
+        rhs[i, 1] += r1
+        rhs[i, 2] += r2
+        for k in range(i, c):
+            zk = rows[8 + k, b0:b1]
+            h = 0.0
+            for p in range(n):
+                h += w[p] * zi[p] * zk[p]
+            gram[i, k] += h
+            if k != i:
+                gram[k, i] += h
+
+
+@numba.njit(cache=True, fastmath=_FAST, nogil=True)
 def spatial_accumulate(
     ang: FArr,
     start: int,
@@ -284,6 +494,7 @@ def spatial_accumulate(
     knots: I64,
     gram: F64,
     rhs: F64,
+    scratch: Scratch,
 ) -> None:
     """Add the block's samples to ``H_t`` (``gram``) and ``r_t`` (``rhs``) of segments ``g0 .. g1−1``.
 
@@ -291,45 +502,47 @@ def spatial_accumulate(
     bounds[g+1]−1`` (sample ``order[pos]``, or ``pos`` when ``order`` is
     empty); the block covers positions ``start .. start + ang.shape[1] − 1``.
     Segments are independent, so any split over threads gives the same sums.
+
+    Per sub-block of ``SUB`` samples: the taps (``block_taps``), the rows
+    ``w``, ``v`` and ``Z = cos θi Φ`` per sample, then per segment and entry
+    ``(i, k ≥ i)`` the sum ``Σ w Z_i Z_k`` (and ``Σ w Z_i v``), vectorised
+    over the samples. ``scratch``: see ``scratch``.
     """
-    stop = start + ang.shape[1]
+    nb = ang.shape[1]
     c = factors.shape[2]
     nd = kinds.shape[0]
     indirect = order.shape[0] > 0
-    lo = np.empty(nd, dtype=np.int64)
-    hi = np.empty(nd, dtype=np.int64)
-    alpha = np.empty(nd)
+    lo, hi, alpha, rows = scratch[0], scratch[1], scratch[2], scratch[3]
     phi = np.empty(c)
-    pc = np.empty(c)
-    for g in range(g0, g1):
-        for pos in range(max(bounds[g], start), min(bounds[g + 1], stop)):
-            s = order[pos] if indirect else pos
-            j = pos - start
-            _taps(ang, j, cst, kinds, consts, knots, lo, hi, alpha)
-            jl = lo[0]
-            jh = hi[0]
-            ad = alpha[0]
+    g = g0
+    for s0 in range(0, nb, SUB):
+        m = min(nb, s0 + SUB) - s0
+        block_taps(ang, s0, m, cst, kinds, consts, knots, lo, hi, alpha)
+        for j in range(m):
+            s = order[start + s0 + j] if indirect else start + s0 + j
+            cos_i = np.float64(ang[6, s0 + j])
             for i in range(c):
-                f_lo = factors[0, jl, i]
-                phi[i] = f_lo + ad * (factors[0, jh, i] - f_lo)
-            for dd in range(1, nd):
-                jl = lo[dd]
-                jh = hi[dd]
-                ad = alpha[dd]
+                phi[i] = cos_i
+            for dd in range(nd):
+                jl = lo[dd, j]
+                jh = hi[dd, j]
+                ad = alpha[dd, j]
                 for i in range(c):
                     f_lo = factors[dd, jl, i]
                     phi[i] *= f_lo + ad * (factors[dd, jh, i] - f_lo)
-            cos_i = np.float64(ang[6, j])
-            wc = np.float64(weight[s]) * cos_i
-            v0 = np.float64(value[s, 0])
-            v1 = np.float64(value[s, 1])
-            v2 = np.float64(value[s, 2])
+            rows[0, j] = np.float64(weight[s])
+            rows[1, j] = np.float64(value[s, 0])
+            rows[2, j] = np.float64(value[s, 1])
+            rows[3, j] = np.float64(value[s, 2])
             for i in range(c):
-                pc[i] = phi[i] * cos_i
-            for i in range(c):
-                a = phi[i] * wc
-                rhs[g, i, 0] += a * v0
-                rhs[g, i, 1] += a * v1
-                rhs[g, i, 2] += a * v2
-                for k in range(c):
-                    gram[g, i, k] += a * pc[k]
+                rows[8 + i, j] = phi[i]
+        p_lo = start + s0
+        p_hi = p_lo + m
+        while g < g1 and bounds[g] < p_hi:
+            b0 = max(bounds[g], p_lo) - p_lo
+            b1 = min(bounds[g + 1], p_hi) - p_lo
+            if b1 > b0:
+                _segment_sums(rows, b0, b1, c, gram[g], rhs[g])
+            if bounds[g + 1] > p_hi:
+                break
+            g += 1

@@ -26,11 +26,12 @@ matrix product.
 
 Backends. The description above is the numpy reference implementation
 (``"numpy"``). The default, ``"numba"`` when numba imports, runs the same
-passes through the fused kernels of ``fused``: per sample, the taps, factor
-values and the Gram contribution ``(1−α, α)⊗(1−α, α) ⊗ (q qᵀ ∘ S_t S_tᵀ)`` are
-accumulated straight into the per-interval blocks (no n × 2C rows, no sort),
-and ``H_t``/``r_t`` straight into their texel. A chunk is split into a fixed
-number of parts run on ``set_threads`` worker threads (the kernels release the
+passes through the fused kernels of ``fused``: per sub-block of
+``fused.SUB`` samples, the taps, factor values and rows ``q ∘ S_t[:, k]``
+(``cos θi Φ`` for the spatial pass) in float64 scratch of O(SUB · C), then
+per interval (per texel) the Gram block ``Σ (1−α, α)⊗(1−α, α) ⊗ (q qᵀ ∘
+S_t S_tᵀ)`` (``H_t``, ``r_t``) as vectorised sums over its samples; nothing
+of size n × C. A chunk is split into a fixed number of parts run on ``set_threads`` worker threads (the kernels release the
 GIL), so results do not depend on the thread count; the backends agree up to
 summation order (~1e-15 relative). Select with ``set_backend`` /
 ``use_backend`` or ``MATACQ_SSF_BACKEND``; the public signatures are the same.
@@ -341,6 +342,11 @@ class _FusedChunk:
         assert _fused is not None
         return np.empty(_fused.TERMS * min(self.n, self.block_size), dtype=self.dtype)
 
+    def scratch(self, c: int, n_intervals: int) -> _fused.Scratch:
+        """Scratch of the accumulate kernels (one per worker): O(``fused.SUB`` · C)."""
+        assert _fused is not None
+        return _fused.scratch(c, int(self.kinds.shape[0]), n_intervals)
+
     def angles(
         self, buf: NDArray[np.floating], order: NDArray[np.int64], start: int, stop: int
     ) -> NDArray[np.floating]:
@@ -378,13 +384,14 @@ def _angular_numba(state: SSFState, chunk: Samples, d: int, block_size: int) -> 
         def part(p: int) -> None:
             assert _fused is not None
             buf = fc.buffer()
+            scratch = fc.scratch(c, ni)
             lo, hi = p * n // parts, (p + 1) * n // parts
             for start in range(lo, hi, fc.block_size):
                 stop = min(hi, start + fc.block_size)
                 ang = fc.angles(buf, _NO_ORDER, start, stop)
                 _fused.angular_accumulate(
                     ang, start, fc.texel, fc.value, fc.weight, coefficients, factors,
-                    fc.cst, fc.kinds, fc.consts, fc.knots, d, blk_a[p], blk_b[p],
+                    fc.cst, fc.kinds, fc.consts, fc.knots, d, blk_a[p], blk_b[p], scratch,
                 )  # fmt: skip
 
         _map_parts(part, parts)
@@ -478,6 +485,7 @@ def _spatial_numba(state: SSFState, chunk: Samples, block_size: int) -> SpatialS
     def part(p: int) -> None:  # whole texels: parts write disjoint rows
         assert _fused is not None
         buf = fc.buffer()
+        scratch = fc.scratch(c, 0)
         g_lo, g_hi = p * u // parts, (p + 1) * u // parts
         for start in range(int(bounds[g_lo]), int(bounds[g_hi]), fc.block_size):
             stop = min(int(bounds[g_hi]), start + fc.block_size)
@@ -486,7 +494,7 @@ def _spatial_numba(state: SSFState, chunk: Samples, block_size: int) -> SpatialS
             g1 = int(np.searchsorted(bounds, stop - 1, side="right"))
             _fused.spatial_accumulate(
                 ang, start, fc.value, fc.weight, order, bounds, g0, g1, factors,
-                fc.cst, fc.kinds, fc.consts, fc.knots, gram, rhs,
+                fc.cst, fc.kinds, fc.consts, fc.knots, gram, rhs, scratch,
             )  # fmt: skip
 
     _map_parts(part, parts)
