@@ -39,6 +39,14 @@ costs V visibility passes and L shadow passes. Shots stream in batches into the
 :class:`~acquisition.samples_store.SampleStoreWriter`; memory does not grow with their
 number. Bad data (an unreadable image, NaNs, an all-saturated image) yields masked samples
 and a warning in the report, never an exception.
+
+Execution: the per-element steps (front/facing test, ray bundles, ``wo``, mixed-pixel
+test, atlas step, footprint grouping, pixel gathers and radiometry, dense directions) are
+fused numba kernels (``cache=True``: compiled once, a few seconds, then loaded from
+``__pycache__``); the nearest texel of each depth-map hit comes from Open3D's
+nearest-neighbour index (the ``k`` nearest from a ``cKDTree`` only for the ~2 % of hits
+outside their nearest texel's cell); the depth map is cast only over the box around the
+visible texels' projections. Images are decoded one shot ahead on a worker thread.
 """
 
 from __future__ import annotations
@@ -48,11 +56,13 @@ import math
 import time
 from collections import OrderedDict
 from collections.abc import Callable, Mapping, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any, Literal, get_args
 
 import cv2
+import numba
 import numpy as np
 import open3d as o3d
 from numpy.typing import NDArray
@@ -248,6 +258,286 @@ def with_cameras(capture: ResolvedCapture, cam_from_world: Mapping[str, NDArray[
     return replace(capture, views=views, sensors={**capture.sensors, **(sensors or {})})
 
 
+
+# ============================================================================ kernels
+# Fused per-element loops (numba, compiled once and cached on disk). Each replaces a
+# chain of whole-array numpy passes with the same float32 arithmetic; error_model="numpy"
+# so that a division by zero gives inf/NaN as in numpy rather than raising.
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _atlas_cell_kernel(near: I64, pts: F32, pos: F32, inv: F32, ij: I64,
+                       index_image: I64) -> I64:  # pragma: no cover - compiled
+    n = near.shape[0]
+    h, w = index_image.shape
+    out = np.full(n, -1, dtype=np.int64)
+    for i in range(n):
+        t = near[i]
+        d0 = pts[i, 0] - pos[t, 0]
+        d1 = pts[i, 1] - pos[t, 1]
+        d2 = pts[i, 2] - pos[t, 2]
+        dc = inv[t, 0, 0] * d0 + inv[t, 0, 1] * d1 + inv[t, 0, 2] * d2
+        dr = inv[t, 1, 0] * d0 + inv[t, 1, 1] * d1 + inv[t, 1, 2] * d2
+        r = ij[t, 0] + np.int64(np.rint(dr))
+        c = ij[t, 1] + np.int64(np.rint(dc))
+        if r >= 0 and r < h and c >= 0 and c < w:
+            out[i] = index_image[r, c]
+    return out
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _shot_kernel(sel: I64, start: I64, taps: I64, tap_w: F32, rad: F32, conf: F32,
+                 status: NDArray[np.uint8], use_conf: bool, d2: F32, inten: F32, invalid: int
+                 ) -> tuple[F32, F32, NDArray[np.uint8]]:  # pragma: no cover - compiled
+    """Per lit texel ``sel[i]`` (a position in the view's visible list): the mean of its
+    sub-reads (each a 4-tap weighted sum of ``rad``) times ``d2[i] / inten`` (0 and status
+    ``invalid`` where not finite), their confidence and worst status."""
+    n = sel.shape[0]
+    value = np.zeros((n, 3), np.float32)
+    c_t = np.ones(n, np.float32)
+    s_t = np.zeros(n, np.uint8)
+    for i in range(n):
+        k = sel[i]
+        v0 = np.float32(0.0)
+        v1 = np.float32(0.0)
+        v2 = np.float32(0.0)
+        cc = np.float32(0.0)
+        ss = np.uint8(0)
+        a, b = start[k], start[k + 1]
+        for m in range(a, b):
+            s0 = np.float32(0.0)
+            s1 = np.float32(0.0)
+            s2 = np.float32(0.0)
+            sc = np.float32(0.0)
+            for j in range(4):
+                p = taps[m, j]
+                wj = tap_w[m, j]
+                s0 += rad[p, 0] * wj
+                s1 += rad[p, 1] * wj
+                s2 += rad[p, 2] * wj
+                if use_conf:
+                    sc += conf[p] * wj
+                    if wj > 0 and status[p] > ss:
+                        ss = status[p]
+            v0 += s0
+            v1 += s1
+            v2 += s2
+            cc += sc
+        ns = np.float32(b - a)
+        if b - a > 1:
+            v0 /= ns
+            v1 /= ns
+            v2 /= ns
+            cc /= ns
+        v0 *= d2[i] / inten[0]
+        v1 *= d2[i] / inten[1]
+        v2 *= d2[i] / inten[2]
+        if use_conf:
+            c_t[i] = cc
+            s_t[i] = ss
+        if np.isfinite(v0) and np.isfinite(v1) and np.isfinite(v2):
+            value[i, 0] = v0
+            value[i, 1] = v1
+            value[i, 2] = v2
+        else:
+            if s_t[i] == 0:
+                s_t[i] = invalid
+            value[i, 0] = v0 if np.isfinite(v0) else np.float32(0.0)
+            value[i, 1] = v1 if np.isfinite(v1) else np.float32(0.0)
+            value[i, 2] = v2 if np.isfinite(v2) else np.float32(0.0)
+    return value, c_t, s_t
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _light_kernel(sel: I64, pos: F32, frames: F32, lp: F32
+                  ) -> tuple[F32, F32]:  # pragma: no cover - compiled
+    """``wi`` in the local frame of texels ``sel`` and their squared distance to ``lp``."""
+    n = sel.shape[0]
+    wi = np.empty((n, 3), np.float32)
+    d2 = np.empty(n, np.float32)
+    for i in range(n):
+        k = sel[i]
+        l0 = lp[0] - pos[k, 0]
+        l1 = lp[1] - pos[k, 1]
+        l2 = lp[2] - pos[k, 2]
+        dd = l0 * l0 + l1 * l1 + l2 * l2
+        d2[i] = dd
+        inv_d = np.float32(1.0) / np.sqrt(dd)
+        l0 *= inv_d
+        l1 *= inv_d
+        l2 *= inv_d
+        for r in range(3):
+            wi[i, r] = frames[k, r, 0] * l0 + frames[k, r, 1] * l1 + frames[k, r, 2] * l2
+    return wi, d2
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _front_kernel(pos: F32, normal: F32, rot: F32, t: F32, c: F32, r2_max: float
+                  ) -> tuple[I64, F32]:  # pragma: no cover - compiled
+    """Texels in front of the camera (z > 0), facing it, and (distorted lenses) inside
+    the normalised radius ``r2_max``: their indices and camera-frame positions."""
+    n = pos.shape[0]
+    cand = np.empty(n, np.int64)
+    xc = np.empty((n, 3), np.float32)
+    m = 0
+    for i in range(n):
+        p0, p1, p2 = pos[i, 0], pos[i, 1], pos[i, 2]
+        z = rot[2, 0] * p0 + rot[2, 1] * p1 + rot[2, 2] * p2 + t[2]
+        if not z > 0:
+            continue
+        if not ((c[0] - p0) * normal[i, 0] + (c[1] - p1) * normal[i, 1]
+                + (c[2] - p2) * normal[i, 2]) > 0:
+            continue
+        x = rot[0, 0] * p0 + rot[0, 1] * p1 + rot[0, 2] * p2 + t[0]
+        y = rot[1, 0] * p0 + rot[1, 1] * p1 + rot[1, 2] * p2 + t[1]
+        if not (x * x + y * y) / (z * z) <= r2_max:
+            continue
+        cand[m] = i
+        xc[m, 0], xc[m, 1], xc[m, 2] = x, y, z
+        m += 1
+    return cand[:m].copy(), xc[:m].copy()
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _rays_to_kernel(c: F32, pos: F32, idx: I64) -> F32:  # pragma: no cover - compiled
+    """Rays (origin c, direction pos[idx] − c): the target at t = 1."""
+    out = np.empty((idx.shape[0], 6), np.float32)
+    for i in range(idx.shape[0]):
+        k = idx[i]
+        for j in range(3):
+            out[i, j] = c[j]
+            out[i, 3 + j] = pos[k, j] - c[j]
+    return out
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _wo_kernel(idx: I64, pos: F32, frames: F32, c: F32
+               ) -> tuple[F32, F32]:  # pragma: no cover - compiled
+    """Unit direction to the camera in the local frame of texels ``idx``, and the distance."""
+    n = idx.shape[0]
+    wo = np.empty((n, 3), np.float32)
+    dist = np.empty(n, np.float32)
+    for i in range(n):
+        k = idx[i]
+        d0, d1, d2 = c[0] - pos[k, 0], c[1] - pos[k, 1], c[2] - pos[k, 2]
+        dd = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+        dist[i] = dd
+        d0, d1, d2 = d0 / dd, d1 / dd, d2 / dd
+        for r in range(3):
+            wo[i, r] = frames[k, r, 0] * d0 + frames[k, r, 1] * d1 + frames[k, r, 2] * d2
+    return wo, dist
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _pixel_rays_kernel(c: F32, cam_rays: F32, rot: F32, width: int, y0: int, y1: int,
+                       x0: int, x1: int) -> tuple[F32, F32, I64]:  # pragma: no cover
+    """World directions of every pixel ray (``cam_rays @ rot``), and the rays (origin c)
+    and flat indices of the pixels of rows y0..y1 − 1, columns x0..x1 − 1."""
+    n = cam_rays.shape[0]
+    dirs = np.empty((n, 3), np.float32)
+    for i in range(n):
+        a0, a1, a2 = cam_rays[i, 0], cam_rays[i, 1], cam_rays[i, 2]
+        for j in range(3):
+            dirs[i, j] = a0 * rot[0, j] + a1 * rot[1, j] + a2 * rot[2, j]
+    m = max(0, y1 - y0) * max(0, x1 - x0)
+    rays = np.empty((m, 6), np.float32)
+    pix = np.empty(m, np.int64)
+    q = 0
+    for yy in range(y0, y1):
+        for xx in range(x0, x1):
+            p = yy * width + xx
+            pix[q] = p
+            for j in range(3):
+                rays[q, j] = c[j]
+                rays[q, 3 + j] = dirs[p, j]
+            q += 1
+    return dirs, rays, pix
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _mixed_kernel(idx: I64, pos: F32, frames: F32, c: F32, taps: I64, tap_w: F32, dirs: F32,
+                  depth: F32, side: F32, dist: F32, f: np.float32
+                  ) -> NDArray[np.bool_]:  # pragma: no cover - compiled
+    """Whether a bilinear tap (weight > 0) of texel ``idx[i]`` sees, per the depth map,
+    something other than the texel's tangent plane (within a tolerance)."""
+    n = idx.shape[0]
+    out = np.zeros(n, np.bool_)
+    for i in range(n):
+        k = idx[i]
+        n0, n1, n2 = frames[k, 2, 0], frames[k, 2, 1], frames[k, 2, 2]
+        plane = n0 * (pos[k, 0] - c[0]) + n1 * (pos[k, 1] - c[1]) + n2 * (pos[k, 2] - c[2])
+        tol = np.float32(2.0) * max(side[k], dist[i] / f) + np.float32(1e-3) * dist[i]
+        for j in range(4):
+            if not tap_w[i, j] > 0:
+                continue
+            p = taps[i, j]
+            denom = n0 * dirs[p, 0] + n1 * dirs[p, 1] + n2 * dirs[p, 2]
+            off = abs(depth[p] - plane / denom) if denom != 0 else np.inf
+            if not off <= tol:
+                out[i] = True
+                break
+    return out
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _footprint_csr_kernel(taps: I64, tap_w: F32, has: NDArray[np.bool_], f_owner: I64,
+                          f_pix: I64) -> tuple[I64, F32, I64, I64]:  # pragma: no cover
+    """Sub-reads grouped by texel (a counting sort): texel i keeps its bilinear row unless
+    ``has[i]``, then its footprint pixels (weight 1 on the first tap) in the given order.
+    Returns taps, weights, owner and the per-texel counts."""
+    k = has.shape[0]
+    nsub = np.zeros(k, np.int64)
+    for i in range(k):
+        if not has[i]:
+            nsub[i] = 1
+    for q in range(f_owner.shape[0]):
+        nsub[f_owner[q]] += 1
+    start = np.zeros(k + 1, np.int64)
+    for i in range(k):
+        start[i + 1] = start[i] + nsub[i]
+    m = start[k]
+    out_t = np.empty((m, 4), np.int64)
+    out_w = np.zeros((m, 4), np.float32)
+    owner = np.empty(m, np.int64)
+    fill = start[:k].copy()
+    for i in range(k):
+        if not has[i]:
+            r = fill[i]
+            for j in range(4):
+                out_t[r, j] = taps[i, j]
+                out_w[r, j] = tap_w[i, j]
+            owner[r] = i
+            fill[i] += 1
+    for q in range(f_owner.shape[0]):
+        i = f_owner[q]
+        r = fill[i]
+        for j in range(4):
+            out_t[r, j] = f_pix[q]
+        out_w[r, 0] = 1.0
+        owner[r] = i
+        fill[i] += 1
+    return out_t, out_w, owner, nsub
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _local_dirs_kernel(targets: F32, pos: F32, frames: F32, lo: int, hi: int
+                       ) -> F32:  # pragma: no cover - compiled
+    """(V, hi − lo, 3): unit direction from texel lo + i to ``targets[v]``, local frame."""
+    nv = targets.shape[0]
+    out = np.empty((nv, hi - lo, 3), np.float32)
+    for v in range(nv):
+        for i in range(hi - lo):
+            k = lo + i
+            d0 = targets[v, 0] - pos[k, 0]
+            d1 = targets[v, 1] - pos[k, 1]
+            d2 = targets[v, 2] - pos[k, 2]
+            dd = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+            d0, d1, d2 = d0 / dd, d1 / dd, d2 / dd
+            for r in range(3):
+                out[v, i, r] = frames[k, r, 0] * d0 + frames[k, r, 1] * d1 + frames[k, r, 2] * d2
+    return out
+
+
 # ============================================================================ geometry
 
 
@@ -328,8 +618,19 @@ class _ViewGeometry:
     tap_w: F32  # (m,4)
     owner: I64  # (m,) position in idx of each sub-read (non-decreasing)
     nsub: I64  # (k,) sub-reads per texel
+    start: I64  # (k+1,) texel i owns sub-reads start[i]:start[i+1]
     mixed: NDArray[np.bool_]  # (k,)
     n_in_view: int
+
+    @classmethod
+    def make(cls, idx: I64, pos: F32, frames: F32, wo: F32, taps: I64, tap_w: F32, owner: I64,
+             nsub: I64, mixed: NDArray[np.bool_], n_in_view: int) -> _ViewGeometry:
+        start = np.zeros(nsub.shape[0] + 1, dtype=np.int64)
+        np.cumsum(nsub, out=start[1:])
+        c = np.ascontiguousarray
+        return cls(idx=idx, pos=c(pos, dtype=np.float32), frames=c(frames, dtype=np.float32),
+                   wo=wo, taps=c(taps, dtype=np.int64), tap_w=c(tap_w, dtype=np.float32),
+                   owner=owner, nsub=nsub, start=start, mixed=mixed, n_in_view=n_in_view)
 
 
 class _Geometry:
@@ -359,11 +660,13 @@ class _Geometry:
             OrderedDict()
         self.t_view = self.t_light = 0.0
         self._tree: cKDTree | None = None
+        self._nns: o3d.core.nns.NearestNeighborSearch | None = None
         self._atlas_inv: F32 | None = None
         self._border: I64 | None = None
         self._allowed: I64 = np.zeros((0, 9), dtype=np.int64)
-        self.ij = np.asarray(texels.ij, dtype=np.int64)
-        self.index_image = texels.image(np.arange(self.n, dtype=np.int64), fill=-1)
+        self.ij = np.ascontiguousarray(texels.ij, dtype=np.int64)
+        self.index_image = np.ascontiguousarray(
+            texels.image(np.arange(self.n, dtype=np.int64), fill=-1))
 
     def sensor(self, s: ResolvedSensor) -> _Sensor:
         if s.id not in self.sensors:
@@ -386,32 +689,20 @@ class _Geometry:
         t = pose[:, 3].astype(np.float32)
         c = (-pose[:, :3].T @ pose[:, 3]).astype(np.float32)
         w, h = sensor.width, sensor.height
-        x_cam = self.pos @ r.T + t
-        to_cam = c[None, :] - self.pos
-        front = (x_cam[:, 2] > 0) & (np.einsum("ij,ij->i", to_cam, self.normal) > 0)
-        cand = np.flatnonzero(front)
-        xc = x_cam[cand]
-        if sensor.distorted:
-            r2 = (xc[:, 0] ** 2 + xc[:, 1] ** 2) / xc[:, 2] ** 2
-            ok = r2 <= sensor.r2_max
-            cand, xc = cand[ok], xc[ok]
+        cand, xc = _front_kernel(self.pos, self.normal, r, t, c,
+                                 sensor.r2_max if sensor.distorted else math.inf)
         px = sensor.project(xc)
         inside = (px[:, 0] >= 0) & (px[:, 0] <= w - 1) & (px[:, 1] >= 0) & (px[:, 1] <= h - 1)
         cand, xc, px = cand[inside], xc[inside], px[inside]
         n_in_view = int(cand.size)
         # visibility: ray camera → texel, texel at t = 1
-        d = self.pos[cand] - c[None, :]
-        rays = np.concatenate([np.broadcast_to(c, d.shape), d], axis=1)
-        occ = self.scene.test_occlusions(_tensor(rays), tnear=0.0,
+        occ = self.scene.test_occlusions(_tensor(_rays_to_kernel(c, self.pos, cand)), tnear=0.0,
                                          tfar=1.0 - opt.visibility_eps).numpy()
         vis = ~occ
         idx, xc, px = cand[vis], xc[vis], px[vis]
         pos = self.pos[idx]
         fr = self.frames[idx]
-        dcam = c[None, :] - pos
-        dist = np.linalg.norm(dcam, axis=1)
-        dcam /= dist[:, None]
-        wo = np.einsum("kij,kj->ki", fr, dcam).astype(np.float32)
+        wo, dist = _wo_kernel(idx, self.pos, self.frames, c)
 
         # reads: bilinear at the centre, or the pixels whose centres lie in the footprint
         k = idx.size
@@ -428,26 +719,28 @@ class _Geometry:
         nsub = np.ones(k, dtype=np.int64)
         mixed = np.zeros(k, dtype=bool)
         if k == 0 or (opt.footprint == "bilinear" and not opt.mixed_pixel_check):
-            return _ViewGeometry(idx=idx, pos=pos, frames=fr, wo=wo, taps=taps,
-                                 tap_w=tap_w.astype(np.float32), owner=owner, nsub=nsub,
-                                 mixed=mixed, n_in_view=n_in_view)
-        # per-view depth map: one ray through every pixel centre
-        dirs = sensor.rays() @ r  # camera → world, unit
-        ans = self.scene.cast_rays(_tensor(np.concatenate(
-            [np.broadcast_to(c, dirs.shape), dirs], axis=1)))
-        depth = ans["t_hit"].numpy()
-        prim = ans["primitive_ids"].numpy().astype(np.int64)
+            return _ViewGeometry.make(idx, pos, fr, wo, taps, tap_w, owner, nsub, mixed,
+                                      n_in_view)
+        # per-view depth map: one ray through every pixel centre of the box around the
+        # visible texels' projections, widened by 3× the largest projected texel side
+        # (+4 px): a footprint pixel hits within one side of its texel's centre, and
+        # every bilinear tap is inside; outside the box the depth map stays empty
+        margin = int(math.ceil(3.0 * float(np.max(self.side[idx] * sensor.f / xc[:, 2])))) + 4
+        bx0, by0 = (max(0, int(np.floor(px[:, j].min())) - margin) for j in (0, 1))
+        bx1 = min(w, int(np.ceil(px[:, 0].max())) + margin + 1)
+        by1 = min(h, int(np.ceil(px[:, 1].max())) + margin + 1)
+        dirs, prays, pix = _pixel_rays_kernel(c, sensor.rays(), r, w, by0, by1, bx0, bx1)
+        ans = self.scene.cast_rays(o3d.core.Tensor(prays))
+        depth = np.full(w * h, np.inf, dtype=np.float32)
+        depth[pix] = ans["t_hit"].numpy()
+        prim = np.full(w * h, -1, dtype=np.int64)
+        prim[pix] = ans["primitive_ids"].numpy()
         if opt.mixed_pixel_check:
             # a bilinear tap whose ray does not meet the texel's tangent plane where the
             # depth map says (background, an occluding edge) makes the read mixed
-            nrm = fr[:, 2]
-            plane = np.einsum("ij,ij->i", nrm, pos - c[None, :])
-            denom = np.einsum("mj,mtj->mt", nrm, dirs[taps])
-            with np.errstate(divide="ignore", invalid="ignore"):
-                expect = plane[:, None] / denom
-            tol = 2.0 * np.maximum(self.side[idx], dist / sensor.f) + 1e-3 * dist
-            off = np.abs(depth[taps] - expect)
-            mixed = (~(off <= tol[:, None]) & (tap_w > 0)).any(axis=1)
+            mixed = _mixed_kernel(idx, self.pos, self.frames, c, taps,
+                                  tap_w.astype(np.float32), dirs, depth, self.side, dist,
+                                  np.float32(sensor.f))
         if opt.footprint == "auto":
             # footprint: every pixel whose ray hits the surface within a texel's (3D
             # Voronoi) cell belongs to that texel; texels with enough such pixels read
@@ -455,8 +748,9 @@ class _Geometry:
             hit = np.flatnonzero(np.isfinite(depth))
             pts = c[None, :] + depth[hit, None] * dirs[hit]
             nn, dd = self.assign(pts)
-            nn[~self.on_chart(nn, prim[hit])] = 0
-            dd = np.where(self.on_chart(nn, prim[hit]), dd, np.inf)
+            chart = self.on_chart(nn, prim[hit])
+            nn[~chart] = 0
+            dd[~chart] = np.inf
             where = np.full(self.n, -1, dtype=np.int64)
             where[idx] = np.arange(k)
             o = where[nn]
@@ -467,20 +761,11 @@ class _Geometry:
             use = has[f_owner]
             f_owner, f_pix = f_owner[use], f_pix[use]
             if f_owner.size:
-                keep = ~has
-                mixed &= keep  # footprint reads hit this texel by construction
-                owner = np.concatenate([owner[keep], f_owner])
-                f_taps = np.repeat(f_pix[:, None], 4, axis=1)
-                f_w = np.zeros((f_pix.size, 4), np.float32)
-                f_w[:, 0] = 1.0
-                taps = np.concatenate([taps[keep], f_taps])
-                tap_w = np.concatenate([tap_w[keep], f_w])
-                order = np.argsort(owner, kind="stable")
-                owner, taps, tap_w = owner[order], taps[order], tap_w[order]
-                nsub = np.bincount(owner, minlength=k).astype(np.int64)
-        return _ViewGeometry(idx=idx, pos=pos, frames=fr, wo=wo, taps=taps,
-                             tap_w=tap_w.astype(np.float32), owner=owner, nsub=nsub,
-                             mixed=mixed, n_in_view=n_in_view)
+                mixed &= ~has  # footprint reads hit this texel by construction
+                taps, tap_w, owner, nsub = _footprint_csr_kernel(
+                    taps, tap_w.astype(np.float32), has, f_owner, f_pix)
+        return _ViewGeometry.make(idx, pos, fr, wo, taps, tap_w, owner, nsub, mixed,
+                                  n_in_view)
 
     def on_chart(self, texel: I64, prim: I64) -> NDArray[np.bool_]:
         """Whether triangle ``prim`` may hold part of ``texel``'s cell: always for texels
@@ -516,7 +801,30 @@ class _Geometry:
 
         Of the ``k`` nearest texel centres, the first whose atlas cell contains the point
         (one step of its local atlas Jacobian lands on itself) wins; else the cell the
-        nearest one steps into. Follows chart seams, where 3D neighbours are atlas strangers."""
+        nearest one steps into. Follows chart seams, where 3D neighbours are atlas strangers.
+
+        Nearly every point lies in the cell of its nearest texel, so the nearest one is
+        looked up first (Open3D's nearest-neighbour index, multi-threaded) and the ``k``
+        nearest only for the others (same result)."""
+        out = np.full(pts.shape[0], -1, dtype=np.int64)
+        dist = np.full(pts.shape[0], np.inf)
+        if pts.shape[0]:
+            nn, d2 = self.nns().knn_search(_tensor(pts), 1)
+            nn = nn.numpy().reshape(-1).astype(np.int64)
+            cell = self.atlas_cell(nn, pts)
+            own = cell == nn
+            out[own] = nn[own]
+            dist[own] = np.sqrt(d2.numpy().reshape(-1)[own].astype(np.float64))
+        rest = np.flatnonzero(out < 0)
+        if rest.size and min(k, self.n) > 1:
+            out[rest], dist[rest] = self._assign(pts[rest], k)
+        return np.maximum(out, 0), np.where(out >= 0, dist, np.inf)
+
+    def _assign(self, pts: F32, k: int) -> tuple[I64, NDArray[np.float64]]:
+        """``assign`` with the ``k`` nearest texels; −1 where none of them owns the point
+        (k = 1), else where the nearest one's step lands outside the atlas (k > 1)."""
+        if pts.shape[0] == 0:
+            return np.zeros(0, np.int64), np.zeros(0)
         dd, nn = self.tree().query(pts, k=min(k, self.n), workers=-1)
         dd, nn = dd.reshape(pts.shape[0], -1), np.asarray(nn, dtype=np.int64).reshape(pts.shape[0], -1)
         nn = np.minimum(nn, self.n - 1)  # missing neighbours come back as n
@@ -528,23 +836,22 @@ class _Geometry:
             own = todo & (cell == nn[:, j])
             out[own], dist[own] = cell[own], dd[own, j]
             todo &= ~own
-        first = self.atlas_cell(nn[:, 0], pts)
-        late = todo & (first >= 0)
-        out[late] = first[late]
-        dist[late] = np.linalg.norm(pts[late] - self.pos[first[late]], axis=1)
-        return np.maximum(out, 0), np.where(out >= 0, dist, np.inf)
+            if j == 0:
+                first = cell
+            if not todo.any():
+                break
+        if nn.shape[1] > 1:
+            late = todo & (first >= 0)
+            out[late] = first[late]
+            dist[late] = np.linalg.norm(pts[late] - self.pos[first[late]], axis=1)
+        return out, dist
 
     def atlas_cell(self, near: I64, pts: F32) -> I64:
         """The texel whose atlas cell holds each point, starting from a nearby texel and
         stepping by the local atlas Jacobian (−1 where that cell is not a texel)."""
-        inv = self.atlas_inv()
-        x = np.einsum("nij,nj->ni", inv[near], pts - self.pos[near])  # (Δcol, Δrow)
-        rc = self.ij[near] + np.rint(x[:, ::-1]).astype(np.int64)
-        h, w = self.index_image.shape
-        ok = (rc[:, 0] >= 0) & (rc[:, 0] < h) & (rc[:, 1] >= 0) & (rc[:, 1] < w)
-        out = np.full(near.shape[0], -1, dtype=np.int64)
-        out[ok] = self.index_image[rc[ok, 0], rc[ok, 1]]
-        return out
+        return _atlas_cell_kernel(np.ascontiguousarray(near, dtype=np.int64),
+                                  np.ascontiguousarray(pts, dtype=np.float32), self.pos,
+                                  self.atlas_inv(), self.ij, self.index_image)
 
     def atlas_inv(self) -> F32:
         """(T, 2, 3) pseudo-inverse of each texel's atlas Jacobian [∂p/∂col, ∂p/∂row]."""
@@ -572,8 +879,14 @@ class _Geometry:
             jc = deriv(0, 1, self.frames[:, 0] * s)
             jr = deriv(1, 0, -self.frames[:, 1] * s)  # rows run down the atlas (v up)
             jac = np.stack([jc, jr], axis=2)  # (T, 3, 2)
-            self._atlas_inv = np.linalg.pinv(jac).astype(np.float32)
+            self._atlas_inv = np.ascontiguousarray(np.linalg.pinv(jac), dtype=np.float32)
         return self._atlas_inv
+
+    def nns(self) -> o3d.core.nns.NearestNeighborSearch:
+        if self._nns is None:
+            self._nns = o3d.core.nns.NearestNeighborSearch(_tensor(self.pos))
+            self._nns.knn_index()
+        return self._nns
 
     def tree(self) -> cKDTree:
         if self._tree is None:
@@ -722,7 +1035,21 @@ def extract(capture: ResolvedCapture, texels: TexelMap, mesh_vertices: NDArray[n
                            holdout_images=holdout, options=opt.to_dict())
     writer = SampleStoreWriter(out, geo.n, holdout_images=holdout, chunk_texels=opt.chunk_texels,
                                chunk_samples=opt.chunk_samples)
-    t_pix = t_read = 0.0
+    t_pix = t_read = t_decode = 0.0
+    # images are read (decoded, merged to HDR) one shot ahead on a worker thread, in
+    # shot order, while the previous shot is extracted: at most two images in memory
+    reader = ThreadPoolExecutor(max_workers=1, thread_name_prefix="extract-read")
+
+    def read(shot: Shot) -> tuple[hdrmod.HdrImage | Exception, float]:
+        t0 = time.perf_counter()
+        try:
+            return source.read(shot), time.perf_counter() - t0
+        except (ImageReadError, OSError, ValueError) as exc:
+            return exc, time.perf_counter() - t0
+
+    ahead: Future[tuple[hdrmod.HdrImage | Exception, float]] | None = \
+        reader.submit(read, shots[0]) if shots else None
+    si = 0
     try:
         for b0 in range(0, len(shots), opt.batch_images):
             batch = shots[b0:b0 + opt.batch_images]
@@ -730,12 +1057,17 @@ def extract(capture: ResolvedCapture, texels: TexelMap, mesh_vertices: NDArray[n
                                                    ("texel", "image", "wi", "wo", "value", "weight")}
             for shot in batch:
                 t0 = time.perf_counter()
-                try:
-                    img: hdrmod.HdrImage | None = source.read(shot)
-                except (ImageReadError, OSError, ValueError) as exc:
-                    img = None
+                assert ahead is not None
+                got, dt = ahead.result()
+                si += 1
+                ahead = reader.submit(read, shots[si]) if si < len(shots) else None
+                t_decode += dt
+                img: hdrmod.HdrImage | None = None
+                if isinstance(got, Exception):
                     warnings.append(f"image {shot.id} ({shot.images[0].file}): cannot be read "
-                                    f"({exc}); its samples are masked")
+                                    f"({got}); its samples are masked")
+                else:
+                    img = got
                 t1 = time.perf_counter()
                 t_read += t1 - t0
                 g0 = geo.t_view + geo.t_light
@@ -756,7 +1088,10 @@ def extract(capture: ResolvedCapture, texels: TexelMap, mesh_vertices: NDArray[n
     except BaseException:
         writer.abort()
         raise
-    report.timings_s.update({"read_s": t_read, "view_geometry_s": geo.t_view,
+    finally:
+        reader.shutdown(wait=True, cancel_futures=True)
+    report.timings_s.update({"read_s": t_read, "read_decode_s": t_decode,
+                             "view_geometry_s": geo.t_view,
                              "shadow_s": geo.t_light, "pixels_s": t_pix,
                              "store_merge_s": time.perf_counter() - t_merge})
     report.hdr = ",".join(sorted(source.methods)) or "none"
@@ -804,14 +1139,8 @@ def _extract_shot(capture: ResolvedCapture, shot: Shot, img: hdrmod.HdrImage | N
     if n == 0:
         report.per_image.append({**entry, "samples": 0, "weighted": 0})
         return out
-    pos = vg.pos[sel]
-    fr = vg.frames[sel]
-    lp = np.asarray(light_pos, dtype=np.float32)
-    to_l = lp[None, :] - pos
-    d2 = np.einsum("ij,ij->i", to_l, to_l)
-    to_l /= np.sqrt(d2)[:, None]
-    wi = np.einsum("kij,kj->ki", fr, to_l).astype(np.float32)
-    wo = vg.wo[sel]
+    wi, d2 = _light_kernel(sel, vg.pos, vg.frames, np.asarray(light_pos, dtype=np.float32))
+    wo = np.take(vg.wo, sel, axis=0)
     weight = np.clip(wo[:, 2], 0.0, 1.0).astype(np.float32)
     grazing = (wi[:, 2] < opt.min_cos) | (wo[:, 2] < opt.min_cos)
     mixed = vg.mixed[sel]
@@ -843,40 +1172,15 @@ def _extract_shot(capture: ResolvedCapture, shot: Shot, img: hdrmod.HdrImage | N
                     all_ok = False
                 status = np.where(np.isfinite(gain).all(axis=2).reshape(-1), status,
                                   np.uint8(hdrmod.INVALID))
-            # sub-reads of the lit texels
-            all_single = vg.owner.shape[0] == vg.idx.shape[0]
-            if all_single:
-                taps, tw = vg.taps[sel], vg.tap_w[sel]
-            else:
-                keep = lit[vg.owner]
-                taps, tw = vg.taps[keep], vg.tap_w[keep]
-            sub = np.zeros((taps.shape[0], 3), np.float32)
-            sub_c = np.zeros(taps.shape[0], np.float32)
-            sub_s = np.zeros(taps.shape[0], np.uint8)
-            if all_ok:
-                sub_c[:] = 1.0
-            for j in range(4):
-                tj, wj = taps[:, j], tw[:, j]
-                if j and all_single is False and not wj.any():
-                    continue
-                sub += np.take(rad, tj, axis=0) * wj[:, None]
-                if conf is not None:
-                    sub_c += np.take(conf, tj) * wj
-                    sub_s = np.maximum(sub_s, np.where(wj > 0, np.take(status, tj),
-                                                       np.uint8(0)))
-            if all_single:
-                value, c_t, s_t = sub, sub_c, sub_s
-            else:
-                ns = vg.nsub[sel]
-                starts = np.concatenate([[0], np.cumsum(ns)[:-1]])
-                value = np.add.reduceat(sub, starts, axis=0) / ns[:, None].astype(np.float32)
-                c_t = np.add.reduceat(sub_c, starts) / ns.astype(np.float32)
-                s_t = np.maximum.reduceat(sub_s, starts)
+            # the mean of the sub-reads of the lit texels, its confidence and status
+            if conf is None:
+                conf = np.ones(1, np.float32)
             inten = np.where(intensity > 0, intensity, np.nan).astype(np.float32)
-            value = value * (d2[:, None] / inten[None, :])
-            bad_value = ~np.isfinite(value).all(axis=1)
-            s_t = np.where(bad_value & (s_t == 0), np.uint8(hdrmod.INVALID), s_t)
-            value[~np.isfinite(value)] = 0.0
+            value, c_t, s_t = _shot_kernel(
+                sel, vg.start, vg.taps, vg.tap_w, np.ascontiguousarray(rad, dtype=np.float32),
+                np.ascontiguousarray(conf, dtype=np.float32),
+                np.ascontiguousarray(status, dtype=np.uint8), not all_ok, d2, inten,
+                hdrmod.INVALID)
             weight *= np.clip(c_t, 0.0, 1.0)
             for name, code in (("saturated", hdrmod.SATURATED),
                                ("underexposed", hdrmod.UNDEREXPOSED),
@@ -930,14 +1234,8 @@ def _maybe_dense(capture: ResolvedCapture, shots: Sequence[Shot], store: SampleS
     lpos = np.stack([np.asarray(capture.lights[x].position) for x in light_ids]).astype(np.float32)
 
     def directions(lo: int, hi: int) -> tuple[F32, F32]:
-        p, fr = geo.pos[lo:hi], geo.frames[lo:hi]
-
-        def local(targets: F32) -> F32:
-            d = targets[:, None, :] - p[None, :, :]
-            d /= np.linalg.norm(d, axis=2, keepdims=True)
-            return np.einsum("kij,vkj->vki", fr, d).astype(np.float32)
-
-        return local(centres), local(lpos)
+        return (_local_dirs_kernel(centres, geo.pos, geo.frames, lo, hi),
+                _local_dirs_kernel(lpos, geo.pos, geo.frames, lo, hi))
 
     dense = write_dense(store, view_ids, light_ids, pair_of_image, directions,
                         chunk_texels=opt.chunk_texels)

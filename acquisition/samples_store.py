@@ -24,8 +24,9 @@ Writing streams (:class:`SampleStoreWriter`): each batch of images is sorted by 
 written as a *run* (``.npy`` columns in a scratch folder); :meth:`SampleStoreWriter.finish`
 plans texel-range chunks from the per-texel counts, and for each chunk reads that texel
 range from every run (binary search on the memory-mapped, sorted texel column), merges
-them (stable sort) and appends to the zarr arrays in whole zarr chunks. Peak memory is a
-batch or a chunk plus O(T), whatever the number of images.
+them (a stable counting sort by texel) and appends to the zarr arrays in whole zarr
+chunks; the next chunk is merged on a worker thread while the previous one is compressed
+and written. Peak memory is a batch or two chunks plus O(T), whatever the number of images.
 """
 
 from __future__ import annotations
@@ -34,10 +35,12 @@ import math
 import shutil
 import tempfile
 from collections.abc import Callable, Iterator, Mapping, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, NamedTuple
 
+import numba
 import numpy as np
 import zarr
 from numpy.typing import NDArray
@@ -52,6 +55,7 @@ COLUMNS: dict[str, tuple[Any, int]] = {  # name: (dtype, width; 0 = scalar)
     "holdout": (np.bool_, 0),
 }
 ANGLE_BINS = 16  # (θh, θd) coverage grid over [0, π/2]², uniform in angle
+_BITMAP_TEXELS = 1 << 16  # texels per (texel × bin) occupancy bitmap in the merge (16 MiB)
 
 
 class ChunkBounds(NamedTuple):
@@ -59,6 +63,32 @@ class ChunkBounds(NamedTuple):
     texel_hi: int
     sample_lo: int
     sample_hi: int
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _counting_order(keys: NDArray[np.int32], lo: int, n_keys: int
+                    ) -> NDArray[np.int64]:  # pragma: no cover - compiled
+    """The stable ascending order of ``keys`` (all in [lo, lo + n_keys)): a counting sort,
+    O(n + n_keys), the same permutation as ``np.argsort(keys, kind="stable")``."""
+    pos = np.zeros(n_keys + 1, np.int64)
+    for i in range(keys.shape[0]):
+        pos[keys[i] - lo + 1] += 1
+    for j in range(n_keys):
+        pos[j + 1] += pos[j]
+    out = np.empty(keys.shape[0], np.int64)
+    for i in range(keys.shape[0]):
+        j = keys[i] - lo
+        out[pos[j]] = i
+        pos[j] += 1
+    return out
+
+
+def _stable_order(keys: NDArray[np.integer], lo: int, hi: int) -> NDArray[np.int64]:
+    """``np.argsort(keys, kind="stable")`` for keys known to lie in [lo, hi)."""
+    k = np.ascontiguousarray(keys, dtype=np.int32)
+    if k.shape[0] == 0:
+        return np.zeros(0, np.int64)
+    return _counting_order(k, int(lo), int(hi - lo))
 
 
 def _compressors() -> Any:
@@ -174,18 +204,20 @@ class SampleStoreWriter:
         n = int(texel.shape[0])
         if n == 0:
             return
-        order = np.argsort(texel, kind="stable")
+        texel = np.asarray(texel)
+        if int(texel.min()) < 0 or int(texel.max()) >= self.n_texels:
+            raise ValueError("texel index out of range")
+        order = _stable_order(texel, 0, self.n_texels)
+
+        def take(a: NDArray[Any], dt: Any) -> NDArray[Any]:
+            return np.take(np.asarray(a, dtype=dt), order, axis=0)
+
         cols: dict[str, NDArray[Any]] = {
-            "texel": np.asarray(texel, dtype=np.int32)[order],
-            "image": np.asarray(image, dtype=np.int32)[order],
-            "wi": np.asarray(wi, dtype=np.float32)[order],
-            "wo": np.asarray(wo, dtype=np.float32)[order],
-            "value": np.asarray(value, dtype=np.float32)[order],
-            "weight": np.asarray(weight, dtype=np.float32)[order],
+            "texel": take(texel, np.int32), "image": take(image, np.int32),
+            "wi": take(wi, np.float32), "wo": take(wo, np.float32),
+            "value": take(value, np.float32), "weight": take(weight, np.float32),
         }
         cols["holdout"] = np.isin(cols["image"], self.holdout)
-        if cols["texel"][0] < 0 or cols["texel"][-1] >= self.n_texels:
-            raise ValueError("texel index out of range")
         self.counts += np.bincount(cols["texel"], minlength=self.n_texels)
         self.counts_weighted += np.bincount(cols["texel"][cols["weight"] > 0],
                                             minlength=self.n_texels)
@@ -232,7 +264,10 @@ class SampleStoreWriter:
         occupied = np.zeros(ANGLE_BINS * ANGLE_BINS, dtype=bool)
         texel_bins = np.zeros(self.n_texels, dtype=np.int32)
         n_weighted = 0
-        for ci, b in enumerate(chunks):
+
+        def prepare(b: ChunkBounds) -> tuple[dict[str, NDArray[Any]] | None, int]:
+            """Chunk ``b`` merged from the runs (sorted by texel, stably) and its
+            statistics; runs on a worker thread one chunk ahead of the zarr writes."""
             pieces: dict[str, list[NDArray[Any]]] = {k: [] for k in COLUMNS}
             for run in runs:
                 tx = run["texel"]
@@ -242,25 +277,45 @@ class SampleStoreWriter:
                     for k in COLUMNS:
                         pieces[k].append(np.asarray(run[k][a:z]))
             if not pieces["texel"]:
-                continue
+                return None, 0
             cols = {k: np.concatenate(v) for k, v in pieces.items()}
             del pieces
-            order = np.argsort(cols["texel"], kind="stable")
-            cols = {k: v[order] for k, v in cols.items()}
+            order = _stable_order(cols["texel"], b.texel_lo, b.texel_hi)
+            cols = {k: np.take(v, order, axis=0) for k, v in cols.items()}
             if cols["texel"].shape[0] != b.sample_hi - b.sample_lo:
                 raise RuntimeError("sample store merge lost samples (runs changed on disk?)")
-            good = cols["weight"] > 0
-            n_weighted += int(good.sum())
-            if good.any():
-                bins = _angle_bins(cols["wi"][good], cols["wo"][good])
-                occupied[np.unique(bins)] = True
-                key = np.unique((cols["texel"][good].astype(np.int64) - b.texel_lo)
-                                * (ANGLE_BINS * ANGLE_BINS) + bins)
-                per = np.bincount(key // (ANGLE_BINS * ANGLE_BINS), minlength=b.texel_hi - b.texel_lo)
-                texel_bins[b.texel_lo:b.texel_hi] = per
-            writer.append(cols)
-            if progress is not None:
-                progress((ci + 1) / len(chunks))
+            good = np.flatnonzero(cols["weight"] > 0)
+            if good.size:
+                # occupied (texel, bin) cells: a bitmap of the chunk's texels × bins
+                # (O(chunk_texels · bins) bytes) instead of sorting the keys
+                bins = _angle_bins(np.take(cols["wi"], good, axis=0),
+                                   np.take(cols["wo"], good, axis=0))
+                tg = np.take(cols["texel"], good)  # sorted
+                for lo in range(b.texel_lo, b.texel_hi, _BITMAP_TEXELS):
+                    hi = min(lo + _BITMAP_TEXELS, b.texel_hi)
+                    i0, i1 = np.searchsorted(tg, (lo, hi))
+                    if i1 > i0:
+                        cells = np.zeros((hi - lo, ANGLE_BINS * ANGLE_BINS), dtype=bool)
+                        cells[tg[i0:i1] - lo, bins[i0:i1]] = True
+                        occupied[:] |= cells.any(axis=0)
+                        texel_bins[lo:hi] = np.count_nonzero(cells, axis=1)
+                        del cells
+            return cols, int(good.size)
+
+        # one chunk is merged ahead (worker thread) while the previous one is compressed
+        # and written: at most two chunks in memory
+        with ThreadPoolExecutor(max_workers=1, thread_name_prefix="store-merge") as pool:
+            ahead = pool.submit(prepare, chunks[0]) if chunks else None
+            for ci in range(len(chunks)):
+                assert ahead is not None
+                cols, n_good = ahead.result()
+                ahead = pool.submit(prepare, chunks[ci + 1]) if ci + 1 < len(chunks) else None
+                n_weighted += n_good
+                if cols is not None:
+                    writer.append(cols)
+                del cols
+                if progress is not None:
+                    progress((ci + 1) / len(chunks))
         writer.close()
         seen = self.counts_weighted > 0
         stats = {
@@ -281,7 +336,7 @@ class SampleStoreWriter:
                 if seen.any() else 0.0,
             },
         }
-        del runs
+        runs.clear()  # release the memory maps
         root.attrs.update({
             "format": FORMAT, "n_texels": self.n_texels, "n_samples": n_total,
             "chunks": [list(c) for c in chunks], "holdout_images": self.holdout.tolist(),
@@ -481,12 +536,15 @@ def write_dense(store: SampleStore, view_ids: Sequence[str], light_ids: Sequence
         s, img = store._read(int(off[lo]), int(off[hi]), None)
         xb = np.zeros((nv, nl, hi - lo, 3), dtype=np.float32)
         mb = np.zeros((nv, nl, hi - lo), dtype=bool)
-        ok = (s.weight > 0) & (img < lut_v.shape[0] - 1)
-        vi, li = lut_v[img[ok]], lut_l[img[ok]]
-        good = (vi >= 0) & (li >= 0)
-        tt = s.texel[ok][good] - lo
-        xb[vi[good], li[good], tt] = s.value[ok][good]
-        mb[vi[good], li[good], tt] = True
+        ok = (s.weight > 0) & (img >= 0) & (img < lut_v.shape[0] - 1)
+        im = np.where(ok, img, lut_v.shape[0] - 1)  # the last entry of the luts is −1
+        vi, li = lut_v[im], lut_l[im]
+        sel = np.flatnonzero(ok & (vi >= 0) & (li >= 0))
+        # one flat index into (view, light, texel) per sample
+        flat = ((vi[sel] * nl + li[sel]) * (hi - lo)
+                + (np.take(s.texel, sel).astype(np.int64) - lo))
+        xb.reshape(-1, 3)[flat] = np.take(s.value, sel, axis=0)
+        mb.reshape(-1)[flat] = True
         x[:, :, lo:hi] = xb
         m[:, :, lo:hi] = mb
         wo_b, wi_b = directions(lo, hi)

@@ -2,6 +2,7 @@
 
     .venv/bin/python bench/extract.py                 # medium synthetic dome (576 images)
     .venv/bin/python bench/extract.py --size small    # quick run
+    .venv/bin/python bench/extract.py --size small --no-tracemalloc --profile 30  # cProfile top 30
 
 Renders the synthetic dome once into ``bench/out/extract-<size>/`` (git-ignored), builds the
 texel map from the ground truth UV charts at ``--texels`` (default: about one texel per
@@ -15,7 +16,10 @@ process's max RSS (Open3D's and zarr's native buffers are only in the latter).
 from __future__ import annotations
 
 import argparse
+import cProfile
 import json
+import os
+import pstats
 import resource
 import shutil
 import sys
@@ -41,6 +45,8 @@ def main() -> None:
     ap.add_argument("--batch", type=int, default=16, help="images per batch")
     ap.add_argument("--no-tracemalloc", action="store_true")
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--profile", type=int, default=0, metavar="N",
+                    help="run under cProfile and print the N costliest functions (tottime)")
     args = ap.parse_args()
     out = ROOT / "bench" / "out" / f"extract-{args.size}"
     manifest = out / "manifest.json"
@@ -62,9 +68,16 @@ def main() -> None:
     opts = ExtractOptions(batch_images=args.batch)
     if not args.no_tracemalloc:
         tracemalloc.start()
+    load0 = os.getloadavg()
+    prof = cProfile.Profile() if args.profile else None
+    if prof is not None:
+        prof.enable()
     t0 = time.perf_counter()
     rep = extract(capture, texels, gt.vertices, gt.triangles, lambda rel: out / rel, store, opts)
     wall = time.perf_counter() - t0
+    if prof is not None:
+        prof.disable()
+    load1 = os.getloadavg()
     peak = tracemalloc.get_traced_memory()[1] if not args.no_tracemalloc else 0
     if not args.no_tracemalloc:
         tracemalloc.stop()
@@ -81,7 +94,8 @@ def main() -> None:
         ("samples (visible & lit)", f"{rep.n_samples:,}"),
         ("samples with weight > 0", f"{rep.n_weighted:,}"),
         ("extraction phase s", f"{phase:.2f}"),
-        ("  read images s", f"{tm['read_s']:.2f}"),
+        ("  read images s (waiting; decoded one shot ahead on a worker thread)",
+         f"{tm['read_s']:.2f} (decode {tm.get('read_decode_s', tm['read_s']):.2f})"),
         ("  view geometry s (visibility, depth map, footprint)", f"{tm['view_geometry_s']:.2f}"),
         ("  shadows s", f"{tm['shadow_s']:.2f}"),
         ("  pixels + radiometry s", f"{tm['pixels_s']:.2f}"),
@@ -95,11 +109,15 @@ def main() -> None:
         ("peak traced memory MiB (tracemalloc)", f"{peak / 2**20:.0f}" if peak else "off"),
         ("max RSS MiB (process)", f"{rss:.0f}"),
         ("store on disk MiB", f"{sum(f.stat().st_size for f in store.rglob('*') if f.is_file()) / 2**20:.0f}"),
+        ("load average (1 min) before / after", f"{load0[0]:.2f} / {load1[0]:.2f} ({os.cpu_count()} cores)"),
     ]
     print(f"\nextract benchmark, {args.size} dome (texel map built in {t_texels:.1f} s)\n")
     print("| quantity | value |\n|---|---|")
     for k, v in rows:
         print(f"| {k} | {v} |")
+    if prof is not None:
+        print()
+        pstats.Stats(prof).sort_stats("tottime").print_stats(args.profile)
     if args.json:
         args.json.write_text(json.dumps({"rows": rows, "report": {
             k: v for k, v in rep.to_dict().items() if k != "per_image"}}, indent=1, default=str))
