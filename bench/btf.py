@@ -32,6 +32,30 @@ class BTF:
     wo: Array  # (V, 3)
     wi: Array  # (L, 3)
     material: NDArray[np.int64]  # (T,)
+    normal: Array  # (T, 3) per-texel mesostructure normals, in the plane's frame
+
+    def local_directions(self) -> tuple[Array, Array]:
+        """Per-texel local directions ``(wo (V, T, 3), wi (L, T, 3))``, normal → +z.
+
+        What a capture's ``DenseTensor.directions()`` gives; the generator's
+        BRDF is isotropic, so the tangent (the minimal rotation taking the
+        normal to +z) does not matter.
+        """
+        R = local_frames(self.normal)  # (T, 3, 3), rows: tangent, bitangent, normal
+        return np.einsum("tij,vj->vti", R, self.wo), np.einsum("tij,lj->lti", R, self.wi)
+
+
+def local_frames(normal: Array) -> Array:
+    """Rotations ``R[t]`` (T, 3, 3) with ``R[t] @ normal[t] = +z``: the minimal rotation (Rodrigues)."""
+    n = normal / np.linalg.norm(normal, axis=1, keepdims=True)
+    z = np.array([0.0, 0.0, 1.0])
+    axis = np.cross(n, z)  # (T, 3), |axis| = sin θ
+    c = n[:, 2]
+    K = np.zeros((len(n), 3, 3))
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -axis[:, 2], axis[:, 1], -axis[:, 0]
+    K -= K.transpose(0, 2, 1)
+    scale = 1.0 / np.maximum(1.0 + c, 1e-12)  # (1 − cos θ) / sin² θ
+    return np.eye(3)[None] + K + (K @ K) * scale[:, None, None]
 
 
 def hemisphere(n: int, theta_max_deg: float, offset: float) -> Array:
@@ -112,7 +136,7 @@ def make_btf(
         brdf = kd[m][None, None, None, :] / np.pi + spec[..., None] * tint[m]
         shade = (ni * vis_i[sel]).T[None, :, :] * vis_o[sel].T[:, None, :]
         X[:, :, sel, :] = brdf * shade[..., None]
-    return BTF(X=X, wo=wo, wi=wi, material=material)
+    return BTF(X=X, wo=wo, wi=wi, material=material, normal=n)
 
 
 SIZES = {

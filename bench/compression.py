@@ -203,7 +203,12 @@ def run_baselines(X: np.ndarray, ranks: list[int], R: int, n1: int, k1: int,
     return rows
 
 
-def run_completion(size: str, seed: int) -> list[tuple[str, str, float, float]]:
+#: ssf-complete's parameters, chosen on a tensor of generator seed 3 (components 2–6,
+#: lambda_angular 1e-3–1e-1, lambda_spatial 0–1e-1, knots 16–32 along θh)
+SSF_COMPLETE = {"components": 4, "lambda_angular": 1e-2, "lambda_spatial": 1e-2, "max_iter": 30}
+
+
+def run_completion(size: str, seed: int, only: list[str] | None = None) -> list[tuple[str, str, float, float]]:
     import tensorly as tl
     from tensorly.decomposition import parafac, tucker
 
@@ -214,6 +219,7 @@ def run_completion(size: str, seed: int) -> list[tuple[str, str, float, float]]:
     images = rng.random((V, L)) >= 0.6
     cos60 = np.cos(np.radians(60))
     grazing = (b.wo[:, 2] > cos60)[:, None] & (b.wi[:, 2] > cos60)[None, :]
+    wo_local, wi_local = b.local_directions()  # per-texel frames, as DenseTensor.directions()
     out = []
     ranks = [6, 6, 16, 3]
     for mask_name, pair in (("60% images", images), ("grazing>=60", grazing)):
@@ -230,6 +236,9 @@ def run_completion(size: str, seed: int) -> list[tuple[str, str, float, float]]:
             ("halfdiff", lambda M=M: make_model({"model": "halfdiff", "wo": b.wo.tolist(), "wi": b.wi.tolist(),
                                                   "rank": 12, "knots": [16, 10], "smoothness": 1e-3,
                                                   "n_iter": 40}).fit(X, M).decompress()),
+            # SSF parameters tuned on generator seed 3 (this table uses seed + 1 = 1)
+            ("ssf-complete", lambda M=M: make_model({"model": "ssf-complete", "wo": wo_local, "wi": wi_local,
+                                                      **SSF_COMPLETE}).fit(X, M).decompress()),
             ("tensorly masked tucker", lambda M=M: np.asarray(tl.tucker_to_tensor(
                 tucker(tl.tensor(X * M), rank=ranks, mask=tl.tensor(M.astype(float)), n_iter_max=40, init="random",
                        random_state=0)))),
@@ -238,6 +247,8 @@ def run_completion(size: str, seed: int) -> list[tuple[str, str, float, float]]:
                         random_state=0)))),
         ]
         for name, fn in cands:
+            if only and name not in only:
+                continue
             Y, t = timed(fn)
             out.append((mask_name, name, ser(Y[miss], X[miss]), t))
             print(f"  {mask_name:12s} {name:24s} SER(missing) {out[-1][2]:.3f}  {t:6.1f} s", flush=True)
@@ -251,7 +262,13 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-baselines", action="store_true")
     ap.add_argument("--skip-completion", action="store_true")
+    ap.add_argument("--completion-only", action="store_true", help="only the structured-mask completion")
+    ap.add_argument("--methods", nargs="*", help="completion methods to run (default: all)")
     args = ap.parse_args()
+    if args.completion_only:
+        print("### structured-mask completion (SER on the missing entries)\n")
+        run_completion(args.completion_size, args.seed, args.methods)
+        return
     b = make_btf(**SIZES[args.size], seed=args.seed)
     X = b.X
     print(f"BTF-like tensor {X.shape} ({X.size * 4 / 1e6:.1f} MB as float32), seed {args.seed}")
@@ -266,7 +283,7 @@ def main() -> None:
                   f"{r['fit']:.2f} | {r['full']:.3f} | {r['access'] * 1e6:.2f} |", flush=True)
     if not args.skip_completion:
         print("\n### structured-mask completion (SER on the missing entries)\n")
-        run_completion(args.completion_size, args.seed)
+        run_completion(args.completion_size, args.seed, args.methods)
 
 
 if __name__ == "__main__":

@@ -11,7 +11,7 @@ build a model from plain data::
 
 Names: ``pca``, ``tucker``, ``cp``, ``cta``, ``kcta``, ``std`` (compression,
 complete tensors); ``wcp``, ``wtucker``, ``halrtc``, ``em``, ``em-tucker``,
-``em-cp``, ``halfdiff`` (completion, accept ``mask``).
+``em-cp``, ``halfdiff``, ``ssf-complete`` (completion, accept ``mask``).
 """
 
 from __future__ import annotations
@@ -27,6 +27,7 @@ from .completion import EM, EMCP, EMTucker, HaLRTC, WeightedCP, WeightedTucker
 from .cp import CP
 from .pca import PCA
 from .sparse import STD
+from .ssfcomplete import SSFCompletion
 from .tucker import Tucker
 
 REGISTRY: dict[str, type[TensorModel]] = {
@@ -34,6 +35,7 @@ REGISTRY: dict[str, type[TensorModel]] = {
     for cls in (
         PCA, Tucker, CP, CTA, KCTA, STD,
         WeightedCP, WeightedTucker, HaLRTC, EM, EMTucker, EMCP, HalfDiffCompletion,
+        SSFCompletion,
     )
 }
 
@@ -71,6 +73,6 @@ from_arrays = load_model
 
 __all__ = [
     "CP", "CTA", "EM", "EMCP", "KCTA", "PCA", "REGISTRY", "STD", "EMTucker", "HaLRTC",
-    "HalfDiffCompletion", "NotFittedError", "TensorModel", "Tucker", "WeightedCP",
+    "HalfDiffCompletion", "NotFittedError", "SSFCompletion", "TensorModel", "Tucker", "WeightedCP",
     "WeightedTucker", "from_arrays", "load_model", "make_model", "model_spec",
 ]

@@ -96,7 +96,7 @@ class TensorModel:
         if M is not None and not self.handles_missing:
             raise ValueError(
                 f"model {self.name!r} fits complete tensors; use a completion model "
-                "(wcp, wtucker, halrtc, em-tucker, em-cp, halfdiff) for missing entries"
+                "(wcp, wtucker, halrtc, em-tucker, em-cp, halfdiff, ssf-complete) for missing entries"
             )
         if self.dtype not in STORAGE_DTYPES:
             raise ValueError(f"dtype must be one of {sorted(STORAGE_DTYPES)}, got {self.dtype!r}")

@@ -15,6 +15,10 @@ from ._synth import hemisphere, low_rank_tucker
 SHAPE = (6, 5, 10, 3)  # views, lights, texels, channels
 WO = hemisphere(SHAPE[0], 70.0, 0).tolist()
 WI = hemisphere(SHAPE[1], 70.0, 1).tolist()
+# per-texel local directions (V × T × 3, L × T × 3) for ssf-complete: jittered copies
+_jit = [np.asarray(w)[:, None, :] + 0.05 * np.random.default_rng(k).standard_normal((len(w), SHAPE[2], 3))
+        for k, w in ((4, WO), (5, WI))]
+WO_T, WI_T = ((w / np.linalg.norm(w, axis=2, keepdims=True)).tolist() for w in _jit)
 
 #: small, fast parameters for every registered model
 SMALL: dict[str, dict[str, Any]] = {
@@ -31,6 +35,7 @@ SMALL: dict[str, dict[str, Any]] = {
     "em-tucker": {"inner_params": {"ranks": [2, 2, 3, 2]}, "max_iter": 5},
     "em-cp": {"inner_params": {"rank": 3, "n_iter": 5}, "max_iter": 5},
     "halfdiff": {"wo": WO, "wi": WI, "rank": 3, "knots": [6, 5], "n_iter": 5},
+    "ssf-complete": {"wo": WO_T, "wi": WI_T, "components": 2, "knots": [6, 4, 4], "max_iter": 5},
 }
 
 
@@ -99,7 +104,7 @@ def test_float16_halves_the_float_bytes(name: str) -> None:
     assert d < 5e-3 * float(np.abs(m32.decompress()).max())
 
 
-@pytest.mark.parametrize("name", ["tucker", "cp", "wcp", "wtucker", "halrtc", "em-tucker", "cta", "kcta", "std", "halfdiff"])
+@pytest.mark.parametrize("name", ["tucker", "cp", "wcp", "wtucker", "halrtc", "em-tucker", "cta", "kcta", "std", "halfdiff", "ssf-complete"])
 def test_callback_can_stop(name: str) -> None:
     calls: list[tuple[int, dict[str, Any]]] = []
 
