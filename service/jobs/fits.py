@@ -151,9 +151,12 @@ def fit_tensor(ctx: JobContext, store: SampleStore, name: str, params: dict[str,
     hold = np.broadcast_to((dense.holdout_mask[:, :, None] & mask)[..., None], X.shape)
     train = np.broadcast_to(mask[..., None], X.shape) & ~hold
     spec: dict[str, Any] = {"model": name, **params}
-    if name == "halfdiff" and "wo" not in params:
-        wo, wi = dense.directions()
-        spec.update(wo=wo.mean(axis=1).tolist(), wi=wi.mean(axis=1).tolist())
+    if name in ("halfdiff", "ssf-complete") and "wo" not in params:
+        wo, wi = dense.directions()  # local directions of every (view|light, texel)
+        if name == "halfdiff":  # one frame for the whole sample
+            spec.update(wo=wo.mean(axis=1).tolist(), wi=wi.mean(axis=1).tolist())
+        else:  # each texel's own frame
+            spec.update(wo=wo, wi=wi)
     cls = REGISTRY[name]
     wrapped = not cls.handles_missing and not bool(train.all())
     if wrapped:  # a compression model on a tensor with gaps: EM fills them
@@ -177,8 +180,10 @@ def fit_tensor(ctx: JobContext, store: SampleStore, name: str, params: dict[str,
     seconds = time.perf_counter() - t0
     Xh = model.decompress()
     m3, h3 = train, hold
+    spec_out = {k: v for k, v in model_spec(model).items()
+                if not (k in ("wo", "wi") and name == "ssf-complete")}  # stored as arrays
     report = {
-        "model": name, "spec": model_spec(model), "em_wrapped": wrapped, "seconds": seconds,
+        "model": name, "spec": spec_out, "em_wrapped": wrapped, "seconds": seconds,
         "nbytes": int(model.nbytes), "shape": list(X.shape),
         "raw_bytes": int(X.size) * 4,
         "observed_fraction": float(mask.mean()),
@@ -188,7 +193,7 @@ def fit_tensor(ctx: JobContext, store: SampleStore, name: str, params: dict[str,
         "ratio": float(X.size * 4 / max(int(model.nbytes), 1)),
     }
     arrays, meta = split_model_arrays(model.to_arrays())
-    meta["spec"] = model_spec(model)
+    meta["spec"] = spec_out
     meta["views"], meta["lights"] = dense.view_ids, dense.light_ids
     return _publish(ctx, name, arrays, meta, report)
 

@@ -61,7 +61,7 @@ class FitRequest(BaseModel):
         "examples": [{"model": "ssf", "params": {"components": 4, "lambda_spatial": 1.0}},
                      {"model": "tucker", "params": {"ranks": [8, 8, 32, 3]}}]})
     model: str = Field(description="ssf, or a dense-tensor model: pca, tucker, cp, cta, kcta, "
-                       "std, wcp, wtucker, halrtc, em, em-tucker, em-cp, halfdiff")
+                       "std, wcp, wtucker, halrtc, em, em-tucker, em-cp, halfdiff, ssf-complete")
     params: dict[str, Any] = {}
 
 

@@ -52,11 +52,12 @@ def test_planar_capture_to_shared_materials(dep: Deployment, planar: Path) -> No
     embedded = dep  # the same on both deployments: SQLite + LocalCluster, PostgreSQL + dask workers
     fits = [{"model": "tucker", "params": {"ranks": [4, 6, 16, 3]}},   # compression
             {"model": "halrtc", "params": {"max_iter": 60}},              # completion
+            {"model": "ssf-complete", "params": {"components": 3, "max_iter": 10}},
             {"model": "ssf", "params": {"components": 3, "max_iter": 8}}]
     cap_id, jobs = ingest(embedded, planar, {"register": {"atlas_resolution": 64},
                                              "fits": fits})
     done = finish(embedded, jobs)
-    assert [j["kind"] for j in done] == ["validate", "register", "extract", "fit", "fit", "fit"]
+    assert [j["kind"] for j in done] == ["validate", "register", "extract"] + ["fit"] * 4
     with embedded.client() as c:
         rec = c.get(f"/v1/captures/{cap_id}/reconstruction").json()
         assert rec["summary"]["views"]["registered"] == 4 and rec["report"]["rig"] == "planar"
@@ -68,8 +69,8 @@ def test_planar_capture_to_shared_materials(dep: Deployment, planar: Path) -> No
         smp = c.get(f"/v1/captures/{cap_id}/samples").json()
         assert smp["summary"]["n_samples"] > 0 and smp["dense"] is not None
         mats = c.get("/v1/materials", params={"capture_id": cap_id}).json()
-        assert mats["total"] == 3
-        assert {m["model"] for m in mats["items"]} == {"tucker", "halrtc", "ssf"}
+        assert mats["total"] == 4
+        assert {m["model"] for m in mats["items"]} == {"tucker", "halrtc", "ssf-complete", "ssf"}
         for m in mats["items"]:
             print("planar", m["model"], json.dumps({k: m["report"].get(k) for k in
                                                    ("train", "heldout", "nbytes", "seconds")}))
