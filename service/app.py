@@ -11,7 +11,7 @@ from fastapi import FastAPI
 
 from service import __version__, errors
 from service.events import JobEvents
-from service.routes import captures, health, jobs, materials, pipeline, rigs, tokens
+from service.routes import captures, health, jobs, materials, pipeline, rigs, tokens, uploads
 from service.services import Services, render_job
 from service.settings import Settings, load_settings
 from storage import tokens as tokrepo
@@ -53,14 +53,16 @@ def create_app(settings: Settings | None = None, *, executor: bool = True) -> Fa
         openapi_tags=[
             {"name": "health", "description": "Is the service ready?"},
             {"name": "jobs", "description": "The durable job queue: state, progress, events."},
-            {"name": "captures", "description": "Manifests, resumable uploads (tus 1.0), archives, commit."},
+            {"name": "captures", "description": "Manifests, commit, listing and deletion."},
+            {"name": "uploads", "description": "Resumable uploads (tus 1.0 + checksum) and archives."},
             {"name": "rigs", "description": "Versioned rig calibrations."},
             {"name": "tokens", "description": "API tokens and their scopes."},
             {"name": "pipeline", "description": "Registration, samples and fits of a capture."},
             {"name": "materials", "description": "Fitted materials, their packages and share links."},
         ],
     )
-    routers = [health.router, jobs.router, captures.router, captures.schemas_router, rigs.router,
+    routers = [health.router, jobs.router, captures.router, uploads.router, captures.schemas_router,
+               rigs.router,
                rigs.schema_router, tokens.router, materials.router, materials.shared,
                pipeline.router, pipeline.artifacts]
     for r in routers:

@@ -10,7 +10,7 @@ from acquisition.manifest import parse_rig_calibration, rig_schema
 from service.auth import ReadToken, UploadToken
 from service.deps import ServicesDep
 from service.errors import ProblemError
-from service.routes.captures import PROBLEMS, read_limited, require_json
+from service.routes.common import PROBLEMS, read_limited, require_json
 from storage import captures as caprepo
 
 router = APIRouter(prefix="/v1/rigs", tags=["rigs"])
