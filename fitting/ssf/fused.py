@@ -26,8 +26,14 @@ reference counts when a kernel passes a local array to a helper inside the
 hot loop (``_tap`` returns scalars for that reason); a loop over indices that
 may be negative, or over a row of a 2-D slice, compiles to gathers (loops run
 from 0 over 1-D row slices); rows a multiple of 4 KiB apart share L1 sets
-(``ROW`` pads them). The sums use ``fastmath={"reassoc", "contract"}``
-(vectorised reductions, FMAs); the taps do not.
+(``ROW`` pads them); numba's default (Python) error model puts a
+zero-division check on every ``/``, which keeps a loop scalar:
+``direction_terms`` uses ``error_model="numpy"`` (IEEE inf/nan, same
+floats) and vectorises (≈ 1.6 against 8 ns/sample). The sums use
+``fastmath={"reassoc", "contract"}`` (vectorised reductions, FMAs); the taps
+do not. ``solve_texels`` is the spatial update's batched C × C solve
+(≈ 0.2 µs per texel against ≈ 1 µs in ``np.linalg.solve``'s per-matrix
+overhead).
 
 What differs from the numpy reference is floating-point summation order and
 rounding only (FMAs, vectorised partial sums): the angular Gram of an interval
@@ -97,45 +103,66 @@ def pack_factors(factors: tuple[F64, ...]) -> F64:
     return out
 
 
-@numba.njit(cache=True, fastmath=False, nogil=True)
+@numba.njit(cache=True, fastmath=False, nogil=True, inline="always", error_model="numpy")
+def _terms(
+    ix: float, iy: float, iz: float, ox: float, oy: float, oz: float, cst: FArr
+) -> tuple[float, float, float, float, float, float, float]:
+    """``direction_terms`` of one sample (scalars: inlined into both of its loops)."""
+    eps, flat_r, one, zero, m_one = cst[0], cst[1], cst[2], cst[3], cst[4]
+    hx = ix + ox
+    hy = iy + oy
+    hz = iz + oz
+    rxy2 = hx * hx + hy * hy
+    inv = one / np.sqrt(max(rxy2 + hz * hz, eps))
+    hx = hx * inv
+    hy = hy * inv
+    hz = hz * inv
+    r = np.sqrt(rxy2) * inv
+    flat = r < flat_r
+    cx = one if flat else hx / r
+    sy = zero if flat else hy / r
+    cos_d = ix * hx + iy * hy + iz * hz
+    return (
+        min(max(hz, m_one), one),
+        min(max(cos_d, m_one), one),
+        hz * (cx * ix + sy * iy) - r * iz,  # dx
+        cx * iy - sy * ix,  # dy
+        sy,
+        cx,
+        max(iz, zero),
+    )
+
+
+@numba.njit(cache=True, fastmath=False, nogil=True, error_model="numpy")
 def direction_terms(
     wi: FArr, wo: FArr, order: I64, start: int, stop: int, cst: FArr, out: FArr
 ) -> None:
     """``out[:, j]`` for sample ``order[start + j]`` (``start + j`` when ``order`` is empty).
 
     ``half_difference`` up to its ``arccos``/``arctan2`` calls, one sample at a
-    time, in the dtype of ``wi`` (``cst`` from ``scalars``).
+    time, in the dtype of ``wi`` (``cst`` from ``scalars``). Strict IEEE; the
+    direct case is a loop of its own over row slices, which LLVM vectorises
+    (branch-free body; a loop-invariant test inside it kept it scalar: 8 ns/sample).
     """
-    indirect = order.shape[0] > 0
-    eps, flat_r, one, zero, m_one = cst[0], cst[1], cst[2], cst[3], cst[4]
-    for j in range(stop - start):
-        s = order[start + j] if indirect else start + j
-        ix = wi[s, 0]
-        iy = wi[s, 1]
-        iz = wi[s, 2]
-        hx = ix + wo[s, 0]
-        hy = iy + wo[s, 1]
-        hz = iz + wo[s, 2]
-        rxy2 = hx * hx + hy * hy
-        inv = one / np.sqrt(max(rxy2 + hz * hz, eps))
-        hx = hx * inv
-        hy = hy * inv
-        hz = hz * inv
-        r = np.sqrt(rxy2) * inv
-        if r < flat_r:
-            cx = one
-            sy = zero
-        else:
-            cx = hx / r
-            sy = hy / r
-        cos_d = ix * hx + iy * hy + iz * hz
-        out[0, j] = min(max(hz, m_one), one)
-        out[1, j] = min(max(cos_d, m_one), one)
-        out[2, j] = hz * (cx * ix + sy * iy) - r * iz  # dx
-        out[3, j] = cx * iy - sy * ix  # dy
-        out[4, j] = sy
-        out[5, j] = cx
-        out[6, j] = max(iz, zero)
+    n = stop - start
+    o0 = out[0]
+    o1 = out[1]
+    o2 = out[2]
+    o3 = out[3]
+    o4 = out[4]
+    o5 = out[5]
+    o6 = out[6]
+    if order.shape[0] > 0:
+        for j in range(n):
+            s = order[start + j]
+            t = _terms(wi[s, 0], wi[s, 1], wi[s, 2], wo[s, 0], wo[s, 1], wo[s, 2], cst)
+            o0[j], o1[j], o2[j], o3[j], o4[j], o5[j], o6[j] = t
+    else:
+        a = wi.reshape(-1)[3 * start : 3 * stop]
+        b = wo.reshape(-1)[3 * start : 3 * stop]
+        for j in range(n):
+            t = _terms(a[3 * j], a[3 * j + 1], a[3 * j + 2], b[3 * j], b[3 * j + 1], b[3 * j + 2], cst)
+            o0[j], o1[j], o2[j], o3[j], o4[j], o5[j], o6[j] = t
 
 
 @numba.njit(cache=True, fastmath=False, nogil=True, inline="always")
@@ -448,7 +475,13 @@ def _interval_sums(rows: F64, b0: int, b1: int, c: int, acc_a: F64) -> None:
 
 @numba.njit(cache=True, fastmath=_FAST, nogil=True)
 def _segment_sums(rows: F64, b0: int, b1: int, c: int, gram: F64, rhs: F64) -> None:
-    """Samples ``b0 .. b1−1`` of ``rows`` (w, v, ·, ``Z = cos θi Φ``; one texel) into ``gram`` (C, C), ``rhs`` (C, 3)."""
+    """Samples ``b0 .. b1−1`` of ``rows`` (w, v, ·, ``Z = cos θi Φ``; one texel) into ``gram`` (C, C), ``rhs`` (C, 3).
+
+    Entries ``(i, k .. k + 3)`` of the upper triangle share a loop (then two,
+    then one for the rest of the row): ``w Z_i`` once and one load per entry,
+    where a loop per entry loaded ``w``, ``Z_i``, ``Z_k`` (the sums are
+    load-bound).
+    """
     n = b1 - b0
     w = rows[0, b0:b1]
     v0 = rows[1, b0:b1]
@@ -467,14 +500,53 @@ def _segment_sums(rows: F64, b0: int, b1: int, c: int, gram: F64, rhs: F64) -> N
         rhs[i, 0] += r0
         rhs[i, 1] += r1
         rhs[i, 2] += r2
-        for k in range(i, c):
-            zk = rows[8 + k, b0:b1]
-            h = 0.0
+        k = i
+        while c - k >= 4:
+            za = rows[8 + k, b0:b1]
+            zb = rows[9 + k, b0:b1]
+            zc = rows[10 + k, b0:b1]
+            zd = rows[11 + k, b0:b1]
+            ha = 0.0
+            hb = 0.0
+            hc = 0.0
+            hd = 0.0
             for p in range(n):
-                h += w[p] * zi[p] * zk[p]
-            gram[i, k] += h
-            if k != i:
-                gram[k, i] += h
+                wz = w[p] * zi[p]
+                ha += wz * za[p]
+                hb += wz * zb[p]
+                hc += wz * zc[p]
+                hd += wz * zd[p]
+            _gram_add(gram, i, k, ha)
+            _gram_add(gram, i, k + 1, hb)
+            _gram_add(gram, i, k + 2, hc)
+            _gram_add(gram, i, k + 3, hd)
+            k += 4
+        if c - k >= 2:
+            za = rows[8 + k, b0:b1]
+            zb = rows[9 + k, b0:b1]
+            ha = 0.0
+            hb = 0.0
+            for p in range(n):
+                wz = w[p] * zi[p]
+                ha += wz * za[p]
+                hb += wz * zb[p]
+            _gram_add(gram, i, k, ha)
+            _gram_add(gram, i, k + 1, hb)
+            k += 2
+        if k < c:
+            za = rows[8 + k, b0:b1]
+            ha = 0.0
+            for p in range(n):
+                ha += w[p] * zi[p] * za[p]
+            _gram_add(gram, i, k, ha)
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _gram_add(gram: F64, i: int, k: int, h: float) -> None:
+    """``gram[i, k] += h`` and its mirror ``gram[k, i]`` (k > i)."""
+    gram[i, k] += h
+    if k != i:
+        gram[k, i] += h
 
 
 @numba.njit(cache=True, fastmath=_FAST, nogil=True)
@@ -546,3 +618,57 @@ def spatial_accumulate(
             if bounds[g + 1] > p_hi:
                 break
             g += 1
+
+
+@numba.njit(cache=True, fastmath=False, nogil=True, error_model="numpy")
+def solve_texels(gram: F64, rhs: F64, ridge: float, rows: I64, out: F64) -> None:
+    """``kernels.solve_texels`` into ``out[rows[u]]`` (u = 0 .. U−1): ``(H_u + ε_u I) S = r_u``.
+
+    ``ε_u = ridge · trace(H_u) / C + 1e−30``; Gaussian elimination with
+    partial pivoting (LAPACK ``gesv``'s algorithm, unblocked: C is small),
+    strict IEEE. ``np.linalg.solve`` on a (U, C, C) stack costs ≈ 1 µs per
+    texel in per-matrix overhead; this is ≈ 0.2 µs.
+    """
+    u = gram.shape[0]
+    c = gram.shape[1]
+    nr = rhs.shape[2]
+    a = np.empty((c, c))
+    b = np.empty((c, nr))
+    for t in range(u):
+        tr = 0.0
+        for i in range(c):
+            tr += gram[t, i, i]
+        eps = ridge * tr / c + 1e-30
+        for i in range(c):
+            for k in range(c):
+                a[i, k] = gram[t, i, k]
+            a[i, i] += eps
+            for k in range(nr):
+                b[i, k] = rhs[t, i, k]
+        for j in range(c):
+            piv = j
+            big = abs(a[j, j])
+            for i in range(j + 1, c):
+                if abs(a[i, j]) > big:
+                    big = abs(a[i, j])
+                    piv = i
+            if piv != j:
+                for k in range(c):
+                    a[j, k], a[piv, k] = a[piv, k], a[j, k]
+                for k in range(nr):
+                    b[j, k], b[piv, k] = b[piv, k], b[j, k]
+            inv = 1.0 / a[j, j]
+            for i in range(j + 1, c):
+                f = a[i, j] * inv
+                a[i, j] = f
+                for k in range(j + 1, c):
+                    a[i, k] -= f * a[j, k]
+                for k in range(nr):
+                    b[i, k] -= f * b[j, k]
+        o = out[rows[t]]
+        for j in range(c - 1, -1, -1):
+            for k in range(nr):
+                x = b[j, k]
+                for i in range(j + 1, c):
+                    x -= a[j, i] * o[i, k]
+                o[j, k] = x / a[j, j]

@@ -570,7 +570,8 @@ def spatial_update_chunk(
 
     Valid when every sample of the texels in ``texel_range`` (default: the
     chunk's own range) is in this chunk. Texels of the range without samples
-    get zero coefficients, as in the gathered solve.
+    get zero coefficients, as in the gathered solve. The numba backend solves
+    with ``fused.solve_texels`` (same ridge, partial-pivoting elimination).
     """
     system = spatial_normal_equations(state, chunk, block_size=block_size)
     if texel_range is None:
@@ -579,5 +580,18 @@ def spatial_update_chunk(
     else:
         lo, hi = texel_range
     out = np.zeros((hi - lo, state.components, 3))
-    out[system.texels - lo] = solve_texels(system.gram, system.rhs, ridge)
+    if _backend == "numba" and system.texels.size:
+        assert _fused is not None
+        rows = (system.texels - lo).astype(np.int64)
+        u = rows.shape[0]
+        parts = max(1, min(_threads, u // 256))
+
+        def solve(p: int) -> None:  # disjoint texels per part
+            assert _fused is not None
+            a, b = p * u // parts, (p + 1) * u // parts
+            _fused.solve_texels(system.gram[a:b], system.rhs[a:b], float(ridge), rows[a:b], out)
+
+        _map_parts(solve, parts)
+    else:
+        out[system.texels - lo] = solve_texels(system.gram, system.rhs, ridge)
     return SpatialBlock(lo, out)

@@ -182,9 +182,39 @@ def test_uploaded_scan_is_aligned_to_the_sfm_points(known_dome: Path) -> None:
 
 
 @pytest.fixture(scope="module")
-def dome_sfm(sfm_dome: Path) -> Registration:
+def sfm_workdir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return tmp_path_factory.mktemp("sfm-work")
+
+
+@pytest.fixture(scope="module")
+def dome_sfm(sfm_dome: Path, sfm_workdir: Path) -> Registration:
     return register(load(sfm_dome / "manifest.json"), files_of(sfm_dome),
-                    RegistrationOptions(**FAST))
+                    RegistrationOptions(**FAST), workdir=sfm_workdir)
+
+
+def test_an_uploaded_colmap_model_replaces_sfm(dome_sfm: Registration, sfm_dome: Path,
+                                               sfm_workdir: Path) -> None:
+    """The model pycolmap wrote for the SfM run, uploaded with the capture, is used as is."""
+    import hashlib
+
+    from acquisition.manifest import parse_manifest, resolve
+
+    model_dir = next(p.parent for p in sfm_workdir.rglob("images.bin"))
+    manifest = json.loads((sfm_dome / "manifest.json").read_text())
+    extra = {}
+    for name in ("cameras.bin", "images.bin", "points3D.bin"):
+        rel, path = f"colmap/{name}", model_dir / name
+        extra[rel] = path
+        manifest["files"].append({"path": rel, "size": path.stat().st_size, "role": "colmap",
+                                  "sha256": hashlib.sha256(path.read_bytes()).hexdigest()})
+    manifest["colmap_sparse"] = sorted(extra)
+    parsed, problems = parse_manifest(manifest)
+    assert parsed is not None, problems
+    reg = register(resolve(parsed), files_of(sfm_dome, extra), RegistrationOptions(**FAST))
+    assert reg.report["poses"] == "colmap_model"
+    assert reg.report["views"]["registered"] == dome_sfm.report["views"]["registered"] == 24
+    gt = load_ground_truth(sfm_dome)
+    assert centre_errors(reg, gt).mean() / object_size(gt) < TINY_CENTRE_ERROR
 
 
 def test_sfm_dome_registers_all_views(dome_sfm: Registration, sfm_dome: Path) -> None:
