@@ -26,6 +26,11 @@ from storage.package import split_model_arrays, write_package
 
 SAMPLES = "samples.zarr"
 MAX_EVAL_SAMPLES = 500_000
+#: What a capture's ``ssf`` fit uses unless the request says otherwise. Captures see each
+#: texel from few directions, so the non-local spatial term and angular smoothness matter:
+#: on the tiny synthetic dome (7 samples/texel) they took the held-out SER from 0.38 to
+#: 0.15, on the planar one (22 samples/texel) from 0.24 to 0.17.
+SSF_JOB_DEFAULTS = {"components": 4, "lambda_spatial": 1.0, "lambda_angular": 0.1, "seed": 0}
 
 
 @dataclass(frozen=True)
@@ -91,7 +96,7 @@ def _mapper(ctx: JobContext, loader: StoreChunks, n_chunks: int) -> tuple[Any, A
 def fit_ssf(ctx: JobContext, store: SampleStore, params: dict[str, Any]) -> dict[str, Any]:
     from fitting.ssf import SSF
 
-    params = {"seed": 0, **params}
+    params = {**SSF_JOB_DEFAULTS, **params}
     try:
         model = SSF(**params)
     except TypeError as exc:

@@ -109,15 +109,15 @@ def c_pkg(dep: Deployment, material: str) -> bytes:
 
 def test_dome_with_known_poses_and_ssf(embedded: Deployment, tmp_path: Path) -> None:
     path = render_capture("dome", tmp_path, size="tiny", seed=5, geometry="rig")
-    ssf = {"components": 4, "lambda_spatial": 1.0, "lambda_angular": 0.1}
     cap_id, jobs = ingest(embedded, path, {"register": {"atlas_resolution": 128},
-                                           "fits": [{"model": "ssf", "params": ssf}]})
+                                           "fits": [{"model": "ssf"}]})  # the job's defaults
     done = finish(embedded, jobs)
     assert done[1]["result"]["poses"] == "known_poses"
     report = done[-1]["result"]
     print("dome ssf", json.dumps(report))
     # ~8 samples per texel on this tiny dome: the held-out images are the real test.
-    # Measured 0.15 (train 0.08); without the spatial and angular terms it is 0.38.
+    # Measured 0.15 (train 0.08) with the job's defaults (λ_s = 1, λ_a = 0.1); with the
+    # estimator's own defaults (λ_s = 0, λ_a = 1e-3) it is 0.38.
     assert report["heldout"]["ser"] < 0.25, report
     assert report["train"]["ser"] < 0.15, report
     with embedded.client() as c:
