@@ -42,6 +42,8 @@ class JobRunner:
             retry_backoff_s=settings.job_retry_backoff_s,
             job_modules=tuple(settings.extra_job_modules),
             colmap_threads=settings.colmap_threads,
+            ssf_backend=settings.ssf_backend,
+            ssf_threads=settings.ssf_threads,
         ).to_dict()
         self._inflight: dict[str, _InFlight] = {}
         self._stop = threading.Event()

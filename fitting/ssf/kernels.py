@@ -34,7 +34,7 @@ S_t S_tᵀ)`` (``H_t``, ``r_t``) as vectorised sums over its samples; nothing
 of size n × C. A chunk is split into a fixed number of parts run on ``set_threads`` worker threads (the kernels release the
 GIL), so results do not depend on the thread count; the backends agree up to
 summation order (~1e-15 relative). Select with ``set_backend`` /
-``use_backend`` or ``MATACQ_SSF_BACKEND``; the public signatures are the same.
+``use_backend``; the public signatures are the same.
 """
 
 from __future__ import annotations
@@ -64,7 +64,7 @@ DEFAULT_BLOCK = 32768
 DEFAULT_RIDGE = 1e-6
 
 BACKENDS = ("numba", "numpy")
-_backend = "numpy" if _fused is None or os.environ.get("MATACQ_SSF_BACKEND") == "numpy" else "numba"
+_backend = "numpy" if _fused is None else "numba"
 
 
 def get_backend() -> str:
@@ -77,9 +77,8 @@ def set_backend(name: str) -> str:
 
     ``"numpy"`` is the reference implementation (and the fallback without
     numba); ``"numba"`` (the default when numba imports) runs the fused
-    kernels of ``fused``. Results agree up to floating-point rounding. The
-    environment variable ``MATACQ_SSF_BACKEND`` sets the default, e.g. for
-    worker processes.
+    kernels of ``fused``. Results agree up to floating-point rounding. (The
+    service sets it on workers from ``MATACQ_SSF_BACKEND``.)
     """
     global _backend
     if name not in BACKENDS:
@@ -90,12 +89,13 @@ def set_backend(name: str) -> str:
     return previous
 
 
-_threads = max(1, int(os.environ.get("MATACQ_SSF_THREADS", os.cpu_count() or 1)))
+_threads = max(1, os.cpu_count() or 1)
 _pool: ThreadPoolExecutor | None = None
 
 
 def set_threads(n: int) -> int:
-    """Worker threads of one numba pass (default: the CPU count, or ``MATACQ_SSF_THREADS``).
+    """Worker threads of one numba pass (default: the CPU count; the service sets it from
+    ``MATACQ_SSF_THREADS``).
 
     A pass splits its chunk into a fixed number of parts (``fused.PARTS``),
     so the result does not depend on this. Returns the previous value.

@@ -31,6 +31,8 @@ class WorkerConfig:
     retry_backoff_s: float
     job_modules: tuple[str, ...] = ()
     colmap_threads: int = 2
+    ssf_backend: str = "numba"
+    ssf_threads: int = 0
 
     def to_dict(self) -> dict[str, Any]:
         return {**self.__dict__, "job_modules": list(self.job_modules)}

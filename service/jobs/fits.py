@@ -94,7 +94,15 @@ def _mapper(ctx: JobContext, loader: StoreChunks, n_chunks: int) -> tuple[Any, A
 
 
 def fit_ssf(ctx: JobContext, store: SampleStore, params: dict[str, Any]) -> dict[str, Any]:
-    from fitting.ssf import SSF
+    import os
+
+    from fitting.ssf import SSF, kernels
+
+    try:
+        kernels.set_backend(ctx.cfg.ssf_backend)
+    except RuntimeError:  # numba missing on this worker: the numpy reference still works
+        kernels.set_backend("numpy")
+    kernels.set_threads(ctx.cfg.ssf_threads or os.cpu_count() or 1)
 
     params = {**SSF_JOB_DEFAULTS, **params}
     try:
