@@ -42,7 +42,8 @@ def test_global_event_stream_sees_every_change(dep: Deployment) -> None:
     ids: list[str] = []
 
     def submit() -> None:
-        ids.append(dep.submit("test.sleep", params={"steps": 2, "delay": 0.1})["id"])
+        # long enough (≈ 1.2 s running) that the 0.25 s poll cannot coalesce "running" away
+        ids.append(dep.submit("test.sleep", params={"steps": 4, "delay": 0.3, "force": True})["id"])
 
     with dep.client() as c:
         events = sse_events(
