@@ -24,7 +24,7 @@ def dep(request: pytest.FixtureRequest) -> Deployment:
 
 
 def test_lifecycle_with_progress_over_sse(dep: Deployment) -> None:
-    job = dep.submit("test.sleep", params={"steps": 6, "delay": 0.25, "force": True})
+    job = dep.submit("test.sleep", params={"steps": 8, "delay": 0.25, "force": True})
     with dep.client() as c:
         events = sse_events(c, f"/v1/jobs/{job['id']}/events", lambda n, d: n == "end")
     names = [n for n, _ in events]
@@ -35,7 +35,7 @@ def test_lifecycle_with_progress_over_sse(dep: Deployment) -> None:
     inner = [p for p in progress if 0 < p < 1]
     assert len(set(inner)) >= 2 and inner == sorted(inner), progress
     final = dep.job(job["id"])
-    assert final["result"]["steps"] == 6 and final["attempts"] == 1
+    assert final["result"]["steps"] == 8 and final["attempts"] == 1
 
 
 def test_global_event_stream_sees_every_change(dep: Deployment) -> None:
