@@ -100,7 +100,20 @@ class Extraction:
             return
         with self.services.db.session() as s:
             row = caprepo.get_file(s, self.capture_id, f["id"])
-        dest = captures.part_path(self.services, row).with_suffix(".archive" + Path(name).suffix)
+        part = captures.part_path(self.services, row)
+        lock = captures.try_lock_part(part)  # the same lock a PATCH of this file takes
+        if lock is None:
+            self.problems.append({"file": name, "field": "archive", "reason":
+                                  "another upload of this file is in progress; entry skipped"})
+            return
+        try:
+            self._write(name, f, part, size, read)
+        finally:
+            lock.close()
+
+    def _write(self, name: str, f: dict[str, Any], part: Path, size: int,
+               read: Callable[[int], bytes]) -> None:
+        dest = part.with_suffix(".archive" + Path(name).suffix)
         h = hashlib.sha256()
         n = 0
         with open(dest, "wb") as out:

@@ -191,15 +191,25 @@ def keep_hasher(file_id: int, offset: int, h: Any) -> None:
         _hashers[file_id] = (offset, h)
 
 
-@contextlib.contextmanager
-def locked_part(path: Path) -> Iterator[Any]:
-    """Open (creating) a part file under an exclusive lock, or raise 409 if it is busy."""
+def try_lock_part(path: Path) -> Any | None:
+    """The part file opened (created if missing) under an exclusive lock, or None if
+    another upload of the same file (PATCH or archive, any process) holds it."""
     f = open(path, "r+b" if path.exists() else "w+b")
     try:
-        try:
-            fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            raise ProblemError(409, "another upload of this file is in progress") from None
+        fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        f.close()
+        return None
+    return f
+
+
+@contextlib.contextmanager
+def locked_part(path: Path) -> Iterator[Any]:
+    """Open a part file under an exclusive lock, or raise 409 if it is busy."""
+    f = try_lock_part(path)
+    if f is None:
+        raise ProblemError(409, "another upload of this file is in progress")
+    try:
         yield f
     finally:
         f.close()

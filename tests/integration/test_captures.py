@@ -418,3 +418,31 @@ def test_commit_options_are_checked(embedded: Deployment, tiny: tuple[Path, dict
         assert r.status_code == 422 and problems(r)[0][1] == "fits[0]"
         assert c.post(url, json={"bogus": 1}).status_code == 422
         assert c.get(f"/v1/captures/{cap['id']}").json()["state"] == "uploading"
+
+
+def test_archive_skips_a_file_that_a_patch_is_uploading(embedded: Deployment,
+                                                        tiny: tuple[Path, dict]) -> None:
+    """The archive takes the same per-file lock as PATCH, so two uploads never interleave."""
+    import fcntl
+
+    from storage.models import CaptureFile
+
+    root, manifest = tiny
+    names = [f["path"] for f in manifest["files"]]
+    with embedded.client() as c:
+        cap = create(c, manifest).json()
+        busy = cap["files"][0]
+        part = (Path(embedded.services.settings.upload_dir) / cap["id"] /
+                f"{busy['id']}{Path(busy['path']).suffix}")
+        part.parent.mkdir(parents=True, exist_ok=True)
+        with open(part, "w+b") as held:
+            fcntl.flock(held.fileno(), fcntl.LOCK_EX)  # a PATCH of this file is under way
+            r = c.post(f"/v1/captures/{cap['id']}/archive", content=_tar(root, names),
+                       headers={"content-type": "application/gzip"})
+        assert r.status_code == 200, r.text
+        body = r.json()
+        assert busy["path"] not in body["accepted"] and len(body["accepted"]) == len(names) - 1
+        assert {"file": busy["path"], "field": "archive", "reason":
+                "another upload of this file is in progress; entry skipped"} in body["problems"]
+        with embedded.services.db.session() as s:
+            assert s.get(CaptureFile, busy["id"]).state == "pending"
