@@ -82,7 +82,7 @@ class Services:
 
             with self.db.session() as s:
                 s.execute(text("SELECT 1"))
-            rev = migrate.current_revision(self.settings.db_url)
+            rev = migrate.current_revision(engine=self.db.engine)
             head = migrate.head_revision()
             ok = rev == head
             checks["database"] = {

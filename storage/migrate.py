@@ -8,6 +8,7 @@ from alembic import command
 from alembic.config import Config
 from alembic.runtime.migration import MigrationContext
 from alembic.script import ScriptDirectory
+from sqlalchemy import Engine
 
 from storage.db import make_engine
 
@@ -25,13 +26,16 @@ def upgrade(url: str, revision: str = "head") -> None:
     command.upgrade(alembic_config(url), revision)
 
 
-def current_revision(url: str) -> str | None:
-    engine = make_engine(url)
+def current_revision(url: str | None = None, *, engine: Engine | None = None) -> str | None:
+    """The schema revision, over ``engine`` if given (no new connection pool)."""
+    own = engine is None
+    eng = make_engine(url or "") if engine is None else engine
     try:
-        with engine.connect() as conn:
+        with eng.connect() as conn:
             return MigrationContext.configure(conn).get_current_revision()
     finally:
-        engine.dispose()
+        if own:
+            eng.dispose()
 
 
 def head_revision() -> str | None:

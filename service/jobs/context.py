@@ -177,6 +177,17 @@ class JobContext:
         out.sort(key=lambda d: d["created_at"])
         return out
 
+    def parent_artifacts(self, name: str, hint: str = "") -> dict[str, Any]:
+        """The outputs of the newest parent that produced ``name`` (a bad-input failure
+        naming it when none did)."""
+        from service.jobs import JobInputError
+
+        for parent in reversed(self.parent_outputs()):
+            if name in parent["artifacts"]:
+                return dict(parent["artifacts"])
+        raise JobInputError(hint or f"no parent job produced {name}: run this job after the one "
+                            "that does")
+
     # -- checkpoints -------------------------------------------------------------------
     def save_checkpoint(self, arrays: dict[str, np.ndarray]) -> None:
         buf = io.BytesIO()

@@ -65,11 +65,9 @@ def check_spec(model: str, params: dict[str, Any]) -> None:
 
 
 def samples_store(ctx: JobContext) -> SampleStore:
-    for parent in reversed(ctx.parent_outputs()):
-        art = parent["artifacts"].get(SAMPLES)
-        if art is not None:
-            return SampleStore.open(ctx.tree_path(art))
-    raise JobInputError("no sample store among this job's parents: fit after an extract job")
+    arts = ctx.parent_artifacts(SAMPLES, "no sample store among this job's parents: fit after "
+                                "an extract job")
+    return SampleStore.open(ctx.tree_path(arts[SAMPLES]))
 
 
 def _mapper(ctx: JobContext, loader: StoreChunks, n_chunks: int) -> tuple[Any, Any]:

@@ -44,13 +44,6 @@ def _progress(ctx: JobContext, lo: float, hi: float) -> Any:
     return report
 
 
-def _parent_artifacts(ctx: JobContext, name: str) -> dict[str, Any]:
-    for parent in reversed(ctx.parent_outputs()):
-        if name in parent["artifacts"]:
-            return dict(parent["artifacts"])
-    raise JobInputError(f"no parent job produced {name}: run this job after the one that does")
-
-
 @job_kind("register")
 def register_job(ctx: JobContext) -> dict[str, Any]:
     from acquisition.registration import (
@@ -105,7 +98,7 @@ def extract_job(ctx: JobContext) -> dict[str, Any]:
     from acquisition.texels import TexelMap
 
     _cap, capture, files = _resolved(ctx)
-    arts = _parent_artifacts(ctx, TEXELS)
+    arts = ctx.parent_artifacts(TEXELS)
     try:
         opts = ExtractOptions.from_params(ctx.params)
     except ValueError as exc:

@@ -26,8 +26,10 @@ artifacts = APIRouter(prefix="/v1/jobs", tags=["jobs"])
 
 def _latest(services: Services, capture_id: str, kind: str, *, states: tuple[str, ...]) -> Job | None:
     with services.db.session() as s:
-        if s.get(caprepo.Capture, capture_id) is None:
-            raise HTTPException(404, f"no capture {capture_id}")
+        try:
+            caprepo.get_capture(s, capture_id)
+        except caprepo.NotFound:
+            raise HTTPException(404, f"no capture {capture_id}") from None
         return s.scalar(select(Job).where(Job.capture_id == capture_id, Job.kind == kind,
                                           Job.state.in_(states))
                         .order_by(Job.created_at.desc()).limit(1))
