@@ -13,6 +13,7 @@ import hashlib
 import os
 import shutil
 import threading
+import time
 from collections.abc import Iterator
 from pathlib import Path, PurePosixPath
 from typing import Any
@@ -201,6 +202,26 @@ def try_lock_part(path: Path) -> Any | None:
         f.close()
         return None
     return f
+
+
+def settled_size(path: Path, wait_s: float = 2.0) -> int:
+    """The part file's size once no upload holds it (waits up to ``wait_s`` for a request
+    that is still writing, e.g. one whose client just dropped); 0 if there is none."""
+    try:
+        f = open(path, "rb")
+    except FileNotFoundError:
+        return 0
+    with f:
+        deadline = time.monotonic() + wait_s
+        while True:
+            try:
+                fcntl.flock(f.fileno(), fcntl.LOCK_SH | fcntl.LOCK_NB)
+                break
+            except BlockingIOError:
+                if time.monotonic() >= deadline:
+                    break  # still busy: report what is there; a PATCH will get 409
+                time.sleep(0.02)
+        return os.fstat(f.fileno()).st_size
 
 
 @contextlib.contextmanager

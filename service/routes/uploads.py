@@ -162,8 +162,8 @@ def tus_head(capture_id: str, file_id: int, services: ServicesDep, _: UploadToke
 
 
 def _offset(services: Services, row: CaptureFile) -> int:
-    p = captures.part_path(services, row)
-    return p.stat().st_size if p.exists() else 0
+    # settled: a PATCH whose client dropped may still be writing what it had received
+    return captures.settled_size(captures.part_path(services, row))
 
 
 def _parse_checksum(value: str | None) -> tuple[str, bytes] | None:
