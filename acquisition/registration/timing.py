@@ -1,4 +1,5 @@
-"""Per-stage wall-clock timings, and how much of it is spent inside pycolmap/Open3D calls."""
+"""Per-stage wall-clock timings, and how much of it is spent inside pycolmap/Open3D calls
+and inside matacq's own compiled kernels (the rest is Python glue)."""
 
 from __future__ import annotations
 
@@ -14,6 +15,7 @@ class Timer:
     def __init__(self) -> None:
         self.stages: dict[str, float] = {}
         self.library_s = 0.0
+        self.kernel_s = 0.0
         self._depth = 0
         self._start = time.perf_counter()
 
@@ -36,6 +38,16 @@ class Timer:
             if self._depth == 0:
                 self.library_s += time.perf_counter() - t0
 
+    @contextmanager
+    def kernel(self) -> Iterator[None]:
+        """Time in matacq's own compiled numeric kernels (the MVS sweep): not library time,
+        not glue either; reported on its own."""
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.kernel_s += time.perf_counter() - t0
+
     def total(self) -> float:
         return time.perf_counter() - self._start
 
@@ -43,5 +55,8 @@ class Timer:
         total = self.total()
         return {**{k: round(v, 4) for k, v in self.stages.items()},
                 "total": round(total, 4), "library": round(self.library_s, 4),
+                "kernels": round(self.kernel_s, 4),
                 "outside_library_fraction": round(1.0 - self.library_s / total, 4)
+                if total > 0 else 0.0,
+                "glue_fraction": round(1.0 - (self.library_s + self.kernel_s) / total, 4)
                 if total > 0 else 0.0}
