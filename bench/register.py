@@ -4,7 +4,8 @@
 
 Renders synthetic dome captures (approximate poses → the SfM path; 4 lights, tiny preset),
 runs :func:`acquisition.registration.register` with one thread, and prints the per-stage
-seconds and the share of wall time spent outside pycolmap and Open3D calls.
+seconds, the seconds in matacq's own MVS kernel, the share of wall time spent outside
+pycolmap and Open3D calls, and the share that is neither (Python/numpy glue).
 """
 
 from __future__ import annotations
@@ -42,13 +43,15 @@ def main() -> None:
                                                threads=args.threads))
             t = reg.report["timings_s"]
             rows.append((n, reg.report["views"]["registered"], t))
-    head = "| views | registered | " + " | ".join(STAGES) + " | total | outside libs |"
+    head = ("| views | registered | " + " | ".join(STAGES)
+            + " | total | of which MVS kernel | outside libs | glue |")
     print(head)
-    print("|" + "---|" * (len(STAGES) + 4))
+    print("|" + "---|" * (len(STAGES) + 6))
     for n, r, t in rows:
         cells = " | ".join(f"{t.get(s, 0.0):.2f}" for s in STAGES)
-        print(f"| {n} | {r} | {cells} | {t['total']:.2f} | "
-              f"{100 * t['outside_library_fraction']:.1f} % |")
+        print(f"| {n} | {r} | {cells} | {t['total']:.2f} | {t.get('kernels', 0.0):.2f} | "
+              f"{100 * t['outside_library_fraction']:.1f} % | "
+              f"{100 * t.get('glue_fraction', 0.0):.1f} % |")
 
 
 if __name__ == "__main__":

@@ -4,7 +4,8 @@ the plane of a planar rig; simplification, per-view coverage and data support.
 
 The visual hull is a signed-distance-like field on a voxel grid: per view, the silhouette's
 signed pixel distance (negative inside the mask) times depth / focal length; the hull field
-is the maximum over views. Its zero crossings along grid edges (sub-voxel, linear) with the
+is the maximum over views, or the second largest (``outvoted = 1``, the default) so that
+one view whose thresholded mask misses a dark part of the object cannot carve it away. Its zero crossings along grid edges (sub-voxel, linear) with the
 field's gradient as normals are meshed with Open3D's Poisson reconstruction. Where the SfM
 points lie inside the hull (concavities) the mesh is pulled onto them.
 """
@@ -122,9 +123,15 @@ def _signed_pixel_distance(mask: NDArray[np.bool_]) -> NDArray[np.float32]:
     return np.where(mask, -(inside - 0.5), outside - 0.5).astype(np.float32)
 
 
-def _hull_field(points: F64, cams: Sequence[Camera], sdfs: Sequence[NDArray[np.float32]]) -> F64:
-    field = np.full(points.shape[0], -np.inf)
+def _hull_field(points: F64, cams: Sequence[Camera], sdfs: Sequence[NDArray[np.float32]],
+                outvoted: int = 1) -> F64:
+    """Signed distance-like hull field (negative inside): per point the (``outvoted`` + 1)-th
+    largest of the views' silhouette distances, so that up to ``outvoted`` views whose mask
+    misses part of the object (a dark or shadowed region under the threshold) cannot carve
+    it away on their own. ``outvoted = 0`` is the classic intersection of all views."""
+    top = np.full((outvoted + 1, points.shape[0]), -np.inf)
     seen = np.zeros(points.shape[0], dtype=bool)
+    count = np.zeros(points.shape[0], dtype=np.int64)
     for cam, sd in zip(cams, sdfs, strict=True):
         uv, z = cam.project(points)
         inside = (z > 1e-6) & (uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0) & (
@@ -134,8 +141,14 @@ def _hull_field(points: F64, cams: Sequence[Camera], sdfs: Sequence[NDArray[np.f
             px = ndimage.map_coordinates(sd, [uv[inside, 1] - 0.5, uv[inside, 0] - 0.5],
                                          order=1, mode="nearest")
             d[inside] = px * z[inside] / cam.K[0, 0]
-        field = np.maximum(field, d)
+        for k in range(outvoted + 1):  # insert d into the sorted top list
+            hi = np.maximum(top[k], d)
+            d = np.minimum(top[k], d)
+            top[k] = hi
         seen |= inside
+        count += inside
+    # a point in few views' frames keeps the strict test (else the box's corners leak in)
+    field = np.where(count > 2 * outvoted + 1, top[-1], top[0])
     field[~seen] = np.inf
     return field
 
@@ -162,7 +175,7 @@ def object_box(model: SparseModel, cams: dict[str, Camera]) -> tuple[F64, F64]:
 
 
 def visual_hull(cams: dict[str, Camera], images: dict[str, ViewImage], box: tuple[F64, F64],
-                resolution: int) -> tuple[F64, F64, float, dict[str, Any]]:
+                resolution: int, outvoted: int = 1) -> tuple[F64, F64, float, dict[str, Any]]:
     """Hull surface samples (N,3), normals (N,3), the voxel size, and stats."""
     views = [v for v in cams if v in images]
     cam_list = [cams[v] for v in views]
@@ -176,14 +189,14 @@ def visual_hull(cams: dict[str, Camera], images: dict[str, ViewImage], box: tupl
     dims_c = np.maximum(2, np.ceil((hi - lo) / hc).astype(int) + 1)
     gc = np.stack(np.meshgrid(*[lo[k] + hc * np.arange(dims_c[k]) for k in range(3)],
                               indexing="ij"), axis=-1).reshape(-1, 3)
-    coarse = _hull_field(gc, cam_list, sdfs).reshape(tuple(dims_c))
+    coarse = _hull_field(gc, cam_list, sdfs, outvoted).reshape(tuple(dims_c))
     coarse = np.clip(coarse, -10 * hc, 10 * hc)
     fine_idx = np.stack(np.meshgrid(*[np.arange(dims[k]) * (h / hc) for k in range(3)],
                                     indexing="ij"), axis=0)
     field = ndimage.map_coordinates(coarse, fine_idx.reshape(3, -1), order=1, mode="nearest")
     band = np.abs(field) < 2.0 * hc
     pts = lo + h * np.stack(np.unravel_index(np.flatnonzero(band), tuple(dims)), axis=1)
-    field[band] = np.clip(_hull_field(pts, cam_list, sdfs), -10 * hc, 10 * hc)
+    field[band] = np.clip(_hull_field(pts, cam_list, sdfs, outvoted), -10 * hc, 10 * hc)
     field = field.reshape(tuple(dims))
     # an outside layer on the box faces closes the surface where the hull is unbounded
     field = np.pad(field, 1, mode="constant", constant_values=hc)
@@ -214,11 +227,11 @@ def visual_hull(cams: dict[str, Camera], images: dict[str, ViewImage], box: tupl
 
 
 def rim_samples(cams: dict[str, Camera], images: dict[str, ViewImage], model: SparseModel,
-                resolution: int, rim_px: float = 1.0) -> F64:
+                resolution: int, rim_px: float = 1.0, outvoted: int = 1) -> F64:
     """Visual-hull surface samples that lie on a silhouette rim of some view (data, not
     interpolation): they project within ``rim_px`` of a mask contour."""
     box = object_box(model, cams)
-    p, n, _, _ = visual_hull(cams, images, box, resolution)
+    p, n, _, _ = visual_hull(cams, images, box, resolution, outvoted)
     lo, hi = box
     inner = np.all((p > lo) & (p < hi), axis=1)
     p, n = p[inner], n[inner]
@@ -303,9 +316,10 @@ def refine_with_points(mesh: Mesh, points: F64, radius: float, max_inward: float
 
 
 def hull_mesh(cams: dict[str, Camera], images: dict[str, ViewImage], model: SparseModel,
-              resolution: int, depth: int, threads: int, timer: Timer) -> tuple[Mesh, dict[str, Any]]:
+              resolution: int, depth: int, threads: int, timer: Timer,
+              outvoted: int = 1) -> tuple[Mesh, dict[str, Any]]:
     box = object_box(model, cams)
-    p, n, h, stats = visual_hull(cams, images, box, resolution)
+    p, n, h, stats = visual_hull(cams, images, box, resolution, outvoted)
     if p.shape[0] < 100:
         raise RegistrationError(
             "the object's silhouettes do not intersect: check that the background is dark "
@@ -579,18 +593,24 @@ def visible_triangles(mesh: Mesh, cams: dict[str, Camera]) -> NDArray[np.bool_]:
 
 def supported_fraction(mesh: Mesh, cams: dict[str, Camera], images: dict[str, ViewImage],
                        points: F64, radius: float, rim_px: float = 1.5,
-                       use_rims: bool = True) -> dict[str, float]:
+                       use_rims: bool = True, stereo: F64 | None = None,
+                       stereo_radius: float = 0.0) -> dict[str, float]:
     """Area fractions of the mesh supported by data: near an SfM point (within ``radius``),
-    or on a silhouette rim (projects within ``rim_px`` of a mask contour in a view that sees
-    it) — and the union."""
+    on a silhouette rim (projects within ``rim_px`` of a mask contour in a view that sees
+    it), near a multi-view stereo point (within ``stereo_radius``) — and the union."""
     near, rim = support_masks(mesh, cams, images, points, radius, rim_px, use_rims)
+    mvs = np.zeros_like(near)
+    if stereo is not None and stereo.shape[0]:
+        d, _ = cKDTree(stereo).query(mesh.vertices[mesh.triangles].mean(axis=1))
+        mvs = d <= stereo_radius
     area = mesh.triangle_areas
     total = float(area.sum())
     if total <= 0:
-        return {"points": 0.0, "silhouettes": 0.0, "total": 0.0}
+        return {"points": 0.0, "silhouettes": 0.0, "stereo": 0.0, "total": 0.0}
     return {"points": float(area[near].sum() / total),
             "silhouettes": float(area[rim].sum() / total),
-            "total": float(area[near | rim].sum() / total)}
+            "stereo": float(area[mvs].sum() / total),
+            "total": float(area[near | rim | mvs].sum() / total)}
 
 
 def support_masks(mesh: Mesh, cams: dict[str, Camera], images: dict[str, ViewImage],

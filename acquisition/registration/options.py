@@ -34,8 +34,17 @@ class RegistrationOptions:
     #: Object masks: threshold of the dark background, or supplied mask files (role ``mask``,
     #: named after the view id); ``auto`` uses files when the capture has them.
     masks: MaskMode = "auto"
-    #: Mask threshold, as a fraction of the registration image's 99.5th-percentile luminance.
-    mask_threshold: float = 0.02
+    #: Mask threshold, as a fraction of the registration image's 99.5th-percentile luminance
+    #: (the percentile sits on highlights, so dark diffuse parts need a low threshold).
+    mask_threshold: float = 0.01
+    #: Views whose silhouette may miss a part of the object without carving it from the hull.
+    hull_outvoted: int = 1
+    #: Multi-view stereo inside the visual hull (plane sweep, NCC), fused with the hull.
+    mvs: bool = True
+    #: Mean NCC an MVS depth needs to count.
+    mvs_min_ncc: float = 0.6
+    #: MVS rays: every ``mvs_stride``-th pixel (0: about 64 rays across the image).
+    mvs_stride: int = 0
     #: Poisson octree depth and the density quantile trimmed away.
     poisson_depth: int = 8
     poisson_density_quantile: float = 0.05
@@ -114,6 +123,12 @@ class RegistrationOptions:
             bad.append("min_views must be ≥ 2")
         if not 4 <= self.poisson_depth <= 12:
             bad.append("poisson_depth must be in [4, 12]")
+        if not 0 <= self.hull_outvoted <= 3:
+            bad.append("hull_outvoted must be in [0, 3]")
+        if not -1.0 < self.mvs_min_ncc < 1.0:
+            bad.append("mvs_min_ncc must be in (-1, 1)")
+        if self.mvs_stride < 0:
+            bad.append("mvs_stride must be ≥ 0")
         if bad:
             raise RegistrationError("invalid registration parameters: " + "; ".join(bad),
                                     reason="bad_params", stage="options")

@@ -24,6 +24,7 @@ from acquisition.registration import geometry as geo
 from acquisition.registration.atlas import atlas_coverage, texel_map, uv_atlas
 from acquisition.registration.errors import RegistrationError
 from acquisition.registration.images import FileMap, ViewImage, load_view_images
+from acquisition.registration.mvs import MvsOptions, hull_mvs_mesh
 from acquisition.registration.options import RegistrationOptions
 from acquisition.registration.sfm import (
     SparseModel,
@@ -38,6 +39,8 @@ from acquisition.texels import TexelMap
 F64 = NDArray[np.float64]
 Progress = Callable[[float, str], None]
 REPORT_FORMAT = "matacq.registration/1"
+#: A surface point within this fraction of the object size of an MVS point is supported.
+STEREO_SUPPORT = 0.01
 
 
 @dataclass
@@ -177,6 +180,7 @@ def _register(capture: ResolvedCapture, files: FileMap, opts: RegistrationOption
             "plane" if capture.kind == "planar" else "hull")
     geometry_info: dict[str, Any] = {"method": mode}
     pts = geo.good_points(model)
+    stereo: NDArray[np.float64] | None = None
     with timer.stage("meshing"):
         if mode == "scan":
             if capture.geometry is None:
@@ -187,7 +191,9 @@ def _register(capture: ResolvedCapture, files: FileMap, opts: RegistrationOption
             if capture.geometry.frame == "rig":
                 geometry_info["frame"] = "rig (declared)"
             else:
-                rims = geo.rim_samples(cams, images, model, opts.hull_resolution)
+                # rim samples touch every view's silhouette: the strict hull (an outvoted
+                # hull's rims can lie off the object where a mask runs wide)
+                rims = geo.rim_samples(cams, images, model, opts.hull_resolution, outvoted=0)
                 with timer.lib():
                     rig_from_scan, info = geo.align_scan(scan, pts, opts.seed, opts.threads,
                                                          hull_points=rims)
@@ -201,9 +207,16 @@ def _register(capture: ResolvedCapture, files: FileMap, opts: RegistrationOption
                         o3d.core.Tensor(pts.astype(np.float32))).numpy())
                 geometry_info["points_to_scan_m"] = {"mean": float(d.mean()),
                                                      "median": float(np.median(d))}
+        elif mode == "hull" and opts.mvs:
+            mesh, stereo, info = hull_mvs_mesh(
+                cams, images, model, opts.hull_resolution, opts.poisson_depth, opts.threads,
+                timer, MvsOptions(stride=opts.mvs_stride, min_ncc=opts.mvs_min_ncc,
+                                  threads=opts.threads), opts.hull_outvoted)
+            geometry_info.update(info)
         elif mode == "hull":
             mesh, info = geo.hull_mesh(cams, images, model, opts.hull_resolution,
-                                       opts.poisson_depth, opts.threads, timer)
+                                       opts.poisson_depth, opts.threads, timer,
+                                       opts.hull_outvoted)
             geometry_info.update(info)
         elif mode == "poisson":
             with timer.lib():
@@ -242,10 +255,12 @@ def _register(capture: ResolvedCapture, files: FileMap, opts: RegistrationOption
         with timer.lib():
             coverage = geo.view_coverage(mesh, cams)
             support = geo.supported_fraction(mesh, cams, images, pts, opts.support_radius * size,
-                                             use_rims=mode in ("hull", "plane"))
+                                             use_rims=mode in ("hull", "plane"),
+                                             stereo=stereo,
+                                             stereo_radius=STEREO_SUPPORT * size)
     if mode in ("hull", "poisson") and support["total"] < 0.8:
         warnings.append(f"only {support['total']:.0%} of the surface is supported by data "
-                        "(SfM points or silhouettes); the rest is interpolated")
+                        "(SfM points, stereo or silhouettes); the rest is interpolated")
     unseen = [v for v, c in coverage.items() if c == 0.0]
     if unseen:
         warnings.append(f"views that see none of the mesh: {unseen[:8]}")

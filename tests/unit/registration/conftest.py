@@ -31,13 +31,15 @@ def known_dome(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 @pytest.fixture(scope="session")
 def sfm_dome(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """24 views with approximate poses (0.5° / 3 mm), 8 lights: the SfM path."""
+    """24 views of 512 px with approximate poses (0.5° / 3 mm), 8 lights: the SfM path.
+    (At 256 px SfM's camera centres are off by ~0.8 % of the object size after the best
+    Sim3: too close to the issue's 1 % to test it; 512 px gives ~0.2 %.)"""
     return render_capture("dome", tmp_path_factory.mktemp("sfm_dome"), size="tiny", seed=0,
-                          n_views=24, n_lights=8, poses="approximate").parent
+                          n_views=24, n_lights=8, poses="approximate", image_size=512).parent
 
 
 @pytest.fixture(scope="session")
 def sfm_coaxial(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """8 coaxial views, poses unknown, a baseline scale reference."""
+    """8 coaxial views of 512 px, poses unknown, a baseline scale reference."""
     return render_capture("coaxial", tmp_path_factory.mktemp("sfm_coaxial"), size="tiny",
-                          seed=0, poses="unknown").parent
+                          seed=0, poses="unknown", image_size=512).parent

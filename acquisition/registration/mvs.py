@@ -1,0 +1,472 @@
+"""Multi-view stereo on the CPU: plane-sweep depth maps bounded by the visual hull, fused
+with the hull by free-space carving.
+
+A visual hull is an outer bound of the object: right on the silhouette rims, too far out
+in concavities and, with a dome's wedge of views, on the faces the cameras look at. Each
+registered view becomes a reference once: rays through a grid of its mask pixels (every
+``stride``-th pixel) are swept in depth from where they enter the hull to where they leave
+it (at most ``max_depth_range`` of the object size further), and at each depth a 7×7
+fronto-parallel patch of the reference image is compared with its projection into the
+nearest neighbouring views by normalised cross-correlation (NCC, blind to gain and offset,
+so the dome's view-dependent shading and a coaxial light that moves with the camera do
+not matter). A coarse sweep (two pixel footprints a step) is followed by a fine one around
+its best depth (a quarter of a step, parabolic peak).
+
+A depth is kept when its mean NCC is at least ``min_ncc`` and at least one neighbour's
+depth map agrees with it (within ``consistency`` footprints), which drops specular
+highlights and repeated texture. The kept points (normals from their neighbourhoods,
+oriented toward their reference camera) replace the hull where the cameras saw the
+surface: a hull sample is carved away when some view's depth map sees a surface behind
+it (it lies in observed free space). Poisson reconstruction of the MVS points plus the
+hull samples that survive gives one closed surface: measured where seen, bounded by the
+silhouettes where not.
+"""
+
+from __future__ import annotations
+
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from typing import Any
+
+import cv2
+import numba
+import numpy as np
+import open3d as o3d
+from numpy.typing import NDArray
+from scipy import ndimage
+from scipy.spatial import cKDTree
+
+from acquisition.registration.errors import RegistrationError
+from acquisition.registration.geometry import (
+    Camera,
+    Mesh,
+    good_points,
+    object_box,
+    poisson,
+    refine_with_points,
+    visual_hull,
+)
+from acquisition.registration.images import ViewImage
+from acquisition.registration.sfm import SparseModel
+from acquisition.registration.timing import Timer
+
+F64 = NDArray[np.float64]
+
+PATCH_HALF = 3  # 7×7 patches
+NEIGHBOURS = 4
+MIN_BASELINE_DEG, MAX_BASELINE_DEG = 5.0, 45.0
+#: Coarse depth step in pixel footprints (about a pixel of disparity at 18° baselines).
+COARSE_STEP = 3.0
+
+
+@dataclass(frozen=True)
+class MvsOptions:
+    #: Sweep every ``stride``-th pixel of each view's mask (0: about 64 rays across).
+    stride: int = 0
+    #: Depth range past the hull entry, as a fraction of the object size.
+    max_depth_range: float = 0.12
+    #: Mean NCC a depth needs to count.
+    min_ncc: float = 0.6
+    #: Depth agreement with a neighbour's depth map, in pixel footprints.
+    consistency: float = 3.0
+    #: Threads of the sweep.
+    threads: int = 1
+
+
+@dataclass
+class DepthMap:
+    view: str
+    rows: NDArray[np.int64]  # (N,) pixel rows of the kept rays
+    cols: NDArray[np.int64]
+    depth: F64  # (N,) camera z (m)
+    score: F64  # (N,) mean NCC
+    points: F64  # (N,3) rig frame
+    footprint: F64  # (N,) metres per pixel at that depth
+    stride: int
+
+
+# ============================================================================ kernel
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _project(x: float, y: float, z: float, r: F64, t: F64, k: F64, d: F64
+             ) -> tuple[float, float, bool]:
+    """World point → pixel (COLMAP convention), OpenCV model (k1, k2, p1, p2, k3..k6)."""
+    xc = r[0, 0] * x + r[0, 1] * y + r[0, 2] * z + t[0]
+    yc = r[1, 0] * x + r[1, 1] * y + r[1, 2] * z + t[1]
+    zc = r[2, 0] * x + r[2, 1] * y + r[2, 2] * z + t[2]
+    if zc <= 1e-9:
+        return 0.0, 0.0, False
+    a = xc / zc
+    b = yc / zc
+    r2 = a * a + b * b
+    radial = (1.0 + r2 * (d[0] + r2 * (d[1] + r2 * d[4]))) / (
+        1.0 + r2 * (d[5] + r2 * (d[6] + r2 * d[7])))
+    ad = a * radial + 2.0 * d[2] * a * b + d[3] * (r2 + 2.0 * a * a)
+    bd = b * radial + d[2] * (r2 + 2.0 * b * b) + 2.0 * d[3] * a * b
+    return k[0] * ad + k[2], k[1] * bd + k[3], True
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _bilinear(img: NDArray[np.float32], h: int, w: int, u: float, v: float) -> float:
+    fx = u - 0.5
+    fy = v - 0.5
+    if fx < 0.0 or fy < 0.0 or fx > w - 1.001 or fy > h - 1.001:
+        return np.nan
+    ix = int(fx)
+    iy = int(fy)
+    ax = fx - ix
+    ay = fy - iy
+    top = img[iy, ix] * (1.0 - ax) + img[iy, ix + 1] * ax
+    bot = img[iy + 1, ix] * (1.0 - ax) + img[iy + 1, ix + 1] * ax
+    return top * (1.0 - ay) + bot * ay
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _score(z: float, centre: F64, dirs: F64, fac: F64, qs: NDArray[np.int64], ref: F64,
+           ref_norm: float, nbrs: NDArray[np.int64], rot: F64, trans: F64, kmat: F64,
+           dist: F64, images: NDArray[np.float32], sizes: NDArray[np.int64], buf: F64) -> float:
+    """Mean NCC over neighbours of the patch pixels ``qs`` at camera depth ``z`` of the
+    patch centre; pixel ``q`` lies at depth ``z · fac[q]`` (its plane's slant). ``ref``:
+    the reference values of ``qs``, mean-free. NaN: no valid neighbour."""
+    npatch = qs.shape[0]
+    total = 0.0
+    count = 0
+    for kk in range(nbrs.shape[0]):
+        c = nbrs[kk]
+        if c < 0:
+            continue
+        hc, wc = sizes[c, 0], sizes[c, 1]
+        ok = True
+        m = 0.0
+        for j in range(npatch):
+            q = qs[j]
+            zq = z * fac[q]
+            u, v, good = _project(centre[0] + zq * dirs[q, 0], centre[1] + zq * dirs[q, 1],
+                                  centre[2] + zq * dirs[q, 2], rot[c], trans[c], kmat[c],
+                                  dist[c])
+            val = _bilinear(images[c], hc, wc, u, v) if good else np.nan
+            if np.isnan(val):
+                ok = False
+                break
+            buf[j] = val
+            m += val
+        if not ok:
+            continue
+        m /= npatch
+        var = 0.0
+        cov = 0.0
+        for j in range(npatch):
+            e = buf[j] - m
+            var += e * e
+            cov += e * ref[j]
+        if var <= 1e-8 * npatch:
+            continue
+        total += cov / (ref_norm * np.sqrt(var))
+        count += 1
+    return total / count if count > 0 else np.nan
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _centred(ref: F64, qs: NDArray[np.int64]) -> tuple[F64, float]:
+    r = np.empty(qs.shape[0])
+    for j in range(qs.shape[0]):
+        r[j] = ref[qs[j]]
+    r -= r.mean()
+    return r, float(np.sqrt(np.sum(r * r)))
+
+
+@numba.njit(cache=True, nogil=True)
+def sweep(centre: F64, dirs: F64, fac: F64, ref: F64, z_lo: F64, z_hi: F64, dz: F64,
+          coarse: NDArray[np.int64], nbrs: NDArray[np.int64], rot: F64, trans: F64, kmat: F64,
+          dist: F64, images: NDArray[np.float32], sizes: NDArray[np.int64]
+          ) -> tuple[F64, F64]:
+    """Best camera depth and its mean NCC per ray (N,). ``dirs`` (N,P,3): world directions
+    of the patch's pixels scaled to unit camera z; ``fac`` (N,H,P): per slant hypothesis the
+    depth of each patch pixel relative to the centre's; ``ref`` (N,P): reference values.
+    The coarse sweep (steps ``dz``) scores the patch pixels ``coarse`` only; the fine one
+    (quarter steps around the coarse best, parabolic peak) the whole patch."""
+    n, npatch = ref.shape
+    nh = fac.shape[1]
+    full = np.arange(npatch)
+    best_z = np.full(n, np.nan)
+    best_s = np.full(n, np.nan)
+    for i in range(n):
+        rc, rcn = _centred(ref[i], coarse)
+        rf, rfn = _centred(ref[i], full)
+        if rfn <= 1e-4 * np.sqrt(npatch) or rcn <= 1e-6 or not (z_hi[i] > z_lo[i]):
+            continue
+        buf = np.empty(npatch)
+        nsteps = int((z_hi[i] - z_lo[i]) / dz[i]) + 1
+        bs = -np.inf
+        bk = -1
+        bh = 0
+        for k in range(nsteps):
+            for hh in range(nh):
+                s = _score(z_lo[i] + k * dz[i], centre, dirs[i], fac[i, hh], coarse, rc, rcn,
+                           nbrs, rot, trans, kmat, dist, images, sizes, buf)
+                if s > bs:
+                    bs = s
+                    bk = k
+                    bh = hh
+        if bk < 0:
+            continue
+        z0 = z_lo[i] + bk * dz[i]
+        fine = dz[i] / 4.0
+        sc = np.empty(9)
+        for k in range(9):
+            s = _score(z0 + (k - 4) * fine, centre, dirs[i], fac[i, bh], full, rf, rfn, nbrs,
+                       rot, trans, kmat, dist, images, sizes, buf)
+            sc[k] = s if not np.isnan(s) else -np.inf
+        kb = int(np.argmax(sc))
+        zb = z0 + (kb - 4) * fine
+        if 0 < kb < 8 and np.isfinite(sc[kb - 1]) and np.isfinite(sc[kb + 1]):
+            den = sc[kb - 1] - 2.0 * sc[kb] + sc[kb + 1]
+            if den < -1e-12:
+                zb += fine * min(0.5, max(-0.5, 0.5 * (sc[kb - 1] - sc[kb + 1]) / den))
+        best_z[i] = zb
+        best_s[i] = sc[kb]
+    return best_z, best_s
+
+
+# ============================================================================ driver
+
+
+def _sweep_threads(threads: int, centre: F64, dirs: F64, fac: F64, ref: F64, z_lo: F64,
+                   z_hi: F64, dz: F64, *rest: Any) -> tuple[F64, F64]:
+    """:func:`sweep` over ray chunks on ``threads`` threads (the kernel releases the GIL;
+    rays are independent, so the result does not depend on the thread count)."""
+    n = ref.shape[0]
+    if threads <= 1 or n < 256:
+        return sweep(centre, dirs, fac, ref, z_lo, z_hi, dz, *rest)  # type: ignore[no-any-return]
+    bounds = np.linspace(0, n, threads + 1).astype(int)
+    with ThreadPoolExecutor(threads) as pool:
+        parts = list(pool.map(lambda ab: sweep(centre, dirs[ab[0]:ab[1]], fac[ab[0]:ab[1]],
+                                               ref[ab[0]:ab[1]], z_lo[ab[0]:ab[1]],
+                                               z_hi[ab[0]:ab[1]], dz[ab[0]:ab[1]], *rest),
+                              zip(bounds[:-1], bounds[1:], strict=True)))
+    return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
+
+
+def _neighbours(cams: list[Camera], centre: F64) -> list[NDArray[np.int64]]:
+    """Per view, up to NEIGHBOURS other views whose directions to the object centre are
+    MIN..MAX_BASELINE_DEG apart from its own, nearest first (−1 pads)."""
+    d = np.array([c.centre - centre for c in cams])
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    ang = np.degrees(np.arccos(np.clip(d @ d.T, -1.0, 1.0)))
+    out = []
+    for i in range(len(cams)):
+        ok = (ang[i] >= MIN_BASELINE_DEG) & (ang[i] <= MAX_BASELINE_DEG)
+        ok[i] = False
+        idx = np.flatnonzero(ok)
+        idx = idx[np.argsort(ang[i, idx])][:NEIGHBOURS]
+        out.append(np.concatenate([idx, -np.ones(NEIGHBOURS - len(idx), dtype=np.int64)]))
+    return out
+
+
+def _normalised(cam: Camera, uv: F64) -> F64:
+    """Pixels (COLMAP convention) → normalised camera coordinates (undistorted)."""
+    k_cv = cam.K.copy()
+    k_cv[:2, 2] -= 0.5
+    pts = (uv - 0.5).reshape(-1, 1, 2).astype(np.float64)
+    if np.any(cam.distortion):
+        und = cv2.undistortPointsIter(pts, k_cv, np.asarray(cam.distortion, np.float64), None,
+                                      None, (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS,
+                                             30, 1e-10))
+        return und.reshape(-1, 2)
+    xy = (pts.reshape(-1, 2) - k_cv[:2, 2]) / np.array([k_cv[0, 0], k_cv[1, 1]])
+    return xy
+
+
+def depth_maps(hull: Mesh, cams: dict[str, Camera], images: dict[str, ViewImage], size: float,
+               opts: MvsOptions) -> tuple[list[DepthMap], dict[str, Any]]:
+    views = [v for v in cams if v in images]
+    cl = [cams[v] for v in views]
+    grey = [ndimage.gaussian_filter(images[v].grey.astype(np.float32), 0.8) for v in views]
+    hmax = max(g.shape[0] for g in grey)
+    wmax = max(g.shape[1] for g in grey)
+    stack = np.zeros((len(views), hmax, wmax), dtype=np.float32)
+    sizes = np.zeros((len(views), 2), dtype=np.int64)
+    for i, g in enumerate(grey):
+        stack[i, :g.shape[0], :g.shape[1]] = g
+        sizes[i] = g.shape
+    rot = np.ascontiguousarray(np.stack([c.cam_from_world[:, :3] for c in cl]), np.float64)
+    trans = np.ascontiguousarray(np.stack([c.cam_from_world[:, 3] for c in cl]), np.float64)
+    kmat = np.array([[c.K[0, 0], c.K[1, 1], c.K[0, 2], c.K[1, 2]] for c in cl])
+    dist = np.zeros((len(views), 8))
+    for i, c in enumerate(cl):
+        d = np.asarray(c.distortion, dtype=np.float64).ravel()[:8]
+        dist[i, :d.size] = d
+    nbrs = _neighbours(cl, hull.vertices.mean(axis=0))
+    scene = hull.scene()
+    off = np.arange(-PATCH_HALF, PATCH_HALF + 1, dtype=np.float64)
+    du, dv = np.meshgrid(off, off)
+    patch = np.stack([du.ravel(), dv.ravel()], axis=1)  # (P,2) pixel offsets
+    coarse = np.flatnonzero((du.ravel() % 2 == 1) & (dv.ravel() % 2 == 1)).astype(np.int64)
+    maps: list[DepthMap] = []
+    rays_total = 0
+    for i, (view, cam) in enumerate(zip(views, cl, strict=True)):
+        stride = opts.stride or max(1, round(max(cam.width, cam.height) / 64))
+        mask = ndimage.binary_erosion(images[view].mask, iterations=PATCH_HALF)
+        rr, cc = np.nonzero(mask)
+        keep = (rr % stride == 0) & (cc % stride == 0)
+        rr, cc = rr[keep], cc[keep]
+        if rr.size == 0 or np.all(nbrs[i] < 0):
+            continue
+        uv = np.stack([cc + 0.5, rr + 0.5], axis=1)
+        xy = _normalised(cam, (uv[:, None, :] + patch[None, :, :]).reshape(-1, 2))
+        r_wc = cam.cam_from_world[:, :3].T  # world from camera rotation
+        dirs = (np.concatenate([xy, np.ones((xy.shape[0], 1))], axis=1) @ r_wc.T).reshape(
+            len(rr), -1, 3)
+        centre_dir = dirs[:, PATCH_HALF * (2 * PATCH_HALF + 1) + PATCH_HALF]
+        unit = centre_dir / np.linalg.norm(centre_dir, axis=1, keepdims=True)
+        o = np.broadcast_to(cam.centre, unit.shape)
+        hit = scene.cast_rays(o3d.core.Tensor(np.concatenate([o, unit], 1).astype(
+            np.float32)))["t_hit"].numpy().astype(np.float64)
+        sel = np.isfinite(hit)  # rays that enter the hull
+        rr, cc, dirs, centre_dir, unit, hit = (a[sel] for a in (rr, cc, dirs, centre_dir, unit,
+                                                                hit))
+        o = o[sel]
+        # where the ray leaves the hull: cast again from just inside the entry point
+        start = o + (hit[:, None] + 1e-4 * size) * unit
+        hit2 = scene.cast_rays(o3d.core.Tensor(np.concatenate([start, unit], 1).astype(
+            np.float32)))["t_hit"].numpy().astype(np.float64)
+        exit_t = np.where(np.isfinite(hit2), hit + 1e-4 * size + hit2, hit + size)
+        scale = np.linalg.norm(centre_dir, axis=1)  # ray length per unit camera z
+        fx = cam.K[0, 0]
+        z_in = hit / scale
+        foot = z_in / fx
+        z_lo = z_in - 2.0 * foot
+        z_hi = np.minimum(exit_t / scale, z_in + opts.max_depth_range * size / scale)
+        ref = ndimage.map_coordinates(
+            grey[i], [rr[:, None] + patch[None, :, 1], cc[:, None] + patch[None, :, 0]],
+            order=1, mode="nearest").reshape(len(rr), -1).astype(np.float64)
+        # one slant hypothesis, fronto-parallel (the kernel takes several: tilted planes
+        # through the hull's normal gained 0.15 mm median accuracy for 3× the time)
+        fac = np.ones((len(rr), 1, dirs.shape[1]))
+        z, s = _sweep_threads(
+            opts.threads, cam.centre.astype(np.float64), np.ascontiguousarray(dirs), fac,
+            np.ascontiguousarray(ref), z_lo, z_hi, COARSE_STEP * foot, coarse, nbrs[i], rot,
+            trans, kmat, dist, stack, sizes)
+        rays_total += len(rr)
+        good = np.isfinite(z) & (s >= opts.min_ncc)
+        pts = cam.centre + z[good, None] * centre_dir[good]
+        maps.append(DepthMap(view, rr[good], cc[good], z[good], s[good], pts, z[good] / fx,
+                             stride))
+    return maps, {"rays": rays_total, "views": len(maps)}
+
+
+def _lookup(dm: DepthMap, cam: Camera, x: F64) -> F64:
+    """The depth map's depth at the projection of ``x`` (NaN where it has none) and the
+    point's own depth in that camera, as (N,2)."""
+    uv, z = cam.project(x)
+    r = np.floor(uv[:, 1] / dm.stride + 0.5).astype(np.int64) * dm.stride
+    c = np.floor(uv[:, 0] / dm.stride + 0.5).astype(np.int64) * dm.stride
+    grid = np.full((cam.height // dm.stride + 2, cam.width // dm.stride + 2), np.nan)
+    grid[dm.rows // dm.stride, dm.cols // dm.stride] = dm.depth
+    ok = (r >= 0) & (c >= 0) & (r < cam.height) & (c < cam.width) & (z > 0)
+    out = np.full(len(x), np.nan)
+    out[ok] = grid[r[ok] // dm.stride, c[ok] // dm.stride]
+    return np.stack([out, z], axis=1)
+
+
+def fuse(maps: list[DepthMap], cams: dict[str, Camera], opts: MvsOptions
+         ) -> tuple[F64, F64, F64]:
+    """Consistent MVS points (N,3), their scores and footprints: each point agrees with the
+    depth map of at least one other view that sees it."""
+    by_view = {m.view: m for m in maps}
+    pts, scores, feet = [], [], []
+    for m in maps:
+        agree = np.zeros(len(m.depth), dtype=bool)
+        for other in maps:
+            if other.view == m.view:
+                continue
+            zz = _lookup(other, cams[other.view], m.points)
+            tol = opts.consistency * m.footprint * zz[:, 1] / np.maximum(m.depth, 1e-12)
+            agree |= np.abs(zz[:, 0] - zz[:, 1]) <= tol
+        pts.append(m.points[agree])
+        scores.append(m.score[agree])
+        feet.append(m.footprint[agree])
+    del by_view
+    if not pts:
+        return np.zeros((0, 3)), np.zeros(0), np.zeros(0)
+    return np.concatenate(pts), np.concatenate(scores), np.concatenate(feet)
+
+
+def carve(samples: F64, maps: list[DepthMap], cams: dict[str, Camera], margin: F64 | float
+          ) -> NDArray[np.bool_]:
+    """True for hull samples in observed free space: some depth map sees a surface behind
+    them (deeper by more than ``margin`` metres)."""
+    carved = np.zeros(samples.shape[0], dtype=bool)
+    for m in maps:
+        zz = _lookup(m, cams[m.view], samples)
+        carved |= np.isfinite(zz[:, 0]) & (zz[:, 1] < zz[:, 0] - margin)
+    return carved
+
+
+def oriented_normals(points: F64, toward: F64, k: int = 16) -> F64:
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(k))
+    n = np.asarray(pcd.normals).copy()
+    flip = np.sum(n * (toward - points), axis=1) < 0
+    n[flip] *= -1
+    return n
+
+
+def mvs_points(hull: Mesh, cams: dict[str, Camera], images: dict[str, ViewImage], size: float,
+               opts: MvsOptions) -> tuple[F64, F64, list[DepthMap], dict[str, Any]]:
+    """MVS points and normals (outward) in the rig frame, the depth maps and stats."""
+    maps, stats = depth_maps(hull, cams, images, size, opts)
+    pts, _, _ = fuse(maps, cams, opts)
+    if pts.shape[0] == 0:
+        return pts, pts.copy(), maps, {**stats, "points": 0}
+    # orient toward the camera the point came from: approximate by the nearest camera
+    centres = np.array([c.centre for c in cams.values()])
+    _, near = cKDTree(centres).query(pts)
+    nrm = oriented_normals(pts, centres[near])
+    stats.update({"points": int(pts.shape[0]),
+                  "candidates": int(sum(len(m.depth) for m in maps))})
+    return pts, nrm, maps, stats
+
+
+def hull_mvs_mesh(cams: dict[str, Camera], images: dict[str, ViewImage], model: SparseModel,
+                  resolution: int, depth: int, threads: int, timer: Timer,
+                  opts: MvsOptions, outvoted: int = 1) -> tuple[Mesh, F64, dict[str, Any]]:
+    """Visual hull, MVS inside it, hull carved where the views saw free space, one Poisson
+    surface of both, pulled onto the SfM points. Returns the mesh, the MVS points (the
+    data that supports it) and stats."""
+    t0 = time.perf_counter()
+    box = object_box(model, cams)
+    p, n, h, stats = visual_hull(cams, images, box, resolution, outvoted)
+    if p.shape[0] < 100:
+        raise RegistrationError(
+            "the object's silhouettes do not intersect: check that the background is dark "
+            "(or supply masks) and that the object is inside every view",
+            reason="geometry_failed", stage="meshing")
+    t1 = time.perf_counter()
+    with timer.lib():
+        hull = poisson(p, n, depth, threads)
+    lo, hi = box
+    size = float(np.max(hi - lo)) / 1.5
+    t2 = time.perf_counter()
+    with timer.kernel():
+        pts, nrm, maps, mstats = mvs_points(hull, cams, images, size, opts)
+    t3 = time.perf_counter()
+    carved = carve(p, maps, cams, margin=2.0 * h) if maps else np.zeros(len(p), dtype=bool)
+    allp = np.concatenate([pts, p[~carved]])
+    alln = np.concatenate([nrm, n[~carved]])
+    t4 = time.perf_counter()
+    with timer.lib():
+        mesh = poisson(allp, alln, depth, threads)
+    t5 = time.perf_counter()
+    sfm = good_points(model)
+    mesh, moved = refine_with_points(mesh, sfm, radius=0.03 * size, max_inward=0.1 * size,
+                                     max_outward=1.0 * h)
+    stats.update({"mvs": {**mstats, "hull_samples_carved": int(carved.sum()),
+                          "hull_samples_kept": int((~carved).sum())},
+                  "refined_vertices": moved, "sfm_points_used": int(sfm.shape[0]),
+                  "timings_s": {"hull": t1 - t0, "hull_poisson": t2 - t1, "mvs": t3 - t2,
+                                "carve": t4 - t3, "poisson": t5 - t4,
+                                "sfm_refine": time.perf_counter() - t5}})
+    return mesh, pts, stats
