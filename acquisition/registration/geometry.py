@@ -315,9 +315,11 @@ def refine_with_points(mesh: Mesh, points: F64, radius: float, max_inward: float
     return Mesh.from_legacy(legacy), int(np.count_nonzero(move))
 
 
-def hull_mesh(cams: dict[str, Camera], images: dict[str, ViewImage], model: SparseModel,
-              resolution: int, depth: int, threads: int, timer: Timer,
-              outvoted: int = 1) -> tuple[Mesh, dict[str, Any]]:
+def hull_samples(cams: dict[str, Camera], images: dict[str, ViewImage], model: SparseModel,
+                 resolution: int, outvoted: int
+                 ) -> tuple[tuple[F64, F64], F64, F64, float, dict[str, Any]]:
+    """The object's box and its visual hull's samples, normals, voxel size and stats; fails
+    with a reason when the silhouettes do not intersect."""
     box = object_box(model, cams)
     p, n, h, stats = visual_hull(cams, images, box, resolution, outvoted)
     if p.shape[0] < 100:
@@ -325,6 +327,13 @@ def hull_mesh(cams: dict[str, Camera], images: dict[str, ViewImage], model: Spar
             "the object's silhouettes do not intersect: check that the background is dark "
             "(or supply masks) and that the object is inside every view",
             reason="geometry_failed", stage="meshing")
+    return box, p, n, h, stats
+
+
+def hull_mesh(cams: dict[str, Camera], images: dict[str, ViewImage], model: SparseModel,
+              resolution: int, depth: int, threads: int, timer: Timer,
+              outvoted: int = 1) -> tuple[Mesh, dict[str, Any]]:
+    box, p, n, h, stats = hull_samples(cams, images, model, resolution, outvoted)
     with timer.lib():
         mesh = poisson(p, n, depth, threads)
     # the object's size from the box (object_box grows the points' extent by 1.5×)

@@ -37,15 +37,13 @@ from numpy.typing import NDArray
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
-from acquisition.registration.errors import RegistrationError
 from acquisition.registration.geometry import (
     Camera,
     Mesh,
     good_points,
-    object_box,
+    hull_samples,
     poisson,
     refine_with_points,
-    visual_hull,
 )
 from acquisition.registration.images import ViewImage
 from acquisition.registration.sfm import SparseModel
@@ -437,13 +435,7 @@ def hull_mvs_mesh(cams: dict[str, Camera], images: dict[str, ViewImage], model: 
     surface of both, pulled onto the SfM points. Returns the mesh, the MVS points (the
     data that supports it) and stats."""
     t0 = time.perf_counter()
-    box = object_box(model, cams)
-    p, n, h, stats = visual_hull(cams, images, box, resolution, outvoted)
-    if p.shape[0] < 100:
-        raise RegistrationError(
-            "the object's silhouettes do not intersect: check that the background is dark "
-            "(or supply masks) and that the object is inside every view",
-            reason="geometry_failed", stage="meshing")
+    box, p, n, h, stats = hull_samples(cams, images, model, resolution, outvoted)
     t1 = time.perf_counter()
     with timer.lib():
         hull = poisson(p, n, depth, threads)
