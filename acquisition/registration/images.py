@@ -3,7 +3,7 @@
 One image per view: the capture's registration image for the view (all lights on), else
 the best-exposed of the view's images (HDR: the brightest; LDR: the most pixels that are
 neither black nor clipped). Masks come from thresholding the dark background (relative to
-the 99.5th-percentile luminance, holes filled, specks removed) or from supplied mask files
+the 99.5th-percentile luminance and above the border's noise, holes filled, specks removed) or from supplied mask files
 (``role: mask``, file stem = view id or ``<view id>_…``).
 """
 
@@ -77,13 +77,26 @@ def tone_map(lum: NDArray[np.float32], hdr: bool) -> NDArray[np.uint8]:
     return np.round(x * 255.0).astype(np.uint8)
 
 
+def background_noise(lum: NDArray[np.float32], ref: float) -> float:
+    """Noise level of a dark background from the image's border (a frame 2 % wide): its
+    99th percentile; 0 when the border is not dark (the object touches the frame)."""
+    b = max(2, round(0.02 * min(lum.shape)))
+    frame = np.concatenate([lum[:b].ravel(), lum[-b:].ravel(), lum[:, :b].ravel(),
+                            lum[:, -b:].ravel()])
+    if frame.size == 0 or float(np.median(frame)) > 0.05 * ref:
+        return 0.0
+    return float(np.percentile(frame, 99.0))
+
+
 def threshold_mask(lum: NDArray[np.float32], threshold: float) -> Mask:
-    """Object mask against a dark background: lum > threshold · p99.5, holes filled, specks
-    (components under 0.5 % of the largest) dropped."""
+    """Object mask against a dark background: lum > max(threshold · p99.5, 2 × the
+    background's noise level), holes filled, specks (components under 0.5 % of the largest)
+    dropped. The relative part stays small because p99.5 sits on specular highlights, and
+    surfaces seen or lit at grazing angles are dark (a coaxial light darkens the rims)."""
     ref = float(np.percentile(lum[lum > 0], 99.5)) if np.any(lum > 0) else 0.0
     if ref <= 0:
         return np.zeros(lum.shape, dtype=bool)
-    m = lum > threshold * ref
+    m = lum > max(threshold * ref, 2.0 * background_noise(lum, ref))
     m = ndimage.binary_closing(m, structure=np.ones((3, 3), bool), iterations=1, border_value=0)
     m = ndimage.binary_fill_holes(m)
     lab, n = ndimage.label(m)

@@ -9,7 +9,8 @@ it (at most ``max_depth_range`` of the object size further), and at each depth a
 fronto-parallel patch of the reference image is compared with its projection into the
 nearest neighbouring views by normalised cross-correlation (NCC, blind to gain and offset,
 so the dome's view-dependent shading and a coaxial light that moves with the camera do
-not matter). A coarse sweep (two pixel footprints a step) is followed by a fine one around
+not matter); with ``slanted`` the patch is also tried on the plane of the hull's normal
+where the ray enters (the hull is right near the rims, where surfaces are oblique). A coarse sweep (two pixel footprints a step) is followed by a fine one around
 its best depth (a quarter of a step, parabolic peak).
 
 A depth is kept when its mean NCC is at least ``min_ncc`` and at least one neighbour's
@@ -68,6 +69,9 @@ class MvsOptions:
     min_ncc: float = 0.6
     #: Depth agreement with a neighbour's depth map, in pixel footprints.
     consistency: float = 3.0
+    #: Also try the plane of the hull's normal at the ray's entry (oblique surfaces near
+    #: the silhouette rims; about twice the sweep's time).
+    slanted: bool = True
     #: Threads of the sweep.
     threads: int = 1
 
@@ -263,6 +267,19 @@ def _neighbours(cams: list[Camera], centre: F64) -> list[NDArray[np.int64]]:
     return out
 
 
+def _slant(dirs: F64, centre_dir: F64, normal: F64) -> F64:
+    """(N,P) depth of each patch pixel's ray on the plane with ``normal`` through the
+    centre pixel's point, relative to the centre's depth (1 = fronto-parallel). Planes
+    seen edge-on or from behind fall back to fronto-parallel."""
+    num = np.sum(normal * centre_dir, axis=1)
+    den = np.einsum("npd,nd->np", dirs, normal)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        f = num[:, None] / den
+    facing = num < -0.2 * np.linalg.norm(centre_dir, axis=1)  # within ~78° of the ray
+    bad = ~np.isfinite(f) | (f <= 0.2) | (f > 5.0) | ~facing[:, None]
+    return np.where(bad, 1.0, f)
+
+
 def _normalised(cam: Camera, uv: F64) -> F64:
     """Pixels (COLMAP convention) → normalised camera coordinates (undistorted)."""
     k_cv = cam.K.copy()
@@ -340,9 +357,16 @@ def depth_maps(hull: Mesh, cams: dict[str, Camera], images: dict[str, ViewImage]
         ref = ndimage.map_coordinates(
             grey[i], [rr[:, None] + patch[None, :, 1], cc[:, None] + patch[None, :, 0]],
             order=1, mode="nearest").reshape(len(rr), -1).astype(np.float64)
-        # one slant hypothesis, fronto-parallel (the kernel takes several: tilted planes
-        # through the hull's normal gained 0.15 mm median accuracy for 3× the time)
-        fac = np.ones((len(rr), 1, dirs.shape[1]))
+        # slant hypotheses: fronto-parallel, and (``slanted``) the plane of the hull's
+        # normal where the ray enters: right near the rims, where surfaces are oblique
+        if opts.slanted:
+            entry = o + hit[:, None] * unit
+            hn = np.asarray(scene.compute_closest_points(o3d.core.Tensor(
+                entry.astype(np.float32)))["primitive_normals"].numpy(), dtype=np.float64)
+            fac = np.stack([np.ones((len(rr), dirs.shape[1])),
+                            _slant(dirs, centre_dir, hn)], axis=1)
+        else:
+            fac = np.ones((len(rr), 1, dirs.shape[1]))
         z, s = _sweep_threads(
             opts.threads, cam.centre.astype(np.float64), np.ascontiguousarray(dirs), fac,
             np.ascontiguousarray(ref), z_lo, z_hi, COARSE_STEP * foot, coarse, nbrs[i], rot,

@@ -35,8 +35,9 @@ class RegistrationOptions:
     #: named after the view id); ``auto`` uses files when the capture has them.
     masks: MaskMode = "auto"
     #: Mask threshold, as a fraction of the registration image's 99.5th-percentile luminance
-    #: (the percentile sits on highlights, so dark diffuse parts need a low threshold).
-    mask_threshold: float = 0.01
+    #: (which sits on highlights, so dark and grazing parts need a low one); never below
+    #: twice the noise of the dark background at the image border.
+    mask_threshold: float = 0.002
     #: Views whose silhouette may miss a part of the object without carving it from the hull.
     hull_outvoted: int = 1
     #: Multi-view stereo inside the visual hull (plane sweep, NCC), fused with the hull.
@@ -45,6 +46,9 @@ class RegistrationOptions:
     mvs_min_ncc: float = 0.6
     #: MVS rays: every ``mvs_stride``-th pixel (0: about 64 rays across the image).
     mvs_stride: int = 0
+    #: MVS also tries the plane of the hull's normal (oblique surfaces near the rims):
+    #: ~6 % more stereo points for ~40 % more sweep time.
+    mvs_slanted: bool = True
     #: Poisson octree depth and the density quantile trimmed away.
     poisson_depth: int = 8
     poisson_density_quantile: float = 0.05

@@ -211,7 +211,8 @@ def _register(capture: ResolvedCapture, files: FileMap, opts: RegistrationOption
             mesh, stereo, info = hull_mvs_mesh(
                 cams, images, model, opts.hull_resolution, opts.poisson_depth, opts.threads,
                 timer, MvsOptions(stride=opts.mvs_stride, min_ncc=opts.mvs_min_ncc,
-                                  threads=opts.threads), opts.hull_outvoted)
+                                  slanted=opts.mvs_slanted, threads=opts.threads),
+                opts.hull_outvoted)
             geometry_info.update(info)
         elif mode == "hull":
             mesh, info = geo.hull_mesh(cams, images, model, opts.hull_resolution,

@@ -40,6 +40,8 @@ def sfm_dome(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 @pytest.fixture(scope="session")
 def sfm_coaxial(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """8 coaxial views of 512 px, poses unknown, a baseline scale reference."""
+    """24 coaxial views of 512 px (the camera and its light moved round a 144° arc),
+    poses unknown, a baseline scale reference. (8 views span only 54°: the hull keeps
+    lobes no view can carve, 10 % of the object size off.)"""
     return render_capture("coaxial", tmp_path_factory.mktemp("sfm_coaxial"), size="tiny",
-                          seed=0, poses="unknown", image_size=512).parent
+                          seed=0, poses="unknown", image_size=512, n_views=24).parent

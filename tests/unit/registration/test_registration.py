@@ -314,7 +314,7 @@ def coaxial_sfm(sfm_coaxial: Path) -> Registration:
 
 def test_sfm_coaxial_registers_all_views_with_baseline_scale(coaxial_sfm: Registration,
                                                               sfm_coaxial: Path) -> None:
-    assert coaxial_sfm.report["views"]["registered"] == 8
+    assert coaxial_sfm.report["views"]["registered"] == 24
     assert coaxial_sfm.report["alignment"]["method"] == "baseline"
     assert coaxial_sfm.report["atlas"]["coverage"] >= MIN_ATLAS_COVERAGE
 
@@ -326,6 +326,16 @@ def test_sfm_coaxial_meets_issue_centre_tolerance(coaxial_sfm: Registration,
     gt = load_ground_truth(sfm_coaxial)
     err = float(centre_errors(coaxial_sfm, gt, align="rigid").mean()) / object_size(gt)
     assert err < CENTRE_ERROR, f"camera centres off by {err:.2%} of the object size"
+
+
+def test_sfm_coaxial_meets_issue_surface_tolerance(coaxial_sfm: Registration,
+                                                   sfm_coaxial: Path) -> None:
+    """The light moves with the camera: stereo (NCC) and masks must cope with that."""
+    gt = load_ground_truth(sfm_coaxial)
+    e = seen_surface_errors(coaxial_sfm, gt, align="sim3")
+    assert e["accuracy"] < SURFACE_ERROR, e
+    assert e["completeness"] < SURFACE_ERROR, e
+    assert coaxial_sfm.report["supported_fraction"]["stereo"] > 0.0
 
 
 # ============================================================================ failures

@@ -1,0 +1,92 @@
+"""Masks, the outvoted visual hull and the plane-sweep stereo, on their own."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from acquisition.registration import geometry as geo
+from acquisition.registration import mvs
+from acquisition.registration.images import ViewImage, load_view_images, threshold_mask
+from acquisition.registration.sfm import SparseModel
+from acquisition.synthetic import GroundTruth, load_ground_truth
+from tests.unit.registration.conftest import files_of, load
+
+#: Stereo with exact cameras on the tiny known-pose dome (256 px, 8 views): median distance
+#: of the fused points to the ground-truth surface, metres (measured 0.36 mm; object 0.22 m).
+MAX_MEDIAN_STEREO_ERROR = 0.0006
+
+
+def _disc(n: int, r: float) -> np.ndarray:
+    yy, xx = np.mgrid[:n, :n]
+    return np.hypot(yy - n / 2 + 0.5, xx - n / 2 + 0.5) < r
+
+
+def test_mask_keeps_a_dim_rim_and_drops_background_noise() -> None:
+    """A highlight pins p99.5 high; a grazing rim is dim; the background is noisy."""
+    rng = np.random.default_rng(0)
+    n = 128
+    lum = np.abs(rng.normal(0.0, 0.01, (n, n))).astype(np.float32)
+    obj = _disc(n, 46)
+    lum[obj] = 0.15  # the dim rim …
+    lum[_disc(n, 40)] = 0.5  # … around the body
+    lum[_disc(n, 8)] = 50.0  # a specular highlight (1.2 % of the pixels)
+    m = threshold_mask(lum, 0.002)
+    assert np.array_equal(m, obj)
+    # the relative threshold alone at the old 2 % loses the rim
+    assert not threshold_mask(lum, 0.02)[obj & ~_disc(n, 40)].any()
+
+
+@pytest.fixture(scope="module")
+def dome(known_dome: Path) -> tuple[GroundTruth, dict[str, geo.Camera], dict[str, ViewImage]]:
+    gt = load_ground_truth(known_dome)
+    cap = load(known_dome / "manifest.json")
+    images = load_view_images(cap, sorted(cap.views), files_of(known_dome), "auto", 0.002)
+    cams = {v: geo.Camera(np.asarray(c["K"]), np.zeros(4), np.asarray(c["cam_from_world"]),
+                          c["width"], c["height"]) for v, c in gt.cameras.items()}
+    return gt, cams, images
+
+
+def _model(points: np.ndarray) -> SparseModel:
+    return SparseModel("rig", "test", {}, {}, points, np.zeros(len(points)),
+                       np.full(len(points), 3, dtype=np.int64))
+
+
+def test_one_outvoted_view_cannot_carve_the_object(dome: tuple[GroundTruth, dict[str, geo.Camera],
+                                                                dict[str, ViewImage]]) -> None:
+    gt, cams, images = dome
+    first = sorted(images)[0]
+    bitten = dict(images)
+    mask = images[first].mask.copy()
+    rows, cols = np.nonzero(mask)
+    r0, c0 = int(rows.mean()), int(cols.mean())
+    mask[r0 - 20:r0 + 20, c0 - 20:c0 + 20] = False  # a dark patch under the threshold
+    bitten[first] = ViewImage(first, images[first].file, images[first].grey, mask,
+                              images[first].luminance)
+    views = sorted(cams)
+    sdfs = [geo._signed_pixel_distance(bitten[v].mask) for v in views]
+    voxel = 0.002
+    strict = geo._hull_field(gt.vertices, [cams[v] for v in views], sdfs, outvoted=0)
+    voted = geo._hull_field(gt.vertices, [cams[v] for v in views], sdfs, outvoted=1)
+    assert np.mean(strict > voxel) > 0.01  # the bite carved the object (measured 3.7 %)
+    assert np.mean(voted > voxel) < 0.001  # one view was outvoted (measured 0)
+
+
+def test_stereo_points_lie_on_the_surface_for_any_thread_count(
+        dome: tuple[GroundTruth, dict[str, geo.Camera], dict[str, ViewImage]]) -> None:
+    gt, cams, images = dome
+    model = _model(gt.vertices[::5])
+    _, p, n, _, _ = geo.hull_samples(cams, images, model, 64, 1)
+    hull = geo.poisson(p, n, 7, 1)
+    size = float(np.max(gt.vertices.max(axis=0) - gt.vertices.min(axis=0)))
+    one, _ = mvs.depth_maps(hull, cams, images, size, mvs.MvsOptions(threads=1))
+    two, stats = mvs.depth_maps(hull, cams, images, size, mvs.MvsOptions(threads=2))
+    assert stats["views"] == len(cams) and stats["rays"] > 1000
+    for a, b in zip(one, two, strict=True):
+        np.testing.assert_array_equal(a.depth, b.depth)
+    pts, scores, _ = mvs.fuse(one, cams, mvs.MvsOptions())
+    assert pts.shape[0] > 500 and np.all(scores >= mvs.MvsOptions().min_ncc)
+    err = gt.closest(pts)["distance"]
+    assert float(np.median(err)) < MAX_MEDIAN_STEREO_ERROR, np.median(err)
