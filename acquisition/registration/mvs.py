@@ -94,14 +94,18 @@ class DepthMap:
 @numba.njit(cache=True, nogil=True, inline="always")
 def _project(x: float, y: float, z: float, r: F64, t: F64, k: F64, d: F64
              ) -> tuple[float, float, bool]:
-    """World point → pixel (COLMAP convention), OpenCV model (k1, k2, p1, p2, k3..k6)."""
+    """World point → pixel (COLMAP convention), OpenCV model (k1, k2, p1, p2, k3..k6;
+    ``d[8]`` = 0 marks a camera without distortion)."""
     xc = r[0, 0] * x + r[0, 1] * y + r[0, 2] * z + t[0]
     yc = r[1, 0] * x + r[1, 1] * y + r[1, 2] * z + t[1]
     zc = r[2, 0] * x + r[2, 1] * y + r[2, 2] * z + t[2]
     if zc <= 1e-9:
         return 0.0, 0.0, False
-    a = xc / zc
-    b = yc / zc
+    iz = 1.0 / zc
+    a = xc * iz
+    b = yc * iz
+    if d[8] == 0.0:
+        return k[0] * a + k[2], k[1] * b + k[3], True
     r2 = a * a + b * b
     radial = (1.0 + r2 * (d[0] + r2 * (d[1] + r2 * d[4]))) / (
         1.0 + r2 * (d[5] + r2 * (d[6] + r2 * d[7])))
@@ -309,10 +313,11 @@ def depth_maps(hull: Mesh, cams: dict[str, Camera], images: dict[str, ViewImage]
     rot = np.ascontiguousarray(np.stack([c.cam_from_world[:, :3] for c in cl]), np.float64)
     trans = np.ascontiguousarray(np.stack([c.cam_from_world[:, 3] for c in cl]), np.float64)
     kmat = np.array([[c.K[0, 0], c.K[1, 1], c.K[0, 2], c.K[1, 2]] for c in cl])
-    dist = np.zeros((len(views), 8))
+    dist = np.zeros((len(views), 9))  # OpenCV k1 k2 p1 p2 k3 k4 k5 k6, "distorted" flag
     for i, c in enumerate(cl):
         d = np.asarray(c.distortion, dtype=np.float64).ravel()[:8]
         dist[i, :d.size] = d
+        dist[i, 8] = float(np.any(d != 0))
     nbrs = _neighbours(cl, hull.vertices.mean(axis=0))
     scene = hull.scene()
     off = np.arange(-PATCH_HALF, PATCH_HALF + 1, dtype=np.float64)

@@ -90,3 +90,21 @@ def test_stereo_points_lie_on_the_surface_for_any_thread_count(
     assert pts.shape[0] > 500 and np.all(scores >= mvs.MvsOptions().min_ncc)
     err = gt.closest(pts)["distance"]
     assert float(np.median(err)) < MAX_MEDIAN_STEREO_ERROR, np.median(err)
+
+
+@pytest.mark.parametrize("distortion", [(0.0, 0.0, 0.0, 0.0), (-0.12, 0.03, 0.001, -0.002)])
+def test_kernel_projection_matches_opencv(distortion: tuple[float, ...]) -> None:
+    """The sweep's projection (with its no-distortion fast path) against cv2.projectPoints."""
+    rng = np.random.default_rng(1)
+    k = np.array([[600.0, 0.0, 160.5], [0.0, 590.0, 120.5], [0.0, 0.0, 1.0]])
+    cam = geo.Camera(k, np.asarray(distortion), np.concatenate(
+        [np.eye(3), np.array([[0.01], [-0.02], [0.6]])], axis=1), 320, 240)
+    x = rng.uniform(-0.1, 0.1, (50, 3))
+    want, _ = cam.project(x)
+    d = np.zeros(9)
+    d[:4] = distortion
+    d[8] = float(any(distortion))
+    kv = np.array([k[0, 0], k[1, 1], k[0, 2], k[1, 2]])
+    r, t = cam.cam_from_world[:, :3].copy(), cam.cam_from_world[:, 3].copy()
+    got = np.array([mvs._project(*p, r, t, kv, d)[:2] for p in x])
+    np.testing.assert_allclose(got, want, atol=1e-6)
