@@ -26,6 +26,7 @@ silhouettes where not.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
@@ -299,7 +300,9 @@ def _normalised(cam: Camera, uv: F64) -> F64:
 
 
 def depth_maps(hull: Mesh, cams: dict[str, Camera], images: dict[str, ViewImage], size: float,
-               opts: MvsOptions) -> tuple[list[DepthMap], dict[str, Any]]:
+               opts: MvsOptions, progress: Callable[[int, int], None] | None = None
+               ) -> tuple[list[DepthMap], dict[str, Any]]:
+    """One depth map per view with neighbours; ``progress(done, views)`` after each."""
     views = [v for v in cams if v in images]
     cl = [cams[v] for v in views]
     grey = [ndimage.gaussian_filter(images[v].grey.astype(np.float32), 0.8) for v in views]
@@ -381,6 +384,8 @@ def depth_maps(hull: Mesh, cams: dict[str, Camera], images: dict[str, ViewImage]
         pts = cam.centre + z[good, None] * centre_dir[good]
         maps.append(DepthMap(view, rr[good], cc[good], z[good], s[good], pts, z[good] / fx,
                              stride))
+        if progress is not None:
+            progress(i + 1, len(views))
     return maps, {"rays": rays_total, "views": len(maps)}
 
 
@@ -442,9 +447,9 @@ def oriented_normals(points: F64, toward: F64, k: int = 16) -> F64:
 
 
 def mvs_points(hull: Mesh, cams: dict[str, Camera], images: dict[str, ViewImage], size: float,
-               opts: MvsOptions) -> tuple[F64, F64, list[DepthMap], dict[str, Any]]:
+               opts: MvsOptions, progress: Callable[[int, int], None] | None = None) -> tuple[F64, F64, list[DepthMap], dict[str, Any]]:
     """MVS points and normals (outward) in the rig frame, the depth maps and stats."""
-    maps, stats = depth_maps(hull, cams, images, size, opts)
+    maps, stats = depth_maps(hull, cams, images, size, opts, progress)
     pts, _, _ = fuse(maps, cams, opts)
     if pts.shape[0] == 0:
         return pts, pts.copy(), maps, {**stats, "points": 0}
@@ -459,7 +464,9 @@ def mvs_points(hull: Mesh, cams: dict[str, Camera], images: dict[str, ViewImage]
 
 def hull_mvs_mesh(cams: dict[str, Camera], images: dict[str, ViewImage], model: SparseModel,
                   resolution: int, depth: int, threads: int, timer: Timer,
-                  opts: MvsOptions, outvoted: int = 1) -> tuple[Mesh, F64, dict[str, Any]]:
+                  opts: MvsOptions, outvoted: int = 1,
+                  progress: Callable[[int, int], None] | None = None
+                  ) -> tuple[Mesh, F64, dict[str, Any]]:
     """Visual hull, MVS inside it, hull carved where the views saw free space, one Poisson
     surface of both, pulled onto the SfM points. Returns the mesh, the MVS points (the
     data that supports it) and stats."""
@@ -472,7 +479,7 @@ def hull_mvs_mesh(cams: dict[str, Camera], images: dict[str, ViewImage], model: 
     size = float(np.max(hi - lo)) / 1.5
     t2 = time.perf_counter()
     with timer.kernel():
-        pts, nrm, maps, mstats = mvs_points(hull, cams, images, size, opts)
+        pts, nrm, maps, mstats = mvs_points(hull, cams, images, size, opts, progress)
     t3 = time.perf_counter()
     carved = carve(p, maps, cams, margin=2.0 * h) if maps else np.zeros(len(p), dtype=bool)
     allp = np.concatenate([pts, p[~carved]])

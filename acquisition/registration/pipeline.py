@@ -212,7 +212,8 @@ def _register(capture: ResolvedCapture, files: FileMap, opts: RegistrationOption
                 cams, images, model, opts.hull_resolution, opts.poisson_depth, opts.threads,
                 timer, MvsOptions(stride=opts.mvs_stride, min_ncc=opts.mvs_min_ncc,
                                   slanted=opts.mvs_slanted, threads=opts.threads),
-                opts.hull_outvoted)
+                opts.hull_outvoted,
+                lambda k, n: progress(0.62 + 0.15 * k / max(n, 1), f"stereo: {k}/{n} views"))
             geometry_info.update(info)
         elif mode == "hull":
             mesh, info = geo.hull_mesh(cams, images, model, opts.hull_resolution,

@@ -244,9 +244,26 @@ def sfm_workdir(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 @pytest.fixture(scope="module")
-def dome_sfm(sfm_dome: Path, sfm_workdir: Path) -> Registration:
+def dome_progress() -> list[tuple[float, str]]:
+    return []
+
+
+@pytest.fixture(scope="module")
+def dome_sfm(sfm_dome: Path, sfm_workdir: Path,
+             dome_progress: list[tuple[float, str]]) -> Registration:
     return register(load(sfm_dome / "manifest.json"), files_of(sfm_dome),
-                    RegistrationOptions(**FAST), workdir=sfm_workdir)
+                    RegistrationOptions(**FAST), lambda f, s: dome_progress.append((f, s)),
+                    workdir=sfm_workdir)
+
+
+def test_sfm_progress_is_monotonic_and_names_the_stages(
+        dome_sfm: Registration, dome_progress: list[tuple[float, str]]) -> None:
+    fractions = [f for f, _ in dome_progress]
+    assert fractions == sorted(fractions) and fractions[-1] == 1.0
+    stages = " | ".join(s for _, s in dome_progress)
+    for word in ("extracting features", "matching", "mapping", "meshing", "stereo: 24/24 views",
+                 "UV atlas", "texel map"):
+        assert word in stages, stages
 
 
 def test_an_uploaded_colmap_model_replaces_sfm(dome_sfm: Registration, sfm_dome: Path,
