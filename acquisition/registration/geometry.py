@@ -5,9 +5,10 @@ the plane of a planar rig; simplification, per-view coverage and data support.
 The visual hull is a signed-distance-like field on a voxel grid: per view, the silhouette's
 signed pixel distance (negative inside the mask) times depth / focal length; the hull field
 is the maximum over views, or the second largest (``outvoted = 1``, the default) so that
-one view whose thresholded mask misses a dark part of the object cannot carve it away. Its zero crossings along grid edges (sub-voxel, linear) with the
-field's gradient as normals are meshed with Open3D's Poisson reconstruction. Where the SfM
-points lie inside the hull (concavities) the mesh is pulled onto them.
+one view whose thresholded mask misses a dark part of the object cannot carve it away. Its
+zero crossings along grid edges (sub-voxel, linear) with the field's gradient as normals
+are meshed with Open3D's Poisson reconstruction. Where the SfM points lie inside the hull
+(concavities) the mesh is pulled onto them.
 """
 
 from __future__ import annotations
@@ -227,11 +228,13 @@ def visual_hull(cams: dict[str, Camera], images: dict[str, ViewImage], box: tupl
 
 
 def rim_samples(cams: dict[str, Camera], images: dict[str, ViewImage], model: SparseModel,
-                resolution: int, rim_px: float = 1.0, outvoted: int = 1) -> F64:
+                resolution: int, rim_px: float = 1.0) -> F64:
     """Visual-hull surface samples that lie on a silhouette rim of some view (data, not
-    interpolation): they project within ``rim_px`` of a mask contour."""
+    interpolation): they project within ``rim_px`` of a mask contour. Rims touch every
+    view's silhouette, so this is the strict hull (no view outvoted: an outvoted hull's rims
+    can lie off the object where one mask runs wide)."""
     box = object_box(model, cams)
-    p, n, _, _ = visual_hull(cams, images, box, resolution, outvoted)
+    p, n, _, _ = visual_hull(cams, images, box, resolution, outvoted=0)
     lo, hi = box
     inner = np.all((p > lo) & (p < hi), axis=1)
     p, n = p[inner], n[inner]
@@ -330,19 +333,30 @@ def hull_samples(cams: dict[str, Camera], images: dict[str, ViewImage], model: S
     return box, p, n, h, stats
 
 
+def box_object_size(box: tuple[F64, F64]) -> float:
+    """The object's size from its :func:`object_box` (which grows the extent by 1.5×)."""
+    lo, hi = box
+    return float(np.max(hi - lo)) / 1.5
+
+
+def refine_on_sfm(mesh: Mesh, model: SparseModel, size: float, voxel: float
+                  ) -> tuple[Mesh, dict[str, Any]]:
+    """A hull-based mesh pulled onto the reliable SfM points (inward up to 10 % of the
+    object size, outward one hull voxel), and its stats."""
+    pts = good_points(model)
+    mesh, moved = refine_with_points(mesh, pts, radius=0.03 * size, max_inward=0.1 * size,
+                                     max_outward=1.0 * voxel)
+    return mesh, {"refined_vertices": moved, "sfm_points_used": int(pts.shape[0])}
+
+
 def hull_mesh(cams: dict[str, Camera], images: dict[str, ViewImage], model: SparseModel,
               resolution: int, depth: int, threads: int, timer: Timer,
               outvoted: int = 1) -> tuple[Mesh, dict[str, Any]]:
     box, p, n, h, stats = hull_samples(cams, images, model, resolution, outvoted)
     with timer.lib():
         mesh = poisson(p, n, depth, threads)
-    # the object's size from the box (object_box grows the points' extent by 1.5×)
-    lo, hi = box
-    pts = good_points(model)
-    size = float(np.max(hi - lo)) / 1.5
-    mesh, moved = refine_with_points(mesh, pts, radius=0.03 * size, max_inward=0.1 * size,
-                                     max_outward=1.0 * h)
-    stats.update({"refined_vertices": moved, "sfm_points_used": int(pts.shape[0])})
+    mesh, refined = refine_on_sfm(mesh, model, box_object_size(box), h)
+    stats.update(refined)
     return mesh, stats
 
 

@@ -3,8 +3,9 @@
 One image per view: the capture's registration image for the view (all lights on), else
 the best-exposed of the view's images (HDR: the brightest; LDR: the most pixels that are
 neither black nor clipped). Masks come from thresholding the dark background (relative to
-the 99.5th-percentile luminance and above the border's noise, holes filled, specks removed) or from supplied mask files
-(``role: mask``, file stem = view id or ``<view id>_…``).
+the 99.5th-percentile luminance and above the border's noise, holes filled, specks
+removed) or from supplied mask files (``role: mask``, file stem = view id or
+``<view id>_…``).
 """
 
 from __future__ import annotations

@@ -42,10 +42,10 @@ from scipy.spatial import cKDTree
 from acquisition.registration.geometry import (
     Camera,
     Mesh,
-    good_points,
+    box_object_size,
     hull_samples,
     poisson,
-    refine_with_points,
+    refine_on_sfm,
 )
 from acquisition.registration.images import ViewImage
 from acquisition.registration.sfm import SparseModel
@@ -71,7 +71,7 @@ class MvsOptions:
     #: Depth agreement with a neighbour's depth map, in pixel footprints.
     consistency: float = 3.0
     #: Also try the plane of the hull's normal at the ray's entry (oblique surfaces near
-    #: the silhouette rims; about twice the sweep's time).
+    #: the silhouette rims; about 40 % more sweep time).
     slanted: bool = True
     #: Threads of the sweep.
     threads: int = 1
@@ -87,6 +87,7 @@ class DepthMap:
     points: F64  # (N,3) rig frame
     footprint: F64  # (N,) metres per pixel at that depth
     stride: int
+    grid: F64  # (H/stride + 2, W/stride + 2) depth by grid cell, NaN where none
 
 
 # ============================================================================ kernel
@@ -300,9 +301,11 @@ def _normalised(cam: Camera, uv: F64) -> F64:
 
 
 def depth_maps(hull: Mesh, cams: dict[str, Camera], images: dict[str, ViewImage], size: float,
-               opts: MvsOptions, progress: Callable[[int, int], None] | None = None
-               ) -> tuple[list[DepthMap], dict[str, Any]]:
-    """One depth map per view with neighbours; ``progress(done, views)`` after each."""
+               opts: MvsOptions, progress: Callable[[int, int], None] | None = None,
+               timer: Timer | None = None) -> tuple[list[DepthMap], dict[str, Any]]:
+    """One depth map per view with neighbours; ``progress(done, views)`` after each. With a
+    ``timer``, Open3D calls count as library time and the sweep as kernel time."""
+    timer = timer or Timer()
     views = [v for v in cams if v in images]
     cl = [cams[v] for v in views]
     grey = [ndimage.gaussian_filter(images[v].grey.astype(np.float32), 0.8) for v in views]
@@ -345,16 +348,18 @@ def depth_maps(hull: Mesh, cams: dict[str, Camera], images: dict[str, ViewImage]
         centre_dir = dirs[:, PATCH_HALF * (2 * PATCH_HALF + 1) + PATCH_HALF]
         unit = centre_dir / np.linalg.norm(centre_dir, axis=1, keepdims=True)
         o = np.broadcast_to(cam.centre, unit.shape)
-        hit = scene.cast_rays(o3d.core.Tensor(np.concatenate([o, unit], 1).astype(
-            np.float32)))["t_hit"].numpy().astype(np.float64)
+        with timer.lib():
+            hit = scene.cast_rays(o3d.core.Tensor(np.concatenate([o, unit], 1).astype(
+                np.float32)))["t_hit"].numpy().astype(np.float64)
         sel = np.isfinite(hit)  # rays that enter the hull
         rr, cc, dirs, centre_dir, unit, hit = (a[sel] for a in (rr, cc, dirs, centre_dir, unit,
                                                                 hit))
         o = o[sel]
         # where the ray leaves the hull: cast again from just inside the entry point
         start = o + (hit[:, None] + 1e-4 * size) * unit
-        hit2 = scene.cast_rays(o3d.core.Tensor(np.concatenate([start, unit], 1).astype(
-            np.float32)))["t_hit"].numpy().astype(np.float64)
+        with timer.lib():
+            hit2 = scene.cast_rays(o3d.core.Tensor(np.concatenate([start, unit], 1).astype(
+                np.float32)))["t_hit"].numpy().astype(np.float64)
         exit_t = np.where(np.isfinite(hit2), hit + 1e-4 * size + hit2, hit + size)
         scale = np.linalg.norm(centre_dir, axis=1)  # ray length per unit camera z
         fx = cam.K[0, 0]
@@ -369,21 +374,25 @@ def depth_maps(hull: Mesh, cams: dict[str, Camera], images: dict[str, ViewImage]
         # normal where the ray enters: right near the rims, where surfaces are oblique
         if opts.slanted:
             entry = o + hit[:, None] * unit
-            hn = np.asarray(scene.compute_closest_points(o3d.core.Tensor(
-                entry.astype(np.float32)))["primitive_normals"].numpy(), dtype=np.float64)
+            with timer.lib():
+                hn = np.asarray(scene.compute_closest_points(o3d.core.Tensor(
+                    entry.astype(np.float32)))["primitive_normals"].numpy(), dtype=np.float64)
             fac = np.stack([np.ones((len(rr), dirs.shape[1])),
                             _slant(dirs, centre_dir, hn)], axis=1)
         else:
             fac = np.ones((len(rr), 1, dirs.shape[1]))
-        z, s = _sweep_threads(
-            opts.threads, cam.centre.astype(np.float64), np.ascontiguousarray(dirs), fac,
-            np.ascontiguousarray(ref), z_lo, z_hi, COARSE_STEP * foot, coarse, nbrs[i], rot,
-            trans, kmat, dist, stack, sizes)
+        with timer.kernel():
+            z, s = _sweep_threads(
+                opts.threads, cam.centre.astype(np.float64), np.ascontiguousarray(dirs), fac,
+                np.ascontiguousarray(ref), z_lo, z_hi, COARSE_STEP * foot, coarse, nbrs[i],
+                rot, trans, kmat, dist, stack, sizes)
         rays_total += len(rr)
         good = np.isfinite(z) & (s >= opts.min_ncc)
         pts = cam.centre + z[good, None] * centre_dir[good]
+        grid = np.full((cam.height // stride + 2, cam.width // stride + 2), np.nan)
+        grid[rr[good] // stride, cc[good] // stride] = z[good]
         maps.append(DepthMap(view, rr[good], cc[good], z[good], s[good], pts, z[good] / fx,
-                             stride))
+                             stride, grid))
         if progress is not None:
             progress(i + 1, len(views))
     return maps, {"rays": rays_total, "views": len(maps)}
@@ -395,20 +404,17 @@ def _lookup(dm: DepthMap, cam: Camera, x: F64) -> F64:
     uv, z = cam.project(x)
     r = np.floor(uv[:, 1] / dm.stride + 0.5).astype(np.int64) * dm.stride
     c = np.floor(uv[:, 0] / dm.stride + 0.5).astype(np.int64) * dm.stride
-    grid = np.full((cam.height // dm.stride + 2, cam.width // dm.stride + 2), np.nan)
-    grid[dm.rows // dm.stride, dm.cols // dm.stride] = dm.depth
     ok = (r >= 0) & (c >= 0) & (r < cam.height) & (c < cam.width) & (z > 0)
     out = np.full(len(x), np.nan)
-    out[ok] = grid[r[ok] // dm.stride, c[ok] // dm.stride]
+    out[ok] = dm.grid[r[ok] // dm.stride, c[ok] // dm.stride]
     return np.stack([out, z], axis=1)
 
 
 def fuse(maps: list[DepthMap], cams: dict[str, Camera], opts: MvsOptions
-         ) -> tuple[F64, F64, F64]:
-    """Consistent MVS points (N,3), their scores and footprints: each point agrees with the
-    depth map of at least one other view that sees it."""
-    by_view = {m.view: m for m in maps}
-    pts, scores, feet = [], [], []
+         ) -> tuple[F64, F64]:
+    """Consistent MVS points (N,3) and their scores: each point agrees with the depth map
+    of at least one other view that sees it."""
+    pts, scores = [], []
     for m in maps:
         agree = np.zeros(len(m.depth), dtype=bool)
         for other in maps:
@@ -419,11 +425,9 @@ def fuse(maps: list[DepthMap], cams: dict[str, Camera], opts: MvsOptions
             agree |= np.abs(zz[:, 0] - zz[:, 1]) <= tol
         pts.append(m.points[agree])
         scores.append(m.score[agree])
-        feet.append(m.footprint[agree])
-    del by_view
     if not pts:
-        return np.zeros((0, 3)), np.zeros(0), np.zeros(0)
-    return np.concatenate(pts), np.concatenate(scores), np.concatenate(feet)
+        return np.zeros((0, 3)), np.zeros(0)
+    return np.concatenate(pts), np.concatenate(scores)
 
 
 def carve(samples: F64, maps: list[DepthMap], cams: dict[str, Camera], margin: F64 | float
@@ -447,16 +451,20 @@ def oriented_normals(points: F64, toward: F64, k: int = 16) -> F64:
 
 
 def mvs_points(hull: Mesh, cams: dict[str, Camera], images: dict[str, ViewImage], size: float,
-               opts: MvsOptions, progress: Callable[[int, int], None] | None = None) -> tuple[F64, F64, list[DepthMap], dict[str, Any]]:
+               opts: MvsOptions, progress: Callable[[int, int], None] | None = None,
+               timer: Timer | None = None
+               ) -> tuple[F64, F64, list[DepthMap], dict[str, Any]]:
     """MVS points and normals (outward) in the rig frame, the depth maps and stats."""
-    maps, stats = depth_maps(hull, cams, images, size, opts, progress)
-    pts, _, _ = fuse(maps, cams, opts)
+    timer = timer or Timer()
+    maps, stats = depth_maps(hull, cams, images, size, opts, progress, timer)
+    pts, _ = fuse(maps, cams, opts)
     if pts.shape[0] == 0:
         return pts, pts.copy(), maps, {**stats, "points": 0}
     # orient toward the camera the point came from: approximate by the nearest camera
     centres = np.array([c.centre for c in cams.values()])
     _, near = cKDTree(centres).query(pts)
-    nrm = oriented_normals(pts, centres[near])
+    with timer.lib():
+        nrm = oriented_normals(pts, centres[near])
     stats.update({"points": int(pts.shape[0]),
                   "candidates": int(sum(len(m.depth) for m in maps))})
     return pts, nrm, maps, stats
@@ -475,11 +483,9 @@ def hull_mvs_mesh(cams: dict[str, Camera], images: dict[str, ViewImage], model: 
     t1 = time.perf_counter()
     with timer.lib():
         hull = poisson(p, n, depth, threads)
-    lo, hi = box
-    size = float(np.max(hi - lo)) / 1.5
+    size = box_object_size(box)
     t2 = time.perf_counter()
-    with timer.kernel():
-        pts, nrm, maps, mstats = mvs_points(hull, cams, images, size, opts, progress)
+    pts, nrm, maps, mstats = mvs_points(hull, cams, images, size, opts, progress, timer)
     t3 = time.perf_counter()
     carved = carve(p, maps, cams, margin=2.0 * h) if maps else np.zeros(len(p), dtype=bool)
     allp = np.concatenate([pts, p[~carved]])
@@ -488,12 +494,10 @@ def hull_mvs_mesh(cams: dict[str, Camera], images: dict[str, ViewImage], model: 
     with timer.lib():
         mesh = poisson(allp, alln, depth, threads)
     t5 = time.perf_counter()
-    sfm = good_points(model)
-    mesh, moved = refine_with_points(mesh, sfm, radius=0.03 * size, max_inward=0.1 * size,
-                                     max_outward=1.0 * h)
+    mesh, refined = refine_on_sfm(mesh, model, size, h)
     stats.update({"mvs": {**mstats, "hull_samples_carved": int(carved.sum()),
                           "hull_samples_kept": int((~carved).sum())},
-                  "refined_vertices": moved, "sfm_points_used": int(sfm.shape[0]),
+                  **refined,
                   "timings_s": {"hull": t1 - t0, "hull_poisson": t2 - t1, "mvs": t3 - t2,
                                 "carve": t4 - t3, "poisson": t5 - t4,
                                 "sfm_refine": time.perf_counter() - t5}})

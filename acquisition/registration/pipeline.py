@@ -191,9 +191,7 @@ def _register(capture: ResolvedCapture, files: FileMap, opts: RegistrationOption
             if capture.geometry.frame == "rig":
                 geometry_info["frame"] = "rig (declared)"
             else:
-                # rim samples touch every view's silhouette: the strict hull (an outvoted
-                # hull's rims can lie off the object where a mask runs wide)
-                rims = geo.rim_samples(cams, images, model, opts.hull_resolution, outvoted=0)
+                rims = geo.rim_samples(cams, images, model, opts.hull_resolution)
                 with timer.lib():
                     rig_from_scan, info = geo.align_scan(scan, pts, opts.seed, opts.threads,
                                                          hull_points=rims)

@@ -86,7 +86,7 @@ def test_stereo_points_lie_on_the_surface_for_any_thread_count(
     assert stats["views"] == len(cams) and stats["rays"] > 1000
     for a, b in zip(one, two, strict=True):
         np.testing.assert_array_equal(a.depth, b.depth)
-    pts, scores, _ = mvs.fuse(one, cams, mvs.MvsOptions())
+    pts, scores = mvs.fuse(one, cams, mvs.MvsOptions())
     assert pts.shape[0] > 500 and np.all(scores >= mvs.MvsOptions().min_ncc)
     err = gt.closest(pts)["distance"]
     assert float(np.median(err)) < MAX_MEDIAN_STEREO_ERROR, np.median(err)
