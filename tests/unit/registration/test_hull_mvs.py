@@ -32,10 +32,12 @@ def test_mask_keeps_a_dim_rim_and_drops_background_noise() -> None:
     obj = _disc(n, 46)
     lum[obj] = 0.15  # the dim rim …
     lum[_disc(n, 40)] = 0.5  # … around the body
-    lum[_disc(n, 8)] = 50.0  # a specular highlight (1.2 % of the pixels)
-    m = threshold_mask(lum, 0.002)
-    assert np.array_equal(m, obj)
-    # the relative threshold alone at the old 2 % loses the rim
+    lum[_disc(n, 8)] = 10.0  # a specular highlight (1.2 % of the pixels): p99.5 = 10
+    # the relative threshold alone (0.002 · 10) would let background noise in …
+    assert (lum[~obj] > 0.002 * 10.0).any()
+    # … the border's noise floor keeps it out, and the dim rim stays
+    assert np.array_equal(threshold_mask(lum, 0.002), obj)
+    # the old 2 % relative threshold loses the rim
     assert not threshold_mask(lum, 0.02)[obj & ~_disc(n, 40)].any()
 
 
