@@ -18,8 +18,12 @@ MatchingMode = Literal["auto", "exhaustive", "sequential", "spatial"]
 class RegistrationOptions:
     """Parameters of the ``register`` job (all optional; defaults suit a 24–60 view dome)."""
 
-    #: Texel-map (UV atlas) resolution: the atlas image is ``atlas_resolution`` squared.
-    atlas_resolution: int = 1024
+    #: Texel-map (UV atlas) resolution: the atlas image is ``atlas_resolution`` squared;
+    #: 0 (the default) derives it from the capture: texels as large as one pixel's
+    #: footprint on the surface (``texel_size.texel_budget``), times ``texel_footprint``.
+    atlas_resolution: int = 0
+    #: Automatic atlas: texel side in pixel footprints (2 = texels of 2×2 pixels).
+    texel_footprint: float = 1.0
     #: Open3D ``compute_uvatlas`` partitions (≥ 4; one partition is 10–30× slower).
     atlas_partitions: int = 4
     #: Gutter between UV charts, in atlas pixels.
@@ -107,8 +111,10 @@ class RegistrationOptions:
 
     def check(self) -> None:
         bad = []
-        if not 16 <= self.atlas_resolution <= 16384:
-            bad.append("atlas_resolution must be in [16, 16384]")
+        if self.atlas_resolution != 0 and not 16 <= self.atlas_resolution <= 16384:
+            bad.append("atlas_resolution must be 0 (automatic) or in [16, 16384]")
+        if not 0.25 <= self.texel_footprint <= 16.0:
+            bad.append("texel_footprint must be in [0.25, 16]")
         if self.atlas_partitions < 1:
             bad.append("atlas_partitions must be ≥ 1")
         if self.target_triangles < 100:

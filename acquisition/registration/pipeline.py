@@ -33,6 +33,7 @@ from acquisition.registration.sfm import (
     triangulate_known,
 )
 from acquisition.registration.similarity import known_centres, to_rig_frame
+from acquisition.registration.texel_size import refit_side, texel_budget
 from acquisition.registration.timing import Timer
 from acquisition.texels import TexelMap
 
@@ -234,21 +235,37 @@ def _register(capture: ResolvedCapture, files: FileMap, opts: RegistrationOption
 
     # ---- atlas and texels
     with timer.stage("atlas"):
+        budget = _texel_budget(capture, mesh, cams, opts)
+        side = opts.atlas_resolution or int(budget["atlas_resolution"])
         if mode == "plane":
             assert mesh.triangle_uvs is not None
             w_m, h_m = geometry_info["rectangle_m"]
-            res: tuple[int, int] = (max(1, round(opts.atlas_resolution * h_m / w_m)),
-                                    opts.atlas_resolution)
+
+            def plane_res(side: int) -> tuple[int, int]:
+                return (max(1, round(side * h_m / w_m)), side)
+
+            if not opts.atlas_resolution:  # the rectangle fills its atlas
+                side = refit_side(budget["texels"], plane_res(side)[0] * side, side)
+            res: tuple[int, int] = plane_res(side)
             atlas_info: dict[str, Any] = {"method": "plane"}
         else:
             with timer.lib():
-                mesh, atlas_info = uv_atlas(mesh, opts.atlas_resolution, opts.atlas_partitions,
+                mesh, atlas_info = uv_atlas(mesh, side, opts.atlas_partitions,
                                             opts.atlas_gutter, opts.threads)
-            res = (opts.atlas_resolution, opts.atlas_resolution)
+            res = (side, side)
     progress(0.92, "texel map")
     with timer.stage("texels"):
         with timer.lib():
             texels = texel_map(mesh, res)
+            if not opts.atlas_resolution and mode != "plane":
+                # the charts' real fill is known now: one correction to the texel target
+                again = refit_side(budget["texels"], len(texels), side)
+                if abs(again - side) > 0.1 * side:
+                    res = (again, again)
+                    texels = texel_map(mesh, res)
+    atlas_info.update({"resolution": list(res), "automatic": not opts.atlas_resolution,
+                       "texels": len(texels),
+                       "fill": len(texels) / float(res[0] * res[1]), **budget})
     progress(0.96, "report")
     with timer.stage("report"):
         size = mesh.size
@@ -269,6 +286,22 @@ def _register(capture: ResolvedCapture, files: FileMap, opts: RegistrationOption
     progress(1.0, "done")
     return Registration(cameras=cameras, mesh=mesh, texels=texels, points=model.points,
                         report=report)
+
+
+def _texel_budget(capture: ResolvedCapture, mesh: geo.Mesh, cams: dict[str, geo.Camera],
+                  opts: RegistrationOptions) -> dict[str, Any]:
+    """The automatic atlas side and the samples per texel to expect (``texel_size``)."""
+    shots = []
+    for im in capture.images:
+        view = capture.views.get(im.view)
+        cam = cams.get(im.view)
+        if view is None or cam is None:
+            continue
+        pos = capture.lights[im.light].position_for(cam.cam_from_world)
+        if pos is not None:
+            shots.append((im.view, pos))
+    return texel_budget(mesh.vertices, mesh.triangles, cams, shots,
+                        texel_footprint=opts.texel_footprint, seed=opts.seed)
 
 
 def _report(capture: ResolvedCapture, model: SparseModel, cameras: dict[str, CameraResult],
