@@ -44,6 +44,7 @@ class JobRunner:
             colmap_threads=settings.colmap_threads,
             ssf_backend=settings.ssf_backend,
             ssf_threads=settings.ssf_threads,
+            fit_warn_rel_rms=settings.fit_warn_rel_rms,
         ).to_dict()
         self._inflight: dict[str, _InFlight] = {}
         self._stop = threading.Event()

@@ -64,6 +64,9 @@ class Settings(BaseSettings):
     ssf_backend: Literal["numba", "numpy"] = Field(
         "numba", description="Kernels of SSF fits: numba (fast) or numpy (the reference).")
     ssf_threads: int = Field(0, ge=0, le=256, description="Threads of one SSF pass; 0 = all CPUs.")
+    fit_warn_rel_rms: float = Field(
+        0.25, gt=0, description="A fit whose held-out relative RMS (median over held-out images) "
+        "exceeds this gets a warning in its report.")
     admin_token: str = Field(
         "", description="If set, an admin API token with this value is ensured at start-up."
     )

@@ -33,6 +33,7 @@ class WorkerConfig:
     colmap_threads: int = 2
     ssf_backend: str = "numba"
     ssf_threads: int = 0
+    fit_warn_rel_rms: float = 0.25
 
     def to_dict(self) -> dict[str, Any]:
         return {**self.__dict__, "job_modules": list(self.job_modules)}

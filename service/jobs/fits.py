@@ -19,7 +19,7 @@ import numpy as np
 
 from acquisition.jsonable import jsonable
 from acquisition.samples_store import SampleStore
-from fitting.metrics import rms, ser
+from fitting.metrics import per_group_errors, rms, ser
 from fitting.samples import Samples
 from service.jobs import JobContext, JobInputError, job_kind
 from storage.package import split_model_arrays, write_package
@@ -43,21 +43,29 @@ class StoreChunks:
         return SampleStore.open(self.path).read_chunk(i, holdout=False)[0]
 
 
+#: Models fitted to the irregular samples themselves (not to a dense tensor).
+IRREGULAR_MODELS = ("ssf", "microfacet")
+#: What a ``microfacet`` fit uses unless the request says otherwise (the class defaults).
+MICROFACET_JOB_DEFAULTS: dict[str, Any] = {}
+
+
 def model_names() -> list[str]:
     from fitting.tensor import REGISTRY
 
-    return ["ssf", *sorted(REGISTRY)]
+    return [*IRREGULAR_MODELS, *sorted(REGISTRY)]
 
 
 def check_spec(model: str, params: dict[str, Any]) -> None:
     """Raise ValueError for an unknown model or parameters it does not take."""
-    if model == "ssf":
-        from fitting.ssf import SSF
-
+    if model in IRREGULAR_MODELS:
+        if model == "ssf":
+            from fitting.ssf import SSF as cls
+        else:
+            from fitting.microfacet import Microfacet as cls  # type: ignore[assignment]
         try:
-            SSF(**params)
-        except TypeError as exc:
-            raise ValueError(f"bad parameters for model 'ssf': {exc}") from None
+            cls(**params)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"bad parameters for model {model!r}: {exc}") from None
         return
     from fitting.tensor import make_model
 
@@ -110,11 +118,7 @@ def fit_ssf(ctx: JobContext, store: SampleStore, params: dict[str, Any]) -> dict
     chunks = list(range(len(store.chunks())))
     if not chunks or store.n_samples == 0:
         raise JobInputError("the sample store is empty: no texel was seen lit")
-    held, _ = store.read_all(holdout=True)
-    held = held.take(held.weight > 0)  # masked samples (saturated, invalid) carry no truth
-    if len(held) > MAX_EVAL_SAMPLES:
-        idx = np.random.default_rng(0).choice(len(held), MAX_EVAL_SAMPLES, replace=False)
-        held = held.take(np.sort(idx))
+    held, held_image = heldout_samples(store)
     max_iter = int(model.max_iter)
     t0 = time.perf_counter()
 
@@ -133,12 +137,63 @@ def fit_ssf(ctx: JobContext, store: SampleStore, params: dict[str, Any]) -> dict
     finally:
         if cm is not None:
             cm.__exit__(None, None, None)
-    seconds = time.perf_counter() - t0
+    return _publish_irregular(ctx, "ssf", model, store, held, held_image,
+                              time.perf_counter() - t0)
+
+
+def heldout_samples(store: SampleStore) -> tuple[Samples, np.ndarray]:
+    """The held-out images' samples with weight (at most ``MAX_EVAL_SAMPLES``, seeded)."""
+    held, held_image = store.read_all(holdout=True)
+    keep = held.weight > 0  # masked samples (saturated, invalid) carry no truth
+    held, held_image = held.take(keep), held_image[keep]
+    if len(held) > MAX_EVAL_SAMPLES:
+        idx = np.sort(np.random.default_rng(0).choice(len(held), MAX_EVAL_SAMPLES, replace=False))
+        held, held_image = held.take(idx), held_image[idx]
+    return held, held_image
+
+
+def fit_microfacet(ctx: JobContext, store: SampleStore, params: dict[str, Any]) -> dict[str, Any]:
+    """A microfacet lobe per texel (optionally with an SSF on the residual), in memory."""
+    from fitting.microfacet import Microfacet
+
+    try:
+        model = Microfacet(**{**MICROFACET_JOB_DEFAULTS, **params})
+    except (TypeError, ValueError) as exc:
+        raise JobInputError(f"bad parameters for model 'microfacet': {exc}") from None
+    if store.n_samples == 0:
+        raise JobInputError("the sample store is empty: no texel was seen lit")
+    train, _ = store.read_all(holdout=False)
+    train = train.take(train.weight > 0)
+    held, held_image = heldout_samples(store)
+    t0 = time.perf_counter()
+    ctx.progress(0.02, f"fitting a microfacet lobe to {store.n_texels} texels "
+                 f"({len(train)} samples)")
+
+    def callback(it: int, info: dict[str, Any]) -> bool:
+        stage = info.get("stage", "fit")
+        msg = f"{stage} step {it}: train SER {info['ser']:.4g}"
+        if "eval_ser" in info:
+            msg += f", held-out SER {info['eval_ser']:.4g}"
+        ctx.progress(min(0.05 + 0.9 * float(info.get("fraction", 0.0)), 0.99), msg)
+        return False
+
+    try:
+        model.fit(train, n_texels=store.n_texels, callback=callback,
+                  eval_set=held if len(held) else None)
+    except ValueError as exc:
+        raise JobInputError(f"microfacet: {exc}") from None
+    return _publish_irregular(ctx, "microfacet", model, store, held, held_image,
+                              time.perf_counter() - t0)
+
+
+def _publish_irregular(ctx: JobContext, name: str, model: Any, store: SampleStore,
+                       held: Samples, held_image: np.ndarray, seconds: float) -> dict[str, Any]:
+    """Report (training and held-out errors, per held-out image too) and package."""
     history = [{k: v for k, v in h.items() if isinstance(v, int | float | bool)}
-               for h in model.history_]
+               for h in getattr(model, "history_", [])]
     last = history[-1] if history else {}
-    report = {
-        "model": "ssf", "params": model.get_params(), "iterations": len(history),
+    report: dict[str, Any] = {
+        "model": name, "params": model.get_params(), "iterations": len(history),
         "seconds": seconds, "nbytes": int(model.nbytes), "samples": store.n_samples,
         "texels": store.n_texels,
         "train": {"ser": last.get("ser"), "rms": last.get("rms")},
@@ -146,8 +201,17 @@ def fit_ssf(ctx: JobContext, store: SampleStore, params: dict[str, Any]) -> dict
                     "samples": len(held), "images": store.holdout_images},
         "history": history,
     }
+    if len(held):
+        pred = model.predict(held.texel, held.wi, held.wo)
+        report["heldout"]["ser"] = ser(pred, held.value, held.weight[:, None])
+        report["heldout"]["rms"] = rms(pred, held.value, held.weight[:, None])
+        report["heldout"]["per_image"] = per_group_errors(pred, held.value, held_image,
+                                                          held.weight)
+        report["heldout"]["per_image"]["negative_fraction"] = float(
+            np.mean(model.predict_brdf(held.texel, held.wi, held.wo) < 0))
+    report["warnings"] = quality_warnings(report, ctx.cfg.fit_warn_rel_rms)
     arrays, meta = split_model_arrays(model.to_arrays())
-    return _publish(ctx, "ssf", arrays, meta, report)
+    return _publish(ctx, name, arrays, meta, report)
 
 
 def fit_tensor(ctx: JobContext, store: SampleStore, name: str, params: dict[str, Any]) -> dict[str, Any]:
@@ -203,10 +267,33 @@ def fit_tensor(ctx: JobContext, store: SampleStore, name: str, params: dict[str,
                      "entries": int(hold.sum())} if hold.any() else None),
         "ratio": float(X.size * 4 / max(int(model.nbytes), 1)),
     }
+    if hold.any():
+        image = np.broadcast_to(dense.image_ids[:, :, None, None], X.shape)
+        report["heldout"]["per_image"] = per_group_errors(Xh[h3][:, None], X[h3][:, None],
+                                                          image[h3])
+    report["warnings"] = quality_warnings(report, ctx.cfg.fit_warn_rel_rms)
     arrays, meta = split_model_arrays(model.to_arrays())
     meta["spec"] = spec_out
     meta["views"], meta["lights"] = dense.view_ids, dense.light_ids
     return _publish(ctx, name, arrays, meta, report)
+
+
+def quality_warnings(report: dict[str, Any], limit: float) -> list[str]:
+    """Warnings a user must see when a fit does not predict the images it did not see."""
+    out = []
+    per = (report.get("heldout") or {}).get("per_image")
+    if per is None:
+        out.append("no held-out images: the fit's error on unseen data is unknown")
+        return out
+    med = per.get("rel_rms_median")
+    if med is not None and np.isfinite(med) and med > limit:
+        out.append(f"held-out relative RMS {med:.3g} (median over {len(per['groups'])} images, "
+                   f"p90 {per['rel_rms_p90']:.3g}) is above {limit:g}: the material does not "
+                   "predict the images it did not see")
+    neg = per.get("negative_fraction", 0.0)
+    if neg > 0.001:
+        out.append(f"{neg:.1%} of the predicted held-out reflectance values are negative")
+    return out
 
 
 def _publish(ctx: JobContext, model: str, arrays: dict[str, Any], meta: dict[str, Any],
@@ -219,8 +306,12 @@ def _publish(ctx: JobContext, model: str, arrays: dict[str, Any], meta: dict[str
     report["package_bytes"] = size
     ctx.put_artifact("report.json", json.dumps(jsonable(report), indent=1).encode(),
                      media_type="application/json")
-    return jsonable({k: report[k] for k in ("model", "train", "heldout", "nbytes",
-                                             "package_bytes", "seconds") if k in report})
+    out = {k: report[k] for k in ("model", "train", "heldout", "nbytes", "package_bytes",
+                                  "seconds", "warnings") if k in report}
+    if out.get("heldout") and "per_image" in out["heldout"]:  # the record keeps the summary
+        out["heldout"] = {**out["heldout"], "per_image": {
+            k: v for k, v in out["heldout"]["per_image"].items() if k != "groups"}}
+    return jsonable(out)
 
 
 @job_kind("fit")
@@ -234,4 +325,6 @@ def fit(ctx: JobContext) -> dict[str, Any]:
     store = samples_store(ctx)
     if name == "ssf":
         return fit_ssf(ctx, store, params)
+    if name == "microfacet":
+        return fit_microfacet(ctx, store, params)
     return fit_tensor(ctx, store, name, params)
