@@ -59,7 +59,7 @@ from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
-from typing import Any, Literal, get_args
+from typing import Any
 
 import cv2
 import numba
@@ -69,6 +69,7 @@ from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
 from acquisition import hdr as hdrmod
+from acquisition.extract_options import ExtractOptions, Prefer
 from acquisition.imageio import (
     EXR_SUFFIXES,
     ImageReadError,
@@ -83,81 +84,10 @@ from acquisition.texels import TexelMap
 
 F32 = NDArray[np.float32]
 I64 = NDArray[np.int64]
-FootprintMode = Literal["auto", "bilinear"]
-HdrMethod = Literal["auto", "response_curve", "debevec"]
-Prefer = Literal["exr", "ldr", "all"]
 
 
 # ============================================================================ options
-
-
-@dataclass(frozen=True)
-class ExtractOptions:
-    """Parameters of the ``extract`` job (build from a params dict with :meth:`from_params`)."""
-
-    batch_images: int = 8  # shots per batch (per sorted run of the store)
-    saturation: float = 0.98  # LDR: codes ≥ saturation·(2^bits − 1) are saturated
-    underexposure: float = 0.005  # LDR: codes ≤ underexposure·(2^bits − 1) are underexposed
-    exr_saturation: float | None = None  # linear images: values ≥ this are saturated
-    exr_floor: float | None = None  # linear images: values ≤ this are underexposed
-    min_cos: float = 0.05  # cos θi or cos θo below → weight 0
-    footprint: FootprintMode = "auto"  # "bilinear": centre only
-    footprint_min_pixels: int = 1  # texels with fewer footprint pixels read bilinearly
-    holdout_fraction: float = 0.1  # fraction of shots (whole images) held out for validation
-    seed: int = 0  # seeds the held-out split
-    dense: bool | None = None  # None: write the dense tensor where the rig allows
-    chunk_texels: int = 65536  # texels per store chunk (at most)
-    chunk_samples: int = 1 << 21  # samples per store chunk (at most, unless one texel has more)
-    visibility_eps: float = 1e-3  # relative: a hit before t = 1 − eps occludes the texel
-    shadow_offset: float | None = None  # m; None = 1e-4 × the mesh's bounding-box diagonal
-    hdr: HdrMethod = "auto"  # auto: the manifest's encoding / response curve
-    prefer: Prefer = "exr"  # a (view, light) shot both as EXR and LDR: which to use
-    vignetting: dict[str, str] | None = None  # sensor id → capture file of a gain map
-    mixed_pixel_check: bool = True
-    keep_masked: bool = True  # keep weight-0 rows (False: drop them)
-    light_cache: int = 64  # shadow masks cached (light positions)
-
-    def __post_init__(self) -> None:
-        def bad(name: str, why: str) -> None:
-            raise ValueError(f"extract option {name!r}: {why}")
-
-        for name in ("batch_images", "chunk_texels", "chunk_samples", "footprint_min_pixels",
-                     "light_cache"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
-                bad(name, f"must be an integer ≥ 1, got {v!r}")
-        if not 0.0 < self.saturation <= 1.0:
-            bad("saturation", f"must be in (0, 1], got {self.saturation!r}")
-        if not 0.0 <= self.underexposure < self.saturation:
-            bad("underexposure", "must be in [0, saturation)")
-        if not 0.0 <= self.min_cos < 1.0:
-            bad("min_cos", f"must be in [0, 1), got {self.min_cos!r}")
-        if not 0.0 <= self.holdout_fraction < 1.0:
-            bad("holdout_fraction", f"must be in [0, 1), got {self.holdout_fraction!r}")
-        if not 0.0 <= self.visibility_eps < 0.5:
-            bad("visibility_eps", "must be in [0, 0.5)")
-        if self.shadow_offset is not None and self.shadow_offset < 0:
-            bad("shadow_offset", "must be ≥ 0")
-        for name, tp in (("footprint", FootprintMode), ("hdr", HdrMethod), ("prefer", Prefer)):
-            if getattr(self, name) not in get_args(tp):
-                bad(name, f"must be one of {', '.join(get_args(tp))}, got {getattr(self, name)!r}")
-
-    @classmethod
-    def from_params(cls, params: Mapping[str, Any] | None) -> ExtractOptions:
-        """From a job's params dict; unknown keys and wrong values raise ValueError."""
-        params = dict(params or {})
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(params) - known)
-        if unknown:
-            raise ValueError(f"unknown extract option(s) {', '.join(map(repr, unknown))}; "
-                             f"known: {', '.join(sorted(known))}")
-        try:
-            return cls(**params)
-        except TypeError as exc:  # pragma: no cover - guarded above
-            raise ValueError(str(exc)) from None
-
-    def to_dict(self) -> dict[str, Any]:
-        return {f.name: getattr(self, f.name) for f in fields(self)}
+# ExtractOptions (the job's params record) lives in acquisition.extract_options.
 
 
 # ============================================================================ report

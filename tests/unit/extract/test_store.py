@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -91,10 +90,18 @@ def test_holdout_split_stable_and_seeded(dome: Run) -> None:
 def test_options_from_params() -> None:
     o = ExtractOptions.from_params({"batch_images": 3, "dense": False, "min_cos": 0.1})
     assert o.batch_images == 3 and o.dense is False
+    assert ExtractOptions.from_params(o.to_params()) == o
     with pytest.raises(ValueError, match="unknown extract option.*'batchsize'"):
         ExtractOptions.from_params({"batchsize": 3})
-    with pytest.raises(ValueError, match="saturation"):
+    with pytest.raises(ValueError, match="'saturation': input should be less than or equal to 1"):
         ExtractOptions.from_params({"saturation": 2.0})
-    with pytest.raises(ValueError, match="footprint"):
+    with pytest.raises(ValueError, match="'footprint': input should be 'auto' or 'bilinear'"):
         ExtractOptions.from_params({"footprint": "gaussian"})
-    assert replace(o, seed=4).to_dict()["seed"] == 4
+    with pytest.raises(ValueError, match="'underexposure' .* must be below 'saturation'"):
+        ExtractOptions.from_params({"underexposure": 0.5, "saturation": 0.4})
+    # strict types: JSON's "3", 3.0 and true are not the integer 3; NaN is no number
+    for bad in ({"batch_images": "3"}, {"batch_images": 3.0}, {"batch_images": True},
+                {"dense": 1}, {"min_cos": float("nan")}, {"vignetting": {"cam": 1}}):
+        with pytest.raises(ValueError, match=f"'{next(iter(bad))}"):
+            ExtractOptions.from_params(bad)
+    assert ExtractOptions.from_params({"min_cos": 0}).min_cos == 0.0  # an integer is a number

@@ -143,14 +143,23 @@ def test_options_from_params_rejects_unknown_keys_and_bad_types() -> None:
                                             "mask_threshold": 0.05, "geometry": "poisson"})
     assert opts.atlas_resolution == 512 and opts.refine_intrinsics and opts.geometry == "poisson"
     assert RegistrationOptions.from_params(opts.to_params()) == opts
-    with pytest.raises(RegistrationError, match="unknown registration parameter.*atlas_size"):
-        RegistrationOptions.from_params({"atlas_size": 512})
-    with pytest.raises(RegistrationError, match="must be an integer"):
-        RegistrationOptions.from_params({"atlas_resolution": "big"})
-    with pytest.raises(RegistrationError, match="one of"):
-        RegistrationOptions.from_params({"geometry": "nerf"})
-    with pytest.raises(RegistrationError, match="atlas_resolution must be"):
-        RegistrationOptions.from_params({"atlas_resolution": 4})
+    cases = {"unknown registration parameter.*'atlas_size'": {"atlas_size": 512},
+             "'atlas_resolution': input should be a valid integer": {"atlas_resolution": "big"},
+             "'atlas_resolution': input should be a valid integer, got 512.0":
+                 {"atlas_resolution": 512.0},
+             "'mvs': input should be a valid boolean": {"mvs": 1},
+             "'geometry': input should be 'auto', 'scan'": {"geometry": "nerf"},
+             "'atlas_resolution': input should be greater than or equal to 16":
+                 {"atlas_resolution": 4},
+             "'mask_threshold': input should be a finite number": {"mask_threshold": float("inf")},
+             "seed \\+ retries must be at most": {"seed": 2**31 - 1, "retries": 1}}
+    for message, params in cases.items():
+        with pytest.raises(RegistrationError, match=message) as err:
+            RegistrationOptions.from_params(params)
+        assert err.value.reason == "bad_params"
+    opts.check()  # register() re-checks what it is given, e.g. a record built without checks
+    with pytest.raises(RegistrationError, match="'hull_resolution'"):
+        opts.model_copy(update={"hull_resolution": 2}).check()
 
 
 # ============================================================================ known poses
