@@ -18,6 +18,8 @@ from collections.abc import Iterator
 from pathlib import Path, PurePosixPath
 from typing import Any
 
+from sqlalchemy.orm import Session
+
 from acquisition.manifest import (
     CaptureManifest,
     Problem,
@@ -27,11 +29,11 @@ from acquisition.manifest import (
 )
 from acquisition.validate import ImageCheck, check_image, image_checks
 from service.errors import ProblemError
+from service.schemas import CommitOptions
 from service.services import Services
 from storage import captures as caprepo
+from storage import jobs as jobrepo
 from storage.models import Capture, CaptureFile
-
-PIPELINE = ("validate", "register", "extract")  # the chain a commit queues, then any fits
 
 
 def load_rig(services: Services, manifest: CaptureManifest) -> RigCalibration | None:
@@ -253,26 +255,21 @@ def commit_problems(cap: Capture, manifest: CaptureManifest, rig: RigCalibration
     return problems
 
 
-def commit(services: Services, capture_id: str, options: dict[str, Any] | None = None
+def commit(services: Services, capture_id: str, options: CommitOptions | None = None
            ) -> tuple[Capture, list[str]]:
     """Check everything, then queue validate → register → extract (→ fits).
 
-    ``options``: ``{"register": {...}, "extract": {...}, "fits": [{"model", "params"}]}``."""
+    The capture's change to ``committed`` and its whole job chain are written in one
+    database transaction: whatever happens to the process, the capture is either still
+    ``uploading`` with none of the chain's jobs (commit it again) or ``committed`` with all
+    of them. ``options`` were checked when they were parsed (stages, every register and
+    extract option); the fits' models and params are checked here."""
     from service.jobs.fits import check_spec
 
-    options = options or {}
-    stages = list(options.get("stages") or PIPELINE)
-    if stages != list(PIPELINE[: len(stages)]) or not stages:
-        raise ProblemError(422, "invalid commit options", [{
-            "file": None, "field": "stages",
-            "reason": f"stages must be a non-empty prefix of {list(PIPELINE)}, got {stages}"}])
-    fits = options.get("fits", [])
-    if fits and stages[-1] != "extract":
-        raise ProblemError(422, "invalid commit options", [{
-            "file": None, "field": "fits", "reason": "fits need the extract stage"}])
-    for i, f in enumerate(fits):
+    opts = options if options is not None else CommitOptions.model_validate({})
+    for i, f in enumerate(opts.fits):
         try:
-            check_spec(f["model"], f.get("params", {}))
+            check_spec(f.model, f.params)
         except ValueError as exc:
             raise ProblemError(422, "invalid fit request", [
                 {"file": None, "field": f"fits[{i}]", "reason": str(exc)}]) from None
@@ -290,14 +287,9 @@ def commit(services: Services, capture_id: str, options: dict[str, Any] | None =
             caprepo.set_state(s, capture_id, "committed", expect="uploading")
         except caprepo.Conflict:
             raise ProblemError(409, "capture was committed concurrently") from None
-    jobs: list[str] = []
-    for kind in stages:
-        job = services.submit(kind, capture_id=capture_id, parents=jobs[-1:],
-                              params=dict(options.get(kind, {})))
-        jobs.append(job.id)
-    extract_id = jobs[-1]
-    for f in fits:  # only with the extract stage (checked above)
-        jobs.append(submit_fit(services, capture_id, extract_id, f["model"], f.get("params", {})))
+        jobs = _create_chain(s, services, capture_id, opts)
+    if services.runner is not None:
+        services.runner.wake()
     shutil.rmtree(services.settings.upload_dir / capture_id, ignore_errors=True)
     with services.db.session() as s:
         cap = caprepo.get_capture(s, capture_id)
@@ -305,10 +297,30 @@ def commit(services: Services, capture_id: str, options: dict[str, Any] | None =
         return cap, jobs
 
 
+def _create_chain(s: Session, services: Services, capture_id: str, opts: CommitOptions) -> list[str]:
+    """The job rows of a commit, each stage the child of the one before, in session ``s``."""
+    attempts = services.settings.job_max_attempts
+    jobs: list[str] = []
+    for stage in opts.stages:
+        jobs.append(jobrepo.create_job(s, stage, capture_id=capture_id, parents=jobs[-1:],
+                                       params=opts.params_of(stage), max_attempts=attempts).id)
+    extract_id = jobs[-1]
+    for f in opts.fits:  # only with the extract stage (checked by CommitOptions)
+        jobs.append(jobrepo.create_job(s, "fit", capture_id=capture_id, parents=[extract_id],
+                                       params=fit_params(f.model, f.params),
+                                       max_attempts=attempts).id)
+    return jobs
+
+
+def fit_params(model: str, params: dict[str, Any]) -> dict[str, Any]:
+    """A ``fit`` job's params record."""
+    return {"model": model, "params": params}
+
+
 def submit_fit(services: Services, capture_id: str, extract_id: str, model: str,
                params: dict[str, Any]) -> str:
     job = services.submit("fit", capture_id=capture_id, parents=[extract_id],
-                          params={"model": model, "params": params})
+                          params=fit_params(model, params))
     return job.id
 
 

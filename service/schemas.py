@@ -5,9 +5,15 @@ from __future__ import annotations
 import datetime as dt
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator
+
+from acquisition.extract_options import ExtractOptions
+from acquisition.registration.options import RegistrationOptions
 
 JobState = Literal["queued", "running", "succeeded", "failed", "cancelled"]
+Stage = Literal["validate", "register", "extract"]
+#: the chain a commit queues (a prefix of it), then any fits
+PIPELINE: tuple[Stage, ...] = ("validate", "register", "extract")
 
 
 class ArtifactPublic(BaseModel):
@@ -122,3 +128,56 @@ class HealthPublic(BaseModel):
 
 class ErrorPublic(BaseModel):
     detail: Any
+
+
+class FitRequest(BaseModel):
+    model_config = ConfigDict(extra="forbid", json_schema_extra={
+        "examples": [{"model": "ssf", "params": {"components": 4, "lambda_spatial": 1.0}},
+                     {"model": "tucker", "params": {"ranks": [8, 8, 32, 3]}}]})
+    model: str = Field(description="ssf, or a dense-tensor model: pca, tucker, cp, cta, kcta, "
+                       "std, wcp, wtucker, halrtc, em, em-tucker, em-cp, halfdiff, ssf-complete")
+    params: dict[str, Any] = {}
+
+
+class CommitOptions(BaseModel):
+    """The body of ``POST /v1/captures/{id}/commit``: which stages to queue and their options.
+
+    ``register`` and ``extract`` are the jobs' own params records, so an unknown or ill-typed
+    option is refused here (422), before anything runs."""
+
+    model_config = ConfigDict(extra="forbid", populate_by_name=True, json_schema_extra={"examples": [
+        {"register": {"atlas_resolution": 512}, "extract": {"holdout_fraction": 0.1},
+         "fits": [{"model": "ssf", "params": {"components": 4}}]}]})
+    stages: list[Stage] = Field(list(PIPELINE), min_length=1, max_length=len(PIPELINE), description=(
+        "Which stages to queue: a non-empty prefix of validate, register, extract "
+        "(e.g. only validate)"))
+    register_: RegistrationOptions = Field(default_factory=RegistrationOptions, alias="register",
+                                           description="Options of the register job")
+    extract: ExtractOptions = Field(default_factory=ExtractOptions,
+                                    description="Options of the extract job")
+    fits: list[FitRequest] = Field([], description="Fits to queue after extraction (need the "
+                                   "extract stage)")
+
+    @field_validator("stages")
+    @classmethod
+    def _prefix(cls, stages: list[Stage]) -> list[Stage]:
+        if tuple(stages) != PIPELINE[: len(stages)]:
+            raise ValueError(f"stages must be a non-empty prefix of {list(PIPELINE)}, got {stages}")
+        return stages
+
+    @field_validator("fits")
+    @classmethod
+    def _fits_need_extract(cls, fits: list[FitRequest], info: ValidationInfo) -> list[FitRequest]:
+        stages = info.data.get("stages")
+        if fits and stages is not None and stages[-1] != "extract":
+            raise ValueError("fits need the extract stage")
+        return fits
+
+    def params_of(self, stage: Stage) -> dict[str, Any]:
+        """The job params of ``stage``: only the options the client gave (the job fills in
+        the defaults, some of which come from the service's settings)."""
+        if stage == "register":
+            return self.register_.model_dump(mode="json", exclude_unset=True)
+        if stage == "extract":
+            return self.extract.model_dump(mode="json", exclude_unset=True)
+        return {}

@@ -4,7 +4,7 @@ import asyncio
 from typing import Annotated, Any
 
 from fastapi import APIRouter, HTTPException, Query, Request, Response, status
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel
 
 from acquisition.manifest import capture_schema
 from service import captures
@@ -12,9 +12,12 @@ from service.auth import ReadToken, UploadToken
 from service.deps import ServicesDep
 from service.errors import ProblemsPublic
 from service.routes.common import NOT_FOUND, PROBLEMS, read_limited, require_json
+from service.schemas import CommitOptions, FitRequest
 from service.services import Services
 from storage import captures as caprepo
 from storage.models import Capture, CaptureFile
+
+__all__ = ["CommitOptions", "FitRequest", "router", "schemas_router"]
 
 router = APIRouter(prefix="/v1/captures", tags=["captures"])
 
@@ -45,26 +48,6 @@ class CapturePublic(BaseModel):
     updated_at: str
     files: list[FilePublic] | None = None
     jobs: list[str] | None = None
-
-
-class FitRequest(BaseModel):
-    model_config = ConfigDict(extra="forbid", json_schema_extra={
-        "examples": [{"model": "ssf", "params": {"components": 4, "lambda_spatial": 1.0}},
-                     {"model": "tucker", "params": {"ranks": [8, 8, 32, 3]}}]})
-    model: str = Field(description="ssf, or a dense-tensor model: pca, tucker, cp, cta, kcta, "
-                       "std, wcp, wtucker, halrtc, em, em-tucker, em-cp, halfdiff, ssf-complete")
-    params: dict[str, Any] = {}
-
-
-class CommitOptions(BaseModel):
-    model_config = ConfigDict(extra="forbid", populate_by_name=True, json_schema_extra={"examples": [
-        {"register": {"atlas_resolution": 512}, "extract": {"holdout_fraction": 0.1},
-         "fits": [{"model": "ssf", "params": {"components": 4}}]}]})
-    stages: list[str] = Field(["validate", "register", "extract"], description=(
-        "Which stages to queue: a prefix of validate, register, extract (e.g. only validate)"))
-    register_: dict[str, Any] = Field({}, alias="register", description="Options of the register job")
-    extract: dict[str, Any] = Field({}, description="Options of the extract job")
-    fits: list[FitRequest] = Field([], description="Fits to queue after extraction")
 
 
 class CapturesPublic(BaseModel):
@@ -165,9 +148,8 @@ def delete_capture(capture_id: str, services: ServicesDep, _: UploadToken) -> Re
 )
 async def commit_capture(capture_id: str, services: ServicesDep, _: UploadToken,
                          body: CommitOptions | None = None) -> dict[str, Any]:
-    opts = body.model_dump(by_alias=True) if body is not None else {}
     try:
-        cap, jobs = await asyncio.to_thread(captures.commit, services, capture_id, opts)
+        cap, jobs = await asyncio.to_thread(captures.commit, services, capture_id, body)
     except caprepo.NotFound:
         raise HTTPException(404, f"no capture {capture_id}") from None
     return capture_public(cap, jobs=jobs)

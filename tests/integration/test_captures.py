@@ -404,20 +404,68 @@ def test_tokens_endpoint_and_scopes(embedded: Deployment, tiny: tuple[Path, dict
         assert all(t.secret_sha256 != reader["token"] for t in tokrepo.list_tokens(s))
 
 
+def refused(r: httpx.Response, *named: str) -> bool:
+    """A 422 whose body names every one of ``named`` (the field, the reason)."""
+    body = json.dumps(r.json())
+    return r.status_code == 422 and all(n in body for n in named)
+
+
 def test_commit_options_are_checked(embedded: Deployment, tiny: tuple[Path, dict]) -> None:
+    """Every stage's options are the jobs' own typed records: a wrong one is a 422 at commit
+    naming it, and nothing is committed or queued."""
     root, manifest = tiny
     with embedded.client() as c:
         cap = create(c, manifest).json()
         upload_all(c, cap, root)
         url = f"/v1/captures/{cap['id']}/commit"
-        r = c.post(url, json={"stages": ["register"]})
-        assert r.status_code == 422 and "prefix of" in problems(r)[0][2]
-        r = c.post(url, json={"stages": ["validate"], "fits": [{"model": "ssf"}]})
-        assert r.status_code == 422 and problems(r)[0][1] == "fits"
+        for body, named in [
+            ({"stages": []}, ["stages"]),
+            ({"stages": ["register"]}, ["stages", "prefix of"]),
+            ({"stages": ["validate", "fit"]}, ["stages", "fit"]),
+            ({"stages": ["validate"], "fits": [{"model": "ssf"}]}, ["fits", "extract stage"]),
+            ({"register": {"atlas_size": 512}}, ["register", "atlas_size"]),          # misspelt
+            ({"extract": {"holdout": 0.2}}, ["extract", "holdout"]),
+            ({"register": {"atlas_resolution": "512"}}, ["register", "atlas_resolution"]),  # type
+            ({"register": {"atlas_resolution": 512.0}}, ["atlas_resolution"]),
+            ({"register": {"mvs": 1}}, ["register", "mvs"]),
+            ({"extract": {"batch_images": True}}, ["extract", "batch_images"]),
+            ({"extract": {"dense": "no"}}, ["extract", "dense"]),
+            ({"register": {"geometry": "nerf"}}, ["geometry", "poisson"]),            # enum
+            ({"register": {"atlas_resolution": 4}}, ["atlas_resolution", "16"]),      # range
+            ({"extract": {"holdout_fraction": 1.5}}, ["holdout_fraction"]),
+            ({"extract": {"underexposure": 0.5, "saturation": 0.4}}, ["underexposure"]),
+            ({"register": []}, ["register"]),
+            ({"bogus": 1}, ["bogus"]),
+        ]:
+            r = c.post(url, json=body)
+            assert refused(r, *named), (body, r.status_code, r.text)
         r = c.post(url, json={"fits": [{"model": "ssf", "params": {"rank": 3}}]})
         assert r.status_code == 422 and problems(r)[0][1] == "fits[0]"
-        assert c.post(url, json={"bogus": 1}).status_code == 422
         assert c.get(f"/v1/captures/{cap['id']}").json()["state"] == "uploading"
+        assert c.get("/v1/jobs", params={"capture_id": cap["id"]}).json()["total"] == 0
+        r = c.post(url, json={**VALIDATE_ONLY, "register": {"atlas_resolution": 512},
+                              "extract": {"holdout_fraction": 0.2, "dense": False}})
+        assert r.status_code == 202, r.text
+        assert [embedded.job(j)["kind"] for j in r.json()["jobs"]] == ["validate"]
+
+
+def test_commit_schema_is_the_jobs_options(embedded: Deployment) -> None:
+    """The OpenAPI document shows the real options: documented fields, ranges, enums."""
+    with embedded.client() as c:
+        spec = c.get("/openapi.json").json()
+    schemas = spec["components"]["schemas"]
+    commit = schemas["CommitOptions"]["properties"]
+    assert commit["register"]["$ref"].endswith("/RegistrationOptions")
+    assert commit["extract"]["$ref"].endswith("/ExtractOptions")
+    assert commit["stages"]["minItems"] == 1
+    reg, ext = schemas["RegistrationOptions"], schemas["ExtractOptions"]
+    assert reg["additionalProperties"] is False and ext["additionalProperties"] is False
+    assert reg["properties"]["atlas_resolution"] | {"description": ""} == {
+        "type": "integer", "minimum": 16, "maximum": 16384, "default": 1024,
+        "title": "Atlas Resolution", "description": ""}
+    assert reg["properties"]["geometry"]["enum"] == ["auto", "scan", "hull", "poisson", "plane"]
+    assert ext["properties"]["saturation"]["exclusiveMinimum"] == 0
+    assert all(p.get("description") for m in (reg, ext) for p in m["properties"].values())
 
 
 def test_archive_skips_a_file_that_a_patch_is_uploading(embedded: Deployment,
