@@ -4,17 +4,35 @@
 # database migrations. A second run with everything present takes seconds.
 #   scripts/setup.sh          # what the service needs
 #   scripts/setup.sh --test   # plus the test tools and the browser for browser tests
+#   scripts/setup.sh [--test] --print-system-packages   # print the Debian packages, do nothing
+# The Debian packages are listed in scripts/system-packages.txt (the service's shared
+# libraries; docker/Dockerfile installs the same list) and scripts/system-packages-test.txt.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-want_test=0
-[[ "${1:-}" == "--test" ]] && want_test=1
+want_test=0 print_only=0
+for arg in "$@"; do
+  case "$arg" in
+    --test) want_test=1 ;;
+    --print-system-packages) print_only=1 ;;
+    *) echo "usage: scripts/setup.sh [--test] [--print-system-packages]" >&2; exit 2 ;;
+  esac
+done
 
 say() { printf '[setup] %s\n' "$*"; }
+# package names of a list file: one a line, `#` starts a comment
+read_list() { sed -e 's/#.*//' "$1" | awk 'NF { print $1 }'; }
 
 # --- system packages -----------------------------------------------------------------
-pkgs=(libusb-1.0-0 libgomp1)            # Open3D needs libusb at import time
-(( want_test )) && pkgs+=(chromium)     # headless browser tests (Debian's build, no download)
+mapfile -t pkgs < <(read_list scripts/system-packages.txt)
+(( want_test )) && mapfile -t -O "${#pkgs[@]}" pkgs < <(read_list scripts/system-packages-test.txt)
+if (( print_only )); then printf '%s\n' "${pkgs[@]}"; exit 0; fi
+
+# Python: a bare Debian has no python3, or one without venv/ensurepip (python3-venv)
+PY=${PYTHON:-python3}
+if [[ -z "${PYTHON:-}" ]] && ! python3 -c 'import ensurepip, venv' >/dev/null 2>&1; then
+  pkgs+=(python3 python3-venv)
+fi
 missing=()
 for p in "${pkgs[@]}"; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")
@@ -27,7 +45,6 @@ if (( ${#missing[@]} )); then
 fi
 
 # --- Python ------------------------------------------------------------------------------
-PY=${PYTHON:-python3}
 "$PY" -c 'import sys; sys.exit(0 if sys.version_info >= (3, 11) else 1)' \
   || { echo "matacq needs Python >= 3.11 (found $("$PY" --version 2>&1))" >&2; exit 1; }
 if [[ ! -x .venv/bin/python ]]; then

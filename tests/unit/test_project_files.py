@@ -52,8 +52,31 @@ def test_compose_file_matches_the_native_deployment() -> None:
     assert services["api"]["command"] == ["matacq", "serve"]
 
 
+def test_compose_services_have_health_restart_and_secrets_from_a_file() -> None:
+    compose = yaml.safe_load((ROOT / "docker" / "compose.yaml").read_text())
+    services = compose["services"]
+    settings = {f"MATACQ_{n.upper()}" for n in Settings.model_fields}
+    for name, svc in services.items():
+        assert svc.get("restart") in {"unless-stopped", "always", "on-failure"}, name
+        assert svc.get("healthcheck", {}).get("test"), name
+    assert any("/healthz" in a and ":8000" in a for a in services["api"]["healthcheck"]["test"])
+    for name, port in (("scheduler", "8787"), ("worker1", "8789"), ("worker2", "8789")):
+        test = " ".join(services[name]["healthcheck"]["test"])
+        assert f":{port}/health'" in test, name  # Dask's own route, not the API's /healthz
+        assert f":{port}" in services[name]["command"], name  # ... on the port it opens
+    # the admin token comes from an env file, documented by a committed example
+    assert services["api"]["env_file"] == "matacq.env"
+    assert "MATACQ_ADMIN_TOKEN" not in services["api"]["environment"]
+    example = (ROOT / "docker" / "matacq.env.example").read_text()
+    names = re.findall(r"^([A-Z0-9_]+)=", example, flags=re.M)
+    assert "MATACQ_ADMIN_TOKEN" in names and set(names) <= settings
+    assert "docker/matacq.env" in (ROOT / ".gitignore").read_text().split()
+    # no image-wide HEALTHCHECK: the scheduler and the workers would inherit the API's
+    assert not re.search(r"^HEALTHCHECK", (ROOT / "docker" / "Dockerfile").read_text(), re.M)
+
+
 def test_dockerfile_copies_only_what_exists() -> None:
     text = (ROOT / "docker" / "Dockerfile").read_text()
     for src in re.findall(r"^COPY (?!--from)(\S+)", text, flags=re.M):
         assert (ROOT / src).exists(), src
-    assert "USER matacq" in text and "libusb-1.0-0" in text
+    assert "USER matacq" in text and "COPY scripts/system-packages.txt" in text
