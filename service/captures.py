@@ -267,7 +267,7 @@ def commit(services: Services, capture_id: str, options: CommitOptions | None = 
     from service.jobs.fits import check_spec
 
     opts = options if options is not None else CommitOptions.model_validate({})
-    for i, f in enumerate(opts.fits):
+    for i, f in enumerate(opts.fit_requests()):
         try:
             check_spec(f.model, f.params)
         except ValueError as exc:
@@ -305,7 +305,7 @@ def _create_chain(s: Session, services: Services, capture_id: str, opts: CommitO
         jobs.append(jobrepo.create_job(s, stage, capture_id=capture_id, parents=jobs[-1:],
                                        params=opts.params_of(stage), max_attempts=attempts).id)
     extract_id = jobs[-1]
-    for f in opts.fits:  # only with the extract stage (checked by CommitOptions)
+    for f in opts.fit_requests():  # only with the extract stage (checked by CommitOptions)
         jobs.append(jobrepo.create_job(s, "fit", capture_id=capture_id, parents=[extract_id],
                                        params=fit_params(f.model, f.params),
                                        max_attempts=attempts).id)

@@ -130,11 +130,16 @@ class ErrorPublic(BaseModel):
     detail: Any
 
 
+#: What a commit without ``fits`` queues (see ``bench/fidelity.py`` for why).
+DEFAULT_FITS: tuple[tuple[str, dict[str, Any]], ...] = (("microfacet", {}),)
+
+
 class FitRequest(BaseModel):
     model_config = ConfigDict(extra="forbid", json_schema_extra={
         "examples": [{"model": "ssf", "params": {"components": 4, "lambda_spatial": 1.0}},
                      {"model": "tucker", "params": {"ranks": [8, 8, 32, 3]}}]})
-    model: str = Field(description="ssf, or a dense-tensor model: pca, tucker, cp, cta, kcta, "
+    model: str = Field(description="A model of the irregular samples: microfacet (a GGX lobe "
+                       "per texel) or ssf; or a dense-tensor model: pca, tucker, cp, cta, kcta, "
                        "std, wcp, wtucker, halrtc, em, em-tucker, em-cp, halfdiff, ssf-complete")
     params: dict[str, Any] = {}
 
@@ -155,8 +160,10 @@ class CommitOptions(BaseModel):
                                            description="Options of the register job")
     extract: ExtractOptions = Field(default_factory=ExtractOptions,
                                     description="Options of the extract job")
-    fits: list[FitRequest] = Field([], description="Fits to queue after extraction (need the "
-                                   "extract stage)")
+    fits: list[FitRequest] | None = Field(None, description=(
+        "Fits to queue after extraction (need the extract stage). Omitted: the default fits "
+        "(a `microfacet` material, the model with the lowest error on the physically based "
+        "test captures); `[]`: none"))
 
     @field_validator("stages")
     @classmethod
@@ -167,11 +174,21 @@ class CommitOptions(BaseModel):
 
     @field_validator("fits")
     @classmethod
-    def _fits_need_extract(cls, fits: list[FitRequest], info: ValidationInfo) -> list[FitRequest]:
+    def _fits_need_extract(cls, fits: list[FitRequest] | None, info: ValidationInfo
+                           ) -> list[FitRequest] | None:
         stages = info.data.get("stages")
         if fits and stages is not None and stages[-1] != "extract":
             raise ValueError("fits need the extract stage")
         return fits
+
+    def fit_requests(self) -> list[FitRequest]:
+        """The fits to queue: the given ones, or the defaults when the field was omitted and
+        the extract stage runs."""
+        if self.fits is not None:
+            return self.fits
+        if self.stages[-1] != "extract":
+            return []
+        return [FitRequest(model=m, params=dict(p)) for m, p in DEFAULT_FITS]
 
     def params_of(self, stage: Stage) -> dict[str, Any]:
         """The job params of ``stage``: only the options the client gave (the job fills in

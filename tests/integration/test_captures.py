@@ -494,3 +494,26 @@ def test_archive_skips_a_file_that_a_patch_is_uploading(embedded: Deployment,
                 "another upload of this file is in progress; entry skipped"} in body["problems"]
         with embedded.services.db.session() as s:
             assert s.get(CaptureFile, busy["id"]).state == "pending"
+
+
+def test_commit_without_fits_queues_the_default_fits(embedded: Deployment,
+                                                     tiny: tuple[Path, dict]) -> None:
+    """No ``fits``: the default material (microfacet) is fitted after extraction;
+    ``"fits": []`` queues none; a validate-only commit queues no fit either."""
+    root, manifest = tiny
+    kinds: dict[str, list[str]] = {}
+    with embedded.client() as c:
+        for name, body in (("default", {}), ("none", {"fits": []}),
+                           ("validate", VALIDATE_ONLY)):
+            cap = create(c, manifest).json()
+            upload_all(c, cap, root)
+            r = c.post(f"/v1/captures/{cap['id']}/commit", json=body)
+            assert r.status_code == 202, r.text
+            jobs = [embedded.job(j) for j in r.json()["jobs"]]
+            kinds[name] = [j["kind"] for j in jobs]
+            if name == "default":
+                assert jobs[-1]["params"]["model"] == "microfacet"
+            for j in r.json()["jobs"]:
+                c.post(f"/v1/jobs/{j}/cancel")
+    assert kinds == {"default": ["validate", "register", "extract", "fit"],
+                     "none": ["validate", "register", "extract"], "validate": ["validate"]}
