@@ -1,0 +1,1026 @@
+"""A microfacet lobe per texel, optionally with an SSF fitted to its residual.
+
+Model, per texel ``t`` and channel ``k``, in the local frame (n = +z, ``wi``
+towards the light, ``wo`` towards the camera, ``h = normalize(wi + wo)``)::
+
+    ρ_k = a_k / π + D(h; α) G2(wi, wo; α) / (4 cos θi cos θo) · (b_k (1 − s) + c_k s)
+    s   = (1 − wi·h)^5                                   (Schlick)
+
+``D`` is the isotropic GGX (Trowbridge–Reitz) distribution
+``α² / (π (cos²θh (α² − 1) + 1)²)`` and ``G2`` the height-correlated Smith
+masking-shadowing ``1 / (1 + Λ(wi) + Λ(wo))`` with
+``Λ(w) = (√(1 + α² tan²θ) − 1) / 2``: the same lobe as the ``plastic`` and
+``brushed_metal`` materials of ``acquisition.synthetic`` (isotropic here).
+So ``a`` is the diffuse albedo, ``b`` the Schlick F0 and ``c`` the Schlick
+F90 ("edge"; 1 for a physical Schlick Fresnel, left free here).
+
+Roughness convention: ``roughness_`` is the perceptual roughness ``r`` of
+glTF's metallic-roughness model and Disney's BRDF; the GGX width is
+``α = r²`` (``alpha_``). ``roughness_range`` and the grid are in ``r``.
+The value fitted is ``cos θi · ρ`` (``Samples.value``); ρ is 0 where
+``cos θi ≤ 0`` or ``cos θo ≤ 0``.
+
+Fit
+---
+For a fixed α the value is linear in ``(a_k, b_k, c_k)``, so each texel and
+channel is a 3-unknown weighted least-squares problem with ``a, b, c ≥ 0``.
+One pass over the samples (a numba kernel) accumulates every texel's 3×3
+normal matrix and its three right-hand sides for a per-texel α; the
+non-negative solution is exact: the 7 non-empty active sets (and the empty
+one) are solved in closed form for all texels at once, the feasible ones kept
+and the lowest objective taken (the NNLS optimum is one of them).
+
+α is searched per texel on a log grid of ``roughness_grid`` values of ``r``
+(one pass per value, all texels at once), then refined (``refine``) by a
+safeguarded parabolic search in ``ln α`` on the bracket of the best grid
+point's neighbours (parabola vertex, golden-section step when the vertex is
+unusable), one pass per step, at most ``max_iter`` steps, until every
+bracket is narrower than ``tol`` in ``ln α``.
+
+Prior (how poorly observed texels borrow)
+-----------------------------------------
+A first grid search runs without a prior. Texels whose effective sample count
+``n_t = (Σw)² / Σw²`` is at least ``min_samples`` are *well determined*. Each
+texel's prior target ``(ā, b̄, c̄, ln ᾱ)`` is the per-parameter median of the
+``prior_neighbours`` well-determined texels nearest in appearance — the log of
+the texel's Lambertian colour estimate ``Σ w cos θi v / Σ w cos² θi`` — (every
+texel gets one; a texel with no samples gets the global median). Then the
+search runs again with, for every texel, the penalty::
+
+    λ_t [ Σ_k Σ_j M_j(α) (θ_jk − θ̄_jk)² + E (ln α − ln ᾱ)² ],   λ_t = prior_weight · Σw_t / n_t
+
+where ``M_j(α)`` is the mean over all samples of the squared basis function
+``j`` (per unit weight) and ``E`` the mean ``Σ_k v_k²`` per unit weight: the
+prior is worth ``prior_weight`` typical samples, so relative to the data it
+weighs ``prior_weight / n_t``. Well observed texels barely feel it;
+ill-conditioned ones (e.g. F90, seen only at grazing θd) are pulled towards
+their look-alikes instead of drifting; texels without samples take the prior.
+With no well-determined texel at all the prior is ``a`` = the Lambertian
+estimate, ``b`` = 0.04, ``c`` = 1, ``r`` = 0.5.
+
+Lobe selection
+--------------
+With noise, a matte texel's best fit is often a very sharp lobe that catches
+one noisy sample: invisible in training, a spike at held-out directions. So
+a texel keeps its lobe only when it lowers the data loss more than a BIC
+penalty: ``gain > lobe_penalty · 7 ln(3 n_t) σ̂²`` (7 more unknowns: α and
+``b, c`` per channel; ``σ̂²`` the full model's loss per degree of freedom,
+``3 n_t − 10``). Otherwise it becomes Lambertian (``b = c = 0``, ``a`` the
+diffuse-only fit, roughness the top of the range); ``lobeless_`` marks them.
+Borrowing texels are not tested (their prior decides).
+
+Residual
+--------
+``residual_components > 0`` fits ``fitting.ssf.SSF(components=...,
+seed=seed, **residual_params)`` to ``value − base value`` after the base and
+adds its prediction. The sum can be negative where the residual dips below
+the lobe, so ``predict_brdf`` clamps it at 0 (and ``predict`` returns
+``cos θi ·`` that clamped BRDF); without a residual both are ≥ 0 by
+construction.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numba
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.spatial import cKDTree
+
+from fitting import metrics
+from fitting.samples import Samples
+from fitting.ssf import SSF
+
+F64 = NDArray[np.float64]
+I64 = NDArray[np.int64]
+Callback = Callable[[int, dict[str, Any]], Any]
+
+FORMAT = "matacq.microfacet"
+FORMAT_VERSION = 1
+INV_PI = 1.0 / math.pi
+GOLDEN = 0.3819660112501051
+#: prior used when no texel is well determined: F0, F90, roughness
+FALLBACK_F0 = 0.04
+FALLBACK_F90 = 1.0
+FALLBACK_ROUGHNESS = 0.5
+#: geometry columns: cos θi, cos θo, cos² θh, tan² θi, tan² θo, Schlick s
+_GEO = 6
+#: packed symmetric 3×3: (i, j) → column of A
+_SYM = ((0, 1, 2), (1, 3, 4), (2, 4, 5))
+
+
+# ============================================================================ geometry
+
+
+def _directions(w: ArrayLike) -> NDArray[np.floating]:
+    arr = np.asarray(w)
+    if arr.dtype not in (np.float32, np.float64):
+        arr = arr.astype(np.float64)
+    return np.ascontiguousarray(arr.reshape(-1, 3))
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _geometry(
+    wi: NDArray[np.floating], wo: NDArray[np.floating], out: F64
+) -> None:  # pragma: no cover
+    for n in range(wi.shape[0]):
+        ix, iy, iz = float(wi[n, 0]), float(wi[n, 1]), float(wi[n, 2])
+        ox, oy, oz = float(wo[n, 0]), float(wo[n, 1]), float(wo[n, 2])
+        li = np.sqrt(ix * ix + iy * iy + iz * iz)
+        lo = np.sqrt(ox * ox + oy * oy + oz * oz)
+        li = 1.0 / max(li, 1e-30)
+        lo = 1.0 / max(lo, 1e-30)
+        ix, iy, iz = ix * li, iy * li, iz * li
+        ox, oy, oz = ox * lo, oy * lo, oz * lo
+        hx, hy, hz = ix + ox, iy + oy, iz + oz
+        lh = 1.0 / max(np.sqrt(hx * hx + hy * hy + hz * hz), 1e-30)
+        hx, hy, hz = hx * lh, hy * lh, hz * lh
+        if iz > 0.0 and oz > 0.0:
+            out[n, 0] = iz
+            out[n, 1] = oz
+            out[n, 3] = max(1.0 - iz * iz, 0.0) / (iz * iz)
+            out[n, 4] = max(1.0 - oz * oz, 0.0) / (oz * oz)
+        else:
+            out[n, 0] = 0.0
+            out[n, 1] = 1.0
+            out[n, 3] = 0.0
+            out[n, 4] = 0.0
+        c = min(max(hz, 0.0), 1.0)
+        out[n, 2] = c * c
+        d = 1.0 - min(max(ix * hx + iy * hy + iz * hz, 0.0), 1.0)
+        out[n, 5] = d * d * d * d * d
+
+
+def geometry(wi: ArrayLike, wo: ArrayLike) -> F64:
+    """Per-pair terms (N, 6): cos θi, cos θo, cos²θh, tan²θi, tan²θo, s (float64).
+
+    Pairs with a direction at or below the horizon get cos θi = 0, which
+    makes every basis function 0 there.
+    """
+    i = _directions(wi)
+    o = _directions(wo)
+    if i.shape != o.shape:
+        raise ValueError(f"wi and wo shapes differ: {i.shape}, {o.shape}")
+    out = np.empty((i.shape[0], _GEO))
+    if i.dtype != o.dtype:
+        i = i.astype(np.float64)
+        o = o.astype(np.float64)
+    _geometry(i, o, out)
+    return out
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _basis(geo: F64, n: int, alpha: float) -> tuple[float, float, float]:  # pragma: no cover
+    """BRDF basis at one pair: 1/π, spec·(1 − s), spec·s (0 below the horizon)."""
+    ci = geo[n, 0]
+    if ci <= 0.0:
+        return 0.0, 0.0, 0.0
+    a2 = alpha * alpha
+    den = geo[n, 2] * (a2 - 1.0) + 1.0
+    d = a2 / (np.pi * den * den)
+    g = 1.0 / (0.5 * np.sqrt(1.0 + a2 * geo[n, 3]) + 0.5 * np.sqrt(1.0 + a2 * geo[n, 4]))
+    spec = d * g / (4.0 * ci * geo[n, 1])
+    s = geo[n, 5]
+    return 1.0 / np.pi, spec * (1.0 - s), spec * s
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _brdf_basis(geo: F64, alpha: F64, out: F64) -> None:  # pragma: no cover
+    for n in range(geo.shape[0]):
+        x0, x1, x2 = _basis(geo, n, alpha[n])
+        out[n, 0] = x0
+        out[n, 1] = x1
+        out[n, 2] = x2
+
+
+def brdf_basis(geo: F64, alpha: ArrayLike) -> F64:
+    """BRDF basis (N, 3): 1/π, spec·(1 − s), spec·s with spec = D G2 / (4 cos θi cos θo)."""
+    al = np.ascontiguousarray(np.broadcast_to(np.asarray(alpha, dtype=np.float64), geo.shape[:1]))
+    out = np.empty((geo.shape[0], 3))
+    _brdf_basis(np.ascontiguousarray(geo), al, out)
+    return out
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _accumulate(
+    texel: I64,
+    geo: F64,
+    weight: F64,
+    value: F64,
+    alpha: F64,
+    active: NDArray[np.bool_],
+    A: F64,
+    B: F64,
+) -> None:  # pragma: no cover - compiled
+    """Per-texel normal equations of the value basis at the texel's α (active texels only).
+
+    ``A[t]`` packs Σ w x xᵀ (a00 a01 a02 a11 a12 a22), ``B[t, 3j + k]`` is
+    Σ w x_j v_k, with x = cos θi · the BRDF basis. Both are added to.
+    """
+    for n in range(texel.shape[0]):
+        w = weight[n]
+        t = texel[n]
+        if w == 0.0 or not active[t]:
+            continue
+        x0, x1, x2 = _basis(geo, n, alpha[t])
+        ci = geo[n, 0]
+        x0 *= ci
+        x1 *= ci
+        x2 *= ci
+        A[t, 0] += w * x0 * x0
+        A[t, 1] += w * x0 * x1
+        A[t, 2] += w * x0 * x2
+        A[t, 3] += w * x1 * x1
+        A[t, 4] += w * x1 * x2
+        A[t, 5] += w * x2 * x2
+        for k in range(3):
+            v = w * value[n, k]
+            B[t, k] += x0 * v
+            B[t, 3 + k] += x1 * v
+            B[t, 6 + k] += x2 * v
+
+
+# ============================================================================ NNLS
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _nnls3(A: F64, b: F64, const: F64, theta: F64, obj: F64) -> None:  # pragma: no cover
+    """Exact 3-unknown NNLS per texel and channel by enumerating the active sets.
+
+    Minimises ``const − 2 bᵀθ + θᵀAθ`` over θ ≥ 0. For every non-empty subset
+    S of {0, 1, 2} the stationary point of the sub-problem is solved in closed
+    form; when it is ≥ 0 (feasible) its objective is ``const − b_Sᵀθ_S``. The
+    NNLS optimum is the feasible candidate of lowest objective (the empty set,
+    θ = 0, always is one). Near-singular sub-systems are skipped.
+    """
+    eps = 1e-12
+    for t in range(A.shape[0]):
+        a00, a01, a02, a11, a12, a22 = A[t, 0], A[t, 1], A[t, 2], A[t, 3], A[t, 4], A[t, 5]
+        # 3×3 cofactors (shared by the channels)
+        c00 = a11 * a22 - a12 * a12
+        c01 = a02 * a12 - a01 * a22
+        c02 = a01 * a12 - a02 * a11
+        c11 = a00 * a22 - a02 * a02
+        c12 = a02 * a01 - a00 * a12
+        c22 = a00 * a11 - a01 * a01
+        det3 = a00 * c00 + a01 * c01 + a02 * c02
+        ok3 = det3 > eps * a00 * a11 * a22
+        for k in range(3):
+            b0, b1, b2 = b[t, 0, k], b[t, 1, k], b[t, 2, k]
+            best = const[t, k]
+            x0 = 0.0
+            x1 = 0.0
+            x2 = 0.0
+            # singletons
+            if a00 > 0.0 and b0 > 0.0:
+                y = b0 / a00
+                f = const[t, k] - b0 * y
+                if f < best:
+                    best, x0, x1, x2 = f, y, 0.0, 0.0
+            if a11 > 0.0 and b1 > 0.0:
+                y = b1 / a11
+                f = const[t, k] - b1 * y
+                if f < best:
+                    best, x0, x1, x2 = f, 0.0, y, 0.0
+            if a22 > 0.0 and b2 > 0.0:
+                y = b2 / a22
+                f = const[t, k] - b2 * y
+                if f < best:
+                    best, x0, x1, x2 = f, 0.0, 0.0, y
+            # pairs
+            if c22 > eps * a00 * a11:
+                y0 = (a11 * b0 - a01 * b1) / c22
+                y1 = (a00 * b1 - a01 * b0) / c22
+                if y0 >= 0.0 and y1 >= 0.0:
+                    f = const[t, k] - b0 * y0 - b1 * y1
+                    if f < best:
+                        best, x0, x1, x2 = f, y0, y1, 0.0
+            if c11 > eps * a00 * a22:
+                y0 = (a22 * b0 - a02 * b2) / c11
+                y2 = (a00 * b2 - a02 * b0) / c11
+                if y0 >= 0.0 and y2 >= 0.0:
+                    f = const[t, k] - b0 * y0 - b2 * y2
+                    if f < best:
+                        best, x0, x1, x2 = f, y0, 0.0, y2
+            if c00 > eps * a11 * a22:
+                y1 = (a22 * b1 - a12 * b2) / c00
+                y2 = (a11 * b2 - a12 * b1) / c00
+                if y1 >= 0.0 and y2 >= 0.0:
+                    f = const[t, k] - b1 * y1 - b2 * y2
+                    if f < best:
+                        best, x0, x1, x2 = f, 0.0, y1, y2
+            if ok3:
+                y0 = (c00 * b0 + c01 * b1 + c02 * b2) / det3
+                y1 = (c01 * b0 + c11 * b1 + c12 * b2) / det3
+                y2 = (c02 * b0 + c12 * b1 + c22 * b2) / det3
+                if y0 >= 0.0 and y1 >= 0.0 and y2 >= 0.0:
+                    f = const[t, k] - b0 * y0 - b1 * y1 - b2 * y2
+                    if f < best:
+                        best, x0, x1, x2 = f, y0, y1, y2
+            theta[t, 0, k] = x0
+            theta[t, 1, k] = x1
+            theta[t, 2, k] = x2
+            obj[t, k] = best
+
+
+def nnls3(A: F64, b: F64, const: F64) -> tuple[F64, F64]:
+    """min over θ ≥ 0 of ``const_k − 2 b_kᵀθ_k + θ_kᵀ A θ_k``, per texel and channel.
+
+    ``A`` (T, 6) packed symmetric PSD (a00 a01 a02 a11 a12 a22), ``b``
+    (T, 3, 3) as [texel, basis, channel], ``const`` (T, 3). Returns θ (T, 3, 3)
+    and the objective (T, 3).
+    """
+    t = A.shape[0]
+    theta = np.empty((t, 3, 3))
+    obj = np.empty((t, 3))
+    _nnls3(
+        np.ascontiguousarray(A, dtype=np.float64),
+        np.ascontiguousarray(b, dtype=np.float64),
+        np.ascontiguousarray(const, dtype=np.float64),
+        theta,
+        obj,
+    )
+    return theta, obj
+
+
+def ill_conditioned(A: F64, rcond: float = 1e-10) -> NDArray[np.bool_]:
+    """Texels whose 3×3 normal matrix, scaled to a unit diagonal, is numerically singular."""
+    d = np.stack([A[:, _SYM[j][j]] for j in range(3)], 1)
+    zero = np.any(d <= 0, axis=1)
+    inv = 1.0 / np.sqrt(np.where(d > 0, d, 1.0))
+    c01 = A[:, 1] * inv[:, 0] * inv[:, 1]
+    c02 = A[:, 2] * inv[:, 0] * inv[:, 2]
+    c12 = A[:, 4] * inv[:, 1] * inv[:, 2]
+    det = 1.0 + 2.0 * c01 * c02 * c12 - c01**2 - c02**2 - c12**2
+    return np.asarray(zero | (det < rcond))
+
+
+def quadratic_value(A: F64, b: F64, const: F64, theta: F64) -> F64:
+    """``Σ_k const_k − 2 b_kᵀθ_k + θ_kᵀAθ_k`` per texel (T,)."""
+    x0, x1, x2 = theta[:, 0, :], theta[:, 1, :], theta[:, 2, :]
+    quad = (
+        A[:, 0:1] * x0 * x0
+        + A[:, 3:4] * x1 * x1
+        + A[:, 5:6] * x2 * x2
+        + 2.0 * (A[:, 1:2] * x0 * x1 + A[:, 2:3] * x0 * x2 + A[:, 4:5] * x1 * x2)
+    )
+    lin = b[:, 0, :] * x0 + b[:, 1, :] * x1 + b[:, 2, :] * x2
+    return np.asarray((const - 2.0 * lin + quad).sum(1))
+
+
+# ============================================================================ the fit
+
+
+class _Problem:
+    """The training samples in the form the passes use, plus per-texel totals."""
+
+    def __init__(self, samples: Samples, n_texels: int) -> None:
+        texel = np.ascontiguousarray(samples.texel, dtype=np.int64)
+        if texel.size and (texel.min() < 0 or texel.max() >= n_texels):
+            raise ValueError(f"texel index out of range [0, {n_texels})")
+        weight = np.asarray(samples.weight, dtype=np.float64)
+        if np.any(~np.isfinite(weight)) or np.any(weight < 0):
+            raise ValueError("weights must be finite and >= 0")
+        value = np.asarray(samples.value, dtype=np.float64)
+        if not np.all(np.isfinite(value[weight > 0])):
+            raise ValueError("values of weighted samples must be finite")
+        value = np.where(weight[:, None] > 0, value, 0.0)
+        self.texel = texel
+        self.wi = samples.wi
+        self.wo = samples.wo
+        self.weight = np.ascontiguousarray(weight)
+        self.value = np.ascontiguousarray(value)
+        self.geo = np.ascontiguousarray(geometry(samples.wi, samples.wo))
+        self.n_texels = n_texels
+        t = n_texels
+        w = self.weight
+        self.wsum: F64 = np.bincount(texel, w, t).astype(np.float64)
+        self.w2sum: F64 = np.bincount(texel, w * w, t).astype(np.float64)
+        self.yy: F64 = np.stack([np.bincount(texel, w * value[:, k] ** 2, t) for k in range(3)], 1)
+        self.n_eff = np.where(
+            self.w2sum > 0, self.wsum**2 / np.where(self.w2sum > 0, self.w2sum, 1.0), 0.0
+        )
+        ci = self.geo[:, 0]
+        den = np.bincount(texel, w * ci * ci, t)
+        num = np.stack([np.bincount(texel, w * ci * value[:, k], t) for k in range(3)], 1)
+        self.lambert = np.where(den[:, None] > 0, num / np.where(den > 0, den, 1.0)[:, None], 0.0)
+        pos = np.maximum(num, 0.0)
+        explained = np.where(
+            den[:, None] > 0, pos * pos / np.where(den > 0, den, 1.0)[:, None], 0.0
+        )
+        self.lambert_loss = np.maximum(self.yy - explained, 0.0).sum(1)  # best diffuse-only fit
+        self.total_w = float(w.sum())
+        self.total_yy = float(self.yy.sum())
+
+    def normal_equations(self, alpha: F64, active: NDArray[np.bool_]) -> tuple[F64, F64]:
+        """Per-texel A (T, 6) and b (T, 3, 3) at per-texel α (0 for inactive texels)."""
+        t = self.n_texels
+        A = np.zeros((t, 6))
+        B = np.zeros((t, 9))
+        _accumulate(
+            self.texel,
+            self.geo,
+            self.weight,
+            self.value,
+            np.ascontiguousarray(alpha, dtype=np.float64),
+            np.ascontiguousarray(active),
+            A,
+            B,
+        )
+        return A, B.reshape(t, 3, 3)
+
+
+class _Prior:
+    """Per-texel prior targets and strengths (see the module docstring)."""
+
+    def __init__(
+        self,
+        lam: F64,
+        mean_w: F64,
+        wsum: F64,
+        energy: F64,
+        theta: F64,
+        log_alpha: F64,
+        log_grid: F64,
+        m_table: F64,
+    ) -> None:
+        self.lam = lam  # (T,) prior_weight · mean weight
+        self.mean_w = mean_w  # (T,) Σw / n_eff
+        self.wsum = wsum  # (T,) Σ w
+        self.energy = energy  # (T,) E_t
+        self.theta = theta  # (T, 3, 3) targets
+        self.log_alpha = log_alpha  # (T,) targets
+        self.log_grid = log_grid  # (G,)
+        self.m_table = m_table  # (G, 3): global M_j at the grid values
+
+    def curvature(self, A: F64, log_alpha: F64) -> F64:
+        """``M_tj(α)`` (T, 3): the texel's mean squared basis with one global sample mixed in."""
+        glob = np.stack(
+            [np.interp(log_alpha, self.log_grid, self.m_table[:, j]) for j in range(3)], 1
+        )
+        own = np.stack([A[:, _SYM[j][j]] for j in range(3)], 1)
+        mean_w = self.mean_w
+        return np.asarray((own + glob * mean_w[:, None]) / (self.wsum + mean_w)[:, None])
+
+    def apply(self, A: F64, b: F64, const: F64, log_alpha: F64) -> tuple[F64, F64, F64, F64]:
+        """Regularised system and the α part of the penalty (T,)."""
+        m = self.lam[:, None] * self.curvature(A, log_alpha)  # (T, 3)
+        A2 = A.copy()
+        for j in range(3):
+            A2[:, _SYM[j][j]] += m[:, j]
+        b2 = b + m[:, :, None] * self.theta
+        c2 = const + np.einsum("tj,tjk->tk", m, self.theta**2)
+        span = max(self.log_grid[-1] - self.log_grid[0], 1e-12)
+        pen = self.lam * self.energy * ((log_alpha - self.log_alpha) / span) ** 2
+        return A2, b2, c2, pen
+
+
+class _Stop(Exception):
+    pass
+
+
+class _State:
+    """Current per-texel solution: θ (T, 3, 3), ln α, objective, data loss, grid index."""
+
+    def __init__(self, theta: F64, log_alpha: F64, f: F64, data: F64, g: I64, f_all: F64) -> None:
+        self.theta = theta
+        self.log_alpha = log_alpha
+        self.f = f
+        self.data = data
+        self.g = g
+        self.f_all = f_all  # (G, T) objective at every grid value
+
+    def merge(self, other: _State, where: NDArray[np.bool_]) -> None:
+        self.theta[where] = other.theta[where]
+        self.log_alpha = np.where(where, other.log_alpha, self.log_alpha)
+        self.f = np.where(where, other.f, self.f)
+        self.data = np.where(where, other.data, self.data)
+        self.g = np.where(where, other.g, self.g)
+        self.f_all[:, where] = other.f_all[:, where]
+
+
+class Microfacet:
+    """Per-texel GGX lobe (diffuse, F0, F90, roughness), optional SSF residual.
+
+    Parameters
+    ----------
+    roughness_grid : values of the log grid of roughness ``r`` (α = r²).
+    roughness_range : ``(r_min, r_max)`` of the grid; the refinement stays inside.
+    refine : refine α per texel after the grid (safeguarded parabolic search in ln α).
+    min_samples : effective samples a texel needs to count as well determined
+        (to inform the prior of others).
+    prior_weight : strength of the prior in typical samples (0: no prior).
+    prior_neighbours : well-determined texels, nearest in appearance, whose
+        median is a texel's prior target.
+    residual_components : SSF components fitted to the residual (0: none).
+    residual_params : further ``SSF`` keyword arguments for the residual.
+    max_iter : refinement steps at most.
+    tol : bracket width in ``ln α`` that ends the refinement of a texel.
+    lobe_penalty : scale of the BIC test that keeps a texel's lobe (0: always keep).
+    seed : seed of the residual SSF (the base fit is deterministic).
+    """
+
+    def __init__(
+        self,
+        *,
+        roughness_grid: int = 24,
+        roughness_range: tuple[float, float] = (0.03, 1.0),
+        refine: bool = True,
+        min_samples: int = 6,
+        prior_weight: float = 1.0,
+        prior_neighbours: int = 8,
+        residual_components: int = 0,
+        residual_params: dict[str, Any] | None = None,
+        max_iter: int = 20,
+        tol: float = 1e-3,
+        lobe_penalty: float = 1.0,
+        seed: int = 0,
+    ) -> None:
+        self.roughness_grid = roughness_grid
+        self.roughness_range = roughness_range
+        self.refine = refine
+        self.min_samples = min_samples
+        self.prior_weight = prior_weight
+        self.prior_neighbours = prior_neighbours
+        self.residual_components = residual_components
+        self.residual_params = residual_params
+        self.max_iter = max_iter
+        self.tol = tol
+        self.lobe_penalty = lobe_penalty
+        self.seed = seed
+
+    _PARAMS = (
+        "roughness_grid",
+        "roughness_range",
+        "refine",
+        "min_samples",
+        "prior_weight",
+        "prior_neighbours",
+        "residual_components",
+        "residual_params",
+        "max_iter",
+        "tol",
+        "lobe_penalty",
+        "seed",
+    )
+
+    def get_params(self) -> dict[str, Any]:
+        """Hyper-parameters as JSON-able values (a job's parameter record)."""
+        out = {name: getattr(self, name) for name in self._PARAMS}
+        out["roughness_range"] = [float(x) for x in self.roughness_range]
+        out["residual_params"] = dict(self.residual_params or {})
+        if isinstance(out["residual_params"].get("knots"), tuple):
+            out["residual_params"]["knots"] = list(out["residual_params"]["knots"])
+        return out
+
+    def set_params(self, **params: Any) -> Microfacet:
+        for name, value in params.items():
+            if name not in self._PARAMS:
+                raise ValueError(f"unknown parameter {name!r}")
+            setattr(self, name, value)
+        return self
+
+    def _validate(self) -> tuple[float, float]:
+        lo, hi = (float(x) for x in self.roughness_range)
+        if not (0 < lo < hi <= 4.0):
+            raise ValueError(
+                f"roughness_range must satisfy 0 < lo < hi, got {self.roughness_range}"
+            )
+        if int(self.roughness_grid) < 3:
+            raise ValueError("roughness_grid needs at least 3 values")
+        if self.prior_weight < 0 or self.min_samples < 0 or self.prior_neighbours < 1:
+            raise ValueError("prior_weight, min_samples must be >= 0 and prior_neighbours >= 1")
+        if self.residual_components < 0:
+            raise ValueError("residual_components must be >= 0")
+        return lo, hi
+
+    # ------------------------------------------------------------------ fit
+
+    def fit(
+        self,
+        samples: Samples,
+        n_texels: int,
+        callback: Callback | None = None,
+        eval_set: Samples | None = None,
+    ) -> Microfacet:
+        """Fit the base (and the residual SSF); see the module docstring.
+
+        ``callback(iteration, info)`` runs after every grid value, every
+        refinement step, the final base and every residual SSF sweep; ``info``
+        has ``stage`` (``grid``, ``grid-prior``, ``refine``, ``base``,
+        ``residual``), ``ser``, ``rms``, ``seconds`` (and ``eval_ser``,
+        ``eval_rms`` with ``eval_set``); return True to stop (the fit keeps
+        the best parameters so far and skips the remaining stages).
+        """
+        lo, hi = self._validate()
+        n_texels = int(n_texels)
+        t0 = time.perf_counter()
+        prob = _Problem(samples, n_texels)
+        self.history_: list[dict[str, Any]] = []
+        self.stopped_ = False
+        self.n_iter_ = 0
+        self._iteration = 0
+        self._callback = callback
+        self._eval_set = eval_set
+        self._t_last = t0
+        log_grid = 2.0 * np.log(np.geomspace(lo, hi, int(self.roughness_grid)))
+        self.n_texels_ = n_texels
+        self.residual_: SSF | None = None
+        self.borrowed_ = np.zeros(n_texels, dtype=bool)
+        self.lobeless_ = np.zeros(n_texels, dtype=bool)
+        self._data = np.zeros(n_texels)
+        state: _State | None = None
+        try:
+            # 1. grid search without prior, every texel (informs the prior)
+            m_table = np.zeros((log_grid.size, 3))
+            every = np.ones(n_texels, dtype=bool)
+            state = self._grid(prob, log_grid, None, every, "grid", m_table)
+            prior = None
+            if self.prior_weight > 0:
+                prior = self._make_prior(prob, state, log_grid, m_table)
+                if self.borrowed_.any():
+                    # 2. again with the prior, for the texels that borrow
+                    again = self._grid(prob, log_grid, prior, self.borrowed_, "grid-prior", None)
+                    state.merge(again, self.borrowed_)
+                    self._set_state(state)
+            if self.refine:
+                self._refine(prob, state, log_grid, prior)
+        except _Stop:
+            self.stopped_ = True
+        if self.lobe_penalty > 0 and state is not None:
+            self._select_lobes(prob, state, float(hi))
+        self._report(prob, "base", extra={"seconds_total": time.perf_counter() - t0}, force=True)
+        if self.residual_components > 0 and not self.stopped_:
+            self._fit_residual(samples, n_texels, prob)
+        self.seconds_ = time.perf_counter() - t0
+        return self
+
+    def _select_lobes(self, prob: _Problem, state: _State, r_max: float) -> None:
+        """Drop lobes the data do not support (BIC); see ``lobe_penalty``."""
+        n_values = 3.0 * prob.n_eff
+        dof = n_values - 10.0
+        sigma2 = state.data / np.where(dof > 0, dof, 1.0)
+        gain = prob.lambert_loss - state.data
+        penalty = float(self.lobe_penalty) * 7.0 * np.log(np.maximum(n_values, math.e)) * sigma2
+        drop = (dof > 0) & ~self.borrowed_ & (gain < penalty)
+        self.lobeless_ = drop
+        if not drop.any():
+            return
+        state.theta[drop, 0, :] = np.maximum(prob.lambert[drop], 0.0) * math.pi
+        state.theta[drop, 1:, :] = 0.0
+        state.log_alpha = np.where(drop, 2.0 * math.log(r_max), state.log_alpha)
+        state.data = np.where(drop, prob.lambert_loss, state.data)
+        self._set_state(state)
+
+    def _set_state(self, state: _State) -> None:
+        self.diffuse_ = np.ascontiguousarray(state.theta[:, 0, :])
+        self.specular_ = np.ascontiguousarray(state.theta[:, 1, :])
+        self.edge_ = np.ascontiguousarray(state.theta[:, 2, :])
+        self.roughness_ = np.exp(0.5 * state.log_alpha)
+        self._data = state.data
+
+    def _solve_at(
+        self, prob: _Problem, log_alpha: F64, prior: _Prior | None, active: NDArray[np.bool_]
+    ) -> tuple[F64, F64, F64, F64]:
+        """θ, full objective, data objective (T,) at per-texel ``ln α``; and A (T, 6)."""
+        A, b = prob.normal_equations(np.exp(log_alpha), active)
+        if prior is None:
+            theta, obj = nnls3(A, b, prob.yy)
+            total = obj.sum(1)
+            return theta, total, total, A
+        A2, b2, c2, pen = prior.apply(A, b, prob.yy, log_alpha)
+        theta, obj = nnls3(A2, b2, c2)
+        data = quadratic_value(A, b, prob.yy, theta)
+        return theta, obj.sum(1) + pen, data, A
+
+    def _grid(
+        self,
+        prob: _Problem,
+        log_grid: F64,
+        prior: _Prior | None,
+        active: NDArray[np.bool_],
+        stage: str,
+        m_table: F64 | None,
+    ) -> _State:
+        """Best grid value per active texel; ``m_table`` gets the global ``M_j(α)``."""
+        t = prob.n_texels
+        state = _State(
+            np.zeros((t, 3, 3)),
+            np.full(t, log_grid[0]),
+            np.full(t, np.inf),
+            np.zeros(t),
+            np.zeros(t, dtype=np.int64),
+            np.empty((log_grid.size, t)),
+        )
+        for gi, la in enumerate(log_grid):
+            log_alpha = np.full(t, la)
+            th, f, d, A = self._solve_at(prob, log_alpha, prior, active)
+            if m_table is not None:
+                m_table[gi] = [A[:, _SYM[j][j]].sum() / max(prob.total_w, 1e-300) for j in range(3)]
+            state.f_all[gi] = f
+            better = f < state.f
+            state.f = np.where(better, f, state.f)
+            state.g = np.where(better, gi, state.g)
+            state.log_alpha = np.where(better, la, state.log_alpha)
+            state.theta[better] = th[better]
+            state.data = np.where(better, d, state.data)
+            if stage == "grid":
+                self._set_state(state)
+            self._report(prob, stage, extra={"roughness": float(np.exp(0.5 * la))})
+        return state
+
+    def _make_prior(self, prob: _Problem, state: _State, log_grid: F64, m_table: F64) -> _Prior:
+        t = prob.n_texels
+        A, _ = prob.normal_equations(np.exp(state.log_alpha), np.ones(t, dtype=bool))
+        borrow = (prob.n_eff < float(self.min_samples)) | (prob.wsum <= 0) | ill_conditioned(A)
+        self.borrowed_ = borrow
+        good = np.flatnonzero(~borrow)
+        feat = np.log(np.maximum(prob.lambert, 1e-6))
+        if good.size == 0:
+            target = np.empty((t, 3, 3))
+            target[:, 0, :] = np.maximum(prob.lambert, 0.0) * math.pi
+            target[:, 1, :] = FALLBACK_F0
+            target[:, 2, :] = FALLBACK_F90
+            target_la = np.full(t, 2.0 * math.log(FALLBACK_ROUGHNESS))
+        else:
+            params = np.concatenate(
+                [state.theta[good].reshape(good.size, 9), state.log_alpha[good, None]], 1
+            )
+            k = min(int(self.prior_neighbours), good.size)
+            _, nn = cKDTree(feat[good]).query(feat, k=k)
+            med = np.median(params[np.asarray(nn).reshape(t, k)], axis=1)  # (T, 10)
+            empty = prob.wsum <= 0
+            if empty.any():
+                med[empty] = np.median(params, axis=0)
+            target = np.ascontiguousarray(med[:, :9].reshape(t, 3, 3))
+            target_la = med[:, 9]
+        has = prob.n_eff > 0
+        glob_w = prob.total_w / max(float(prob.n_eff.sum()), 1e-300)
+        mean_w = np.where(has, prob.wsum / np.where(has, prob.n_eff, 1.0), glob_w)
+        lam = float(self.prior_weight) * mean_w * borrow
+        glob_e = prob.total_yy / max(prob.total_w, 1e-300)
+        has = prob.wsum > 0
+        energy = np.where(has, prob.yy.sum(1) / np.where(has, prob.wsum, 1.0), glob_e)
+        self.prior_roughness_ = np.exp(0.5 * target_la)
+        return _Prior(lam, mean_w, prob.wsum, energy, target, target_la, log_grid, m_table)
+
+    def _refine(self, prob: _Problem, state: _State, log_grid: F64, prior: _Prior | None) -> None:
+        """Safeguarded parabolic search in ln α on each interior texel's grid bracket."""
+        g = log_grid.size
+        gi = state.g
+        ar = np.arange(prob.n_texels)
+        active = (gi > 0) & (gi < g - 1) & ((prob.wsum > 0) | self.borrowed_)
+        gl = np.clip(gi - 1, 0, g - 1)
+        gr = np.clip(gi + 1, 0, g - 1)
+        u0, u1, u2 = log_grid[gl], state.log_alpha.copy(), log_grid[gr]
+        f0, f1, f2 = state.f_all[gl, ar], state.f.copy(), state.f_all[gr, ar]
+        tol = float(self.tol)
+        for _ in range(int(self.max_iter)):
+            active &= (u2 - u0) > tol
+            if not active.any():
+                break
+            num = (u1 - u0) ** 2 * (f1 - f2) - (u1 - u2) ** 2 * (f1 - f0)
+            den = (u1 - u0) * (f1 - f2) - (u1 - u2) * (f1 - f0)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                uv = u1 - 0.5 * num / den
+            width = u2 - u0
+            bad = ~np.isfinite(uv) | (uv <= u0) | (uv >= u2) | (np.abs(uv - u1) < 0.01 * width)
+            right = (u2 - u1) > (u1 - u0)
+            golden = np.where(right, u1 + GOLDEN * (u2 - u1), u1 - GOLDEN * (u1 - u0))
+            uv = np.where(active & bad, golden, np.where(active, uv, u1))
+            th, fv, dv, _ = self._solve_at(prob, uv, prior, active)
+            self.n_iter_ += 1
+            better = active & (fv < f1)
+            worse = active & ~better
+            up = uv > u1
+            # better: the new point is the centre, the old centre bounds one side;
+            # worse: the new point bounds its side
+            nu0 = np.where(better & up, u1, np.where(worse & ~up, uv, u0))
+            nf0 = np.where(better & up, f1, np.where(worse & ~up, fv, f0))
+            nu2 = np.where(better & ~up, u1, np.where(worse & up, uv, u2))
+            nf2 = np.where(better & ~up, f1, np.where(worse & up, fv, f2))
+            u1 = np.where(better, uv, u1)
+            f1 = np.where(better, fv, f1)
+            u0, f0, u2, f2 = nu0, nf0, nu2, nf2
+            state.theta[better] = th[better]
+            state.data = np.where(better, dv, state.data)
+            state.log_alpha = u1
+            state.f = f1
+            self._set_state(state)
+            self._report(prob, "refine", extra={"active": int(active.sum())})
+
+    # ------------------------------------------------------------------ reporting
+
+    def _report(
+        self,
+        prob: _Problem,
+        stage: str,
+        *,
+        extra: dict[str, Any] | None = None,
+        force: bool = False,
+    ) -> None:
+        """One history entry (training error of the current state) and the callback."""
+        loss = float(max(self._data.sum(), 0.0))
+        info: dict[str, Any] = {
+            "stage": stage,
+            "ser": loss / prob.total_yy if prob.total_yy > 0 else 0.0,
+            "rms": float(np.sqrt(loss / max(3.0 * prob.total_w, 1e-300))),
+            "seconds": time.perf_counter() - self._t_last,
+        }
+        if extra:
+            info.update(extra)
+        if self._eval_set is not None and len(self._eval_set):
+            ev = self._eval_set
+            pred = self.predict(ev.texel, ev.wi, ev.wo)
+            w = ev.weight[:, None]
+            info["eval_ser"] = metrics.ser(pred, ev.value, w)
+            info["eval_rms"] = metrics.rms(pred, ev.value, w)
+        self._iteration += 1
+        info["iteration"] = self._iteration
+        self.history_.append(info)
+        self._t_last = time.perf_counter()
+        if self._callback is not None and self._callback(self._iteration, dict(info)) and not force:
+            raise _Stop
+
+    def _fit_residual(self, samples: Samples, n_texels: int, prob: _Problem) -> None:
+        params = dict(self.residual_params or {})
+        if isinstance(params.get("knots"), list):
+            params["knots"] = tuple(params["knots"])
+        params.setdefault("seed", int(self.seed))
+        base = self._predict_base(samples.texel, samples.wi, samples.wo, brdf=False)
+        res = Samples.from_arrays(
+            samples.texel, samples.wi, samples.wo, samples.value - base, samples.weight
+        )
+        ev = self._eval_set
+        ev_res = None
+        if ev is not None and len(ev):
+            ev_base = self._predict_base(ev.texel, ev.wi, ev.wo, brdf=False)
+            ev_res = Samples.from_arrays(ev.texel, ev.wi, ev.wo, ev.value - ev_base, ev.weight)
+        # the residual's SER is relative to its own power: rescale to the value's
+        w = samples.weight.astype(np.float64)
+        res_power = float((w[:, None] * (res.value.astype(np.float64) ** 2)).sum())
+        scale = res_power / prob.total_yy if prob.total_yy > 0 else 0.0
+        ev_scale = 0.0
+        if ev is not None and ev_res is not None:
+            ew = ev.weight.astype(np.float64)[:, None]
+            p_ev = float((ew * ev.value.astype(np.float64) ** 2).sum())
+            r_ev = float((ew * ev_res.value.astype(np.float64) ** 2).sum())
+            ev_scale = r_ev / p_ev if p_ev > 0 else 0.0
+        outer = self._callback
+
+        def relay(_: int, info: dict[str, Any]) -> Any:
+            entry: dict[str, Any] = {
+                "stage": "residual",
+                "ser": float(info["ser"]) * scale,
+                "rms": float(info["rms"]),
+                "seconds": float(info["seconds"]),
+            }
+            if "eval_ser" in info:
+                entry["eval_ser"] = float(info["eval_ser"]) * ev_scale
+                entry["eval_rms"] = float(info["eval_rms"])
+            self._iteration += 1
+            entry["iteration"] = self._iteration
+            self.history_.append(entry)
+            if outer is not None and outer(self._iteration, dict(entry)):
+                self.stopped_ = True
+                return True
+            return False
+
+        ssf = SSF(components=int(self.residual_components), **params)
+        ssf.fit(res, n_texels, callback=relay, eval_set=ev_res)
+        self.residual_ = ssf
+
+    # ------------------------------------------------------------------ predict
+
+    def _check_fitted(self) -> None:
+        if not hasattr(self, "roughness_"):
+            raise RuntimeError("Microfacet is not fitted; call fit() or from_arrays() first")
+
+    @property
+    def alpha_(self) -> F64:
+        """GGX width α = roughness² (T,)."""
+        self._check_fitted()
+        return np.asarray(self.roughness_**2)
+
+    def _texels(self, texel: ArrayLike, wi: ArrayLike, wo: ArrayLike) -> I64:
+        t = np.asarray(texel, dtype=np.int64).reshape(-1)
+        n_i = np.asarray(wi).reshape(-1, 3).shape[0]
+        n_o = np.asarray(wo).reshape(-1, 3).shape[0]
+        if not (t.shape[0] == n_i == n_o):
+            raise ValueError(f"texel, wi, wo lengths differ: {t.shape[0]}, {n_i}, {n_o}")
+        if t.size and (t.min() < 0 or t.max() >= self.roughness_.shape[0]):
+            raise ValueError(f"texel index out of range [0, {self.roughness_.shape[0]})")
+        return t
+
+    def _predict_base(self, texel: ArrayLike, wi: ArrayLike, wo: ArrayLike, brdf: bool) -> F64:
+        self._check_fitted()
+        t = self._texels(texel, wi, wo)
+        out = np.empty((t.shape[0], 3))
+        block = 1 << 18
+        for start in range(0, t.shape[0], block):
+            sl = slice(start, start + block)
+            tt = t[sl]
+            geo = geometry(np.asarray(wi).reshape(-1, 3)[sl], np.asarray(wo).reshape(-1, 3)[sl])
+            x = brdf_basis(geo, self.roughness_[tt] ** 2)
+            if not brdf:
+                x *= geo[:, :1]
+            out[sl] = (
+                x[:, :1] * self.diffuse_[tt]
+                + x[:, 1:2] * self.specular_[tt]
+                + x[:, 2:3] * self.edge_[tt]
+            )
+        return out
+
+    def predict_brdf(self, texel: ArrayLike, wi: ArrayLike, wo: ArrayLike) -> F64:
+        """Model BRDF ρ (N, 3), ≥ 0 (base + residual clamped at 0)."""
+        base = self._predict_base(texel, wi, wo, brdf=True)
+        if self.residual_ is None:
+            return base
+        res = self.residual_.predict_brdf(texel, wi, wo)
+        geo = geometry(wi, wo)
+        res = np.where(geo[:, :1] > 0, res, 0.0)
+        return np.asarray(np.maximum(base + res, 0.0))
+
+    def predict(self, texel: ArrayLike, wi: ArrayLike, wo: ArrayLike) -> F64:
+        """Model value ``cos θi · ρ`` (N, 3): the same quantity as ``Samples.value``."""
+        if getattr(self, "residual_", None) is None:
+            return self._predict_base(texel, wi, wo, brdf=False)
+        rho = self.predict_brdf(texel, wi, wo)
+        return np.asarray(rho * geometry(wi, wo)[:, :1])
+
+    # ------------------------------------------------------------------ storage
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes of the material arrays (the four maps, plus the residual SSF's)."""
+        self._check_fitted()
+        n = (
+            self.diffuse_.nbytes
+            + self.specular_.nbytes
+            + self.edge_.nbytes
+            + self.roughness_.nbytes
+        )
+        if self.residual_ is not None:
+            n += self.residual_.nbytes
+        return int(n)
+
+    def to_arrays(self) -> dict[str, Any]:
+        """The material: ``diffuse``, ``specular`` (F0), ``edge`` (F90) (T, 3),
+        ``roughness`` (T,) (α = roughness²), the residual SSF's arrays prefixed
+        ``residual/``, and a JSON-able ``meta``."""
+        self._check_fitted()
+        meta: dict[str, Any] = {
+            "format": FORMAT,
+            "version": FORMAT_VERSION,
+            "model": "microfacet",
+            "lobe": "ggx isotropic, height-correlated Smith G2, Schlick Fresnel F0/F90",
+            "roughness": "alpha = roughness**2",
+            "value": "cos(theta_i) * brdf",
+            "n_texels": int(self.roughness_.shape[0]),
+            "params": self.get_params(),
+            "n_iter": int(getattr(self, "n_iter_", 0)),
+        }
+        out: dict[str, Any] = {
+            "diffuse": self.diffuse_.copy(),
+            "specular": self.specular_.copy(),
+            "edge": self.edge_.copy(),
+            "roughness": self.roughness_.copy(),
+        }
+        if self.residual_ is not None:
+            res = self.residual_.to_arrays()
+            meta["residual"] = res.pop("meta")
+            for key, arr in res.items():
+                out[f"residual/{key}"] = arr
+        out["meta"] = meta
+        return out
+
+    @classmethod
+    def from_arrays(
+        cls, arrays: dict[str, Any], params: dict[str, Any] | None = None
+    ) -> Microfacet:
+        """Rebuild from ``to_arrays``; ``params`` (hyper-parameters) override the stored ones."""
+        meta = arrays["meta"]
+        if meta.get("format") != FORMAT or int(meta.get("version", -1)) > FORMAT_VERSION:
+            raise ValueError(f"not a {FORMAT} v{FORMAT_VERSION} material: {meta.get('format')!r}")
+        stored = dict(meta.get("params", {}))
+        if params:
+            stored.update(params)
+        if "roughness_range" in stored:
+            stored["roughness_range"] = tuple(stored["roughness_range"])
+        model = cls(**stored)
+        model.diffuse_ = np.array(arrays["diffuse"], dtype=np.float64)
+        model.specular_ = np.array(arrays["specular"], dtype=np.float64)
+        model.edge_ = np.array(arrays["edge"], dtype=np.float64)
+        model.roughness_ = np.array(arrays["roughness"], dtype=np.float64)
+        model.n_iter_ = int(meta.get("n_iter", 0))
+        model.history_ = []
+        model.residual_ = None
+        if "residual" in meta:
+            sub = {k[len("residual/") :]: v for k, v in arrays.items() if k.startswith("residual/")}
+            sub["meta"] = meta["residual"]
+            model.residual_ = SSF.from_arrays(sub)
+        return model

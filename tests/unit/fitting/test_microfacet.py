@@ -1,0 +1,348 @@
+"""The per-texel microfacet base (``fitting.microfacet``).
+
+Ground truths come from outside the model's own code: the GGX lobe of
+``acquisition.synthetic.evaluate_brdf`` (its own D, Smith G2 and Schlick
+Fresnel) with per-texel parameters, the renderer's ``plastic`` and ``matte``
+materials, and its anisotropic ``brushed_metal`` (outside the model family).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+import pytest
+from numpy.typing import NDArray
+from scipy.optimize import nnls
+
+from acquisition.synthetic import MATERIALS, evaluate_brdf
+from fitting.microfacet import Microfacet, nnls3
+from fitting.samples import Samples
+
+F64 = NDArray[np.float64]
+MAT = {m["name"]: m for m in MATERIALS}
+
+
+def hemisphere(rng: np.random.Generator, n: int, min_z: float = 0.08) -> F64:
+    z = min_z + (1 - min_z) * rng.random(n)
+    phi = 2 * np.pi * rng.random(n)
+    r = np.sqrt(1 - z * z)
+    return np.stack([r * np.cos(phi), r * np.sin(phi), z], 1)
+
+
+def directions(rng: np.random.Generator, n: int, specular: float = 0.5) -> tuple[F64, F64]:
+    """Light and camera directions; a share ``specular`` near the mirror direction."""
+    wi = hemisphere(rng, n)
+    wo = hemisphere(rng, n)
+    near = rng.random(n) < specular
+    mirror = wi * np.array([-1.0, -1.0, 1.0]) + 0.25 * rng.standard_normal((n, 3))
+    mirror[:, 2] = np.abs(mirror[:, 2]) + 0.05
+    mirror /= np.linalg.norm(mirror, axis=1, keepdims=True)
+    wo[near] = mirror[near]
+    return wi, wo
+
+
+def lobe_unit_fresnel(wi: F64, wo: F64, alpha: F64) -> F64:
+    """D·G2/(4 cos θi cos θo) by the renderer's GGX (albedo 0, F0 = 1): one α per pair."""
+    out = np.empty(wi.shape[0])
+    for a in np.unique(alpha):
+        sel = alpha == a
+        mat = [{"name": "x", "kind": "ggx", "kd": 0.0, "alpha_x": a, "alpha_y": a, "f0": [1.0] * 3}]
+        out[sel] = evaluate_brdf(
+            np.zeros((sel.sum(), 3)), np.ones((sel.sum(), 1)), wi[sel], wo[sel], mat
+        )[:, 0]
+    return out
+
+
+def schlick_weight(wi: F64, wo: F64) -> F64:
+    h = wi + wo
+    h /= np.linalg.norm(h, axis=1, keepdims=True)
+    return np.asarray((1.0 - np.clip((wi * h).sum(1), 0.0, 1.0)) ** 5)
+
+
+class Truth:
+    """Per-texel (a, F0, F90, r) on 8 roughness levels; BRDF by the renderer's GGX."""
+
+    def __init__(self, rng: np.random.Generator, n_texels: int) -> None:
+        levels = np.array([0.12, 0.18, 0.25, 0.33, 0.42, 0.5, 0.6, 0.75])
+        self.roughness = levels[rng.integers(0, levels.size, n_texels)]
+        self.diffuse = rng.uniform(0.05, 0.8, (n_texels, 3))
+        self.specular = rng.uniform(0.03, 0.9, (n_texels, 3))
+        self.edge = rng.uniform(0.85, 1.0, (n_texels, 3))
+
+    def brdf(self, texel: NDArray[np.int64], wi: F64, wo: F64) -> F64:
+        spec = lobe_unit_fresnel(wi, wo, self.roughness[texel] ** 2)[:, None]
+        s = schlick_weight(wi, wo)[:, None]
+        fres = self.specular[texel] * (1 - s) + self.edge[texel] * s
+        return np.asarray(self.diffuse[texel] / math.pi + spec * fres)
+
+
+def capture(
+    rng: np.random.Generator, brdf: Any, n_texels: int, per_texel: int, noise: float = 0.01
+) -> tuple[Samples, F64]:
+    """Samples sorted by texel, multiplicative noise; also the clean values."""
+    texel = np.repeat(np.arange(n_texels), per_texel)
+    wi, wo = directions(rng, texel.size)
+    clean = brdf(texel, wi, wo) * wi[:, 2:3]
+    noisy = clean * (1.0 + noise * rng.standard_normal(clean.shape))
+    return Samples.from_arrays(texel, wi, wo, noisy), clean
+
+
+def rel_rms(a: F64, b: F64) -> float:
+    return float(np.sqrt(((a - b) ** 2).sum() / (b**2).sum()))
+
+
+# ============================================================================ NNLS
+
+
+def test_nnls3_is_exact_against_scipy() -> None:
+    rng = np.random.default_rng(0)
+    t = 300
+    X = rng.standard_normal((t, 8, 3)) * rng.uniform(0.01, 3.0, (t, 1, 3))
+    X[:50, :, 2] = X[:50, :, 1] * 2.0  # exactly rank deficient
+    X[50:80, :, 0] = 0.0  # a basis that is identically 0
+    y = rng.standard_normal((t, 8, 3)) + X @ rng.uniform(-1, 1, (t, 3, 3))
+    AtA = np.einsum("tni,tnj->tij", X, X)
+    A = AtA[:, [0, 0, 0, 1, 1, 2], [0, 1, 2, 1, 2, 2]]
+    b = np.einsum("tni,tnk->tik", X, y)
+    const = (y**2).sum(1)
+    theta, obj = nnls3(A, b, const)
+    assert np.all(theta >= 0)
+    for i in range(t):
+        for k in range(3):
+            ref, res = nnls(X[i], y[i, :, k])
+            assert obj[i, k] == pytest.approx(res**2, rel=1e-7, abs=1e-9)
+            got = ((X[i] @ theta[i, :, k] - y[i, :, k]) ** 2).sum()
+            assert got == pytest.approx(res**2, rel=1e-7, abs=1e-9)
+
+
+# ============================================================================ recovery
+
+
+@pytest.fixture(scope="module")
+def recovery() -> dict[str, Any]:
+    rng = np.random.default_rng(1)
+    truth = Truth(rng, 300)
+    train, _ = capture(rng, truth.brdf, 300, 80, noise=0.01)
+    model = Microfacet().fit(train, 300)
+    return {"truth": truth, "train": train, "model": model, "rng": rng}
+
+
+def test_recovers_parameters_from_the_renderers_ggx(recovery: dict[str, Any]) -> None:
+    truth, model = recovery["truth"], recovery["model"]
+    r_err = np.abs(model.roughness_ - truth.roughness) / truth.roughness
+    assert np.median(r_err) < 0.005 and np.percentile(r_err, 95) < 0.02
+    # medians at 1 % noise; the 95th percentiles are texels with a faint diffuse
+    # under a strong lobe, and F90, which only grazing θd sees
+    tols = (("diffuse", 0.015, 0.10), ("specular", 0.015, 0.06), ("edge", 0.03, 0.2))
+    for name, tol50, tol95 in tols:
+        est = getattr(model, f"{name}_")
+        ref = getattr(truth, name)
+        err = np.abs(est - ref) / ref
+        assert np.median(err) < tol50, name
+        assert np.percentile(err, 95) < tol95, name
+    assert np.allclose(model.alpha_, model.roughness_**2)
+
+
+def test_predicts_held_out_directions(recovery: dict[str, Any]) -> None:
+    truth, model = recovery["truth"], recovery["model"]
+    rng = np.random.default_rng(2)
+    texel = np.repeat(np.arange(300), 20)
+    wi, wo = directions(rng, texel.size)
+    ref = truth.brdf(texel, wi, wo)
+    pred = model.predict_brdf(texel, wi, wo)
+    rel = np.linalg.norm(pred - ref, axis=1) / np.linalg.norm(ref, axis=1)
+    assert np.median(rel) < 0.01 and np.percentile(rel, 95) < 0.05
+    # the RMS is dominated by grazing mirror pairs (ρ ~ 1000, θd ~ 80°: F90)
+    assert rel_rms(model.predict(texel, wi, wo), ref * wi[:, 2:3]) < 0.08
+
+
+def test_refinement_beats_the_grid(recovery: dict[str, Any]) -> None:
+    train = recovery["train"]
+    coarse = Microfacet(refine=False, roughness_grid=12).fit(train, 300)
+    fine = Microfacet(roughness_grid=12).fit(train, 300)
+    assert fine.n_iter_ > 0
+    assert fine.history_[-1]["ser"] < 0.5 * coarse.history_[-1]["ser"]
+    r_err = np.abs(fine.roughness_ - recovery["truth"].roughness) / recovery["truth"].roughness
+    assert np.median(r_err) < 0.01
+
+
+# ============================================================================ the renderer's materials
+
+
+def renderer_scene(rng: np.random.Generator, n_texels: int, names: tuple[str, ...]) -> Any:
+    albedo = rng.uniform(0.1, 0.9, (n_texels, 3))
+    label = rng.integers(0, len(names), n_texels)
+    index = [next(i for i, m in enumerate(MATERIALS) if m["name"] == n) for n in names]
+    weights = np.zeros((n_texels, len(MATERIALS)))
+    weights[np.arange(n_texels), np.asarray(index)[label]] = 1.0
+
+    def brdf(texel: NDArray[np.int64], wi: F64, wo: F64) -> F64:
+        return evaluate_brdf(albedo[texel], weights[texel], wi, wo)
+
+    return brdf, label, albedo
+
+
+def test_renderer_plastic_and_matte_at_held_out_directions() -> None:
+    rng = np.random.default_rng(3)
+    t = 200
+    brdf, label, albedo = renderer_scene(rng, t, ("matte", "plastic"))
+    train, _ = capture(rng, brdf, t, 60, noise=0.01)
+    model = Microfacet().fit(train, t)
+    texel = np.repeat(np.arange(t), 30)
+    wi, wo = directions(rng, texel.size)
+    ref = brdf(texel, wi, wo)
+    pred = model.predict_brdf(texel, wi, wo)
+    assert rel_rms(pred, ref) < 0.02
+    assert rel_rms(model.predict(texel, wi, wo), ref * wi[:, 2:3]) < 0.02
+    rel = np.linalg.norm(pred - ref, axis=1) / np.linalg.norm(ref, axis=1)
+    assert np.median(rel) < 0.005 and np.percentile(rel, 99) < 0.03
+    plastic = label == 1
+    kd = MAT["plastic"]["kd"]
+    assert np.allclose(model.roughness_[plastic], math.sqrt(MAT["plastic"]["alpha_x"]), rtol=0.03)
+    assert np.allclose(model.specular_[plastic], MAT["plastic"]["f0"][0], rtol=0.1, atol=0.004)
+    ratio = model.diffuse_[plastic] / (kd * albedo[plastic])
+    assert np.median(np.abs(ratio - 1)) < 0.01 and np.abs(ratio - 1).max() < 0.1
+    assert np.allclose(model.diffuse_[~plastic], albedo[~plastic], rtol=0.02)
+    # matte: the lobe selection leaves no lobe (a noise-fitted spike otherwise)
+    assert np.array_equal(model.lobeless_, ~plastic)
+    assert np.all(model.specular_[~plastic] == 0) and np.all(model.edge_[~plastic] == 0)
+    lobe_max = model.predict_brdf(
+        np.flatnonzero(~plastic),
+        np.tile([0.0, 0.0, 1.0], ((~plastic).sum(), 1)),
+        np.tile([0.0, 0.0, 1.0], ((~plastic).sum(), 1)),
+    )
+    assert np.allclose(lobe_max, albedo[~plastic] / math.pi, rtol=0.05)
+
+
+def test_residual_ssf_lowers_the_error_on_brushed_metal() -> None:
+    rng = np.random.default_rng(4)
+    t = 64
+    brdf, _, _ = renderer_scene(rng, t, ("brushed_metal", "plastic"))
+    train, _ = capture(rng, brdf, t, 200, noise=0.01)
+    base = Microfacet().fit(train, t)
+    params = {"anisotropic": True, "knots": [12, 6, 6, 12], "max_iter": 8}
+    both = Microfacet(residual_components=2, residual_params=params).fit(train, t)
+    # the base of the residual variant is the same fit
+    np.testing.assert_array_equal(both.roughness_, base.roughness_)
+    e_base = base.history_[-1]["ser"]
+    e_both = both.history_[-1]["ser"]
+    assert both.history_[-1]["stage"] == "residual"
+    assert e_both < 0.5 * e_base
+    pred = both.predict(train.texel, train.wi, train.wo)
+    err = ((pred - train.value) ** 2).sum() / (train.value.astype(np.float64) ** 2).sum()
+    assert err < 0.6 * e_base
+
+
+# ============================================================================ properties
+
+
+@pytest.fixture(scope="module")
+def sparse() -> dict[str, Any]:
+    """Renderer materials; texels 0–9 with 0–3 samples; a residual variant too."""
+    rng = np.random.default_rng(5)
+    t = 120
+    brdf, label, albedo = renderer_scene(rng, t, ("matte", "plastic"))
+    train, _ = capture(rng, brdf, t, 40, noise=0.01)
+    keep = np.ones(len(train), dtype=bool)
+    for tex in range(10):
+        rows = np.flatnonzero(train.texel == tex)
+        keep[rows[tex % 4 :]] = False
+    train = train.take(keep)
+    model = Microfacet(residual_components=1, residual_params={"max_iter": 3}).fit(train, t)
+    base = Microfacet().fit(train, t)
+    return {"train": train, "model": model, "base": base, "label": label, "n_texels": t}
+
+
+def test_few_sample_texels_borrow_plausible_parameters(sparse: dict[str, Any]) -> None:
+    base = sparse["base"]
+    few = np.arange(10)
+    assert base.borrowed_[few].all()
+    assert base.borrowed_.sum() <= 12
+    for arr in (base.diffuse_, base.specular_, base.edge_, base.roughness_):
+        assert np.all(np.isfinite(arr))
+    lo, hi = base.roughness_[10:].min(), base.roughness_[10:].max()
+    assert np.all((base.roughness_[few] >= lo * 0.9) & (base.roughness_[few] <= hi * 1.1))
+    for arr in (base.diffuse_, base.specular_, base.edge_):
+        assert np.all(arr[few] <= 1.5 * arr[10:].max(axis=0) + 1e-9)
+    # a texel without samples takes the prior, which is a median of real texels
+    assert base.diffuse_[0].max() > 0.05
+
+
+def test_predict_brdf_is_non_negative_everywhere(sparse: dict[str, Any]) -> None:
+    rng = np.random.default_rng(6)
+    n = 20000
+    texel = rng.integers(0, sparse["n_texels"], n)
+    wi = rng.standard_normal((n, 3))
+    wo = rng.standard_normal((n, 3))
+    wi /= np.linalg.norm(wi, axis=1, keepdims=True)
+    wo /= np.linalg.norm(wo, axis=1, keepdims=True)
+    for model in (sparse["model"], sparse["base"]):
+        rho = model.predict_brdf(texel, wi, wo)
+        assert rho.shape == (n, 3) and rho.dtype == np.float64
+        assert np.all(rho >= 0) and np.all(np.isfinite(rho))
+        v = model.predict(texel, wi, wo)
+        assert v.shape == (n, 3) and np.all(v >= 0)
+        below = (wi[:, 2] <= 0) | (wo[:, 2] <= 0)
+        assert np.all(rho[below] == 0)
+
+
+def test_round_trip_and_determinism(sparse: dict[str, Any]) -> None:
+    rng = np.random.default_rng(7)
+    texel = rng.integers(0, sparse["n_texels"], 500)
+    wi, wo = directions(rng, 500)
+    for model in (sparse["model"], sparse["base"]):
+        arrays = model.to_arrays()
+        assert arrays["meta"]["format"] == "matacq.microfacet"
+        back = Microfacet.from_arrays(arrays)
+        np.testing.assert_array_equal(back.predict(texel, wi, wo), model.predict(texel, wi, wo))
+        np.testing.assert_array_equal(
+            back.predict_brdf(texel, wi, wo), model.predict_brdf(texel, wi, wo)
+        )
+        assert back.get_params() == model.get_params()
+        assert back.nbytes == model.nbytes > 0
+    assert sparse["model"].nbytes > sparse["base"].nbytes
+    again = Microfacet(residual_components=1, residual_params={"max_iter": 3}).fit(
+        sparse["train"], sparse["n_texels"]
+    )
+    for name in ("diffuse_", "specular_", "edge_", "roughness_"):
+        np.testing.assert_array_equal(getattr(again, name), getattr(sparse["model"], name))
+    np.testing.assert_array_equal(
+        again.predict(texel, wi, wo), sparse["model"].predict(texel, wi, wo)
+    )
+
+
+def test_callback_reports_every_stage_and_can_stop(sparse: dict[str, Any]) -> None:
+    train, t = sparse["train"], sparse["n_texels"]
+    held = train.take(np.arange(0, len(train), 7))
+    seen: list[tuple[int, dict[str, Any]]] = []
+    model = Microfacet(
+        roughness_grid=10, residual_components=1, residual_params={"max_iter": 2}
+    ).fit(train, t, callback=lambda i, info: seen.append((i, info)), eval_set=held)
+    stages = [info["stage"] for _, info in seen]
+    assert stages[:10] == ["grid"] * 10
+    assert {"grid-prior", "refine", "base", "residual"} <= set(stages)
+    assert [i for i, _ in seen] == list(range(1, len(seen) + 1))
+    for _, info in seen:
+        assert {"ser", "rms", "eval_ser", "eval_rms", "seconds"} <= set(info)
+    assert len(model.history_) == len(seen)
+    grid = [info["ser"] for _, info in seen if info["stage"] == "grid"]
+    assert all(b <= a + 1e-15 for a, b in zip(grid, grid[1:], strict=False))
+    stopped = Microfacet(roughness_grid=10).fit(train, t, callback=lambda i, info: i >= 3)
+    assert stopped.stopped_ and stopped.n_iter_ == 0
+    assert np.all(np.isfinite(stopped.roughness_))
+
+
+def test_rejects_bad_input(sparse: dict[str, Any]) -> None:
+    train = sparse["train"]
+    with pytest.raises(ValueError, match="out of range"):
+        Microfacet().fit(train, 5)
+    with pytest.raises(ValueError, match="roughness_range"):
+        Microfacet(roughness_range=(0.5, 0.1)).fit(train, sparse["n_texels"])
+    with pytest.raises(ValueError, match="out of range"):
+        sparse["base"].predict([10_000], [[0, 0, 1]], [[0, 0, 1]])
+    with pytest.raises(RuntimeError, match="not fitted"):
+        Microfacet().predict([0], [[0, 0, 1]], [[0, 0, 1]])
+    with pytest.raises(ValueError, match="lengths differ"):
+        sparse["base"].predict([0, 1], [[0, 0, 1]], [[0, 0, 1]])
