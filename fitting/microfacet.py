@@ -35,7 +35,9 @@ and the lowest objective taken (the NNLS optimum is one of them).
 safeguarded parabolic search in ``ln α`` on the bracket of the best grid
 point's neighbours (parabola vertex, golden-section step when the vertex is
 unusable), one pass per step, at most ``max_iter`` steps, until every
-bracket is narrower than ``tol`` in ``ln α``.
+bracket is narrower than ``tol`` in ``ln α``. (A vertex-distance stop and
+Brent's minimum step were tried: both stop early or creep on these
+objectives, whose curvature changes where the NNLS active set does.)
 
 Prior (how poorly observed texels borrow)
 -----------------------------------------
