@@ -661,14 +661,18 @@ class Microfacet:
         self.seconds_ = time.perf_counter() - t0
         return self
 
-    def _select_lobes(self, prob: _Problem, state: _State, r_max: float) -> None:
-        """Drop lobes the data do not support (BIC); see ``lobe_penalty``."""
+    def _unsupported_lobes(self, prob: _Problem, data: F64) -> NDArray[np.bool_]:
+        """Texels whose lobe lowers the data loss less than the BIC penalty."""
         n_values = 3.0 * prob.n_eff
         dof = n_values - 10.0
-        sigma2 = state.data / np.where(dof > 0, dof, 1.0)
-        gain = prob.lambert_loss - state.data
+        sigma2 = data / np.where(dof > 0, dof, 1.0)
+        gain = prob.lambert_loss - data
         penalty = float(self.lobe_penalty) * 7.0 * np.log(np.maximum(n_values, math.e)) * sigma2
-        drop = (dof > 0) & ~self.borrowed_ & (gain < penalty)
+        return np.asarray((dof > 0) & ~self.borrowed_ & (gain < penalty))
+
+    def _select_lobes(self, prob: _Problem, state: _State, r_max: float) -> None:
+        """Make the texels whose lobe the data do not support Lambertian (``lobe_penalty``)."""
+        drop = self._unsupported_lobes(prob, state.data)
         self.lobeless_ = drop
         if not drop.any():
             return
@@ -749,9 +753,14 @@ class Microfacet:
             target[:, 2, :] = FALLBACK_F90
             target_la = np.full(t, 2.0 * math.log(FALLBACK_ROUGHNESS))
         else:
-            params = np.concatenate(
-                [state.theta[good].reshape(good.size, 9), state.log_alpha[good, None]], 1
-            )
+            theta = state.theta.copy()
+            log_alpha = state.log_alpha.copy()
+            if self.lobe_penalty > 0:  # look-alikes without a supported lobe lend none
+                flat = self._unsupported_lobes(prob, state.data)
+                theta[flat, 0, :] = np.maximum(prob.lambert[flat], 0.0) * math.pi
+                theta[flat, 1:, :] = 0.0
+                log_alpha[flat] = log_grid[-1]
+            params = np.concatenate([theta[good].reshape(good.size, 9), log_alpha[good, None]], 1)
             k = min(int(self.prior_neighbours), good.size)
             _, nn = cKDTree(feat[good]).query(feat, k=k)
             med = np.median(params[np.asarray(nn).reshape(t, k)], axis=1)  # (T, 10)

@@ -270,6 +270,33 @@ def test_few_sample_texels_borrow_plausible_parameters(sparse: dict[str, Any]) -
     assert base.diffuse_[0].max() > 0.05
 
 
+def test_borrowing_texels_take_their_look_alikes_parameters() -> None:
+    """Red matte and blue plastic regions: 2-sample texels borrow from their own kind."""
+    rng = np.random.default_rng(8)
+    t = 160
+    plastic = np.arange(t) % 2 == 1
+    tint = rng.uniform(0.8, 1.2, (t, 1))
+    albedo = np.where(plastic[:, None], [0.1, 0.2, 0.7], [0.7, 0.25, 0.1]) * tint
+    weights = np.zeros((t, len(MATERIALS)))
+    weights[np.arange(t), np.where(plastic, 1, 0)] = 1.0
+
+    def brdf(texel: NDArray[np.int64], wi: F64, wo: F64) -> F64:
+        return evaluate_brdf(albedo[texel], weights[texel], wi, wo)
+
+    train, _ = capture(rng, brdf, t, 40, noise=0.01)
+    few = np.arange(16)
+    keep = ~np.isin(train.texel, few) | (np.arange(len(train)) % 40 < 2)
+    model = Microfacet().fit(train.take(keep), t)
+    assert model.borrowed_[few].all() and not model.borrowed_[16:].any()
+    r_plastic = math.sqrt(MAT["plastic"]["alpha_x"])
+    fp, fm = few[plastic[few]], few[~plastic[few]]
+    # the prior is worth one sample against their two: near, not at, the look-alikes
+    np.testing.assert_allclose(model.roughness_[fp], r_plastic, rtol=0.12)
+    np.testing.assert_allclose(model.specular_[fp], 0.04, atol=0.01)
+    assert np.all(model.specular_[fm] < 0.01) and np.all(model.edge_[fm] < 0.05)
+    np.testing.assert_allclose(model.diffuse_[fm], albedo[fm], rtol=0.1)
+
+
 def test_predict_brdf_is_non_negative_everywhere(sparse: dict[str, Any]) -> None:
     rng = np.random.default_rng(6)
     n = 20000
