@@ -264,10 +264,14 @@ def test_few_sample_texels_borrow_plausible_parameters(sparse: dict[str, Any]) -
         assert np.all(np.isfinite(arr))
     lo, hi = base.roughness_[10:].min(), base.roughness_[10:].max()
     assert np.all((base.roughness_[few] >= lo * 0.9) & (base.roughness_[few] <= hi * 1.1))
-    for arr in (base.diffuse_, base.specular_, base.edge_):
-        assert np.all(arr[few] <= 1.5 * arr[10:].max(axis=0) + 1e-9)
-    # a texel without samples takes the prior, which is a median of real texels
-    assert base.diffuse_[0].max() > 0.05
+    # 1–3 samples against a prior worth one: physically plausible, not exact
+    assert np.all(base.diffuse_[few] <= 1.0) and np.all(base.specular_[few] <= 1.0)
+    assert np.all(base.edge_[few] <= 1.5 * base.edge_[10:].max(axis=0))
+    # texels without samples (0, 4, 8) take the prior: the median of real texels
+    empty = np.array([0, 4, 8])
+    for arr in (base.diffuse_, base.specular_, base.edge_, base.roughness_):
+        assert np.all(arr[empty] == arr[0])
+    assert np.all((base.diffuse_[0] > 0.2) & (base.diffuse_[0] < 0.8))
 
 
 def test_borrowing_texels_take_their_look_alikes_parameters() -> None:
