@@ -60,6 +60,17 @@ their look-alikes instead of drifting; texels without samples take the prior.
 With no well-determined texel at all the prior is ``a`` = the Lambertian
 estimate, ``b`` = 0.04, ``c`` = 1, ``r`` = 0.5.
 
+F90
+---
+``s`` is small unless θd is large, so F90 is seen by grazing pairs only and
+drifts (×260 off on 15 samples per texel). ``edge_weight > 0`` adds, on every
+texel, ``edge_weight · (Σw_t/n_t) · M_2(α) · Σ_k (c_k − 1)²``: F90 pulled to the
+physical 1 with the weight of that many typical samples. Measured on the
+recovery data of the tests (F90 true in [0.85, 1]): at 80 samples per texel
+it bounds the worst F90 error (1.36 → 0.20 at weight 1) but raises the median
+held-out BRDF error (0.38 % → 0.50 %); at 15 per texel it lowers the held-out
+value RMS (0.24 → 0.15). Default 0 (free), as the model is stated.
+
 Lobe selection
 --------------
 With noise, a matte texel's best fit is often a very sharp lobe that catches
@@ -417,6 +428,10 @@ class _Problem:
         self.lambert_loss = np.maximum(self.yy - explained, 0.0).sum(1)  # best diffuse-only fit
         self.total_w = float(w.sum())
         self.total_yy = float(self.yy.sum())
+        # weight of one typical sample of the texel (global mean where it has none)
+        has = self.n_eff > 0
+        glob_w = self.total_w / max(float(self.n_eff.sum()), 1e-300)
+        self.mean_w: F64 = np.where(has, self.wsum / np.where(has, self.n_eff, 1.0), glob_w)
 
     def normal_equations(self, alpha: F64, active: NDArray[np.bool_]) -> tuple[F64, F64]:
         """Per-texel A (T, 6) and b (T, 3, 3) at per-texel α (0 for inactive texels)."""
@@ -523,6 +538,8 @@ class Microfacet:
     max_iter : refinement steps at most.
     tol : bracket width in ``ln α`` that ends the refinement of a texel.
     lobe_penalty : scale of the BIC test that keeps a texel's lobe (0: always keep).
+    edge_weight : pull of F90 towards 1 (physical Schlick), in typical samples
+        of the Fresnel basis, on every texel (0: F90 free).
     seed : seed of the residual SSF (the base fit is deterministic).
     """
 
@@ -540,6 +557,7 @@ class Microfacet:
         max_iter: int = 20,
         tol: float = 1e-3,
         lobe_penalty: float = 1.0,
+        edge_weight: float = 0.0,
         seed: int = 0,
     ) -> None:
         self.roughness_grid = roughness_grid
@@ -553,6 +571,7 @@ class Microfacet:
         self.max_iter = max_iter
         self.tol = tol
         self.lobe_penalty = lobe_penalty
+        self.edge_weight = edge_weight
         self.seed = seed
 
     _PARAMS = (
@@ -567,6 +586,7 @@ class Microfacet:
         "max_iter",
         "tol",
         "lobe_penalty",
+        "edge_weight",
         "seed",
     )
 
@@ -638,15 +658,16 @@ class Microfacet:
         state: _State | None = None
         try:
             # 1. grid search without prior, every texel (informs the prior)
-            m_table = np.zeros((log_grid.size, 3))
+            self._log_grid = log_grid
+            self._m_table = np.zeros((log_grid.size, 3))
             every = np.ones(n_texels, dtype=bool)
-            state = self._grid(prob, log_grid, None, every, "grid", m_table)
+            state = self._grid(prob, log_grid, None, every, "grid", fill=True)
             prior = None
             if self.prior_weight > 0:
-                prior = self._make_prior(prob, state, log_grid, m_table)
+                prior = self._make_prior(prob, state, log_grid, self._m_table)
                 if self.borrowed_.any():
                     # 2. again with the prior, for the texels that borrow
-                    again = self._grid(prob, log_grid, prior, self.borrowed_, "grid-prior", None)
+                    again = self._grid(prob, log_grid, prior, self.borrowed_, "grid-prior")
                     state.merge(again, self.borrowed_)
                     self._set_state(state)
             if self.refine:
@@ -690,16 +711,36 @@ class Microfacet:
         self._data = state.data
 
     def _solve_at(
-        self, prob: _Problem, log_alpha: F64, prior: _Prior | None, active: NDArray[np.bool_]
+        self,
+        prob: _Problem,
+        log_alpha: F64,
+        prior: _Prior | None,
+        active: NDArray[np.bool_],
+        grid_row: int | None = None,
     ) -> tuple[F64, F64, F64, F64]:
         """θ, full objective, data objective (T,) at per-texel ``ln α``; and A (T, 6)."""
         A, b = prob.normal_equations(np.exp(log_alpha), active)
-        if prior is None:
-            theta, obj = nnls3(A, b, prob.yy)
+        if grid_row is not None:  # the global M_j(α) of this grid value
+            self._m_table[grid_row] = [
+                A[:, _SYM[j][j]].sum() / max(prob.total_w, 1e-300) for j in range(3)
+            ]
+        A2, b2, c2 = A, b, prob.yy
+        if self.edge_weight > 0:
+            # F90 → 1 with the weight of edge_weight typical samples
+            m2 = np.interp(log_alpha, self._log_grid, self._m_table[:, 2])
+            m = float(self.edge_weight) * prob.mean_w * m2
+            A2 = A.copy()
+            A2[:, 5] += m
+            b2 = b.copy()
+            b2[:, 2, :] += m[:, None]
+            c2 = prob.yy + m[:, None]
+        pen: F64 | float = 0.0
+        if prior is not None:
+            A2, b2, c2, pen = prior.apply(A2, b2, c2, log_alpha)
+        theta, obj = nnls3(A2, b2, c2)
+        if prior is None and self.edge_weight <= 0:
             total = obj.sum(1)
             return theta, total, total, A
-        A2, b2, c2, pen = prior.apply(A, b, prob.yy, log_alpha)
-        theta, obj = nnls3(A2, b2, c2)
         data = quadratic_value(A, b, prob.yy, theta)
         return theta, obj.sum(1) + pen, data, A
 
@@ -710,9 +751,9 @@ class Microfacet:
         prior: _Prior | None,
         active: NDArray[np.bool_],
         stage: str,
-        m_table: F64 | None,
+        fill: bool = False,
     ) -> _State:
-        """Best grid value per active texel; ``m_table`` gets the global ``M_j(α)``."""
+        """Best grid value per active texel; ``fill``: record the global ``M_j(α)``."""
         t = prob.n_texels
         state = _State(
             np.zeros((t, 3, 3)),
@@ -724,9 +765,7 @@ class Microfacet:
         )
         for gi, la in enumerate(log_grid):
             log_alpha = np.full(t, la)
-            th, f, d, A = self._solve_at(prob, log_alpha, prior, active)
-            if m_table is not None:
-                m_table[gi] = [A[:, _SYM[j][j]].sum() / max(prob.total_w, 1e-300) for j in range(3)]
+            th, f, d, _ = self._solve_at(prob, log_alpha, prior, active, gi if fill else None)
             state.f_all[gi] = f
             better = f < state.f
             state.f = np.where(better, f, state.f)
@@ -769,9 +808,7 @@ class Microfacet:
                 med[empty] = np.median(params, axis=0)
             target = np.ascontiguousarray(med[:, :9].reshape(t, 3, 3))
             target_la = med[:, 9]
-        has = prob.n_eff > 0
-        glob_w = prob.total_w / max(float(prob.n_eff.sum()), 1e-300)
-        mean_w = np.where(has, prob.wsum / np.where(has, prob.n_eff, 1.0), glob_w)
+        mean_w = prob.mean_w
         lam = float(self.prior_weight) * mean_w * borrow
         glob_e = prob.total_yy / max(prob.total_w, 1e-300)
         has = prob.wsum > 0

@@ -168,6 +168,19 @@ def test_refinement_beats_the_grid(recovery: dict[str, Any]) -> None:
     assert np.median(r_err) < 0.01
 
 
+def test_edge_weight_keeps_f90_physical_where_grazing_is_rare() -> None:
+    rng = np.random.default_rng(9)
+    truth = Truth(rng, 300)
+    train, _ = capture(rng, truth.brdf, 300, 15, noise=0.01)
+    free = Microfacet().fit(train, 300)
+    held = Microfacet(edge_weight=1.0).fit(train, 300)
+    err_free = np.abs(free.edge_ - truth.edge) / truth.edge
+    err_held = np.abs(held.edge_ - truth.edge) / truth.edge
+    assert err_free.max() > 1.0  # F90 seen by a few grazing samples only
+    assert err_held.max() < 0.3 and np.percentile(err_held, 95) < 0.2
+    assert held.get_params()["edge_weight"] == 1.0
+
+
 # ============================================================================ the renderer's materials
 
 
