@@ -18,7 +18,7 @@ from scipy.optimize import nnls
 
 from acquisition.synthetic import MATERIALS, evaluate_brdf
 from fitting.microfacet import Microfacet, nnls3
-from fitting.samples import Samples
+from fitting.samples import COLUMNS, Samples
 
 F64 = NDArray[np.float64]
 MAT = {m["name"]: m for m in MATERIALS}
@@ -355,6 +355,22 @@ def test_round_trip_and_determinism(sparse: dict[str, Any]) -> None:
     np.testing.assert_array_equal(
         again.predict(texel, wi, wo), sparse["model"].predict(texel, wi, wo)
     )
+
+
+def test_zero_weights_are_ignored_and_order_does_not_matter(sparse: dict[str, Any]) -> None:
+    train, t, base = sparse["train"], sparse["n_texels"], sparse["base"]
+    rng = np.random.default_rng(10)
+    n = 500
+    junk = Samples.from_arrays(
+        rng.integers(0, t, n), *directions(rng, n), rng.uniform(0, 50, (n, 3)), np.zeros(n)
+    )
+    cat = {c: np.concatenate([getattr(train, c), getattr(junk, c)]) for c in COLUMNS}
+    both = Samples.from_arrays(**cat)
+    both.value[len(train)] = np.nan  # a masked sample may hold anything
+    shuffled = both.take(rng.permutation(len(both)))
+    model = Microfacet().fit(shuffled, t)
+    for name in ("diffuse_", "specular_", "edge_", "roughness_"):
+        np.testing.assert_allclose(getattr(model, name), getattr(base, name), rtol=1e-6, atol=1e-9)
 
 
 def test_callback_reports_every_stage_and_can_stop(sparse: dict[str, Any]) -> None:
