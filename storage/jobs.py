@@ -7,6 +7,11 @@ lease identified by ``attempts = n + 1``: every later write of that attempt
 (heartbeat, progress, result) is conditional on it, so an attempt whose lease
 was taken away (its worker presumed dead, the job requeued) can no longer
 change the row, and its outputs never become visible.
+
+The lease is renewed by whoever can see that the attempt is alive: the runner,
+from Dask's view of the task and its worker (:func:`renew_leases`), and the
+attempt's own heartbeat thread as a fallback. A job whose cancellation was
+requested never goes back to ``queued``: whatever ends its attempt ends it.
 """
 
 from __future__ import annotations
@@ -161,6 +166,24 @@ def heartbeat(db: Database, job_id: str, attempt: int) -> tuple[bool, bool]:
         return True, bool(cancel)
 
 
+def renew_leases(db: Database, held: Iterable[tuple[str, int, str]]) -> list[str]:
+    """Renew the leases of attempts seen alive from outside: ``(job id, attempt, worker)``.
+
+    The runner calls this for tasks that Dask reports running on a live worker, so
+    that an attempt whose own threads cannot run (native code holding the GIL, a
+    starved CPU) keeps its lease. Each renewal is a compare-and-set on the attempt
+    *and* its worker; returns the ids renewed."""
+    renewed = []
+    now = utcnow()
+    with db.session() as s:
+        for job_id, attempt, worker in held:
+            res = s.execute(update(Job).where(_held(job_id, attempt), Job.worker == worker)
+                            .values(heartbeat_at=now))
+            if res.rowcount == 1:  # type: ignore[attr-defined]
+                renewed.append(job_id)
+    return renewed
+
+
 def report_progress(
     db: Database, job_id: str, attempt: int, progress: float, message: str
 ) -> tuple[bool, bool]:
@@ -237,6 +260,7 @@ def finish_failed(
 ) -> str | None:
     """Record a failure of an attempt. Retryable failures requeue while attempts remain.
 
+    A job whose cancellation was requested ends ``cancelled`` (keeping the error).
     Returns the new state, or None if the attempt no longer held the lease.
     """
     now = utcnow()
@@ -246,7 +270,9 @@ def finish_failed(
             return None
         again = retryable and attempt < job.max_attempts
         values: dict[str, Any] = {"error": error[:20000], "error_kind": error_kind, "heartbeat_at": None}
-        if again:
+        if job.cancel_requested:  # asked to stop: never requeued, whatever ended the attempt
+            values.update(state="cancelled", message="cancelled", finished_at=now)
+        elif again:
             values.update(
                 state="queued",
                 message=f"attempt {attempt} failed; retrying",
@@ -276,24 +302,29 @@ def finish_cancelled(db: Database, job_id: str, attempt: int) -> bool:
 
 
 def request_cancel(db: Database, job_id: str) -> Job:
-    """Cancel a queued job at once; ask a running one to stop at its next check."""
+    """Cancel a queued job at once; ask a running one to stop (see ``JobContext.cancelled``).
+
+    Both are compare-and-set on the state, so a job requeued or finished meanwhile is
+    never left queued with a pending cancellation."""
     with db.session() as s:
         job = get_job(s, job_id)
         if job.state in FINAL_STATES:
             raise InvalidTransition(f"job {job_id} is already {job.state}")
-        if job.state == "queued":
-            s.execute(
+        res = s.execute(
+            update(Job)
+            .where(Job.id == job_id, Job.state == "queued")
+            .values(state="cancelled", cancel_requested=True, message="cancelled",
+                    finished_at=utcnow(), **_bump())
+        )
+        if res.rowcount != 1:  # type: ignore[attr-defined]
+            res = s.execute(
                 update(Job)
-                .where(Job.id == job_id, Job.state == "queued")
-                .values(state="cancelled", cancel_requested=True, message="cancelled",
-                        finished_at=utcnow(), **_bump())
-            )
-        else:
-            s.execute(
-                update(Job)
-                .where(Job.id == job_id)
+                .where(Job.id == job_id, Job.state == "running")
                 .values(cancel_requested=True, message="cancelling", **_bump())
             )
+        if res.rowcount != 1:  # type: ignore[attr-defined]
+            state = s.scalar(select(Job.state).where(Job.id == job_id))
+            raise InvalidTransition(f"job {job_id} is already {state}")
     with db.session() as s:
         return get_job(s, job_id)
 
@@ -394,7 +425,8 @@ def requeue_lost(
     """Requeue running jobs presumed lost (stale lease, dead worker, or one given attempt).
 
     Each is a compare-and-set on its attempt, so a job that finished meanwhile is left alone.
-    Jobs out of attempts fail with ``reason``.
+    Jobs out of attempts fail with ``reason``; jobs whose cancellation was requested end
+    ``cancelled`` (a cancelled job is never requeued).
     """
     now = utcnow()
     cond: list[Any] = [Job.state == "running"]
@@ -413,8 +445,9 @@ def requeue_lost(
         return []
     moved = []
     with db.session() as s:
-        rows = s.execute(select(Job.id, Job.attempts, Job.max_attempts, Job.worker).where(*cond)).all()
-        for jid, att, max_att, worker in rows:
+        rows = s.execute(select(Job.id, Job.attempts, Job.max_attempts, Job.worker,
+                                Job.cancel_requested).where(*cond)).all()
+        for jid, att, max_att, worker, cancel in rows:
             again = att < max_att
             values: dict[str, Any] = {
                 "error": f"attempt {att}: {reason} ({worker})",
@@ -422,7 +455,9 @@ def requeue_lost(
                 "heartbeat_at": None,
                 "worker": None,
             }
-            if again:
+            if cancel:
+                values.update(state="cancelled", message=f"cancelled ({reason})", finished_at=now)
+            elif again:
                 values.update(state="queued", message=f"{reason}; requeued",
                               not_before=now + dt.timedelta(seconds=backoff_s * att))
             else:

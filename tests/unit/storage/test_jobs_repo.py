@@ -128,6 +128,46 @@ def test_stale_lease_is_requeued(db: Database) -> None:
         assert j.state == "queued" and j.error_kind == "lost"
 
 
+def _age_lease(db: Database, job_id: str, seconds: float = 100) -> None:
+    with db.session() as s:
+        s.execute(update(Job).where(Job.id == job_id)
+                  .values(heartbeat_at=utcnow() - dt.timedelta(seconds=seconds)))
+
+
+def test_runner_renews_lease_only_of_the_attempt_on_its_worker(db: Database) -> None:
+    job = make(db, max_attempts=3)
+    att = jobrepo.claim(db, job.id, 0, "tcp://w1:1")
+    _age_lease(db, job.id)
+    # Dask sees the task on another worker, or an older attempt: no renewal
+    assert jobrepo.renew_leases(db, [(job.id, att, "tcp://w2:2"), (job.id, att - 1, "tcp://w1:1")]) == []
+    assert jobrepo.renew_leases(db, [(job.id, att, "tcp://w1:1")]) == [job.id]
+    assert jobrepo.requeue_lost(db, lease_timeout_s=30) == []  # alive: the runner renewed it
+    _age_lease(db, job.id)
+    assert jobrepo.requeue_lost(db, lease_timeout_s=30) == [job.id]
+    assert jobrepo.renew_leases(db, [(job.id, att, "tcp://w1:1")]) == []  # lost stays lost
+
+
+def test_cancelled_job_is_never_requeued(db: Database) -> None:
+    # its worker died or its lease ran out after the cancel was asked
+    for how in ("dead worker", "stale lease", "retryable error"):
+        job = make(db, max_attempts=5)
+        att = jobrepo.claim(db, job.id, 0, "tcp://w:1")
+        assert att is not None
+        jobrepo.request_cancel(db, job.id)
+        if how == "dead worker":
+            assert jobrepo.requeue_lost(db, dead_workers=["tcp://w:1"]) == [job.id]
+        elif how == "stale lease":
+            _age_lease(db, job.id)
+            assert jobrepo.requeue_lost(db, lease_timeout_s=30) == [job.id]
+        else:
+            assert jobrepo.finish_failed(db, job.id, att, "RetryableError: x", error_kind="retryable",
+                                         retryable=True, backoff_s=0) == "cancelled"
+        with db.session() as s:
+            j = jobrepo.get_job(s, job.id)
+            assert (j.state, j.attempts, j.finished_at is not None) == ("cancelled", 1, True), how
+        assert jobrepo.runnable(db) == []
+
+
 def test_list_filters_and_pagination(db: Database) -> None:
     for i in range(7):
         make(db, "even" if i % 2 == 0 else "odd")
