@@ -21,7 +21,7 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
-from sqlalchemy import and_, func, or_, select, update
+from sqlalchemy import and_, case, func, or_, select, update
 from sqlalchemy.orm import Session, aliased
 
 from storage.db import Database
@@ -187,13 +187,17 @@ def renew_leases(db: Database, held: Iterable[tuple[str, int, str]]) -> list[str
 def report_progress(
     db: Database, job_id: str, attempt: int, progress: float, message: str
 ) -> tuple[bool, bool]:
-    """Write progress (and renew the lease). Returns (still held, cancel requested)."""
+    """Write progress (and renew the lease). Returns (still held, cancel requested).
+
+    Once a cancel was requested the message stays "cancelling": the stage a job reports
+    on its way out must not hide that it is stopping."""
     p = min(max(float(progress), 0.0), 1.0)
+    msg = case((Job.cancel_requested.is_(True), Job.message), else_=message[:2000])
     with db.session() as s:
         res = s.execute(
             update(Job)
             .where(_held(job_id, attempt))
-            .values(progress=p, message=message[:2000], heartbeat_at=utcnow(), **_bump())
+            .values(progress=p, message=msg, heartbeat_at=utcnow(), **_bump())
         )
         if res.rowcount != 1:  # type: ignore[attr-defined]
             return False, False

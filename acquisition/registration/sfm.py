@@ -224,15 +224,28 @@ def validate(model: SparseModel, capture: ResolvedCapture, n_views: int,
 
 
 class _MappingProgress:
-    """pycolmap's ``next_image_callback`` → ``progress(fraction, stage)``."""
+    """pycolmap's ``next_image_callback`` → ``progress(fraction, stage)``.
+
+    C++ calls it, so it never raises: an exception of ``progress`` (a cancelled job) is
+    held, later calls are skipped, and :meth:`reraise` raises it once pycolmap returns."""
 
     def __init__(self, progress: Progress, start: float, span: float, n: int) -> None:
         self.progress, self.start, self.span, self.n, self.count = progress, start, span, n, 0
+        self.error: BaseException | None = None
 
     def __call__(self) -> None:
         self.count += 1
+        if self.error is not None:
+            return
         frac = self.start + self.span * min(1.0, self.count / max(self.n, 1))
-        self.progress(frac, f"mapping: {self.count}/{self.n} views")
+        try:
+            self.progress(frac, f"mapping: {self.count}/{self.n} views")
+        except BaseException as exc:  # never into C++
+            self.error = exc
+
+    def reraise(self) -> None:
+        if self.error is not None:
+            raise self.error
 
 
 def run_sfm(capture: ResolvedCapture, images: dict[str, ViewImage], work: Path,
@@ -273,6 +286,7 @@ def run_sfm(capture: ResolvedCapture, images: dict[str, ViewImage], work: Path,
             recs = pycolmap.incremental_mapping(db, image_dir, out,
                                                 options=_pipeline(opts, attempt),
                                                 next_image_callback=on_image)
+        on_image.reraise()
         record: dict[str, Any] = {"attempt": attempt, "seed": opts.seed + attempt,
                                   "median_keypoints": median_kp, "models": len(recs),
                                   "seconds": round(time.perf_counter() - t0, 3)}

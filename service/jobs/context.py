@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import io
+import os
 import threading
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -42,8 +45,19 @@ class WorkerConfig:
         return cls(**{**d, "job_modules": tuple(d.get("job_modules", ()))})
 
 
+def worker_threads() -> int:
+    """The threads this process was given: the Dask worker's, else the CPUs it may use."""
+    try:
+        from distributed import get_worker
+
+        return int(get_worker().state.nthreads)
+    except (ImportError, ValueError, AttributeError):
+        return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
 class JobContext:
-    def __init__(self, job: Job, attempt: int, cfg: WorkerConfig, db: Database, worker: str) -> None:
+    def __init__(self, job: Job, attempt: int, cfg: WorkerConfig, db: Database, worker: str,
+                 threads: int | None = None) -> None:
         self.job_id = job.id
         self.kind = job.kind
         self.params: dict[str, Any] = dict(job.params or {})
@@ -51,6 +65,8 @@ class JobContext:
         self.capture_id = job.capture_id
         self.attempt = attempt
         self.worker = worker
+        #: threads this job may use (BLAS/OpenMP are pinned to it by the worker)
+        self.threads = threads or worker_threads()
         self.cfg = cfg
         self.db = db
         self.data_dir = Path(cfg.data_dir)
@@ -84,6 +100,14 @@ class JobContext:
                 return
 
     # -- progress & cancellation -------------------------------------------------------
+    def cancelled(self) -> bool:
+        """True once the job was cancelled or this attempt lost its lease.
+
+        Costs no database round trip (the heartbeat thread refreshes the flags every
+        ``MATACQ_JOB_HEARTBEAT_S``), so inner loops and kernels' chunk boundaries may poll
+        it freely and stop (raise :class:`JobCancelled`, or return early) when it is set."""
+        return self.cancel_requested or self.lease_lost
+
     def check(self) -> None:
         """Raise JobCancelled if the job was cancelled or this attempt lost its lease."""
         from service.jobs import JobCancelled
@@ -104,6 +128,29 @@ class JobContext:
             self.lease_lost = self.lease_lost or not held
             self.cancel_requested = self.cancel_requested or cancel
         self.check()
+
+    # -- Dask from inside a job ---------------------------------------------------------
+    @contextmanager
+    def dask_client(self) -> Iterator[Any]:
+        """A client of the cluster this job runs on, or None when it runs outside Dask.
+
+        The job's thread secedes from the worker's pool, so that the tasks it submits can
+        use the slot, and does **not** rejoin when done: ``rejoin()`` blocks until a slot is
+        free, and a job that rejoined after its last inner task waited for whatever
+        unrelated job had taken the slot meanwhile before it could publish its result."""
+        try:
+            from distributed import get_client, get_worker, secede
+
+            get_worker()
+        except (ImportError, ValueError):
+            yield None
+            return
+        client = get_client()
+        try:
+            secede()
+        except KeyError:  # already seceded (a second call in the same job)
+            pass
+        yield client
 
     # -- outputs -----------------------------------------------------------------------
     def put_artifact(

@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from acquisition.manifest import ManifestError, ResolvedCapture, resolve
-from service.jobs import JobCancelled, JobContext, JobInputError, job_kind
+from service.jobs import JobContext, JobInputError, job_kind
 from service.jobs.files import capture_files, load_capture
 
 TEXELS = "texels.zarr"
@@ -32,14 +32,12 @@ def _resolved(ctx: JobContext) -> tuple[Any, ResolvedCapture, Any]:
 
 
 def _progress(ctx: JobContext, lo: float, hi: float) -> Any:
-    """A progress callback for library code: writes progress, never raises into C++
-    callbacks (pycolmap); cancellation is checked by the caller after the call."""
+    """A progress callback for library code: writes progress and raises JobCancelled when
+    the job was cancelled, so the library stops at its next chunk. Callbacks that C++
+    calls (pycolmap's) hold the exception and raise it when the native call returns."""
 
     def report(fraction: float, stage: str) -> None:
-        try:
-            ctx.progress(lo + (hi - lo) * min(max(fraction, 0.0), 1.0), stage)
-        except JobCancelled:
-            pass
+        ctx.progress(lo + (hi - lo) * min(max(fraction, 0.0), 1.0), stage)
 
     return report
 
