@@ -57,6 +57,16 @@ class DaskExecutor:
         info = self.client.scheduler_info(n_workers=-1)
         return set(info.get("workers", {}))
 
+    def running_on(self) -> dict[str, str]:
+        """``{task key: worker address}`` of every task the scheduler has on a live worker.
+
+        Asked of the scheduler, never of the workers: a worker whose job holds the GIL
+        cannot answer, but the scheduler still lists the task on it until the worker's
+        process is gone (its connection closes) or misses heartbeats for
+        ``distributed.scheduler.worker-ttl``."""
+        processing = self.client.processing()
+        return {str(key): str(w) for w, keys in processing.items() for key in keys}
+
     def health(self) -> dict[str, Any]:
         try:
             workers = self.workers()

@@ -1,4 +1,13 @@
-"""The job runner: moves runnable jobs from the database to Dask and watches leases."""
+"""The job runner: moves runnable jobs from the database to Dask and watches leases.
+
+Liveness comes from Dask, not from the job: every sweep the runner asks the scheduler
+which of the tasks it submitted are running on which worker, and renews the lease of
+each attempt that runs on the worker it claimed with. A job that holds the GIL for
+minutes, or a worker starved of CPU, keeps its lease; a worker that dies drops its
+tasks from the scheduler at once (and its futures come back as ``KilledWorker``). The
+attempt's own heartbeat thread is a fallback, and the lease timeout covers what nobody
+renews: jobs of a runner (service process) that died.
+"""
 
 from __future__ import annotations
 
@@ -111,10 +120,24 @@ class JobRunner:
         now = time.monotonic()
         if now - self._last_sweep >= max(1.0, self.settings.job_heartbeat_s):
             self._last_sweep = now
+            self.renew()
             jobrepo.requeue_lost(self.db, lease_timeout_s=self.settings.job_lease_timeout_s,
                                  backoff_s=self.settings.job_retry_backoff_s,
                                  reason="lease expired")
             self.recover()
+
+    def renew(self) -> list[str]:
+        """Renew the leases of the attempts Dask says are running on a live worker."""
+        if not self._inflight:
+            return []
+        try:
+            running = self.executor.running_on()
+        except Exception as exc:  # scheduler unreachable: leases fall back to heartbeats
+            log.warning("cannot ask the scheduler what runs: %s", exc)
+            return []
+        held = [(job_id, inf.expected_attempts + 1, running[inf.future.key])
+                for job_id, inf in self._inflight.items() if inf.future.key in running]
+        return jobrepo.renew_leases(self.db, held) if held else []
 
     def _collect(self) -> None:
         for job_id, inf in list(self._inflight.items()):

@@ -73,17 +73,13 @@ def samples_store(ctx: JobContext) -> SampleStore:
 def _mapper(ctx: JobContext, loader: StoreChunks, n_chunks: int) -> tuple[Any, Any]:
     """A Dask mapper when running on a worker with several chunks, else local."""
     if n_chunks > 1:
-        try:
-            from distributed import get_worker, worker_client
-
-            get_worker()
+        cm = ctx.dask_client()  # secedes and never rejoins: the result is published at once
+        client = cm.__enter__()
+        if client is not None:
             from service.jobs.dask_map import DaskChunkMapper
 
-            cm = worker_client(separate_thread=True)
-            client = cm.__enter__()
             return DaskChunkMapper(client, loader), cm
-        except (ImportError, ValueError):
-            pass
+        cm.__exit__(None, None, None)
 
     def local(fn: Any, chunks: Any) -> list[Any]:
         return [fn(loader(c)) for c in chunks]
@@ -92,15 +88,13 @@ def _mapper(ctx: JobContext, loader: StoreChunks, n_chunks: int) -> tuple[Any, A
 
 
 def fit_ssf(ctx: JobContext, store: SampleStore, params: dict[str, Any]) -> dict[str, Any]:
-    import os
-
     from fitting.ssf import SSF, kernels
 
     try:
         kernels.set_backend(ctx.cfg.ssf_backend)
     except RuntimeError:  # numba missing on this worker: the numpy reference still works
         kernels.set_backend("numpy")
-    kernels.set_threads(ctx.cfg.ssf_threads or os.cpu_count() or 1)
+    kernels.set_threads(ctx.cfg.ssf_threads or ctx.threads)  # what the worker was given
 
     params = {**SSF_JOB_DEFAULTS, **params}
     try:

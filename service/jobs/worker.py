@@ -20,6 +20,26 @@ def worker_identity() -> str:
         return f"{socket.gethostname()}:{os.getpid()}"
 
 
+#: variables read by OpenMP/BLAS runtimes when they load (libraries a job loads later)
+THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "BLIS_NUM_THREADS",
+              "VECLIB_MAXIMUM_THREADS", "NUMEXPR_NUM_THREADS")
+
+
+def pin_threads(n: int) -> None:
+    """Pin BLAS and OpenMP of this worker process to ``n`` threads.
+
+    A worker given ``n`` threads must not let OpenBLAS or OpenMP start one thread per core:
+    on a loaded machine a 2-thread ``eigh`` ran 16× slower than a 1-thread one. The
+    libraries already loaded are limited through threadpoolctl; the environment variables
+    cover those a job loads later (Open3D's OpenMP). Process-wide and idempotent: every
+    job of a worker pins the same number, so concurrent jobs cannot race on it."""
+    from threadpoolctl import threadpool_limits
+
+    for var in THREAD_ENV:
+        os.environ[var] = str(n)
+    threadpool_limits(limits=n)
+
+
 def error_summary(exc: BaseException, limit: int = 8) -> str:
     """``Type: message`` and the innermost frames of the traceback."""
     tb = traceback.extract_tb(exc.__traceback__)[-limit:]
@@ -37,10 +57,12 @@ def execute_job(job_id: str, expected_attempts: int, cfg_dict: dict[str, Any]) -
         get_kind,
         load_kinds,
     )
-    from service.jobs.context import WorkerConfig
+    from service.jobs.context import WorkerConfig, worker_threads
 
     cfg = WorkerConfig.from_dict(cfg_dict)
     load_kinds(cfg.job_modules)
+    threads = worker_threads()
+    pin_threads(threads)
     db = Database(cfg.database_url)
     me = worker_identity()
     attempt = jobrepo.claim(db, job_id, expected_attempts, me)
@@ -48,7 +70,7 @@ def execute_job(job_id: str, expected_attempts: int, cfg_dict: dict[str, Any]) -
         return {"status": "not-claimed"}
     with db.session() as s:
         job = jobrepo.get_job(s, job_id)
-    ctx = JobContext(job, attempt, cfg, db, me)
+    ctx = JobContext(job, attempt, cfg, db, me, threads)
     fn = get_kind(job.kind)
     if fn is None:
         jobrepo.finish_failed(db, job_id, attempt, f"unknown job kind {job.kind!r}",

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import signal
+import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -183,3 +184,101 @@ def test_restart_with_queued_and_orphaned_jobs(dep: Deployment, tmp_path: Path) 
     assert final["state"] == "succeeded" and final["attempts"] == 2
 
 
+
+
+LEASE_S = 4.0  # MATACQ_JOB_LEASE_TIMEOUT_S of both deployments
+
+
+def _runs(log: Path) -> list[dict[str, object]]:
+    return [json.loads(line) for line in log.read_text().splitlines()] if log.exists() else []
+
+
+def _kill_worker_of(dep: Deployment, job_id: str) -> int:
+    worker = dep.job(job_id)["worker"]
+    pid = dep.worker_pids()[worker]
+    os.kill(pid, signal.SIGKILL)
+    return pid
+
+
+def _two_workers_again(dep: Deployment) -> None:
+    if dep.restart_worker is not None:
+        dep.restart_worker()
+    wait_for(lambda: len(dep.worker_pids()) == 2, 60, what="two workers again")
+
+
+def test_job_holding_the_gil_for_three_leases_keeps_its_lease(dep: Deployment) -> None:
+    # Native code that never releases the GIL starves the attempt's own heartbeat thread;
+    # the runner sees the task running on a live worker and keeps the lease.
+    job = dep.submit("test.hold_gil", params={"seconds": 3 * LEASE_S}, max_attempts=3)
+    final = dep.wait_state(job["id"], {"succeeded", "failed"}, timeout=90)
+    assert final["state"] == "succeeded", final
+    assert final["attempts"] == 1 and final["error"] is None
+    # it really blocked every other Python thread of the worker for 3 leases
+    assert final["result"]["probe_max_gap_s"] >= 3 * LEASE_S * 0.95, final["result"]
+
+
+def test_worker_dying_while_holding_the_gil_is_retried(dep: Deployment, tmp_path: Path) -> None:
+    log = tmp_path / "gil-kill.log"
+    job = dep.submit("test.hold_gil", params={"seconds": 30, "hold_attempts": 1, "log": str(log)},
+                     max_attempts=3)
+    wait_for(lambda: _runs(log), 30, what="the job to hold the GIL")
+    pid = _kill_worker_of(dep, job["id"])
+    final = dep.wait_state(job["id"], {"succeeded", "failed"}, timeout=60)
+    assert final["state"] == "succeeded" and final["attempts"] == 2, final
+    assert [(r["attempt"], r["pid"] == pid) for r in _runs(log)] == [(1, True), (2, False)]
+    _two_workers_again(dep)
+
+
+def test_cancel_reaches_an_inner_loop_within_seconds(dep: Deployment) -> None:
+    job = dep.submit("test.spin", params={"seconds": 60})
+    wait_for(lambda: dep.job(job["id"])["message"] == "spinning", 30, what="the job to spin")
+    t0 = time.monotonic()
+    with dep.client() as c:
+        assert c.post(f"/v1/jobs/{job['id']}/cancel").status_code == 200
+    final = dep.wait_state(job["id"], {"cancelled", "succeeded", "failed"}, timeout=30)
+    took = time.monotonic() - t0
+    assert final["state"] == "cancelled" and final["attempts"] == 1, final
+    assert took < 5, took  # heartbeat 0.5 s: seen at once, not after 60 s
+
+
+def test_cancelled_job_whose_worker_dies_stays_cancelled(dep: Deployment, tmp_path: Path) -> None:
+    # cancelled while native code holds the GIL (it cannot see the flag), then its worker dies
+    log = tmp_path / "cancel-kill.log"
+    job = dep.submit("test.hold_gil", params={"seconds": 30, "log": str(log)}, max_attempts=3)
+    wait_for(lambda: _runs(log), 30, what="the job to hold the GIL")
+    with dep.client() as c:
+        r = c.post(f"/v1/jobs/{job['id']}/cancel")
+        assert r.status_code == 200 and r.json()["state"] == "running", r.text
+    _kill_worker_of(dep, job["id"])
+    final = dep.wait_state(job["id"], {"cancelled", "succeeded", "failed"}, timeout=60)
+    assert final["state"] == "cancelled" and final["attempts"] == 1, final
+    _two_workers_again(dep)
+    time.sleep(2)  # several runner sweeps later it has still not been requeued
+    again = dep.job(job["id"])
+    assert (again["state"], again["attempts"]) == ("cancelled", 1) and len(_runs(log)) == 1
+
+
+def test_finished_job_is_published_while_another_job_runs(dep: Deployment) -> None:
+    # A job that ran inner Dask tasks (the SSF fit) gave up its worker slot; two long jobs
+    # take both slots. It must be published when it ends, not when a slot frees up.
+    short = dep.submit("test.secede", params={"delay": 2.0})
+    wait_for(lambda: dep.job(short["id"])["message"] == "seceded", 30, what="the job to secede")
+    longs = [dep.submit("test.sleep", params={"steps": 30, "delay": 0.5}) for _ in range(2)]
+    for j in longs:
+        dep.wait_state(j["id"], {"running"}, timeout=30)
+    final = dep.wait_state(short["id"], {"succeeded", "failed"}, timeout=60)
+    assert final["state"] == "succeeded" and final["result"] == {"inner": 2}, final
+    assert [dep.job(j["id"])["state"] for j in longs] == ["running", "running"]
+    with dep.client() as c:
+        for j in longs:
+            c.post(f"/v1/jobs/{j['id']}/cancel")
+    for j in longs:
+        dep.wait_state(j["id"], {"cancelled", "succeeded"}, timeout=30)
+
+
+def test_blas_threads_pinned_to_the_workers_threads(dep: Deployment) -> None:
+    final = dep.wait_state(dep.submit("test.threads")["id"], {"succeeded", "failed"})
+    res = final["result"]
+    assert res["worker_threads"] == res["ctx_threads"] == 1
+    blas = {k: v for k, v in res["pools"].items() if k.startswith("blas")}
+    assert blas and set(blas.values()) == {1}, res["pools"]

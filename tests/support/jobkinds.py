@@ -72,3 +72,88 @@ def checkpoint_job(ctx: JobContext) -> dict[str, Any]:
         if ctx.attempt == 1 and i == 1:
             raise RetryableError("simulated crash after checkpoint 2")
     return {"resumed_from": start, "attempt": ctx.attempt}
+
+
+def _hold_gil(seconds: float) -> None:
+    """Block in C for ``seconds`` without releasing the GIL (``ctypes.PyDLL`` keeps it held
+    through the call, as Open3D's Poisson reconstruction did for 26 s)."""
+    import ctypes
+
+    libc = ctypes.PyDLL(None)
+    libc.poll.argtypes = [ctypes.c_void_p, ctypes.c_ulong, ctypes.c_int]
+    libc.poll(None, 0, int(seconds * 1000))
+
+
+@job_kind("test.hold_gil")
+def hold_gil_job(ctx: JobContext) -> dict[str, Any]:
+    """Holds the GIL in one C call for ``seconds`` (on attempts ≤ ``hold_attempts``) and
+    measures, with a probe thread, how long every other Python thread was blocked."""
+    import threading
+
+    seconds = float(ctx.params.get("seconds", 3.0))
+    held = ctx.attempt <= int(ctx.params.get("hold_attempts", 99))
+    if "log" in ctx.params:
+        with open(ctx.params["log"], "a") as f:
+            f.write(json.dumps({"attempt": ctx.attempt, "pid": os.getpid(), "holding": held}) + "\n")
+    ctx.progress(0.1, "holding the GIL" if held else "not holding the GIL", force=True)
+    gaps = [0.0]
+    stop = threading.Event()
+
+    def probe() -> None:
+        last = time.monotonic()
+        while not stop.wait(0.02):
+            now = time.monotonic()
+            gaps[0] = max(gaps[0], now - last)
+            last = now
+
+    t = threading.Thread(target=probe, daemon=True)
+    t.start()
+    time.sleep(0.1)
+    if held:
+        _hold_gil(seconds)
+    time.sleep(0.1)
+    stop.set()
+    t.join()
+    ctx.progress(0.9, "released the GIL")
+    return {"attempt": ctx.attempt, "held": held, "probe_max_gap_s": gaps[0]}
+
+
+@job_kind("test.spin")
+def spin_job(ctx: JobContext) -> dict[str, Any]:
+    """A long inner loop that never reports progress but polls ``ctx.cancelled()``."""
+    ctx.progress(0.0, "spinning", force=True)
+    t0 = time.monotonic()
+    n = 0
+    while time.monotonic() - t0 < float(ctx.params.get("seconds", 30.0)):
+        if ctx.cancelled():
+            ctx.check()
+        sum(range(2000))
+        n += 1
+    return {"iterations": n}
+
+
+def _inner(x: int) -> int:
+    return x + 1
+
+
+@job_kind("test.secede")
+def secede_job(ctx: JobContext) -> dict[str, Any]:
+    """Runs an inner Dask task from the job (as the SSF fit does), then works ``delay`` s."""
+    with ctx.dask_client() as client:
+        inner = client.submit(_inner, 1, pure=False).result() if client is not None else None
+        ctx.progress(0.5, "seceded", force=True)
+        time.sleep(float(ctx.params.get("delay", 2.0)))
+    return {"inner": inner}
+
+
+@job_kind("test.threads")
+def threads_job(ctx: JobContext) -> dict[str, Any]:
+    """The BLAS/OpenMP thread limits a job sees, beside the threads its worker has."""
+    import numpy as np
+    from threadpoolctl import threadpool_info
+
+    np.linalg.eigh(np.eye(64))  # BLAS is loaded and used
+    from distributed import get_worker
+
+    pools = {f"{p['user_api']}:{p['internal_api']}": p["num_threads"] for p in threadpool_info()}
+    return {"pools": pools, "worker_threads": get_worker().state.nthreads, "ctx_threads": ctx.threads}
