@@ -8,6 +8,7 @@ import signal
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -189,15 +190,18 @@ def test_restart_with_queued_and_orphaned_jobs(dep: Deployment, tmp_path: Path) 
 LEASE_S = 4.0  # MATACQ_JOB_LEASE_TIMEOUT_S of both deployments
 
 
-def _runs(log: Path) -> list[dict[str, object]]:
+def _runs(log: Path) -> list[dict[str, Any]]:
     return [json.loads(line) for line in log.read_text().splitlines()] if log.exists() else []
 
 
-def _kill_worker_of(dep: Deployment, job_id: str) -> int:
-    worker = dep.job(job_id)["worker"]
-    pid = dep.worker_pids()[worker]
-    os.kill(pid, signal.SIGKILL)
-    return pid
+def _kill_holder(log: Path, seconds: float = 30.0) -> int:
+    """Kill the worker of the job that logged to ``log`` while it still holds the GIL. Its
+    pid comes from the job's log: a worker holding the GIL cannot answer ``client.run``."""
+    run = wait_for(lambda: _runs(log), 60, what="the job to hold the GIL")[0]
+    time.sleep(0.5)
+    os.kill(int(run["pid"]), signal.SIGKILL)
+    assert time.time() - float(run["t"]) < seconds / 2  # well inside the hold
+    return int(run["pid"])
 
 
 def _two_workers_again(dep: Deployment) -> None:
@@ -221,8 +225,7 @@ def test_worker_dying_while_holding_the_gil_is_retried(dep: Deployment, tmp_path
     log = tmp_path / "gil-kill.log"
     job = dep.submit("test.hold_gil", params={"seconds": 30, "hold_attempts": 1, "log": str(log)},
                      max_attempts=3)
-    wait_for(lambda: _runs(log), 30, what="the job to hold the GIL")
-    pid = _kill_worker_of(dep, job["id"])
+    pid = _kill_holder(log)
     final = dep.wait_state(job["id"], {"succeeded", "failed"}, timeout=60)
     assert final["state"] == "succeeded" and final["attempts"] == 2, final
     assert [(r["attempt"], r["pid"] == pid) for r in _runs(log)] == [(1, True), (2, False)]
@@ -249,7 +252,7 @@ def test_cancelled_job_whose_worker_dies_stays_cancelled(dep: Deployment, tmp_pa
     with dep.client() as c:
         r = c.post(f"/v1/jobs/{job['id']}/cancel")
         assert r.status_code == 200 and r.json()["state"] == "running", r.text
-    _kill_worker_of(dep, job["id"])
+    _kill_holder(log)
     final = dep.wait_state(job["id"], {"cancelled", "succeeded", "failed"}, timeout=60)
     assert final["state"] == "cancelled" and final["attempts"] == 1, final
     _two_workers_again(dep)

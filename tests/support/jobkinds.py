@@ -94,7 +94,8 @@ def hold_gil_job(ctx: JobContext) -> dict[str, Any]:
     held = ctx.attempt <= int(ctx.params.get("hold_attempts", 99))
     if "log" in ctx.params:
         with open(ctx.params["log"], "a") as f:
-            f.write(json.dumps({"attempt": ctx.attempt, "pid": os.getpid(), "holding": held}) + "\n")
+            f.write(json.dumps({"attempt": ctx.attempt, "pid": os.getpid(), "holding": held,
+                                "t": time.time()}) + "\n")
     ctx.progress(0.1, "holding the GIL" if held else "not holding the GIL", force=True)
     gaps = [0.0]
     stop = threading.Event()
