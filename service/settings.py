@@ -63,7 +63,7 @@ class Settings(BaseSettings):
     colmap_threads: int = Field(2, ge=1, le=256, description="Threads pycolmap may use per job.")
     ssf_backend: Literal["numba", "numpy"] = Field(
         "numba", description="Kernels of SSF fits: numba (fast) or numpy (the reference).")
-    ssf_threads: int = Field(0, ge=0, le=256, description="Threads of one SSF pass; 0 = all CPUs.")
+    ssf_threads: int = Field(0, ge=0, le=256, description="Threads of one SSF pass; 0 = the worker's threads.")
     admin_token: str = Field(
         "", description="If set, an admin API token with this value is ensured at start-up."
     )
