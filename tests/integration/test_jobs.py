@@ -266,12 +266,15 @@ def test_finished_job_is_published_while_another_job_runs(dep: Deployment) -> No
     # take both slots. It must be published when it ends, not when a slot frees up.
     short = dep.submit("test.secede", params={"delay": 2.0})
     wait_for(lambda: dep.job(short["id"])["message"] == "seceded", 30, what="the job to secede")
-    longs = [dep.submit("test.sleep", params={"steps": 30, "delay": 0.5}) for _ in range(2)]
+    longs = [dep.submit("test.sleep", params={"steps": 120, "delay": 0.5}) for _ in range(2)]
     for j in longs:
         dep.wait_state(j["id"], {"running"}, timeout=30)
     final = dep.wait_state(short["id"], {"succeeded", "failed"}, timeout=60)
     assert final["state"] == "succeeded" and final["result"] == {"inner": 2}, final
-    assert [dep.job(j["id"])["state"] for j in longs] == ["running", "running"]
+    assert final["attempts"] == 1, final
+    others = [dep.job(j["id"]) for j in longs]
+    assert [j["state"] for j in others] == ["running", "running"], (
+        final, [(j["started_at"], j["finished_at"], j["worker"]) for j in others])
     with dep.client() as c:
         for j in longs:
             c.post(f"/v1/jobs/{j['id']}/cancel")
