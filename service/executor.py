@@ -11,6 +11,7 @@ import dask
 from distributed import Client, Future, LocalCluster
 
 log = logging.getLogger("matacq.executor")
+LOCAL_WORKER_TTL = "1 hour"
 
 
 class DaskExecutor:
@@ -19,6 +20,11 @@ class DaskExecutor:
     ``allowed-failures`` is 0 so that a task whose worker died comes back at
     once as ``KilledWorker`` and the runner requeues the job itself, through the
     database, instead of Dask silently running it again.
+
+    The LocalCluster's scheduler waits ``LOCAL_WORKER_TTL`` (Dask: 5 minutes) for a
+    silent worker before it drops it: a worker whose job holds the GIL cannot send
+    heartbeats, and on one machine a worker that really died is seen at once anyway
+    (its connection closes). An external scheduler keeps its own ``worker-ttl``.
     """
 
     def __init__(
@@ -35,6 +41,7 @@ class DaskExecutor:
             self.client = Client(scheduler, timeout="20s", set_as_default=False)
             self.address = scheduler
         else:
+            dask.config.set({"distributed.scheduler.worker-ttl": LOCAL_WORKER_TTL})
             self.cluster = LocalCluster(
                 n_workers=n_workers,
                 threads_per_worker=threads_per_worker,
