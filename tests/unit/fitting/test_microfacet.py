@@ -248,6 +248,49 @@ def test_residual_ssf_lowers_the_error_on_brushed_metal() -> None:
     assert err < 0.6 * e_base
 
 
+def mitsuba_principled(params: dict[str, Any]) -> Any:
+    """``value(texel, wi, wo)`` of Mitsuba's own ``principled`` BSDF (``bsdf.eval``), as ρ."""
+    mi = pytest.importorskip("mitsuba")
+    mi.set_variant("scalar_rgb")
+    bsdf = mi.load_dict({"type": "principled", **params})
+    ctx = mi.BSDFContext()
+
+    def brdf(texel: NDArray[np.int64], wi: F64, wo: F64) -> F64:
+        # Mitsuba: si.wi towards the camera, eval's wo towards the light; returns ρ·cos
+        si = mi.SurfaceInteraction3f()
+        si.sh_frame = mi.Frame3f(mi.Vector3f(0.0, 0.0, 1.0))
+        out = np.empty((wi.shape[0], 3))
+        for n in range(wi.shape[0]):
+            si.wi = mi.Vector3f(*wo[n])
+            v = bsdf.eval(ctx, si, mi.Vector3f(*wi[n]))
+            out[n] = [v[0], v[1], v[2]]
+        return out / np.maximum(wi[:, 2:3], 1e-12)
+
+    return brdf
+
+
+def test_mitsuba_principled_gold_is_recovered() -> None:
+    """An independent renderer's metal: F0 = base colour, Mitsuba's α = roughness²."""
+    gold = [1.0, 0.78, 0.34]
+    brdf = mitsuba_principled(
+        {"base_color": {"type": "rgb", "value": gold}, "metallic": 1.0, "roughness": 0.3}
+    )
+    rng = np.random.default_rng(11)
+    t = 10
+    train, _ = capture(rng, brdf, t, 100, noise=0.01)
+    model = Microfacet().fit(train, t)
+    np.testing.assert_allclose(model.roughness_, 0.3, rtol=0.02)
+    np.testing.assert_allclose(model.specular_, np.tile(gold, (t, 1)), rtol=0.05)
+    assert np.all(model.diffuse_ < 0.05)  # vs F0 0.34–1: the noise has to go somewhere
+    texel = np.repeat(np.arange(t), 30)
+    wi, wo = directions(rng, texel.size)
+    ref = brdf(texel, wi, wo)
+    pred = model.predict_brdf(texel, wi, wo)
+    rel = np.linalg.norm(pred - ref, axis=1) / np.linalg.norm(ref, axis=1)
+    assert np.median(rel) < 0.02
+    assert rel_rms(pred * wi[:, 2:3], ref * wi[:, 2:3]) < 0.04
+
+
 # ============================================================================ properties
 
 
