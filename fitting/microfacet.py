@@ -27,8 +27,10 @@ channel is a 3-unknown weighted least-squares problem with ``a, b, c ≥ 0``.
 One pass over the samples (a numba kernel) accumulates every texel's 3×3
 normal matrix and its three right-hand sides for a per-texel α; the
 non-negative solution is exact: the 7 non-empty active sets (and the empty
-one) are solved in closed form for all texels at once, the feasible ones kept
-and the lowest objective taken (the NNLS optimum is one of them).
+one) are solved in closed form, the feasible ones kept and the lowest
+objective taken (the NNLS optimum is one of them). That enumeration runs per
+texel in a second numba kernel (a vectorised numpy version over all texels
+cost 10× more per pass than the accumulation).
 
 α is searched per texel on a log grid of ``roughness_grid`` values of ``r``
 (one pass per value, all texels at once), then refined (``refine``) by a
@@ -39,24 +41,35 @@ bracket is narrower than ``tol`` in ``ln α``. (A vertex-distance stop and
 Brent's minimum step were tried: both stop early or creep on these
 objectives, whose curvature changes where the NNLS active set does.)
 
+Cost (measured, 1e6 samples, 20 000 texels, one core): about 2 s of CPU for
+the whole base fit — 24 grid passes of ~14 ms, 20 refinement passes; the
+passes are serial and deterministic.
+
 Prior (how poorly observed texels borrow)
 -----------------------------------------
-A first grid search runs without a prior. Texels whose effective sample count
-``n_t = (Σw)² / Σw²`` is at least ``min_samples`` are *well determined*. Each
-texel's prior target ``(ā, b̄, c̄, ln ᾱ)`` is the per-parameter median of the
-``prior_neighbours`` well-determined texels nearest in appearance — the log of
-the texel's Lambertian colour estimate ``Σ w cos θi v / Σ w cos² θi`` — (every
-texel gets one; a texel with no samples gets the global median). Then the
-search runs again with, for every texel, the penalty::
+A first grid search runs without a prior. A texel *borrows* when its
+effective sample count ``n_t = (Σw)² / Σw²`` is below ``min_samples``, when it
+has no samples, or when its 3×3 normal matrix (scaled to a unit diagonal) is
+numerically singular at its best α; the others are *well determined*. Each
+borrowing texel's prior target ``(ā, b̄, c̄, ln ᾱ)`` is the per-parameter
+median of the ``prior_neighbours`` well-determined texels nearest in
+appearance — the log of the texel's Lambertian colour estimate
+``Σ w cos θi v / Σ w cos² θi`` — (a texel with no samples takes the global
+median; a look-alike whose lobe fails the lobe test below lends a Lambertian
+one). Then the grid search runs again for the borrowing texels with the
+penalty::
 
-    λ_t [ Σ_k Σ_j M_j(α) (θ_jk − θ̄_jk)² + E (ln α − ln ᾱ)² ],   λ_t = prior_weight · Σw_t / n_t
+    λ_t [ Σ_k Σ_j M_tj(α) (θ_jk − θ̄_jk)² + E_t ((ln α − ln ᾱ) / L)² ],
+    λ_t = prior_weight · Σw_t / n_t
 
-where ``M_j(α)`` is the mean over all samples of the squared basis function
-``j`` (per unit weight) and ``E`` the mean ``Σ_k v_k²`` per unit weight: the
-prior is worth ``prior_weight`` typical samples, so relative to the data it
-weighs ``prior_weight / n_t``. Well observed texels barely feel it;
-ill-conditioned ones (e.g. F90, seen only at grazing θd) are pulled towards
-their look-alikes instead of drifting; texels without samples take the prior.
+``M_tj(α)`` is the texel's own mean squared basis function ``j`` per unit
+weight with one globally typical sample mixed in (so parameters its samples
+do not see still get a pull), ``E_t`` its mean ``Σ_k v_k²`` per unit weight
+and ``L`` the width of the grid in ``ln α``: the prior is worth
+``prior_weight`` typical samples, so relative to the data it weighs
+``prior_weight / n_t``. (Applied to every texel, such a prior measurably
+biased well-observed ones — a shallow (F0, α, a) valley moved to its bottom
+for the cost of one sample — so well-determined texels get none.)
 With no well-determined texel at all the prior is ``a`` = the Lambertian
 estimate, ``b`` = 0.04, ``c`` = 1, ``r`` = 0.5.
 
