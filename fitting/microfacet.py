@@ -29,8 +29,8 @@ normal matrix and its three right-hand sides for a per-texel α; the
 non-negative solution is exact: the 7 non-empty active sets (and the empty
 one) are solved in closed form, the feasible ones kept and the lowest
 objective taken (the NNLS optimum is one of them). That enumeration runs per
-texel in a second numba kernel (a vectorised numpy version over all texels
-cost 10× more per pass than the accumulation).
+texel in a second numba kernel (~2 ms for 20 000 texels; a vectorised numpy
+version over all texels took twice as long as the accumulation pass itself).
 
 α is searched per texel on a log grid of ``roughness_grid`` values of ``r``
 (one pass per value, all texels at once), then refined (``refine``) by a
