@@ -118,6 +118,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.spatial import cKDTree
 
 from fitting import metrics
+from fitting.boxqp import boxqp3
 from fitting.samples import Samples
 from fitting.ssf import SSF
 
@@ -553,6 +554,10 @@ class Microfacet:
     lobe_penalty : scale of the BIC test that keeps a texel's lobe (0: always keep).
     edge_weight : pull of F90 towards 1 (physical Schlick), in typical samples
         of the Fresnel basis, on every texel (0: F90 free).
+    max_reflectance : upper bound of the diffuse albedo ``a``, F0 ``b`` and F90 ``c``
+        (1: physically plausible, energy-conserving lobes; None: only ``≥ 0``). Without
+        it a texel whose samples hold one mixed-pixel highlight fits a mirror-sharp lobe
+        with F0 ≈ 1e5 that lights up held-out images (measured on the Mitsuba dome).
     seed : seed of the residual SSF (the base fit is deterministic).
     """
 
@@ -571,6 +576,7 @@ class Microfacet:
         tol: float = 1e-3,
         lobe_penalty: float = 1.0,
         edge_weight: float = 0.0,
+        max_reflectance: float | None = 1.0,
         seed: int = 0,
     ) -> None:
         self.roughness_grid = roughness_grid
@@ -585,6 +591,7 @@ class Microfacet:
         self.tol = tol
         self.lobe_penalty = lobe_penalty
         self.edge_weight = edge_weight
+        self.max_reflectance = max_reflectance
         self.seed = seed
 
     _PARAMS = (
@@ -600,6 +607,7 @@ class Microfacet:
         "tol",
         "lobe_penalty",
         "edge_weight",
+        "max_reflectance",
         "seed",
     )
 
@@ -631,6 +639,8 @@ class Microfacet:
             raise ValueError("prior_weight, min_samples must be >= 0 and prior_neighbours >= 1")
         if self.residual_components < 0:
             raise ValueError("residual_components must be >= 0")
+        if self.max_reflectance is not None and not float(self.max_reflectance) > 0:
+            raise ValueError("max_reflectance must be > 0 (or None)")
         return lo, hi
 
     # ------------------------------------------------------------------ fit
@@ -751,6 +761,11 @@ class Microfacet:
         if prior is not None:
             A2, b2, c2, pen = prior.apply(A2, b2, c2, log_alpha)
         theta, obj = nnls3(A2, b2, c2)
+        if self.max_reflectance is not None:  # the box only where the NNLS optimum leaves it
+            over = np.any(theta > float(self.max_reflectance), axis=(1, 2))
+            if over.any():
+                theta[over], obj[over] = boxqp3(A2[over], b2[over], c2[over], 0.0,
+                                                float(self.max_reflectance))
         if prior is None and self.edge_weight <= 0:
             total = obj.sum(1)
             return theta, total, total, A

@@ -172,8 +172,10 @@ def test_edge_weight_keeps_f90_physical_where_grazing_is_rare() -> None:
     rng = np.random.default_rng(9)
     truth = Truth(rng, 300)
     train, _ = capture(rng, truth.brdf, 300, 15, noise=0.01)
-    free = Microfacet().fit(train, 300)
+    free = Microfacet(max_reflectance=None).fit(train, 300)
     held = Microfacet(edge_weight=1.0).fit(train, 300)
+    boxed = Microfacet().fit(train, 300)  # the default box: F90 ≤ 1
+    assert boxed.edge_.max() <= 1.0 + 1e-12 and boxed.specular_.max() <= 1.0 + 1e-12
     err_free = np.abs(free.edge_ - truth.edge) / truth.edge
     err_held = np.abs(held.edge_ - truth.edge) / truth.edge
     assert err_free.max() > 1.0  # F90 seen by a few grazing samples only
@@ -214,7 +216,11 @@ def test_renderer_plastic_and_matte_at_held_out_directions() -> None:
     plastic = label == 1
     kd = MAT["plastic"]["kd"]
     assert np.allclose(model.roughness_[plastic], math.sqrt(MAT["plastic"]["alpha_x"]), rtol=0.03)
-    assert np.allclose(model.specular_[plastic], MAT["plastic"]["f0"][0], rtol=0.1, atol=0.004)
+    # F0 within 10 % (+0.004) on all but a few texels, whose F90 noise the box (F90 ≤ 1)
+    # clips and whose F0 then takes up the rest
+    f0_ok = np.isclose(model.specular_[plastic], MAT["plastic"]["f0"][0], rtol=0.1, atol=0.004)
+    assert f0_ok.all(axis=1).mean() > 0.97
+    assert np.median(np.abs(model.specular_[plastic] - 0.04)) < 0.002
     ratio = model.diffuse_[plastic] / (kd * albedo[plastic])
     assert np.median(np.abs(ratio - 1)) < 0.01 and np.abs(ratio - 1).max() < 0.1
     assert np.allclose(model.diffuse_[~plastic], albedo[~plastic], rtol=0.02)
