@@ -1,0 +1,164 @@
+"""The error budget of the capture → material chain, by oracle substitution (issue 11).
+
+    .venv/bin/python bench/fidelity.py                       # all three rigs, CI size
+    .venv/bin/python bench/fidelity.py --size medium --rigs dome
+    .venv/bin/python bench/fidelity.py --fits ssf microfacet --json bench/out/fidelity.json
+
+Captures come from Mitsuba 3 (``tests.support.pbr``: principled BSDF with textured base
+colour, roughness and metallic; GGX highlights, a gold-like metal, one indirect bounce,
+Monte Carlo noise), rendered once per machine into the PBR cache. The ground truth is
+Mitsuba's own ``bsdf.eval``. For every rig kind and fit model the table gives, at each
+level of ``tests.support.fidelity`` (capacity → extraction → chain with known poses → chain
+with SfM where the rig allows it), the BRDF median relative error at the observed
+directions (also per region: matte / glossy / metal), the held-out relighting relative
+RMS (median and p90 over held-out images), the fraction of negative BRDF values and the
+samples per texel. ``oracle`` is the floor of the relighting path itself: the true mesh
+and BSDF relit like a material (Monte Carlo noise, interreflections, pixel filtering).
+Each level's increase over the one above it is what that stage spends.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from tests.support import fidelity as F  # noqa: E402
+from tests.support.pbr import cached_pbr_capture, load_pbr_ground_truth  # noqa: E402
+
+#: Capture sizes: ``ci`` is what the fidelity tests use, ``medium`` the issue's captures.
+SIZES: dict[str, dict[str, dict[str, Any]]] = {
+    "ci": {
+        "dome": {"n_views": 12, "n_lights": 8, "image_size": 128, "spp": 16,
+                 "holdout_every": 7, "holdout_spp": 128},
+        "coaxial": {"n_views": 24, "image_size": 160, "spp": 16, "holdout_every": 6,
+                    "holdout_spp": 128},
+        "planar": {"n_views": 9, "n_lights": 8, "image_size": 96, "spp": 16,
+                   "holdout_every": 7, "holdout_spp": 128},
+    },
+    "medium": {
+        "dome": {"n_views": 24, "n_lights": 16, "image_size": 160, "spp": 32,
+                 "holdout_every": 9, "holdout_spp": 256},
+        "coaxial": {"n_views": 60, "image_size": 256, "spp": 32, "holdout_every": 8,
+                    "holdout_spp": 256},
+        "planar": {"n_views": 13, "n_lights": 16, "image_size": 128, "spp": 32,
+                   "holdout_every": 9, "holdout_spp": 256},
+    },
+}
+REGIONS = ("matte", "glossy", "metal")
+
+
+def fit_fn(name: str) -> F.FitFn:
+    if name == "ssf":
+        return F.default_fit()
+    if name == "microfacet":
+        from fitting.microfacet import Microfacet
+
+        return lambda train, n: Microfacet().fit(train, n_texels=n)
+    if name == "microfacet+ssf":
+        from fitting.microfacet import Microfacet
+
+        return lambda train, n: Microfacet(residual_components=2).fit(train, n_texels=n)
+    raise SystemExit(f"unknown fit {name!r}")
+
+
+def run_rig(rig: str, size: str, fits: list[str], work: Path, sfm: bool) -> list[dict[str, Any]]:
+    rows: list[dict[str, Any]] = []
+    t0 = time.perf_counter()
+    manifest = cached_pbr_capture(rig, **SIZES[size][rig])  # type: ignore[arg-type]
+    gt = load_pbr_ground_truth(manifest.parent)
+    capture = F.load_capture(manifest)
+    print(f"[{rig}] capture {manifest.parent} ready in {time.perf_counter() - t0:.1f} s",
+          flush=True)
+
+    true = F.true_geometry(gt, capture, F.auto_atlas(gt, capture))
+    store_true = F.extract_store(true, manifest, work / f"{rig}-true.zarr")
+    images = F.heldout_images(gt, store_true, true.capture, manifest)
+    oracle = F.relight_errors(gt, true, images, None)
+    rows.append({"rig": rig, "level": "oracle", "fit": "true BSDF",
+                 "relight_rel_rms": oracle["rel_rms"],
+                 "relight_rel_rms_p90": oracle["rel_rms_p90"]})
+    levels: list[tuple[str, F.Geometry, Any, bool]] = [
+        ("capacity", true, store_true, True), ("extraction", true, store_true, False)]
+    t = time.perf_counter()
+    reg = F.registered_geometry(capture, manifest)
+    print(f"[{rig}] registration (known poses) {time.perf_counter() - t:.1f} s, "
+          f"{len(reg.texels)} texels", flush=True)
+    levels.append(("chain known poses", reg, F.extract_store(reg, manifest,
+                                                             work / f"{rig}-reg.zarr"), False))
+    if sfm and rig == "coaxial":
+        m2 = cached_pbr_capture(rig, poses="unknown", **SIZES[size][rig])  # type: ignore[arg-type]
+        cap2 = F.load_capture(m2)
+        try:
+            t = time.perf_counter()
+            g2 = F.registered_geometry(cap2, m2)
+            print(f"[{rig}] registration (SfM) {time.perf_counter() - t:.1f} s", flush=True)
+            levels.append(("chain SfM", g2, F.extract_store(g2, m2, work / f"{rig}-sfm.zarr"),
+                           False))
+        except Exception as exc:
+            rows.append({"rig": rig, "level": "chain SfM", "fit": "-", "error": str(exc)})
+    for name, geom, store, exact in levels:
+        for fit in fits:
+            t = time.perf_counter()
+            r = F.evaluate_level(name, gt, geom, store, manifest if name != "chain SfM" else m2,
+                                 fit_fn(fit), exact=exact, off_slice=rig == "coaxial")
+            row = {"rig": rig, "fit": fit, **r.row(), "seconds": time.perf_counter() - t}
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+    return rows
+
+
+def _pct(x: Any) -> str:
+    return "—" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{100 * x:.1f} %"
+
+
+def table(rows: list[dict[str, Any]]) -> str:
+    head = ("| rig | level | fit | BRDF median (matte / glossy / metal) | relight rel. RMS "
+            "median (p90) | negative | samples/texel |\n|---|---|---|---|---|---|---|")
+    out = [head]
+    for r in rows:
+        if "error" in r:
+            out.append(f"| {r['rig']} | {r['level']} | {r['fit']} | failed: {r['error'][:80]} "
+                       "| | | |")
+            continue
+        reg = r.get("by_region") or {}
+        parts = " / ".join(_pct(reg.get(i)) for i in range(len(REGIONS)))
+        brdf = f"{_pct(r.get('brdf_median'))} ({parts})" if "brdf_median" in r else "—"
+        if "off_slice_median" in r:
+            brdf += f"; off the slice {_pct(r['off_slice_median'])}"
+        rel = f"{_pct(r['relight_rel_rms'])} ({_pct(r['relight_rel_rms_p90'])})"
+        neg = _pct(r.get("negative")) if "negative" in r else "—"
+        spt = f"{r['samples_per_texel']:.1f}" if "samples_per_texel" in r else "—"
+        out.append(f"| {r['rig']} | {r['level']} | {r['fit']} | {brdf} | {rel} | {neg} | {spt} |")
+    return "\n".join(out)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--rigs", nargs="+", default=["dome", "coaxial", "planar"])
+    ap.add_argument("--size", choices=sorted(SIZES), default="ci")
+    ap.add_argument("--fits", nargs="+", default=["ssf"])
+    ap.add_argument("--no-sfm", action="store_true", help="skip the coaxial SfM level")
+    ap.add_argument("--json", type=Path, help="write the rows here too")
+    args = ap.parse_args()
+    rows: list[dict[str, Any]] = []
+    with tempfile.TemporaryDirectory(prefix="matacq-fidelity-") as tmp:
+        for rig in args.rigs:
+            rows += run_rig(rig, args.size, args.fits, Path(tmp), not args.no_sfm)
+    print()
+    print(table(rows))
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(rows, indent=1, default=str))
+
+
+if __name__ == "__main__":
+    main()
