@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import json
 import re
+import unicodedata
 from collections import Counter
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
@@ -32,6 +33,7 @@ from typing import Annotated, Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 from pydantic import (
+    AfterValidator,
     BaseModel,
     ConfigDict,
     Field,
@@ -39,6 +41,8 @@ from pydantic import (
     field_validator,
     model_validator,
 )
+
+from acquisition import strictjson
 
 FORMAT_VERSION = "1.0"
 SCHEMA_ID = "https://matacq.example/schemas/capture/1.0"
@@ -79,6 +83,7 @@ IMAGE_SUFFIXES = {".exr": "image/x-exr", ".png": "image/png", ".jpg": "image/jpe
                   ".jpeg": "image/jpeg", ".tif": "image/tiff", ".tiff": "image/tiff"}
 LDR_SUFFIXES = {".png", ".jpg", ".jpeg", ".tif", ".tiff"}
 LENGTH_UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001}
+INT32_MAX = 2**31 - 1  # rig versions are 32-bit database columns
 
 Id = Annotated[str, Field(min_length=1, max_length=128, pattern=r"^[A-Za-z0-9_.:\-]+$")]
 Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
@@ -144,6 +149,16 @@ def check_relative_path(path: str) -> str:
     if len(path) > 1024:
         raise ValueError("path is longer than 1024 characters")
     return path
+
+
+def nfc(path: str) -> str:
+    """File names are compared in Unicode NFC: ``café`` typed (NFC) and ``café`` from a
+    macOS file system (NFD) are one file."""
+    return unicodedata.normalize("NFC", path)
+
+
+#: A reference to a declared file (compared with ``files[].path`` after NFC).
+FileRef = Annotated[str, AfterValidator(nfc)]
 
 
 class Sensor(_Model):
@@ -212,7 +227,7 @@ class RigRef(_Model):
     """A reference to a stored, versioned rig calibration."""
 
     id: Id
-    version: int = Field(ge=1)
+    version: int = Field(ge=1, le=INT32_MAX)
 
 
 class Rig(_Model):
@@ -229,7 +244,7 @@ class RigCalibration(_Model):
 
     format_version: str = FORMAT_VERSION
     id: Id
-    version: int | None = Field(default=None, ge=1)
+    version: int | None = Field(default=None, ge=1, le=INT32_MAX)
     kind: Literal["dome", "coaxial", "planar"]
     units: Units | None = None
     sensors: list[Sensor] = Field(default_factory=list)
@@ -255,7 +270,7 @@ class FileEntry(_Model):
     @field_validator("path")
     @classmethod
     def _path(cls, value: str) -> str:
-        return check_relative_path(value)
+        return nfc(check_relative_path(value))
 
     @field_validator("sha256")
     @classmethod
@@ -268,7 +283,7 @@ class FileEntry(_Model):
 class Image(_Model):
     """One exposure: a file shot from ``view`` with ``light`` on."""
 
-    file: str
+    file: FileRef
     view: Id
     light: Id
     exposure_s: float | None = Field(default=None, gt=0)
@@ -278,7 +293,7 @@ class Image(_Model):
 class RegistrationImage(_Model):
     """An image for geometry registration (e.g. all lights on); ``lights`` None = all."""
 
-    file: str
+    file: FileRef
     view: Id
     lights: list[Id] | None = None
     exposure_s: float | None = Field(default=None, gt=0)
@@ -287,7 +302,7 @@ class RegistrationImage(_Model):
 class Geometry(_Model):
     """An uploaded scan. ``frame='rig'``: already in the rig frame; ``'unknown'``: align it."""
 
-    file: str
+    file: FileRef
     format: Literal["ply", "obj"]
     frame: Literal["rig", "unknown"] = "unknown"
 
@@ -299,7 +314,7 @@ class ColourEncoding(_Model):
     giving the linear value of each code, on the same scale for every exposure."""
 
     encoding: Literal["linear", "srgb", "response_curve"] = "linear"
-    response_curve: str | None = None
+    response_curve: FileRef | None = None
 
     @model_validator(mode="after")
     def _curve(self) -> ColourEncoding:
@@ -343,7 +358,7 @@ class CaptureManifest(_Model):
     """The capture manifest (``POST /v1/captures`` body). Lengths in ``units.length``."""
 
     format_version: Literal["1.0"] = FORMAT_VERSION
-    name: str | None = Field(default=None, max_length=256)
+    name: str | None = Field(default=None, max_length=200)
     rig: Rig
     units: Units = Field(default_factory=Units)
     sensors: list[Sensor] = Field(default_factory=list)
@@ -353,7 +368,7 @@ class CaptureManifest(_Model):
     images: list[Image] = Field(min_length=1)
     registration_images: list[RegistrationImage] = Field(default_factory=list)
     geometry: Geometry | None = None
-    colmap_sparse: list[str] | None = None
+    colmap_sparse: list[FileRef] | None = None
     colour: ColourEncoding = Field(default_factory=ColourEncoding)
     scale_reference: ScaleReference | None = None
     metadata: dict[str, Any] = Field(default_factory=dict)
@@ -411,18 +426,28 @@ def _validation_problems(err: ValidationError, obj: Any = None) -> list[Problem]
     return out
 
 
+def _load(data: bytes | str | dict[str, Any]) -> tuple[Any, list[Problem]]:
+    """JSON text through :func:`strictjson.loads` (depth, NaN, NUL, surrogates refused);
+    a dict is checked for the same string problems."""
+    try:
+        if isinstance(data, bytes | str):
+            return strictjson.loads(data), []
+        strictjson.check_strings(data)
+        return data, []
+    except json.JSONDecodeError as exc:
+        return None, [Problem(field="$", reason=f"malformed JSON at line {exc.lineno} "
+                              f"column {exc.colno}: {exc.msg}")]
+    except UnicodeDecodeError as exc:
+        return None, [Problem(field="$", reason=f"malformed JSON: {exc}")]
+    except strictjson.JSONInputError as exc:
+        return None, [Problem(field=exc.field, reason=exc.reason)]
+
+
 def parse_manifest(data: bytes | str | dict[str, Any]) -> tuple[CaptureManifest | None, list[Problem]]:
     """Parse JSON (bytes/str) or a dict. Returns the manifest, or None and the problems."""
-    if isinstance(data, bytes | str):
-        try:
-            obj = json.loads(data)
-        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-            where = f" at line {exc.lineno} column {exc.colno}" if isinstance(
-                exc, json.JSONDecodeError) else ""
-            reason = exc.msg if isinstance(exc, json.JSONDecodeError) else str(exc)
-            return None, [Problem(field="$", reason=f"malformed JSON{where}: {reason}")]
-    else:
-        obj = data
+    obj, problems = _load(data)
+    if problems:
+        return None, problems
     if not isinstance(obj, dict):
         return None, [Problem(field="$", reason="manifest must be a JSON object")]
     try:
@@ -433,11 +458,9 @@ def parse_manifest(data: bytes | str | dict[str, Any]) -> tuple[CaptureManifest 
 
 def parse_rig_calibration(data: bytes | str | dict[str, Any]) -> tuple[RigCalibration | None, list[Problem]]:
     """Like :func:`parse_manifest` for a rig calibration, including :func:`rig_problems`."""
-    try:
-        obj = json.loads(data) if isinstance(data, bytes | str) else data
-    except json.JSONDecodeError as exc:
-        return None, [Problem(field="$", reason=f"malformed JSON at line {exc.lineno} "
-                              f"column {exc.colno}: {exc.msg}")]
+    obj, problems = _load(data)
+    if problems:
+        return None, problems
     try:
         rig = RigCalibration.model_validate(obj)
     except ValidationError as err:
@@ -574,20 +597,25 @@ def manifest_problems(manifest: CaptureManifest, rig: RigCalibration | None = No
     # --- files
     paths = [f.path for f in manifest.files]
     dup_paths = _duplicates(paths)
-    folded = Counter(p.lower() for p in paths)
+    folded = Counter(p.casefold() for p in paths)
     for i, f in enumerate(manifest.files):
         if f.path in dup_paths:
             out.append(Problem(file=f.path, field=f"files[{i}].path",
                                reason=f"duplicate file path {f.path!r}"))
-        elif folded[f.path.lower()] > 1:
+        elif folded[f.path.casefold()] > 1:
             out.append(Problem(file=f.path, field=f"files[{i}].path",
                                reason="file paths differ only in letter case"))
     by_path = {f.path: f for f in manifest.files}
+    folders: dict[str, str] = {}  # every folder some path lies in -> the first such path
+    for p in paths:
+        cut = p.find("/")
+        while cut != -1:
+            folders.setdefault(p[:cut], p)
+            cut = p.find("/", cut + 1)
     for i, f in enumerate(manifest.files):
-        other = [p for p in by_path if p.startswith(f.path + "/")]
-        if other:
+        if f.path in folders:
             out.append(Problem(file=f.path, field=f"files[{i}].path",
-                               reason=f"path is also used as a folder (e.g. {other[0]!r})"))
+                               reason=f"path is also used as a folder (e.g. {folders[f.path]!r})"))
 
     def need_file(path: str, where: str, image: bool = False) -> None:
         if path not in by_path:
@@ -599,12 +627,12 @@ def manifest_problems(manifest: CaptureManifest, rig: RigCalibration | None = No
                                f"file (expected one of {', '.join(sorted(IMAGE_SUFFIXES))})"))
 
     # --- images
-    used_files: Counter[str] = Counter()
+    used_files: dict[str, list[int]] = {}
     keys: dict[tuple[str, str, float | None, str | None], int] = {}
     for i, im in enumerate(manifest.images):
         where = f"images[{i}]"
         need_file(im.file, f"{where}.file", image=True)
-        used_files[im.file] += 1
+        used_files.setdefault(im.file, []).append(i)
         if im.view not in views:
             out.append(Problem(file=im.file, field=f"{where}.view",
                                reason=f"unknown view {im.view!r}"))
@@ -626,11 +654,10 @@ def manifest_problems(manifest: CaptureManifest, rig: RigCalibration | None = No
             elif ldr and manifest.colour.encoding != "linear":
                 out.append(Problem(file=im.file, field=f"{where}.exposure_s",
                                    reason="LDR images need exposure_s to be linearised"))
-    for path, n in used_files.items():
-        if n > 1:
-            idx = [i for i, im in enumerate(manifest.images) if im.file == path]
+    for path, idx in used_files.items():
+        if len(idx) > 1:
             out.append(Problem(file=path, field=f"images[{idx[1]}].file",
-                               reason=f"file is used by {n} images ({idx})"))
+                               reason=f"file is used by {len(idx)} images ({idx})"))
     groups: dict[str, set[tuple[str, str]]] = {}
     for im in manifest.images:
         if im.bracket is not None:

@@ -69,6 +69,7 @@ def create_app(settings: Settings | None = None, *, executor: bool = True) -> Fa
         app.include_router(r)
     app.state.routers = routers
     errors.install(app)
+    _install_input_guards(app)
     _document_wire_formats(app)
     _mount_web(app)
     return app
@@ -98,6 +99,7 @@ def _document_wire_formats(app: FastAPI) -> None:
             spec = get_openapi(title=app.title, version=app.version, description=app.description,
                                routes=app.routes, tags=app.openapi_tags)
             _document_scopes(app, spec)
+            _document_errors(spec)
             comps = spec.setdefault("components", {}).setdefault("schemas", {})
             for model in (CaptureManifest, RigCalibration):
                 sch = model.model_json_schema(ref_template="#/components/schemas/{model}")
@@ -140,6 +142,53 @@ def _document_scopes(app: FastAPI, spec: dict[str, Any]) -> None:
                 note = ("No token needed." if scope == "public"
                         else f"Needs a token with the `{scope}` scope.")
                 op["description"] = (op.get("description", "") + "\n\n" + note).strip()
+
+
+def _install_input_guards(app: FastAPI) -> None:
+    """NUL in a path or query is refused before routing (bodies: see service.inputs)."""
+    from service.inputs import InputGuard
+
+    app.add_middleware(InputGuard)
+
+
+ERROR_DOCS = {
+    "401": "no token, or an invalid or revoked one (`WWW-Authenticate: Bearer`)",
+    "403": "the token lacks the scope this operation needs",
+    "422": "invalid request: a parameter or the body is wrong (each problem names its field)",
+}
+
+
+def _document_errors(spec: dict[str, Any]) -> None:
+    """Every error answer is ``ProblemsPublic``: say so on every operation, with 401/403 on
+    every one that needs a token, instead of FastAPI's own ``HTTPValidationError``."""
+    from service.errors import ProblemsPublic
+
+    comps = spec.setdefault("components", {}).setdefault("schemas", {})
+    sch = ProblemsPublic.model_json_schema(ref_template="#/components/schemas/{model}")
+    comps.update(sch.pop("$defs", {}))
+    comps["ProblemsPublic"] = sch
+    for name in ("HTTPValidationError", "ValidationError"):
+        comps.pop(name, None)
+    body = {"application/json": {"schema": {"$ref": "#/components/schemas/ProblemsPublic"}}}
+    for path_item in spec.get("paths", {}).values():
+        for method, op in path_item.items():
+            if not isinstance(op, dict) or "responses" not in op:
+                continue
+            responses = op["responses"]
+            codes = set()
+            if op.get("x-matacq-scope", "public") != "public":
+                codes |= {"401", "403"}
+            if op.get("parameters") or op.get("requestBody"):
+                codes.add("422")
+            for code in sorted(codes):
+                responses.setdefault(code, {"description": ERROR_DOCS[code]})
+            op["responses"] = responses = dict(sorted(responses.items()))
+            for code, resp in responses.items():
+                if code[0] in "45":
+                    resp["content"] = body if method != "head" else {}
+                    resp.setdefault("description", ERROR_DOCS.get(code, "error"))
+                    if not resp["description"] or resp["description"] == "Validation Error":
+                        resp["description"] = ERROR_DOCS.get(code, "error")
 
 
 def ensure_first_admin_token(services: Services) -> str | None:

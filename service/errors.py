@@ -1,13 +1,25 @@
-"""Errors that become 4xx answers with a list of problems: ``{detail, problems: [...]}``."""
+"""Every error answer has one shape, ``{detail: str, problems: [{file, field, reason}]}``.
+
+:func:`install` makes FastAPI's own errors (request validation, ``HTTPException``, unknown
+routes and methods), the project's :class:`ProblemError` and records that vanished while a
+request used them (a capture deleted during an upload) answer in that shape, and renders
+it so that any text can be encoded.
+"""
 
 from __future__ import annotations
 
+import json
+import logging
 from collections.abc import Sequence
 from typing import Any
 
 from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+log = logging.getLogger("matacq")
 
 
 class ProblemPublic(BaseModel):
@@ -17,6 +29,8 @@ class ProblemPublic(BaseModel):
 
 
 class ProblemsPublic(BaseModel):
+    """The body of every 4xx (and 5xx) answer."""
+
     detail: str
     problems: list[ProblemPublic] = []
 
@@ -31,8 +45,74 @@ class ProblemError(Exception):
         self.headers = headers or {}
 
 
+class ProblemResponse(JSONResponse):
+    """JSON that always encodes: text that is not Unicode (a lone surrogate) is escaped."""
+
+    def render(self, content: Any) -> bytes:
+        return json.dumps(content, ensure_ascii=False, allow_nan=False,
+                          separators=(",", ":")).encode("utf-8", "backslashreplace")
+
+
+def problem_response(status: int, detail: str, problems: Sequence[dict[str, Any]] = (),
+                     headers: dict[str, str] | None = None) -> ProblemResponse:
+    return ProblemResponse({"detail": detail, "problems": list(problems)}, status_code=status,
+                           headers=headers)
+
+
+def _field(loc: Sequence[Any]) -> str:
+    out = ""
+    for part in loc:
+        out += f"[{part}]" if isinstance(part, int) else (f".{part}" if out else str(part))
+    return out or "$"
+
+
+def validation_problems(exc: RequestValidationError) -> list[dict[str, Any]]:
+    out = []
+    for e in exc.errors():
+        reason = str(e.get("msg", "invalid")).removeprefix("Value error, ")
+        if e.get("type") == "json_invalid":
+            loc: Sequence[Any] = ("body",)
+            reason = f"malformed JSON: {e.get('ctx', {}).get('error', reason)}"
+        else:
+            loc = e.get("loc", ())
+        out.append({"file": None, "field": _field(loc), "reason": reason})
+    return out
+
+
 def install(app: FastAPI) -> None:
     @app.exception_handler(ProblemError)
-    async def _problem(_: Request, exc: ProblemError) -> JSONResponse:
-        return JSONResponse({"detail": exc.detail, "problems": exc.problems},
-                            status_code=exc.status, headers=exc.headers)
+    async def _problem(_: Request, exc: ProblemError) -> ProblemResponse:
+        return problem_response(exc.status, exc.detail, exc.problems, exc.headers)
+
+    @app.exception_handler(RequestValidationError)
+    async def _invalid(_: Request, exc: RequestValidationError) -> ProblemResponse:
+        problems = validation_problems(exc)
+        first = problems[0] if problems else {"field": "$", "reason": "invalid"}
+        more = f" (+{len(problems) - 1} more)" if len(problems) > 1 else ""
+        return problem_response(422, f"invalid request: {first['field']}: {first['reason']}{more}",
+                                problems)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http(_: Request, exc: StarletteHTTPException) -> ProblemResponse:
+        detail = exc.detail if isinstance(exc.detail, str) else json.dumps(exc.detail)
+        return problem_response(exc.status_code, detail, getattr(exc, "problems", ()),
+                                dict(exc.headers or {}))
+
+    from storage import captures as caprepo
+    from storage import jobs as jobrepo
+    from storage import materials as matrepo
+
+    async def _gone(_: Request, exc: Exception) -> ProblemResponse:
+        # a record the request had found was deleted under it (e.g. the capture of a
+        # file that is being uploaded): the resource is gone, which is the client's 404
+        if isinstance(exc, jobrepo.JobNotFound):
+            return problem_response(404, f"no job {exc.args[0] if exc.args else ''}".strip())
+        return problem_response(404, str(exc) or "not found")
+
+    for cls in (caprepo.NotFound, jobrepo.JobNotFound, matrepo.NotFound):
+        app.add_exception_handler(cls, _gone)
+
+    @app.exception_handler(Exception)
+    async def _crash(request: Request, exc: Exception) -> ProblemResponse:
+        log.error("unhandled error in %s %s", request.method, request.url.path, exc_info=exc)
+        return problem_response(500, "internal server error (it is logged)")

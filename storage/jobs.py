@@ -20,11 +20,15 @@ from sqlalchemy import and_, func, or_, select, update
 from sqlalchemy.orm import Session, aliased
 
 from storage.db import Database
-from storage.models import FINAL_STATES, JOB_STATES, Artifact, Job, JobParent, utcnow
+from storage.models import FINAL_STATES, JOB_STATES, Artifact, Capture, Job, JobParent, utcnow
 
 
 class JobNotFound(LookupError):
     pass
+
+
+class CaptureNotFound(LookupError):
+    """A job names a capture that does not exist."""
 
 
 class InvalidTransition(ValueError):
@@ -54,6 +58,8 @@ def create_job(
     parents: Sequence[str] = (),
     max_attempts: int = 3,
 ) -> Job:
+    if capture_id is not None and session.get(Capture, capture_id) is None:
+        raise CaptureNotFound(capture_id)
     job = Job(
         kind=kind,
         params=dict(params or {}),

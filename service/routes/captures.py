@@ -1,22 +1,23 @@
 from __future__ import annotations
 
 import asyncio
-from typing import Annotated, Any
+from typing import Any
 
-from fastapi import APIRouter, HTTPException, Query, Request, Response, status
+from fastapi import APIRouter, HTTPException, Request, Response, status
 from pydantic import BaseModel, ConfigDict, Field
 
 from acquisition.manifest import capture_schema
 from service import captures
 from service.auth import ReadToken, UploadToken
-from service.deps import ServicesDep
+from service.deps import Limit, Offset, ServicesDep, run_heavy
 from service.errors import ProblemsPublic
+from service.inputs import StrictRoute
 from service.routes.common import NOT_FOUND, PROBLEMS, read_limited, require_json
 from service.services import Services
 from storage import captures as caprepo
 from storage.models import Capture, CaptureFile
 
-router = APIRouter(prefix="/v1/captures", tags=["captures"])
+router = APIRouter(prefix="/v1/captures", tags=["captures"], route_class=StrictRoute)
 
 
 class FilePublic(BaseModel):
@@ -109,15 +110,14 @@ async def create_capture(request: Request, services: ServicesDep, _: UploadToken
                          response: Response) -> dict[str, Any]:
     require_json(request)
     body = await read_limited(request, services.settings.max_manifest_bytes)
-    cap = await asyncio.to_thread(captures.create_capture, services, body)
+    cap = await run_heavy(captures.create_capture, services, body)
     response.headers["Location"] = f"/v1/captures/{cap.id}"
     return capture_public(cap, files=True)
 
 
 @router.get("", response_model=CapturesPublic, summary="List captures, newest first")
 def list_captures(services: ServicesDep, _: ReadToken, state: str | None = None,
-                  limit: Annotated[int, Query(ge=1, le=500)] = 50,
-                  offset: Annotated[int, Query(ge=0)] = 0) -> dict[str, Any]:
+                  limit: Limit = 50, offset: Offset = 0) -> dict[str, Any]:
     with services.db.session() as s:
         items, total = caprepo.list_captures(s, limit=limit, offset=offset, state=state)
         return {"items": [capture_public(c) for c in items], "total": total,
@@ -173,7 +173,7 @@ async def commit_capture(capture_id: str, services: ServicesDep, _: UploadToken,
     return capture_public(cap, jobs=jobs)
 
 
-schemas_router = APIRouter(prefix="/v1/schemas", tags=["captures"])
+schemas_router = APIRouter(prefix="/v1/schemas", tags=["captures"], route_class=StrictRoute)
 
 
 @schemas_router.get("/capture", summary="JSON Schema of the capture manifest (public)")

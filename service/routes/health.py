@@ -7,9 +7,10 @@ from fastapi.responses import JSONResponse
 
 from service import __version__
 from service.deps import ServicesDep
+from service.inputs import StrictRoute
 from service.schemas import HealthPublic
 
-router = APIRouter(tags=["health"])
+router = APIRouter(tags=["health"], route_class=StrictRoute)
 
 
 @router.get(

@@ -3,20 +3,21 @@ from __future__ import annotations
 import asyncio
 import json
 from collections.abc import AsyncIterator
-from typing import Annotated, Any
+from typing import Any
 
-from fastapi import APIRouter, HTTPException, Query, Request, status
+from fastapi import APIRouter, HTTPException, Request, status
 from sse_starlette import EventSourceResponse, ServerSentEvent
 
 from service.auth import AdminToken, ReadToken, UploadToken
-from service.deps import ServicesDep, SessionDep
+from service.deps import Limit, Offset, ServicesDep, SessionDep
+from service.inputs import StrictRoute
 from service.jobs import get_kind
 from service.schemas import JobCreate, JobPublic, JobsPublic, JobState
 from service.services import render_job
 from storage import jobs as jobrepo
 from storage.models import FINAL_STATES
 
-router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
+router = APIRouter(prefix="/v1/jobs", tags=["jobs"], route_class=StrictRoute)
 
 NOT_FOUND = {404: {"description": "no such job"}}
 
@@ -41,8 +42,8 @@ def list_jobs(
     state: JobState | None = None,
     kind: str | None = None,
     capture_id: str | None = None,
-    limit: Annotated[int, Query(ge=1, le=500)] = 50,
-    offset: Annotated[int, Query(ge=0)] = 0,
+    limit: Limit = 50,
+    offset: Offset = 0,
 ) -> dict[str, Any]:
     items, total = jobrepo.list_jobs(
         session, state=state, kind=kind, capture_id=capture_id, limit=limit, offset=offset
@@ -63,7 +64,7 @@ def list_jobs(
     response_model=JobPublic,
     status_code=status.HTTP_201_CREATED,
     summary="Queue a job of a registered kind (operators; the pipeline queues its own)",
-    responses={422: {"description": "unknown kind or parent"}},
+    responses={422: {"description": "unknown kind, parent or capture"}},
 )
 def create_job(body: JobCreate, services: ServicesDep, _: AdminToken) -> dict[str, Any]:
     if get_kind(body.kind) is None:
@@ -79,6 +80,8 @@ def create_job(body: JobCreate, services: ServicesDep, _: AdminToken) -> dict[st
         )
     except jobrepo.JobNotFound as exc:
         raise HTTPException(422, f"unknown parent job {exc.args[0]}") from None
+    except jobrepo.CaptureNotFound as exc:
+        raise HTTPException(422, f"unknown capture {exc.args[0]}") from None
     return _load(services, job.id)
 
 

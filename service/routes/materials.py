@@ -1,19 +1,20 @@
 from __future__ import annotations
 
-from typing import Annotated, Any
+from typing import Any
 
-from fastapi import APIRouter, HTTPException, Query, Response, status
+from fastapi import APIRouter, HTTPException, Response, status
 from fastapi.responses import FileResponse
 from pydantic import BaseModel
 
 from service.auth import ReadToken, UploadToken
-from service.deps import ServicesDep
+from service.deps import Limit, Offset, ServicesDep
+from service.inputs import StrictRoute
 from service.services import Services
 from storage import materials as matrepo
 from storage.package import read_header
 
-router = APIRouter(prefix="/v1/materials", tags=["materials"])
-shared = APIRouter(prefix="/v1/shared", tags=["materials"])
+router = APIRouter(prefix="/v1/materials", tags=["materials"], route_class=StrictRoute)
+shared = APIRouter(prefix="/v1/shared", tags=["materials"], route_class=StrictRoute)
 MEDIA = "application/vnd.matacq.material"
 
 
@@ -64,8 +65,7 @@ def _get(services: Services, job_id: str) -> tuple[Any, Any]:
 
 @router.get("", response_model=MaterialsPublic, summary="Materials (results of succeeded fits)")
 def list_materials(services: ServicesDep, _: ReadToken, capture_id: str | None = None,
-                   limit: Annotated[int, Query(ge=1, le=500)] = 50,
-                   offset: Annotated[int, Query(ge=0)] = 0) -> dict[str, Any]:
+                   limit: Limit = 50, offset: Offset = 0) -> dict[str, Any]:
     with services.db.session() as s:
         rows, total = matrepo.list_materials(s, capture_id, limit, offset)
         return {"items": [_public(services, j, a) for j, a in rows], "total": total}
@@ -99,6 +99,7 @@ def create_share(job_id: str, services: ServicesDep, _: UploadToken) -> dict[str
 @router.get("/{job_id}/shares", response_model=list[SharePublic], summary="This material's links "
             "(their secrets are not shown again)")
 def list_shares(job_id: str, services: ServicesDep, _: UploadToken) -> list[dict[str, Any]]:
+    _get(services, job_id)  # 404 unless it is a material
     with services.db.session() as s:
         return [{"id": sh.id, "created_at": sh.created_at.isoformat(), "revoked": sh.revoked}
                 for sh in matrepo.list_shares(s, job_id)]

@@ -14,14 +14,15 @@ from service import captures
 from service.auth import ReadToken, UploadToken
 from service.deps import ServicesDep
 from service.errors import ProblemError
+from service.inputs import StrictRoute
 from service.routes.captures import FitRequest
 from service.services import Services, render_job
 from storage import captures as caprepo
 from storage import jobs as jobrepo
 from storage.models import Artifact, Job
 
-router = APIRouter(prefix="/v1/captures", tags=["pipeline"])
-artifacts = APIRouter(prefix="/v1/jobs", tags=["jobs"])
+router = APIRouter(prefix="/v1/captures", tags=["pipeline"], route_class=StrictRoute)
+artifacts = APIRouter(prefix="/v1/jobs", tags=["jobs"], route_class=StrictRoute)
 
 
 def _latest(services: Services, capture_id: str, kind: str, *, states: tuple[str, ...]) -> Job | None:

@@ -8,12 +8,13 @@ from pydantic import BaseModel
 
 from acquisition.manifest import parse_rig_calibration, rig_schema
 from service.auth import ReadToken, UploadToken
-from service.deps import ServicesDep
+from service.deps import DbId, ServicesDep, run_heavy
 from service.errors import ProblemError
+from service.inputs import StrictRoute
 from service.routes.common import PROBLEMS, read_limited, require_json
 from storage import captures as caprepo
 
-router = APIRouter(prefix="/v1/rigs", tags=["rigs"])
+router = APIRouter(prefix="/v1/rigs", tags=["rigs"], route_class=StrictRoute)
 
 
 class RigVersionPublic(BaseModel):
@@ -48,7 +49,7 @@ def _version_public(rv: Any, kind: str) -> dict[str, Any]:
 async def create_rig_version(request: Request, services: ServicesDep, _: UploadToken) -> dict[str, Any]:
     require_json(request)
     body = await read_limited(request, services.settings.max_manifest_bytes)
-    rig, problems = parse_rig_calibration(body)
+    rig, problems = await run_heavy(parse_rig_calibration, body)
     if rig is None:
         raise ProblemError(422, "invalid rig calibration", problems)
 
@@ -84,7 +85,7 @@ def get_rig(rig_id: str, services: ServicesDep, _: ReadToken) -> dict[str, Any]:
 
 @router.get("/{rig_id}/versions/{version}", response_model=RigVersionPublic,
             summary="One version of a rig calibration", responses={404: {"description": "not found"}})
-def get_rig_version(rig_id: str, version: int, services: ServicesDep, _: ReadToken) -> dict[str, Any]:
+def get_rig_version(rig_id: str, version: DbId, services: ServicesDep, _: ReadToken) -> dict[str, Any]:
     with services.db.session() as s:
         try:
             rv = caprepo.get_rig_version(s, rig_id, version)
@@ -93,7 +94,7 @@ def get_rig_version(rig_id: str, version: int, services: ServicesDep, _: ReadTok
         return _version_public(rv, rv.calibration.get("kind", ""))
 
 
-schema_router = APIRouter(prefix="/v1/schemas", tags=["rigs"])
+schema_router = APIRouter(prefix="/v1/schemas", tags=["rigs"], route_class=StrictRoute)
 
 
 @schema_router.get("/rig", summary="JSON Schema of a rig calibration (public)")

@@ -7,9 +7,10 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from service.auth import AdminToken
 from service.deps import ServicesDep
+from service.inputs import StrictRoute
 from storage import tokens as tokrepo
 
-router = APIRouter(prefix="/v1/tokens", tags=["tokens"])
+router = APIRouter(prefix="/v1/tokens", tags=["tokens"], route_class=StrictRoute)
 
 
 class TokenCreate(BaseModel):

@@ -17,14 +17,15 @@ from starlette.requests import ClientDisconnect
 
 from service import archive, captures
 from service.auth import UploadToken
-from service.deps import ServicesDep
+from service.deps import DbId, ServicesDep
 from service.errors import ProblemError
+from service.inputs import StrictRoute
 from service.routes.common import NOT_FOUND, PROBLEMS
 from service.services import Services
 from storage import captures as caprepo
 from storage.models import Capture, CaptureFile
 
-router = APIRouter(prefix="/v1/captures", tags=["uploads"])
+router = APIRouter(prefix="/v1/captures", tags=["uploads"], route_class=StrictRoute)
 TUS_VERSION = "1.0.0"
 CHECKSUMS = {"sha256": hashlib.sha256, "sha1": hashlib.sha1, "md5": hashlib.md5}
 WRITE_BUFFER = 4 << 20
@@ -144,7 +145,7 @@ def _tus_file(services: Services, capture_id: str, file_id: int) -> tuple[Captur
 
 @router.options("/{capture_id}/files/{file_id}", summary="tus discovery: versions and extensions",
                 status_code=204)
-def tus_options(capture_id: str, file_id: int, services: ServicesDep) -> Response:
+def tus_options(capture_id: str, file_id: DbId, services: ServicesDep) -> Response:
     return Response(status_code=204, headers={
         **TUS_HEADERS, "Tus-Version": TUS_VERSION, "Tus-Extension": "checksum",
         "Tus-Checksum-Algorithm": ",".join(CHECKSUMS),
@@ -153,7 +154,7 @@ def tus_options(capture_id: str, file_id: int, services: ServicesDep) -> Respons
 
 @router.head("/{capture_id}/files/{file_id}", summary="tus: the offset to resume from",
              status_code=200, responses=NOT_FOUND)
-def tus_head(capture_id: str, file_id: int, services: ServicesDep, _: UploadToken) -> Response:
+def tus_head(capture_id: str, file_id: DbId, services: ServicesDep, _: UploadToken) -> Response:
     _cap, row = _tus_file(services, capture_id, file_id)
     offset = row.size if row.state == "complete" else _offset(services, row)
     return Response(status_code=200, headers={
@@ -192,7 +193,7 @@ def _parse_checksum(value: str | None) -> tuple[str, bytes] | None:
         "requestBody": {"content": {"application/offset+octet-stream": {
             "schema": {"type": "string", "format": "binary"}}}}},
 )
-async def tus_patch(capture_id: str, file_id: int, request: Request, services: ServicesDep,
+async def tus_patch(capture_id: str, file_id: DbId, request: Request, services: ServicesDep,
                     _: UploadToken) -> Response:
     h = request.headers
     if h.get("tus-resumable", TUS_VERSION) != TUS_VERSION:
