@@ -93,14 +93,17 @@ def create_capture(services: Services, body: bytes) -> Capture:
             manifest=manifest.model_dump(mode="json", exclude_none=True), files=files,
             rig_id=rig.id if rig else None, rig_version=rig.version if rig else None)
         cap_id = cap.id
-    # content already stored (another capture uploaded the same bytes) needs no upload
-    checks = image_checks(manifest, rig)
-    with services.db.session() as s:
-        cap = caprepo.get_capture(s, cap_id)
-        for row in cap.files:
-            if services.blobs.exists(row.sha256) and services.blobs.size(row.sha256) == row.size:
-                probs = _inspect_blob(services, row, checks.get(row.path))
-                caprepo.complete_file(s, row.id, probs)
+    # content already stored (another capture uploaded the same bytes) needs no upload;
+    # one look at the blob store per distinct digest, rows loaded only where one exists
+    stored = {d for d in {f["sha256"] for f in files} if services.blobs.exists(d)}
+    if stored:
+        checks = image_checks(manifest, rig)
+        with services.db.session() as s:
+            cap = caprepo.get_capture(s, cap_id)
+            for row in cap.files:
+                if row.sha256 in stored and services.blobs.size(row.sha256) == row.size:
+                    probs = _inspect_blob(services, row, checks.get(row.path))
+                    caprepo.complete_file(s, row.id, probs)
     with services.db.session() as s:
         cap = caprepo.get_capture(s, cap_id)
         _ = cap.files

@@ -5,7 +5,7 @@ from __future__ import annotations
 from collections.abc import Iterable
 from typing import Any
 
-from sqlalchemy import func, select, update
+from sqlalchemy import func, insert, select, update
 from sqlalchemy.orm import Session
 
 from storage.models import Artifact, Capture, CaptureFile, Job, Rig, RigVersion, utcnow
@@ -38,13 +38,14 @@ def list_captures(session: Session, *, limit: int = 50, offset: int = 0,
 def create_capture(session: Session, *, name: str, rig_kind: str, manifest: dict[str, Any],
                    files: Iterable[dict[str, Any]], rig_id: str | None = None,
                    rig_version: int | None = None) -> Capture:
+    rows = [dict(f) for f in files]
     cap = Capture(name=name, rig_kind=rig_kind, manifest=manifest, rig_id=rig_id,
-                  rig_version=rig_version)
-    rows = [CaptureFile(**f) for f in files]
-    cap.files = rows
-    cap.total_bytes = sum(int(f.size) for f in rows)
+                  rig_version=rig_version, total_bytes=sum(int(f["size"]) for f in rows))
     session.add(cap)
     session.flush()
+    if rows:  # one executemany, not a unit-of-work object per file (captures declare 100 000)
+        session.execute(insert(CaptureFile), [{**f, "capture_id": cap.id} for f in rows])
+        session.expire(cap, ["files"])
     return cap
 
 

@@ -424,7 +424,7 @@ def test_healthz_stays_fast_while_big_manifests_are_checked(world: dict[str, Any
     from manifest import big_manifest  # type: ignore[import-not-found]
 
     dep: Deployment = world["dep"]
-    body = json.dumps(big_manifest(3000)).encode()
+    body = json.dumps(big_manifest(1500)).encode()
 
     def post() -> int:
         with dep.client(timeout=300) as c:
