@@ -1,0 +1,70 @@
+"""Checks that keep issue 12 fixed: every error is documented in one shape, every
+integer parameter is bounded, and every route parses JSON with the input limits."""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+import pytest
+from fastapi.routing import APIRoute
+
+from service.app import create_app, openapi_schema
+from service.deps import INT64_MAX
+from service.inputs import StrictRoute
+from service.settings import Settings
+
+PROBLEMS_REF = "#/components/schemas/ProblemsPublic"
+
+
+@pytest.fixture(scope="module")
+def spec() -> dict[str, Any]:
+    return openapi_schema()
+
+
+def operations(spec: dict[str, Any]) -> list[tuple[str, str, dict[str, Any]]]:
+    return [(path, method, op) for path, item in spec["paths"].items()
+            for method, op in item.items() if isinstance(op, dict) and "responses" in op]
+
+
+def test_every_error_answer_is_documented_as_problems_public(spec: dict[str, Any]) -> None:
+    assert "HTTPValidationError" not in json.dumps(spec)
+    assert set(spec["components"]["schemas"]["ProblemsPublic"]["properties"]) == {
+        "detail", "problems"}
+    for path, method, op in operations(spec):
+        for code, resp in op["responses"].items():
+            if code[0] in "45" and method != "head":
+                ref = resp["content"]["application/json"]["schema"]["$ref"]
+                assert ref == PROBLEMS_REF, (method, path, code)
+
+
+def test_401_and_403_are_documented_where_a_token_is_needed(spec: dict[str, Any]) -> None:
+    scoped = 0
+    for path, method, op in operations(spec):
+        if op["x-matacq-scope"] != "public":
+            scoped += 1
+            assert {"401", "403"} <= set(op["responses"]), (method, path)
+        if op.get("parameters") or op.get("requestBody"):
+            assert "422" in op["responses"], (method, path)
+    assert scoped > 30
+
+
+def test_every_integer_parameter_is_bounded(spec: dict[str, Any]) -> None:
+    seen = 0
+    for path, method, op in operations(spec):
+        for p in op.get("parameters", []):
+            sch = p.get("schema", {})
+            types = [sch.get("type")] + [a.get("type") for a in sch.get("anyOf", [])]
+            if "integer" in types and p["in"] in ("path", "query"):
+                seen += 1
+                assert sch.get("maximum", INT64_MAX + 1) <= INT64_MAX, (method, path, p["name"])
+                if p["in"] == "path":
+                    assert sch["maximum"] <= 2**31 - 1, (method, path, p["name"])
+    assert seen >= 8
+
+
+def test_every_route_parses_json_with_the_input_limits() -> None:
+    app = create_app(Settings(), executor=False)
+    routes = [r for r in app.routes if isinstance(r, APIRoute) and r.include_in_schema]
+    assert routes and all(isinstance(r, StrictRoute) for r in routes), [
+        r.path for r in routes if not isinstance(r, StrictRoute)]
