@@ -14,7 +14,7 @@ from acquisition import strictjson
 from acquisition.manifest import manifest_problems, parse_manifest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[3] / "bench"))
-from manifest import big_manifest  # type: ignore[import-not-found]  # noqa: E402
+from manifest import big_manifest  # type: ignore[import-not-found]
 
 
 @pytest.mark.parametrize(("text", "depth"), [

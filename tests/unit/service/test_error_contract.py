@@ -65,6 +65,6 @@ def test_every_integer_parameter_is_bounded(spec: dict[str, Any]) -> None:
 
 def test_every_route_parses_json_with_the_input_limits() -> None:
     app = create_app(Settings(), executor=False)
-    routes = [r for r in app.routes if isinstance(r, APIRoute) and r.include_in_schema]
-    assert routes and all(isinstance(r, StrictRoute) for r in routes), [
+    routes = [r for router in app.state.routers for r in router.routes if isinstance(r, APIRoute)]
+    assert len(routes) > 30 and all(isinstance(r, StrictRoute) for r in routes), [
         r.path for r in routes if not isinstance(r, StrictRoute)]
