@@ -185,7 +185,9 @@ def _document_errors(spec: dict[str, Any]) -> None:
             op["responses"] = responses = dict(sorted(responses.items()))
             for code, resp in responses.items():
                 if code[0] in "45":
-                    resp["content"] = body if method != "head" else {}
+                    own = resp.get("content", {}).get("application/json", {}).get("schema", {})
+                    if not own or own.get("$ref", "").endswith("/HTTPValidationError"):
+                        resp["content"] = body if method != "head" else {}
                     resp.setdefault("description", ERROR_DOCS.get(code, "error"))
                     if not resp["description"] or resp["description"] == "Validation Error":
                         resp["description"] = ERROR_DOCS.get(code, "error")
