@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
 from typing import IO, Any
 
+from acquisition.manifest import nfc
 from service import captures
 from service.errors import ProblemError
 from service.services import Services
@@ -42,7 +43,7 @@ def safe_name(raw: str) -> str | None:
     parts = PurePosixPath(name).parts
     if not parts or any(p in ("..", "") for p in parts) or ":" in parts[0]:
         return None
-    return "/".join(parts)
+    return nfc("/".join(parts))  # declared paths are NFC: an NFD entry names the same file
 
 
 @dataclass

@@ -376,6 +376,34 @@ def test_nfc_and_nfd_names_are_one_file(world: dict[str, Any]) -> None:
         assert nfc in [f["path"] for f in r.json()["files"]]
 
 
+def test_an_nfd_archive_entry_uploads_the_nfc_file(world: dict[str, Any]) -> None:
+    """macOS tar writes NFD names: the entry still fills the file declared in NFC."""
+    import io
+    import tarfile
+
+    root: Path = world["root"]
+    data = b"caf\xc3\xa9 bytes"
+    (root / "notes").mkdir(exist_ok=True)
+    (root / "notes" / "cafe.txt").write_bytes(data)
+    m = copy.deepcopy(world["manifest"])
+    m["name"] = "nfd archive"
+    nfc = unicodedata.normalize("NFC", "notes/café.txt")
+    m["files"].append({"path": nfc, "size": len(data), "sha256": sha256(root / "notes/cafe.txt")})
+    buf = io.BytesIO()
+    with tarfile.open(fileobj=buf, mode="w") as tf:
+        info = tarfile.TarInfo(unicodedata.normalize("NFD", nfc))
+        info.size = len(data)
+        tf.addfile(info, io.BytesIO(data))
+    with world["dep"].client() as c:
+        cap = c.post("/v1/captures", json=m).json()
+        r = c.post(f"/v1/captures/{cap['id']}/archive", content=buf.getvalue(),
+                   headers={"content-type": "application/x-tar"})
+        assert r.status_code == 200, r.text
+        assert r.json()["accepted"] == [nfc], r.text
+        files = c.get(f"/v1/captures/{cap['id']}").json()["files"]
+        assert next(f for f in files if f["path"] == nfc)["state"] == "complete"
+
+
 def test_capture_deleted_during_a_patch_is_404(world: dict[str, Any]) -> None:
     """The PATCH that was streaming when its capture was deleted answers 404, not 500."""
     dep: Deployment = world["dep"]
