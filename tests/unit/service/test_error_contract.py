@@ -35,6 +35,9 @@ def test_every_error_answer_is_documented_as_problems_public(spec: dict[str, Any
         for code, resp in op["responses"].items():
             if code[0] in "45" and method != "head":
                 ref = resp["content"]["application/json"]["schema"]["$ref"]
+                if (path, code) == ("/healthz", "503"):  # the readiness report itself
+                    assert ref.endswith("/HealthPublic")
+                    continue
                 assert ref == PROBLEMS_REF, (method, path, code)
 
 
