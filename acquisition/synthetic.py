@@ -526,6 +526,19 @@ def ground_truth_brdf(gt: GroundTruth | str | Path, texel_or_uv: NDArray[Any],
     return g.brdf(texel_or_uv, wi, wo)
 
 
+def texel_points(verts: F64, tris: NDArray[np.int64], uvs: F64,
+                 texture: int) -> tuple[F64, NDArray[np.bool_]]:
+    """Surface point of every texel centre (T·T, 3) and texel validity (T, T).
+
+    Padding texels (centre outside every triangle) take the nearest valid texel's point."""
+    tri_id, bary = _rasterise_uv(uvs, texture)
+    valid = tri_id >= 0
+    _, (ri, ci) = ndimage.distance_transform_edt(~valid, return_indices=True)
+    tri_f, bary_f = tri_id[ri, ci], bary[ri, ci]
+    pts = np.einsum("hwk,hwkd->hwd", bary_f, verts[tris[tri_f]]).reshape(-1, 3)
+    return pts, valid
+
+
 def _build_ground_truth(rig: str, preset: SizePreset, texture: int, seed: int) -> GroundTruth:
     if rig == "planar":
         verts, tris, uvs = _swatch()
@@ -535,12 +548,7 @@ def _build_ground_truth(rig: str, preset: SizePreset, texture: int, seed: int) -
         cell, region = CELL_SIZES["blob"], 0.06
     vn = _vertex_normals(verts, tris)
     tan = _triangle_tangents(verts, tris, uvs)
-    tri_id, bary = _rasterise_uv(uvs, texture)
-    valid = tri_id >= 0
-    # padding texels take the nearest valid texel's surface point
-    _, (ri, ci) = ndimage.distance_transform_edt(~valid, return_indices=True)
-    tri_f, bary_f = tri_id[ri, ci], bary[ri, ci]
-    pts = np.einsum("hwk,hwkd->hwd", bary_f, verts[tris[tri_f]]).reshape(-1, 3)
+    pts, valid = texel_points(verts, tris, uvs, texture)
     albedo, weights = _make_maps(pts, valid.ravel(), cell, region, seed)
     return GroundTruth(
         rig=rig, vertices=verts, triangles=tris, vertex_normals=vn, triangle_uvs=uvs,
@@ -871,3 +879,20 @@ def render_capture(
     (g / "cameras.json").write_text(json.dumps({"views": gt.cameras, "lights": gt.lights},
                                                indent=2) + "\n")
     return mpath
+
+
+# ============================================================================ public helpers
+# The geometry, texture and rig-layout builders, for other renderers of the same scenes
+# (tests.support.pbr renders them with Mitsuba 3). Same functions, public names.
+
+bumpy_sphere = _bumpy_sphere
+swatch = _swatch
+vertex_normals = _vertex_normals
+triangle_tangents = _triangle_tangents
+rasterise_uv = _rasterise_uv
+sinusoids = _sinusoids
+make_maps = _make_maps
+ring_centres = _ring_centres
+light_positions = _light_positions
+write_ply = _write_ply
+sha256_file = _sha256
