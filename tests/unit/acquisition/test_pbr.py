@@ -257,6 +257,14 @@ def test_capture_is_a_valid_manifest_with_ground_truth_beside_it(planar: Path) -
     t = np.arange(32 * 32)
     assert np.array_equal(gt.region_of_texel(t), gt.region.reshape(-1))
     assert np.array_equal(gt.region_of_texel(gt.uv_of_texel(t)), gt.region.reshape(-1))
+    # the BSDF reads the texel the maps say: a metal texel seen and lit head-on is GGX at
+    # its peak, F0 = base colour, D = 1/(π α²), α = roughness²: f = base / (4π r⁴)
+    metal = np.flatnonzero(gt.region.reshape(-1) == 2)
+    n = np.array([0.0, 0.0, 1.0])
+    f = gt.brdf(metal, n, n)
+    r = gt.roughness.reshape(-1)[metal].astype(np.float64)
+    expect = gt.base_color.reshape(-1, 3)[metal] / (4 * math.pi * r[:, None] ** 4)
+    assert np.allclose(f, expect, rtol=1e-4)
     aov = gt.load_aovs("v000")
     assert aov["position"].shape == (96, 96, 3) and aov["uv"].shape == (96, 96, 2)
     assert aov["depth"].shape == (96, 96) and aov["position"].dtype == np.float32
@@ -368,3 +376,45 @@ def test_bad_parameters_are_refused(tmp_path: Path) -> None:
         pbr.render_pbr_capture("turntable", tmp_path, n_views=2)  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="only valid for coaxial"):
         pbr.render_pbr_capture("dome", tmp_path, n_views=2, poses="unknown")
+
+
+@pytest.fixture(scope="module")
+def coaxial() -> Path:
+    return pbr.cached_pbr_capture("coaxial", n_views=3, image_size=48, spp=8, poses="unknown",
+                                  texture_size=128, subdiv=12)
+
+
+def test_coaxial_capture_with_unknown_poses(coaxial: Path) -> None:
+    """No poses in the manifest, a baseline between the first two true camera centres, and
+    the light at the manifest's camera-frame offset: re-rendering a view with the light
+    placed by the project's own resolver reproduces the shot (another seed); the offset
+    mirrored does not."""
+    assert inspect_capture(coaxial) == []
+    m = CaptureManifest.model_validate_json(coaxial.read_text())
+    assert all(v.pose == "unknown" and v.cam_from_world is None for v in m.views)
+    assert not m.registration_images and len(m.images) == 3
+    gt = pbr.load_pbr_ground_truth(coaxial)
+    centres = {v: -np.asarray(c["cam_from_world"])[:, :3].T @ np.asarray(c["cam_from_world"])[:, 3]
+               for v, c in gt.cameras.items()}
+    ref = m.scale_reference
+    assert ref is not None and ref.kind == "baseline"
+    assert ref.distance == pytest.approx(np.linalg.norm(centres[ref.view_a] - centres[ref.view_b]))
+    rc = resolve(m)
+    light = rc.lights[m.lights[0].id]
+    assert np.all(np.abs(light.intensity / 0.6 - 1.0) <= 0.1 + 1e-9)
+    im = rc.images[1]
+    pose = np.asarray(gt.cameras[im.view]["cam_from_world"])
+    shot = read_image(coaxial.parent / im.file).astype(np.float64)
+
+    def error(position: np.ndarray) -> float:
+        """Relative L1 over 4×4 blocks (per pixel, Monte Carlo and texture aliasing noise at
+        8 spp is ~15 %)."""
+        again = pbr.render_image(coaxial, im.view, position, light.intensity, spp=8, seed=5)
+        assert not np.array_equal(again, shot)  # another seed: other noise
+        a, b = (x.reshape(12, 4, 12, 4, 3).sum(axis=(1, 3)) for x in (again, shot))
+        return float(np.abs(a - b).sum() / b.sum())
+
+    right = error(light.position_for(pose))
+    mirrored = pose[:, :3].T @ (-np.asarray(m.lights[0].offset) - pose[:, 3])
+    assert right < 0.07, right
+    assert error(mirrored) > 2 * right
