@@ -54,6 +54,7 @@ keyed by a content hash (``$MATACQ_PBR_CACHE`` or ``<repo>/.cache/pbr``).
 from __future__ import annotations
 
 import hashlib
+import inspect
 import json
 import math
 import os
@@ -503,7 +504,9 @@ def render_pbr_capture(
 ) -> Path:
     """Render a Mitsuba capture into ``out_dir``; returns the path of ``manifest.json``.
 
-    ``max_depth`` 3 = direct light + one indirect bounce (Mitsuba's path depth).
+    ``max_depth`` 3 = direct light + one indirect bounce (Mitsuba's path depth). Each
+    image has its own sampler seed; a view's registration image (dome, planar) is the sum
+    of its per-light images (held-out ones included: all lights on).
     ``poses='unknown'`` (coaxial only): views without poses, plus a baseline scale
     reference between the first two views' centres. ``holdout_every`` k: image (view i,
     light j) with (i + j + 1) % k == 0 is rendered to ``ground_truth/heldout/`` and left out
@@ -544,6 +547,7 @@ def render_pbr_capture(
     (g / "aov").mkdir()
 
     scene = _build_scene(rig, texture_size, subdiv, seed)
+    t_built = time.perf_counter()
     width = height = int(image_size)
 
     # ---- cameras and lights, the layout of acquisition.synthetic
@@ -627,6 +631,7 @@ def render_pbr_capture(
     if holdout_every:
         (g / "heldout").mkdir()
     n_images = 0
+    t_render = t_aov = 0.0
     for i, vid in enumerate(view_ids):
         cam = cameras[vid]
         pose = np.asarray(cam["cam_from_world"])
@@ -637,8 +642,10 @@ def render_pbr_capture(
                 lpos = pose[:, :3].T @ (np.asarray(light["offset"]) - pose[:, 3])
             else:
                 lpos = np.asarray(light["position"])
+            t0 = time.perf_counter()
             img = ms.render(sensor, lpos, np.asarray(light["intensity"]), spp,
                             _image_seed(seed, i, j))
+            t_render += time.perf_counter() - t0
             n_images += 1
             total += img
             if holdout_every and (i + j + 1) % holdout_every == 0:
@@ -657,7 +664,9 @@ def render_pbr_capture(
             write_exr(out / rel, total.astype(np.float32))
             add_file(rel, "registration")
             regs.append(RegistrationImage(file=rel, view=vid, exposure_s=1.0))
+        t0 = time.perf_counter()
         aov = ms.aovs(sensor_dict(k_mat, pose, width, height, AOV_SPP, "stratified"), AOV_SPP)
+        t_aov += time.perf_counter() - t0
         np.savez_compressed(g / "aov" / f"{vid}.npz", **aov)
 
     # ---- manifest
@@ -691,6 +700,8 @@ def render_pbr_capture(
     np.savez_compressed(g / "maps.npz", base_color=gt.albedo, roughness=gt.roughness,
                         metallic=gt.metallic, region=gt.region, texel_valid=gt.texel_valid)
     spec["render_seconds"] = round(time.perf_counter() - t_start, 3)
+    spec["seconds"] = {"scene": round(t_built - t_start, 3), "images": round(t_render, 3),
+                       "aovs": round(t_aov, 3), "total": spec["render_seconds"]}
     spec["n_images_rendered"] = n_images
     (g / "scene.json").write_text(json.dumps(spec, indent=2) + "\n")
     (g / "cameras.json").write_text(json.dumps({"views": cameras, "lights": lights}, indent=2) + "\n")
@@ -711,8 +722,10 @@ def cached_pbr_capture(rig: RigKind, **params: Any) -> Path:
     """:func:`render_pbr_capture` into a per-machine cache folder keyed by the content hash
     of the parameters and this module's source; rendered once, then reused. Returns the
     manifest path. Safe against concurrent callers (renders to a temporary folder, renames)."""
-    key = dict(params, rig=rig)
-    digest = _params_hash({k: (str(v) if isinstance(v, Path) else v) for k, v in key.items()})
+    bound = inspect.signature(render_pbr_capture).bind(rig, Path("."), **params)
+    bound.apply_defaults()  # the same render under explicit or default parameters
+    key = {k: v for k, v in bound.arguments.items() if k != "out_dir"}
+    digest = _params_hash(key)
     final = cache_root() / f"{rig}-{digest[:16]}"
     mpath = final / "manifest.json"
     if mpath.is_file() and (final / STAMP).is_file():
