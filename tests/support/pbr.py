@@ -486,6 +486,14 @@ def _image_seed(seed: int, view: int, light: int) -> int:
     return int.from_bytes(h[:4], "little") & 0x7FFFFFFF
 
 
+def _held_out(rig: str, every: int | None, view: int, light: int) -> bool:
+    """Image (view, light) is held out: (view + light + 1) % every == 0; never on the first
+    two coaxial views (the baseline scale reference's)."""
+    if not every or (rig == "coaxial" and view < 2):
+        return False
+    return (view + light + 1) % every == 0
+
+
 def _params_hash(params: dict[str, Any]) -> str:
     mi = mitsuba()
     h = hashlib.sha256()
@@ -510,7 +518,8 @@ def render_pbr_capture(
     ``poses='unknown'`` (coaxial only): views without poses, plus a baseline scale
     reference between the first two views' centres. ``holdout_every`` k: image (view i,
     light j) with (i + j + 1) % k == 0 is rendered to ``ground_truth/heldout/`` and left out
-    of the manifest (listed, with its light, in ``ground_truth/heldout.json``; paths
+    of the manifest (coaxial: whole views, never the first two; the view leaves the manifest
+    too) (listed, with its light, in ``ground_truth/heldout.json``; paths
     relative to the capture folder). An existing render with the same parameters and
     source (content hash in ``ground_truth/pbr_stamp``) is reused. Everything that is not
     in the manifest lives under ``ground_truth/``.
@@ -648,7 +657,7 @@ def render_pbr_capture(
             t_render += time.perf_counter() - t0
             n_images += 1
             total += img
-            if holdout_every and (i + j + 1) % holdout_every == 0:
+            if _held_out(rig, holdout_every, i, j):
                 rel = f"ground_truth/heldout/{vid}_{lid}.exr"
                 write_exr(out / rel, img)
                 heldout.append({"file": rel, "view": vid, "light": lid,
@@ -670,9 +679,10 @@ def render_pbr_capture(
         np.savez_compressed(g / "aov" / f"{vid}.npz", **aov)
 
     # ---- manifest
+    seen = {im.view for im in images} | {r.view for r in regs}
     views = [View(id=vid, sensor="cam", pose="unknown") if poses == "unknown" else
              View(id=vid, sensor="cam", pose="known", cam_from_world=cameras[vid]["cam_from_world"])
-             for vid in view_ids]
+             for vid in view_ids if vid in seen]  # a held-out coaxial view is not in the manifest
     sensor_m = Sensor(id="cam", model="PINHOLE", width=width, height=height,
                       params=[focal, focal, width / 2, height / 2])
     mlights = [Light(id=lid, offset=lt["offset"], intensity=lt["intensity"]) if "offset" in lt
@@ -707,7 +717,8 @@ def render_pbr_capture(
     (g / "cameras.json").write_text(json.dumps({"views": cameras, "lights": lights}, indent=2) + "\n")
     if holdout_every:
         (g / "heldout.json").write_text(json.dumps({"every": holdout_every, "rule":
-                                                    "(view_index + light_index + 1) % every == 0",
+                                                    "(view_index + light_index + 1) % every == 0"
+                                                    " (coaxial: not views 0 and 1)",
                                                     "images": heldout}, indent=2) + "\n")
     stamp.write_text(digest + "\n")
     return mpath

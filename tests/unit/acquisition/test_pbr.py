@@ -380,19 +380,22 @@ def test_bad_parameters_are_refused(tmp_path: Path) -> None:
 
 @pytest.fixture(scope="module")
 def coaxial() -> Path:
-    return pbr.cached_pbr_capture("coaxial", n_views=3, image_size=48, spp=8, poses="unknown",
-                                  texture_size=128, subdiv=12)
+    return pbr.cached_pbr_capture("coaxial", n_views=4, image_size=48, spp=8, poses="unknown",
+                                  texture_size=128, subdiv=12, holdout_every=3)
 
 
 def test_coaxial_capture_with_unknown_poses(coaxial: Path) -> None:
     """No poses in the manifest, a baseline between the first two true camera centres, and
     the light at the manifest's camera-frame offset: re-rendering a view with the light
     placed by the project's own resolver reproduces the shot (another seed); the offset
-    mirrored does not."""
+    mirrored does not. The held-out view (v002) is not in the manifest; its image is."""
     assert inspect_capture(coaxial) == []
     m = CaptureManifest.model_validate_json(coaxial.read_text())
     assert all(v.pose == "unknown" and v.cam_from_world is None for v in m.views)
     assert not m.registration_images and len(m.images) == 3
+    assert [v.id for v in m.views] == ["v000", "v001", "v003"]
+    held = json.loads((coaxial.parent / "ground_truth" / "heldout.json").read_text())["images"]
+    assert [(h["view"], h["light"]) for h in held] == [("v002", "coax")]
     gt = pbr.load_pbr_ground_truth(coaxial)
     centres = {v: -np.asarray(c["cam_from_world"])[:, :3].T @ np.asarray(c["cam_from_world"])[:, 3]
                for v, c in gt.cameras.items()}
@@ -404,12 +407,12 @@ def test_coaxial_capture_with_unknown_poses(coaxial: Path) -> None:
     assert np.all(np.abs(light.intensity / 0.6 - 1.0) <= 0.1 + 1e-9)
     im = rc.images[1]
     pose = np.asarray(gt.cameras[im.view]["cam_from_world"])
-    shot = read_image(coaxial.parent / im.file).astype(np.float64)
 
-    def error(position: np.ndarray) -> float:
+    def error(position: np.ndarray, view: str = im.view, file: str = im.file) -> float:
         """Relative L1 over 4×4 blocks (per pixel, Monte Carlo and texture aliasing noise at
         8 spp is ~15 %)."""
-        again = pbr.render_image(coaxial, im.view, position, light.intensity, spp=8, seed=5)
+        shot = read_image(coaxial.parent / file).astype(np.float64)
+        again = pbr.render_image(coaxial, view, position, light.intensity, spp=8, seed=5)
         assert not np.array_equal(again, shot)  # another seed: other noise
         a, b = (x.reshape(12, 4, 12, 4, 3).sum(axis=(1, 3)) for x in (again, shot))
         return float(np.abs(a - b).sum() / b.sum())
@@ -418,3 +421,6 @@ def test_coaxial_capture_with_unknown_poses(coaxial: Path) -> None:
     mirrored = pose[:, :3].T @ (-np.asarray(m.lights[0].offset) - pose[:, 3])
     assert right < 0.07, right
     assert error(mirrored) > 2 * right
+    assert error(np.asarray(held[0]["light_position"]), "v002", held[0]["file"]) < 0.07
+    assert np.allclose(held[0]["light_position"], light.position_for(
+        np.asarray(gt.cameras["v002"]["cam_from_world"])))
