@@ -376,6 +376,15 @@ class PBRGroundTruth(syn.GroundTruth):
         out[ok] = v[ok] / cos_i[ok, None]
         return out
 
+    def light_position(self, view: str, light: str) -> F64:
+        """Rig-frame position of ``light`` for an image of ``view`` (coaxial: its offset in
+        that camera's OpenCV frame, placed with the true pose)."""
+        lt = self.lights[light]
+        if "position" in lt:
+            return np.asarray(lt["position"], dtype=np.float64)
+        pose = np.asarray(self.cameras[view]["cam_from_world"], dtype=np.float64)
+        return pose[:, :3].T @ (np.asarray(lt["offset"], dtype=np.float64) - pose[:, 3])
+
     def render_image(self, view: str, light_position: F64, intensity: F64, spp: int = 16,
                      seed: int = 0) -> NDArray[np.float32]:
         cam = self.cameras[view]

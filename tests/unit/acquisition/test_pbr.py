@@ -424,3 +424,4 @@ def test_coaxial_capture_with_unknown_poses(coaxial: Path) -> None:
     assert error(np.asarray(held[0]["light_position"]), "v002", held[0]["file"]) < 0.07
     assert np.allclose(held[0]["light_position"], light.position_for(
         np.asarray(gt.cameras["v002"]["cam_from_world"])))
+    assert np.allclose(gt.light_position("v002", "coax"), held[0]["light_position"])
