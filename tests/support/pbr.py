@@ -517,7 +517,7 @@ def render_pbr_capture(
     rig: RigKind, out_dir: str | Path, *, n_views: int, n_lights: int = 8, image_size: int = 128,
     spp: int = 16, max_depth: int = 3, poses: Literal["known", "unknown"] = "known",
     holdout_every: int | None = None, seed: int = 0, texture_size: int = TEXTURE,
-    subdiv: int = SUBDIV,
+    subdiv: int = SUBDIV, holdout_spp: int | None = None,
 ) -> Path:
     """Render a Mitsuba capture into ``out_dir``; returns the path of ``manifest.json``.
 
@@ -528,8 +528,10 @@ def render_pbr_capture(
     reference between the first two views' centres. ``holdout_every`` k: image (view i,
     light j) with (i + j + 1) % k == 0 is rendered to ``ground_truth/heldout/`` and left out
     of the manifest (coaxial: whole views, never the first two; the view leaves the manifest
-    too) (listed, with its light, in ``ground_truth/heldout.json``; paths
-    relative to the capture folder). An existing render with the same parameters and
+    too; listed, with its light, in ``ground_truth/heldout.json``, paths relative to the
+    capture folder). ``holdout_spp``: samples per pixel of the held-out images (default
+    ``spp``; at 16 spp one image carries ~5–9 % relative RMS of Monte Carlo noise, so a
+    reference for a < 5 % relighting goal wants a few hundred). An existing render with the same parameters and
     source (content hash in ``ground_truth/pbr_stamp``) is reused. Everything that is not
     in the manifest lives under ``ground_truth/``.
     """
@@ -547,7 +549,7 @@ def render_pbr_capture(
     params = {"rig": rig, "n_views": n_views, "n_lights": n_lights if rig != "coaxial" else 1,
               "image_size": image_size, "spp": spp, "max_depth": max_depth, "poses": poses,
               "holdout_every": holdout_every, "seed": seed, "texture_size": texture_size,
-              "subdiv": subdiv}
+              "subdiv": subdiv, "holdout_spp": holdout_spp}
     digest = _params_hash(params)
     out = Path(out_dir)
     mpath = out / "manifest.json"
@@ -660,18 +662,21 @@ def render_pbr_capture(
                 lpos = pose[:, :3].T @ (np.asarray(light["offset"]) - pose[:, 3])
             else:
                 lpos = np.asarray(light["position"])
+            held = _held_out(rig, holdout_every, i, j)
+            n_spp = (holdout_spp or spp) if held else spp
             t0 = time.perf_counter()
-            img = ms.render(sensor, lpos, np.asarray(light["intensity"]), spp,
+            img = ms.render(sensor, lpos, np.asarray(light["intensity"]), n_spp,
                             _image_seed(seed, i, j))
             t_render += time.perf_counter() - t0
             n_images += 1
             total += img
-            if _held_out(rig, holdout_every, i, j):
+            if held:
                 rel = f"ground_truth/heldout/{vid}_{lid}.exr"
                 write_exr(out / rel, img)
                 heldout.append({"file": rel, "view": vid, "light": lid,
                                 "light_position": lpos.tolist(),
-                                "intensity": list(light["intensity"]), "exposure_s": 1.0})
+                                "intensity": list(light["intensity"]), "exposure_s": 1.0,
+                                "spp": n_spp})
                 continue
             rel = f"images/{vid}_{lid}.exr"
             write_exr(out / rel, img)

@@ -223,7 +223,7 @@ def test_brdf_is_mitsuba_eval_over_the_light_cosine() -> None:
 def planar(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return pbr.render_pbr_capture("planar", tmp_path_factory.mktemp("pbr_planar"), n_views=2,
                                   n_lights=3, image_size=96, spp=4, texture_size=32,
-                                  holdout_every=3)
+                                  holdout_every=3, holdout_spp=16)
 
 
 @pytest.fixture(scope="module")
@@ -242,6 +242,7 @@ def test_capture_is_a_valid_manifest_with_ground_truth_beside_it(planar: Path) -
     assert m.sensors[0].params[2:] == [48.0, 48.0]  # COLMAP cx = W/2
     held = json.loads((planar.parent / "ground_truth" / "heldout.json").read_text())["images"]
     assert len(held) == 2 and len(m.images) == 2 * 3 - 2
+    assert all(h["spp"] == 16 for h in held)
     assert {(h["view"], h["light"]) for h in held}.isdisjoint({(i.view, i.light) for i in m.images})
     gt = pbr.load_pbr_ground_truth(planar)
     assert isinstance(gt, syn.GroundTruth)
