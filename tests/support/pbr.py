@@ -38,9 +38,10 @@ Ground truth in ``ground_truth/`` (beside the capture, not in the manifest): ``m
 ``geometry.npz`` (as synthetic's), ``maps.npz`` (base_color, roughness, metallic, region,
 texel_valid; v-up rows like every project map), ``cameras.json`` (as synthetic's),
 ``scene.json`` (everything to rebuild the Mitsuba scene and BSDF), ``aov/<view>.npz``
-(position, normal, uv, depth per pixel, float32: averages over the pixel's area at
-``AOV_SPP`` stratified samples, 0 on the background, mixed at silhouettes; depth is the
-distance from the camera centre along the ray, not the camera z) and, with
+(per pixel, float32: ``position``, ``normal`` (shading), ``uv``, ``depth`` (distance from
+the camera centre along the ray, not the camera z) of the surface Mitsuba's own ray through
+the pixel CENTRE hits (``sensor.sample_ray`` at film position ((c+½)/W, (r+½)/H),
+``scene.ray_intersect``), 0 where it misses; ``hit`` bool) and, with
 ``holdout_every``, ``heldout.json`` listing images rendered to ``ground_truth/heldout/``
 but not put in the manifest.
 
@@ -299,8 +300,31 @@ class MitsubaScene:
         img = mi.render(self.scene, sensor=mi.load_dict(sensor), seed=int(seed), spp=int(spp))
         return np.array(img, dtype=np.float32)[:, :, :3]
 
+    def pixel_centres(self, sensor: dict[str, Any]) -> dict[str, NDArray[Any]]:
+        """What Mitsuba's camera ray through each pixel centre hits: position (H,W,3),
+        shading normal (H,W,3), uv (H,W,2), depth = ray distance (H,W), 0 on a miss; hit."""
+        mi = mitsuba()
+        s = mi.load_dict(sensor)
+        w, h = (int(x) for x in s.film().size())
+        out = np.zeros((h, w, 9))
+        p2, scene = mi.Point2f, self.scene
+        centre = p2(0.5, 0.5)
+        for r in range(h):
+            y = (r + 0.5) / h
+            for c in range(w):
+                ray, _ = s.sample_ray(0.0, 0.5, p2((c + 0.5) / w, y), centre)
+                si = scene.ray_intersect(ray)
+                if si.is_valid():
+                    p, n, uv = si.p, si.sh_frame.n, si.uv
+                    out[r, c] = (p[0], p[1], p[2], n[0], n[1], n[2], uv[0], uv[1], si.t)
+        f32 = np.float32
+        return {"position": out[..., :3].astype(f32), "normal": out[..., 3:6].astype(f32),
+                "uv": out[..., 6:8].astype(f32), "depth": out[..., 8].astype(f32),
+                "hit": out[..., 8] > 0}
+
     def aovs(self, sensor: dict[str, Any], spp: int = AOV_SPP, seed: int = 0) -> dict[str, NDArray[np.float32]]:
-        """Per-pixel position (H,W,3), normal (H,W,3), uv (H,W,2), depth (H,W)."""
+        """Mitsuba's ``aov`` integrator: pixel averages (box filter) of position (H,W,3),
+        shading normal (H,W,3), uv (H,W,2), depth (H,W); mixed with 0 at silhouettes."""
         mi = mitsuba()
         s = mi.load_dict(sensor)
         mi.render(self.scene, sensor=s, integrator=self._aov, seed=int(seed), spp=int(spp))
@@ -391,6 +415,13 @@ class PBRGroundTruth(syn.GroundTruth):
         sensor = sensor_dict(np.asarray(cam["K"]), np.asarray(cam["cam_from_world"]),
                              cam["width"], cam["height"], spp)
         return self.mitsuba_scene().render(sensor, light_position, intensity, spp, seed)
+
+    def pixel_centres(self, view: str) -> dict[str, NDArray[Any]]:
+        """:meth:`MitsubaScene.pixel_centres` of a view (what ``aov/<view>.npz`` holds)."""
+        cam = self.cameras[view]
+        return self.mitsuba_scene().pixel_centres(sensor_dict(
+            np.asarray(cam["K"]), np.asarray(cam["cam_from_world"]), cam["width"],
+            cam["height"], 1))
 
     def aovs(self, view: str, spp: int = AOV_SPP) -> dict[str, NDArray[np.float32]]:
         cam = self.cameras[view]
@@ -600,7 +631,9 @@ def render_pbr_capture(
     spec: dict[str, Any] = {
         "generator": "tests.support.pbr", "renderer": "mitsuba", "variant": VARIANT,
         "mitsuba_version": str(mitsuba().__version__), "rig": rig, "params": params,
-        "content_hash": digest, "max_depth": max_depth, "spp": spp, "aov_spp": AOV_SPP,
+        "content_hash": digest, "max_depth": max_depth, "spp": spp,
+        "aov": "per pixel: Mitsuba's ray through the pixel centre (sensor.sample_ray, "
+               "scene.ray_intersect); position, shading normal, uv, depth = ray distance, hit",
         "integrator": {"type": "path", "max_depth": max_depth},
         "bsdf": {"type": "principled", "maps": {"base_color": "maps.npz:base_color",
                                                 "roughness": "maps.npz:roughness",
@@ -688,7 +721,7 @@ def render_pbr_capture(
             add_file(rel, "registration")
             regs.append(RegistrationImage(file=rel, view=vid, exposure_s=1.0))
         t0 = time.perf_counter()
-        aov = ms.aovs(sensor_dict(k_mat, pose, width, height, AOV_SPP, "stratified"), AOV_SPP)
+        aov = ms.pixel_centres(sensor_dict(k_mat, pose, width, height, 1))
         t_aov += time.perf_counter() - t0
         np.savez_compressed(g / "aov" / f"{vid}.npz", **aov)
 

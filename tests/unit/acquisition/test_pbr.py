@@ -269,6 +269,7 @@ def test_capture_is_a_valid_manifest_with_ground_truth_beside_it(planar: Path) -
     aov = gt.load_aovs("v000")
     assert aov["position"].shape == (96, 96, 3) and aov["uv"].shape == (96, 96, 2)
     assert aov["depth"].shape == (96, 96) and aov["position"].dtype == np.float32
+    assert aov["hit"].dtype == bool and aov["hit"].mean() > 0.3
 
 
 def test_planar_pixels_are_the_ground_truth_bsdf_times_irradiance(planar: Path) -> None:
@@ -309,23 +310,35 @@ def test_planar_pixels_are_the_ground_truth_bsdf_times_irradiance(planar: Path) 
 
 def test_dome_sees_what_the_project_ray_caster_sees(dome: Path) -> None:
     """The blob from the manifest's camera: the project's own ray caster (COLMAP pixel
-    centres, Open3D) and Mitsuba's position AOV agree pixel for pixel."""
+    centres, Open3D) and the saved AOVs (Mitsuba's own ray through each pixel centre) hit
+    the same pixels at the same surface points, normals and UVs; the ``aov`` integrator's
+    pixel averages agree with them to a fraction of a pixel."""
     gt = pbr.load_pbr_ground_truth(dome)
     for view in gt.cameras:
         surf = gt.cast(view)
         aov = gt.load_aovs(view)
-        ok = _interior(aov["depth"]) & surf["hit"]
-        assert ok.sum() > 500
-        assert (surf["hit"] != (aov["depth"] > 0)).mean() < 0.03
-        pos = np.zeros((*surf["hit"].shape, 3))
+        hit = aov["hit"]
+        assert hit.sum() > 500 and np.array_equal(hit, aov["depth"] > 0)
+        assert (surf["hit"] != hit).mean() < 0.005  # grazing silhouette pixels only
+        ok = hit & surf["hit"]
+        pos = np.zeros((*hit.shape, 3))
         pos[surf["hit"]] = surf["point"]
         cam = gt.cameras[view]
         footprint = aov["depth"][ok] / cam["K"][0][0]
         miss = np.linalg.norm(pos[ok] - aov["position"][ok], axis=1) / footprint
-        assert np.median(miss) < 0.1 and np.percentile(miss, 90) < 0.5
-        nrm = np.zeros((*surf["hit"].shape, 3))
+        assert np.median(miss) < 0.01 and np.percentile(miss, 99) < 0.05
+        nrm = np.zeros((*hit.shape, 3))
         nrm[surf["hit"]] = surf["normal"]
-        assert np.median(np.sum(nrm[ok] * aov["normal"][ok], axis=1)) > 0.999
+        assert np.percentile(np.sum(nrm[ok] * aov["normal"][ok], axis=1), 1) > 0.9999
+        uv = np.zeros((*hit.shape, 2))
+        uv[surf["hit"]] = surf["uv"]
+        assert np.percentile(np.abs(uv[ok] - aov["uv"][ok]), 99) < 1e-4
+        centre = -np.asarray(cam["cam_from_world"])[:, :3].T @ np.asarray(cam["cam_from_world"])[:, 3]
+        assert np.allclose(aov["depth"][ok], np.linalg.norm(pos[ok] - centre, axis=1), atol=5e-5)
+    avg = gt.aovs(view, spp=16)
+    inner = _interior(avg["depth"]) & _interior(aov["depth"])
+    miss = np.linalg.norm(avg["position"][inner] - aov["position"][inner], axis=1)
+    assert np.median(miss / (aov["depth"][inner] / cam["K"][0][0])) < 0.1
 
 
 def test_dome_registration_image_is_the_sum_of_its_lights(dome: Path) -> None:
