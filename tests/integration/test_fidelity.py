@@ -24,11 +24,11 @@ pytestmark = pytest.mark.slow
 
 #: Small captures (rendered once per machine into the PBR cache).
 CAPTURES: dict[str, dict[str, Any]] = {
-    "dome": {"n_views": 10, "n_lights": 6, "image_size": 96, "spp": 16, "holdout_every": 6,
+    "dome": {"n_views": 20, "n_lights": 5, "image_size": 128, "spp": 16, "holdout_every": 6,
              "holdout_spp": 64},
     "planar": {"n_views": 6, "n_lights": 6, "image_size": 80, "spp": 16, "holdout_every": 6,
                "holdout_spp": 64},
-    "coaxial": {"n_views": 20, "image_size": 128, "spp": 16, "holdout_every": 5,
+    "coaxial": {"n_views": 24, "image_size": 128, "spp": 16, "holdout_every": 5,
                 "holdout_spp": 64},
 }
 #: Texels of 2×2 pixel footprints: a quarter of the unknowns, the same samples per texel.
