@@ -250,11 +250,22 @@ def holdout_split(shots: Sequence[Shot], fraction: float, seed: int) -> list[int
 
 def with_cameras(capture: ResolvedCapture, cam_from_world: Mapping[str, NDArray[np.floating]],
                  sensors: Mapping[str, ResolvedSensor] | None = None) -> ResolvedCapture:
-    """A copy of ``capture`` with registered poses (and optionally refined sensors)."""
+    """A copy of ``capture`` with registered poses and, where given, the sensors' lenses as
+    registration refined them (by sensor id). ValueError for a view or sensor the capture
+    does not have, or a refined sensor of another image size."""
     views = dict(capture.views)
     for vid, pose in cam_from_world.items():
-        v = views[vid]
+        v = views.get(vid)
+        if v is None:
+            raise ValueError(f"registered view {vid!r} is not a view of the capture")
         views[vid] = ResolvedView(v.id, v.sensor, "known", np.asarray(pose, dtype=np.float64))
+    for sid, s in (sensors or {}).items():
+        own = capture.sensors.get(sid)
+        if own is None:
+            raise ValueError(f"registered sensor {sid!r} is not a sensor of the capture")
+        if (s.width, s.height) != (own.width, own.height):
+            raise ValueError(f"registered sensor {sid!r} is {s.width}×{s.height} px, the "
+                             f"capture's is {own.width}×{own.height}")
     return replace(capture, views=views, sensors={**capture.sensors, **(sensors or {})})
 
 

@@ -1,12 +1,12 @@
 """The ``register`` job's core: a committed capture → cameras in the rig frame, a mesh with a
 UV atlas, the texel map and a JSON report. Pure: files come in through ``files`` (capture
 path → local path), results go out as a :class:`Registration`; :func:`write_outputs` writes
-``mesh.ply`` (with per-face UVs), ``texels.zarr``, ``report.json`` and ``cameras.json``.
+them as :class:`~acquisition.registration.outputs.RegistrationOutputs` (which also reads
+them back for extraction).
 """
 
 from __future__ import annotations
 
-import json
 import tempfile
 import time
 from collections.abc import Callable
@@ -19,13 +19,14 @@ import open3d as o3d
 from numpy.typing import NDArray
 
 from acquisition.jsonable import jsonable
-from acquisition.manifest import ResolvedCapture
+from acquisition.manifest import ResolvedCapture, ResolvedSensor
 from acquisition.registration import geometry as geo
 from acquisition.registration.atlas import atlas_coverage, texel_map, uv_atlas
 from acquisition.registration.errors import RegistrationError
 from acquisition.registration.images import FileMap, ViewImage, load_view_images
 from acquisition.registration.mvs import MvsOptions, hull_mvs_mesh
 from acquisition.registration.options import RegistrationOptions
+from acquisition.registration.outputs import CameraResult, RegistrationOutputs
 from acquisition.registration.sfm import (
     SparseModel,
     load_colmap_model,
@@ -44,30 +45,6 @@ STEREO_SUPPORT = 0.01
 
 
 @dataclass
-class CameraResult:
-    view: str
-    sensor: str
-    model: str  # COLMAP camera model
-    params: F64  # COLMAP params (possibly refined)
-    K: F64  # 3×3, COLMAP convention (pixel centres at +0.5)
-    distortion: F64  # OpenCV coefficients
-    width: int
-    height: int
-    cam_from_world: F64 | None  # 3×4 in the rig frame; None if not registered
-    registered: bool
-    pose_source: str  # "manifest", "sfm", "colmap_model", "none"
-
-    def to_json(self) -> dict[str, Any]:
-        return {"view": self.view, "sensor": self.sensor, "model": self.model,
-                "params": self.params.tolist(), "K": self.K.tolist(),
-                "distortion": self.distortion.tolist(), "width": self.width,
-                "height": self.height, "registered": self.registered,
-                "pose_source": self.pose_source,
-                "cam_from_world": None if self.cam_from_world is None
-                else self.cam_from_world.tolist()}
-
-
-@dataclass
 class Registration:
     cameras: dict[str, CameraResult]
     mesh: geo.Mesh  # with triangle_uvs
@@ -77,8 +54,6 @@ class Registration:
 
 
 def _k_and_distortion(model: str, params: F64) -> tuple[F64, F64]:
-    from acquisition.manifest import ResolvedSensor
-
     s = ResolvedSensor("x", model, 1, 1, np.asarray(params, dtype=np.float64))
     return s.K, s.distortion
 
@@ -317,67 +292,7 @@ def _report(capture: ResolvedCapture, model: SparseModel, cameras: dict[str, Cam
 # ============================================================================ outputs
 
 
-def write_ply(path: Path, mesh: geo.Mesh) -> None:
-    """Binary little-endian PLY: vertices with normals, faces with ``texcoord`` (6 floats
-    per face: u0 v0 u1 v1 u2 v2, v up) when the mesh has UVs — MeshLab's convention."""
-    has_uv = mesh.triangle_uvs is not None
-    header = ("ply\nformat binary_little_endian 1.0\ncomment matacq registration, rig frame, m\n"
-              f"element vertex {mesh.vertices.shape[0]}\n"
-              "property float x\nproperty float y\nproperty float z\n"
-              "property float nx\nproperty float ny\nproperty float nz\n"
-              f"element face {mesh.triangles.shape[0]}\n"
-              "property list uchar int vertex_indices\n"
-              + ("property list uchar float texcoord\n" if has_uv else "") + "end_header\n")
-    vert = np.concatenate([mesh.vertices, mesh.vertex_normals], axis=1).astype("<f4")
-    dtype = [("n", "u1"), ("i", "<i4", (3,))]
-    if has_uv:
-        dtype += [("m", "u1"), ("uv", "<f4", (6,))]
-    face = np.zeros(mesh.triangles.shape[0], dtype=dtype)
-    face["n"] = 3
-    face["i"] = mesh.triangles
-    if has_uv:
-        assert mesh.triangle_uvs is not None
-        face["m"] = 6
-        face["uv"] = mesh.triangle_uvs.reshape(-1, 6)
-    with path.open("wb") as fh:
-        fh.write(header.encode("ascii"))
-        fh.write(vert.tobytes())
-        fh.write(face.tobytes())
-
-
-def read_ply(path: str | Path) -> geo.Mesh:
-    """Read back a :func:`write_ply` file (binary little-endian, as written here)."""
-    data = Path(path).read_bytes()
-    end = data.index(b"end_header\n") + len(b"end_header\n")
-    head = data[:end].decode("ascii").splitlines()
-    nv = int(next(h for h in head if h.startswith("element vertex")).split()[-1])
-    nf = int(next(h for h in head if h.startswith("element face")).split()[-1])
-    has_uv = any("texcoord" in h for h in head)
-    vert = np.frombuffer(data, dtype="<f4", count=nv * 6, offset=end).reshape(nv, 6)
-    dtype = [("n", "u1"), ("i", "<i4", (3,))] + ([("m", "u1"), ("uv", "<f4", (6,))]
-                                                  if has_uv else [])
-    face = np.frombuffer(data, dtype=np.dtype(dtype), count=nf, offset=end + nv * 24)
-    return geo.Mesh(vert[:, :3].astype(np.float64), face["i"].astype(np.int32),
-                    vert[:, 3:].astype(np.float64),
-                    face["uv"].reshape(-1, 3, 2).astype(np.float64) if has_uv else None)
-
-
-def write_outputs(reg: Registration, out_dir: str | Path) -> dict[str, Path]:
+def write_outputs(reg: Registration, out_dir: str | Path) -> RegistrationOutputs:
     """Write ``mesh.ply``, ``texels.zarr``, ``report.json``, ``cameras.json`` and
-    ``points.ply`` (the sparse points) into ``out_dir``; returns their paths by name."""
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    paths = {"mesh": out / "mesh.ply", "texels": out / "texels.zarr",
-             "report": out / "report.json", "cameras": out / "cameras.json",
-             "points": out / "points.ply"}
-    write_ply(paths["mesh"], reg.mesh)
-    reg.texels.save(paths["texels"])
-    paths["report"].write_text(json.dumps(reg.report, indent=2) + "\n")
-    paths["cameras"].write_text(json.dumps(
-        {"format": "matacq.cameras/1", "frame": "rig", "convention":
-         "COLMAP/OpenCV; cam_from_world 3x4 maps rig-frame points (m) to the camera; "
-         "K with pixel centres at +0.5",
-         "views": [c.to_json() for c in reg.cameras.values()]}, indent=2) + "\n")
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(reg.points.reshape(-1, 3)))
-    o3d.io.write_point_cloud(str(paths["points"]), pcd)
-    return paths
+    ``points.ply`` (the sparse points) into ``out_dir``; returns where they are."""
+    return RegistrationOutputs.write(reg, out_dir)

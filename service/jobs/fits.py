@@ -22,9 +22,10 @@ from acquisition.samples_store import SampleStore
 from fitting.metrics import rms, ser
 from fitting.samples import Samples
 from service.jobs import JobContext, JobInputError, job_kind
+from service.jobs.pipeline import SAMPLES
+from storage.materials import PACKAGE, REPORT
 from storage.package import split_model_arrays, write_package
 
-SAMPLES = "samples.zarr"
 MAX_EVAL_SAMPLES = 500_000
 #: What a capture's ``ssf`` fit uses unless the request says otherwise. Captures see each
 #: texel from few directions, so the non-local spatial term and angular smoothness matter:
@@ -214,10 +215,10 @@ def _publish(ctx: JobContext, model: str, arrays: dict[str, Any], meta: dict[str
     buf = io.BytesIO()
     size = write_package(buf, model=model, arrays=arrays, meta=jsonable(meta),
                          float_dtype=str(ctx.params.get("package_dtype", "float32")))
-    ctx.put_artifact("material.mtqm", buf.getvalue(), media_type="application/vnd.matacq.material",
+    ctx.put_artifact(PACKAGE, buf.getvalue(), media_type="application/vnd.matacq.material",
                      meta={"model": model})
     report["package_bytes"] = size
-    ctx.put_artifact("report.json", json.dumps(jsonable(report), indent=1).encode(),
+    ctx.put_artifact(REPORT, json.dumps(jsonable(report), indent=1).encode(),
                      media_type="application/json")
     return jsonable({k: report[k] for k in ("model", "train", "heldout", "nbytes",
                                              "package_bytes", "seconds") if k in report})

@@ -10,17 +10,22 @@ from __future__ import annotations
 
 import json
 from dataclasses import replace
-from typing import Any
-
-import numpy as np
+from typing import TYPE_CHECKING, Any
 
 from acquisition.manifest import ManifestError, ResolvedCapture, resolve
 from service.jobs import JobCancelled, JobContext, JobInputError, job_kind
 from service.jobs.files import capture_files, load_capture
 
-TEXELS = "texels.zarr"
-MESH = "mesh.ply"
-CAMERAS = "cameras.json"
+if TYPE_CHECKING:
+    from acquisition.registration import Registered
+
+# acquisition.registration (pycolmap, Open3D) and acquisition.extract (cv2) are imported
+# inside the jobs: the API process loads this module but never runs them.
+
+#: The extract job's output (a sample store), read by the fit jobs.
+SAMPLES = "samples.zarr"
+#: Its report (``ExtractReport.to_dict()``).
+REPORT = "report.json"
 
 
 def _resolved(ctx: JobContext) -> tuple[Any, ResolvedCapture, Any]:
@@ -49,8 +54,9 @@ def register_job(ctx: JobContext) -> dict[str, Any]:
     from acquisition.registration import (
         RegistrationError,
         RegistrationOptions,
+        RegistrationOutputs,
+        outputs,
         register,
-        write_outputs,
     )
 
     _cap, capture, files = _resolved(ctx)
@@ -64,13 +70,14 @@ def register_job(ctx: JobContext) -> dict[str, Any]:
         files.cleanup()
     ctx.check()
     ctx.progress(0.96, "writing outputs", force=True)
-    paths = write_outputs(reg, ctx.attempt_dir("registration"))
-    ctx.put_artifact(MESH, paths["mesh"], media_type="application/x-ply")
-    ctx.put_artifact(CAMERAS, paths["cameras"], media_type="application/json")
-    ctx.put_artifact("points.ply", paths["points"], media_type="application/x-ply")
-    ctx.put_artifact("report.json", paths["report"], media_type="application/json")
-    ctx.put_tree(TEXELS, paths["texels"], meta={"texels": len(reg.texels),
-                                               "resolution": list(reg.texels.resolution)})
+    out = RegistrationOutputs.write(reg, ctx.attempt_dir("registration"))
+    assert out.points is not None and out.report is not None
+    ctx.put_artifact(outputs.MESH, out.mesh, media_type="application/x-ply")
+    ctx.put_artifact(outputs.CAMERAS, out.cameras, media_type="application/json")
+    ctx.put_artifact(outputs.POINTS, out.points, media_type="application/x-ply")
+    ctx.put_artifact(outputs.REPORT, out.report, media_type="application/json")
+    ctx.put_tree(outputs.TEXELS, out.texels, meta={"texels": len(reg.texels),
+                                                  "resolution": list(reg.texels.resolution)})
     r = reg.report
     return {"views": r["views"], "poses": r["poses"],
             "reprojection_error_px": r["reprojection_error_px"], "points3D": r["points3D"],
@@ -78,44 +85,47 @@ def register_job(ctx: JobContext) -> dict[str, Any]:
             "warnings": r["warnings"]}
 
 
-def _registered(ctx: JobContext, capture: ResolvedCapture, arts: dict[str, Any]) -> ResolvedCapture:
+def registered_capture(capture: ResolvedCapture, reg: Registered) -> ResolvedCapture:
+    """``capture`` with the registration's poses and refined lenses, restricted to the
+    images of registered views; JobInputError if none was registered or the outputs do
+    not fit the capture."""
     from acquisition.extract import with_cameras
 
-    with open(ctx.blob_path(arts[CAMERAS])) as f:
-        cams = json.load(f)["views"]
-    poses = {c["view"]: np.asarray(c["cam_from_world"]) for c in cams
-             if c["registered"] and c["cam_from_world"] is not None}
+    poses = reg.poses
     if not poses:
         raise JobInputError("no view was registered: nothing to extract")
-    cap = with_cameras(capture, poses)
+    try:
+        cap = with_cameras(capture, poses, reg.sensors)
+    except ValueError as exc:
+        raise JobInputError(f"the registration does not fit the capture: {exc}") from None
     return replace(cap, images=[im for im in cap.images if im.view in poses])
 
 
 @job_kind("extract")
 def extract_job(ctx: JobContext) -> dict[str, Any]:
     from acquisition.extract import ExtractOptions, extract
-    from acquisition.registration import read_ply
-    from acquisition.texels import TexelMap
+    from acquisition.registration import RegistrationOutputs, outputs
 
     _cap, capture, files = _resolved(ctx)
-    arts = ctx.parent_artifacts(TEXELS)
+    arts = ctx.parent_artifacts(outputs.TEXELS)
     try:
         opts = ExtractOptions.from_params(ctx.params)
+        reg = RegistrationOutputs(mesh=ctx.blob_path(arts[outputs.MESH]),
+                                  cameras=ctx.blob_path(arts[outputs.CAMERAS]),
+                                  texels=ctx.tree_path(arts[outputs.TEXELS])).read()
     except ValueError as exc:
         raise JobInputError(str(exc)) from None
-    capture = _registered(ctx, capture, arts)
-    texels = TexelMap.load(ctx.tree_path(arts[TEXELS]))
-    mesh = read_ply(ctx.blob_path(arts[MESH]))
-    out = ctx.attempt_dir("extract") / "samples.zarr"
+    capture = registered_capture(capture, reg)
+    out = ctx.attempt_dir("extract") / SAMPLES
     try:
-        report = extract(capture, texels, mesh.vertices, mesh.triangles, files.local, out, opts,
-                         _progress(ctx, 0.0, 0.97))
+        report = extract(capture, reg.texels, reg.mesh.vertices, reg.mesh.triangles, files.local,
+                         out, opts, _progress(ctx, 0.0, 0.97))
     finally:
         files.cleanup()
     ctx.check()
     summary = report.to_dict()
-    ctx.put_tree("samples.zarr", out, meta={"texels": len(texels)})
-    ctx.put_artifact("report.json", json.dumps(summary, indent=1).encode(),
+    ctx.put_tree(SAMPLES, out, meta={"texels": len(reg.texels)})
+    ctx.put_artifact(REPORT, json.dumps(summary, indent=1).encode(),
                      media_type="application/json")
     keep = ("n_samples", "n_weighted", "n_texels", "n_images", "n_candidates", "masked",
             "holdout_images", "warnings")

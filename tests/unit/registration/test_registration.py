@@ -203,21 +203,27 @@ def test_known_poses_texels_lie_on_the_ground_truth_surface(
 def test_write_outputs_round_trip(tmp_path: Path,
                                   known_rig_scan: tuple[Registration, Any]) -> None:
     reg, _ = known_rig_scan
-    paths = write_outputs(reg, tmp_path)
-    mesh = read_ply(paths["mesh"])
+    out = write_outputs(reg, tmp_path)
+    mesh = read_ply(out.mesh)
     np.testing.assert_allclose(mesh.vertices, reg.mesh.vertices, atol=1e-6)
     assert np.array_equal(mesh.triangles, reg.mesh.triangles)
     assert mesh.triangle_uvs is not None and reg.mesh.triangle_uvs is not None
     np.testing.assert_allclose(mesh.triangle_uvs, reg.mesh.triangle_uvs, atol=1e-6)
-    tx = TexelMap.load(paths["texels"])
+    tx = TexelMap.load(out.texels)
     assert len(tx) == len(reg.texels) and tx.resolution == reg.texels.resolution
-    report = json.loads(paths["report"].read_text())
+    assert out.report is not None
+    report = json.loads(out.report.read_text())
     assert report["views"]["registered"] == 8
     for key in ("reprojection_error_px", "points3D", "coverage", "alignment", "timings_s",
                 "supported_fraction", "warnings"):
         assert key in report
-    cams = json.loads(paths["cameras"].read_text())
+    cams = json.loads(out.cameras.read_text())
     assert len(cams["views"]) == 8 and cams["frame"] == "rig"
+    back = out.read()
+    assert set(back.poses) == set(reg.cameras)
+    for v, c in reg.cameras.items():
+        np.testing.assert_array_equal(back.poses[v], c.cam_from_world)
+        np.testing.assert_array_equal(back.sensors[c.sensor].params, c.params)
 
 
 # ============================================================================ uploaded scan
