@@ -29,7 +29,7 @@ from scipy.spatial.transform import Rotation
 from acquisition.manifest import ResolvedCapture
 from acquisition.registration.errors import RegistrationError
 from acquisition.registration.images import ViewImage
-from acquisition.registration.sfm import SparseModel
+from acquisition.registration.model import SparseModel
 from acquisition.registration.timing import Timer
 
 F64 = NDArray[np.float64]

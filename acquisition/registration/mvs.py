@@ -48,7 +48,7 @@ from acquisition.registration.geometry import (
     refine_on_sfm,
 )
 from acquisition.registration.images import ViewImage
-from acquisition.registration.sfm import SparseModel
+from acquisition.registration.model import SparseModel
 from acquisition.registration.timing import Timer
 
 F64 = NDArray[np.float64]

@@ -24,15 +24,11 @@ from acquisition.registration import geometry as geo
 from acquisition.registration.atlas import atlas_coverage, texel_map, uv_atlas
 from acquisition.registration.errors import RegistrationError
 from acquisition.registration.images import FileMap, ViewImage, load_view_images
+from acquisition.registration.model import SparseModel
 from acquisition.registration.mvs import MvsOptions, hull_mvs_mesh
 from acquisition.registration.options import RegistrationOptions
 from acquisition.registration.outputs import CameraResult, RegistrationOutputs
-from acquisition.registration.sfm import (
-    SparseModel,
-    load_colmap_model,
-    run_sfm,
-    triangulate_known,
-)
+from acquisition.registration.sfm import load_colmap_model, run_sfm, triangulate_known
 from acquisition.registration.similarity import known_centres, to_rig_frame
 from acquisition.registration.timing import Timer
 from acquisition.texels import TexelMap

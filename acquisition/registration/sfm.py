@@ -11,7 +11,6 @@ from __future__ import annotations
 import shutil
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -23,42 +22,15 @@ from numpy.typing import NDArray
 from acquisition.manifest import ResolvedCapture
 from acquisition.registration.errors import RegistrationError
 from acquisition.registration.images import FileMap, ViewImage
+from acquisition.registration.model import SparseModel
 from acquisition.registration.options import RegistrationOptions
+from acquisition.registration.similarity import centre_agreement
 from acquisition.registration.timing import Timer
 
 F64 = NDArray[np.float64]
 Progress = Callable[[float, str], None]
 
 pycolmap.logging.minloglevel = 2  # warnings and errors only: INFO lines flood job logs
-
-
-@dataclass
-class SparseModel:
-    """A sparse reconstruction as plain arrays (frame: ``sfm`` or ``rig``)."""
-
-    frame: str
-    source: str  # "sfm", "known_poses", "colmap_model"
-    cam_from_world: dict[str, F64]  # registered views only, 3×4
-    intrinsics: dict[str, tuple[str, F64]]  # sensor id → (COLMAP model, params)
-    points: F64  # (N,3)
-    point_errors: F64  # (N,) mean reprojection error of each track, px
-    track_lengths: NDArray[np.int64]  # (N,)
-    keypoints: dict[str, int] = field(default_factory=dict)
-    attempts: list[dict[str, Any]] = field(default_factory=list)
-    warnings: list[str] = field(default_factory=list)
-
-    @property
-    def mean_reprojection_error(self) -> float:
-        if not self.points.size:
-            return float("nan")
-        return float(np.average(self.point_errors, weights=self.track_lengths))
-
-    @property
-    def median_reprojection_error(self) -> float:
-        return float(np.median(self.point_errors)) if self.points.size else float("nan")
-
-    def centres(self) -> dict[str, F64]:
-        return {v: -m[:, :3].T @ m[:, 3] for v, m in self.cam_from_world.items()}
 
 
 def _image_name(view: str) -> str:
@@ -214,8 +186,6 @@ def validate(model: SparseModel, capture: ResolvedCapture, n_views: int,
     if model.points.size and model.mean_reprojection_error > opts.max_reprojection_error_px:
         problems.append(f"mean reprojection error {model.mean_reprojection_error:.2f} px "
                         f"exceeds {opts.max_reprojection_error_px} px")
-    from acquisition.registration.similarity import centre_agreement
-
     agree = centre_agreement(model, capture)
     if agree is not None and agree > opts.max_centre_error:
         problems.append(f"camera centres disagree with the manifest's poses by "

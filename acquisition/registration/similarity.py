@@ -21,7 +21,7 @@ from numpy.typing import NDArray
 from acquisition.manifest import BaselineReference, BoardReference, ResolvedCapture
 from acquisition.registration.errors import RegistrationError
 from acquisition.registration.images import ViewImage
-from acquisition.registration.sfm import SparseModel
+from acquisition.registration.model import SparseModel
 
 F64 = NDArray[np.float64]
 

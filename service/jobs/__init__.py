@@ -14,26 +14,13 @@ import importlib
 from collections.abc import Callable
 from typing import Any
 
-JobFunction = Callable[["JobContext"], dict[str, Any]]
+from service.jobs.context import JobContext
+from service.jobs.errors import JobCancelled, JobError, JobInputError, RetryableError
+
+JobFunction = Callable[[JobContext], dict[str, Any]]
 
 _REGISTRY: dict[str, JobFunction] = {}
 BUILTIN_MODULES = ("service.jobs.builtin", "service.jobs.pipeline", "service.jobs.fits")
-
-
-class JobError(Exception):
-    """Base class of errors raised by job functions."""
-
-
-class JobInputError(JobError):
-    """Bad input: the job fails at once with this message, no retry."""
-
-
-class RetryableError(JobError):
-    """A transient problem: the job runs again (with backoff) while attempts remain."""
-
-
-class JobCancelled(JobError):
-    """Raised inside a job when it was cancelled (or its lease was lost)."""
 
 
 def job_kind(name: str) -> Callable[[JobFunction], JobFunction]:
@@ -58,8 +45,6 @@ def load_kinds(extra_modules: list[str] | tuple[str, ...] = ()) -> dict[str, Job
 def get_kind(name: str) -> JobFunction | None:
     return _REGISTRY.get(name)
 
-
-from service.jobs.context import JobContext  # noqa: E402
 
 __all__ = [
     "JobCancelled",

@@ -11,6 +11,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from service.jobs.errors import JobCancelled, JobInputError
 from storage import jobs as jobrepo
 from storage.blobs import FileBlobStore
 from storage.db import Database
@@ -86,8 +87,6 @@ class JobContext:
     # -- progress & cancellation -------------------------------------------------------
     def check(self) -> None:
         """Raise JobCancelled if the job was cancelled or this attempt lost its lease."""
-        from service.jobs import JobCancelled
-
         if self.lease_lost:
             raise JobCancelled("lease lost: another attempt owns this job")
         if self.cancel_requested:
@@ -180,8 +179,6 @@ class JobContext:
     def parent_artifacts(self, name: str, hint: str = "") -> dict[str, Any]:
         """The outputs of the newest parent that produced ``name`` (a bad-input failure
         naming it when none did)."""
-        from service.jobs import JobInputError
-
         for parent in reversed(self.parent_outputs()):
             if name in parent["artifacts"]:
                 return dict(parent["artifacts"])

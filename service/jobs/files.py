@@ -9,6 +9,7 @@ from pathlib import Path, PurePosixPath
 from typing import TYPE_CHECKING
 
 from acquisition.manifest import CaptureManifest, RigCalibration
+from service.jobs.errors import JobInputError
 from storage import captures as caprepo
 from storage.models import Capture
 
@@ -17,8 +18,6 @@ if TYPE_CHECKING:
 
 
 def load_capture(ctx: JobContext) -> tuple[Capture, CaptureManifest, RigCalibration | None]:
-    from service.jobs import JobInputError
-
     if ctx.capture_id is None:
         raise JobInputError("this job needs a capture")
     with ctx.db.session() as s:
@@ -45,8 +44,6 @@ class CaptureFiles:
                                          if (ctx.data_dir / "tmp").exists() else None))
 
     def local(self, rel: str) -> Path:
-        from service.jobs import JobInputError
-
         sha = self.by_path.get(rel)
         if sha is None:
             raise JobInputError(f"file {rel!r} is not part of the capture")

@@ -10,7 +10,7 @@ import pytest
 from acquisition.registration import geometry as geo
 from acquisition.registration import mvs
 from acquisition.registration.images import ViewImage, load_view_images, threshold_mask
-from acquisition.registration.sfm import SparseModel
+from acquisition.registration.model import SparseModel
 from acquisition.synthetic import GroundTruth, load_ground_truth
 from tests.unit.registration.conftest import files_of, load
 
