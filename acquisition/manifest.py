@@ -36,6 +36,7 @@ from pydantic import (
     ConfigDict,
     Field,
     ValidationError,
+    ValidationInfo,
     field_validator,
     model_validator,
 )
@@ -61,19 +62,34 @@ CAMERA_MODELS: dict[str, tuple[str, ...]] = {
         "fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3", "k4", "sx1", "sy1",
     ),
 }
-CameraModelName = Literal[
-    "SIMPLE_PINHOLE",
-    "PINHOLE",
-    "SIMPLE_RADIAL",
-    "RADIAL",
-    "OPENCV",
-    "OPENCV_FISHEYE",
-    "FULL_OPENCV",
-    "FOV",
-    "SIMPLE_RADIAL_FISHEYE",
-    "RADIAL_FISHEYE",
-    "THIN_PRISM_FISHEYE",
-]
+#: The camera models the projection path handles (OpenCV's pinhole camera with its
+#: Brown–Conrady / rational distortion, used by registration, stereo and extraction), each
+#: with the COLMAP params that form OpenCV's distortion vector (k1, k2, p1, p2[, k3, k4,
+#: k5, k6]; zero-padded to four). The other COLMAP models (OPENCV_FISHEYE, FOV,
+#: SIMPLE_RADIAL_FISHEYE, RADIAL_FISHEYE, THIN_PRISM_FISHEYE) have no counterpart there and
+#: are refused: projecting them as a pinhole would silently put samples at wrong pixels.
+OPENCV_DISTORTION: dict[str, tuple[str, ...]] = {
+    "SIMPLE_PINHOLE": (),
+    "PINHOLE": (),
+    "SIMPLE_RADIAL": ("k",),
+    "RADIAL": ("k1", "k2"),
+    "OPENCV": ("k1", "k2", "p1", "p2"),
+    "FULL_OPENCV": ("k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6"),
+}
+
+
+def camera_model_problem(model: str) -> str | None:
+    """Why ``model`` cannot be projected (None if it can)."""
+    if model in OPENCV_DISTORTION:
+        return None
+    supported = ", ".join(OPENCV_DISTORTION)
+    if model in CAMERA_MODELS:
+        return (f"camera model {model} is not supported: registration and extraction project "
+                f"with OpenCV's pinhole model and its radial-tangential distortion, which has "
+                f"no {model}; supported: {supported} (undistort the images, or calibrate the "
+                "lens with OPENCV or FULL_OPENCV)")
+    return f"unknown camera model {model!r}; supported: {supported}"
+
 
 IMAGE_SUFFIXES = {".exr": "image/x-exr", ".png": "image/png", ".jpg": "image/jpeg",
                   ".jpeg": "image/jpeg", ".tif": "image/tiff", ".tiff": "image/tiff"}
@@ -150,10 +166,19 @@ class Sensor(_Model):
     """A camera sensor with COLMAP intrinsics (COLMAP pixel convention: centres at +0.5)."""
 
     id: Id
-    model: CameraModelName
+    model: Annotated[str, Field(json_schema_extra={"enum": list(OPENCV_DISTORTION)})]
     width: int = Field(gt=0, le=65536)
     height: int = Field(gt=0, le=65536)
     params: list[float]
+
+    @field_validator("model")
+    @classmethod
+    def _supported_model(cls, model: str, info: ValidationInfo) -> str:
+        problem = camera_model_problem(model)
+        if problem is not None:
+            who = info.data.get("id")
+            raise ValueError(f"sensor {who!r}: {problem}" if who else problem)
+        return model
 
     @model_validator(mode="after")
     def _param_count(self) -> Sensor:
@@ -401,7 +426,8 @@ def _file_at(obj: Any, loc: tuple[Any, ...]) -> str | None:
     return path if isinstance(path, str) else None
 
 
-def _validation_problems(err: ValidationError, obj: Any = None) -> list[Problem]:
+def validation_problems(err: ValidationError, obj: Any = None) -> list[Problem]:
+    """A pydantic error as problems (JSON path, the message without pydantic's prefix)."""
     out = []
     for e in err.errors(include_url=False):
         msg = str(e["msg"]).removeprefix("Value error, ")
@@ -428,7 +454,7 @@ def parse_manifest(data: bytes | str | dict[str, Any]) -> tuple[CaptureManifest 
     try:
         return CaptureManifest.model_validate(obj), []
     except ValidationError as err:
-        return None, _validation_problems(err, obj)
+        return None, validation_problems(err, obj)
 
 
 def parse_rig_calibration(data: bytes | str | dict[str, Any]) -> tuple[RigCalibration | None, list[Problem]]:
@@ -441,7 +467,7 @@ def parse_rig_calibration(data: bytes | str | dict[str, Any]) -> tuple[RigCalibr
     try:
         rig = RigCalibration.model_validate(obj)
     except ValidationError as err:
-        return None, _validation_problems(err, obj)
+        return None, validation_problems(err, obj)
     problems = rig_problems(rig)
     return (rig if not problems else None), problems
 
@@ -737,16 +763,14 @@ class ResolvedSensor:
 
     @property
     def distortion(self) -> NDArray[np.float64]:
-        """OpenCV distortion coefficients (k1, k2, p1, p2[, k3…]) where the model has them."""
-        names = CAMERA_MODELS[self.model]
-        p = dict(zip(names, self.params.tolist(), strict=True))
-        if self.model == "OPENCV":
-            return np.array([p["k1"], p["k2"], p["p1"], p["p2"]])
-        if self.model == "FULL_OPENCV":
-            return np.array([p[k] for k in ("k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6")])
-        if self.model in ("SIMPLE_RADIAL", "RADIAL"):
-            return np.array([p.get("k", p.get("k1", 0.0)), p.get("k2", 0.0), 0.0, 0.0])
-        return np.zeros(4)
+        """OpenCV distortion coefficients (k1, k2, p1, p2[, k3…]); ValueError for a model
+        the OpenCV path cannot project (see :data:`OPENCV_DISTORTION`)."""
+        problem = camera_model_problem(self.model)
+        if problem is not None:
+            raise ValueError(f"sensor {self.id!r}: {problem}")
+        p = dict(zip(CAMERA_MODELS[self.model], self.params.tolist(), strict=True))
+        d = [p[k] for k in OPENCV_DISTORTION[self.model]]
+        return np.array(d + [0.0] * (4 - len(d)), dtype=np.float64)
 
 
 @dataclass(frozen=True)

@@ -26,7 +26,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import NDArray
 
-from acquisition.manifest import CAMERA_MODELS, ResolvedSensor
+from acquisition.manifest import CAMERA_MODELS, ResolvedSensor, camera_model_problem
 from acquisition.registration.geometry import Mesh
 from acquisition.texels import TexelMap
 
@@ -127,8 +127,10 @@ def read_cameras(path: str | Path) -> dict[str, CameraResult]:
     except (OSError, KeyError, TypeError, ValueError, AttributeError) as exc:
         raise ValueError(f"{CAMERAS} cannot be read: {exc}") from None
     for c in cams:
-        names = CAMERA_MODELS.get(c.model)
-        if names is None or len(names) != c.params.size:
+        problem = camera_model_problem(c.model)
+        if problem is not None:
+            raise ValueError(f"{CAMERAS}: view {c.view!r}: {problem}")
+        if len(CAMERA_MODELS[c.model]) != c.params.size:
             raise ValueError(f"{CAMERAS}: view {c.view!r} has camera model {c.model!r} with "
                              f"{c.params.size} params")
     return {c.view: c for c in cams}

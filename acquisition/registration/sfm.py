@@ -19,7 +19,7 @@ import numpy as np
 import pycolmap
 from numpy.typing import NDArray
 
-from acquisition.manifest import ResolvedCapture
+from acquisition.manifest import ResolvedCapture, camera_model_problem
 from acquisition.registration.errors import RegistrationError
 from acquisition.registration.images import FileMap, ViewImage
 from acquisition.registration.model import SparseModel
@@ -352,6 +352,12 @@ def load_colmap_model(capture: ResolvedCapture, files: FileMap, work: Path) -> S
         return names.get(name) or names.get(Path(name).stem) or names.get(Path(name).name)
 
     model = to_model(rec, "sfm", "colmap_model", view_of, _camera_sensors(capture, rec, view_of))
+    for sid, (name, _params) in model.intrinsics.items():
+        problem = camera_model_problem(name)
+        if problem is not None:
+            raise RegistrationError(
+                f"the uploaded COLMAP model's camera for sensor {sid!r}: {problem}",
+                reason="bad_input", stage="colmap_model", details={"sensor": sid, "model": name})
     if len(model.cam_from_world) < 2:
         raise RegistrationError(
             "the uploaded COLMAP model has fewer than 2 registered images whose names match "

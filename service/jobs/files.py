@@ -8,7 +8,9 @@ import tempfile
 from pathlib import Path, PurePosixPath
 from typing import TYPE_CHECKING
 
-from acquisition.manifest import CaptureManifest, RigCalibration
+from pydantic import ValidationError
+
+from acquisition.manifest import CaptureManifest, RigCalibration, validation_problems
 from service.jobs.errors import JobInputError
 from storage import captures as caprepo
 from storage.models import Capture
@@ -26,11 +28,17 @@ def load_capture(ctx: JobContext) -> tuple[Capture, CaptureManifest, RigCalibrat
         except caprepo.NotFound:
             raise JobInputError(f"capture {ctx.capture_id} no longer exists") from None
         _ = cap.files
-        rig = None
-        if cap.rig_id is not None:
-            rig = RigCalibration.model_validate(
-                caprepo.get_rig_version(s, cap.rig_id, cap.rig_version).calibration)
-    return cap, CaptureManifest.model_validate(cap.manifest), rig
+        calibration = (None if cap.rig_id is None else
+                       caprepo.get_rig_version(s, cap.rig_id, cap.rig_version).calibration)
+    # stored before a rule tightened (e.g. a lens model now refused): bad input, not a crash
+    try:
+        rig = None if calibration is None else RigCalibration.model_validate(calibration)
+        manifest = CaptureManifest.model_validate(cap.manifest)
+    except ValidationError as err:
+        raise JobInputError("the stored manifest or rig calibration is no longer valid: " +
+                            "; ".join(f"{p.field}: {p.reason}" for p in validation_problems(err))
+                            ) from None
+    return cap, manifest, rig
 
 
 class CaptureFiles:

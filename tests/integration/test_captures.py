@@ -187,6 +187,8 @@ def test_bad_images_are_reported_at_commit(embedded: Deployment, tmp_path: Path)
         (lambda m: m["lights"][0].update(intensity=[1, -2, 1]), "lights[0].intensity", "negative"),
         (lambda m: m["files"][0].update(path="../etc/passwd"), "files[0].path", ".."),
         (lambda m: m["files"][0].update(sha256="xyz"), "files[0].sha256", "64 lowercase"),
+        (lambda m: m["sensors"][0].update(model="OPENCV_FISHEYE", params=[40, 40, 16, 12, 0.1, 0, 0, 0]),
+         "sensors[0].model", "sensor 'cam': camera model OPENCV_FISHEYE is not supported"),
     ],
 )
 def test_bad_manifests(embedded: Deployment, tiny: tuple[Path, dict], mutate: Any, field: str,

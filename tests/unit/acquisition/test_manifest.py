@@ -5,16 +5,21 @@ import json
 from typing import Any
 
 import jsonschema
+import numpy as np
 import pytest
 
 from acquisition.manifest import (
+    CAMERA_MODELS,
+    OPENCV_DISTORTION,
     CaptureManifest,
     ManifestError,
     Problem,
+    ResolvedSensor,
     RigCalibration,
     capture_schema,
     manifest_problems,
     parse_manifest,
+    parse_rig_calibration,
     resolve,
 )
 
@@ -135,6 +140,60 @@ def test_field_validation_messages() -> None:
         ("images[0].exposure_s", "Input should be greater than 0"),
         ("files[0].sha256", "sha256 must be 64 lowercase hexadecimal digits"),
     }
+
+
+UNSUPPORTED = sorted(set(CAMERA_MODELS) - set(OPENCV_DISTORTION))
+
+
+def test_the_unsupported_lens_models_are_the_fisheyes_fov_and_thin_prism() -> None:
+    assert UNSUPPORTED == ["FOV", "OPENCV_FISHEYE", "RADIAL_FISHEYE", "SIMPLE_RADIAL_FISHEYE",
+                           "THIN_PRISM_FISHEYE"]
+    enum = capture_schema()["$defs"]["Sensor"]["properties"]["model"]["enum"]
+    assert enum == list(OPENCV_DISTORTION)
+
+
+@pytest.mark.parametrize("model", UNSUPPORTED)
+def test_a_lens_model_the_opencv_path_cannot_project_is_refused(model: str) -> None:
+    d = _base()
+    d["sensors"][0] = {"id": "fish", "model": model, "width": 64, "height": 48,
+                       "params": [50.0] * len(CAMERA_MODELS[model])}
+    for v in d["views"]:
+        v["sensor"] = "fish"
+    problems = _problems(d)
+    assert [p.field for p in problems] == ["sensors[0].model"]
+    assert problems[0].reason.startswith(
+        f"sensor 'fish': camera model {model} is not supported: registration and extraction "
+        "project with OpenCV's pinhole model")
+    assert "supported: SIMPLE_PINHOLE, PINHOLE, SIMPLE_RADIAL, RADIAL, OPENCV, FULL_OPENCV" \
+        in problems[0].reason
+    rig = {"id": "r", "version": 1, "kind": "dome", "sensors": [d["sensors"][0]]}
+    got, rig_problems = parse_rig_calibration(rig)
+    assert got is None and [p.field for p in rig_problems] == ["sensors[0].model"]
+    # nothing downstream projects it as a pinhole either
+    with pytest.raises(ValueError, match=f"sensor 'fish': camera model {model} is not"):
+        _ = ResolvedSensor("fish", model, 64, 48, np.full(len(CAMERA_MODELS[model]), 50.0)).distortion
+
+
+def test_an_unknown_lens_model_names_the_supported_ones() -> None:
+    d = _base()
+    d["sensors"][0]["model"] = "PINHOLE_2"
+    assert _problems(d) == [Problem(field="sensors[0].model", reason=(
+        "sensor 'cam': unknown camera model 'PINHOLE_2'; supported: SIMPLE_PINHOLE, PINHOLE, "
+        "SIMPLE_RADIAL, RADIAL, OPENCV, FULL_OPENCV"))]
+
+
+@pytest.mark.parametrize(("model", "params", "distortion"), [
+    ("SIMPLE_PINHOLE", [50, 32, 24], [0, 0, 0, 0]),
+    ("PINHOLE", [50, 51, 32, 24], [0, 0, 0, 0]),
+    ("SIMPLE_RADIAL", [50, 32, 24, 0.1], [0.1, 0, 0, 0]),
+    ("RADIAL", [50, 32, 24, 0.1, 0.2], [0.1, 0.2, 0, 0]),
+    ("OPENCV", [50, 51, 32, 24, 0.1, 0.2, 0.3, 0.4], [0.1, 0.2, 0.3, 0.4]),
+    ("FULL_OPENCV", [50, 51, 32, 24, *range(1, 9)], list(range(1, 9))),
+])
+def test_supported_lens_models_map_to_opencv_distortion(model: str, params: list[float],
+                                                        distortion: list[float]) -> None:
+    s = ResolvedSensor("cam", model, 64, 48, np.asarray(params, dtype=np.float64))
+    np.testing.assert_array_equal(s.distortion, distortion)
 
 
 def test_rig_kind_rules() -> None:

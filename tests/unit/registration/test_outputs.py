@@ -77,6 +77,8 @@ def _rewrite(path: Path, edit: dict[str, object], view: int | None = None) -> No
     ({"params": [511.0, 498.0, 320.0, 240.0, -0.01, 0.002, 0.0, 0.0]}, 1,
      "views of sensor 'cam' disagree"),
     ({"params": ["f"]}, 0, "cannot be read"),
+    ({"model": "FOV", "params": [500.0, 500.0, 320.0, 240.0, 0.9]}, 0,
+     "view 'a': camera model FOV is not supported"),
 ])
 def test_a_broken_cameras_file_is_refused(tmp_path: Path, edit: dict[str, object],
                                           view: int | None, match: str) -> None:
