@@ -106,7 +106,6 @@ def extract_job(ctx: JobContext) -> dict[str, Any]:
     from acquisition.extract import ExtractOptions, extract
     from acquisition.registration import RegistrationOutputs, outputs
 
-    _cap, capture, files = _resolved(ctx)
     arts = ctx.parent_artifacts(outputs.TEXELS)
     try:
         opts = ExtractOptions.from_params(ctx.params)
@@ -115,11 +114,11 @@ def extract_job(ctx: JobContext) -> dict[str, Any]:
                                   texels=ctx.tree_path(arts[outputs.TEXELS])).read()
     except ValueError as exc:
         raise JobInputError(str(exc)) from None
-    capture = registered_capture(capture, reg)
+    _cap, capture, files = _resolved(ctx)
     out = ctx.attempt_dir("extract") / SAMPLES
     try:
-        report = extract(capture, reg.texels, reg.mesh.vertices, reg.mesh.triangles, files.local,
-                         out, opts, _progress(ctx, 0.0, 0.97))
+        report = extract(registered_capture(capture, reg), reg.texels, reg.mesh.vertices,
+                         reg.mesh.triangles, files.local, out, opts, _progress(ctx, 0.0, 0.97))
     finally:
         files.cleanup()
     ctx.check()
