@@ -11,7 +11,6 @@ from __future__ import annotations
 import shutil
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -20,45 +19,18 @@ import numpy as np
 import pycolmap
 from numpy.typing import NDArray
 
-from acquisition.manifest import ResolvedCapture
+from acquisition.manifest import ResolvedCapture, camera_model_problem
 from acquisition.registration.errors import RegistrationError
 from acquisition.registration.images import FileMap, ViewImage
+from acquisition.registration.model import SparseModel
 from acquisition.registration.options import RegistrationOptions
+from acquisition.registration.similarity import centre_agreement
 from acquisition.registration.timing import Timer
 
 F64 = NDArray[np.float64]
 Progress = Callable[[float, str], None]
 
 pycolmap.logging.minloglevel = 2  # warnings and errors only: INFO lines flood job logs
-
-
-@dataclass
-class SparseModel:
-    """A sparse reconstruction as plain arrays (frame: ``sfm`` or ``rig``)."""
-
-    frame: str
-    source: str  # "sfm", "known_poses", "colmap_model"
-    cam_from_world: dict[str, F64]  # registered views only, 3×4
-    intrinsics: dict[str, tuple[str, F64]]  # sensor id → (COLMAP model, params)
-    points: F64  # (N,3)
-    point_errors: F64  # (N,) mean reprojection error of each track, px
-    track_lengths: NDArray[np.int64]  # (N,)
-    keypoints: dict[str, int] = field(default_factory=dict)
-    attempts: list[dict[str, Any]] = field(default_factory=list)
-    warnings: list[str] = field(default_factory=list)
-
-    @property
-    def mean_reprojection_error(self) -> float:
-        if not self.points.size:
-            return float("nan")
-        return float(np.average(self.point_errors, weights=self.track_lengths))
-
-    @property
-    def median_reprojection_error(self) -> float:
-        return float(np.median(self.point_errors)) if self.points.size else float("nan")
-
-    def centres(self) -> dict[str, F64]:
-        return {v: -m[:, :3].T @ m[:, 3] for v, m in self.cam_from_world.items()}
 
 
 def _image_name(view: str) -> str:
@@ -214,8 +186,6 @@ def validate(model: SparseModel, capture: ResolvedCapture, n_views: int,
     if model.points.size and model.mean_reprojection_error > opts.max_reprojection_error_px:
         problems.append(f"mean reprojection error {model.mean_reprojection_error:.2f} px "
                         f"exceeds {opts.max_reprojection_error_px} px")
-    from acquisition.registration.similarity import centre_agreement
-
     agree = centre_agreement(model, capture)
     if agree is not None and agree > opts.max_centre_error:
         problems.append(f"camera centres disagree with the manifest's poses by "
@@ -396,6 +366,12 @@ def load_colmap_model(capture: ResolvedCapture, files: FileMap, work: Path) -> S
         return names.get(name) or names.get(Path(name).stem) or names.get(Path(name).name)
 
     model = to_model(rec, "sfm", "colmap_model", view_of, _camera_sensors(capture, rec, view_of))
+    for sid, (name, _params) in model.intrinsics.items():
+        problem = camera_model_problem(name)
+        if problem is not None:
+            raise RegistrationError(
+                f"the uploaded COLMAP model's camera for sensor {sid!r}: {problem}",
+                reason="bad_input", stage="colmap_model", details={"sensor": sid, "model": name})
     if len(model.cam_from_world) < 2:
         raise RegistrationError(
             "the uploaded COLMAP model has fewer than 2 registered images whose names match "

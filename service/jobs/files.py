@@ -8,7 +8,10 @@ import tempfile
 from pathlib import Path, PurePosixPath
 from typing import TYPE_CHECKING
 
-from acquisition.manifest import CaptureManifest, RigCalibration
+from pydantic import ValidationError
+
+from acquisition.manifest import CaptureManifest, RigCalibration, validation_problems
+from service.jobs.errors import JobInputError
 from storage import captures as caprepo
 from storage.models import Capture
 
@@ -17,8 +20,6 @@ if TYPE_CHECKING:
 
 
 def load_capture(ctx: JobContext) -> tuple[Capture, CaptureManifest, RigCalibration | None]:
-    from service.jobs import JobInputError
-
     if ctx.capture_id is None:
         raise JobInputError("this job needs a capture")
     with ctx.db.session() as s:
@@ -27,11 +28,17 @@ def load_capture(ctx: JobContext) -> tuple[Capture, CaptureManifest, RigCalibrat
         except caprepo.NotFound:
             raise JobInputError(f"capture {ctx.capture_id} no longer exists") from None
         _ = cap.files
-        rig = None
-        if cap.rig_id is not None:
-            rig = RigCalibration.model_validate(
-                caprepo.get_rig_version(s, cap.rig_id, cap.rig_version).calibration)
-    return cap, CaptureManifest.model_validate(cap.manifest), rig
+        calibration = (None if cap.rig_id is None else
+                       caprepo.get_rig_version(s, cap.rig_id, cap.rig_version).calibration)
+    # stored before a rule tightened (e.g. a lens model now refused): bad input, not a crash
+    try:
+        rig = None if calibration is None else RigCalibration.model_validate(calibration)
+        manifest = CaptureManifest.model_validate(cap.manifest)
+    except ValidationError as err:
+        raise JobInputError("the stored manifest or rig calibration is no longer valid: " +
+                            "; ".join(f"{p.field}: {p.reason}" for p in validation_problems(err))
+                            ) from None
+    return cap, manifest, rig
 
 
 class CaptureFiles:
@@ -45,8 +52,6 @@ class CaptureFiles:
                                          if (ctx.data_dir / "tmp").exists() else None))
 
     def local(self, rel: str) -> Path:
-        from service.jobs import JobInputError
-
         sha = self.by_path.get(rel)
         if sha is None:
             raise JobInputError(f"file {rel!r} is not part of the capture")
