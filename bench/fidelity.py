@@ -34,25 +34,7 @@ sys.path.insert(0, str(ROOT))
 from tests.support import fidelity as F  # noqa: E402
 from tests.support.pbr import cached_pbr_capture, load_pbr_ground_truth  # noqa: E402
 
-#: Capture sizes: ``ci`` is what the fidelity tests use, ``medium`` the issue's captures.
-SIZES: dict[str, dict[str, dict[str, Any]]] = {
-    "ci": {
-        "dome": {"n_views": 12, "n_lights": 8, "image_size": 128, "spp": 16,
-                 "holdout_every": 7, "holdout_spp": 128},
-        "coaxial": {"n_views": 24, "image_size": 160, "spp": 16, "holdout_every": 6,
-                    "holdout_spp": 128},
-        "planar": {"n_views": 9, "n_lights": 8, "image_size": 96, "spp": 16,
-                   "holdout_every": 7, "holdout_spp": 128},
-    },
-    "medium": {
-        "dome": {"n_views": 24, "n_lights": 16, "image_size": 160, "spp": 32,
-                 "holdout_every": 9, "holdout_spp": 256},
-        "coaxial": {"n_views": 60, "image_size": 256, "spp": 32, "holdout_every": 8,
-                    "holdout_spp": 256},
-        "planar": {"n_views": 13, "n_lights": 16, "image_size": 128, "spp": 32,
-                   "holdout_every": 9, "holdout_spp": 256},
-    },
-}
+SIZES, FOOTPRINT = F.SIZES, F.FOOTPRINT
 REGIONS = ("matte", "glossy", "metal")
 
 
@@ -79,7 +61,7 @@ def run_rig(rig: str, size: str, fits: list[str], work: Path, sfm: bool) -> list
     print(f"[{rig}] capture {manifest.parent} ready in {time.perf_counter() - t0:.1f} s",
           flush=True)
 
-    true = F.true_geometry(gt, capture, F.auto_atlas(gt, capture))
+    true = F.true_geometry(gt, capture, F.auto_atlas(gt, capture, FOOTPRINT[size]))
     store_true = F.extract_store(true, manifest, work / f"{rig}-true.zarr")
     images = F.heldout_images(gt, store_true, true.capture, manifest)
     oracle = F.relight_errors(gt, true, images, None)
@@ -89,7 +71,7 @@ def run_rig(rig: str, size: str, fits: list[str], work: Path, sfm: bool) -> list
     levels: list[tuple[str, F.Geometry, Any, bool]] = [
         ("capacity", true, store_true, True), ("extraction", true, store_true, False)]
     t = time.perf_counter()
-    reg = F.registered_geometry(capture, manifest)
+    reg = F.registered_geometry(capture, manifest, texel_footprint=FOOTPRINT[size])
     print(f"[{rig}] registration (known poses) {time.perf_counter() - t:.1f} s, "
           f"{len(reg.texels)} texels", flush=True)
     levels.append(("chain known poses", reg, F.extract_store(reg, manifest,
@@ -99,7 +81,7 @@ def run_rig(rig: str, size: str, fits: list[str], work: Path, sfm: bool) -> list
         cap2 = F.load_capture(m2)
         try:
             t = time.perf_counter()
-            g2 = F.registered_geometry(cap2, m2)
+            g2 = F.registered_geometry(cap2, m2, texel_footprint=FOOTPRINT[size])
             print(f"[{rig}] registration (SfM) {time.perf_counter() - t:.1f} s", flush=True)
             levels.append(("chain SfM", g2, F.extract_store(g2, m2, work / f"{rig}-sfm.zarr"),
                            False))
@@ -109,7 +91,8 @@ def run_rig(rig: str, size: str, fits: list[str], work: Path, sfm: bool) -> list
         for fit in fits:
             t = time.perf_counter()
             r = F.evaluate_level(name, gt, geom, store, manifest if name != "chain SfM" else m2,
-                                 fit_fn(fit), exact=exact, off_slice=rig == "coaxial")
+                                 fit_fn(fit), exact=exact, off_slice=rig == "coaxial",
+                                 max_heldout_images=8, max_texels=1500)
             row = {"rig": rig, "fit": fit, **r.row(), "seconds": time.perf_counter() - t}
             rows.append(row)
             print(json.dumps(row), flush=True)
@@ -122,12 +105,13 @@ def _pct(x: Any) -> str:
 
 def table(rows: list[dict[str, Any]]) -> str:
     head = ("| rig | level | fit | BRDF median (matte / glossy / metal) | relight rel. RMS "
-            "median (p90) | negative | samples/texel |\n|---|---|---|---|---|---|---|")
+            "median (p90) | negative | samples/texel | surface, normal |\n"
+            "|---|---|---|---|---|---|---|---|")
     out = [head]
     for r in rows:
         if "error" in r:
             out.append(f"| {r['rig']} | {r['level']} | {r['fit']} | failed: {r['error'][:80]} "
-                       "| | | |")
+                       "| | | | |")
             continue
         reg = r.get("by_region") or {}
         parts = " / ".join(_pct(reg.get(i)) for i in range(len(REGIONS)))
@@ -137,7 +121,10 @@ def table(rows: list[dict[str, Any]]) -> str:
         rel = f"{_pct(r['relight_rel_rms'])} ({_pct(r['relight_rel_rms_p90'])})"
         neg = _pct(r.get("negative")) if "negative" in r else "—"
         spt = f"{r['samples_per_texel']:.1f}" if "samples_per_texel" in r else "—"
-        out.append(f"| {r['rig']} | {r['level']} | {r['fit']} | {brdf} | {rel} | {neg} | {spt} |")
+        geo = (f"{_pct(r['surface_median'])}, {r['normal_deg_median']:.1f}°"
+               if "surface_median" in r else "—")
+        out.append(f"| {r['rig']} | {r['level']} | {r['fit']} | {brdf} | {rel} | {neg} | {spt} "
+                   f"| {geo} |")
     return "\n".join(out)
 
 

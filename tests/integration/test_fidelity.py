@@ -23,16 +23,8 @@ from tests.support.pbr import cached_pbr_capture, load_pbr_ground_truth
 pytestmark = pytest.mark.slow
 
 #: Small captures (rendered once per machine into the PBR cache).
-CAPTURES: dict[str, dict[str, Any]] = {
-    "dome": {"n_views": 20, "n_lights": 5, "image_size": 128, "spp": 16, "holdout_every": 6,
-             "holdout_spp": 64},
-    "planar": {"n_views": 6, "n_lights": 6, "image_size": 80, "spp": 16, "holdout_every": 6,
-               "holdout_spp": 64},
-    "coaxial": {"n_views": 24, "image_size": 128, "spp": 16, "holdout_every": 5,
-                "holdout_spp": 64},
-}
-#: Texels of 2×2 pixel footprints: a quarter of the unknowns, the same samples per texel.
-FOOTPRINT = 2.0
+CAPTURES = F.SIZES["ci"]
+FOOTPRINT = F.FOOTPRINT["ci"]
 
 
 class Budget:

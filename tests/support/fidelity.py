@@ -61,6 +61,33 @@ F64 = NDArray[np.float64]
 Predict = Callable[[NDArray[np.int64], NDArray[np.floating], NDArray[np.floating]], F64]
 
 
+# ============================================================================ sizes
+
+#: Physically based captures (``tests.support.pbr``) of the budget: ``ci`` is what the
+#: fidelity tests use (seconds to render), ``medium`` the issue's captures.
+SIZES: dict[str, dict[str, dict[str, Any]]] = {
+    "ci": {
+        "dome": {"n_views": 20, "n_lights": 5, "image_size": 128, "spp": 16,
+                 "holdout_every": 6, "holdout_spp": 64},
+        "planar": {"n_views": 9, "n_lights": 6, "image_size": 112, "spp": 16,
+                   "holdout_every": 6, "holdout_spp": 64},
+        "coaxial": {"n_views": 24, "image_size": 128, "spp": 16, "holdout_every": 5,
+                    "holdout_spp": 64},
+    },
+    "medium": {
+        "dome": {"n_views": 24, "n_lights": 16, "image_size": 160, "spp": 32,
+                 "holdout_every": 9, "holdout_spp": 256},
+        "coaxial": {"n_views": 60, "image_size": 256, "spp": 32, "holdout_every": 8,
+                    "holdout_spp": 256},
+        "planar": {"n_views": 13, "n_lights": 16, "image_size": 128, "spp": 32,
+                   "holdout_every": 9, "holdout_spp": 256},
+    },
+}
+#: Texel side in pixel footprints per size: ``ci`` texels of 2×2 pixels (a quarter of the
+#: unknowns, the same samples per texel), ``medium`` the registration's default.
+FOOTPRINT = {"ci": 2.0, "medium": 1.0}
+
+
 # ============================================================================ capture + geometry
 
 
@@ -135,7 +162,8 @@ class Geometry:
 def true_geometry(gt: Any, capture: ResolvedCapture, atlas: int) -> Geometry:
     """The ground truth's mesh and UV charts rasterised at ``atlas`` × ``atlas``; exact poses."""
     texels = texel_map_from_ground_truth(gt, atlas)
-    poses = {v: np.asarray(c["cam_from_world"], dtype=np.float64) for v, c in gt.cameras.items()}
+    poses = {v: np.asarray(c["cam_from_world"], dtype=np.float64) for v, c in gt.cameras.items()
+             if v in capture.views}  # held-out coaxial views are not in the manifest
     return Geometry("true", with_cameras(capture, poses), np.asarray(gt.vertices),
                     np.asarray(gt.triangles, dtype=np.int64), np.asarray(gt.triangle_uvs),
                     texels)
@@ -150,7 +178,8 @@ def auto_atlas(gt: Any, capture: ResolvedCapture, texel_footprint: float = 1.0) 
 
     cams = {v: Camera(K=np.asarray(c["K"]), distortion=np.zeros(4),
                       cam_from_world=np.asarray(c["cam_from_world"]), width=int(c["width"]),
-                      height=int(c["height"])) for v, c in gt.cameras.items()}
+                      height=int(c["height"])) for v, c in gt.cameras.items()
+            if v in capture.views}
     poses = {v: c.cam_from_world for v, c in cams.items()}
     cap = with_cameras(capture, poses)
     shots = [(im.view, cap.light_position(im)) for im in cap.images]
@@ -489,7 +518,9 @@ class LevelResult:
         out = {"level": self.name, "brdf_median": self.brdf["median"],
                "relight_rel_rms": self.relight["rel_rms"],
                "relight_rel_rms_p90": self.relight["rel_rms_p90"],
-               "negative": self.brdf["negative"], "samples_per_texel": self.samples_per_texel}
+               "negative": self.brdf["negative"], "samples_per_texel": self.samples_per_texel,
+               "surface_median": self.fit["surface_median"],
+               "normal_deg_median": self.fit["normal_deg_median"]}
         if "by_region" in self.brdf:
             out["by_region"] = self.brdf["by_region"]
         if self.off_slice is not None:
@@ -538,6 +569,10 @@ def evaluate_level(name: str, gt: Any, geom: Geometry, store: SampleStore, manif
     if off_slice:
         off = off_slice_error(gt, tt, model.predict_brdf, pick)
     spt = float(len(train) / max(np.unique(train.texel).size, 1))
+    cos_n = np.clip(np.sum(tt.frame[:, 2] * tt.gt_frame[:, 2], axis=1), -1.0, 1.0)
     info = {"n_train": len(train), "n_texels": store.n_texels,
-            "n_iter": getattr(model, "n_iter_", None)}
+            "n_iter": getattr(model, "n_iter_", None),
+            "surface_median": float(np.median(tt.distance)) / geom.size,
+            "surface_p90": float(np.percentile(tt.distance, 90)) / geom.size,
+            "normal_deg_median": float(np.degrees(np.median(np.arccos(cos_n))))}
     return LevelResult(name, berr, rel, off, spt, info)
