@@ -13,7 +13,9 @@ with SfM where the rig allows it), the BRDF median relative error at the observe
 directions (also per region: matte / glossy / metal), the held-out relighting relative
 RMS (median and p90 over held-out images), the fraction of negative BRDF values and the
 samples per texel. ``oracle`` is the floor of the relighting path itself: the true mesh
-and BSDF relit like a material (Monte Carlo noise, interreflections, pixel filtering).
+and BSDF relit like a material (Monte Carlo noise, interreflections, pixel filtering);
+``atlas oracle`` relights the true BSDF averaged over each texel of the level's atlas: the
+best any material at that texel size can do.
 Each level's increase over the one above it is what that stage spends.
 """
 
@@ -64,10 +66,18 @@ def run_rig(rig: str, size: str, fits: list[str], work: Path, sfm: bool) -> list
     true = F.true_geometry(gt, capture, F.auto_atlas(gt, capture, FOOTPRINT[size]))
     store_true = F.extract_store(true, manifest, work / f"{rig}-true.zarr")
     images = F.heldout_images(gt, store_true, true.capture, manifest)
-    oracle = F.relight_errors(gt, true, images, None)
+    oracle = F.relight_errors(gt, true, images[:8], None)
     rows.append({"rig": rig, "level": "oracle", "fit": "true BSDF",
                  "relight_rel_rms": oracle["rel_rms"],
                  "relight_rel_rms_p90": oracle["rel_rms_p90"]})
+    tt = F.texel_truth(gt, true)
+
+    def texel_truth(texel: Any, wi: Any, wo: Any) -> Any:
+        return F.true_brdf(gt, tt, texel, wi, wo, average=True) * wi[:, 2:3].clip(0, None)
+
+    atlas = F.relight_errors(gt, true, images[:8], texel_truth)
+    rows.append({"rig": rig, "level": "atlas oracle", "fit": "true BSDF per texel",
+                 "relight_rel_rms": atlas["rel_rms"], "relight_rel_rms_p90": atlas["rel_rms_p90"]})
     levels: list[tuple[str, F.Geometry, Any, bool]] = [
         ("capacity", true, store_true, True), ("extraction", true, store_true, False)]
     t = time.perf_counter()
