@@ -46,13 +46,12 @@ from typing import Any
 import numpy as np
 import open3d as o3d
 from numpy.typing import NDArray
-from scipy.spatial import cKDTree
 
+from acquisition import relight as R
 from acquisition.extract import ExtractOptions, extract, with_cameras
 from acquisition.imageio import read_image
 from acquisition.manifest import ResolvedCapture, parse_manifest, resolve
 from acquisition.samples_store import SampleStore
-from acquisition.synthetic import pixel_rays
 from acquisition.synthetic_texels import texel_map_from_ground_truth
 from acquisition.texels import TexelMap
 from fitting.samples import Samples
@@ -86,50 +85,26 @@ class Geometry:
     triangle_uvs: F64  # (F, 3, 2) v up, the atlas the texel map rasterises
     texels: TexelMap
     report: dict[str, Any] = field(default_factory=dict)
-    _scene: Any = field(default=None, repr=False)
-    _tree: Any = field(default=None, repr=False)
+    _surface: Any = field(default=None, repr=False)
+
+    @property
+    def surface(self) -> R.Surface:
+        """The production relighting's view of this level's mesh and atlas."""
+        if self._surface is None:
+            self._surface = R.Surface(self.vertices, self.triangles, self.triangle_uvs,
+                                      self.texels)
+        return self._surface  # type: ignore[no-any-return]
 
     def scene(self) -> o3d.t.geometry.RaycastingScene:
-        if self._scene is None:
-            mesh = o3d.t.geometry.TriangleMesh()
-            mesh.vertex.positions = o3d.core.Tensor(self.vertices.astype(np.float32))
-            mesh.triangle.indices = o3d.core.Tensor(self.triangles.astype(np.uint32))
-            self._scene = o3d.t.geometry.RaycastingScene()
-            self._scene.add_triangles(mesh)
-        return self._scene
+        return self.surface.scene()
 
     def texel_taps(self, prim: NDArray[np.int64], bary: F64) -> tuple[NDArray[np.int64], F64]:
-        """Bilinear taps of the atlas at surface points (triangle, Open3D barycentrics): the
-        (N, 4) texel indices (−1 = no texel) and weights, renormalised over real texels —
-        how a renderer filters the material's texel textures."""
-        if self._tree is None:
-            h, w = self.texels.resolution
-            index = np.full((h + 2, w + 2), -1, dtype=np.int64)  # 1-texel border of −1
-            index[self.texels.ij[:, 0] + 1, self.texels.ij[:, 1] + 1] = np.arange(len(self.texels))
-            self._tree = index
-        index = self._tree
-        h, w = self.texels.resolution
-        b = np.stack([1.0 - bary[:, 0] - bary[:, 1], bary[:, 0], bary[:, 1]], axis=1)
-        uv = np.einsum("nk,nkd->nd", b, self.triangle_uvs[prim])
-        x = np.clip(uv[:, 0] * w - 0.5, -1.0, w)
-        y = np.clip((1.0 - uv[:, 1]) * h - 0.5, -1.0, h)
-        x0, y0 = np.floor(x).astype(np.int64), np.floor(y).astype(np.int64)
-        fx, fy = x - x0, y - y0
-        taps = np.stack([index[y0 + 1, x0 + 1], index[y0 + 1, x0 + 2], index[y0 + 2, x0 + 1],
-                         index[y0 + 2, x0 + 2]], axis=1)
-        wts = np.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], axis=1)
-        wts = np.where(taps >= 0, wts, 0.0)
-        tot = wts.sum(axis=1, keepdims=True)
-        lone = tot[:, 0] <= 0  # no texel among the 4: the nearest by position
-        if lone.any():
-            p = np.einsum("nk,nkd->nd", b[lone], self.vertices[self.triangles[prim[lone]]])
-            near = cKDTree(self.texels.position.astype(np.float64)).query(p, k=1)[1]
-            taps[lone, 0], wts[lone, 0], tot[lone, 0] = near, 1.0, 1.0
-        return taps, wts / tot
+        """Bilinear taps of the atlas at surface points (:meth:`acquisition.relight.Surface.texel_taps`)."""
+        return self.surface.texel_taps(prim, bary)
 
     @property
     def size(self) -> float:
-        return float(np.max(self.vertices.max(axis=0) - self.vertices.min(axis=0)))
+        return self.surface.size
 
 
 def true_geometry(gt: Any, capture: ResolvedCapture, atlas: int) -> Geometry:
@@ -300,79 +275,27 @@ def off_slice_error(gt: Any, tt: TexelTruth, predict_brdf: Predict, texels: NDAr
                       else tt.region)
 
 
-def subpixel_rays(k: F64, pose: F64, width: int, height: int, distortion: Any,
-                  supersample: int) -> list[tuple[F64, F64]]:
-    """Ray bundles through ``supersample²`` stratified points of every pixel (pixel-centre
-    rays of cameras whose principal point is shifted by the sub-pixel offset): a photo
-    integrates over its pixels, and a sharp highlight sampled at the centre alone does not."""
-    out = []
-    for i in range(supersample):
-        for j in range(supersample):
-            kk = np.array(k, dtype=np.float64)
-            kk[0, 2] += 0.5 - (j + 0.5) / supersample
-            kk[1, 2] += 0.5 - (i + 0.5) / supersample
-            out.append(pixel_rays(kk, pose, width, height, distortion))
-    return out
+subpixel_rays = R.subpixel_rays
+image_error = R.image_error
 
 
 def relight(geom: Geometry, camera: dict[str, Any], light_position: F64, intensity: F64,
             predict: Predict, exposure: float = 1.0, supersample: int = 3
             ) -> tuple[F64, NDArray[np.bool_]]:
-    """Predicted image (H, W, 3) seen by ``camera`` (``K`` COLMAP convention,
-    ``cam_from_world``, ``width``, ``height``, optional ``distortion``) under a point light
-    (the mean over ``supersample²`` rays per pixel), and the mesh's hit mask."""
-    k = np.asarray(camera["K"], dtype=np.float64)
-    pose = np.asarray(camera["cam_from_world"], dtype=np.float64)
-    w, h = int(camera["width"]), int(camera["height"])
-    dist = camera.get("distortion")
-    img = np.zeros((h, w, 3))
-    bundles = subpixel_rays(k, pose, w, h, dist, supersample)
-    for o, d in bundles:
-        img += _relight_rays(geom, o, d, light_position, intensity, predict).reshape(img.shape)
-    _, hit = _cast(geom, *pixel_rays(k, pose, w, h, dist))
-    return img * (exposure / len(bundles)), hit.reshape(h, w)
+    """Predicted image (H, W, 3) seen by ``camera`` under a point light and the mesh's hit
+    mask (:func:`acquisition.relight.relight` on the level's surface)."""
+    return R.relight(geom.surface, camera, light_position, intensity, predict, exposure,
+                     supersample)
 
 
 def _cast(geom: Geometry, o: F64, d: F64) -> tuple[Any, NDArray[np.bool_]]:
-    ans = geom.scene().cast_rays(o3d.core.Tensor(np.concatenate([o, d], 1).astype(np.float32)))
-    return ans, np.isfinite(ans["t_hit"].numpy())
+    return R.cast(geom.surface, o, d)
 
 
 def _relight_rays(geom: Geometry, o: F64, d: F64, light_position: F64, intensity: F64,
                   predict: Predict) -> F64:
     """Radiance (N, 3) along rays ``o + t d`` (d unit) of the material on ``geom``."""
-    ans, hit = _cast(geom, o, d)
-    t = ans["t_hit"].numpy().astype(np.float64)
-    p = o[hit] + d[hit] * t[hit, None]
-    prim = ans["primitive_ids"].numpy()[hit].astype(np.int64)
-    taps, wts = geom.texel_taps(prim, ans["primitive_uvs"].numpy()[hit].astype(np.float64))
-    to_l = light_position[None, :] - p
-    d2 = np.sum(to_l**2, axis=1)
-    wi_w = to_l / np.sqrt(d2)[:, None]
-    wo_w = -d[hit]
-    v0, v1, v2 = (geom.vertices[geom.triangles[prim, k]] for k in range(3))
-    face_n = np.cross(v1 - v0, v2 - v0)
-    face_n /= np.maximum(np.linalg.norm(face_n, axis=1, keepdims=True), 1e-30)
-    face_n *= np.sign(np.sum(face_n * wo_w, axis=1, keepdims=True))  # towards the camera
-    so = p + 1e-4 * geom.size * face_n
-    rays = np.concatenate([so, light_position[None, :] - so], 1).astype(np.float32)
-    lit = ~geom.scene().test_occlusions(o3d.core.Tensor(rays), tnear=0.0, tfar=1.0).numpy()
-    frames = geom.texels.frames().astype(np.float64)
-    val = np.zeros((p.shape[0], 3))
-    for k in range(taps.shape[1]):
-        use = (wts[:, k] > 0) & lit
-        if not use.any():
-            continue
-        fr = frames[taps[use, k]]
-        wi = np.einsum("nij,nj->ni", fr, wi_w[use])
-        wo = np.einsum("nij,nj->ni", fr, wo_w[use])
-        ok = (wi[:, 2] > 0) & (wo[:, 2] > 0)
-        idx = np.nonzero(use)[0][ok]
-        if idx.size:
-            val[idx] += wts[idx, k, None] * predict(taps[idx, k], wi[ok], wo[ok])
-    out = np.zeros((o.shape[0], 3))
-    out[hit] = val * (intensity[None, :] / d2[:, None])
-    return out
+    return R.relight_rays(geom.surface, o, d, light_position, intensity, predict)
 
 
 def relight_truth(gt: Any, view: str, light_position: F64, intensity: F64,
@@ -401,14 +324,6 @@ def relight_truth(gt: Any, view: str, light_position: F64, intensity: F64,
             val[ok] = f * wi[ok, 2:3]
         img[hit] += val * intensity[None, :] / d2[:, None]
     return (img / len(bundles)).reshape(h, w, 3)
-
-
-def image_error(pred: F64, photo: F64, mask: NDArray[np.bool_]) -> dict[str, float]:
-    p, y = pred[mask], photo[mask]
-    den2 = float(np.sum(y**2))
-    den1 = float(np.sum(np.abs(y)))
-    return {"rel_rms": math.sqrt(float(np.sum((p - y) ** 2)) / den2) if den2 > 0 else math.nan,
-            "rel_l1": float(np.sum(np.abs(p - y))) / den1 if den1 > 0 else math.nan}
 
 
 @dataclass(frozen=True)
