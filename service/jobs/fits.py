@@ -204,8 +204,160 @@ def _publish_irregular(ctx: JobContext, name: str, model: Any, store: SampleStor
         report["heldout"]["per_image"]["negative_fraction"] = float(
             np.mean(model.predict_brdf(held.texel, held.wi, held.wo) < 0))
     report["warnings"] = quality_warnings(report, ctx.cfg.fit_warn_rel_rms)
+    ctx.progress(0.99, "relighting held-out images", force=True)
+    relit, relit_warnings = heldout_relit(ctx, model, store)
+    if relit is not None:
+        report["heldout"]["relit"] = relit
+    report["warnings"] += relit_warnings
     arrays, meta = split_model_arrays(model.to_arrays())
     return _publish(ctx, name, arrays, meta, report)
+
+
+# ============================================================================ held-out relit
+
+#: At most this many held-out images are relit per fit (the first by manifest index).
+MAX_RELIT_IMAGES = 8
+#: Rays per pixel side when relighting in the job (2 → 4 rays per pixel).
+RELIT_SUPERSAMPLE = 2
+
+
+def _ancestor_artifacts(ctx: JobContext, names: tuple[str, ...]) -> dict[str, Any] | None:
+    """The artifacts of the nearest ancestor job (parents first, newest first among them)
+    that produced all of ``names``; None when none did."""
+    from storage import jobs as jobrepo
+
+    with ctx.db.session() as s:
+        frontier, seen = [ctx.job_id], {ctx.job_id}
+        while frontier:
+            parents = jobrepo.parents_of(s, frontier)
+            level = [p for jid in frontier for p in parents[jid] if p not in seen]
+            seen.update(level)
+            level.sort(key=lambda pid: jobrepo.get_job(s, pid).created_at, reverse=True)
+            for pid in level:
+                arts = {a.name: {"sha256": a.sha256, "size": a.size, "meta": a.meta}
+                        for a in jobrepo.artifacts_of(s, pid)}
+                if all(n in arts for n in names):
+                    return arts
+            frontier = level
+    return None
+
+
+def heldout_relit(ctx: JobContext, model: Any, store: SampleStore
+                  ) -> tuple[dict[str, Any] | None, list[str]]:
+    """The held-out images as a viewer would show the material: relit on the registered
+    mesh (:mod:`acquisition.relight`) from the registered cameras, against the photographs.
+
+    Per image the relative RMS and L1 over the pixels where the mesh is hit and the photo
+    or the prediction is non-zero, their median and p90, and an artefact
+    ``heldout/<view>_<light>.png`` (photo | prediction | error map). Never fails the fit:
+    what is missing becomes a warning."""
+    if not store.holdout_images:
+        return None, []
+    try:
+        return _heldout_relit(ctx, model, store)
+    except Exception as exc:  # a report section, not the fit: say why it is absent
+        from service.jobs import JobCancelled
+
+        if isinstance(exc, JobCancelled):
+            raise
+        return None, [f"held-out images not relit: {type(exc).__name__}: {exc}"]
+
+
+def _heldout_relit(ctx: JobContext, model: Any, store: SampleStore
+                   ) -> tuple[dict[str, Any] | None, list[str]]:
+    from types import SimpleNamespace
+
+    from acquisition import relight as R
+    from acquisition.extract import ExtractOptions, _ImageSource, group_shots
+    from acquisition.registration import read_ply
+    from acquisition.texels import TexelMap
+    from service.jobs.pipeline import CAMERAS, MESH, TEXELS, _registered, _resolved
+
+    arts = _ancestor_artifacts(ctx, (MESH, TEXELS, CAMERAS))
+    if arts is None:
+        return None, ["held-out images not relit: no registration (mesh, texel map, cameras) "
+                      "among this fit's ancestor jobs"]
+    extract_arts = _ancestor_artifacts(ctx, (SAMPLES,)) or {}
+    opts = ExtractOptions.from_params({})
+    if "report.json" in extract_arts:
+        try:
+            with open(ctx.blob_path(extract_arts["report.json"])) as f:
+                opts = ExtractOptions.from_params(json.load(f).get("options") or {})
+        except (OSError, ValueError, TypeError):
+            pass
+    mesh = read_ply(ctx.blob_path(arts[MESH]))
+    if mesh.triangle_uvs is None:
+        return None, ["held-out images not relit: the registered mesh has no atlas (UVs)"]
+    texels = TexelMap.load(ctx.tree_path(arts[TEXELS]))
+    if len(texels) != store.n_texels:
+        return None, [f"held-out images not relit: the registration's texel map has "
+                      f"{len(texels)} texels, the sample store {store.n_texels}"]
+    with open(ctx.blob_path(arts[CAMERAS])) as f:
+        cams = {c["view"]: c for c in json.load(f)["views"]
+                if c["registered"] and c["cam_from_world"] is not None}
+    surface = R.Surface(mesh.vertices, mesh.triangles, mesh.triangle_uvs, texels)
+    _cap, capture, files = _resolved(ctx)
+    warnings: list[str] = []
+    per: list[dict[str, Any]] = []
+    try:
+        capture = _registered(ctx, capture, arts)
+        shots = {s.id: s for s in group_shots(capture, opts.prefer)}
+        source = _ImageSource(capture, files.local, opts, warnings)
+        wanted = sorted(store.holdout_images)
+        missing = [i for i in wanted if i not in shots or shots[i].view not in cams]
+        if missing:
+            warnings.append(f"held-out images {missing} not relit: not in the registered "
+                            "capture")
+        todo = [shots[i] for i in wanted if i not in missing][:MAX_RELIT_IMAGES]
+        for n, shot in enumerate(todo):
+            ctx.check()
+            im = shot.images[0]
+            lpos = capture.light_position(im)
+            if lpos is None:
+                warnings.append(f"held-out image {shot.id} not relit: its light has no position")
+                continue
+            cam = cams[shot.view]
+            photo = source.read(shot).radiance.astype(np.float64)
+            w, h = int(cam["width"]), int(cam["height"])
+            if photo.shape[:2] != (h, w):
+                warnings.append(f"held-out image {shot.id} not relit: it is "
+                                f"{photo.shape[1]}×{photo.shape[0]}, its camera {w}×{h}")
+                continue
+            gain = source.vignetting(SimpleNamespace(width=w, height=h),  # type: ignore[arg-type]
+                                     capture.sensor_of(shot.view).id)
+            if gain is not None:
+                photo = np.nan_to_num(photo / gain, nan=0.0, posinf=0.0)
+            intensity = np.asarray(capture.lights[shot.light].intensity, dtype=np.float64)
+            pred, hit = R.relight(surface, cam, np.asarray(lpos, dtype=np.float64), intensity,
+                                  model.predict, supersample=RELIT_SUPERSAMPLE)
+            mask = hit & ((np.abs(photo).sum(axis=2) > 0) | (np.abs(pred).sum(axis=2) > 0))
+            err = R.image_error(pred, photo, mask)
+            name = f"heldout/{shot.view}_{shot.light}.png"
+            png = R.encode_png(R.side_by_side(photo, pred, mask))
+            ctx.put_artifact(name, png, media_type="image/png",
+                             meta={"image": shot.id, "view": shot.view, "light": shot.light})
+            per.append({"image": shot.id, "view": shot.view, "light": shot.light,
+                        "file": im.file, "pixels": int(mask.sum()), **err, "artifact": name})
+            ctx.progress(0.99, f"relit held-out image {n + 1}/{len(todo)}")
+    finally:
+        files.cleanup()
+    if not per:
+        return None, warnings or ["held-out images not relit: none could be"]
+
+    def stat(key: str, q: float) -> float | None:
+        v = np.array([e[key] for e in per], dtype=np.float64)
+        v = v[np.isfinite(v)]
+        return float(np.percentile(v, q)) if v.size else None
+
+    relit = {"images": per, "rel_rms_median": stat("rel_rms", 50),
+             "rel_rms_p90": stat("rel_rms", 90), "rel_l1_median": stat("rel_l1", 50),
+             "rel_l1_p90": stat("rel_l1", 90), "supersample": RELIT_SUPERSAMPLE,
+             "max_images": MAX_RELIT_IMAGES,
+             "method": "the material relit on the registered mesh from the registered "
+                       "cameras (bilinear texel taps, cast shadows, value·I/d²); errors over "
+                       "the pixels where the mesh is hit and the photo or prediction is "
+                       "non-zero"}
+    return relit, warnings
 
 
 def fit_tensor(ctx: JobContext, store: SampleStore, name: str, params: dict[str, Any]) -> dict[str, Any]:

@@ -115,11 +115,12 @@ def list_fits(capture_id: str, services: ServicesDep, _: ReadToken) -> list[dict
         return [render_job(j) for j in items]
 
 
-@artifacts.get("/{job_id}/artifacts/{name}", summary="Download one output of a job",
+@artifacts.get("/{job_id}/artifacts/{name:path}", summary="Download one output of a job",
                response_class=FileResponse, responses={404: {}})
 def job_artifact(job_id: str, name: str, services: ServicesDep, _: ReadToken) -> FileResponse:
     with services.db.session() as s:
         art = s.scalar(select(Artifact).where(Artifact.job_id == job_id, Artifact.name == name))
     if art is None or art.media_type == "application/x-directory":
         raise HTTPException(404, f"job {job_id} has no downloadable output {name!r}")
-    return FileResponse(services.blobs.path(art.sha256), media_type=art.media_type, filename=name)
+    return FileResponse(services.blobs.path(art.sha256), media_type=art.media_type,
+                        filename=name.rsplit("/", 1)[-1])
