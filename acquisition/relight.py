@@ -202,6 +202,28 @@ def relight(surface: Surface, camera: Mapping[str, Any], light_position: F64, in
     return img * (exposure / len(bundles)), hit.reshape(h, w)
 
 
+def reduce_camera(camera: Mapping[str, Any], factor: int) -> dict[str, Any]:
+    """The camera of an image reduced ``factor``× by block means (pixel (c, r) of the
+    result covers pixels [c·f, (c+1)·f) of the original): K's first two rows divided by
+    ``factor`` (COLMAP convention, continuous coordinates), width/height floored."""
+    out = dict(camera)
+    if factor > 1:
+        k = np.array(camera["K"], dtype=np.float64)
+        k[:2] /= factor
+        out.update(K=k.tolist(), width=int(camera["width"]) // factor,
+                   height=int(camera["height"]) // factor)
+    return out
+
+
+def reduce_image(image: F64, factor: int) -> F64:
+    """Block means of ``factor`` × ``factor`` pixels (the rest cropped), as :func:`reduce_camera`."""
+    if factor <= 1:
+        return image
+    h, w = image.shape[0] // factor, image.shape[1] // factor
+    x = np.asarray(image, dtype=np.float64)[:h * factor, :w * factor]
+    return x.reshape(h, factor, w, factor, *x.shape[2:]).mean(axis=(1, 3))  # type: ignore[no-any-return]
+
+
 def image_error(pred: F64, photo: F64, mask: NDArray[np.bool_]) -> dict[str, float]:
     """Relative RMS ``sqrt(Σ(p − y)² / Σ y²)`` and relative L1 over the ``mask`` pixels."""
     p = np.asarray(pred, dtype=np.float64)[mask]

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import io
 import json
+import math
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -219,6 +220,8 @@ def _publish_irregular(ctx: JobContext, name: str, model: Any, store: SampleStor
 MAX_RELIT_IMAGES = 8
 #: Rays per pixel side when relighting in the job (2 → 4 rays per pixel).
 RELIT_SUPERSAMPLE = 2
+#: Photos larger than this are relit at an integer reduction (block means) below it.
+MAX_RELIT_PIXELS = 1_000_000
 
 
 def _ancestor_artifacts(ctx: JobContext, names: tuple[str, ...]) -> dict[str, Any] | None:
@@ -327,6 +330,8 @@ def _heldout_relit(ctx: JobContext, model: Any, store: SampleStore
                                      capture.sensor_of(shot.view).id)
             if gain is not None:
                 photo = np.nan_to_num(photo / gain, nan=0.0, posinf=0.0)
+            factor = max(1, math.ceil(math.sqrt(w * h / MAX_RELIT_PIXELS)))
+            cam, photo = R.reduce_camera(cam, factor), R.reduce_image(photo, factor)
             intensity = np.asarray(capture.lights[shot.light].intensity, dtype=np.float64)
             pred, hit = R.relight(surface, cam, np.asarray(lpos, dtype=np.float64), intensity,
                                   model.predict, supersample=RELIT_SUPERSAMPLE)
@@ -337,7 +342,8 @@ def _heldout_relit(ctx: JobContext, model: Any, store: SampleStore
             ctx.put_artifact(name, png, media_type="image/png",
                              meta={"image": shot.id, "view": shot.view, "light": shot.light})
             per.append({"image": shot.id, "view": shot.view, "light": shot.light,
-                        "file": im.file, "pixels": int(mask.sum()), **err, "artifact": name})
+                        "file": im.file, "pixels": int(mask.sum()), "reduction": factor,
+                        **err, "artifact": name})
             ctx.progress(0.99, f"relit held-out image {n + 1}/{len(todo)}")
     finally:
         files.cleanup()

@@ -119,3 +119,18 @@ def test_side_by_side_picture() -> None:
     assert png.startswith(b"\x89PNG") and png == R.encode_png(pic)
     back = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)[..., ::-1]
     assert np.array_equal(back, pic)
+
+
+def test_reduced_camera_sees_the_block_means(planar: tuple[Any, R.Surface, Any]) -> None:
+    # a photo too large for the job is relit at an integer reduction: the reduced camera's
+    # image at 2×2 rays per pixel is the block mean of the full one at pixel centres
+    gt, surf, (root, predict) = planar
+    view, cam = next(iter(gt.cameras.items()))
+    lid, light = next(iter(gt.lights.items()))
+    args = (np.asarray(light["position"]), np.asarray(light["intensity"]), predict)
+    full, _ = R.relight(surf, cam, *args, supersample=1, filter="nearest")  # the centres
+    small, hit = R.relight(surf, R.reduce_camera(cam, 2), *args, supersample=2,
+                           filter="nearest")
+    assert small.shape == (32, 32, 3) and R.reduce_image(full, 2).shape == small.shape
+    assert np.allclose(R.reduce_image(full, 2), small, rtol=1e-5, atol=1e-7)
+    assert R.reduce_image(full, 1) is full
