@@ -220,8 +220,9 @@ def _publish_irregular(ctx: JobContext, name: str, model: Any, store: SampleStor
 MAX_RELIT_IMAGES = 8
 #: Rays per pixel side when relighting in the job (2 → 4 rays per pixel).
 RELIT_SUPERSAMPLE = 2
-#: Photos larger than this are relit at an integer reduction (block means) below it.
-MAX_RELIT_PIXELS = 1_000_000
+#: Photos larger than this are relit at an integer reduction (block means) below it: on
+#: 2 shared cores a 1 MP image at 2×2 rays per pixel took 16 s (8 s of it ray casting).
+MAX_RELIT_PIXELS = 500_000
 
 
 def _ancestor_artifacts(ctx: JobContext, names: tuple[str, ...]) -> dict[str, Any] | None:
@@ -302,6 +303,7 @@ def _heldout_relit(ctx: JobContext, model: Any, store: SampleStore
     _cap, capture, files = _resolved(ctx)
     warnings: list[str] = []
     per: list[dict[str, Any]] = []
+    t0 = time.perf_counter()
     try:
         capture = _registered(ctx, capture, arts)
         shots = {s.id: s for s in group_shots(capture, opts.prefer)}
@@ -358,7 +360,7 @@ def _heldout_relit(ctx: JobContext, model: Any, store: SampleStore
     relit = {"images": per, "rel_rms_median": stat("rel_rms", 50),
              "rel_rms_p90": stat("rel_rms", 90), "rel_l1_median": stat("rel_l1", 50),
              "rel_l1_p90": stat("rel_l1", 90), "supersample": RELIT_SUPERSAMPLE,
-             "max_images": MAX_RELIT_IMAGES,
+             "max_images": MAX_RELIT_IMAGES, "seconds": time.perf_counter() - t0,
              "method": "the material relit on the registered mesh from the registered "
                        "cameras (bilinear texel taps, cast shadows, value·I/d²); errors over "
                        "the pixels where the mesh is hit and the photo or prediction is "

@@ -45,7 +45,8 @@ def test_microfacet_fit_reports_relit_heldout_images(embedded: Deployment,
         for e in relit["images"]:
             ratio = e["rel_rms"] / by_image[e["image"]]["rel_rms"]
             assert 0.8 < ratio < 1.25, (e, by_image[e["image"]])
-        assert relit["rel_rms_p90"] >= relit["rel_rms_median"]
+        assert relit["rel_rms_p90"] >= relit["rel_rms_median"] and relit["seconds"] > 0
+        assert relit["supersample"] == 2 and all(e["reduction"] == 1 for e in relit["images"])
         assert not any("not relit" in w for w in report["warnings"]), report["warnings"]
         # the record keeps the summary too
         mat = c.get(f"/v1/materials/{fit['id']}").json()
