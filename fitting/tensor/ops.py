@@ -152,9 +152,26 @@ def _fix_signs(U: Array) -> Array:
 
 
 def kmeans(
-    Y: NDArray[np.floating], k: int, rng: np.random.Generator, n_iter: int = 50
+    Y: NDArray[np.floating], k: int, rng: np.random.Generator, n_iter: int = 50,
+    n_init: int = 4,
 ) -> NDArray[np.int64]:
-    """Lloyd's k-means with k-means++ seeding on the rows of ``Y``; returns labels."""
+    """Lloyd's k-means with k-means++ seeding on the rows of ``Y``; returns the labels of
+    the best of ``n_init`` seedings (lowest within-cluster sum of squares). One seeding
+    lands in a local minimum often enough on small sets that the clusters CTA needs are
+    missed (it did on the tests' tensors after a numpy/scipy upgrade)."""
+    best: NDArray[np.int64] | None = None
+    best_cost = np.inf
+    for _ in range(max(1, n_init)):
+        labels, cost = _kmeans_once(Y, k, rng, n_iter)
+        if cost < best_cost:
+            best, best_cost = labels, cost
+    assert best is not None
+    return best
+
+
+def _kmeans_once(
+    Y: NDArray[np.floating], k: int, rng: np.random.Generator, n_iter: int
+) -> tuple[NDArray[np.int64], float]:
     n = Y.shape[0]
     k = min(k, n)
     sq = np.einsum("ij,ij->i", Y, Y)
@@ -182,7 +199,8 @@ def kmeans(
                 worst = int(D[np.arange(n), labels].argmax())
                 C[c] = Y[worst]
                 labels[worst] = c
-    return labels
+    D = sq[:, None] - 2 * Y @ C.T + np.einsum("ij,ij->i", C, C)[None, :]
+    return labels, float(np.clip(D[np.arange(n), labels], 0, None).sum())
 
 
 def normalize_indices(indices: object, shape: tuple[int, ...]) -> tuple[NDArray[np.intp], ...]:

@@ -55,7 +55,8 @@ def test_std_with_k_equal_dictionary_size_is_the_unconstrained_factorisation(
     s = np.linalg.svd(Y, compute_uv=False)
     best = float(np.sum(s[n:] ** 2)) / Y.size / float(np.mean(Y**2))
     got = ser(model.decompress(), X)
-    assert best <= got <= best * (1 + rel)
+    # the SVD's optimum is a floor up to round-off (the two sums differ in the last bits)
+    assert best * (1 - 1e-9) <= got <= best * (1 + rel)
 
 
 def test_sparse_codes_have_k_atoms_and_count_as_value_plus_index() -> None:
