@@ -540,7 +540,10 @@ class Microfacet:
     Parameters
     ----------
     roughness_grid : values of the log grid of roughness ``r`` (α = r²).
-    roughness_range : ``(r_min, r_max)`` of the grid; the refinement stays inside.
+    roughness_range : ``(r_min, r_max)`` of the grid; the refinement stays inside. A
+        capture's views and lights lie 10–20° apart, so a lobe sharper than r ≈ 0.1
+        (α = 0.01) is not identifiable: at r_min = 0.03 matte texels of the Mitsuba coaxial
+        capture fitted noise spikes (capacity BRDF error 9 % on matte, 3 % at 0.1).
     refine : refine α per texel after the grid (safeguarded parabolic search in ln α).
     min_samples : effective samples a texel needs to count as well determined
         (to inform the prior of others).
@@ -565,7 +568,7 @@ class Microfacet:
         self,
         *,
         roughness_grid: int = 24,
-        roughness_range: tuple[float, float] = (0.03, 1.0),
+        roughness_range: tuple[float, float] = (0.1, 1.0),
         refine: bool = True,
         min_samples: int = 6,
         prior_weight: float = 1.0,
