@@ -79,14 +79,16 @@ def tone_map(lum: NDArray[np.float32], hdr: bool) -> NDArray[np.uint8]:
 
 
 def background_noise(lum: NDArray[np.float32], ref: float) -> float:
-    """Noise level of a dark background from the image's border (a frame 2 % wide): its
-    99th percentile; 0 when the border is not dark (the object touches the frame)."""
+    """Noise level of a dark background from the image's border (a frame 2 % wide): the
+    99th percentile of its dark pixels (below 5 % of ``ref``), so an object that reaches
+    into the frame does not count as noise; 0 when under a quarter of the frame is dark."""
     b = max(2, round(0.02 * min(lum.shape)))
     frame = np.concatenate([lum[:b].ravel(), lum[-b:].ravel(), lum[:, :b].ravel(),
                             lum[:, -b:].ravel()])
-    if frame.size == 0 or float(np.median(frame)) > 0.05 * ref:
+    dark = frame[frame <= 0.05 * ref]
+    if frame.size == 0 or dark.size < 0.25 * frame.size:
         return 0.0
-    return float(np.percentile(frame, 99.0))
+    return float(np.percentile(dark, 99.0))
 
 
 def threshold_mask(lum: NDArray[np.float32], threshold: float) -> Mask:

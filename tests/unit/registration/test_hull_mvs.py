@@ -41,6 +41,24 @@ def test_mask_keeps_a_dim_rim_and_drops_background_noise() -> None:
     assert not threshold_mask(lum, 0.02)[obj & ~_disc(n, 40)].any()
 
 
+def test_an_object_reaching_into_the_frame_is_not_background_noise() -> None:
+    """A planar swatch seen obliquely fills part of the image border: the noise floor comes
+    from the border's dark pixels only (it once took the object's own pixels there as noise,
+    and the whole swatch fell under a floor of twice its brightness)."""
+    rng = np.random.default_rng(1)
+    n = 112
+    lum = np.abs(rng.normal(0.0, 0.01, (n, n))).astype(np.float32)
+    obj = np.zeros((n, n), dtype=bool)
+    obj[10:, 30:] = True  # reaches the bottom and right borders (40 % of the frame)
+    lum[obj] = rng.uniform(0.3, 2.0, obj.sum())
+    inner = (slice(1, -1), slice(1, -1))  # the closing drops the outermost pixel ring
+    assert np.array_equal(threshold_mask(lum, 0.002)[inner], obj[inner])
+    # a frame that is mostly object: no floor at all, the relative threshold decides
+    full = np.full((n, n), 1.0, dtype=np.float32)
+    full[40:60, 40:60] = 5.0
+    assert threshold_mask(full, 0.002)[inner].all()
+
+
 @pytest.fixture(scope="module")
 def dome(known_dome: Path) -> tuple[GroundTruth, dict[str, geo.Camera], dict[str, ViewImage]]:
     gt = load_ground_truth(known_dome)
