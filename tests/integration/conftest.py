@@ -18,7 +18,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -37,6 +37,19 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
+
+
+def stop_process_groups(procs: Iterable[subprocess.Popen[Any]], grace_s: float = 20.0) -> None:
+    """SIGTERM every process group still running, then SIGKILL whatever outlives ``grace_s``."""
+    procs = list(procs)
+    for p in procs:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGTERM)
+    for p in procs:
+        try:
+            p.wait(grace_s)
+        except subprocess.TimeoutExpired:
+            os.killpg(p.pid, signal.SIGKILL)
 
 
 def wait_for(pred: Callable[[], Any], timeout: float = 60.0, interval: float = 0.1,
@@ -193,14 +206,7 @@ def scaled(tmp_path_factory: pytest.TempPathFactory, pg: PgDatabases) -> Iterato
     wait_for(lambda: len(dep.worker_pids()) == 2, 60, what="two dask workers")
     yield dep
     dep.stop()
-    for p in procs.values():
-        if p.poll() is None:
-            os.killpg(p.pid, signal.SIGTERM)
-    for p in procs.values():
-        try:
-            p.wait(20)
-        except subprocess.TimeoutExpired:
-            os.killpg(p.pid, signal.SIGKILL)
+    stop_process_groups(procs.values())
 
 
 def sse_events(client: httpx.Client, url: str, stop: Callable[[str, Any], bool],

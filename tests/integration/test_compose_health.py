@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from tests.integration.conftest import Deployment, free_port, wait_for
+from tests.integration.conftest import Deployment, free_port, stop_process_groups, wait_for
 
 ROOT = Path(__file__).resolve().parents[2]
 SERVICES = yaml.safe_load((ROOT / "docker" / "compose.yaml").read_text())["services"]
@@ -65,14 +65,7 @@ def dask_cluster(tmp_path: Path) -> Iterator[dict[str, object]]:
     spawn("scheduler", [])
     spawn("worker1", ["--host", "127.0.0.1", "--local-directory", str(tmp_path / "dask")])
     yield {"ports": ports, "procs": procs, "logs": tmp_path}
-    for p in procs.values():
-        if p.poll() is None:
-            os.killpg(p.pid, signal.SIGTERM)
-    for p in procs.values():
-        try:
-            p.wait(20)
-        except subprocess.TimeoutExpired:
-            os.killpg(p.pid, signal.SIGKILL)
+    stop_process_groups(procs.values())
 
 
 def test_dask_healthchecks_follow_the_processes(dask_cluster: dict[str, object]) -> None:

@@ -85,7 +85,7 @@ from acquisition.manifest import (
 )
 
 F64 = NDArray[np.float64]
-RigKind = Literal["dome", "coaxial", "planar"]
+RigKind = syn.RigKind
 
 VARIANT = "scalar_rgb"
 REPO_ROOT = Path(__file__).resolve().parents[2]
