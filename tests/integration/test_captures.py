@@ -423,7 +423,7 @@ def test_commit_options_are_checked(embedded: Deployment, tiny: tuple[Path, dict
         for body, named in [
             ({"stages": []}, ["stages"]),
             ({"stages": ["register"]}, ["stages", "prefix of"]),
-            ({"stages": ["validate", "fit"]}, ["stages", "fit"]),
+            ({"stages": ["validate", "fit"]}, ["stages[1]", "'validate', 'register' or 'extract'"]),
             ({"stages": ["validate"], "fits": [{"model": "ssf"}]}, ["fits", "extract stage"]),
             ({"register": {"atlas_size": 512}}, ["register", "atlas_size"]),          # misspelt
             ({"extract": {"holdout": 0.2}}, ["extract", "holdout"]),
@@ -463,7 +463,7 @@ def test_commit_schema_is_the_jobs_options(embedded: Deployment) -> None:
     reg, ext = schemas["RegistrationOptions"], schemas["ExtractOptions"]
     assert reg["additionalProperties"] is False and ext["additionalProperties"] is False
     assert reg["properties"]["atlas_resolution"] | {"description": ""} == {
-        "type": "integer", "minimum": 16, "maximum": 16384, "default": 1024,
+        "type": "integer", "minimum": 0, "maximum": 16384, "default": 0,  # 0: automatic
         "title": "Atlas Resolution", "description": ""}
     assert reg["properties"]["geometry"]["enum"] == ["auto", "scan", "hull", "poisson", "plane"]
     assert ext["properties"]["saturation"]["exclusiveMinimum"] == 0
