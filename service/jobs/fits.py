@@ -274,39 +274,40 @@ def _heldout_relit(ctx: JobContext, model: Any, store: SampleStore
 
     from acquisition import relight as R
     from acquisition.extract import ExtractOptions, _ImageSource, group_shots
-    from acquisition.registration import read_ply
-    from acquisition.texels import TexelMap
-    from service.jobs.pipeline import CAMERAS, MESH, TEXELS, _registered, _resolved
+    from acquisition.registration import RegistrationOutputs, outputs
+    from service.jobs.pipeline import _resolved, registered_capture
 
-    arts = _ancestor_artifacts(ctx, (MESH, TEXELS, CAMERAS))
+    arts = _ancestor_artifacts(ctx, (outputs.MESH, outputs.TEXELS, outputs.CAMERAS))
     if arts is None:
         return None, ["held-out images not relit: no registration (mesh, texel map, cameras) "
                       "among this fit's ancestor jobs"]
     extract_arts = _ancestor_artifacts(ctx, (SAMPLES,)) or {}
     opts = ExtractOptions.from_params({})
-    if "report.json" in extract_arts:
+    if REPORT in extract_arts:
         try:
-            with open(ctx.blob_path(extract_arts["report.json"])) as f:
+            with open(ctx.blob_path(extract_arts[REPORT])) as f:
                 opts = ExtractOptions.from_params(json.load(f).get("options") or {})
         except (OSError, ValueError, TypeError):
             pass
-    mesh = read_ply(ctx.blob_path(arts[MESH]))
+    reg = RegistrationOutputs(mesh=ctx.blob_path(arts[outputs.MESH]),
+                              cameras=ctx.blob_path(arts[outputs.CAMERAS]),
+                              texels=ctx.tree_path(arts[outputs.TEXELS])).read()
+    mesh, texels = reg.mesh, reg.texels
     if mesh.triangle_uvs is None:
         return None, ["held-out images not relit: the registered mesh has no atlas (UVs)"]
-    texels = TexelMap.load(ctx.tree_path(arts[TEXELS]))
     if len(texels) != store.n_texels:
         return None, [f"held-out images not relit: the registration's texel map has "
                       f"{len(texels)} texels, the sample store {store.n_texels}"]
-    with open(ctx.blob_path(arts[CAMERAS])) as f:
-        cams = {c["view"]: c for c in json.load(f)["views"]
-                if c["registered"] and c["cam_from_world"] is not None}
+    cams = {v: {"K": c.K, "cam_from_world": c.cam_from_world, "width": c.width,
+                "height": c.height, "distortion": c.distortion}
+            for v, c in reg.cameras.items() if c.registered and c.cam_from_world is not None}
     surface = R.Surface(mesh.vertices, mesh.triangles, mesh.triangle_uvs, texels)
     _cap, capture, files = _resolved(ctx)
     warnings: list[str] = []
     per: list[dict[str, Any]] = []
     t0 = time.perf_counter()
     try:
-        capture = _registered(ctx, capture, arts)
+        capture = registered_capture(capture, reg)
         shots = {s.id: s for s in group_shots(capture, opts.prefer)}
         source = _ImageSource(capture, files.local, opts, warnings)
         wanted = sorted(store.holdout_images)

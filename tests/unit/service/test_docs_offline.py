@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import concurrent.futures
 import re
 from pathlib import Path
 
@@ -24,7 +25,10 @@ def fetch_all(data_dir: Path, paths: list[str]) -> dict[str, httpx.Response]:
                                      base_url="http://matacq.test") as c:
             return {p: await c.get(p) for p in paths}
 
-    return asyncio.run(run())
+    # a thread of its own: an earlier test (Playwright's sync API) can leave an event loop
+    # running in this one, and asyncio.run() refuses to start inside it
+    with concurrent.futures.ThreadPoolExecutor(1) as pool:
+        return pool.submit(asyncio.run, run()).result()
 
 
 def referenced_urls(html: str) -> list[str]:
