@@ -10,15 +10,24 @@ from typing import Annotated
 import typer
 
 from service import __version__
+from service import cli_remote as remote
 from service.settings import load_settings
 
 app = typer.Typer(no_args_is_help=True, add_completion=False, help="matacq: captures in, materials out.")
-db_app = typer.Typer(no_args_is_help=True, help="Database schema.")
-jobs_app = typer.Typer(no_args_is_help=True, help="Inspect and steer jobs.")
-tokens_app = typer.Typer(no_args_is_help=True, help="API tokens.")
+db_app = typer.Typer(no_args_is_help=True, help="Database schema (this machine's database).")
+tokens_app = typer.Typer(no_args_is_help=True, help="API tokens (this machine's database).")
+local_app = typer.Typer(no_args_is_help=True, help="Operator verbs on this machine's database "
+                        "(MATACQ_DATA_DIR / MATACQ_DATABASE_URL), no server needed.")
+local_jobs_app = typer.Typer(no_args_is_help=True, help="Inspect and steer jobs in the database.")
 app.add_typer(db_app, name="db")
-app.add_typer(jobs_app, name="jobs")
 app.add_typer(tokens_app, name="tokens")
+app.add_typer(local_app, name="local")
+local_app.add_typer(local_jobs_app, name="jobs")
+app.add_typer(remote.capture_app, name="capture")
+app.add_typer(remote.jobs_app, name="jobs")
+app.add_typer(remote.materials_app, name="materials")
+app.command("fit")(remote.fit)
+app.command("demo")(remote.demo)
 
 
 def _db():  # type: ignore[no-untyped-def]
@@ -79,7 +88,7 @@ def _job_dict(job) -> dict:  # type: ignore[no-untyped-def]
     return render_job(job)
 
 
-@jobs_app.command("list")
+@local_jobs_app.command("list")
 def jobs_list(
     state: Annotated[str | None, typer.Option()] = None,
     kind: Annotated[str | None, typer.Option()] = None,
@@ -103,7 +112,7 @@ def jobs_list(
     typer.echo(f"{len(rows)} of {total} job(s)")
 
 
-@jobs_app.command("show")
+@local_jobs_app.command("show")
 def jobs_show(job_id: str) -> None:
     """Show one job as JSON."""
     from storage import jobs as jobrepo
@@ -117,7 +126,7 @@ def jobs_show(job_id: str) -> None:
             raise typer.Exit(1) from None
 
 
-@jobs_app.command("cancel")
+@local_jobs_app.command("cancel")
 def jobs_cancel(job_id: str) -> None:
     """Cancel a queued job, or ask a running one to stop."""
     from storage import jobs as jobrepo
@@ -131,7 +140,7 @@ def jobs_cancel(job_id: str) -> None:
     typer.echo(f"{job.id} {job.state} ({job.message})")
 
 
-@jobs_app.command("retry")
+@local_jobs_app.command("retry")
 def jobs_retry(job_id: str) -> None:
     """Requeue a failed or cancelled job."""
     from storage import jobs as jobrepo

@@ -41,12 +41,12 @@ def test_version_db_tokens_and_jobs(tmp_path: Path) -> None:
     db = Database(sqlite_url(tmp_path))
     with db.session() as s:
         jid = jobrepo.create_job(s, "validate").id
-    out = json.loads(matacq(tmp_path, "jobs", "list", "--json").stdout)
+    out = json.loads(matacq(tmp_path, "local", "jobs", "list", "--json").stdout)
     assert [j["id"] for j in out["items"]] == [jid]
-    assert json.loads(matacq(tmp_path, "jobs", "show", jid).stdout)["state"] == "queued"
-    assert "cancelled" in matacq(tmp_path, "jobs", "cancel", jid).stdout
-    assert "queued" in matacq(tmp_path, "jobs", "retry", jid).stdout
-    missing = matacq(tmp_path, "jobs", "show", "nope", check=False)
+    assert json.loads(matacq(tmp_path, "local", "jobs", "show", jid).stdout)["state"] == "queued"
+    assert "cancelled" in matacq(tmp_path, "local", "jobs", "cancel", jid).stdout
+    assert "queued" in matacq(tmp_path, "local", "jobs", "retry", jid).stdout
+    missing = matacq(tmp_path, "local", "jobs", "show", "nope", check=False)
     assert missing.returncode == 1 and "no job nope" in missing.stderr
 
 
