@@ -25,6 +25,13 @@ def sleep_job(ctx: JobContext) -> dict[str, Any]:
     return {"steps": steps, "attempt": ctx.attempt, "worker": ctx.worker}
 
 
+@job_kind("test.report")
+def report_job(ctx: JobContext) -> dict[str, Any]:
+    """Publishes ``params["result"]`` as its result (what a fit reports), for the dashboard."""
+    ctx.progress(0.5, "reporting", force=True)
+    return dict(ctx.params.get("result") or {})
+
+
 @job_kind("test.record")
 def record_job(ctx: JobContext) -> dict[str, Any]:
     """Appends one line per execution to a log, then publishes an artifact."""
