@@ -1,7 +1,12 @@
-"""Bearer-token authentication. Every route declares the scope it needs."""
+"""Bearer-token authentication. Every route declares the scope it needs.
+
+Checking a token only reads the database; its ``last_used_at`` is recorded afterwards,
+best-effort and at most once a minute (``storage.tokens.touch``), so a full or read-only
+data dir never fails a read request."""
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Callable
 from typing import Annotated
 
@@ -11,6 +16,8 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from service.deps import ServicesDep
 from storage import tokens as tokrepo
 from storage.models import Token
+
+log = logging.getLogger("matacq")
 
 bearer = HTTPBearer(auto_error=False, description="An API token: `Authorization: Bearer mtq_…`")
 
@@ -43,10 +50,21 @@ def require(scope: str) -> Callable[..., Token]:
                 f"this endpoint needs the '{scope}' scope; the token has {tok.scopes}",
             )
         request.state.token = tok
+        _touch(services, tok.id)
         return tok
 
     dep.__name__ = f"require_{scope}"
     return dep
+
+
+def _touch(services: ServicesDep, token_id: str) -> None:
+    """Record the token's use; a failed write (full disk, read-only database) is logged,
+    never the request's failure."""
+    try:
+        with services.db.session() as s:
+            tokrepo.touch(s, token_id)
+    except Exception as exc:
+        log.warning("could not record the use of token %s: %s", token_id, exc)
 
 
 ReadToken = Annotated[Token, Depends(require("read"))]

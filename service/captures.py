@@ -10,6 +10,7 @@ from __future__ import annotations
 import contextlib
 import fcntl
 import hashlib
+import logging
 import os
 import shutil
 import threading
@@ -34,6 +35,8 @@ from service.services import Services
 from storage import captures as caprepo
 from storage import jobs as jobrepo
 from storage.models import Capture, CaptureFile
+
+log = logging.getLogger("matacq")
 
 
 def load_rig(services: Services, manifest: CaptureManifest) -> RigCalibration | None:
@@ -97,7 +100,8 @@ def create_capture(services: Services, body: bytes) -> Capture:
         cap_id = cap.id
     # content already stored (another capture uploaded the same bytes) needs no upload;
     # one look at the blob store per distinct digest, rows loaded only where one exists
-    stored = {d for d in {f["sha256"] for f in files} if services.blobs.exists(d)}
+    # (touched: the garbage collector's grace period then covers the new reference)
+    stored = {d for d in {f["sha256"] for f in files} if services.blobs.touch(d)}
     if stored:
         checks = image_checks(manifest, rig)
         with services.db.session() as s:
@@ -328,10 +332,46 @@ def submit_fit(services: Services, capture_id: str, extract_id: str, model: str,
 
 
 def delete(services: Services, capture_id: str) -> int:
-    """Delete a capture and the blobs no other capture (or job output) uses."""
+    """Delete a capture, its jobs' outputs, and the blobs nothing else uses; returns how
+    many blobs were removed.
+
+    On a full disk the database may have no room for the deletion's journal: then the
+    capture's files are freed first (read-only queries decide which) and the deletion is
+    tried again. Should that fail too, the capture stays (with its blobs gone) and the
+    DELETE can be repeated."""
+    from service.errors import storage_problem
+
+    try:
+        return _delete(services, capture_id)
+    except Exception as exc:
+        problem = storage_problem(exc)
+        if problem is None or problem[0] != 507:
+            raise
+        freed = _free_files_first(services, capture_id)
+        log.warning("deleting capture %s on a full disk: freed %d blob(s) first", capture_id, freed)
+        return freed + _delete(services, capture_id)
+
+
+def _delete(services: Services, capture_id: str) -> int:
     with services.db.session() as s:
-        digests = caprepo.delete_capture(s, capture_id)
+        gone = caprepo.delete_capture(s, capture_id)
+        keep = caprepo.blobs_used_elsewhere(s, capture_id, gone.digests)
+    removed = sum(services.blobs.delete(d) for d in gone.digests - keep)
+    shutil.rmtree(services.settings.upload_dir / capture_id, ignore_errors=True)
+    try:  # the jobs' folders; the capture is gone whatever happens here
+        services.collect_garbage(job_ids=gone.job_ids)
+    except Exception:
+        log.exception("collecting the folders of capture %s's jobs failed", capture_id)
+    return removed
+
+
+def _free_files_first(services: Services, capture_id: str) -> int:
+    """Remove the capture's blobs that nothing else uses and its part files, without
+    writing to the database."""
+    with services.db.session() as s:
+        caprepo.get_capture(s, capture_id)
+        digests = caprepo.capture_digests(s, capture_id)
         keep = caprepo.blobs_used_elsewhere(s, capture_id, digests)
-    removed = sum(services.blobs.delete(d) for d in set(digests) - keep)
+    removed = sum(services.blobs.delete(d) for d in digests - keep)
     shutil.rmtree(services.settings.upload_dir / capture_id, ignore_errors=True)
     return removed

@@ -4,10 +4,17 @@
 routes and methods), the project's :class:`ProblemError` and records that vanished while a
 request used them (a capture deleted during an upload) answer in that shape, and renders
 it so that any text can be encoded.
+
+A write that the storage refuses answers in the same shape, from one place
+(:func:`storage_problem`): no space left (``ENOSPC``, ``EDQUOT``, SQLite's "database or
+disk is full") is 507 Insufficient Storage, a read-only or forbidden data dir
+(``EROFS``, ``EACCES``, ``EPERM``, SQLite's "attempt to write a readonly database") is
+503; the detail names the cause, and reads keep working meanwhile.
 """
 
 from __future__ import annotations
 
+import errno
 import json
 import logging
 from collections.abc import Sequence
@@ -79,6 +86,48 @@ def validation_problems(exc: RequestValidationError) -> list[dict[str, Any]]:
     return out
 
 
+#: errno → (status, what the answer says the cause is)
+_STORAGE_ERRNO = {
+    errno.ENOSPC: (507, "no space left on the data file system"),
+    errno.EDQUOT: (507, "disk quota of the data file system exceeded"),
+    errno.EROFS: (503, "the data file system is read-only"),
+    errno.EACCES: (503, "permission denied on the data file system"),
+    errno.EPERM: (503, "operation not permitted on the data file system"),
+}
+#: SQLite's messages for the same causes (sqlite3.OperationalError carries no errno)
+_STORAGE_SQLITE = {
+    "database or disk is full": (507, "no space left on the data file system (the database is full)"),
+    "attempt to write a readonly database": (503, "the database is read-only"),
+}
+
+
+def storage_problem(exc: BaseException) -> tuple[int, str] | None:
+    """(status, detail) when ``exc`` (or what it wraps) is the storage refusing a write:
+    507 for no space, 503 for read-only or forbidden; None for any other error."""
+    seen: set[int] = set()
+    cur: BaseException | None = exc
+    while cur is not None and id(cur) not in seen:
+        seen.add(id(cur))
+        if isinstance(cur, OSError) and cur.errno in _STORAGE_ERRNO:
+            status, cause = _STORAGE_ERRNO[cur.errno]
+            where = f" ({cur.filename})" if cur.filename else ""
+            return status, f"storage unavailable: {cause}{where}; reads keep working"
+        text = str(cur).lower()
+        for msg, (status, cause) in _STORAGE_SQLITE.items():
+            if msg in text and _is_db_error(cur):
+                return status, f"storage unavailable: {cause}; reads keep working"
+        cur = getattr(cur, "orig", None) or cur.__cause__ or cur.__context__
+    return None
+
+
+def _is_db_error(exc: BaseException) -> bool:
+    import sqlite3
+
+    from sqlalchemy.exc import OperationalError
+
+    return isinstance(exc, OperationalError | sqlite3.OperationalError)
+
+
 def install(app: FastAPI) -> None:
     @app.exception_handler(ProblemError)
     async def _problem(_: Request, exc: ProblemError) -> ProblemResponse:
@@ -112,7 +161,24 @@ def install(app: FastAPI) -> None:
     for cls in (caprepo.NotFound, jobrepo.JobNotFound, matrepo.NotFound):
         app.add_exception_handler(cls, _gone)
 
+    from sqlalchemy.exc import OperationalError
+
+    async def _storage(request: Request, exc: Exception) -> ProblemResponse:
+        found = storage_problem(exc)
+        if found is None:
+            return await _crash(request, exc)
+        log.warning("%s %s: %s (%s)", request.method, request.url.path, found[1], exc)
+        return problem_response(*found)
+
+    # the storage causes get handlers of their own (the catch-all below re-raises into the
+    # server's log after answering; a full disk is an operating condition, not a crash)
+    for cls in (OSError, OperationalError):
+        app.add_exception_handler(cls, _storage)
+
     @app.exception_handler(Exception)
     async def _crash(request: Request, exc: Exception) -> ProblemResponse:
+        found = storage_problem(exc)
+        if found is not None:
+            return problem_response(*found)
         log.error("unhandled error in %s %s", request.method, request.url.path, exc_info=exc)
         return problem_response(500, "internal server error (it is logged)")

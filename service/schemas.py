@@ -100,8 +100,13 @@ class JobCreate(BaseModel):
 
 
 class CheckPublic(BaseModel):
-    status: Literal["ok", "error"]
+    """One component: ``ok``; ``degraded`` (it works, but needs an operator: the data dir
+    is nearly full); ``error`` (it does not work)."""
+
+    status: Literal["ok", "degraded", "error"]
     detail: str = ""
+    #: the disk check's measurement: bytes free on the data dir's file system
+    free_bytes: int | None = None
 
 
 class HealthPublic(BaseModel):
@@ -115,13 +120,19 @@ class HealthPublic(BaseModel):
                         "database": {"status": "ok", "detail": "sqlite"},
                         "storage": {"status": "ok", "detail": "data/blobs"},
                         "executor": {"status": "ok", "detail": "2 worker(s) at tcp://127.0.0.1:8786"},
+                        "disk": {"status": "ok", "detail": "41.2 GiB free of 100.0 GiB at data "
+                                 "(degraded below 1.0 GiB)", "free_bytes": 44236234752},
                     },
                 }
             ]
         }
     )
 
-    status: Literal["ok", "error"]
+    """``status`` is the worst of the checks: ``error`` answers 503 (take the instance out
+    of rotation), ``ok`` and ``degraded`` answer 200 (it still serves; someone must free
+    space)."""
+
+    status: Literal["ok", "degraded", "error"]
     version: str
     checks: dict[str, CheckPublic]
 

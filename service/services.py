@@ -3,11 +3,16 @@
 from __future__ import annotations
 
 import logging
+import os
+from collections.abc import Iterable
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 from service.events import JobEvents
 from service.executor import DaskExecutor
+from service.gc import GarbageCollector
+from service.gc import collect as collect_garbage
 from service.jobs import load_kinds
 from service.runner import JobRunner
 from service.settings import Settings
@@ -15,6 +20,7 @@ from storage import jobs as jobrepo
 from storage import migrate
 from storage.blobs import FileBlobStore
 from storage.db import Database
+from storage.gc import GcReport
 from storage.models import Job
 
 log = logging.getLogger("matacq")
@@ -30,6 +36,25 @@ def render_job(job: Job, parents: list[str] | None = None,
     return pub.model_dump(mode="json")
 
 
+def _gib(n: int) -> str:
+    return f"{n / (1 << 30):.1f} GiB" if n >= 1 << 28 else f"{n / (1 << 20):.1f} MiB"
+
+
+def disk_check(data_dir: Path, min_free: int) -> dict[str, Any]:
+    """Free space of the data dir's file system: ``degraded`` below ``min_free`` bytes
+    (writes will soon answer 507), ``error`` when it cannot be looked at."""
+    try:
+        st = os.statvfs(data_dir)
+    except OSError as exc:
+        return {"status": "error", "detail": f"cannot stat {data_dir}: {exc.strerror}"}
+    free, total = st.f_bavail * st.f_frsize, st.f_blocks * st.f_frsize
+    low = free < min_free
+    detail = (f"{_gib(free)} free of {_gib(total)} at {data_dir}" +
+              (f": below the {_gib(min_free)} of MATACQ_HEALTH_MIN_FREE_BYTES; free space "
+               "(delete captures) before writes fail" if low else f" (degraded below {_gib(min_free)})"))
+    return {"status": "degraded" if low else "ok", "detail": detail, "free_bytes": free}
+
+
 @dataclass
 class Services:
     settings: Settings
@@ -38,6 +63,7 @@ class Services:
     executor: DaskExecutor | None = None
     runner: JobRunner | None = None
     events: JobEvents | None = None
+    gc: GarbageCollector | None = None
     extra: dict[str, Any] = field(default_factory=dict)
 
     @classmethod
@@ -58,9 +84,17 @@ class Services:
             )
             svc.runner = JobRunner(settings, db, svc.executor)
             svc.runner.start()
+            svc.gc = GarbageCollector(settings, db, blobs)
+            svc.gc.start()
         return svc
 
+    def collect_garbage(self, job_ids: Iterable[str] | None = None) -> GcReport:
+        """Remove what no row refers to and no running job uses (``storage/gc.py``)."""
+        return collect_garbage(self.settings, self.db, self.blobs, job_ids)
+
     def close(self) -> None:
+        if self.gc is not None:
+            self.gc.stop()
         if self.runner is not None:
             self.runner.stop()
         if self.executor is not None:
@@ -75,8 +109,8 @@ class Services:
             self.runner.wake()
         return job
 
-    def health(self) -> dict[str, dict[str, str]]:
-        checks: dict[str, dict[str, str]] = {}
+    def health(self) -> dict[str, dict[str, Any]]:
+        checks: dict[str, dict[str, Any]] = {}
         try:
             from sqlalchemy import text
 
@@ -96,6 +130,7 @@ class Services:
             checks["storage"] = {"status": "ok", "detail": str(self.blobs.root)}
         except Exception as exc:
             checks["storage"] = {"status": "error", "detail": str(exc)[:300]}
+        checks["disk"] = disk_check(self.settings.data_dir, self.settings.health_min_free_bytes)
         if self.executor is None:
             checks["executor"] = {"status": "error", "detail": "no executor in this process"}
         else:

@@ -67,6 +67,14 @@ class Settings(BaseSettings):
     fit_warn_rel_rms: float = Field(
         0.25, gt=0, description="A fit whose held-out relative RMS (median over held-out images) "
         "exceeds this gets a warning in its report.")
+    health_min_free_bytes: int = Field(
+        1 * GiB, ge=0, description="/healthz reports `degraded` when the data dir's file system "
+        "has less free space than this.")
+    gc_interval_s: float = Field(
+        3600.0, ge=0, description="How often the service collects garbage (outputs of failed, "
+        "superseded or deleted work); 0 = only when a capture is deleted.")
+    gc_grace_s: float = Field(
+        3600.0, ge=0, description="Blobs and folders younger than this are never collected.")
     admin_token: str = Field(
         "", description="If set, an admin API token with this value is ensured at start-up."
     )

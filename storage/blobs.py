@@ -5,7 +5,8 @@ in the store's own ``tmp/`` folder (same file system), are fsynced, and only
 then renamed to their real name, so a crash at any moment leaves either the
 whole blob or nothing under ``sha256/``; stale temporaries are swept by
 :meth:`FileBlobStore.sweep_tmp`. Two writers of the same content both succeed:
-the rename is atomic and the bytes are identical.
+the rename is atomic and the bytes are identical. A blob's mtime is when it was
+last installed or touched; ``storage/gc.py`` removes blobs no row refers to.
 """
 
 from __future__ import annotations
@@ -154,8 +155,18 @@ class FileBlobStore:
     def _install(self, tmp: Path, digest: str) -> None:
         dest = self.path(digest)
         dest.parent.mkdir(parents=True, exist_ok=True)
+        os.utime(tmp)  # a blob's mtime says when it was last installed (storage/gc.py)
         os.replace(tmp, dest)
         _fsync_dir(dest.parent)
+
+    def touch(self, sha256: str) -> bool:
+        """Mark a stored blob as just used (a new row is about to refer to it), so the
+        garbage collector's grace period covers it; False if it is not stored."""
+        try:
+            os.utime(self.path(sha256))
+            return True
+        except FileNotFoundError:
+            return False
 
     def put_stream(
         self, chunks: Iterable[bytes], expected_sha256: str | None = None, max_size: int | None = None

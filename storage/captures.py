@@ -3,12 +3,16 @@
 from __future__ import annotations
 
 from collections.abc import Iterable
+from dataclasses import dataclass, field
 from typing import Any
 
-from sqlalchemy import func, insert, select, update
+from sqlalchemy import delete, func, insert, select, update
 from sqlalchemy.orm import Session
 
 from storage.models import Artifact, Capture, CaptureFile, Job, Rig, RigVersion, utcnow
+
+#: media type of a tree artifact: a folder, not a blob (its sha256 hashes a listing)
+TREE = "application/x-directory"
 
 
 class NotFound(LookupError):
@@ -87,28 +91,62 @@ def set_state(session: Session, capture_id: str, state: str, *, expect: str | No
 
 
 def blobs_used_elsewhere(session: Session, capture_id: str, digests: Iterable[str]) -> set[str]:
+    """The digests among ``digests`` that something besides the capture and its jobs
+    refers to: another capture's file, another job's artifact or checkpoint."""
     ds = list(set(digests))
     if not ds:
         return set()
+    mine = select(Job.id).where(Job.capture_id == capture_id)
     in_files = session.scalars(select(CaptureFile.sha256).where(
         CaptureFile.sha256.in_(ds), CaptureFile.capture_id != capture_id,
         CaptureFile.state == "complete"))
-    in_artifacts = session.scalars(select(Artifact.sha256).where(Artifact.sha256.in_(ds)))
-    return set(in_files) | set(in_artifacts)
+    in_artifacts = session.scalars(select(Artifact.sha256).where(
+        Artifact.sha256.in_(ds), Artifact.job_id.not_in(mine)))
+    in_checkpoints = session.scalars(select(Job.checkpoint).where(
+        Job.checkpoint.in_(ds), Job.id.not_in(mine)))
+    return set(in_files) | set(in_artifacts) | {c for c in in_checkpoints if c}
 
 
-def delete_capture(session: Session, capture_id: str) -> list[str]:
-    """Delete a capture's rows; returns the digests of its completed files."""
-    cap = get_capture(session, capture_id)
-    digests = [f.sha256 for f in cap.files if f.state == "complete"]
+@dataclass
+class Deleted:
+    """What deleting a capture released: blobs that may now be unreferenced, and its jobs
+    (whose folders the garbage collector looks at)."""
+
+    digests: set[str] = field(default_factory=set)
+    job_ids: list[str] = field(default_factory=list)
+
+
+def capture_digests(session: Session, capture_id: str) -> set[str]:
+    """The blobs a capture's rows refer to: its completed files, its jobs' artifacts and
+    checkpoints (reads only)."""
+    files = session.scalars(select(CaptureFile.sha256).where(
+        CaptureFile.capture_id == capture_id, CaptureFile.state == "complete"))
+    jobs = select(Job.id).where(Job.capture_id == capture_id)
+    arts = session.scalars(select(Artifact.sha256).where(Artifact.job_id.in_(jobs),
+                                                         Artifact.media_type != TREE))
+    cps = session.scalars(select(Job.checkpoint).where(Job.capture_id == capture_id))
+    return set(files) | set(arts) | {c for c in cps if c}
+
+
+def delete_capture(session: Session, capture_id: str) -> Deleted:
+    """Delete a capture's rows and its jobs' outputs (artifacts, checkpoints); its queued
+    jobs are cancelled and its running ones asked to stop. The job rows stay (history)."""
+    get_capture(session, capture_id)
+    out = Deleted(capture_digests(session, capture_id),
+                  list(session.scalars(select(Job.id).where(Job.capture_id == capture_id))))
     session.execute(update(Job).where(Job.capture_id == capture_id,
                                       Job.state.in_(("queued", "running")))
                     .values(cancel_requested=True))
     session.execute(update(Job).where(Job.capture_id == capture_id, Job.state == "queued")
                     .values(state="cancelled", message="capture deleted", finished_at=utcnow(),
                             version=Job.version + 1, updated_at=utcnow()))
-    session.delete(cap)
-    return digests
+    if out.job_ids:
+        session.execute(delete(Artifact).where(Artifact.job_id.in_(out.job_ids)))
+        session.execute(update(Job).where(Job.id.in_(out.job_ids)).values(checkpoint=None))
+    # the files' rows go in one statement (the ORM cascade loads each of them first)
+    session.execute(delete(CaptureFile).where(CaptureFile.capture_id == capture_id))
+    session.execute(delete(Capture).where(Capture.id == capture_id))
+    return out
 
 
 # --- rigs --------------------------------------------------------------------------------

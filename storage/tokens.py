@@ -6,12 +6,13 @@ so a plain sha256 is a safe verifier (no password stretching needed).
 
 from __future__ import annotations
 
+import datetime as dt
 import hashlib
 import hmac
 import secrets
 from collections.abc import Iterable
 
-from sqlalchemy import func, select, update
+from sqlalchemy import func, or_, select, update
 from sqlalchemy.orm import Session
 
 from storage.models import SCOPES, Token, utcnow
@@ -49,13 +50,28 @@ def ensure_token(session: Session, secret: str, scopes: Iterable[str], name: str
     return create_token(session, scopes, name, secret)[0]
 
 
+#: ``last_used_at`` is written at most once per this many seconds per token
+LAST_USED_RESOLUTION_S = 60.0
+
+
 def verify(session: Session, secret: str) -> Token | None:
+    """The live token with this secret, or None. Only reads: see :func:`touch`."""
     digest = hash_secret(secret)
     tok = session.scalar(select(Token).where(Token.secret_sha256 == digest))
     if tok is None or tok.revoked or not hmac.compare_digest(tok.secret_sha256, digest):
         return None
-    session.execute(update(Token).where(Token.id == tok.id).values(last_used_at=utcnow()))
     return tok
+
+
+def touch(session: Session, token_id: str, resolution_s: float = LAST_USED_RESOLUTION_S) -> bool:
+    """Record a use of the token, unless one was recorded less than ``resolution_s`` ago
+    (a busy client then costs no write per request). Returns whether a row was written."""
+    now = utcnow()
+    stale = now - dt.timedelta(seconds=resolution_s)
+    res = session.execute(update(Token).where(
+        Token.id == token_id, or_(Token.last_used_at.is_(None), Token.last_used_at < stale))
+        .values(last_used_at=now))
+    return res.rowcount == 1  # type: ignore[attr-defined]
 
 
 def count(session: Session) -> int:

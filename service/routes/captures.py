@@ -128,8 +128,10 @@ def get_manifest(capture_id: str, services: ServicesDep, _: ReadToken) -> dict[s
     return dict(_get(services, capture_id).manifest)
 
 
-@router.delete("/{capture_id}", status_code=204, summary="Delete a capture and the blobs no other "
-               "capture uses; its queued jobs are cancelled", responses=NOT_FOUND)
+@router.delete("/{capture_id}", status_code=204, summary="Delete a capture, its jobs' outputs and "
+               "the blobs nothing else uses; its queued jobs are cancelled, running ones stopped",
+               description="Works on a full disk too (the capture's files are freed first when "
+               "the database has no room to record the deletion).", responses=NOT_FOUND)
 def delete_capture(capture_id: str, services: ServicesDep, _: UploadToken) -> Response:
     try:
         captures.delete(services, capture_id)

@@ -29,8 +29,9 @@ def test_healthz_reports_each_component(embedded: Deployment) -> None:
     body = r.json()
     assert body["status"] == "ok"
     assert {k: v["status"] for k, v in body["checks"].items()} == {
-        "database": "ok", "storage": "ok", "executor": "ok"}
+        "database": "ok", "storage": "ok", "executor": "ok", "disk": "ok"}
     assert "2 worker(s)" in body["checks"]["executor"]["detail"]
+    assert body["checks"]["disk"]["free_bytes"] > 0
 
 
 @pytest.mark.parametrize(

@@ -158,3 +158,26 @@ def threads_job(ctx: JobContext) -> dict[str, Any]:
 
     pools = {f"{p['user_api']}:{p['internal_api']}": p["num_threads"] for p in threadpool_info()}
     return {"pools": pools, "worker_threads": get_worker().state.nthreads, "ctx_threads": ctx.threads}
+
+
+@job_kind("test.outputs")
+def outputs_job(ctx: JobContext) -> dict[str, Any]:
+    """Writes what the pipeline's jobs write: a work dir (as COLMAP's) and a folder it
+    publishes (as the texel map) under its attempt folder, and a blob of its own (random:
+    each attempt's is another). Appends ``{attempt, blob}`` to ``log``; fails retryably on
+    attempts ≤ ``fail_times``; before publishing, waits while the file ``hold`` exists."""
+    work = ctx.attempt_dir("work")
+    (work / "scratch.bin").write_bytes(os.urandom(int(ctx.params.get("work_bytes", 65536))))
+    tree = ctx.attempt_dir("tree")
+    (tree / "part0.bin").write_bytes(os.urandom(4096))
+    spec = ctx.put_artifact("out.bin", os.urandom(8192))
+    with open(ctx.params["log"], "a") as f:
+        f.write(json.dumps({"job": ctx.job_id, "attempt": ctx.attempt, "blob": spec.sha256}) + "\n")
+    if ctx.attempt <= int(ctx.params.get("fail_times", 0)):
+        raise RetryableError(f"attempt {ctx.attempt} fails on purpose")
+    hold = ctx.params.get("hold")
+    while hold and Path(hold).exists():
+        ctx.progress(0.5, "holding", force=True)
+        time.sleep(0.05)
+    ctx.put_tree("tree", tree)
+    return {"attempt": ctx.attempt}
