@@ -219,6 +219,8 @@ ERROR_DOCS = {
     "401": "no token, or an invalid or revoked one (`WWW-Authenticate: Bearer`)",
     "403": "the token lacks the scope this operation needs",
     "422": "invalid request: a parameter or the body is wrong (each problem names its field)",
+    "503": "the data dir or the database is read-only (reads keep working)",
+    "507": "no space left on the data dir or in the database (reads keep working)",
 }
 
 
@@ -244,6 +246,8 @@ def _document_errors(spec: dict[str, Any]) -> None:
                 codes |= {"401", "403"}
             if op.get("parameters") or op.get("requestBody"):
                 codes.add("422")
+            if method in ("post", "put", "patch", "delete"):  # writes: see service/errors.py
+                codes |= {"503", "507"}
             for code in sorted(codes):
                 responses.setdefault(code, {"description": ERROR_DOCS[code]})
             op["responses"] = responses = dict(sorted(responses.items()))

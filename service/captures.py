@@ -101,7 +101,7 @@ def create_capture(services: Services, body: bytes) -> Capture:
     # content already stored (another capture uploaded the same bytes) needs no upload;
     # one look at the blob store per distinct digest, rows loaded only where one exists
     # (touched: the garbage collector's grace period then covers the new reference)
-    stored = {d for d in {f["sha256"] for f in files} if services.blobs.touch(d)}
+    stored = {d for d in {f["sha256"] for f in files} if services.blobs.touch(str(d))}
     if stored:
         checks = image_checks(manifest, rig)
         with services.db.session() as s:
@@ -356,7 +356,12 @@ def _delete(services: Services, capture_id: str) -> int:
     with services.db.session() as s:
         gone = caprepo.delete_capture(s, capture_id)
         keep = caprepo.blobs_used_elsewhere(s, capture_id, gone.digests)
-    removed = sum(services.blobs.delete(d) for d in gone.digests - keep)
+    try:
+        removed = sum(services.blobs.delete(d) for d in gone.digests - keep)
+    except OSError as exc:  # a read-only data dir: the rows are gone, the collector frees them
+        log.warning("capture %s deleted; its blobs stay until the garbage collector can "
+                    "remove them: %s", capture_id, exc)
+        return 0
     shutil.rmtree(services.settings.upload_dir / capture_id, ignore_errors=True)
     try:  # the jobs' folders; the capture is gone whatever happens here
         services.collect_garbage(job_ids=gone.job_ids)

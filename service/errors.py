@@ -172,8 +172,8 @@ def install(app: FastAPI) -> None:
 
     # the storage causes get handlers of their own (the catch-all below re-raises into the
     # server's log after answering; a full disk is an operating condition, not a crash)
-    for cls in (OSError, OperationalError):
-        app.add_exception_handler(cls, _storage)
+    for storage_cls in (OSError, OperationalError):
+        app.add_exception_handler(storage_cls, _storage)
 
     @app.exception_handler(Exception)
     async def _crash(request: Request, exc: Exception) -> ProblemResponse:

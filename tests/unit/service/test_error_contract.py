@@ -71,3 +71,45 @@ def test_every_route_parses_json_with_the_input_limits() -> None:
     routes = [r for router in app.state.routers for r in router.routes if isinstance(r, APIRoute)]
     assert len(routes) > 30 and all(isinstance(r, StrictRoute) for r in routes), [
         r.path for r in routes if not isinstance(r, StrictRoute)]
+
+
+def test_writes_document_the_storage_answers(spec: dict[str, Any]) -> None:
+    writes = [(p, m, op) for p, m, op in operations(spec) if m in ("post", "put", "patch", "delete")]
+    assert len(writes) > 10
+    for path, method, op in writes:
+        assert {"503", "507"} <= set(op["responses"]), (method, path)
+
+
+def test_storage_refusals_map_to_507_and_503(tmp_path: Any) -> None:
+    """Real errors of the real components: SQLite's read-only database, and OSErrors as
+    the kernel raises them (the full-disk path runs on a real tmpfs in
+    tests/integration/test_disk.py)."""
+    import errno
+    import os
+
+    from sqlalchemy import create_engine, text
+    from sqlalchemy.exc import OperationalError
+
+    from service.errors import storage_problem
+
+    db = tmp_path / "ro.db"
+    with create_engine(f"sqlite:///{db}").begin() as c:
+        c.execute(text("CREATE TABLE t (x INTEGER)"))
+    ro = create_engine(f"sqlite:///file:{db}?mode=ro&uri=true")
+    with pytest.raises(OperationalError) as caught, ro.begin() as c:
+        c.execute(text("INSERT INTO t VALUES (1)"))
+    ro.dispose()
+    assert storage_problem(caught.value) == (
+        503, "storage unavailable: the database is read-only; reads keep working")
+    full = OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), "/data/blobs/tmp/w-1.part")
+    assert storage_problem(RuntimeError("wrapped")) is None
+    try:
+        try:
+            raise full
+        except OSError as inner:
+            raise RuntimeError("while storing") from inner
+    except RuntimeError as outer:
+        assert storage_problem(outer) == (
+            507, "storage unavailable: no space left on the data file system "
+            "(/data/blobs/tmp/w-1.part); reads keep working")
+    assert storage_problem(FileNotFoundError(errno.ENOENT, "gone")) is None

@@ -10,7 +10,7 @@ from sqlalchemy import update
 from storage import jobs as jobrepo
 from storage import tokens as tokrepo
 from storage.db import Database
-from storage.models import Job, utcnow
+from storage.models import Job, Token, utcnow
 
 
 def make(db: Database, kind: str = "k", **kw):  # type: ignore[no-untyped-def]
@@ -197,3 +197,23 @@ def test_tokens_hashed_and_scoped(db: Database) -> None:
         assert tokrepo.verify(s, secret) is None
     with pytest.raises(ValueError), db.session() as s:
         tokrepo.create_token(s, ["root"])
+
+
+def test_token_use_is_recorded_at_most_once_per_resolution(db: Database) -> None:
+    """Checking a token writes nothing; ``touch`` writes ``last_used_at`` only when the last
+    record is older than the resolution (a busy client costs no write per request)."""
+    with db.session() as s:
+        tok, secret = tokrepo.create_token(s, ["read"], "busy client")
+    with db.session() as s:
+        assert tokrepo.verify(s, secret) is not None
+        assert not s.dirty and not s.new
+    with db.session() as s:
+        assert s.get(Token, tok.id).last_used_at is None
+        assert tokrepo.touch(s, tok.id)
+    with db.session() as s:
+        first = s.get(Token, tok.id).last_used_at
+        assert first is not None
+        assert not tokrepo.touch(s, tok.id)  # within a minute: no write
+        assert tokrepo.touch(s, tok.id, resolution_s=0.0)
+    with db.session() as s:
+        assert s.get(Token, tok.id).last_used_at > first
