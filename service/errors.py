@@ -9,7 +9,7 @@ A write that the storage refuses answers in the same shape, from one place
 (:func:`storage_problem`): no space left (``ENOSPC``, ``EDQUOT``, SQLite's "database or
 disk is full") is 507 Insufficient Storage, a read-only or forbidden data dir
 (``EROFS``, ``EACCES``, ``EPERM``, SQLite's "attempt to write a readonly database") is
-503; the detail names the cause, and reads keep working meanwhile.
+503 (PostgreSQL: SQLSTATE 53100 disk_full, 25006 read_only_sql_transaction); the detail names the cause, and reads keep working meanwhile.
 """
 
 from __future__ import annotations
@@ -101,6 +101,13 @@ _STORAGE_SQLITE = {
 }
 
 
+#: PostgreSQL's SQLSTATEs for the same causes (disk_full, read_only_sql_transaction)
+_STORAGE_SQLSTATE = {
+    "53100": (507, "no space left for the database"),
+    "25006": (503, "the database is read-only"),
+}
+
+
 def storage_problem(exc: BaseException) -> tuple[int, str] | None:
     """(status, detail) when ``exc`` (or what it wraps) is the storage refusing a write:
     507 for no space, 503 for read-only or forbidden; None for any other error."""
@@ -112,6 +119,10 @@ def storage_problem(exc: BaseException) -> tuple[int, str] | None:
             status, cause = _STORAGE_ERRNO[cur.errno]
             where = f" ({cur.filename})" if cur.filename else ""
             return status, f"storage unavailable: {cause}{where}; reads keep working"
+        sqlstate = getattr(cur, "sqlstate", None)
+        if isinstance(sqlstate, str) and sqlstate in _STORAGE_SQLSTATE:
+            status, cause = _STORAGE_SQLSTATE[sqlstate]
+            return status, f"storage unavailable: {cause}; reads keep working"
         text = str(cur).lower()
         for msg, (status, cause) in _STORAGE_SQLITE.items():
             if msg in text and _is_db_error(cur):
@@ -123,9 +134,9 @@ def storage_problem(exc: BaseException) -> tuple[int, str] | None:
 def _is_db_error(exc: BaseException) -> bool:
     import sqlite3
 
-    from sqlalchemy.exc import OperationalError
+    from sqlalchemy.exc import DBAPIError
 
-    return isinstance(exc, OperationalError | sqlite3.OperationalError)
+    return isinstance(exc, DBAPIError | sqlite3.OperationalError)
 
 
 def install(app: FastAPI) -> None:
@@ -161,7 +172,7 @@ def install(app: FastAPI) -> None:
     for cls in (caprepo.NotFound, jobrepo.JobNotFound, matrepo.NotFound):
         app.add_exception_handler(cls, _gone)
 
-    from sqlalchemy.exc import OperationalError
+    from sqlalchemy.exc import DBAPIError
 
     async def _storage(request: Request, exc: Exception) -> ProblemResponse:
         found = storage_problem(exc)
@@ -172,7 +183,7 @@ def install(app: FastAPI) -> None:
 
     # the storage causes get handlers of their own (the catch-all below re-raises into the
     # server's log after answering; a full disk is an operating condition, not a crash)
-    for storage_cls in (OSError, OperationalError):
+    for storage_cls in (OSError, DBAPIError):
         app.add_exception_handler(storage_cls, _storage)
 
     @app.exception_handler(Exception)

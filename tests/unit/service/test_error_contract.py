@@ -113,3 +113,18 @@ def test_storage_refusals_map_to_507_and_503(tmp_path: Any) -> None:
             507, "storage unavailable: no space left on the data file system "
             "(/data/blobs/tmp/w-1.part); reads keep working")
     assert storage_problem(FileNotFoundError(errno.ENOENT, "gone")) is None
+
+
+@pytest.mark.postgres
+def test_postgres_read_only_transaction_is_503(pg_url: str) -> None:
+    from sqlalchemy import text
+    from sqlalchemy.exc import DBAPIError
+
+    from service.errors import storage_problem
+    from storage.db import get_engine
+
+    with pytest.raises(DBAPIError) as caught, get_engine(pg_url).begin() as c:
+        c.execute(text("SET TRANSACTION READ ONLY"))
+        c.execute(text("CREATE TABLE gc_probe (x integer)"))
+    assert storage_problem(caught.value) == (
+        503, "storage unavailable: the database is read-only; reads keep working")
