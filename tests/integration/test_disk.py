@@ -145,21 +145,23 @@ def test_full_disk_reads_work_writes_answer_507_and_delete_frees_space(
         assert c.post("/v1/captures", json=tiny_capture(tmp_path / "again", seed=3)).status_code == 201
 
 
-@pytest.fixture
-def ro_dep(tmp_path: Path) -> Iterator[tuple[Deployment, Path]]:
+@pytest.fixture(params=["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)])
+def ro_dep(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[tuple[Deployment, Path]]:
     """An API (no executor) whose data dir is a tmpfs of its own that can be remounted
     read-only: nothing may hold a file there open for writing, so the database (SQLite in
     WAL mode keeps its files open read-write) lives outside it."""
     from service.app import create_app
     from service.settings import Settings
 
+    db_url = (f"sqlite:///{tmp_path / 'matacq.db'}" if request.param == "sqlite"
+              else request.getfixturevalue("pg").get("disk_ro"))
+
     mnt = tmp_path / "ro"
     mnt.mkdir()
     r = _mount("-t", "tmpfs", "-o", "size=8m", "tmpfs", str(mnt))
     if r.returncode != 0:
         pytest.skip(f"cannot mount a tmpfs here (needs root): {r.stderr.strip()}")
-    settings = Settings(data_dir=mnt / "data", database_url=f"sqlite:///{tmp_path / 'matacq.db'}",
-                        admin_token=ADMIN)
+    settings = Settings(data_dir=mnt / "data", database_url=db_url, admin_token=ADMIN)
     d = Deployment("read-only", {}, lambda: create_app(settings, executor=False))
     try:
         d.start()

@@ -133,3 +133,21 @@ def test_blobs_uploads_and_temporaries(db: Database, tmp_path: Path) -> None:
     # a blob installed again (the same bytes stored anew) is young again
     assert blobs.put_bytes(b"nobody's").sha256 == hashlib.sha256(b"nobody's").hexdigest()
     assert gc.collect(db, root, blobs, grace_s=600).blobs == 0
+
+
+def test_the_service_collects_periodically(db: Database, tmp_path: Path) -> None:
+    from service.gc import GarbageCollector
+    from service.settings import Settings
+
+    settings = Settings(data_dir=tmp_path, database_url=db.url, gc_interval_s=0.05, gc_grace_s=0)
+    stale = tmp_path / "uploads" / ("e" * 32)  # part files of a capture that is gone
+    stale.mkdir(parents=True)
+    collector = GarbageCollector(settings, db, FileBlobStore(tmp_path / "blobs"))
+    collector.start()
+    try:
+        deadline = time.monotonic() + 10
+        while stale.exists() and time.monotonic() < deadline:
+            time.sleep(0.02)
+    finally:
+        collector.stop()
+    assert not stale.exists() and collector.last is not None
