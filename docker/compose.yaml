@@ -5,8 +5,8 @@
 #   docker compose -f docker/compose.yaml up -d
 #   docker compose -f docker/compose.yaml ps         # every service reports (healthy)
 #
-# Health: the API answers GET /healthz (database, blob store, executor; 503 when one is not
-# ok). The scheduler and the workers serve no API; their check is Dask's own HTTP /health
+# Health: the API answers GET /healthz (database, blob store, free space, executor; 503 when
+# one is in error; a nearly full disk is "degraded" and still 200: a restart frees nothing). The scheduler and the workers serve no API; their check is Dask's own HTTP /health
 # (the scheduler on 8787, each worker on 8789, inside the container only; --no-dashboard
 # turns off the Bokeh dashboard, not these routes).
 name: matacq

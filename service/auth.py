@@ -15,7 +15,7 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
 from service.deps import ServicesDep
 from storage import tokens as tokrepo
-from storage.models import Token
+from storage.models import Token, utcnow
 
 log = logging.getLogger("matacq")
 
@@ -50,7 +50,9 @@ def require(scope: str) -> Callable[..., Token]:
                 f"this endpoint needs the '{scope}' scope; the token has {tok.scopes}",
             )
         request.state.token = tok
-        _touch(services, tok.id)
+        last = tok.last_used_at
+        if last is None or (utcnow() - last).total_seconds() >= tokrepo.LAST_USED_RESOLUTION_S:
+            _touch(services, tok.id)
         return tok
 
     dep.__name__ = f"require_{scope}"

@@ -9,7 +9,8 @@ A write that the storage refuses answers in the same shape, from one place
 (:func:`storage_problem`): no space left (``ENOSPC``, ``EDQUOT``, SQLite's "database or
 disk is full") is 507 Insufficient Storage, a read-only or forbidden data dir
 (``EROFS``, ``EACCES``, ``EPERM``, SQLite's "attempt to write a readonly database") is
-503 (PostgreSQL: SQLSTATE 53100 disk_full, 25006 read_only_sql_transaction); the detail names the cause, and reads keep working meanwhile.
+503 (PostgreSQL: SQLSTATE 53100 disk_full, 25006 read_only_sql_transaction); the detail
+names the cause, and reads keep working meanwhile.
 """
 
 from __future__ import annotations

@@ -110,6 +110,10 @@ class CheckPublic(BaseModel):
 
 
 class HealthPublic(BaseModel):
+    """``status`` is the worst of the checks: ``error`` answers 503 (take the instance out
+    of rotation), ``ok`` and ``degraded`` answer 200 (it still serves; someone must free
+    space)."""
+
     model_config = ConfigDict(
         json_schema_extra={
             "examples": [
@@ -127,10 +131,6 @@ class HealthPublic(BaseModel):
             ]
         }
     )
-
-    """``status`` is the worst of the checks: ``error`` answers 503 (take the instance out
-    of rotation), ``ok`` and ``degraded`` answer 200 (it still serves; someone must free
-    space)."""
 
     status: Literal["ok", "degraded", "error"]
     version: str
