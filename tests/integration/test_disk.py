@@ -101,9 +101,14 @@ def test_full_disk_reads_work_writes_answer_507_and_delete_frees_space(
     cap = new_capture(dep, tmp_path / "cap", seed=1)
     blobs = dep.services.blobs
     assert all(blobs.exists(f["sha256"]) for f in cap["files"])
+    pending_root = tmp_path / "pending"
+    pending_manifest = tiny_capture(pending_root, n_views=1, n_lights=1, width=512, height=512,
+                                    seed=7)
     with dep.client() as c:
         r = c.post("/v1/tokens", json={"scopes": ["read"], "name": "reader"})
         reader = r.json()
+        pending = c.post("/v1/captures", json=pending_manifest).json()["files"][0]
+    data = (pending_root / pending["path"]).read_bytes()
     r = health(dep)
     assert r.status_code == 200 and r.json()["status"] == "ok", r.json()
     filler = fill(small_fs)
@@ -121,6 +126,8 @@ def test_full_disk_reads_work_writes_answer_507_and_delete_frees_space(
             assert set(body) == {"detail", "problems"}
             assert "no space left" in body["detail"], body
             r = c.post("/v1/jobs", json={"kind": "test.sleep", "params": {"steps": 1}})
+            assert r.status_code == 507 and "no space left" in r.json()["detail"], r.text
+            r = tus_upload(c, pending["upload_url"], data)
             assert r.status_code == 507 and "no space left" in r.json()["detail"], r.text
         r = health(dep)
         assert r.status_code == 200, r.text
@@ -141,8 +148,11 @@ def test_full_disk_reads_work_writes_answer_507_and_delete_frees_space(
     finally:
         filler.unlink()
     assert health(dep).json()["status"] == "ok"
-    with dep.client() as c:  # and writing works again
+    with dep.client() as c:  # and writing works again: the cut upload resumes where it stopped
         assert c.post("/v1/captures", json=tiny_capture(tmp_path / "again", seed=3)).status_code == 201
+        offset = int(c.head(pending["upload_url"]).headers["Upload-Offset"])
+        r = tus_upload(c, pending["upload_url"], data, offset=offset)
+        assert r.status_code == 204, r.text
 
 
 @pytest.fixture(params=["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)])
