@@ -7,8 +7,6 @@ import asyncio
 import base64
 import hashlib
 import os
-import queue
-import threading
 import uuid
 from typing import Any
 
@@ -58,53 +56,53 @@ async def upload_archive(capture_id: str, request: Request, services: ServicesDe
     except caprepo.NotFound:
         raise HTTPException(404, f"no capture {capture_id}") from None
     limit = ex.budget * 2 + (1 << 20)
-    if kind == "zip":
-        return await _zip(ex, request, services, capture_id, limit)
-    q: queue.Queue[bytes | None] = queue.Queue(maxsize=8)
-    reader = archive.QueueReader(q)
-    result: dict[str, Any] = {}
+    try:
+        if kind == "zip":
+            return await _zip(ex, request, services, capture_id, limit)
+        return await _tar(ex, request, capture_id, limit)
+    except (caprepo.NotFound, OSError):
+        if await asyncio.to_thread(_capture_exists, services, capture_id):
+            raise
+        raise HTTPException(404, f"no capture {capture_id} (deleted during the upload)") from None
 
-    def work() -> None:
+
+def _capture_exists(services: Services, capture_id: str) -> bool:
+    with services.db.session() as s:
         try:
-            result["ok"] = archive.extract_tar(ex, reader)
-        except BaseException as exc:
-            result["err"] = exc
-        finally:
-            while not reader.eof:  # let the producer finish without blocking
-                try:
-                    if q.get(timeout=5) is None:
-                        break
-                except queue.Empty:
-                    break
+            caprepo.get_capture(s, capture_id)
+        except caprepo.NotFound:
+            return False
+    return True
 
-    t = threading.Thread(target=work, name=f"archive-{capture_id}", daemon=True)
-    t.start()
+
+async def _tar(ex: archive.Extraction, request: Request, capture_id: str,
+               limit: int) -> dict[str, Any]:
+    """Stream the body into a tar extraction thread; the thread ends before the answer.
+    Once the extraction has failed, the rest of the body (up to ``limit``) is read and
+    dropped, so the client can send it all and read the answer."""
+    stream = archive.TarStream(ex, name=f"archive-{capture_id}")
     received = 0
+    complete = False
+    too_big: ProblemError | None = None
     try:
         async for chunk in request.stream():
             received += len(chunk)
             if received > limit:
-                raise ProblemError(413, "archive is larger than the capture's declared files")
-            while t.is_alive():
-                try:
-                    q.put(chunk, timeout=0.05)
-                    break
-                except queue.Full:
-                    await asyncio.sleep(0)
-            if not t.is_alive():
+                too_big = ProblemError(413, "archive is larger than the capture's declared files")
                 break
+            await stream.feed(chunk)
+        else:
+            complete = True
     except ClientDisconnect:
         pass
-    finally:
-        if t.is_alive():
-            try:
-                q.put(None, timeout=30)
-            except queue.Full:
-                pass
-        await asyncio.to_thread(t.join, 600)
-    if "err" in result:
-        raise result["err"]
-    return dict(result["ok"])
+    except BaseException:
+        stream.abort()
+        raise
+    try:
+        return await stream.close(complete=complete)
+    except archive.Cancelled:
+        raise too_big or ProblemError(400, "archive rejected: the upload ended before the "
+                                      "archive did") from None
 
 
 async def _zip(ex: archive.Extraction, request: Request, services: Services, capture_id: str,

@@ -298,7 +298,8 @@ def test_archive_bombs(embedded: Deployment, tmp_path: Path) -> None:
             tf.addfile(info, io.BytesIO(b"\0" * info.size))
         r = c.post(f"/v1/captures/{cap['id']}/archive", content=tbuf.getvalue(),
                    headers={"content-type": "application/gzip"})
-        assert r.status_code == 413 or (r.status_code == 200 and r.json()["accepted"] == [])
+        assert r.status_code == 413, r.text  # refused from the entry's header: 200 MiB declared
+        assert f"declares {200 << 20} bytes" in r.json()["detail"]
         r = c.post(f"/v1/captures/{cap['id']}/archive", content=b"not an archive at all",
                    headers={"content-type": "application/x-tar"})
         assert r.status_code == 422 and "tar" in r.json()["detail"]
