@@ -7,6 +7,7 @@ import asyncio
 import base64
 import hashlib
 import os
+import shutil
 import uuid
 from typing import Any
 
@@ -63,6 +64,7 @@ async def upload_archive(capture_id: str, request: Request, services: ServicesDe
     except (caprepo.NotFound, OSError):
         if await asyncio.to_thread(_capture_exists, services, capture_id):
             raise
+        shutil.rmtree(services.settings.upload_dir / capture_id, ignore_errors=True)
         raise HTTPException(404, f"no capture {capture_id} (deleted during the upload)") from None
 
 

@@ -15,6 +15,7 @@ import struct
 import tarfile
 import threading
 import time
+import unicodedata
 import zlib
 from collections.abc import Iterator
 from pathlib import Path
@@ -208,12 +209,15 @@ def test_a_rejected_archive_stores_none_of_its_entries(dep: Deployment,
     assert archive_threads() == []
 
 
+def fresh(tmp_path: Path, seed: int) -> tuple[Path, dict[str, Any]]:
+    """A capture whose bytes no earlier test stored (stored bytes are complete at once)."""
+    return tmp_path, tiny_capture(tmp_path, n_views=1, n_lights=2, seed=seed)
+
+
 def test_a_client_that_drops_mid_archive_leaves_no_thread_and_nothing_staged(
-        dep: Deployment, tiny: tuple[Path, dict]) -> None:
-    root, manifest = tiny
-    names = [f["path"] for f in manifest["files"]]
-    m = copy.deepcopy(manifest)
-    m["name"] = "dropped"
+        dep: Deployment, tmp_path: Path) -> None:
+    root, m = fresh(tmp_path, 101)
+    names = [f["path"] for f in m["files"]]
     buf = io.BytesIO()
     with tarfile.open(fileobj=buf, mode="w") as tf:
         for n in names:
@@ -241,3 +245,49 @@ def test_a_client_that_drops_mid_archive_leaves_no_thread_and_nothing_staged(
     assert set(files_of(dep, cap).values()) == {"pending"}
     staged = Path(dep.services.settings.upload_dir) / cap["id"]
     assert [p.name for p in staged.glob("archive-*")] == []
+
+
+def test_a_capture_deleted_during_its_archive_upload_is_404(dep: Deployment,
+                                                            tmp_path: Path) -> None:
+    root, m = fresh(tmp_path, 102)
+    buf = io.BytesIO()
+    with tarfile.open(fileobj=buf, mode="w") as tf:
+        for f in m["files"]:
+            tf.add(root / f["path"], arcname=f["path"])
+    data = buf.getvalue()
+    with dep.client() as c:
+        cap = c.post("/v1/captures", json=m).json()
+        assert {f["state"] for f in cap["files"]} == {"pending"}
+
+        def body() -> Iterator[bytes]:
+            yield data[:1024]  # the first entry's header and some of its bytes
+            time.sleep(0.3)
+            with dep.client() as c2:
+                assert c2.delete(f"/v1/captures/{cap['id']}").status_code == 204
+            yield data[1024:]
+
+        r = c.post(f"/v1/captures/{cap['id']}/archive", content=body(),
+                   headers={"content-type": "application/x-tar"})
+    assert r.status_code == 404, r.text
+    assert f"no capture {cap['id']} (deleted during the upload)" in check_body(r)
+    assert archive_threads() == []
+    assert not (Path(dep.services.settings.upload_dir) / cap["id"]).exists()
+
+
+def test_nfc_and_nfd_entries_are_one_file_so_a_duplicate(dep: Deployment,
+                                                          tiny: tuple[Path, dict]) -> None:
+    """café in NFC and in NFD name the same file: the second is a duplicate entry."""
+    _, manifest = tiny
+    data = b"x"
+    buf = io.BytesIO()
+    with tarfile.open(fileobj=buf, mode="w") as tf:
+        for form in ("NFC", "NFD"):
+            info = tarfile.TarInfo(unicodedata.normalize(form, "notes/café.txt"))
+            info.size = len(data)
+            tf.addfile(info, io.BytesIO(data))
+    with dep.client() as c:
+        cap = c.post("/v1/captures", json=manifest).json()
+        r = c.post(f"/v1/captures/{cap['id']}/archive", content=buf.getvalue(),
+                   headers={"content-type": "application/x-tar"})
+    assert r.status_code == 422, r.text
+    assert "duplicate entry 'notes/café.txt'" in check_body(r)
