@@ -16,6 +16,9 @@ from storage.package import read_header
 router = APIRouter(prefix="/v1/materials", tags=["materials"], route_class=StrictRoute)
 shared = APIRouter(prefix="/v1/shared", tags=["materials"], route_class=StrictRoute)
 MEDIA = "application/vnd.matacq.material"
+NO_MATERIAL: dict[int | str, dict[str, Any]] = {404: {"description": "no such material"}}
+NO_SHARE: dict[int | str, dict[str, Any]] = {
+    404: {"description": "no such shared material (the link is wrong or was revoked)"}}
 
 
 class MaterialPublic(BaseModel):
@@ -72,7 +75,7 @@ def list_materials(services: ServicesDep, _: ReadToken, capture_id: str | None =
 
 
 @router.get("/{job_id}", response_model=MaterialPublic, summary="One material with its header and "
-            "fit report", responses={404: {"description": "no such material"}})
+            "fit report", responses=NO_MATERIAL)
 def get_material(job_id: str, services: ServicesDep, _: ReadToken) -> dict[str, Any]:
     job, art = _get(services, job_id)
     return _public(services, job, art, header=True)
@@ -87,7 +90,8 @@ def get_package(job_id: str, services: ServicesDep, _: ReadToken) -> FileRespons
 
 
 @router.post("/{job_id}/shares", status_code=status.HTTP_201_CREATED, response_model=SharePublic,
-             summary="Create an unguessable read-only link to this material")
+             summary="Create an unguessable read-only link to this material",
+             responses=NO_MATERIAL)
 def create_share(job_id: str, services: ServicesDep, _: UploadToken) -> dict[str, Any]:
     _get(services, job_id)
     with services.db.session() as s:
@@ -97,7 +101,7 @@ def create_share(job_id: str, services: ServicesDep, _: UploadToken) -> dict[str
 
 
 @router.get("/{job_id}/shares", response_model=list[SharePublic], summary="This material's links "
-            "(their secrets are not shown again)")
+            "(their secrets are not shown again)", responses=NO_MATERIAL)
 def list_shares(job_id: str, services: ServicesDep, _: UploadToken) -> list[dict[str, Any]]:
     _get(services, job_id)  # 404 unless it is a material
     with services.db.session() as s:
@@ -105,7 +109,8 @@ def list_shares(job_id: str, services: ServicesDep, _: UploadToken) -> list[dict
                 for sh in matrepo.list_shares(s, job_id)]
 
 
-@router.delete("/{job_id}/shares/{share_id}", status_code=204, summary="Revoke a link")
+@router.delete("/{job_id}/shares/{share_id}", status_code=204, summary="Revoke a link",
+               responses={404: {"description": "no such share of this material"}})
 def revoke_share(job_id: str, share_id: str, services: ServicesDep, _: UploadToken) -> Response:
     with services.db.session() as s:
         if not matrepo.revoke_share(s, job_id, share_id):
@@ -122,13 +127,14 @@ def _shared(services: Services, secret: str) -> tuple[Any, Any]:
 
 
 @shared.get("/{secret}", response_model=MaterialPublic, summary="A shared material (no token: "
-            "the link is the credential)")
+            "the link is the credential)", responses=NO_SHARE)
 def get_shared(secret: str, services: ServicesDep) -> dict[str, Any]:
     job, art = _shared(services, secret)
     return _public(services, job, art, header=True, url=f"/v1/shared/{secret}/package")
 
 
-@shared.get("/{secret}/package", summary="A shared material's package", response_class=FileResponse)
+@shared.get("/{secret}/package", summary="A shared material's package",
+            response_class=FileResponse, responses={200: {"content": {MEDIA: {}}}, **NO_SHARE})
 def get_shared_package(secret: str, services: ServicesDep) -> FileResponse:
     _job, art = _shared(services, secret)
     return FileResponse(services.blobs.path(art.sha256), media_type=MEDIA)

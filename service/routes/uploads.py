@@ -181,7 +181,10 @@ def _parse_checksum(value: str | None) -> tuple[str, bytes] | None:
     "/{capture_id}/files/{file_id}",
     status_code=204,
     summary="tus: append bytes at Upload-Offset (Content-Type application/offset+octet-stream)",
-    responses={**NOT_FOUND, 409: {"description": "wrong offset, busy, or capture committed"},
+    responses={**NOT_FOUND, 400: {"description": "Upload-Offset or Upload-Checksum missing or "
+                                              "malformed, or an unsupported checksum algorithm"},
+               409: {"description": "wrong offset, busy, or capture committed"},
+               412: {"description": "unsupported Tus-Resumable version"},
                413: {"description": "more bytes than declared"},
                415: {"description": "wrong content type"},
                460: {"description": "checksum mismatch (chunk or whole file)"}},

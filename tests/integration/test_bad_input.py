@@ -311,6 +311,8 @@ CASES: list[tuple[str, str, str, Any, int, str]] = [
     ("shares-of-a-job", "GET", "/v1/materials/{job}/shares", {}, 404, "no material"),
     ("shares-of-nothing", "GET", "/v1/materials/nope/shares", {}, 404, "no material nope"),
     ("share-create-unknown", "POST", "/v1/materials/nope/shares", {}, 404, "no material nope"),
+    ("share-create-of-a-job", "POST", "/v1/materials/{job}/shares", {}, 404, "no material"),
+    ("share-revoke-of-a-job", "DELETE", "/v1/materials/{job}/shares/s", {}, 404, "no share s"),
     ("share-revoke-unknown", "DELETE", "/v1/materials/nope/shares/s", {}, 404, "no share s"),
     ("shared-unknown", "GET", "/v1/shared/not-a-secret", {"token": None}, 404,
      "no such shared material"),
@@ -331,6 +333,28 @@ CASES: list[tuple[str, str, str, Any, int, str]] = [
 def test_the_table_is_large_enough() -> None:
     assert len(CASES) >= 60
     assert len({c[0] for c in CASES}) == len(CASES)
+
+
+def test_every_refusal_in_the_table_is_documented_for_its_operation() -> None:
+    """The OpenAPI lists, for each operation, every status this table expects of it (with
+    the one error body: tests/unit/service/test_error_contract.py)."""
+    import re
+
+    from service.app import openapi_schema
+
+    spec = openapi_schema()
+    templates = sorted(spec["paths"], key=lambda p: p.count("{"))  # literal segments first
+    undocumented = []
+    for cid, method, path, _req, status, _part in CASES:
+        url = path.split("?")[0].replace("{", "").replace("}", "")
+        op = next((spec["paths"][t].get(method.lower()) for t in templates
+                   if re.fullmatch(re.sub(r"\{[^}]+\}", "[^/]+", t), url)), None)
+        if op is None:
+            assert cid in ("no-route", "job-method"), cid  # no such operation, by design
+            continue
+        if str(status) not in op["responses"]:
+            undocumented.append((cid, method, path, status))
+    assert undocumented == []
 
 
 def check_body(r: httpx.Response) -> str:
