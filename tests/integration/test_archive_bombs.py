@@ -291,3 +291,31 @@ def test_nfc_and_nfd_entries_are_one_file_so_a_duplicate(dep: Deployment,
                    headers={"content-type": "application/x-tar"})
     assert r.status_code == 422, r.text
     assert "duplicate entry 'notes/café.txt'" in check_body(r)
+
+
+@pytest.mark.parametrize("mode", ["w:bz2", "w:xz", "w:gz"])
+def test_bzip2_xz_and_concatenated_gzip_tars_are_inflated_too(dep: Deployment, tmp_path: Path,
+                                                              mode: str) -> None:
+    """The service inflates tars itself: each compression, and gzip members back to back
+    (as ``cat a.tar.gz b.tar.gz`` or pigz make), still fill the declared files."""
+    root, m = fresh(tmp_path, {"w:bz2": 103, "w:xz": 104, "w:gz": 105}[mode])
+    names = [f["path"] for f in m["files"]]
+    buf = io.BytesIO()
+    with tarfile.open(fileobj=buf, mode=mode) as tf:
+        for n in names:
+            tf.add(root / n, arcname=n)
+    data = buf.getvalue()
+    if mode == "w:gz":  # the same tar split over two gzip members
+        plain = gzip.decompress(data)
+        data = gzip.compress(plain[:5000]) + gzip.compress(plain[5000:])
+    with dep.client() as c:
+        cap = c.post("/v1/captures", json=m).json()
+        r = c.post(f"/v1/captures/{cap['id']}/archive", content=data[:len(data) // 2],
+                   headers=TAR_GZ)
+        assert r.status_code == 422, r.text  # cut in half: refused, and nothing stored
+        text = check_body(r)  # bzip2 gives nothing before its block ends: the first header
+        assert "truncated or corrupt" in text or "not a readable tar archive: it ends early" in text
+        assert set(files_of(dep, cap).values()) == {"pending"}
+        r = c.post(f"/v1/captures/{cap['id']}/archive", content=data, headers=TAR_GZ)
+        assert r.status_code == 200, r.text
+        assert sorted(r.json()["accepted"]) == sorted(names)
