@@ -299,12 +299,29 @@ class Inflater:
         self.dec: Any = None
         self.tail = b""  # compressed bytes not yet given to the decompressor
         self.inflated = 0
+        self.ended = False  # the last member has ended
 
     def _sniff(self) -> None:
         self.tail = self.src.read(6)
         self.kind = next((k for m, k in MAGIC.items() if self.tail.startswith(m)), "tar")
         if self.kind != "tar":
             self.dec = _decompressor(self.kind)
+
+    def _next_member(self) -> bool:
+        """A member ended: start the next one (``cat a.tar.gz b.tar.gz``, pigz), or say the
+        stream is over: no more input, zero padding, or bytes that start no member (which
+        tarfile ignores too)."""
+        rest = (self.dec.unused_data + self.tail).lstrip(b"\0")
+        while len(rest) < 6:
+            more = self.src.read(INPUT_CHUNK)
+            if not more:
+                break
+            rest = (rest + more).lstrip(b"\0")
+        if not rest.startswith(next(m for m, k in MAGIC.items() if k == self.kind)):
+            self.ended, self.tail = True, b""
+            return False
+        self.tail, self.dec = rest, _decompressor(str(self.kind))
+        return True
 
     def read(self, n: int = -1) -> bytes:
         if self.kind is None:
@@ -326,13 +343,8 @@ class Inflater:
 
     def _inflate(self, n: int) -> bytes:
         while True:
-            if self.dec.eof:  # a member ended: another may follow (concatenated gzip, …)
-                self.tail = self.dec.unused_data + self.tail
-                if not self.tail:
-                    self.tail = self.src.read(INPUT_CHUNK)
-                if not self.tail:
-                    return b""
-                self.dec = _decompressor(str(self.kind))
+            if self.ended or (self.dec.eof and not self._next_member()):
+                return b""
             data, self.tail = self.tail, b""
             if self.kind == "gzip":
                 data = self.dec.unconsumed_tail + data

@@ -297,7 +297,8 @@ def test_nfc_and_nfd_entries_are_one_file_so_a_duplicate(dep: Deployment,
 def test_bzip2_xz_and_concatenated_gzip_tars_are_inflated_too(dep: Deployment, tmp_path: Path,
                                                               mode: str) -> None:
     """The service inflates tars itself: each compression, and gzip members back to back
-    (as ``cat a.tar.gz b.tar.gz`` or pigz make), still fill the declared files."""
+    (as ``cat a.tar.gz b.tar.gz`` or pigz make; then zero padding, as from a tape), still
+    fill the declared files."""
     root, m = fresh(tmp_path, {"w:bz2": 103, "w:xz": 104, "w:gz": 105}[mode])
     names = [f["path"] for f in m["files"]]
     buf = io.BytesIO()
@@ -307,7 +308,7 @@ def test_bzip2_xz_and_concatenated_gzip_tars_are_inflated_too(dep: Deployment, t
     data = buf.getvalue()
     if mode == "w:gz":  # the same tar split over two gzip members
         plain = gzip.decompress(data)
-        data = gzip.compress(plain[:5000]) + gzip.compress(plain[5000:])
+        data = gzip.compress(plain[:5000]) + gzip.compress(plain[5000:]) + bytes(512)
     with dep.client() as c:
         cap = c.post("/v1/captures", json=m).json()
         r = c.post(f"/v1/captures/{cap['id']}/archive", content=data[:len(data) // 2],
