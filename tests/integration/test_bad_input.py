@@ -467,6 +467,37 @@ def test_capture_deleted_during_a_patch_is_404(world: dict[str, Any]) -> None:
     assert f"has no file {f['id']}" in check_body(r)
 
 
+def test_a_capture_deleted_while_its_job_is_created_is_422(world: dict[str, Any]) -> None:
+    """The capture passes the job's existence check, then is deleted (committed by another
+    connection) just before the job row is flushed: the foreign key refuses the row, and
+    the answer is the same 422 as for a capture that never existed, not a 500."""
+    from sqlalchemy import event, text
+    from sqlalchemy.orm import Session
+
+    from storage.models import Job
+
+    dep: Deployment = world["dep"]
+    with dep.client() as c:
+        cap = c.post("/v1/captures", json={**world["manifest"], "name": "raced"}).json()
+        fired = []
+
+        def delete_first(session: Session, _ctx: Any, _objs: Any) -> None:
+            if not fired and any(isinstance(o, Job) and o.capture_id == cap["id"]
+                                 for o in session.new):
+                fired.append(1)
+                with dep.services.db.engine.begin() as conn:
+                    conn.execute(text("DELETE FROM captures WHERE id = :i"), {"i": cap["id"]})
+
+        event.listen(Session, "before_flush", delete_first)
+        try:
+            r = c.post("/v1/jobs", json={"kind": "validate", "capture_id": cap["id"]})
+        finally:
+            event.remove(Session, "before_flush", delete_first)
+    assert fired
+    assert r.status_code == 422, r.text
+    assert f"unknown capture {cap['id']}" in check_body(r)
+
+
 def test_healthz_stays_fast_while_big_manifests_are_checked(world: dict[str, Any]) -> None:
     """More big manifests at once than the default thread pool has threads: /healthz
     still answers at once (heavy request work has its own bounded pool)."""
