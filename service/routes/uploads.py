@@ -162,6 +162,17 @@ def tus_head(capture_id: str, file_id: DbId, services: ServicesDep, _: UploadTok
         "Cache-Control": "no-store"})
 
 
+def _record_received(services: Services, capture_id: str, file_id: int, end: int) -> None:
+    """Note a PATCH's new offset; 404 if the capture was deleted while it streamed."""
+    with services.db.session() as s:
+        try:
+            caprepo.get_file(s, capture_id, file_id)
+        except caprepo.NotFound as exc:
+            raise HTTPException(404, f"{exc} (deleted during the upload)",
+                                headers=TUS_HEADERS) from None
+        caprepo.set_received(s, file_id, end)
+
+
 def _offset(services: Services, row: CaptureFile) -> int:
     # settled: a PATCH whose client dropped may still be writing what it had received
     return captures.settled_size(captures.part_path(services, row))
@@ -281,8 +292,7 @@ async def tus_patch(capture_id: str, file_id: DbId, request: Request, services: 
             return Response(status_code=204)
         await asyncio.to_thread(os.fsync, f.fileno())
         captures.keep_hasher(row.id, end, hasher)
-    with services.db.session() as s:
-        caprepo.set_received(s, row.id, end)
+    await asyncio.to_thread(_record_received, services, capture_id, row.id, end)
     if end == row.size:
         await asyncio.to_thread(captures.finish_file, services, capture_id, row.id, path,
                                 hasher.hexdigest())

@@ -428,12 +428,14 @@ def test_an_nfd_archive_entry_uploads_the_nfc_file(world: dict[str, Any]) -> Non
         assert next(f for f in files if f["path"] == nfc)["state"] == "complete"
 
 
-def test_capture_deleted_during_a_patch_is_404(world: dict[str, Any]) -> None:
-    """The PATCH that was streaming when its capture was deleted answers 404, not 500."""
+@pytest.mark.parametrize("sent", ["whole", "half"])
+def test_capture_deleted_during_a_patch_is_404(world: dict[str, Any], sent: str) -> None:
+    """The PATCH that was streaming when its capture was deleted answers 404, not 500, and
+    not 204 either when it sent only part of the file."""
     dep: Deployment = world["dep"]
     root: Path = world["root"]
     m = copy.deepcopy(world["manifest"])
-    m["name"] = "doomed"
+    m["name"] = f"doomed {sent}"
     big = root / "images" / "doomed.bin"
     big.write_bytes(bytes(range(256)) * 4096)  # 1 MiB
     m["files"].append({"path": "images/doomed.bin", "size": big.stat().st_size,
@@ -442,6 +444,8 @@ def test_capture_deleted_during_a_patch_is_404(world: dict[str, Any]) -> None:
         cap = c.post("/v1/captures", json=m).json()
         f = next(x for x in cap["files"] if x["path"] == "images/doomed.bin")
         data = big.read_bytes()
+        if sent == "half":
+            data = data[: len(data) // 2]
         started, deleted = threading.Event(), threading.Event()
 
         def body() -> Iterator[bytes]:
