@@ -7,8 +7,7 @@ import asyncio
 import base64
 import hashlib
 import os
-import queue
-import threading
+import shutil
 import uuid
 from typing import Any
 
@@ -58,53 +57,54 @@ async def upload_archive(capture_id: str, request: Request, services: ServicesDe
     except caprepo.NotFound:
         raise HTTPException(404, f"no capture {capture_id}") from None
     limit = ex.budget * 2 + (1 << 20)
-    if kind == "zip":
-        return await _zip(ex, request, services, capture_id, limit)
-    q: queue.Queue[bytes | None] = queue.Queue(maxsize=8)
-    reader = archive.QueueReader(q)
-    result: dict[str, Any] = {}
+    try:
+        if kind == "zip":
+            return await _zip(ex, request, services, capture_id, limit)
+        return await _tar(ex, request, capture_id, limit)
+    except (caprepo.NotFound, OSError):
+        if await asyncio.to_thread(_capture_exists, services, capture_id):
+            raise
+        shutil.rmtree(services.settings.upload_dir / capture_id, ignore_errors=True)
+        raise HTTPException(404, f"no capture {capture_id} (deleted during the upload)") from None
 
-    def work() -> None:
+
+def _capture_exists(services: Services, capture_id: str) -> bool:
+    with services.db.session() as s:
         try:
-            result["ok"] = archive.extract_tar(ex, reader)
-        except BaseException as exc:
-            result["err"] = exc
-        finally:
-            while not reader.eof:  # let the producer finish without blocking
-                try:
-                    if q.get(timeout=5) is None:
-                        break
-                except queue.Empty:
-                    break
+            caprepo.get_capture(s, capture_id)
+        except caprepo.NotFound:
+            return False
+    return True
 
-    t = threading.Thread(target=work, name=f"archive-{capture_id}", daemon=True)
-    t.start()
+
+async def _tar(ex: archive.Extraction, request: Request, capture_id: str,
+               limit: int) -> dict[str, Any]:
+    """Stream the body into a tar extraction thread; the thread ends before the answer.
+    Once the extraction has failed, the rest of the body (up to ``limit``) is read and
+    dropped, so the client can send it all and read the answer."""
+    stream = archive.TarStream(ex, name=f"archive-{capture_id}")
     received = 0
+    complete = False
+    too_big: ProblemError | None = None
     try:
         async for chunk in request.stream():
             received += len(chunk)
             if received > limit:
-                raise ProblemError(413, "archive is larger than the capture's declared files")
-            while t.is_alive():
-                try:
-                    q.put(chunk, timeout=0.05)
-                    break
-                except queue.Full:
-                    await asyncio.sleep(0)
-            if not t.is_alive():
+                too_big = ProblemError(413, "archive is larger than the capture's declared files")
                 break
+            await stream.feed(chunk)
+        else:
+            complete = True
     except ClientDisconnect:
         pass
-    finally:
-        if t.is_alive():
-            try:
-                q.put(None, timeout=30)
-            except queue.Full:
-                pass
-        await asyncio.to_thread(t.join, 600)
-    if "err" in result:
-        raise result["err"]
-    return dict(result["ok"])
+    except BaseException:
+        stream.abort()
+        raise
+    try:
+        return await stream.close(complete=complete)
+    except archive.Cancelled:
+        raise too_big or ProblemError(400, "archive rejected: the upload ended before the "
+                                      "archive did") from None
 
 
 async def _zip(ex: archive.Extraction, request: Request, services: Services, capture_id: str,
@@ -162,6 +162,17 @@ def tus_head(capture_id: str, file_id: DbId, services: ServicesDep, _: UploadTok
         "Cache-Control": "no-store"})
 
 
+def _record_received(services: Services, capture_id: str, file_id: int, end: int) -> None:
+    """Note a PATCH's new offset; 404 if the capture was deleted while it streamed."""
+    with services.db.session() as s:
+        try:
+            caprepo.get_file(s, capture_id, file_id)
+        except caprepo.NotFound as exc:
+            raise HTTPException(404, f"{exc} (deleted during the upload)",
+                                headers=TUS_HEADERS) from None
+        caprepo.set_received(s, file_id, end)
+
+
 def _offset(services: Services, row: CaptureFile) -> int:
     # settled: a PATCH whose client dropped may still be writing what it had received
     return captures.settled_size(captures.part_path(services, row))
@@ -181,7 +192,10 @@ def _parse_checksum(value: str | None) -> tuple[str, bytes] | None:
     "/{capture_id}/files/{file_id}",
     status_code=204,
     summary="tus: append bytes at Upload-Offset (Content-Type application/offset+octet-stream)",
-    responses={**NOT_FOUND, 409: {"description": "wrong offset, busy, or capture committed"},
+    responses={**NOT_FOUND, 400: {"description": "Upload-Offset or Upload-Checksum missing or "
+                                              "malformed, or an unsupported checksum algorithm"},
+               409: {"description": "wrong offset, busy, or capture committed"},
+               412: {"description": "unsupported Tus-Resumable version"},
                413: {"description": "more bytes than declared"},
                415: {"description": "wrong content type"},
                460: {"description": "checksum mismatch (chunk or whole file)"}},
@@ -278,8 +292,7 @@ async def tus_patch(capture_id: str, file_id: DbId, request: Request, services: 
             return Response(status_code=204)
         await asyncio.to_thread(os.fsync, f.fileno())
         captures.keep_hasher(row.id, end, hasher)
-    with services.db.session() as s:
-        caprepo.set_received(s, row.id, end)
+    await asyncio.to_thread(_record_received, services, capture_id, row.id, end)
     if end == row.size:
         await asyncio.to_thread(captures.finish_file, services, capture_id, row.id, path,
                                 hasher.hexdigest())

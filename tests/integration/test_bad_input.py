@@ -311,6 +311,8 @@ CASES: list[tuple[str, str, str, Any, int, str]] = [
     ("shares-of-a-job", "GET", "/v1/materials/{job}/shares", {}, 404, "no material"),
     ("shares-of-nothing", "GET", "/v1/materials/nope/shares", {}, 404, "no material nope"),
     ("share-create-unknown", "POST", "/v1/materials/nope/shares", {}, 404, "no material nope"),
+    ("share-create-of-a-job", "POST", "/v1/materials/{job}/shares", {}, 404, "no material"),
+    ("share-revoke-of-a-job", "DELETE", "/v1/materials/{job}/shares/s", {}, 404, "no share s"),
     ("share-revoke-unknown", "DELETE", "/v1/materials/nope/shares/s", {}, 404, "no share s"),
     ("shared-unknown", "GET", "/v1/shared/not-a-secret", {"token": None}, 404,
      "no such shared material"),
@@ -331,6 +333,28 @@ CASES: list[tuple[str, str, str, Any, int, str]] = [
 def test_the_table_is_large_enough() -> None:
     assert len(CASES) >= 60
     assert len({c[0] for c in CASES}) == len(CASES)
+
+
+def test_every_refusal_in_the_table_is_documented_for_its_operation() -> None:
+    """The OpenAPI lists, for each operation, every status this table expects of it (with
+    the one error body: tests/unit/service/test_error_contract.py)."""
+    import re
+
+    from service.app import openapi_schema
+
+    spec = openapi_schema()
+    templates = sorted(spec["paths"], key=lambda p: p.count("{"))  # literal segments first
+    undocumented = []
+    for cid, method, path, _req, status, _part in CASES:
+        url = path.split("?")[0].replace("{", "").replace("}", "")
+        op = next((spec["paths"][t].get(method.lower()) for t in templates
+                   if re.fullmatch(re.sub(r"\{[^}]+\}", "[^/]+", t), url)), None)
+        if op is None:
+            assert cid in ("no-route", "job-method"), cid  # no such operation, by design
+            continue
+        if str(status) not in op["responses"]:
+            undocumented.append((cid, method, path, status))
+    assert undocumented == []
 
 
 def check_body(r: httpx.Response) -> str:
@@ -404,12 +428,14 @@ def test_an_nfd_archive_entry_uploads_the_nfc_file(world: dict[str, Any]) -> Non
         assert next(f for f in files if f["path"] == nfc)["state"] == "complete"
 
 
-def test_capture_deleted_during_a_patch_is_404(world: dict[str, Any]) -> None:
-    """The PATCH that was streaming when its capture was deleted answers 404, not 500."""
+@pytest.mark.parametrize("sent", ["whole", "half"])
+def test_capture_deleted_during_a_patch_is_404(world: dict[str, Any], sent: str) -> None:
+    """The PATCH that was streaming when its capture was deleted answers 404, not 500, and
+    not 204 either when it sent only part of the file."""
     dep: Deployment = world["dep"]
     root: Path = world["root"]
     m = copy.deepcopy(world["manifest"])
-    m["name"] = "doomed"
+    m["name"] = f"doomed {sent}"
     big = root / "images" / "doomed.bin"
     big.write_bytes(bytes(range(256)) * 4096)  # 1 MiB
     m["files"].append({"path": "images/doomed.bin", "size": big.stat().st_size,
@@ -418,6 +444,8 @@ def test_capture_deleted_during_a_patch_is_404(world: dict[str, Any]) -> None:
         cap = c.post("/v1/captures", json=m).json()
         f = next(x for x in cap["files"] if x["path"] == "images/doomed.bin")
         data = big.read_bytes()
+        if sent == "half":
+            data = data[: len(data) // 2]
         started, deleted = threading.Event(), threading.Event()
 
         def body() -> Iterator[bytes]:
@@ -441,6 +469,37 @@ def test_capture_deleted_during_a_patch_is_404(world: dict[str, Any]) -> None:
             assert fut.result() == 204
     assert r.status_code == 404, r.text
     assert f"has no file {f['id']}" in check_body(r)
+
+
+def test_a_capture_deleted_while_its_job_is_created_is_422(world: dict[str, Any]) -> None:
+    """The capture passes the job's existence check, then is deleted (committed by another
+    connection) just before the job row is flushed: the foreign key refuses the row, and
+    the answer is the same 422 as for a capture that never existed, not a 500."""
+    from sqlalchemy import event, text
+    from sqlalchemy.orm import Session
+
+    from storage.models import Job
+
+    dep: Deployment = world["dep"]
+    with dep.client() as c:
+        cap = c.post("/v1/captures", json={**world["manifest"], "name": "raced"}).json()
+        fired = []
+
+        def delete_first(session: Session, _ctx: Any, _objs: Any) -> None:
+            if not fired and any(isinstance(o, Job) and o.capture_id == cap["id"]
+                                 for o in session.new):
+                fired.append(1)
+                with dep.services.db.engine.begin() as conn:
+                    conn.execute(text("DELETE FROM captures WHERE id = :i"), {"i": cap["id"]})
+
+        event.listen(Session, "before_flush", delete_first)
+        try:
+            r = c.post("/v1/jobs", json={"kind": "validate", "capture_id": cap["id"]})
+        finally:
+            event.remove(Session, "before_flush", delete_first)
+    assert fired
+    assert r.status_code == 422, r.text
+    assert f"unknown capture {cap['id']}" in check_body(r)
 
 
 def test_healthz_stays_fast_while_big_manifests_are_checked(world: dict[str, Any]) -> None:
