@@ -43,7 +43,7 @@ class Settings(BaseSettings):
     max_manifest_bytes: int = Field(16 << 20, ge=1024, description="Largest manifest or rig calibration body.")
     max_archive_entries: int = Field(100_000, ge=1, description="Most entries one archive upload may hold.")
     max_archive_ratio: float = Field(
-        200.0, gt=1, description="Largest uncompressed/compressed ratio of an archive entry (bomb guard)."
+        200.0, gt=1, description="Largest uncompressed/compressed ratio (bomb guard): of each zip entry, and of a compressed tar stream so far, headers and skipped entries included."
     )
     job_max_attempts: int = Field(3, ge=1, le=100, description="Default attempts of a job before it fails.")
     job_retry_backoff_s: float = Field(2.0, ge=0, description="Backoff before retry n is n × this.")
