@@ -9,6 +9,7 @@ from typing import Any
 from fastapi import APIRouter, HTTPException, status
 from fastapi.responses import FileResponse
 from sqlalchemy import select
+from sqlalchemy.exc import IntegrityError
 
 from service import captures
 from service.auth import ReadToken, UploadToken
@@ -103,8 +104,11 @@ async def create_fit(capture_id: str, body: FitRequest, services: ServicesDep,
     if extract is None:
         raise ProblemError(409, "the capture has no extraction (queued, running or done) to fit: "
                            "commit it first, or retry its failed jobs")
-    job_id = await asyncio.to_thread(captures.submit_fit, services, capture_id, extract.id,
-                                     body.model, body.params)
+    try:
+        job_id = await asyncio.to_thread(captures.submit_fit, services, capture_id, extract.id,
+                                         body.model, body.params)
+    except IntegrityError:  # the capture (or its extraction) was deleted since the lookup
+        raise HTTPException(404, f"no capture {capture_id}") from None
     with services.db.session() as s:
         return render_job(jobrepo.get_job(s, job_id), [extract.id])
 

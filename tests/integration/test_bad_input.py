@@ -502,6 +502,39 @@ def test_a_capture_deleted_while_its_job_is_created_is_422(world: dict[str, Any]
     assert f"unknown capture {cap['id']}" in check_body(r)
 
 
+def test_a_capture_deleted_while_its_fit_is_queued_is_404(world: dict[str, Any]) -> None:
+    """The same race on ``POST /v1/captures/{id}/fits``: the capture and its extraction
+    pass the lookup, the capture is deleted before the fit's row is flushed: 404."""
+    from sqlalchemy import event, text
+    from sqlalchemy.orm import Session
+
+    from storage import jobs as jobrepo
+    from storage.models import Job
+
+    dep: Deployment = world["dep"]
+    with dep.client() as c:
+        cap = c.post("/v1/captures", json={**world["manifest"], "name": "raced fit"}).json()
+        with dep.services.db.session() as s:  # an extraction that is done, in one transaction
+            jobrepo.create_job(s, "extract", capture_id=cap["id"]).state = "succeeded"
+        fired = []
+
+        def delete_first(session: Session, _ctx: Any, _objs: Any) -> None:
+            if not fired and any(isinstance(o, Job) and o.kind == "fit"
+                                 and o.capture_id == cap["id"] for o in session.new):
+                fired.append(1)
+                with dep.services.db.engine.begin() as conn:
+                    conn.execute(text("DELETE FROM captures WHERE id = :i"), {"i": cap["id"]})
+
+        event.listen(Session, "before_flush", delete_first)
+        try:
+            r = c.post(f"/v1/captures/{cap['id']}/fits", json={"model": "microfacet"})
+        finally:
+            event.remove(Session, "before_flush", delete_first)
+    assert fired
+    assert r.status_code == 404, r.text
+    assert f"no capture {cap['id']}" in check_body(r)
+
+
 def test_healthz_stays_fast_while_big_manifests_are_checked(world: dict[str, Any]) -> None:
     """More big manifests at once than the default thread pool has threads: /healthz
     still answers at once (heavy request work has its own bounded pool)."""
