@@ -1156,8 +1156,8 @@ def _maybe_dense(capture: ResolvedCapture, shots: Sequence[Shot], store: SampleS
         return None
     why = None
     pairs = [(s.view, s.light) for s in shots]
-    if capture.kind not in ("dome", "planar"):
-        why = f"rig kind {capture.kind!r} has no fixed discrete directions"
+    if not capture.profile.fixed_directions:
+        why = f"rig kind '{capture.kind}' has no fixed discrete directions"
     elif len(set(pairs)) != len(pairs):
         why = "some (view, light) pairs have several images"
     elif any(capture.lights[s.light].position is None for s in shots):

@@ -44,6 +44,7 @@ from pydantic import (
 )
 
 from acquisition import strictjson
+from acquisition.rig import RigKind, RigProfile, kinds_where, names, profile
 
 FORMAT_VERSION = "1.0"
 SCHEMA_ID = "https://matacq.example/schemas/capture/1.0"
@@ -256,7 +257,7 @@ class RigRef(_Model):
 
 
 class Rig(_Model):
-    kind: Literal["dome", "coaxial", "planar"]
+    kind: RigKind
     calibration: RigRef | None = None
 
 
@@ -270,7 +271,7 @@ class RigCalibration(_Model):
     format_version: str = FORMAT_VERSION
     id: Id
     version: int | None = Field(default=None, ge=1, le=INT32_MAX)
-    kind: Literal["dome", "coaxial", "planar"]
+    kind: RigKind
     units: Units | None = None
     sensors: list[Sensor] = Field(default_factory=list)
     views: list[View] = Field(default_factory=list)
@@ -502,8 +503,9 @@ def _duplicates(ids: Sequence[str]) -> set[str]:
     return {k for k, n in Counter(ids).items() if n > 1}
 
 
-def _check_lights(lights: Sequence[Light], prefix: str, kind: str) -> list[Problem]:
+def _check_lights(lights: Sequence[Light], prefix: str, kind: RigKind) -> list[Problem]:
     out = []
+    in_camera = profile(kind).light_frame == "camera"
     for i, light in enumerate(lights):
         where = f"{prefix}[{i}]"
         neg = [c for c, v in zip("RGB", light.intensity, strict=True) if v < 0]
@@ -511,26 +513,28 @@ def _check_lights(lights: Sequence[Light], prefix: str, kind: str) -> list[Probl
             out.append(Problem(field=f"{where}.intensity",
                                reason=f"light {light.id!r} has negative intensity in "
                                f"channel(s) {', '.join(neg)}: {light.intensity}"))
-        if kind == "coaxial":
+        if in_camera:
             if light.offset is None:
-                out.append(Problem(field=f"{where}.offset", reason=f"coaxial light {light.id!r} "
+                out.append(Problem(field=f"{where}.offset", reason=f"{kind} light {light.id!r} "
                                    "needs an offset in the camera frame (position is not used)"))
             if light.position is not None:
-                out.append(Problem(field=f"{where}.position", reason="coaxial lights move with "
+                out.append(Problem(field=f"{where}.position", reason=f"{kind} lights move with "
                                    "the camera: give offset, not position"))
         else:
             if light.position is None:
                 out.append(Problem(field=f"{where}.position",
                                    reason=f"{kind} light {light.id!r} needs a position in the rig frame"))
             if light.offset is not None:
+                camera_kinds = names(kinds_where(lambda p: p.light_frame == "camera"))
                 out.append(Problem(field=f"{where}.offset",
-                                   reason=f"offset is only for coaxial rigs; this rig is {kind}"))
+                                   reason=f"offset is only for {camera_kinds} rigs; this rig is {kind}"))
     return out
 
 
-def _check_views(views: Sequence[View], prefix: str, kind: str,
+def _check_views(views: Sequence[View], prefix: str, kind: RigKind,
                  sensor_ids: set[str]) -> list[Problem]:
     out = []
+    needs_pose = profile(kind).needs_view_poses
     for i, view in enumerate(views):
         where = f"{prefix}[{i}]"
         if view.sensor not in sensor_ids:
@@ -542,7 +546,7 @@ def _check_views(views: Sequence[View], prefix: str, kind: str,
         if view.pose == "unknown" and view.cam_from_world is not None:
             out.append(Problem(field=f"{where}.pose", reason="cam_from_world is given but pose "
                                "says 'unknown'; say 'known' or 'approximate'"))
-        if kind in ("dome", "planar") and view.cam_from_world is None:
+        if needs_pose and view.cam_from_world is None:
             out.append(Problem(field=f"{where}.cam_from_world",
                                reason=f"a {kind} rig needs every view's pose (known or approximate) "
                                "from the manifest or a rig calibration"))
@@ -587,8 +591,8 @@ def manifest_problems(manifest: CaptureManifest, rig: RigCalibration | None = No
                                    f"{rig.id!r} v{rig.version}, manifest references "
                                    f"{ref.id!r} v{ref.version}"))
             if rig.kind != kind:
-                out.append(Problem(field="rig.kind", reason=f"manifest says {kind!r} but rig "
-                                   f"calibration {rig.id!r} is {rig.kind!r}"))
+                out.append(Problem(field="rig.kind", reason=f"manifest says '{kind}' but rig "
+                                   f"calibration {rig.id!r} is '{rig.kind}'"))
             if (rig.units or Units()).length != manifest.units.length:
                 out.append(Problem(field="units.length", reason="manifest and rig calibration "
                                    "use different length units"))
@@ -732,7 +736,7 @@ def manifest_problems(manifest: CaptureManifest, rig: RigCalibration | None = No
         if sr.view_a == sr.view_b:
             out.append(Problem(field="scale_reference.view_b",
                                reason="a baseline needs two different views"))
-    if kind == "coaxial":
+    if profile(kind).needs_scale_reference:
         if views and all(v.cam_from_world is None for v in views.values()) and sr is None:
             out.append(Problem(field="scale_reference", reason="no view has a pose, so metric "
                                "scale needs a scale_reference (baseline or board)"))
@@ -847,7 +851,7 @@ class ResolvedImage:
 class ResolvedCapture:
     """A manifest with its rig calibration merged in; all lengths in metres."""
 
-    kind: str
+    kind: RigKind
     sensors: dict[str, ResolvedSensor]
     views: dict[str, ResolvedView]
     lights: dict[str, ResolvedLight]
@@ -859,6 +863,11 @@ class ResolvedCapture:
     colmap_sparse: list[str] | None
     scale_reference: BaselineReference | BoardReference | None
     manifest: CaptureManifest = field(repr=False)
+
+    @property
+    def profile(self) -> RigProfile:
+        """What the capture's rig kind means to each stage (:mod:`acquisition.rig`)."""
+        return profile(self.kind)
 
     def light_position(self, image: ResolvedImage) -> NDArray[np.float64] | None:
         """Where the light of ``image`` was (rig frame), None if the pose is unknown."""

@@ -1,6 +1,6 @@
 """Synthetic captures of a known spatially varying material, rendered by ray casting.
 
-What is rendered
+What is rendered (one :class:`Scene` per rig kind, :data:`SCENES`)
     * ``dome``: a procedural closed "bumpy blob" (an icosphere displaced radially, with
       dents that cast shadows), fixed views on rings of a hemisphere × point lights; one
       image per (view, light) plus one all-lights registration image per view.
@@ -66,9 +66,9 @@ from acquisition.manifest import (
     View,
     to_json,
 )
+from acquisition.rig import RigKind, kinds_where, names, profile, rig_kind
 
 F64 = NDArray[np.float64]
-RigKind = Literal["dome", "coaxial", "planar"]
 
 
 @dataclass(frozen=True)
@@ -99,8 +99,69 @@ OBJECT_RADIUS = 0.1  # m, blob before displacement
 SWATCH_SIZE = 0.1  # m, planar sample edge
 BORDER = 0.2  # width of the dark Voronoi cell borders, in cell sizes
 FINE_LO = 0.35  # fine stripes modulate the albedo between FINE_LO and 1
-CELL_SIZES = {"planar": 0.003, "blob": 0.005}
 SHADOW_EPS = 1e-5  # m, shadow-ray origin offset along the face normal
+LIGHT_DISTANCE = 0.8  # m, rig-frame point lights from the origin
+
+
+@dataclass(frozen=True)
+class Scene:
+    """What the synthetic renderers put in front of one rig kind: the object, and where the
+    cameras and lights are (how the lights move is the rig profile's ``light_frame``)."""
+
+    #: ``bumpy_sphere`` (closed, radius OBJECT_RADIUS) or ``swatch`` (flat, SWATCH_SIZE)
+    object: Literal["bumpy_sphere", "swatch"]
+    #: m, from the origin to every camera centre
+    camera_distance: float
+    #: deg, elevations of the view rings: for up to 16 views, and for more
+    view_rings: tuple[tuple[float, ...], tuple[float, ...]]
+    #: deg, azimuth step between the views of a ring; None: the renderer's ``view_step_deg``
+    view_step_deg: float | None
+    #: m, Voronoi cell size and smooth-region scale of the texel maps
+    cell_size: float
+    region_size: float
+    #: deg, elevation band of rig-frame point lights (``light_frame == "rig"``)
+    light_elevations: tuple[float, float] = (12.0, 75.0)
+    #: m, the light's offset in the camera frame (``light_frame == "camera"``)
+    light_offset: tuple[float, float, float] = (0.0, -0.03, 0.0)
+
+    def mesh(self, subdiv: int, texture: int, seed: int) -> tuple[F64, NDArray[np.int64], F64]:
+        """The object's vertices, triangles and per-corner UVs."""
+        return _swatch() if self.object == "swatch" else _bumpy_sphere(subdiv, texture, seed)
+
+    def view_centres(self, n: int, view_step_deg: float) -> list[F64]:
+        """The centres of ``n`` cameras, on rings round the z axis."""
+        rings = self.view_rings[0] if n <= 16 else self.view_rings[1]
+        return _ring_centres(n, self.camera_distance, rings, self.view_step_deg or view_step_deg)
+
+    def focal(self, width: int) -> float:
+        """Focal length (px) at which the object fills 84 % of an image ``width`` wide."""
+        if self.object == "swatch":
+            half_angle = math.atan(SWATCH_SIZE / 2 / self.camera_distance)
+        else:
+            half_angle = math.asin(OBJECT_RADIUS / self.camera_distance)
+        return 0.42 * width / math.tan(half_angle)
+
+    def light_positions(self, n: int) -> list[F64]:
+        """Positions of ``n`` rig-frame point lights (golden-angle spiral in the band)."""
+        return _light_positions(n, LIGHT_DISTANCE, *self.light_elevations)
+
+    def object_meta(self, n_triangles: int) -> dict[str, Any]:
+        """The ground truth's description of the object."""
+        if self.object == "swatch":
+            return {"kind": "swatch", "size_m": SWATCH_SIZE}
+        return {"kind": "bumpy_sphere", "radius_m": OBJECT_RADIUS, "centre": [0.0, 0.0, 0.0],
+                "triangles": n_triangles}
+
+
+#: The scene of every rig kind (a new kind needs one; tests/unit/test_rig_profile.py checks).
+SCENES: dict[RigKind, Scene] = {
+    RigKind.DOME: Scene("bumpy_sphere", 0.6, ((25.0, 45.0), (20.0, 40.0, 60.0)), None,
+                        cell_size=0.005, region_size=0.06, light_elevations=(12.0, 75.0)),
+    RigKind.COAXIAL: Scene("bumpy_sphere", 0.5, ((25.0, 45.0), (20.0, 40.0, 60.0)), None,
+                           cell_size=0.005, region_size=0.06, light_offset=(0.0, -0.03, 0.0)),
+    RigKind.PLANAR: Scene("swatch", 0.5, ((50.0, 72.0), (50.0, 72.0)), 360.0,
+                          cell_size=0.003, region_size=0.03, light_elevations=(20.0, 80.0)),
+}
 
 
 # ============================================================================ BRDF
@@ -539,19 +600,15 @@ def texel_points(verts: F64, tris: NDArray[np.int64], uvs: F64,
     return pts, valid
 
 
-def _build_ground_truth(rig: str, preset: SizePreset, texture: int, seed: int) -> GroundTruth:
-    if rig == "planar":
-        verts, tris, uvs = _swatch()
-        cell, region = CELL_SIZES["planar"], 0.03
-    else:
-        verts, tris, uvs = _bumpy_sphere(preset.subdiv, texture, seed)
-        cell, region = CELL_SIZES["blob"], 0.06
+def _build_ground_truth(rig: RigKind, preset: SizePreset, texture: int, seed: int) -> GroundTruth:
+    scene = SCENES[rig]
+    verts, tris, uvs = scene.mesh(preset.subdiv, texture, seed)
     vn = _vertex_normals(verts, tris)
     tan = _triangle_tangents(verts, tris, uvs)
     pts, valid = texel_points(verts, tris, uvs, texture)
-    albedo, weights = _make_maps(pts, valid.ravel(), cell, region, seed)
+    albedo, weights = _make_maps(pts, valid.ravel(), scene.cell_size, scene.region_size, seed)
     return GroundTruth(
-        rig=rig, vertices=verts, triangles=tris, vertex_normals=vn, triangle_uvs=uvs,
+        rig=rig.value, vertices=verts, triangles=tris, vertex_normals=vn, triangle_uvs=uvs,
         triangle_tangents=tan, albedo=albedo.reshape(texture, texture, 3).astype(np.float32),
         weights=weights.reshape(texture, texture, 3).astype(np.float32), texel_valid=valid,
         materials=[dict(m) for m in MATERIALS],
@@ -647,7 +704,7 @@ def _shade(gt: GroundTruth, surf: dict[str, F64], cam_centre: F64, light_pos: F6
 
 
 def render_capture(
-    rig: str,
+    rig: RigKind | str,
     out_dir: str | Path,
     size: str = "tiny",
     seed: int = 0,
@@ -673,21 +730,22 @@ def render_capture(
     (``response.csv``), e.g. ``(1/16, 1/4, 1)``; with ``hdr`` the EXRs are written too.
     ``noise``: Gaussian pixel noise, std = noise · (value + 0.01), seeded.
     ``poses``: what the manifest says about view poses (the ground truth is always exact);
-    ``'approximate'`` perturbs them by ~0.5° / 3 mm; ``'unknown'`` (coaxial only) omits
-    them and adds a baseline scale reference. ``geometry``: also upload the mesh as
+    ``'approximate'`` perturbs them by ~0.5° / 3 mm; ``'unknown'`` (only for rig kinds
+    that do not need view poses: coaxial) omits them and adds a baseline scale reference. ``geometry``: also upload the mesh as
     ``scan.ply``, in the rig frame or moved by a known rigid transform (``'unknown'``).
     ``distortion``: OPENCV (k1, k2, p1, p2) lens distortion of the sensor.
     ``albedo='uniform'``: a constant grey albedo (a weakly textured object for SfM failure
     tests); the material weights still vary.
     """
-    if rig not in ("dome", "coaxial", "planar"):
-        raise ValueError(f"unknown rig kind {rig!r} (dome, coaxial, planar)")
+    kind = rig_kind(rig)
+    prof, scene = profile(kind), SCENES[kind]
     if size not in SIZES:
         raise ValueError(f"unknown size {size!r} ({', '.join(SIZES)})")
     if not hdr and not brackets:
         raise ValueError("hdr=False needs brackets (exposure times of the LDR images)")
-    if poses == "unknown" and rig != "coaxial":
-        raise ValueError("poses='unknown' is only valid for coaxial rigs")
+    if poses == "unknown" and prof.needs_view_poses:
+        raise ValueError("poses='unknown' is only valid for "
+                         f"{names(kinds_where(lambda p: not p.needs_view_poses))} rigs")
     preset = SIZES[size]
     width = height = image_size or preset.image
     texture = texture_size or preset.texture
@@ -696,22 +754,15 @@ def render_capture(
     out.mkdir(parents=True, exist_ok=True)
     (out / "ground_truth").mkdir(exist_ok=True)
 
-    gt = _build_ground_truth(rig, preset, texture, seed)
+    gt = _build_ground_truth(kind, preset, texture, seed)
     if albedo == "uniform":
         gt.albedo[...] = np.float32(0.5)
     elif albedo != "textured":
         raise ValueError(f"unknown albedo {albedo!r} (textured, uniform)")
 
     # ---- cameras and lights
-    if rig == "planar":
-        dist, centres = 0.5, _ring_centres(nv, 0.5, (50.0, 72.0), 360.0)
-        half_extent = math.atan(SWATCH_SIZE / 2 / dist)
-        focal = 0.42 * width / math.tan(half_extent)
-    else:
-        dist = 0.6 if rig == "dome" else 0.5
-        elev = (25.0, 45.0) if nv <= 16 else (20.0, 40.0, 60.0)
-        centres = _ring_centres(nv, dist, elev, view_step_deg)
-        focal = 0.42 * width / math.tan(math.asin(OBJECT_RADIUS / dist))
+    centres = scene.view_centres(nv, view_step_deg)
+    focal = scene.focal(width)
     k_mat = np.array([[focal, 0.0, width / 2], [0.0, focal, height / 2], [0.0, 0.0, 1.0]])
     dist_coeffs = list(distortion) if distortion is not None else None
     rng = np.random.default_rng([seed, 11])
@@ -720,13 +771,11 @@ def render_capture(
         gt.cameras[vid] = {"K": k_mat.tolist(), "cam_from_world": look_at(c).tolist(),
                            "width": width, "height": height, "sensor": "cam",
                            "distortion": dist_coeffs}
-    if rig == "coaxial":
-        offset = np.array([0.0, -0.03, 0.0])
-        gt.lights["coax"] = {"offset": offset.tolist(), "intensity": [0.62, 0.6, 0.57]}
+    if prof.light_frame == "camera":
+        gt.lights["coax"] = {"offset": list(scene.light_offset), "intensity": [0.62, 0.6, 0.57]}
     else:
         nl = n_lights or preset.n_lights
-        e_min, e_max = (20.0, 80.0) if rig == "planar" else (12.0, 75.0)
-        for k, pos in enumerate(_light_positions(nl, 0.8, e_min, e_max)):
+        for k, pos in enumerate(scene.light_positions(nl)):
             tint = 1.0 + 0.05 * rng.uniform(-1, 1, size=3)
             gt.lights[f"l{k:03d}"] = {"position": pos.tolist(), "intensity": (2.2 * tint).tolist()}
 
@@ -767,7 +816,9 @@ def render_capture(
                                 bracket=f"{view}/{light}"))
 
     (out / "images").mkdir(exist_ok=True)
-    if registration and rig != "coaxial":
+    # an all-lights registration image per view, where there are several lights to switch on
+    all_lights = registration and prof.light_frame == "rig"
+    if all_lights:
         (out / "registration").mkdir(exist_ok=True)
     for vid in view_ids:
         cam = gt.cameras[vid]
@@ -785,7 +836,7 @@ def render_capture(
             img[hit] = _shade(gt, surf, centre, lpos, np.asarray(light["intensity"]))
             total += img
             emit(f"images/{vid}_{lid}", img.reshape(height, width, 3), vid, lid, "image")
-        if registration and rig != "coaxial":
+        if all_lights:
             emit(f"registration/{vid}_all", total.reshape(height, width, 3), vid, None,
                  "registration")
 
@@ -842,8 +893,8 @@ def render_capture(
         scale_ref = BaselineReference(view_a=view_ids[0], view_b=view_ids[1],
                                       distance=float(np.linalg.norm(c1 - c0)))
     manifest = CaptureManifest(
-        format_version=FORMAT_VERSION, name=f"synthetic {rig} {size} seed {seed}",
-        rig=Rig(kind=rig),  # type: ignore[arg-type]
+        format_version=FORMAT_VERSION, name=f"synthetic {kind} {size} seed {seed}",
+        rig=Rig(kind=kind),
         sensors=[sensor], views=views, lights=lights, files=files, images=images,
         registration_images=regs, geometry=geo_entry, colour=colour, scale_reference=scale_ref,
         metadata={"generator": "acquisition.synthetic", "seed": seed, "size": size},
@@ -860,11 +911,9 @@ def render_capture(
     np.savez_compressed(g / "maps.npz", albedo=gt.albedo, weights=gt.weights,
                         texel_valid=gt.texel_valid)
     gt.meta.update({
-        "rig": rig, "seed": seed, "size": size, "texture_size": texture,
+        "rig": kind.value, "seed": seed, "size": size, "texture_size": texture,
         "materials": gt.materials, "material_names": [m["name"] for m in gt.materials],
-        "object": ({"kind": "swatch", "size_m": SWATCH_SIZE} if rig == "planar" else
-                   {"kind": "bumpy_sphere", "radius_m": OBJECT_RADIUS, "centre": [0.0, 0.0, 0.0],
-                    "triangles": int(gt.triangles.shape[0])}),
+        "object": scene.object_meta(int(gt.triangles.shape[0])),
         "brdf": "sum_m w_m * (kd_m * albedo / pi + GGX_m), GGX = D*G*F/(4 cos_i cos_o), "
                 "height-correlated Smith G, Schlick F on dot(h, wi); alpha_x along the tangent",
         "frames": "local: n=+z interpolated vertex normal, t=+x dp/du orthogonalised, b=n x t; "

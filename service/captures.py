@@ -27,6 +27,7 @@ from acquisition.manifest import (
     manifest_problems,
     parse_manifest,
 )
+from acquisition.rig import kinds_where, names, profile
 from acquisition.validate import ImageCheck, check_image, image_checks
 from service.errors import ProblemError
 from service.schemas import CommitOptions
@@ -91,7 +92,7 @@ def create_capture(services: Services, body: bytes) -> Capture:
              for f in manifest.files]
     with services.db.session() as s:
         cap = caprepo.create_capture(
-            s, name=manifest.name or "", rig_kind=manifest.rig.kind,
+            s, name=manifest.name or "", rig_kind=manifest.rig.kind.value,
             manifest=manifest.model_dump(mode="json", exclude_none=True), files=files,
             rig_id=rig.id if rig else None, rig_version=rig.version if rig else None)
         cap_id = cap.id
@@ -282,6 +283,11 @@ def commit(services: Services, capture_id: str, options: CommitOptions | None = 
             raise ProblemError(409, f"capture is already {cap.state}")
         manifest = manifest_of(cap)
         problems = commit_problems(cap, manifest, load_rig(services, manifest))
+    refused = [{"file": None, "field": f"fits[{i}]", "reason": why}
+               for i, f in enumerate(opts.fit_requests())
+               if (why := fit_rig_problem(f.model, manifest.rig.kind)) is not None]
+    if refused:
+        raise ProblemError(422, "invalid fit request", refused)
     if problems:
         raise ProblemError(422, f"capture has {len(problems)} problem(s); nothing was committed",
                            problems)
@@ -320,8 +326,31 @@ def fit_params(model: str, params: dict[str, Any]) -> dict[str, Any]:
     return {"model": model, "params": params}
 
 
+def fit_rig_problem(model: str, rig_kind: str) -> str | None:
+    """Why fit ``model`` cannot run on a capture of rig kind ``rig_kind``; None if it can.
+
+    A dense-tensor model fits the (view × light × texel) tensor, which extraction writes
+    only where the rig's views and lights are fixed (``RigProfile.fixed_directions``)."""
+    from fitting.tensor import REGISTRY  # numpy/scipy models: loaded when a fit is asked for
+
+    if model not in REGISTRY or profile(rig_kind).fixed_directions:
+        return None
+    fixed = names(kinds_where(lambda p: p.fixed_directions))
+    return (f"model {model!r} needs a dense tensor, which only rigs with fixed cameras and "
+            f"lights ({fixed}) give, and this capture's rig is {rig_kind}: fit 'microfacet' or "
+            "'ssf' to the irregular samples instead")
+
+
 def submit_fit(services: Services, capture_id: str, extract_id: str, model: str,
                params: dict[str, Any]) -> str:
+    """Queue a fit of ``model`` after extract job ``extract_id``; 422 where the capture's
+    rig kind cannot give the model its input (:func:`fit_rig_problem`)."""
+    with services.db.session() as s:
+        rig_kind = caprepo.get_capture(s, capture_id).rig_kind
+    why = fit_rig_problem(model, rig_kind)
+    if why is not None:
+        raise ProblemError(422, "invalid fit request",
+                           [{"file": None, "field": "model", "reason": why}])
     job = services.submit("fit", capture_id=capture_id, parents=[extract_id],
                           params=fit_params(model, params))
     return job.id

@@ -9,6 +9,7 @@ from typing import Annotated
 
 import typer
 
+from acquisition import rig as rigs
 from service import __version__
 from service.settings import load_settings
 
@@ -19,6 +20,10 @@ tokens_app = typer.Typer(no_args_is_help=True, help="API tokens.")
 app.add_typer(db_app, name="db")
 app.add_typer(jobs_app, name="jobs")
 app.add_typer(tokens_app, name="tokens")
+
+
+#: The rig kinds whose views may come without poses (``matacq synth --poses unknown``).
+_POSELESS = rigs.names(rigs.kinds_where(lambda p: not p.needs_view_poses))
 
 
 def _db():  # type: ignore[no-untyped-def]
@@ -189,13 +194,14 @@ def tokens_revoke(token_id: str) -> None:
 
 @app.command()
 def synth(
-    rig: Annotated[str, typer.Option(help="dome, coaxial or planar")],
+    rig: Annotated[str, typer.Option(help=f"Rig kind: {rigs.names()}")],
     out: Annotated[str, typer.Option(help="Folder to write the capture into")],
     size: Annotated[str, typer.Option(help="tiny, small or medium")] = "tiny",
     seed: int = 0,
     noise: Annotated[float, typer.Option(help="Gaussian pixel noise, relative")] = 0.0,
     brackets: Annotated[str, typer.Option(help="LDR exposure times, e.g. 0.0625,0.25,1")] = "",
-    poses: Annotated[str, typer.Option(help="known, approximate or unknown (coaxial)")] = "known",
+    poses: Annotated[str, typer.Option(help=f"known, approximate or unknown ({_POSELESS})")
+                     ] = "known",
     geometry: Annotated[str, typer.Option(help="none, rig or unknown: also upload the mesh")] = "none",
     views: Annotated[int | None, typer.Option(help="Override the number of views")] = None,
     lights: Annotated[int | None, typer.Option(help="Override the number of lights")] = None,
@@ -203,8 +209,8 @@ def synth(
     """Render a synthetic capture of a known material (manifest + images + ground_truth/)."""
     from acquisition.synthetic import SIZES, render_capture
 
-    if rig not in ("dome", "coaxial", "planar"):
-        raise typer.BadParameter("--rig must be dome, coaxial or planar")
+    if rig not in set(rigs.RigKind):
+        raise typer.BadParameter(f"--rig must be {rigs.names()}")
     if size not in SIZES:
         raise typer.BadParameter(f"--size must be one of {sorted(SIZES)}")
     br = tuple(float(x) for x in brackets.split(",") if x.strip()) or None

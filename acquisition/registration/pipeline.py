@@ -148,8 +148,8 @@ def _register(capture: ResolvedCapture, files: FileMap, opts: RegistrationOption
     progress(0.62, "meshing")
     mode = opts.geometry
     if mode == "auto":
-        mode = "scan" if capture.geometry is not None else (
-            "plane" if capture.kind == "planar" else "hull")
+        mode = ("scan" if capture.geometry is not None
+                else capture.profile.default_geometry)
     geometry_info: dict[str, Any] = {"method": mode}
     pts = geo.good_points(model)
     stereo: NDArray[np.float64] | None = None

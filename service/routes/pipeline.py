@@ -89,7 +89,8 @@ def samples(capture_id: str, services: ServicesDep, _: ReadToken) -> dict[str, A
 @router.post("/{capture_id}/fits", status_code=status.HTTP_202_ACCEPTED,
              summary="Queue a fit (SSF, completion or compression) on the capture's samples",
              responses={404: {}, 409: {"description": "the capture has no extraction to fit"},
-                        422: {"description": "unknown model or parameters"}})
+                        422: {"description": "unknown model or parameters, or a dense-tensor "
+                              "model on a rig without fixed directions"}})
 async def create_fit(capture_id: str, body: FitRequest, services: ServicesDep,
                      _: UploadToken) -> dict[str, Any]:
     from service.jobs.fits import check_spec

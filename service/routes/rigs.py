@@ -56,7 +56,7 @@ async def create_rig_version(request: Request, services: ServicesDep, _: UploadT
     def store() -> dict[str, Any]:
         with services.db.session() as s:
             try:
-                rv = caprepo.add_rig_version(s, rig.id, rig.kind, rig.model_dump(
+                rv = caprepo.add_rig_version(s, rig.id, rig.kind.value, rig.model_dump(
                     mode="json", exclude_none=True), rig.version)
             except caprepo.Conflict as exc:
                 raise ProblemError(409, str(exc)) from None

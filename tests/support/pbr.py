@@ -68,6 +68,7 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
+from acquisition import rig as rigs
 from acquisition import synthetic as syn
 from acquisition.imageio import write_exr
 from acquisition.manifest import (
@@ -85,7 +86,7 @@ from acquisition.manifest import (
 )
 
 F64 = NDArray[np.float64]
-RigKind = syn.RigKind
+RigKind = rigs.RigKind
 
 VARIANT = "scalar_rgb"
 REPO_ROOT = Path(__file__).resolve().parents[2]
@@ -248,20 +249,17 @@ class _Scene:
     texel_valid: NDArray[np.bool_]  # (T,T)
 
 
-def _build_scene(rig: str, texture: int, subdiv: int, seed: int) -> _Scene:
-    if rig == "planar":
-        verts, tris, uvs = syn.swatch()
-        cell, region_scale = syn.CELL_SIZES["planar"], 0.03
-    else:
-        verts, tris, uvs = syn.bumpy_sphere(subdiv, texture, seed)
-        cell, region_scale = syn.CELL_SIZES["blob"], 0.06
+def _build_scene(rig: RigKind, texture: int, subdiv: int, seed: int) -> _Scene:
+    layout = syn.SCENES[rig]
+    verts, tris, uvs = layout.mesh(subdiv, texture, seed)
+    cell, region_scale = layout.cell_size, layout.region_size
     vn = syn.vertex_normals(verts, tris)
     tan = syn.triangle_tangents(verts, tris, uvs)
     pts, valid = syn.texel_points(verts, tris, uvs, texture)
     maps = build_maps(pts, valid.ravel(), cell, region_scale, seed)
     t = texture
     return _Scene(
-        rig=rig, seed=seed, vertices=verts, triangles=tris, vertex_normals=vn,
+        rig=rig.value, seed=seed, vertices=verts, triangles=tris, vertex_normals=vn,
         triangle_uvs=uvs, triangle_tangents=tan,
         base_color=maps["base_color"].reshape(t, t, 3).astype(np.float32),
         roughness=maps["roughness"].reshape(t, t).astype(np.float32),
@@ -526,10 +524,10 @@ def _image_seed(seed: int, view: int, light: int) -> int:
     return int.from_bytes(h[:4], "little") & 0x7FFFFFFF
 
 
-def _held_out(rig: str, every: int | None, view: int, light: int) -> bool:
+def _held_out(rig: RigKind, every: int | None, view: int, light: int) -> bool:
     """Image (view, light) is held out: (view + light + 1) % every == 0; never on the first
-    two coaxial views (the baseline scale reference's)."""
-    if not every or (rig == "coaxial" and view < 2):
+    two views of a rig that needs a scale reference (coaxial: the baseline's views)."""
+    if not every or (rigs.profile(rig).needs_scale_reference and view < 2):
         return False
     return (view + light + 1) % every == 0
 
@@ -566,18 +564,20 @@ def render_pbr_capture(
     source (content hash in ``ground_truth/pbr_stamp``) is reused. Everything that is not
     in the manifest lives under ``ground_truth/``.
     """
-    if rig not in ("dome", "coaxial", "planar"):
-        raise ValueError(f"unknown rig kind {rig!r} (dome, coaxial, planar)")
+    rig = rigs.rig_kind(rig)
+    prof, layout = rigs.profile(rig), syn.SCENES[rig]
     if poses not in ("known", "unknown"):
         raise ValueError(f"unknown poses {poses!r} (known, unknown)")
-    if poses == "unknown" and rig != "coaxial":
-        raise ValueError("poses='unknown' is only valid for coaxial rigs")
+    if poses == "unknown" and prof.needs_view_poses:
+        raise ValueError("poses='unknown' is only valid for "
+                         f"{rigs.names(rigs.kinds_where(lambda p: not p.needs_view_poses))} rigs")
     if n_views < (2 if poses == "unknown" else 1) or n_lights < 1 or image_size < 8 or spp < 1:
         raise ValueError("need n_views ≥ 1 (2 with unknown poses), n_lights ≥ 1, "
                          "image_size ≥ 8, spp ≥ 1")
     if holdout_every is not None and holdout_every < 2:
         raise ValueError("holdout_every must be ≥ 2 (or None)")
-    params = {"rig": rig, "n_views": n_views, "n_lights": n_lights if rig != "coaxial" else 1,
+    params = {"rig": rig.value, "n_views": n_views,
+              "n_lights": n_lights if prof.light_frame == "rig" else 1,
               "image_size": image_size, "spp": spp, "max_depth": max_depth, "poses": poses,
               "holdout_every": holdout_every, "seed": seed, "texture_size": texture_size,
               "subdiv": subdiv, "holdout_spp": holdout_spp}
@@ -602,15 +602,8 @@ def render_pbr_capture(
     width = height = int(image_size)
 
     # ---- cameras and lights, the layout of acquisition.synthetic
-    if rig == "planar":
-        dist = 0.5
-        centres = syn.ring_centres(n_views, dist, (50.0, 72.0), 360.0)
-        focal = 0.42 * width / math.tan(math.atan(syn.SWATCH_SIZE / 2 / dist))
-    else:
-        dist = 0.6 if rig == "dome" else 0.5
-        elev = (25.0, 45.0) if n_views <= 16 else (20.0, 40.0, 60.0)
-        centres = syn.ring_centres(n_views, dist, elev, 18.0)
-        focal = 0.42 * width / math.tan(math.asin(syn.OBJECT_RADIUS / dist))
+    centres = layout.view_centres(n_views, 18.0)
+    focal = layout.focal(width)
     k_mat = np.array([[focal, 0.0, width / 2], [0.0, focal, height / 2], [0.0, 0.0, 1.0]])
     view_ids = [f"v{i:03d}" for i in range(n_views)]
     cameras: dict[str, dict[str, Any]] = {}
@@ -619,18 +612,17 @@ def render_pbr_capture(
                         "width": width, "height": height, "sensor": "cam", "distortion": None}
     rng = np.random.default_rng([seed, 29])
     lights: dict[str, dict[str, Any]] = {}
-    if rig == "coaxial":
+    if prof.light_frame == "camera":
         tint = 1.0 + LIGHT_TINT * rng.uniform(-1, 1, size=3)
-        lights["coax"] = {"offset": [0.0, -0.03, 0.0], "intensity": (0.6 * tint).tolist()}
+        lights["coax"] = {"offset": list(layout.light_offset), "intensity": (0.6 * tint).tolist()}
     else:
-        e_min, e_max = (20.0, 80.0) if rig == "planar" else (12.0, 75.0)
-        for k, pos in enumerate(syn.light_positions(n_lights, 0.8, e_min, e_max)):
+        for k, pos in enumerate(layout.light_positions(n_lights)):
             tint = 1.0 + LIGHT_TINT * rng.uniform(-1, 1, size=3)
             lights[f"l{k:03d}"] = {"position": pos.tolist(), "intensity": (2.2 * tint).tolist()}
 
     spec: dict[str, Any] = {
         "generator": "tests.support.pbr", "renderer": "mitsuba", "variant": VARIANT,
-        "mitsuba_version": str(mitsuba().__version__), "rig": rig, "params": params,
+        "mitsuba_version": str(mitsuba().__version__), "rig": rig.value, "params": params,
         "content_hash": digest, "max_depth": max_depth, "spp": spp,
         "aov": "per pixel: Mitsuba's ray through the pixel centre (sensor.sample_ray, "
                "scene.ray_intersect); position, shading normal, uv, depth = ray distance, hit",
@@ -644,9 +636,7 @@ def render_pbr_capture(
                                      "transmission or anisotropy)"},
         "regions": REGIONS, "region_fractions": list(REGION_FRACTIONS),
         "texture_size": texture_size, "subdiv": subdiv,
-        "object": ({"kind": "swatch", "size_m": syn.SWATCH_SIZE} if rig == "planar" else
-                   {"kind": "bumpy_sphere", "radius_m": syn.OBJECT_RADIUS,
-                    "centre": [0.0, 0.0, 0.0], "triangles": int(scene.triangles.shape[0])}),
+        "object": layout.object_meta(int(scene.triangles.shape[0])),
         "sensor": "perspective, to_world = cam_to_world(OpenCV) @ diag(-1,-1,1), fov_axis x, "
                   "fov = 2 atan(W / (2 fx)), hdrfilm rgb float32, box rfilter, independent "
                   "sampler, seed per image",
@@ -657,7 +647,7 @@ def render_pbr_capture(
         "manifest_poses": poses,
     }
     gt = PBRGroundTruth(
-        rig=rig, vertices=scene.vertices, triangles=scene.triangles,
+        rig=rig.value, vertices=scene.vertices, triangles=scene.triangles,
         vertex_normals=scene.vertex_normals, triangle_uvs=scene.triangle_uvs,
         triangle_tangents=scene.triangle_tangents, albedo=scene.base_color,
         weights=np.stack([scene.region == k for k in range(len(REGIONS))], axis=2).astype(np.float32),
@@ -679,7 +669,8 @@ def render_pbr_capture(
                                media_type="image/x-exr", role=role))  # type: ignore[arg-type]
 
     (out / "images").mkdir()
-    if rig != "coaxial":
+    all_lights = prof.light_frame == "rig"  # a registration image: the sum of the lights
+    if all_lights:
         (out / "registration").mkdir()
     if holdout_every:
         (g / "heldout").mkdir()
@@ -715,7 +706,7 @@ def render_pbr_capture(
             write_exr(out / rel, img)
             add_file(rel, "image")
             images.append(Image(file=rel, view=vid, light=lid, exposure_s=1.0))
-        if rig != "coaxial":
+        if all_lights:
             rel = f"registration/{vid}_all.exr"
             write_exr(out / rel, total.astype(np.float32))
             add_file(rel, "registration")
