@@ -24,9 +24,9 @@ from typing import Literal
 
 
 class RigKind(StrEnum):
-    """The kind of rig that took a capture: ``dome`` (cameras and point lights fixed round
-    the object), ``coaxial`` (a hand-held or robot scanner whose light moves with its
-    camera) or ``planar`` (fixed cameras and lights above a flat sample)."""
+    """The kind of rig that took a capture: dome (cameras and point lights fixed round the
+    object), coaxial (a scanner whose light moves with its camera) or planar (fixed cameras
+    and lights above a flat sample)."""
 
     DOME = "dome"
     COAXIAL = "coaxial"

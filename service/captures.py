@@ -341,16 +341,19 @@ def fit_rig_problem(model: str, rig_kind: str) -> str | None:
             "'ssf' to the irregular samples instead")
 
 
-def submit_fit(services: Services, capture_id: str, extract_id: str, model: str,
-               params: dict[str, Any]) -> str:
-    """Queue a fit of ``model`` after extract job ``extract_id``; 422 where the capture's
-    rig kind cannot give the model its input (:func:`fit_rig_problem`)."""
+def check_fit_rig(services: Services, capture_id: str, model: str) -> None:
+    """422 where the rig kind of capture ``capture_id`` cannot give fit ``model`` its input
+    (:func:`fit_rig_problem`); ``caprepo.NotFound`` (a 404) where there is no such capture."""
     with services.db.session() as s:
         rig_kind = caprepo.get_capture(s, capture_id).rig_kind
     why = fit_rig_problem(model, rig_kind)
     if why is not None:
         raise ProblemError(422, "invalid fit request",
                            [{"file": None, "field": "model", "reason": why}])
+
+
+def submit_fit(services: Services, capture_id: str, extract_id: str, model: str,
+               params: dict[str, Any]) -> str:
     job = services.submit("fit", capture_id=capture_id, parents=[extract_id],
                           params=fit_params(model, params))
     return job.id

@@ -100,6 +100,7 @@ async def create_fit(capture_id: str, body: FitRequest, services: ServicesDep,
     except ValueError as exc:
         raise ProblemError(422, "invalid fit request",
                            [{"file": None, "field": "model", "reason": str(exc)}]) from None
+    await asyncio.to_thread(captures.check_fit_rig, services, capture_id, body.model)
     extract = _latest(services, capture_id, "extract", states=("succeeded", "queued", "running"))
     if extract is None:
         raise ProblemError(409, "the capture has no extraction (queued, running or done) to fit: "

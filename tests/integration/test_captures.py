@@ -519,3 +519,33 @@ def test_commit_without_fits_queues_the_default_fits(embedded: Deployment,
                 c.post(f"/v1/jobs/{j}/cancel")
     assert kinds == {"default": ["validate", "register", "extract", "fit"],
                      "none": ["validate", "register", "extract"], "validate": ["validate"]}
+
+
+def test_a_dense_model_on_a_rig_without_fixed_directions_is_refused(
+        embedded: Deployment, tiny: tuple[Path, dict]) -> None:
+    """A coaxial rig's light moves with its camera, so extraction writes no dense tensor
+    (``RigProfile.fixed_directions``): a dense-tensor fit is a 422 at commit (``fits[i]``)
+    and by POST /fits (``model``), before anything is queued; the same request on a dome
+    capture passes the check (and meets the missing extraction, 409)."""
+    root, manifest = tiny
+    coax = copy.deepcopy(manifest)
+    coax["rig"]["kind"] = "coaxial"
+    for light in coax["lights"]:
+        light["offset"] = [0.0, -0.03, 0.0]
+        del light["position"]
+    with embedded.client() as c:
+        cap = create(c, coax).json()
+        dome = create(c, manifest).json()
+        upload_all(c, cap, root)
+        r = c.post(f"/v1/captures/{cap['id']}/commit",
+                   json={"fits": [{"model": "ssf"}, {"model": "tucker"}]})
+        assert r.status_code == 422, r.text
+        [(file, field, reason)] = problems(r)
+        assert field == "fits[1]" and "dense tensor" in reason and "coaxial" in reason
+        assert c.get(f"/v1/captures/{cap['id']}").json()["state"] == "uploading"
+        assert c.get("/v1/jobs", params={"capture_id": cap["id"]}).json()["total"] == 0
+        r = c.post(f"/v1/captures/{cap['id']}/fits", json={"model": "pca"})
+        assert r.status_code == 422 and problems(r)[0][1] == "model", r.text
+        assert c.post(f"/v1/captures/{cap['id']}/fits", json={"model": "ssf"}).status_code == 409
+        assert c.post(f"/v1/captures/{dome['id']}/fits", json={"model": "pca"}).status_code == 409
+        assert c.post("/v1/captures/nope/fits", json={"model": "pca"}).status_code == 404
