@@ -90,7 +90,8 @@ def samples(capture_id: str, services: ServicesDep, _: ReadToken) -> dict[str, A
 @router.post("/{capture_id}/fits", status_code=status.HTTP_202_ACCEPTED,
              summary="Queue a fit (SSF, completion or compression) on the capture's samples",
              responses={404: {}, 409: {"description": "the capture has no extraction to fit"},
-                        422: {"description": "unknown model or parameters"}})
+                        422: {"description": "unknown model or parameters, or a dense-tensor "
+                              "model on a rig without fixed directions"}})
 async def create_fit(capture_id: str, body: FitRequest, services: ServicesDep,
                      _: UploadToken) -> dict[str, Any]:
     from service.jobs.fits import check_spec
@@ -100,6 +101,7 @@ async def create_fit(capture_id: str, body: FitRequest, services: ServicesDep,
     except ValueError as exc:
         raise ProblemError(422, "invalid fit request",
                            [{"file": None, "field": "model", "reason": str(exc)}]) from None
+    await asyncio.to_thread(captures.check_fit_rig, services, capture_id, body.model)
     extract = _latest(services, capture_id, "extract", states=("succeeded", "queued", "running"))
     if extract is None:
         raise ProblemError(409, "the capture has no extraction (queued, running or done) to fit: "
