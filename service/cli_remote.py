@@ -20,6 +20,7 @@ from typing import Annotated, Any
 import httpx
 import typer
 
+from acquisition import rig as rigs
 from service.client import DEFAULT_URL, ApiError, Client
 
 capture_app = typer.Typer(no_args_is_help=True, help="Captures on a server.")
@@ -358,7 +359,7 @@ def _local_token(url: str) -> str | None:
 
 
 def demo(
-    rig: Annotated[str, typer.Option(help="dome, coaxial or planar")] = "dome",
+    rig: Annotated[str, typer.Option(help=f"Rig kind: {rigs.names()}")] = rigs.RigKind.DOME.value,
     size: Annotated[str, typer.Option(help="tiny, small or medium")] = "tiny",
     out: Annotated[Path | None, typer.Option(help="Where to render the capture (default: a temporary folder)")] = None,
     timeout: Annotated[float, typer.Option(help="Give up after this many seconds")] = 3600.0,
@@ -368,8 +369,8 @@ def demo(
     default fit on the server, and print the held-out errors and where to look."""
     from acquisition.synthetic import SIZES, render_capture
 
-    if rig not in ("dome", "coaxial", "planar"):
-        raise typer.BadParameter("--rig must be dome, coaxial or planar")
+    if rig not in set(rigs.RigKind):
+        raise typer.BadParameter(f"--rig must be {rigs.names()}")
     if size not in SIZES:
         raise typer.BadParameter(f"--size must be one of {sorted(SIZES)}")
     if token is None:
