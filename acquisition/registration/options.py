@@ -18,6 +18,7 @@ from acquisition.registration.errors import RegistrationError
 GeometryMode = Literal["auto", "scan", "hull", "poisson", "plane"]
 MaskMode = Literal["auto", "threshold", "files"]
 MatchingMode = Literal["auto", "exhaustive", "sequential", "spatial"]
+AtlasMethod = Literal["charts", "uvatlas"]
 
 SEED_MAX = 2**31 - 1  # COLMAP's and Open3D's seeds are C ints
 
@@ -33,8 +34,13 @@ class RegistrationOptions(StageParams):
         "pixel's footprint on the surface, times `texel_footprint`."))
     texel_footprint: float = Field(1.0, ge=0.25, le=16.0, description=(
         "Automatic atlas: the texel side in pixel footprints (2 = texels of 2×2 pixels)."))
+    atlas_method: AtlasMethod = Field("charts", description=(
+        "UV atlas: `charts` (deterministic: normal-cone charts projected onto their plane, "
+        "one texel density, shelf-packed) or `uvatlas` (Open3D's UVAtlas: less stretch and "
+        "a denser packing, but other charts and texel counts on every run)."))
     atlas_partitions: int = Field(4, ge=1, description=(
-        "Open3D `compute_uvatlas` partitions (4 or more: one partition is 10–30× slower)."))
+        "`uvatlas`: Open3D `compute_uvatlas` partitions (4 or more: one partition is 10–30× "
+        "slower)."))
     atlas_gutter: float = Field(2.0, ge=0, description="Gutter between UV charts, in atlas pixels.")
     target_triangles: int = Field(20000, ge=100, description=(
         "Simplify the mesh to at most this many triangles."))

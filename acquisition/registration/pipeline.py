@@ -222,7 +222,7 @@ def _register(capture: ResolvedCapture, files: FileMap, opts: RegistrationOption
         else:
             with timer.lib():
                 mesh, atlas_info = uv_atlas(mesh, side, opts.atlas_partitions,
-                                            opts.atlas_gutter, opts.threads)
+                                            opts.atlas_gutter, opts.threads, opts.atlas_method)
             res = (side, side)
     progress(0.92, "texel map")
     with timer.stage("texels"):
