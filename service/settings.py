@@ -60,7 +60,9 @@ class Settings(BaseSettings):
         description="Comma-separated extra Python modules that register job kinds "
         "(imported by the runner and by every worker).",
     )
-    colmap_threads: int = Field(2, ge=1, le=256, description="Threads pycolmap may use per job.")
+    colmap_threads: int = Field(1, ge=1, le=256, description=(
+        "Threads of pycolmap and Open3D per register job; 1 is reproducible (more threads "
+        "change the SfM points, hence the mesh, run to run)."))
     ssf_backend: Literal["numba", "numpy"] = Field(
         "numba", description="Kernels of SSF fits: numba (fast) or numpy (the reference).")
     ssf_threads: int = Field(0, ge=0, le=256, description="Threads of one SSF pass; 0 = the worker's threads.")

@@ -34,7 +34,7 @@ class WorkerConfig:
     progress_interval_s: float
     retry_backoff_s: float
     job_modules: tuple[str, ...] = ()
-    colmap_threads: int = 2
+    colmap_threads: int = 1
     ssf_backend: str = "numba"
     ssf_threads: int = 0
     fit_warn_rel_rms: float = 0.25
