@@ -60,6 +60,7 @@ def run_chain(manifest: Path, work: Path, register_options: dict[str, Any]) -> d
     write_package(buf, model="microfacet", arrays=arrays, meta=meta)
     atlas = reg.report["atlas"]
     return {
+        "poses_from": reg.report["poses"],
         "poses": digest(*(poses[v] for v in sorted(poses))),
         "points": digest(reg.points),
         "mesh": {"vertices": digest(reg.mesh.vertices), "triangles": digest(reg.mesh.triangles),
