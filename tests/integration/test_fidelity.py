@@ -65,8 +65,8 @@ def _microfacet(train: Any, n: int) -> Any:
 #: capacity is bounded by the atlas (texels of 2×2 pixels lose the texture's detail: the
 #: true BSDF averaged per texel relights to 22 % on the planar swatch); the dome's and the
 #: coaxial scanner's chain is bounded by registration at this size (surface 1.2 % of the
-#: object off, normals 18°: the metal's highlights land elsewhere), and registration is not
-#: bit-deterministic (Open3D's UV atlas, threads), so its bounds leave room for two runs.
+#: object off, normals 18°: the metal's highlights land elsewhere). Registration is
+#: reproducible at 1 thread with the chart atlas (issue 12; dome chain 29 %, 94 % with it).
 BOUNDS: dict[str, dict[str, Any]] = {
     "dome": {"oracle": 0.09,                  # 5.4 %
              "capacity": (0.07, 0.34),        # 3.8 %, 27 %
