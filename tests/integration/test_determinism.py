@@ -32,7 +32,8 @@ def chain_in_subprocess(manifest: Path, work: Path, hash_seed: str) -> dict[str,
                           str(work), json.dumps(REGISTER)], cwd=ROOT, env=env,
                          capture_output=True, text=True, timeout=300, check=False)
     assert out.returncode == 0, out.stderr[-4000:]
-    return json.loads(out.stdout.strip().splitlines()[-1])  # type: ignore[no-any-return]
+    result: dict[str, Any] = json.loads(out.stdout.strip().splitlines()[-1])
+    return result
 
 
 def assert_same_twice(manifest: Path, tmp_path: Path) -> dict[str, Any]:
