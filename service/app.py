@@ -12,7 +12,17 @@ from fastapi.responses import HTMLResponse
 
 from service import __version__, errors
 from service.events import JobEvents
-from service.routes import captures, health, jobs, materials, pipeline, rigs, tokens, uploads
+from service.routes import (
+    captures,
+    health,
+    jobs,
+    materials,
+    pipeline,
+    rigs,
+    tokens,
+    uploads,
+    viewer,
+)
 from service.services import Services, render_job
 from service.settings import Settings, load_settings
 from storage import tokens as tokrepo
@@ -67,7 +77,7 @@ def create_app(settings: Settings | None = None, *, executor: bool = True) -> Fa
     routers = [health.router, jobs.router, captures.router, uploads.router, captures.schemas_router,
                rigs.router,
                rigs.schema_router, tokens.router, materials.router, materials.shared,
-               pipeline.router, pipeline.artifacts]
+               pipeline.router, pipeline.artifacts, viewer.router, viewer.shared]
     for r in routers:
         app.include_router(r)
     app.state.routers = routers
@@ -146,6 +156,7 @@ def _mount_web(app: FastAPI) -> None:
     from web import ROOT
 
     app.mount("/dashboard", StaticFiles(directory=ROOT / "dashboard", html=True), name="dashboard")
+    viewer.mount_pages(app, ROOT)
 
     @app.get("/", include_in_schema=False)
     def index() -> RedirectResponse:

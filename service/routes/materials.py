@@ -16,6 +16,8 @@ from storage.package import read_header
 router = APIRouter(prefix="/v1/materials", tags=["materials"], route_class=StrictRoute)
 shared = APIRouter(prefix="/v1/shared", tags=["materials"], route_class=StrictRoute)
 MEDIA = "application/vnd.matacq.material"
+#: Models the web viewer draws (docs/material-format.md); the others get no viewer_url.
+VIEWER_MODELS = ("microfacet",)
 
 
 class MaterialPublic(BaseModel):
@@ -28,6 +30,10 @@ class MaterialPublic(BaseModel):
     report: dict[str, Any] | None
     header: dict[str, Any] | None = None
     package_url: str
+    viewer_url: str | None = None
+    """The web viewer's page for this material (null for models it cannot draw)."""
+    mesh_url: str
+    texels_url: str
 
 
 class MaterialsPublic(BaseModel):
@@ -43,11 +49,16 @@ class SharePublic(BaseModel):
 
 
 def _public(services: Services, job: Any, art: Any, *, header: bool = False,
-            url: str | None = None) -> dict[str, Any]:
-    out = {"id": job.id, "capture_id": job.capture_id, "model": job.params.get("model", ""),
+            secret: str | None = None) -> dict[str, Any]:
+    base = f"/v1/shared/{secret}" if secret else f"/v1/materials/{job.id}"
+    model = job.params.get("model", "")
+    out = {"id": job.id, "capture_id": job.capture_id, "model": model,
            "params": job.params.get("params", {}), "size": art.size,
            "created_at": job.finished_at.isoformat() if job.finished_at else None,
-           "report": job.result, "package_url": url or f"/v1/materials/{job.id}/package"}
+           "report": job.result, "package_url": f"{base}/package",
+           "viewer_url": None if model not in VIEWER_MODELS
+           else (f"/viewer/shared/{secret}" if secret else f"/viewer/{job.id}"),
+           "mesh_url": f"{base}/mesh.ply", "texels_url": f"{base}/texels"}
     if header:
         with services.blobs.open(art.sha256) as f:
             head = f.read(1 << 20)
@@ -125,7 +136,7 @@ def _shared(services: Services, secret: str) -> tuple[Any, Any]:
             "the link is the credential)")
 def get_shared(secret: str, services: ServicesDep) -> dict[str, Any]:
     job, art = _shared(services, secret)
-    return _public(services, job, art, header=True, url=f"/v1/shared/{secret}/package")
+    return _public(services, job, art, header=True, secret=secret)
 
 
 @shared.get("/{secret}/package", summary="A shared material's package", response_class=FileResponse)

@@ -143,6 +143,12 @@ async function renderMaterials() {
       cell(warn.join(" · "), "message"));
     const act = document.createElement("td");
     act.append(button("package", () => download(m.package_url, `${m.id}.mtqm`)));
+    if (m.viewer_url) {  // the viewer reads the token this page keeps in localStorage
+      const view = Object.assign(document.createElement("a"), { href: m.viewer_url,
+        textContent: "view", className: "viewer", target: "_blank", rel: "noopener" });
+      view.addEventListener("click", (ev) => ev.stopPropagation());
+      act.append(" ", view);
+    }
     tr.append(act);
     return tr;
   }));

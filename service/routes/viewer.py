@@ -1,0 +1,136 @@
+"""What the web viewer needs besides a material's package: the registered mesh and texel map
+the fit descends from (docs/material-format.md, "Texel ↔ UV"), by material id or share link.
+
+The fit's package holds per-texel arrays only; which atlas pixel a texel is, and its normal,
+live in the ``texels.zarr`` of the nearest ``register`` ancestor of the fit job. The texel
+endpoint sends those two arrays (``ij``, ``normal``) in the package container, so the
+viewer lays the parameters out on the atlas itself (T-sized downloads, not H×W ones).
+"""
+
+from __future__ import annotations
+
+import io
+from pathlib import Path
+from typing import Any
+
+from fastapi import APIRouter, HTTPException, Response
+from fastapi.responses import FileResponse
+
+from service.auth import ReadToken
+from service.deps import ServicesDep
+from service.errors import ProblemError
+from service.inputs import StrictRoute
+from service.routes.materials import _get, _shared
+from service.services import Services
+from storage import jobs as jobrepo
+from storage.package import write_package
+
+router = APIRouter(prefix="/v1/materials", tags=["materials"], route_class=StrictRoute)
+shared = APIRouter(prefix="/v1/shared", tags=["materials"], route_class=StrictRoute)
+
+MESH = "mesh.ply"
+TEXELS = "texels.zarr"
+TEXEL_MAP_MEDIA = "application/vnd.matacq.material"
+_RESPONSES: dict[int | str, dict[str, Any]] = {
+    404: {"description": "no such material (or share link)"},
+    409: {"description": "the material's fit descends from no registration (mesh and texel map)"},
+}
+
+
+def registration_of(services: Services, job_id: str) -> dict[str, Any]:
+    """Artifacts (name → sha256, meta) of the nearest ancestor of ``job_id`` that produced
+    both a mesh and a texel map (parents first, newest first among them); 409 when none."""
+    with services.db.session() as s:
+        frontier, seen = [job_id], {job_id}
+        while frontier:
+            parents = jobrepo.parents_of(s, frontier)
+            level = [p for jid in frontier for p in parents[jid] if p not in seen]
+            seen.update(level)
+            level.sort(key=lambda pid: jobrepo.get_job(s, pid).created_at, reverse=True)
+            for pid in level:
+                arts = {a.name: {"sha256": a.sha256, "meta": dict(a.meta or {})}
+                        for a in jobrepo.artifacts_of(s, pid)}
+                if MESH in arts and TEXELS in arts:
+                    return arts
+            frontier = level
+    raise ProblemError(409, f"material {job_id} descends from no registration with a mesh "
+                       "and a texel map: the viewer has no geometry to draw it on")
+
+
+def _mesh(services: Services, job_id: str) -> FileResponse:
+    arts = registration_of(services, job_id)
+    return FileResponse(services.blobs.path(arts[MESH]["sha256"]), media_type="application/x-ply",
+                        filename=f"{job_id}.ply", headers={"Cache-Control": "private, max-age=3600"})
+
+
+def texel_map_bytes(tree: Path) -> bytes:
+    """The texel map's atlas rows/columns and normals in the package container."""
+    from acquisition.texels import TexelMap
+
+    tm = TexelMap.load(tree)
+    buf = io.BytesIO()
+    write_package(buf, model="texel-map", arrays={"ij": tm.ij.astype("<i4"),
+                                                  "normal": tm.normal.astype("<f4")},
+                  meta={"resolution": [int(tm.resolution[0]), int(tm.resolution[1])],
+                        "n_texels": len(tm)})
+    return buf.getvalue()
+
+
+def _texels(services: Services, job_id: str) -> Response:
+    arts = registration_of(services, job_id)
+    tree = services.settings.data_dir / arts[TEXELS]["meta"]["path"]
+    try:
+        data = texel_map_bytes(tree)
+    except (OSError, ValueError, KeyError) as exc:
+        raise ProblemError(409, f"the texel map of material {job_id} cannot be read: {exc}") \
+            from None
+    return Response(data, media_type=TEXEL_MAP_MEDIA,
+                    headers={"Cache-Control": "private, max-age=3600"})
+
+
+@router.get("/{job_id}/mesh.ply", summary="The registered mesh the material is mapped on (PLY "
+            "with per-face UVs)", response_class=FileResponse, responses=_RESPONSES)
+def material_mesh(job_id: str, services: ServicesDep, _: ReadToken) -> FileResponse:
+    _get(services, job_id)
+    return _mesh(services, job_id)
+
+
+@router.get("/{job_id}/texels", summary="The material's texel map: atlas row/column and normal "
+            "per texel (package container, docs/material-format.md)", response_class=Response,
+            responses={200: {"content": {TEXEL_MAP_MEDIA: {}}}, **_RESPONSES})
+def material_texels(job_id: str, services: ServicesDep, _: ReadToken) -> Response:
+    _get(services, job_id)
+    return _texels(services, job_id)
+
+
+@shared.get("/{secret}/mesh.ply", summary="A shared material's mesh", response_class=FileResponse,
+            responses=_RESPONSES)
+def shared_mesh(secret: str, services: ServicesDep) -> FileResponse:
+    job, _art = _shared(services, secret)
+    return _mesh(services, job.id)
+
+
+@shared.get("/{secret}/texels", summary="A shared material's texel map", response_class=Response,
+            responses={200: {"content": {TEXEL_MAP_MEDIA: {}}}, **_RESPONSES})
+def shared_texels(secret: str, services: ServicesDep) -> Response:
+    job, _art = _shared(services, secret)
+    return _texels(services, job.id)
+
+
+def mount_pages(app: Any, web_root: Path) -> None:
+    """``/viewer/{material_id}`` and ``/viewer/shared/{secret}``: the viewer page (it reads
+    which from its address); its modules under ``/viewer/static/``."""
+    from fastapi.staticfiles import StaticFiles
+
+    page = web_root / "viewer" / "index.html"
+    app.mount("/viewer/static", StaticFiles(directory=web_root / "viewer"), name="viewer")
+
+    @app.get("/viewer/shared/{secret}", include_in_schema=False)
+    def viewer_shared(secret: str) -> FileResponse:
+        return FileResponse(page, media_type="text/html")
+
+    @app.get("/viewer/{material_id}", include_in_schema=False)
+    def viewer_page(material_id: str) -> FileResponse:
+        if material_id == "static":
+            raise HTTPException(404, "not a material")
+        return FileResponse(page, media_type="text/html")

@@ -1,0 +1,415 @@
+// The material viewer: the registered mesh with the microfacet BRDF evaluated per fragment
+// from per-texel parameter textures on the mesh's UV atlas (docs/material-format.md).
+// /viewer/{material_id} (token from "#token=…" or the dashboard's localStorage) or
+// /viewer/shared/{secret} (the link is the credential). Drag: orbit; shift+drag or right
+// drag: move the light; wheel: zoom; the slider: exposure (EV). window.viewer drives it from
+// tests: set({camera, light, exposure}), resize(w, h), renderOnce(), readPixels(), readFloat().
+
+import * as BRDF from "./brdf.js";
+import { readPackage } from "./package.js";
+import { parsePly } from "./ply.js";
+
+const $ = (s) => document.querySelector(s);
+const state = {
+  camera: { target: [0, 0, 0], distance: 1, yaw: -Math.PI / 2, pitch: 0.6, fovy: 40 },
+  light: { position: [0, 0, 1], intensity: [1, 1, 1] },
+  exposure: 0,
+  fixedSize: false,
+};
+window.viewer = { ready: false, error: null, brdf: BRDF, state };
+
+function setStatus(text, cls = "") {
+  const el = $("#status");
+  el.textContent = text;
+  el.className = cls;
+}
+
+// ------------------------------------------------------------------ token and addresses
+function tokenFromFragment() {
+  const params = new URLSearchParams(location.hash.replace(/^#/, ""));
+  const t = params.get("token");
+  if (t) {
+    localStorage.setItem("matacq-token", t);
+    params.delete("token");
+    const rest = params.toString();
+    history.replaceState(null, "", location.pathname + location.search + (rest ? `#${rest}` : ""));
+  }
+  return localStorage.getItem("matacq-token") || "";
+}
+
+function source() {
+  const parts = location.pathname.replace(/\/+$/, "").split("/");
+  const i = parts.indexOf("viewer");
+  if (parts[i + 1] === "shared") return { shared: true, url: `/v1/shared/${parts[i + 2]}` };
+  return { shared: false, url: `/v1/materials/${parts[i + 1]}` };
+}
+
+async function fetchOk(url, token, as = "json") {
+  const r = await fetch(url, token ? { headers: { Authorization: `Bearer ${token}` } } : {});
+  if (!r.ok) {
+    let detail = r.statusText;
+    try { detail = (await r.json()).detail || detail; } catch { /* not JSON */ }
+    throw new Error(`${r.status} ${detail} (${url})`);
+  }
+  return as === "json" ? r.json() : r.arrayBuffer();
+}
+
+// ------------------------------------------------------------------ material on the atlas
+// RGBA32F images of the atlas: A = diffuse.rgb, roughness; B = F0.rgb, 1 on texels;
+// C = F90.rgb; N = the texel normal. Pixels that are no texel stay 0 (B.a = 0).
+export function atlasImages(pkg, texels) {
+  const [H, W] = texels.header.meta.resolution;
+  const a = pkg.arrays;
+  const need = ["diffuse", "specular", "edge", "roughness"];
+  for (const k of need) if (!a[k]) throw new Error(`the package has no array ${k}`);
+  const T = a.roughness.shape[0];
+  if (texels.arrays.ij.shape[0] !== T) {
+    throw new Error(`the texel map has ${texels.arrays.ij.shape[0]} texels, the material ${T}`);
+  }
+  const img = () => new Float32Array(H * W * 4);
+  const A = img(); const B = img(); const C = img(); const N = img();
+  const ij = texels.arrays.ij.data;
+  const n = texels.arrays.normal.data;
+  for (let t = 0; t < T; t++) {
+    const p = (ij[2 * t] * W + ij[2 * t + 1]) * 4;
+    for (let k = 0; k < 3; k++) {
+      A[p + k] = a.diffuse.data[3 * t + k];
+      B[p + k] = a.specular.data[3 * t + k];
+      C[p + k] = a.edge.data[3 * t + k];
+      N[p + k] = n[3 * t + k];
+    }
+    A[p + 3] = a.roughness.data[t];
+    B[p + 3] = 1;
+  }
+  const texel = (row, col) => {
+    if (row < 0 || col < 0 || row >= H || col >= W) return null;
+    const p = (row * W + col) * 4;
+    if (B[p + 3] < 0.5) return null;
+    return { params: { diffuse: [A[p], A[p + 1], A[p + 2]], specular: [B[p], B[p + 1], B[p + 2]],
+      edge: [C[p], C[p + 1], C[p + 2]], roughness: A[p + 3] }, normal: [N[p], N[p + 1], N[p + 2]] };
+  };
+  return { H, W, A, B, C, N, texel, T };
+}
+
+// ------------------------------------------------------------------ GL
+const VS = `#version 300 es
+in vec3 aPos; in vec2 aUV;
+uniform mat4 uViewProj;
+out vec3 vPos; out vec2 vUV;
+void main() { vPos = aPos; vUV = aUV; gl_Position = uViewProj * vec4(aPos, 1.0); }`;
+
+const FS = `#version 300 es
+precision highp float; precision highp int; precision highp sampler2D;
+in vec3 vPos; in vec2 vUV;
+uniform sampler2D uA, uB, uC, uN;
+uniform ivec2 uSize;  // W, H
+uniform vec3 uEye, uLight, uIntensity;
+uniform float uExposure;  // 2^EV
+out vec4 outColor;
+${BRDF.GLSL}
+void main() {
+  float W = float(uSize.x), H = float(uSize.y);
+  float x = clamp(vUV.x * W - 0.5, -1.0, W), y = clamp((1.0 - vUV.y) * H - 0.5, -1.0, H);
+  float x0 = floor(x), y0 = floor(y), fx = x - x0, fy = y - y0;
+  vec3 toL = uLight - vPos;
+  float d2 = dot(toL, toL);
+  vec3 wi = normalize(toL), wo = normalize(uEye - vPos);
+  vec3 sum = vec3(0.0); float tot = 0.0;
+  for (int k = 0; k < 4; k++) {
+    int col = int(x0) + (k & 1), row = int(y0) + (k >> 1);
+    float w = ((k & 1) == 1 ? fx : 1.0 - fx) * ((k >> 1) == 1 ? fy : 1.0 - fy);
+    if (col < 0 || row < 0 || col >= uSize.x || row >= uSize.y || w <= 0.0) continue;
+    ivec2 p = ivec2(col, row);
+    vec4 B = texelFetch(uB, p, 0);
+    if (B.a < 0.5) continue;
+    vec4 A = texelFetch(uA, p, 0);
+    vec3 C = texelFetch(uC, p, 0).rgb, n = texelFetch(uN, p, 0).xyz;
+    tot += w;
+    sum += w * microfacetBrdf(A.rgb, B.rgb, C, A.a, n, wi, wo) * dot(n, wi);
+  }
+  vec3 L = tot > 0.0 ? sum / tot * uIntensity / d2 : vec3(0.0);
+  outColor = vec4(srgbEncode(clamp(L * uExposure, 0.0, 1.0)), 1.0);
+}`;
+
+function compile(gl, type, src) {
+  const s = gl.createShader(type);
+  gl.shaderSource(s, src);
+  gl.compileShader(s);
+  if (!gl.getShaderParameter(s, gl.COMPILE_STATUS)) throw new Error(gl.getShaderInfoLog(s));
+  return s;
+}
+
+function floatTexture(gl, W, H, data) {
+  const t = gl.createTexture();
+  gl.bindTexture(gl.TEXTURE_2D, t);
+  gl.pixelStorei(gl.UNPACK_ALIGNMENT, 1);
+  gl.texImage2D(gl.TEXTURE_2D, 0, gl.RGBA32F, W, H, 0, gl.RGBA, gl.FLOAT, data);
+  for (const p of [gl.TEXTURE_MIN_FILTER, gl.TEXTURE_MAG_FILTER]) gl.texParameteri(gl.TEXTURE_2D, p, gl.NEAREST);
+  gl.texParameteri(gl.TEXTURE_2D, gl.TEXTURE_WRAP_S, gl.CLAMP_TO_EDGE);
+  gl.texParameteri(gl.TEXTURE_2D, gl.TEXTURE_WRAP_T, gl.CLAMP_TO_EDGE);
+  return t;
+}
+
+// ------------------------------------------------------------------ camera maths
+const sub = (a, b) => [a[0] - b[0], a[1] - b[1], a[2] - b[2]];
+const cross = (a, b) => [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]];
+const dot3 = (a, b) => a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
+
+export function eyeOf(c) {
+  const cp = Math.cos(c.pitch);
+  return [c.target[0] + c.distance * cp * Math.cos(c.yaw), c.target[1] + c.distance * cp * Math.sin(c.yaw),
+    c.target[2] + c.distance * Math.sin(c.pitch)];
+}
+
+// Column-major view-projection of a camera at `eye` looking at `target`, z up, vertical fov.
+export function viewProj(eye, target, fovyDeg, aspect, near, far) {
+  const f = BRDF.normalize(sub(target, eye));
+  const r = BRDF.normalize(cross(f, [0, 0, 1]));
+  const u = cross(r, f);
+  const view = [r[0], u[0], -f[0], 0, r[1], u[1], -f[1], 0, r[2], u[2], -f[2], 0,
+    -dot3(r, eye), -dot3(u, eye), dot3(f, eye), 1];
+  const t = 1 / Math.tan((fovyDeg * Math.PI) / 360);
+  const proj = [t / aspect, 0, 0, 0, 0, t, 0, 0, 0, 0, (far + near) / (near - far), -1,
+    0, 0, (2 * far * near) / (near - far), 0];
+  const out = new Array(16).fill(0);
+  for (let i = 0; i < 4; i++) for (let j = 0; j < 4; j++) for (let k = 0; k < 4; k++) {
+    out[j * 4 + i] += proj[k * 4 + i] * view[j * 4 + k];
+  }
+  return out;
+}
+
+// ------------------------------------------------------------------ the viewer
+class Viewer {
+  constructor(canvas, mesh, material) {
+    this.canvas = canvas;
+    const gl = canvas.getContext("webgl2", { antialias: false, preserveDrawingBuffer: true });
+    if (!gl) throw new Error("this browser has no WebGL2");
+    this.gl = gl;
+    this.float = Boolean(gl.getExtension("EXT_color_buffer_float"));
+    const prog = gl.createProgram();
+    gl.attachShader(prog, compile(gl, gl.VERTEX_SHADER, VS));
+    gl.attachShader(prog, compile(gl, gl.FRAGMENT_SHADER, FS));
+    gl.linkProgram(prog);
+    if (!gl.getProgramParameter(prog, gl.LINK_STATUS)) throw new Error(gl.getProgramInfoLog(prog));
+    this.prog = prog;
+    this.loc = Object.fromEntries(["uViewProj", "uA", "uB", "uC", "uN", "uSize", "uEye", "uLight",
+      "uIntensity", "uExposure"].map((n) => [n, gl.getUniformLocation(prog, n)]));
+    this.vao = gl.createVertexArray();
+    gl.bindVertexArray(this.vao);
+    const attr = (name, data, size) => {
+      const b = gl.createBuffer();
+      gl.bindBuffer(gl.ARRAY_BUFFER, b);
+      gl.bufferData(gl.ARRAY_BUFFER, data, gl.STATIC_DRAW);
+      const l = gl.getAttribLocation(prog, name);
+      gl.enableVertexAttribArray(l);
+      gl.vertexAttribPointer(l, size, gl.FLOAT, false, 0, 0);
+    };
+    attr("aPos", mesh.position, 3);
+    attr("aUV", mesh.uv, 2);
+    this.count = mesh.triangles * 3;
+    this.material = material;
+    this.tex = [material.A, material.B, material.C, material.N].map(
+      (d) => floatTexture(gl, material.W, material.H, d));
+    // bounds: where the camera and light start
+    const lo = [Infinity, Infinity, Infinity]; const hi = [-Infinity, -Infinity, -Infinity];
+    for (let i = 0; i < mesh.position.length; i += 3) {
+      for (let k = 0; k < 3; k++) {
+        lo[k] = Math.min(lo[k], mesh.position[i + k]); hi[k] = Math.max(hi[k], mesh.position[i + k]);
+      }
+    }
+    this.size = Math.max(hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]) || 1;
+    const c = state.camera;
+    c.target = [0, 1, 2].map((k) => (lo[k] + hi[k]) / 2);
+    c.distance = 2 * this.size;
+    this.placeLight(0.3, 0.9, 1.5 * this.size);
+  }
+
+  placeLight(azimuth, elevation, distance) {
+    const t = state.camera.target;
+    const cp = Math.cos(elevation);
+    state.light.position = [t[0] + distance * cp * Math.cos(azimuth), t[1] + distance * cp * Math.sin(azimuth),
+      t[2] + distance * Math.sin(elevation)];
+    state.light.intensity = [distance * distance, distance * distance, distance * distance];
+  }
+
+  lightAngles() {
+    const d = sub(state.light.position, state.camera.target);
+    const r = Math.hypot(...d) || 1;
+    return { azimuth: Math.atan2(d[1], d[0]), elevation: Math.asin(d[2] / r), distance: r };
+  }
+
+  eye() { return eyeOf(state.camera); }
+
+  draw(framebuffer = null, w = this.canvas.width, h = this.canvas.height) {
+    const gl = this.gl;
+    gl.bindFramebuffer(gl.FRAMEBUFFER, framebuffer);
+    gl.viewport(0, 0, w, h);
+    gl.clearColor(0.12, 0.12, 0.13, 1);
+    gl.clear(gl.COLOR_BUFFER_BIT | gl.DEPTH_BUFFER_BIT);
+    gl.enable(gl.DEPTH_TEST);
+    gl.useProgram(this.prog);
+    const c = state.camera;
+    const eye = this.eye();
+    const near = Math.max(c.distance - 2 * this.size, c.distance * 1e-3, 1e-4);
+    gl.uniformMatrix4fv(this.loc.uViewProj, false, viewProj(eye, c.target, c.fovy, w / h, near,
+      c.distance + 4 * this.size));
+    this.tex.forEach((t, i) => {
+      gl.activeTexture(gl.TEXTURE0 + i);
+      gl.bindTexture(gl.TEXTURE_2D, t);
+      gl.uniform1i([this.loc.uA, this.loc.uB, this.loc.uC, this.loc.uN][i], i);
+    });
+    gl.uniform2i(this.loc.uSize, this.material.W, this.material.H);
+    gl.uniform3fv(this.loc.uEye, eye);
+    gl.uniform3fv(this.loc.uLight, state.light.position);
+    gl.uniform3fv(this.loc.uIntensity, state.light.intensity);
+    gl.uniform1f(this.loc.uExposure, 2 ** state.exposure);
+    gl.bindVertexArray(this.vao);
+    gl.drawArrays(gl.TRIANGLES, 0, this.count);
+  }
+
+  // The displayed values (sRGB-encoded, before 8-bit quantisation) of a float render target
+  // of the canvas' size, rows top to bottom (RGBA, float).
+  readFloat() {
+    const gl = this.gl;
+    if (!this.float) throw new Error("no EXT_color_buffer_float: float read-back unavailable");
+    const w = this.canvas.width; const h = this.canvas.height;
+    const fb = gl.createFramebuffer();
+    const tex = gl.createTexture();
+    gl.bindTexture(gl.TEXTURE_2D, tex);
+    gl.texImage2D(gl.TEXTURE_2D, 0, gl.RGBA32F, w, h, 0, gl.RGBA, gl.FLOAT, null);
+    const depth = gl.createRenderbuffer();
+    gl.bindRenderbuffer(gl.RENDERBUFFER, depth);
+    gl.renderbufferStorage(gl.RENDERBUFFER, gl.DEPTH_COMPONENT24, w, h);
+    gl.bindFramebuffer(gl.FRAMEBUFFER, fb);
+    gl.framebufferTexture2D(gl.FRAMEBUFFER, gl.COLOR_ATTACHMENT0, gl.TEXTURE_2D, tex, 0);
+    gl.framebufferRenderbuffer(gl.FRAMEBUFFER, gl.DEPTH_ATTACHMENT, gl.RENDERBUFFER, depth);
+    this.draw(fb, w, h);
+    const px = new Float32Array(w * h * 4);
+    gl.readPixels(0, 0, w, h, gl.RGBA, gl.FLOAT, px);
+    gl.bindFramebuffer(gl.FRAMEBUFFER, null);
+    gl.deleteFramebuffer(fb); gl.deleteTexture(tex); gl.deleteRenderbuffer(depth);
+    return flipRows(px, w, h);
+  }
+
+  readPixels() {
+    const gl = this.gl;
+    const w = this.canvas.width; const h = this.canvas.height;
+    const px = new Uint8Array(w * h * 4);
+    gl.bindFramebuffer(gl.FRAMEBUFFER, null);
+    gl.readPixels(0, 0, w, h, gl.RGBA, gl.UNSIGNED_BYTE, px);
+    return flipRows(px, w, h);
+  }
+}
+
+function flipRows(px, w, h) {
+  const out = new px.constructor(px.length);
+  const row = w * 4;
+  for (let y = 0; y < h; y++) out.set(px.subarray((h - 1 - y) * row, (h - y) * row), y * row);
+  return out;
+}
+
+// ------------------------------------------------------------------ page
+function fitCanvas(canvas) {
+  if (state.fixedSize) return;
+  const dpr = window.devicePixelRatio || 1;
+  const w = Math.max(1, Math.round(canvas.clientWidth * dpr));
+  const h = Math.max(1, Math.round(canvas.clientHeight * dpr));
+  if (canvas.width !== w || canvas.height !== h) { canvas.width = w; canvas.height = h; }
+}
+
+function controls(v) {
+  const canvas = v.canvas;
+  let frame = 0;
+  const redraw = () => {
+    if (frame) return;
+    frame = requestAnimationFrame(() => { frame = 0; fitCanvas(canvas); v.draw(); info(v); });
+  };
+  let drag = null;
+  canvas.addEventListener("contextmenu", (e) => e.preventDefault());
+  canvas.addEventListener("pointerdown", (e) => {
+    drag = { x: e.clientX, y: e.clientY, light: e.shiftKey || e.button === 2 };
+    canvas.setPointerCapture(e.pointerId);
+  });
+  canvas.addEventListener("pointerup", () => { drag = null; });
+  canvas.addEventListener("pointermove", (e) => {
+    if (!drag) return;
+    const dx = (e.clientX - drag.x) * 0.01; const dy = (e.clientY - drag.y) * 0.01;
+    drag.x = e.clientX; drag.y = e.clientY;
+    if (drag.light) {
+      const a = v.lightAngles();
+      v.placeLight(a.azimuth - dx, Math.min(Math.max(a.elevation + dy, -1.55), 1.55), a.distance);
+    } else {
+      const c = state.camera;
+      c.yaw -= dx;
+      c.pitch = Math.min(Math.max(c.pitch + dy, -1.55), 1.55);
+    }
+    redraw();
+  });
+  canvas.addEventListener("wheel", (e) => {
+    e.preventDefault();
+    state.camera.distance *= Math.exp(e.deltaY * 0.001);
+    redraw();
+  }, { passive: false });
+  $("#exposure").addEventListener("input", (e) => { state.exposure = Number(e.target.value); redraw(); });
+  window.addEventListener("resize", redraw);
+  return redraw;
+}
+
+function info(v) {
+  const l = state.light.position.map((x) => x.toFixed(3)).join(", ");
+  $("#exposure-value").textContent = `${state.exposure >= 0 ? "+" : ""}${state.exposure.toFixed(1)} EV`;
+  $("#light").textContent = `light at (${l})`;
+}
+
+async function main() {
+  const src = source();
+  const token = src.shared ? "" : tokenFromFragment();
+  setStatus("loading…");
+  const mat = await fetchOk(src.url, token);
+  if (mat.model !== "microfacet") throw new Error(`the viewer draws microfacet materials; this one is ${mat.model}`);
+  const [pkgBuf, texBuf, plyBuf] = await Promise.all([fetchOk(mat.package_url, token, "bytes"),
+    fetchOk(mat.texels_url, token, "bytes"), fetchOk(mat.mesh_url, token, "bytes")]);
+  const pkg = readPackage(pkgBuf);
+  const material = atlasImages(pkg, readPackage(texBuf));
+  const mesh = parsePly(plyBuf);
+  if (!mesh.hasUV) throw new Error("the registered mesh has no UVs: nothing maps it to texels");
+  const canvas = $("#view");
+  fitCanvas(canvas);
+  const v = new Viewer(canvas, mesh, material);
+  const redraw = controls(v);
+  const residual = pkg.header.arrays.some((a) => a.name.startsWith("residual/"));
+  $("#title").textContent = `${mat.model} · ${material.T} texels · ${mesh.triangles} triangles`
+    + (residual ? " · residual SSF not shown" : "");
+  Object.assign(window.viewer, {
+    material: mat, atlas: material, mesh, eye: () => v.eye(),
+    set({ camera, light, exposure } = {}) {
+      if (camera) {
+        if (camera.eye) {  // an eye and a target: the orbit that puts the camera there
+          const t = camera.target || state.camera.target;
+          const d = sub(camera.eye, t);
+          const r = Math.hypot(...d);
+          Object.assign(state.camera, { target: t, distance: r, yaw: Math.atan2(d[1], d[0]),
+            pitch: Math.asin(d[2] / r) });
+        }
+        if (camera.fovy) state.camera.fovy = camera.fovy;
+      }
+      if (light) Object.assign(state.light, light);
+      if (exposure !== undefined) { state.exposure = exposure; $("#exposure").value = exposure; }
+      info(v);
+    },
+    resize(w, h) { state.fixedSize = true; canvas.width = w; canvas.height = h; },
+    renderOnce() { v.draw(); info(v); },
+    readPixels: () => Array.from(v.readPixels()),
+    readFloat: () => Array.from(v.readFloat()),
+    redraw,
+  });
+  v.draw();
+  info(v);
+  setStatus("ready", "ok");
+  window.viewer.ready = true;
+}
+
+main().catch((e) => {
+  window.viewer.error = String(e.message || e);
+  setStatus(window.viewer.error, "error");
+});
