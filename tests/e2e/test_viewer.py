@@ -1,0 +1,265 @@
+"""The material viewer in a real browser: its pixels are the Python model's relit values.
+
+The material is published without running the pipeline: a planar quad with a UV atlas
+(``acquisition.registration.atlas.texel_map`` rasterises its texel map), written as a
+``register`` job's artifacts (``write_ply``, ``TexelMap.save``) and a ``fit`` job's
+``material.mtqm`` (``split_model_arrays`` + ``write_package``, as ``_publish`` does), both
+published through a real ``JobContext`` and ``finish_succeeded``. The reference is
+``acquisition.relight.relight_rays`` (the held-out report's renderer) with
+``Microfacet.predict`` through the pixel centres of the viewer's camera, then the viewer's
+display transform: ``sRGB(clamp(2^EV · L, 0, 1))``.
+"""
+
+from __future__ import annotations
+
+import io
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from acquisition.jsonable import jsonable
+from acquisition.registration.atlas import texel_map
+from acquisition.registration.geometry import Mesh
+from acquisition.registration.outputs import write_ply
+from acquisition.relight import Surface, relight_rays
+from acquisition.texels import TexelMap
+from fitting.microfacet import Microfacet
+from service.jobs.context import JobContext, WorkerConfig
+from storage import jobs as jobrepo
+from storage.materials import PACKAGE
+from storage.models import Job, JobParent, utcnow
+from storage.package import read_package, split_model_arrays, write_package
+from tests.integration.conftest import ADMIN, Deployment
+
+pytestmark = [pytest.mark.browser, pytest.mark.slow]
+
+HALF = 0.05  # the quad is 10 cm square, in z = 0, normal +z
+ATLAS = (6, 8)  # H, W: not square, so a swapped axis shows
+SIZE = (40, 30)  # render target W, H
+EYE = np.array([0.02, -0.06, 0.08])
+TARGET = np.zeros(3)
+FOVY = 50.0
+EV = -1.0
+LIGHTS = [np.array([-0.02, 0.05, 0.08]), np.array([0.08, 0.05, 0.04])]
+INTENSITY = np.array([0.01, 0.009, 0.008])
+
+
+def _quad() -> Mesh:
+    v = np.array([[-HALF, -HALF, 0], [HALF, -HALF, 0], [HALF, HALF, 0], [-HALF, HALF, 0]], float)
+    tri = np.array([[0, 1, 2], [0, 2, 3]], dtype=np.int32)
+    uv = (v[tri][..., :2] + HALF) / (2 * HALF)
+    return Mesh(v, tri, np.tile([0.0, 0.0, 1.0], (4, 1)), uv)
+
+
+def _model(texels: TexelMap) -> Microfacet:
+    """Parameters that vary over the atlas (so the texel lookup matters), in range."""
+    u, v = texels.uv[:, 0].astype(float), texels.uv[:, 1].astype(float)
+    t = len(texels)
+    arrays: dict[str, Any] = {
+        "diffuse": np.stack([0.2 + 0.6 * u, 0.3 + 0.4 * v, 0.5 - 0.3 * u * v], 1),
+        "specular": np.stack([0.04 + 0.3 * v, np.full(t, 0.05), 0.04 + 0.2 * u], 1),
+        "edge": np.stack([np.full(t, 1.0), 0.8 + 0.2 * u, np.full(t, 0.9)], 1),
+        "roughness": 0.3 + 0.5 * u * (1 - v),
+        "meta": {"format": "matacq.microfacet", "version": 1, "params": Microfacet().get_params()},
+    }
+    return Microfacet.from_arrays(arrays)
+
+
+def _publish(services: Any, kind: str, params: dict[str, Any], parents: list[str],
+             put: Any) -> str:
+    """A job that ran elsewhere, published as a worker publishes one (outputs, then
+    ``finish_succeeded``). Inserted as running, so the service's runner never claims it."""
+    now = utcnow()
+    with services.db.session() as s:
+        job = Job(kind=kind, params=params, state="running", attempts=1, worker="test",
+                  started_at=now, heartbeat_at=now)
+        s.add(job)
+        s.flush()
+        for p in parents:
+            s.add(JobParent(job_id=job.id, parent_id=p))
+        s.flush()
+        cfg = services.runner.cfg
+        cfg = cfg if isinstance(cfg, WorkerConfig) else WorkerConfig.from_dict(cfg)
+        ctx = JobContext(job, 1, cfg, services.db, "test")
+    result = put(ctx)
+    assert jobrepo.finish_succeeded(services.db, ctx.job_id, 1, result, ctx.artifacts)
+    return ctx.job_id
+
+
+def publish_material(services: Any, mesh: Mesh, texels: TexelMap, model: Microfacet,
+                     with_registration: bool = True) -> str:
+    parents = []
+    if with_registration:
+        def register(ctx: JobContext) -> dict[str, Any]:
+            d = ctx.attempt_dir("out")
+            write_ply(d / "mesh.ply", mesh)
+            ctx.put_artifact("mesh.ply", d / "mesh.ply", media_type="application/x-ply")
+            texels.save(ctx.attempt_dir("texels.zarr"))
+            ctx.put_tree("texels.zarr", ctx.attempt_dir("texels.zarr"))
+            return {"texels": len(texels)}
+
+        parents.append(_publish(services, "register", {}, [], register))
+
+    def fit(ctx: JobContext) -> dict[str, Any]:
+        arrays, meta = split_model_arrays(model.to_arrays())
+        buf = io.BytesIO()
+        write_package(buf, model="microfacet", arrays=arrays, meta=jsonable(meta))
+        ctx.put_artifact(PACKAGE, buf.getvalue(), media_type="application/vnd.matacq.material",
+                         meta={"model": "microfacet"})
+        return {"model": "microfacet"}
+
+    return _publish(services, "fit", {"model": "microfacet", "params": {}}, parents, fit)
+
+
+def pixel_rays(eye: np.ndarray, target: np.ndarray, fovy: float, w: int, h: int
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """Rays through the pixel centres (rows top to bottom) of the viewer's perspective
+    camera (z up, vertical field of view ``fovy``)."""
+    f = (target - eye) / np.linalg.norm(target - eye)
+    r = np.cross(f, [0.0, 0.0, 1.0])
+    r /= np.linalg.norm(r)
+    u = np.cross(r, f)
+    th = math.tan(math.radians(fovy) / 2)
+    px, py = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
+    x = (2 * px / w - 1) * th * w / h
+    y = (1 - 2 * py / h) * th
+    d = f[None, :] + x.reshape(-1, 1) * r[None, :] + y.reshape(-1, 1) * u[None, :]
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    return np.broadcast_to(eye, d.shape).copy(), d
+
+
+def srgb(x: np.ndarray) -> np.ndarray:
+    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(np.maximum(x, 0), 1 / 2.4) - 0.055)
+
+
+def expected(surface: Surface, model: Microfacet, light: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Displayed values (H, W, 3) and the interior-hit mask (centre and 4 neighbours hit)."""
+    w, h = SIZE
+    o, d = pixel_rays(EYE, TARGET, FOVY, w, h)
+    radiance = relight_rays(surface, o, d, light, INTENSITY, model.predict).reshape(h, w, 3)
+    # hit: the ray meets the quad's plane inside it
+    t = -o[:, 2] / d[:, 2]
+    p = o + t[:, None] * d
+    hit = ((np.abs(p[:, 0]) < HALF) & (np.abs(p[:, 1]) < HALF)).reshape(h, w)
+    inner = hit.copy()
+    inner[1:] &= hit[:-1]
+    inner[:-1] &= hit[1:]
+    inner[:, 1:] &= hit[:, :-1]
+    inner[:, :-1] &= hit[:, 1:]
+    return srgb(np.clip(radiance * 2.0**EV, 0.0, 1.0)), inner
+
+
+@pytest.fixture(scope="module")
+def quad_material(embedded: Deployment) -> dict[str, Any]:
+    mesh = _quad()
+    texels = texel_map(mesh, ATLAS)
+    assert len(texels) == ATLAS[0] * ATLAS[1]
+    model = _model(texels)
+    mid = publish_material(embedded.services, mesh, texels, model)
+    return {"id": mid, "mesh": mesh, "texels": texels, "model": model,
+            "surface": Surface(mesh.vertices, mesh.triangles, mesh.triangle_uvs, texels)}
+
+
+def _open(page: Any, url: str) -> None:
+    page.goto(url, wait_until="domcontentloaded")
+    page.wait_for_function("window.viewer && (window.viewer.ready || window.viewer.error)",
+                           timeout=60_000)
+    assert page.evaluate("window.viewer.error") is None
+
+
+def _render(page: Any, light: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    w, h = SIZE
+    page.evaluate("([l, i]) => { window.viewer.set({light: {position: l, intensity: i}});"
+                  " window.viewer.renderOnce(); }", [light.tolist(), INTENSITY.tolist()])
+    flt = np.asarray(page.evaluate("window.viewer.readFloat()"), dtype=np.float64)
+    u8 = np.asarray(page.evaluate("window.viewer.readPixels()"), dtype=np.float64)
+    return flt.reshape(h, w, 4)[..., :3], u8.reshape(h, w, 4)[..., :3]
+
+
+def test_viewer_pixels_are_the_python_model(embedded: Deployment, page: Any,
+                                            quad_material: dict[str, Any], tmp_path: Path) -> None:
+    mid = quad_material["id"]
+    _open(page, embedded.base_url + f"/viewer/{mid}#token={ADMIN}")
+    assert ADMIN not in page.url  # the token leaves the address bar
+    w, h = SIZE
+    page.evaluate("([w, h, e, t, f, ev]) => { window.viewer.resize(w, h);"
+                  " window.viewer.set({camera: {eye: e, target: t, fovy: f}, exposure: ev}); }",
+                  [w, h, EYE.tolist(), TARGET.tolist(), FOVY, EV])
+    eye = np.asarray(page.evaluate("window.viewer.eye()"))
+    np.testing.assert_allclose(eye, EYE, atol=1e-12)  # the orbit puts the camera there
+
+    # the JS CPU evaluation (the module the shader's GLSL sits in) is predict_brdf
+    rng = np.random.default_rng(3)
+    wi = rng.normal(size=(64, 3))
+    wo = rng.normal(size=(64, 3))
+    wi[:, 2], wo[:, 2] = np.abs(wi[:, 2]), np.abs(wo[:, 2])
+    wi /= np.linalg.norm(wi, axis=1, keepdims=True)
+    wo /= np.linalg.norm(wo, axis=1, keepdims=True)
+    tex = rng.integers(0, len(quad_material["texels"]), 64)
+    m = quad_material["model"]
+    params = [{"diffuse": m.diffuse_[t].tolist(), "specular": m.specular_[t].tolist(),
+               "edge": m.edge_[t].tolist(), "roughness": float(m.roughness_[t])} for t in tex]
+    js = page.evaluate("([ps, wi, wo]) => ps.map((p, k) => window.viewer.brdf.microfacetBrdf("
+                       "p, [0, 0, 1], wi[k], wo[k]))", [params, wi.tolist(), wo.tolist()])
+    np.testing.assert_allclose(js, m.predict_brdf(tex, wi, wo), rtol=1e-9, atol=1e-12)
+
+    shown = []
+    for light in LIGHTS:
+        want, inner = expected(quad_material["surface"], m, light)
+        assert inner.sum() > 0.4 * w * h  # most of the target is the quad's interior
+        assert (want[inner] < 0.98).mean() > 0.95  # and not clipped: values are compared
+        flt, u8 = _render(page, light)
+        err = np.abs(flt - want)[inner]
+        assert err.max() < 2e-3, f"float target off by {err.max():.2g} (light {light})"
+        err8 = np.abs(u8 - np.round(255 * want))[inner]
+        assert err8.max() <= 1, f"8-bit canvas off by {err8.max()} levels (light {light})"
+        shown.append(flt)
+    # moving the light moved the pixels (as predicted, checked above)
+    assert np.abs(shown[0] - shown[1])[inner].max() > 0.1
+    page.evaluate("window.viewer.resize(512, 384); window.viewer.renderOnce()")
+    page.locator("#view").screenshot(path=str(tmp_path / "viewer.png"))
+
+
+def test_viewer_endpoints_and_links(embedded: Deployment, page: Any,
+                                    quad_material: dict[str, Any]) -> None:
+    mid = quad_material["id"]
+    texels: TexelMap = quad_material["texels"]
+    with embedded.client() as c:
+        mat = c.get(f"/v1/materials/{mid}").json()
+        assert mat["viewer_url"] == f"/viewer/{mid}"
+        assert mat["mesh_url"] == f"/v1/materials/{mid}/mesh.ply"
+        page_html = c.get(mat["viewer_url"])
+        assert page_html.status_code == 200 and "viewer.js" in page_html.text
+        header, arrays = read_package(c.get(mat["texels_url"]).content)
+        assert header["model"] == "texel-map" and header["meta"]["resolution"] == list(ATLAS)
+        np.testing.assert_array_equal(arrays["ij"], texels.ij)
+        np.testing.assert_allclose(arrays["normal"], texels.normal)
+        assert c.get(mat["mesh_url"]).content.startswith(b"ply\n")
+        assert c.get("/v1/materials").json()["items"][0]["viewer_url"] == f"/viewer/{mid}"
+        share = c.post(f"/v1/materials/{mid}/shares").json()
+        secret = share["url"].rsplit("/", 1)[-1]
+        # a fit with no registration among its ancestors: no geometry to draw on
+        lone = publish_material(embedded.services, quad_material["mesh"], texels,
+                                quad_material["model"], with_registration=False)
+        r = c.get(f"/v1/materials/{lone}/texels")
+        assert r.status_code == 409 and "no registration" in r.json()["detail"]
+        assert c.get("/v1/materials/nope/texels").status_code == 404
+    with embedded.client(token=None) as anon:
+        pub = anon.get(f"/v1/shared/{secret}").json()
+        assert pub["viewer_url"] == f"/viewer/shared/{secret}"
+        assert pub["texels_url"] == f"/v1/shared/{secret}/texels"
+        assert anon.get(pub["mesh_url"]).status_code == 200
+        assert anon.get(f"/v1/materials/{mid}/texels").status_code == 401
+    # the shared page loads with no token at all
+    page.goto(embedded.base_url + "/dashboard/", wait_until="domcontentloaded")
+    page.evaluate("localStorage.clear()")
+    _open(page, embedded.base_url + f"/viewer/shared/{secret}")
+    assert page.evaluate("window.viewer.atlas.T") == len(texels)
+    # the dashboard's materials table links each row to its viewer
+    page.goto(embedded.base_url + f"/dashboard/#token={ADMIN}", wait_until="domcontentloaded")
+    page.wait_for_function("window.dashboard && window.dashboard.ready", timeout=30_000)
+    link = page.wait_for_selector(f"#materials tr[data-id='{mid}'] a.viewer", timeout=30_000)
+    assert link.get_attribute("href") == f"/viewer/{mid}"
