@@ -117,6 +117,34 @@ def shared_texels(secret: str, services: ServicesDep) -> Response:
     return _texels(services, job.id)
 
 
+@router.get("/{job_id}/export/glb", summary="The material as glTF 2.0 binary: the registered "
+            "mesh with baseColor and metallicRoughness textures (microfacet materials; mapping "
+            "in docs/material-format.md)", response_class=Response,
+            responses={200: {"content": {"model/gltf-binary": {}}}, **_RESPONSES,
+                       422: {"description": "the material is not a microfacet one"}})
+def export_glb(job_id: str, services: ServicesDep, _: ReadToken) -> Response:
+    from acquisition.registration.outputs import read_ply
+    from acquisition.texels import TexelMap
+    from service.export_glb import glb_bytes
+    from storage.package import read_package
+
+    job, art = _get(services, job_id)
+    model = job.params.get("model", "")
+    if model != "microfacet":
+        raise ProblemError(422, f"only microfacet materials export as glTF; {job_id} is {model!r}",
+                           [{"file": None, "field": "model", "reason": "not microfacet"}])
+    arts = registration_of(services, job_id)
+    try:
+        mesh = read_ply(services.blobs.path(arts[MESH]["sha256"]))
+        texels = TexelMap.load(services.settings.data_dir / arts[TEXELS]["meta"]["path"])
+        _header, arrays = read_package(services.blobs.path(art.sha256).read_bytes())
+        data = glb_bytes(mesh, texels, arrays)
+    except (OSError, ValueError, KeyError) as exc:
+        raise ProblemError(409, f"material {job_id} cannot be exported: {exc}") from None
+    return Response(data, media_type="model/gltf-binary",
+                    headers={"Content-Disposition": f'attachment; filename="{job_id}.glb"'})
+
+
 def mount_pages(app: Any, web_root: Path) -> None:
     """``/viewer/{material_id}`` and ``/viewer/shared/{secret}``: the viewer page (it reads
     which from its address); its modules under ``/viewer/static/``."""

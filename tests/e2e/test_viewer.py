@@ -212,15 +212,22 @@ def test_viewer_pixels_are_the_python_model(embedded: Deployment, page: Any,
         assert inner.sum() > 0.4 * w * h  # most of the target is the quad's interior
         assert (want[inner] < 0.98).mean() > 0.95  # and not clipped: values are compared
         flt, u8 = _render(page, light)
+        # float32 shading differs from the float64 reference by ~1e-6; what remains is the
+        # rasteriser's sub-pixel vertex snapping (a 1/256-pixel shift of this camera alone
+        # moves these displayed values by 3e-4; measured here: ≤ 1.2e-3)
         err = np.abs(flt - want)[inner]
-        assert err.max() < 2e-3, f"float target off by {err.max():.2g} (light {light})"
+        assert err.max() < 3e-3, f"float target off by {err.max():.2g} (light {light})"
         err8 = np.abs(u8 - np.round(255 * want))[inner]
         assert err8.max() <= 1, f"8-bit canvas off by {err8.max()} levels (light {light})"
+        print(f"light {light}: float max |err| {err.max():.2g}, 8-bit max {err8.max():g} levels "
+              f"over {inner.sum()} pixels")
         shown.append(flt)
     # moving the light moved the pixels (as predicted, checked above)
     assert np.abs(shown[0] - shown[1])[inner].max() > 0.1
     page.evaluate("window.viewer.resize(512, 384); window.viewer.renderOnce()")
-    page.locator("#view").screenshot(path=str(tmp_path / "viewer.png"))
+    shot = tmp_path / "viewer.png"
+    page.locator("#view").screenshot(path=str(shot))
+    assert shot.stat().st_size > 1000
 
 
 def test_viewer_endpoints_and_links(embedded: Deployment, page: Any,
@@ -263,3 +270,68 @@ def test_viewer_endpoints_and_links(embedded: Deployment, page: Any,
     page.wait_for_function("window.dashboard && window.dashboard.ready", timeout=30_000)
     link = page.wait_for_selector(f"#materials tr[data-id='{mid}'] a.viewer", timeout=30_000)
     assert link.get_attribute("href") == f"/viewer/{mid}"
+
+
+def _glb(data: bytes) -> tuple[dict[str, Any], bytes]:
+    """JSON and BIN chunks of a GLB, checking its container structure (glTF 2.0 §4.4)."""
+    import json
+    import struct
+
+    magic, version, length = struct.unpack_from("<III", data, 0)
+    assert (magic, version, length) == (0x46546C67, 2, len(data))
+    n_js, t_js = struct.unpack_from("<II", data, 12)
+    assert t_js == 0x4E4F534A and n_js % 4 == 0
+    doc = json.loads(data[20:20 + n_js])
+    n_bin, t_bin = struct.unpack_from("<II", data, 20 + n_js)
+    assert t_bin == 0x004E4942 and 28 + n_js + n_bin == len(data)
+    return doc, data[28 + n_js:]
+
+
+def test_glb_export_of_a_microfacet_material(embedded: Deployment,
+                                             quad_material: dict[str, Any]) -> None:
+    import cv2
+
+    from service.export_glb import metallic_roughness
+
+    mid = quad_material["id"]
+    texels: TexelMap = quad_material["texels"]
+    m: Microfacet = quad_material["model"]
+    with embedded.client() as c:
+        r = c.get(f"/v1/materials/{mid}/export/glb")
+    assert r.status_code == 200 and r.headers["content-type"] == "model/gltf-binary"
+    doc, binary = _glb(r.content)
+    assert doc["asset"]["version"] == "2.0" and len(binary) == doc["buffers"][0]["byteLength"]
+    for v in doc["bufferViews"]:
+        assert v["byteOffset"] + v["byteLength"] <= len(binary)
+    acc = doc["accessors"]
+    n = 3 * len(quad_material["mesh"].triangles)
+    assert [a["count"] for a in acc] == [n, n, n]
+    assert [a["type"] for a in acc] == ["VEC3", "VEC3", "VEC2"]
+    prim = doc["meshes"][0]["primitives"][0]
+    assert set(prim["attributes"]) == {"POSITION", "NORMAL", "TEXCOORD_0"}
+    pbr = doc["materials"][prim["material"]]["pbrMetallicRoughness"]
+    images = []
+    for key in ("baseColorTexture", "metallicRoughnessTexture"):
+        img = doc["images"][doc["textures"][pbr[key]["index"]]["source"]]
+        view = doc["bufferViews"][img["bufferView"]]
+        png = binary[view["byteOffset"]:view["byteOffset"] + view["byteLength"]]
+        im = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)[..., ::-1]
+        assert im.shape[:2] == ATLAS
+        images.append(im[texels.ij[:, 0], texels.ij[:, 1]].astype(float) / 255)
+    base, metal, rough = metallic_roughness(m.diffuse_, m.specular_, m.roughness_)
+    np.testing.assert_allclose(images[1][:, 1], rough, atol=0.5 / 255 + 1e-9)
+    np.testing.assert_allclose(images[1][:, 2], metal, atol=0.5 / 255 + 1e-9)
+    np.testing.assert_allclose(images[0], srgb(base), atol=0.5 / 255 + 1e-9)
+    # the mapping keeps the diffuse and F0 luminances (glTF: c_diff = C(1 − m),
+    # F0 = 0.04(1 − m) + C m), and a dielectric F0 ≤ 0.04 is metallic 0 with C = a
+    # where baseColor is not clipped at 1
+    luma = np.array([0.2126, 0.7152, 0.0722])
+    ok = (base < 1).all(axis=1)
+    assert ok.mean() > 0.9
+    b, mt = base[ok], metal[ok, None]
+    np.testing.assert_allclose((b * (1 - mt)) @ luma, m.diffuse_[ok] @ luma, rtol=1e-9)
+    np.testing.assert_allclose((0.04 * (1 - mt) + b * mt) @ luma, m.specular_[ok] @ luma,
+                               rtol=1e-9)
+    b2, m2, _ = metallic_roughness(np.array([[0.5, 0.4, 0.3]]), np.full((1, 3), 0.03),
+                                   np.array([0.5]))
+    assert m2[0] == 0 and np.allclose(b2, [[0.49, 0.39, 0.29]])
