@@ -90,7 +90,7 @@ def _publish(services: Any, kind: str, params: dict[str, Any], parents: list[str
 
 
 def publish_material(services: Any, mesh: Mesh, texels: TexelMap, model: Microfacet,
-                     with_registration: bool = True) -> str:
+                     with_registration: bool = True, name: str = "microfacet") -> str:
     parents = []
     if with_registration:
         def register(ctx: JobContext) -> dict[str, Any]:
@@ -111,7 +111,7 @@ def publish_material(services: Any, mesh: Mesh, texels: TexelMap, model: Microfa
                          meta={"model": "microfacet"})
         return {"model": "microfacet"}
 
-    return _publish(services, "fit", {"model": "microfacet", "params": {}}, parents, fit)
+    return _publish(services, "fit", {"model": name, "params": {}}, parents, fit)
 
 
 def pixel_rays(eye: np.ndarray, target: np.ndarray, fovy: float, w: int, h: int
@@ -224,6 +224,25 @@ def test_viewer_pixels_are_the_python_model(embedded: Deployment, page: Any,
         shown.append(flt)
     # moving the light moved the pixels (as predicted, checked above)
     assert np.abs(shown[0] - shown[1])[inner].max() > 0.1
+    # shift-drag moves the light around the target at its distance; plain drag orbits
+    box = page.locator("#view").bounding_box()
+    x, y = box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
+    before = np.asarray(page.evaluate("window.viewer.state.light.position"))
+    page.keyboard.down("Shift")
+    page.mouse.move(x, y)
+    page.mouse.down()
+    page.mouse.move(x + 40, y + 10, steps=4)
+    page.mouse.up()
+    page.keyboard.up("Shift")
+    after = np.asarray(page.evaluate("window.viewer.state.light.position"))
+    assert np.linalg.norm(after - before) > 0.01
+    np.testing.assert_allclose(np.linalg.norm(after - TARGET), np.linalg.norm(before - TARGET))
+    np.testing.assert_allclose(page.evaluate("window.viewer.eye()"), EYE, atol=1e-12)
+    page.mouse.move(x, y)
+    page.mouse.down()
+    page.mouse.move(x - 30, y, steps=3)
+    page.mouse.up()
+    assert np.linalg.norm(np.asarray(page.evaluate("window.viewer.eye()")) - EYE) > 0.01
     page.evaluate("window.viewer.resize(512, 384); window.viewer.renderOnce()")
     shot = tmp_path / "viewer.png"
     page.locator("#view").screenshot(path=str(shot))
@@ -254,6 +273,12 @@ def test_viewer_endpoints_and_links(embedded: Deployment, page: Any,
         r = c.get(f"/v1/materials/{lone}/texels")
         assert r.status_code == 409 and "no registration" in r.json()["detail"]
         assert c.get("/v1/materials/nope/texels").status_code == 404
+        # a model the viewer cannot draw: no viewer link, no glTF
+        other = publish_material(embedded.services, quad_material["mesh"], texels,
+                                 quad_material["model"], name="ssf")
+        assert c.get(f"/v1/materials/{other}").json()["viewer_url"] is None
+        r = c.get(f"/v1/materials/{other}/export/glb")
+        assert r.status_code == 422 and "only microfacet" in r.json()["detail"]
     with embedded.client(token=None) as anon:
         pub = anon.get(f"/v1/shared/{secret}").json()
         assert pub["viewer_url"] == f"/viewer/shared/{secret}"
