@@ -247,6 +247,8 @@ def test_viewer_pixels_are_the_python_model(embedded: Deployment, page: Any,
     shot = tmp_path / "viewer.png"
     page.locator("#view").screenshot(path=str(shot))
     assert shot.stat().st_size > 1000
+    assert page.is_visible("#light-dot")  # the light's marker, over the canvas
+    page.screenshot(path=str(tmp_path / "viewer-page.png"))
 
 
 def test_viewer_endpoints_and_links(embedded: Deployment, page: Any,

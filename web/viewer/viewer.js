@@ -265,6 +265,21 @@ class Viewer {
     gl.uniform1f(this.loc.uExposure, 2 ** state.exposure);
     gl.bindVertexArray(this.vao);
     gl.drawArrays(gl.TRIANGLES, 0, this.count);
+    if (framebuffer === null) this.markLight(viewProj(eye, c.target, c.fovy, w / h, near, 1));
+  }
+
+  // The light's marker (an HTML dot over the canvas) where the light projects; hidden behind
+  // the camera.
+  markLight(vp) {
+    const dot = $("#light-dot");
+    if (!dot) return;
+    const p = state.light.position;
+    const clip = [0, 1, 3].map((r) => vp[r] * p[0] + vp[4 + r] * p[1] + vp[8 + r] * p[2] + vp[12 + r]);
+    if (clip[2] <= 0) { dot.hidden = true; return; }
+    const rect = this.canvas.getBoundingClientRect();
+    dot.hidden = false;
+    dot.style.left = `${rect.left + ((clip[0] / clip[2] + 1) / 2) * rect.width}px`;
+    dot.style.top = `${rect.top + ((1 - clip[1] / clip[2]) / 2) * rect.height}px`;
   }
 
   // The displayed values (sRGB-encoded, before 8-bit quantisation) of a float render target
