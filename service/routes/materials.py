@@ -19,6 +19,8 @@ MEDIA = "application/vnd.matacq.material"
 NO_MATERIAL: dict[int | str, dict[str, Any]] = {404: {"description": "no such material"}}
 NO_SHARE: dict[int | str, dict[str, Any]] = {
     404: {"description": "no such shared material (the link is wrong or was revoked)"}}
+#: Models the web viewer draws (docs/material-format.md); the others get no viewer_url.
+VIEWER_MODELS = ("microfacet",)
 
 
 class MaterialPublic(BaseModel):
@@ -31,6 +33,10 @@ class MaterialPublic(BaseModel):
     report: dict[str, Any] | None
     header: dict[str, Any] | None = None
     package_url: str
+    viewer_url: str | None = None
+    """The web viewer's page for this material (null for models it cannot draw)."""
+    mesh_url: str
+    texels_url: str
 
 
 class MaterialsPublic(BaseModel):
@@ -46,11 +52,16 @@ class SharePublic(BaseModel):
 
 
 def _public(services: Services, job: Any, art: Any, *, header: bool = False,
-            url: str | None = None) -> dict[str, Any]:
-    out = {"id": job.id, "capture_id": job.capture_id, "model": job.params.get("model", ""),
+            secret: str | None = None) -> dict[str, Any]:
+    base = f"/v1/shared/{secret}" if secret else f"/v1/materials/{job.id}"
+    model = job.params.get("model", "")
+    out = {"id": job.id, "capture_id": job.capture_id, "model": model,
            "params": job.params.get("params", {}), "size": art.size,
            "created_at": job.finished_at.isoformat() if job.finished_at else None,
-           "report": job.result, "package_url": url or f"/v1/materials/{job.id}/package"}
+           "report": job.result, "package_url": f"{base}/package",
+           "viewer_url": None if model not in VIEWER_MODELS
+           else (f"/viewer/shared/{secret}" if secret else f"/viewer/{job.id}"),
+           "mesh_url": f"{base}/mesh.ply", "texels_url": f"{base}/texels"}
     if header:
         with services.blobs.open(art.sha256) as f:
             head = f.read(1 << 20)
@@ -130,7 +141,7 @@ def _shared(services: Services, secret: str) -> tuple[Any, Any]:
             "the link is the credential)", responses=NO_SHARE)
 def get_shared(secret: str, services: ServicesDep) -> dict[str, Any]:
     job, art = _shared(services, secret)
-    return _public(services, job, art, header=True, url=f"/v1/shared/{secret}/package")
+    return _public(services, job, art, header=True, secret=secret)
 
 
 @shared.get("/{secret}/package", summary="A shared material's package",
