@@ -17,11 +17,11 @@ requested never goes back to ``queued``: whatever ends its attempt ends it.
 from __future__ import annotations
 
 import datetime as dt
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
-from sqlalchemy import and_, case, func, or_, select, update
+from sqlalchemy import and_, case, func, literal, or_, select, update
 from sqlalchemy.orm import Session, aliased
 
 from storage.db import Database
@@ -372,8 +372,18 @@ def retry(db: Database, job_id: str, extra_attempts: int) -> Job:
 # --- the runner's side ----------------------------------------------------------------
 
 
-def runnable(db: Database, limit: int = 100) -> list[tuple[str, int]]:
-    """Queued jobs whose parents all succeeded and whose backoff has passed: (id, attempts)."""
+def runnable(db: Database, limit: int = 100, *,
+             priorities: Mapping[str, int] | None = None,
+             default_priority: int = 0) -> list[tuple[str, int]]:
+    """Queued jobs whose parents all succeeded and whose backoff has passed: (id, attempts),
+    in the order the runner should start them.
+
+    Order: the kind's priority (``priorities[kind]``, else ``default_priority``; lower
+    first), then fair sharing between captures within a priority (a capture's n-th waiting
+    job, counting its jobs of that priority already running, goes after every other
+    capture's (n−1)-th: round robin), then age (first in, first out); ties by id. Jobs
+    without a capture share one turn. One query, plain window functions: SQLite ≥ 3.25
+    and PostgreSQL."""
     now = utcnow()
     parent = aliased(Job)
     blocked = (
@@ -381,15 +391,52 @@ def runnable(db: Database, limit: int = 100) -> list[tuple[str, int]]:
         .join(parent, parent.id == JobParent.parent_id)
         .where(parent.state != "succeeded")
     )
-    q = (
-        select(Job.id, Job.attempts)
+    prio = (case(dict(priorities), value=Job.kind, else_=default_priority) if priorities
+            else literal(default_priority))
+    capture = func.coalesce(Job.capture_id, "")
+    ready = (
+        select(Job.id.label("id"), Job.attempts.label("attempts"), prio.label("prio"),
+               capture.label("capture"), Job.created_at.label("created_at"),
+               func.row_number().over(partition_by=(capture, prio),
+                                      order_by=(Job.created_at, Job.id)).label("turn"))
         .where(Job.state == "queued", or_(Job.not_before.is_(None), Job.not_before <= now))
         .where(Job.id.not_in(blocked))
-        .order_by(Job.created_at)
+        .subquery()
+    )
+    busy = (
+        select(capture.label("capture"), prio.label("prio"), func.count().label("n"))
+        .where(Job.state == "running")
+        .group_by(capture, prio)
+        .subquery()
+    )
+    running = func.coalesce(busy.c.n, 0)
+    q = (
+        select(ready.c.id, ready.c.attempts)
+        .outerjoin(busy, and_(busy.c.capture == ready.c.capture, busy.c.prio == ready.c.prio))
+        .order_by(ready.c.prio, ready.c.turn + running, ready.c.created_at, ready.c.id)
         .limit(limit)
     )
     with db.session() as s:
         return [(i, a) for i, a in s.execute(q)]
+
+
+def fail_queued(db: Database, job_id: str, error: str, *, error_kind: str, message: str) -> bool:
+    """Fail a queued job before any attempt (the runner's admission: it can never fit).
+    Compare-and-set on ``queued``; never retried."""
+    with db.session() as s:
+        res = s.execute(
+            update(Job).where(Job.id == job_id, Job.state == "queued")
+            .values(state="failed", error=error[:20000], error_kind=error_kind,
+                    message=message[:2000], finished_at=utcnow(), **_bump())
+        )
+        return res.rowcount == 1  # type: ignore[attr-defined]
+
+
+def running_workers(db: Database) -> dict[str, str]:
+    """``{job id: worker}`` of the running jobs (whoever's runner started them)."""
+    with db.session() as s:
+        rows = s.execute(select(Job.id, Job.worker).where(Job.state == "running")).all()
+    return {i: w for i, w in rows if w}
 
 
 def fail_orphans(db: Database) -> list[str]:
