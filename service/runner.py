@@ -7,6 +7,15 @@ minutes, or a worker starved of CPU, keeps its lease; a worker that dies drops i
 tasks from the scheduler at once (and its futures come back as ``KilledWorker``). The
 attempt's own heartbeat thread is a fallback, and the lease timeout covers what nobody
 renews: jobs of a runner (service process) that died.
+
+Admission: the runner submits a job only to a worker where it fits. Each job's
+:class:`~service.jobs.resources.Resources` (threads, estimated memory) is computed from
+metadata before submission; :class:`Admission` adds up what the jobs on each worker hold
+(those this runner submitted, and running jobs of any other runner) against the worker's
+threads and ``MATACQ_ADMISSION_MEMORY_FRACTION`` of its memory limit, both read from the
+scheduler. Runnable jobs are taken in claim order (priority, fair turns between captures,
+age) and the first that does not fit stops the pass, so a big job waits for room instead of
+being overtaken forever. A job whose estimate exceeds every worker fails at once.
 """
 
 from __future__ import annotations
@@ -19,8 +28,11 @@ from typing import Any
 
 from distributed import Future
 
-from service.executor import DaskExecutor
+from service.executor import DaskExecutor, WorkerSlot
+from service.jobs import load_kinds
+from service.jobs import resources as jobres
 from service.jobs.context import WorkerConfig
+from service.jobs.resources import Resources, gib
 from service.jobs.worker import execute_job
 from service.settings import Settings
 from storage import jobs as jobrepo
@@ -34,6 +46,54 @@ class _InFlight:
     expected_attempts: int
     future: Future
     submitted: float
+    worker: str | None = None
+    resources: Resources = jobres.DEFAULT
+
+
+class Admission:
+    """Threads and memory held on each worker, and where a job fits next.
+
+    A worker admits jobs while their threads (each takes ``Resources.threads_on`` its
+    ``nthreads``) and estimated memory stay within its threads and ``fraction`` of its
+    memory limit (a worker without a limit is bounded by threads alone)."""
+
+    def __init__(self, slots: dict[str, WorkerSlot], fraction: float) -> None:
+        self.slots = slots
+        self.fraction = fraction
+        self.threads = dict.fromkeys(slots, 0)
+        self.memory = dict.fromkeys(slots, 0)
+
+    def budget(self, slot: WorkerSlot) -> float:
+        return float("inf") if slot.memory_limit is None else self.fraction * slot.memory_limit
+
+    def reserve(self, worker: str | None, res: Resources) -> None:
+        if worker in self.slots:
+            self.threads[worker] += res.threads_on(self.slots[worker].nthreads)
+            self.memory[worker] += res.memory
+
+    def place(self, res: Resources) -> str | None:
+        """The worker with room for ``res`` and the least memory left over (best fit, so
+        large holes stay for large jobs); None if none has room now."""
+        fits = [(self.budget(s) - self.memory[a] - res.memory, a) for a, s in self.slots.items()
+                if self.threads[a] + res.threads_on(s.nthreads) <= s.nthreads
+                and self.memory[a] + res.memory <= self.budget(s)]
+        return min(fits)[1] if fits else None
+
+    def never_fits(self, res: Resources) -> str | None:
+        """Why ``res`` fits no worker even when it is idle, or None."""
+        if not self.slots or any(res.memory <= self.budget(s) for s in self.slots.values()):
+            return None
+        big = max(self.slots.values(), key=self.budget)
+        assert big.memory_limit is not None
+        return (f"needs an estimated {gib(res.memory)} of memory ({res.basis}); the largest "
+                f"worker, {big.address}, admits {gib(self.budget(big))} "
+                f"({self.fraction:.0%} of its {gib(big.memory_limit)} memory limit, "
+                "MATACQ_ADMISSION_MEMORY_FRACTION)")
+
+    def free(self) -> str:
+        return ", ".join(f"{a}: {gib(max(self.budget(s) - self.memory[a], 0))} and "
+                         f"{s.nthreads - self.threads[a]} thread(s) free"
+                         for a, s in sorted(self.slots.items()))
 
 
 class JobRunner:
@@ -55,6 +115,12 @@ class JobRunner:
             ssf_threads=settings.ssf_threads,
             fit_warn_rel_rms=settings.fit_warn_rel_rms,
         ).to_dict()
+        load_kinds(settings.extra_job_modules)  # their resource declarations
+        self.limits = jobres.Limits(colmap_threads=settings.colmap_threads,
+                                    ssf_threads=settings.ssf_threads)
+        self._estimates: dict[str, Resources] = {}
+        self._captures: dict[str, jobres.CaptureFacts] = {}
+        self._waiting: dict[str, str] = {}
         self._inflight: dict[str, _InFlight] = {}
         self._stop = threading.Event()
         self._wake = threading.Event()
@@ -112,12 +178,7 @@ class JobRunner:
     def tick(self) -> None:
         self._collect()
         jobrepo.fail_orphans(self.db)
-        for job_id, attempts in jobrepo.runnable(self.db, limit=500):
-            if job_id in self._inflight:
-                continue
-            fut = self.executor.submit(execute_job, job_id, attempts, self.cfg,
-                                       key_prefix=f"job-{job_id}-a{attempts}")
-            self._inflight[job_id] = _InFlight(attempts, fut, time.monotonic())
+        self.admit()
         now = time.monotonic()
         if now - self._last_sweep >= max(1.0, self.settings.job_heartbeat_s):
             self._last_sweep = now
@@ -126,6 +187,86 @@ class JobRunner:
                                  backoff_s=self.settings.job_retry_backoff_s,
                                  reason="lease expired")
             self.recover()
+            self.executor.replace_lost_workers()
+
+    def admit(self) -> list[str]:
+        """Submit the runnable jobs that fit, in claim order; returns the ids submitted."""
+        ready = [(j, a) for j, a in jobrepo.runnable(
+            self.db, limit=500, priorities=jobres.priorities(), default_priority=jobres.PIPELINE)
+            if j not in self._inflight]
+        if not ready:
+            return []
+        try:
+            slots = self.executor.capacity()
+        except Exception as exc:
+            log.warning("cannot ask the scheduler for its workers: %s", exc)
+            return []
+        self._drop_lost_submissions(slots)
+        if not slots:  # no worker now (one is starting): nothing to place on, nothing to fail
+            return []
+        adm = Admission(slots, self.settings.admission_memory_fraction)
+        others = {j: w for j, w in jobrepo.running_workers(self.db).items()
+                  if j not in self._inflight and w in slots}  # other runners' (or earlier) jobs
+        self._estimate([*others, *(j for j, _ in ready)])
+        for inf in self._inflight.values():
+            adm.reserve(inf.worker, inf.resources)
+        for j, w in others.items():
+            adm.reserve(w, self._estimates.get(j, jobres.DEFAULT))
+        submitted = []
+        for job_id, attempts in ready:
+            res = self._estimates.get(job_id)
+            if res is None:  # deleted meanwhile
+                continue
+            why = adm.never_fits(res)
+            if why is not None:
+                if jobrepo.fail_queued(self.db, job_id, f"too big for every worker: {why}",
+                                       error_kind="resources", message="too big for every worker"):
+                    log.warning("job %s is too big for every worker: %s", job_id, why)
+                continue
+            worker = adm.place(res)
+            if worker is None:  # strict order: nothing behind it overtakes it
+                self._note_waiting(job_id, res, adm)
+                break
+            adm.reserve(worker, res)
+            fut = self.executor.submit(execute_job, job_id, attempts, self.cfg,
+                                       key_prefix=f"job-{job_id}-a{attempts}", worker=worker)
+            self._inflight[job_id] = _InFlight(attempts, fut, time.monotonic(), worker, res)
+            self._waiting.pop(job_id, None)
+            submitted.append(job_id)
+        keep = {*self._inflight, *others, *(j for j, _ in ready)}
+        self._estimates = {j: r for j, r in self._estimates.items() if j in keep}
+        self._waiting = {j: m for j, m in self._waiting.items() if j in keep}
+        return submitted
+
+    def _estimate(self, job_ids: list[str]) -> None:
+        todo = [j for j in dict.fromkeys(job_ids) if j not in self._estimates]
+        if not todo:
+            return
+        for jid, facts in jobres.facts_of(self.db, todo, self._captures).items():
+            try:
+                self._estimates[jid] = jobres.estimate(facts, self.limits)
+            except Exception:  # an estimator's bug must not stop the queue
+                log.exception("cannot estimate job %s (%s)", jid, facts.kind)
+                self._estimates[jid] = jobres.DEFAULT
+
+    def _note_waiting(self, job_id: str, res: Resources, adm: Admission) -> None:
+        """Say on the queued job what it waits for (written once per change)."""
+        msg = (f"queued: waiting for a worker with {gib(res.memory)} and "
+               f"{res.threads or 'all its'} thread(s) free")
+        if self._waiting.get(job_id) != msg:
+            self._waiting[job_id] = msg
+            jobrepo.note_queued(self.db, job_id, msg)
+            log.info("job %s waits: needs %s (%s); %s", job_id, gib(res.memory), res.basis,
+                     adm.free())
+
+    def _drop_lost_submissions(self, slots: dict[str, WorkerSlot]) -> None:
+        """Forget tasks pinned to a worker that is gone: Dask would hold them forever. An
+        attempt that had claimed its job is requeued by :meth:`recover`; an unclaimed job is
+        still queued and is placed again."""
+        for job_id, inf in list(self._inflight.items()):
+            if inf.worker is not None and inf.worker not in slots and not inf.future.done():
+                inf.future.cancel()
+                del self._inflight[job_id]
 
     def renew(self) -> list[str]:
         """Renew the leases of the attempts Dask says are running on a live worker."""

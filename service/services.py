@@ -54,6 +54,8 @@ class Services:
                 settings.dask_scheduler,
                 n_workers=settings.dask_workers,
                 threads_per_worker=settings.dask_threads_per_worker,
+                memory_limit=settings.dask_memory_limit,
+                expected_workers=settings.dask_expected_workers,
                 local_directory=str((settings.data_dir / "dask").resolve()),
             )
             svc.runner = JobRunner(settings, db, svc.executor)

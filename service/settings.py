@@ -34,6 +34,18 @@ class Settings(BaseSettings):
     )
     dask_workers: int = Field(2, ge=1, le=256, description="Worker processes of the LocalCluster.")
     dask_threads_per_worker: int = Field(1, ge=1, le=64, description="Threads per LocalCluster worker.")
+    dask_memory_limit: str = Field(
+        "auto", description="Memory limit of each LocalCluster worker: bytes, a size such as "
+        "8GiB, or auto (system memory / workers). Admission and Dask's own spilling, pausing "
+        "and restarting of a worker use it.")
+    dask_expected_workers: int = Field(
+        0, ge=0, le=4096, description="Workers an external scheduler should have: /healthz "
+        "reports an error with fewer. 0 = at least one. The LocalCluster expects "
+        "MATACQ_DASK_WORKERS.")
+    admission_memory_fraction: float = Field(
+        0.8, gt=0, le=1, description="The runner admits jobs on a worker while their estimated "
+        "memory stays within this fraction of the worker's memory limit (Dask pauses a worker "
+        "at 0.8). A job whose estimate exceeds it on every worker fails at once.")
     host: str = Field("127.0.0.1", description="Address the HTTP server binds.")
     port: int = Field(8000, ge=1, le=65535, description="Port the HTTP server binds.")
     max_upload_bytes: int = Field(
@@ -77,6 +89,20 @@ class Settings(BaseSettings):
     def _scheduler(cls, v: str) -> str:
         if v and "://" not in v:
             raise ValueError("must look like tcp://host:port (or be empty for a LocalCluster)")
+        return v
+
+    @field_validator("dask_memory_limit")
+    @classmethod
+    def _memory_limit(cls, v: str) -> str:
+        from dask.utils import parse_bytes
+
+        v = v.strip()
+        if v != "auto":
+            try:
+                if parse_bytes(v) <= 0:
+                    raise ValueError
+            except (ValueError, TypeError):
+                raise ValueError("must be auto, a byte count or a size such as 8GiB") from None
         return v
 
     @field_validator("database_url")

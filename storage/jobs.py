@@ -432,6 +432,14 @@ def fail_queued(db: Database, job_id: str, error: str, *, error_kind: str, messa
         return res.rowcount == 1  # type: ignore[attr-defined]
 
 
+def note_queued(db: Database, job_id: str, message: str) -> bool:
+    """Set the message of a job that is still queued (what it waits for)."""
+    with db.session() as s:
+        res = s.execute(update(Job).where(Job.id == job_id, Job.state == "queued")
+                        .values(message=message[:2000], **_bump()))
+        return res.rowcount == 1  # type: ignore[attr-defined]
+
+
 def running_workers(db: Database) -> dict[str, str]:
     """``{job id: worker}`` of the running jobs (whoever's runner started them)."""
     with db.session() as s:

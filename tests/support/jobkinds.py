@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from service.jobs import JobContext, JobInputError, RetryableError, job_kind
+from service.jobs.resources import INTERACTIVE, LONG, JobFacts, Limits, Resources, declare
 
 
 @job_kind("test.sleep")
@@ -158,3 +159,31 @@ def threads_job(ctx: JobContext) -> dict[str, Any]:
 
     pools = {f"{p['user_api']}:{p['internal_api']}": p["num_threads"] for p in threadpool_info()}
     return {"pools": pools, "worker_threads": get_worker().state.nthreads, "ctx_threads": ctx.threads}
+
+
+# --- admission and priorities: kinds whose declared resources come from their params ----
+
+def _declared(facts: JobFacts, limits: Limits) -> Resources:
+    return Resources(int(facts.params.get("memory", 64 << 20)), facts.params.get("threads", 1),
+                     "the job's params.memory")
+
+
+@job_kind("test.hold")
+@job_kind("test.hold_long")
+@job_kind("test.hold_quick")
+def hold_job(ctx: JobContext) -> dict[str, Any]:
+    """Holds its declared resources for ``seconds``; with ``secede`` it leaves the worker's
+    thread pool first, as the SSF fit does through ``ctx.dask_client()``."""
+    seconds = float(ctx.params.get("seconds", 1.0))
+    start = time.time()
+    if ctx.params.get("secede"):
+        with ctx.dask_client():
+            time.sleep(seconds)
+    else:
+        time.sleep(seconds)
+    return {"start": start, "end": time.time(), "worker": ctx.worker}
+
+
+declare("test.hold", estimate=_declared)
+declare("test.hold_long", priority=LONG, estimate=_declared)
+declare("test.hold_quick", priority=INTERACTIVE, estimate=_declared)
