@@ -231,7 +231,8 @@ def _extract(f: JobFacts, lim: Limits) -> Resources:
 
 def _fit(f: JobFacts, lim: Limits) -> Resources:
     """By model. ``ssf``: the chunks it fits itself (one at a time on its worker; the Dask
-    map spreads the rest) and the held-out set, per-texel factors (components × 1 KiB);
+    map spreads the rest) and the held-out set, and per texel its normal equations (a
+    components² Gram matrix and components × RGB right-hand side, float64, four copies);
     ``microfacet``: every training sample in memory, twice (read, then the weighted subset),
     plus its per-sample working arrays (≈ 3× the samples); a dense model: the tensor
     X[view, light, texel, RGB] (12 B an entry) about eight times over (X, the masks, the
@@ -247,10 +248,12 @@ def _fit(f: JobFacts, lim: Limits) -> Resources:
         comps = _int(params.get("components")) or 4
         chunk = min(n, _int(f.parent_params("extract").get("chunk_samples")) or (1 << 21))
         held = min(n, 500_000)
-        mem = base + 4 * SAMPLE_BYTES * chunk + 2 * SAMPLE_BYTES * held + 1024 * comps * texels
+        per_texel = 32 * (comps * comps + 3 * comps) + 64  # four copies of gram + rhs, float64
+        mem = base + 4 * SAMPLE_BYTES * chunk + 2 * SAMPLE_BYTES * held + per_texel * texels
         return Resources(mem, lim.ssf_threads or None,
                          f"256 MiB + 4 × {chunk} samples + 2 × {held} held-out samples × "
-                         f"{SAMPLE_BYTES} B + 1 KiB × {comps} components × {texels} texels")
+                         f"{SAMPLE_BYTES} B + {per_texel} B × {texels} texels "
+                         f"({comps} components)")
     if model == "microfacet":
         mem = base + 6 * SAMPLE_BYTES * n + 512 * texels
         return Resources(mem, None,
