@@ -23,6 +23,10 @@ def test_defaults(monkeypatch: pytest.MonkeyPatch) -> None:
         ("MATACQ_DATABASE_URL", "mysql://x"),
         ("MATACQ_DASK_WORKERS", "0"),
         ("MATACQ_LOG_LEVEL", "loud"),
+        ("MATACQ_DASK_MEMORY_LIMIT", "lots"),
+        ("MATACQ_DASK_MEMORY_LIMIT", "0"),
+        ("MATACQ_ADMISSION_MEMORY_FRACTION", "1.5"),
+        ("MATACQ_DASK_EXPECTED_WORKERS", "-1"),
     ],
 )
 def test_bad_values_name_the_variable(monkeypatch: pytest.MonkeyPatch, var: str, value: str) -> None:
@@ -43,3 +47,8 @@ def test_lease_must_outlast_heartbeats(monkeypatch: pytest.MonkeyPatch) -> None:
 def test_postgres_url_gets_the_psycopg_driver(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("MATACQ_DATABASE_URL", "postgresql://u@h/db")
     assert load_settings().db_url == "postgresql+psycopg://u@h/db"
+
+
+def test_memory_limit_takes_dask_sizes(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("MATACQ_DASK_MEMORY_LIMIT", " 8GiB ")
+    assert load_settings().dask_memory_limit == "8GiB"
