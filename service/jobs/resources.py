@@ -18,6 +18,7 @@ declaration gets :data:`DEFAULT`.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -235,8 +236,10 @@ def _fit(f: JobFacts, lim: Limits) -> Resources:
     components² Gram matrix and components × RGB right-hand side, float64, four copies);
     ``microfacet``: every training sample in memory, twice (read, then the weighted subset),
     plus its per-sample working arrays (≈ 3× the samples); a dense model: the tensor
-    X[view, light, texel, RGB] (12 B an entry) about eight times over (X, the masks, the
-    reconstruction, the masked copies and the model's own copies)."""
+    X[view, light, texel, RGB] (12 B an entry) sixteen times over (X, the masks, the
+    reconstruction, the masked copies and the model's float64 copies: a rank-[4, 4, 16, 3]
+    Tucker fit of a 37 MiB 8 × 8 × 50 000 tensor peaked 545 MiB above its imports), and for Tucker-ranked
+    models their factors (:func:`tucker_bytes`)."""
     ex = f.parent_result("extract")
     n = _int(ex.get("n_samples"))
     texels = _int(ex.get("n_texels"))
@@ -259,10 +262,42 @@ def _fit(f: JobFacts, lim: Limits) -> Resources:
         return Resources(mem, None,
                          f"256 MiB + 6 × {n} samples × {SAMPLE_BYTES} B + 512 B × {texels} texels")
     c = f.capture or CaptureFacts()
+    shape = (c.views, c.lights, texels, 3)
     entries = c.views * c.lights * texels
-    mem = base + 8 * 12 * entries
-    return Resources(mem, None, f"256 MiB + 8 × 12 B × {c.views} views × {c.lights} lights × "
-                     f"{texels} texels (dense tensor)")
+    mem = base + 16 * 12 * entries
+    basis = (f"256 MiB + 16 × 12 B × {c.views} views × {c.lights} lights × {texels} texels "
+             "(dense tensor)")
+    inner, inner_params = model, params
+    if model == "em" and isinstance(params.get("inner"), str):
+        inner = str(params["inner"])
+        ip = params.get("inner_params")
+        inner_params = ip if isinstance(ip, dict) else {}
+    if inner in TUCKER_RANKED and entries:
+        t = tucker_bytes(shape, inner_params.get("ranks"))
+        mem += t
+        basis += f" + {gib(t)} of Tucker factors, core and Gram matrices (ranks " \
+                 f"{inner_params.get('ranks', 'full')})"
+    return Resources(mem, None, basis)
+
+
+#: Dense models with Tucker factors: a mode at full rank (the default) gets a size² factor
+#: (``np.eye``), which for the texel mode is the whole machine and more.
+TUCKER_RANKED = frozenset({"tucker", "wtucker", "em-tucker", "cta", "kcta"})
+
+
+def tucker_bytes(shape: tuple[int, ...], ranks: Any) -> int:
+    """float64 factors (size × rank per mode) and core (∏ ranks), twice each (the fit keeps
+    the previous iterate), and each mode's Gram matrix of the smaller side of its unfolding
+    (``fitting.tensor.ops.leading_left_singular_vectors``). Ranks as the models take them:
+    None (full), one int for every mode, or one per mode (None = full)."""
+    if not isinstance(ranks, list) or len(ranks) != len(shape):
+        ranks = [ranks if isinstance(ranks, int) else None] * len(shape)
+    rs = [s if not isinstance(r, int) or r <= 0 else min(r, s) for r, s in zip(ranks, shape,
+                                                                             strict=True)]
+    total = math.prod(shape)
+    factors = sum(s * r for s, r in zip(shape, rs, strict=True))
+    gram = sum(min(s, total // max(s, 1)) ** 2 for s in shape)
+    return 8 * (2 * factors + 2 * math.prod(rs) + gram)
 
 
 declare("validate", priority=INTERACTIVE, estimate=_validate)

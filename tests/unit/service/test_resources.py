@@ -50,7 +50,10 @@ def test_estimates_come_from_the_manifest_the_rig_and_the_parents_results(db: Da
             "extract": _job(db, "extract", cap, (reg,)),
             "ssf": _job(db, "fit", cap, (ext,), model="ssf", params={"components": 4}),
             "microfacet": _job(db, "fit", cap, (ext,), model="microfacet"),
-            "tucker": _job(db, "fit", cap, (ext,), model="tucker"),
+            "tucker": _job(db, "fit", cap, (ext,), model="tucker",
+                           params={"ranks": [3, 4, 16, 3]}),
+            "tucker_full": _job(db, "fit", cap, (ext,), model="em",
+                                params={"inner": "tucker", "inner_params": {}}),
             "register": reg}
     facts = jobres.facts_of(db, jobs.values())
     assert facts[jobs["validate"]].capture == CaptureFacts(
@@ -65,9 +68,12 @@ def test_estimates_come_from_the_manifest_the_rig_and_the_parents_results(db: Da
     assert est["microfacet"].memory == 256 * MiB + 6 * 48 * 50_000_000 + 512 * 1_000_000
     assert est["microfacet"].threads is None
     assert est["ssf"].memory < 2 * GiB < est["microfacet"].memory
-    # a dense model: the views × lights × texels × RGB float32 tensor, eight times
-    assert est["tucker"].memory == 256 * MiB + 8 * 12 * 3 * 4 * 1_000_000
+    # a dense model: the views × lights × texels × RGB float32 tensor, sixteen times, and
+    # the Tucker factors of its ranks: small when given, the texel mode² when full
+    dense = 256 * MiB + 16 * 12 * 3 * 4 * 1_000_000
+    assert dense < est["tucker"].memory < dense + 2 * 8 * 16 * 1_000_000 + 64 * MiB  # U_texel
     assert "3 views × 4 lights × 1000000 texels" in est["tucker"].basis
+    assert est["tucker_full"].memory > 2 * 8 * 1_000_000**2  # np.eye(texels), float64
 
 
 def test_malformed_metadata_estimates_without_failing() -> None:
