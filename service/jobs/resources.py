@@ -273,10 +273,13 @@ def _fit(f: JobFacts, lim: Limits) -> Resources:
         ip = params.get("inner_params")
         inner_params = ip if isinstance(ip, dict) else {}
     if inner in TUCKER_RANKED and entries:
-        t = tucker_bytes(shape, inner_params.get("ranks"))
+        nested = inner_params.get("inner_params")  # em-tucker takes its ranks there
+        ranks = inner_params.get("ranks", nested.get("ranks") if isinstance(nested, dict)
+                                 else None)
+        t = tucker_bytes(shape, ranks)
         mem += t
         basis += f" + {gib(t)} of Tucker factors, core and Gram matrices (ranks " \
-                 f"{inner_params.get('ranks', 'full')})"
+                 f"{ranks or 'full'})"
     return Resources(mem, None, basis)
 
 

@@ -54,6 +54,8 @@ def test_estimates_come_from_the_manifest_the_rig_and_the_parents_results(db: Da
                            params={"ranks": [3, 4, 16, 3]}),
             "tucker_full": _job(db, "fit", cap, (ext,), model="em",
                                 params={"inner": "tucker", "inner_params": {}}),
+            "em_tucker": _job(db, "fit", cap, (ext,), model="em-tucker",
+                              params={"inner_params": {"ranks": [3, 4, 16, 3]}}),
             "register": reg}
     facts = jobres.facts_of(db, jobs.values())
     assert facts[jobs["validate"]].capture == CaptureFacts(
@@ -74,6 +76,7 @@ def test_estimates_come_from_the_manifest_the_rig_and_the_parents_results(db: Da
     assert dense < est["tucker"].memory < dense + 2 * 8 * 16 * 1_000_000 + 64 * MiB  # U_texel
     assert "3 views × 4 lights × 1000000 texels" in est["tucker"].basis
     assert est["tucker_full"].memory > 2 * 8 * 1_000_000**2  # np.eye(texels), float64
+    assert est["em_tucker"].memory == est["tucker"].memory  # its ranks are in inner_params
 
 
 def test_malformed_metadata_estimates_without_failing() -> None:
