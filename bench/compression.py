@@ -94,11 +94,11 @@ def run_compression(X: np.ndarray, ratio: int, idx: tuple[np.ndarray, ...], base
     rows.append(ours({"model": "pca", "rank": int(r_pca), "row_modes": [2]}, X, idx, f"pca r={r_pca}"))
     # Tucker
     ranks = tucker_ranks(X, F)
-    rows.append(ours({"model": "tucker", "ranks": ranks, "n_iter": 10, "tol": 1e-6}, X, idx, f"tucker {ranks}"))
+    rows.append(ours({"model": "tucker", "ranks": ranks, "max_iter": 10, "tol": 1e-6}, X, idx, f"tucker {ranks}"))
     # CP
     R = max(1, F // (V + L + T + C + 1))
-    rows.append(ours({"model": "cp", "rank": int(R), "n_iter": 25, "tol": 1e-7}, X, idx, f"cp R={R}"))
-    rows.append(ours({"model": "cp", "rank": int(R), "n_iter": 25, "tol": 1e-7, "line_search": True}, X, idx,
+    rows.append(ours({"model": "cp", "rank": int(R), "max_iter": 25, "tol": 1e-7}, X, idx, f"cp R={R}"))
+    rows.append(ours({"model": "cp", "rank": int(R), "max_iter": 25, "tol": 1e-7, "line_search": True}, X, idx,
                      f"cp+ls R={R}"))
     # CTA / K-CTA along texels
     for name, k, n in (("cta", 1, 8), ("kcta", 2, 8)):
@@ -112,7 +112,7 @@ def run_compression(X: np.ndarray, ratio: int, idx: tuple[np.ndarray, ...], base
         if cfg is None:
             continue
         q, rt = cfg
-        spec: dict[str, Any] = {"model": name, "n_clusters": n, "mode": 2, "ranks": [q, q, rt, C], "n_iter": 4,
+        spec: dict[str, Any] = {"model": name, "n_clusters": n, "mode": 2, "ranks": [q, q, rt, C], "max_iter": 4,
                                 "tucker_iter": 3}
         if name == "kcta":
             spec["k"] = k
@@ -125,7 +125,7 @@ def run_compression(X: np.ndarray, ratio: int, idx: tuple[np.ndarray, ...], base
         if n1 >= k1:
             break
     if n1 >= 1:
-        rows.append(ours({"model": "std", "n_atoms": int(n1), "k": k1, "signal_modes": [2], "n_iter": 5,
+        rows.append(ours({"model": "std", "n_atoms": int(n1), "k": k1, "signal_modes": [2], "max_iter": 5,
                           "init": "svd"}, X, idx, f"std n={n1} k={k1}"))
     best = None  # two levels: the configuration that fills the budget, most signal atoms first
     for kb in (1, 2, 4, 8):
@@ -138,7 +138,7 @@ def run_compression(X: np.ndarray, ratio: int, idx: tuple[np.ndarray, ...], base
     if best is not None:
         _, kb, n1b, n2, k2 = best
         rows.append(ours({"model": "std", "n_atoms": n1b, "k": kb, "signal_modes": [2], "split_mode": 0,
-                          "n_atoms_2": n2, "k_2": k2, "n_iter": 5, "init": "svd"}, X, idx,
+                          "n_atoms_2": n2, "k_2": k2, "max_iter": 5, "init": "svd"}, X, idx,
                          f"std2 n={n1b},{n2} k={kb},{k2}"))
     if baselines:
         rows += run_baselines(X, ranks, int(R), int(n1), k1, idx)
@@ -231,11 +231,11 @@ def run_completion(size: str, seed: int, only: list[str] | None = None) -> list[
             ("halrtc", lambda M=M: make_model({"model": "halrtc", "max_iter": 150, "tol": 1e-5}).fit(X, M).decompress()),
             ("em-tucker", lambda M=M: make_model({"model": "em-tucker", "inner_params": {"ranks": ranks},
                                                    "max_iter": 40, "fill_modes": [2, 3]}).fit(X, M).decompress()),
-            ("wtucker", lambda M=M: make_model({"model": "wtucker", "ranks": ranks, "n_iter": 20}).fit(X, M).decompress()),
-            ("wcp", lambda M=M: make_model({"model": "wcp", "rank": 16, "n_iter": 30, "n_init": 1}).fit(X, M).decompress()),
+            ("wtucker", lambda M=M: make_model({"model": "wtucker", "ranks": ranks, "max_iter": 20}).fit(X, M).decompress()),
+            ("wcp", lambda M=M: make_model({"model": "wcp", "rank": 16, "max_iter": 30, "n_init": 1}).fit(X, M).decompress()),
             ("halfdiff", lambda M=M: make_model({"model": "halfdiff", "wo": b.wo.tolist(), "wi": b.wi.tolist(),
                                                   "rank": 12, "knots": [16, 10], "smoothness": 1e-3,
-                                                  "n_iter": 40}).fit(X, M).decompress()),
+                                                  "max_iter": 40}).fit(X, M).decompress()),
             # SSF parameters tuned on generator seed 3 (this table uses seed + 1 = 1)
             ("ssf-complete", lambda M=M: make_model({"model": "ssf-complete", "wo": wo_local, "wi": wi_local,
                                                       **SSF_COMPLETE}).fit(X, M).decompress()),

@@ -108,6 +108,7 @@ construction.
 from __future__ import annotations
 
 import math
+import numbers
 import time
 from collections.abc import Callable
 from typing import Any
@@ -118,6 +119,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.spatial import cKDTree
 
 from fitting import metrics
+from fitting.base import InvalidParams, NotFittedError, get_params, param_names
 from fitting.boxqp import boxqp3
 from fitting.samples import Samples
 from fitting.ssf import SSF
@@ -141,6 +143,11 @@ _SYM = ((0, 1, 2), (1, 3, 4), (2, 4, 5))
 
 
 # ============================================================================ geometry
+
+
+def _number(v: Any) -> bool:
+    """A real number (bool is not one, though Python says it is an int)."""
+    return isinstance(v, numbers.Real) and not isinstance(v, bool)
 
 
 def _directions(w: ArrayLike) -> NDArray[np.floating]:
@@ -597,26 +604,9 @@ class Microfacet:
         self.max_reflectance = max_reflectance
         self.seed = seed
 
-    _PARAMS = (
-        "roughness_grid",
-        "roughness_range",
-        "refine",
-        "min_samples",
-        "prior_weight",
-        "prior_neighbours",
-        "residual_components",
-        "residual_params",
-        "max_iter",
-        "tol",
-        "lobe_penalty",
-        "edge_weight",
-        "max_reflectance",
-        "seed",
-    )
-
     def get_params(self) -> dict[str, Any]:
         """Hyper-parameters as JSON-able values (a job's parameter record)."""
-        out = {name: getattr(self, name) for name in self._PARAMS}
+        out = get_params(self)
         out["roughness_range"] = [float(x) for x in self.roughness_range]
         out["residual_params"] = dict(self.residual_params or {})
         if isinstance(out["residual_params"].get("knots"), tuple):
@@ -624,27 +614,55 @@ class Microfacet:
         return out
 
     def set_params(self, **params: Any) -> Microfacet:
+        names = param_names(type(self))
         for name, value in params.items():
-            if name not in self._PARAMS:
+            if name not in names:
                 raise ValueError(f"unknown parameter {name!r}")
             setattr(self, name, value)
         return self
 
+    def check_params(self) -> None:
+        """Raise :class:`~fitting.base.InvalidParams` (naming the parameter) for values no
+        fit can use."""
+        self._validate()
+
     def _validate(self) -> tuple[float, float]:
-        lo, hi = (float(x) for x in self.roughness_range)
+        try:
+            lo, hi = (float(x) for x in self.roughness_range)
+        except (TypeError, ValueError):
+            raise InvalidParams(f"roughness_range must be two numbers (lo, hi), got "
+                                f"{self.roughness_range!r}", "roughness_range") from None
         if not (0 < lo < hi <= 4.0):
-            raise ValueError(
-                f"roughness_range must satisfy 0 < lo < hi, got {self.roughness_range}"
-            )
-        if int(self.roughness_grid) < 3:
-            raise ValueError("roughness_grid needs at least 3 values")
-        if self.prior_weight < 0 or self.min_samples < 0 or self.prior_neighbours < 1:
-            raise ValueError("prior_weight, min_samples must be >= 0 and prior_neighbours >= 1")
-        if self.residual_components < 0:
-            raise ValueError("residual_components must be >= 0")
-        if self.max_reflectance is not None and not float(self.max_reflectance) > 0:
-            raise ValueError("max_reflectance must be > 0 (or None)")
+            raise InvalidParams(
+                f"roughness_range must satisfy 0 < lo < hi <= 4, got {self.roughness_range}",
+                "roughness_range")
+        checks: tuple[tuple[str, Callable[[Any], bool], str], ...] = (
+            ("roughness_grid", lambda v: _number(v) and int(v) >= 3, "an integer >= 3"),
+            ("prior_weight", lambda v: _number(v) and v >= 0, "a number >= 0"),
+            ("min_samples", lambda v: _number(v) and v >= 0, "a number >= 0"),
+            ("prior_neighbours", lambda v: _number(v) and v >= 1, "an integer >= 1"),
+            ("residual_components", lambda v: _number(v) and v >= 0, "an integer >= 0"),
+            ("max_iter", lambda v: _number(v) and v >= 0, "an integer >= 0"),
+            ("tol", lambda v: _number(v) and v > 0, "a number > 0"),
+            ("max_reflectance", lambda v: v is None or (_number(v) and v > 0),
+             "a number > 0 (or null)"),
+        )
+        for name, ok, what in checks:
+            if not ok(getattr(self, name)):
+                raise InvalidParams(f"{name} must be {what}, got {getattr(self, name)!r}", name)
+        if self.residual_components > 0:
+            try:
+                self._residual_model().check_params()
+            except (TypeError, ValueError) as exc:
+                raise InvalidParams(f"residual_params: {exc}", "residual_params") from None
         return lo, hi
+
+    def _residual_model(self) -> SSF:
+        params = dict(self.residual_params or {})
+        if isinstance(params.get("knots"), list):
+            params["knots"] = tuple(params["knots"])
+        params.setdefault("seed", int(self.seed))
+        return SSF(components=int(self.residual_components), **params)
 
     # ------------------------------------------------------------------ fit
 
@@ -654,6 +672,9 @@ class Microfacet:
         n_texels: int,
         callback: Callback | None = None,
         eval_set: Samples | None = None,
+        *,
+        backend: str | None = None,
+        threads: int | None = None,
     ) -> Microfacet:
         """Fit the base (and the residual SSF); see the module docstring.
 
@@ -663,6 +684,8 @@ class Microfacet:
         ``residual``), ``ser``, ``rms``, ``seconds`` (and ``eval_ser``,
         ``eval_rms`` with ``eval_set``); return True to stop (the fit keeps
         the best parameters so far and skips the remaining stages).
+        ``backend`` and ``threads`` are those of the residual SSF's sample passes (the
+        base fit's passes are serial numba kernels).
         """
         lo, hi = self._validate()
         n_texels = int(n_texels)
@@ -704,7 +727,7 @@ class Microfacet:
             self._select_lobes(prob, state, float(hi))
         self._report(prob, "base", extra={"seconds_total": time.perf_counter() - t0}, force=True)
         if self.residual_components > 0 and not self.stopped_:
-            self._fit_residual(samples, n_texels, prob)
+            self._fit_residual(samples, n_texels, prob, backend, threads)
         self.seconds_ = time.perf_counter() - t0
         return self
 
@@ -925,11 +948,8 @@ class Microfacet:
         if self._callback is not None and self._callback(self._iteration, dict(info)) and not force:
             raise _Stop
 
-    def _fit_residual(self, samples: Samples, n_texels: int, prob: _Problem) -> None:
-        params = dict(self.residual_params or {})
-        if isinstance(params.get("knots"), list):
-            params["knots"] = tuple(params["knots"])
-        params.setdefault("seed", int(self.seed))
+    def _fit_residual(self, samples: Samples, n_texels: int, prob: _Problem,
+                      backend: str | None, threads: int | None) -> None:
         base = self._predict_base(samples.texel, samples.wi, samples.wo, brdf=False)
         res = Samples.from_arrays(
             samples.texel, samples.wi, samples.wo, samples.value - base, samples.weight
@@ -969,15 +989,15 @@ class Microfacet:
                 return True
             return False
 
-        ssf = SSF(components=int(self.residual_components), **params)
-        ssf.fit(res, n_texels, callback=relay, eval_set=ev_res)
+        ssf = self._residual_model()
+        ssf.fit(res, n_texels, callback=relay, eval_set=ev_res, backend=backend, threads=threads)
         self.residual_ = ssf
 
     # ------------------------------------------------------------------ predict
 
     def _check_fitted(self) -> None:
         if not hasattr(self, "roughness_"):
-            raise RuntimeError("Microfacet is not fitted; call fit() or from_arrays() first")
+            raise NotFittedError("Microfacet is not fitted; call fit() or from_arrays() first")
 
     @property
     def alpha_(self) -> F64:
@@ -1101,5 +1121,5 @@ class Microfacet:
         if "residual" in meta:
             sub = {k[len("residual/") :]: v for k, v in arrays.items() if k.startswith("residual/")}
             sub["meta"] = meta["residual"]
-            model.residual_ = SSF.from_arrays(sub)
+            model.residual_ = SSF.from_arrays(sub, None)
         return model

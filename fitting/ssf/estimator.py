@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from typing import Any
+import numbers
+from collections.abc import Callable, Sequence
+from functools import partial
+from typing import Any, TypeVar
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from fitting.base import InvalidParams, NotFittedError, get_params, param_names
 from fitting.samples import Samples
 from fitting.ssf.als import (
     Callback,
@@ -18,8 +21,16 @@ from fitting.ssf.als import (
     sequential_map,
 )
 from fitting.ssf.angles import PARAMETERISATIONS, Axis, make_axes
-from fitting.ssf.kernels import DEFAULT_BLOCK, DEFAULT_RIDGE, SSFState, predict_values
+from fitting.ssf.kernels import (
+    DEFAULT_BLOCK,
+    DEFAULT_RIDGE,
+    Execution,
+    SSFState,
+    execution,
+    predict_values,
+)
 
+R = TypeVar("R")
 FORMAT = "matacq.ssf"
 FORMAT_VERSION = 1
 
@@ -36,6 +47,14 @@ def split_samples(samples: Samples, chunk_size: int) -> list[Samples]:
         cuts = cuts[cuts > 0]
     edges = np.concatenate(([0], cuts, [n]))
     return [samples.take(slice(int(a), int(b))) for a, b in zip(edges[:-1], edges[1:], strict=True)]
+
+
+def _is_int(v: Any) -> bool:
+    return isinstance(v, numbers.Integral) and not isinstance(v, bool)
+
+
+def _is_real(v: Any) -> bool:
+    return isinstance(v, numbers.Real) and not isinstance(v, bool)
 
 
 def _directions(w: ArrayLike) -> NDArray[np.floating]:
@@ -93,34 +112,36 @@ class SSF:
         self.chunk_size = chunk_size
         self.block_size = block_size
 
-    _PARAMS = (
-        "components",
-        "knots",
-        "anisotropic",
-        "lambda_angular",
-        "lambda_spatial",
-        "landmarks",
-        "max_iter",
-        "tol",
-        "seed",
-        "ridge",
-        "chunk_size",
-        "block_size",
-    )
-
     def get_params(self) -> dict[str, Any]:
         """Hyper-parameters as JSON-able values (a job's parameter record)."""
-        out = {name: getattr(self, name) for name in self._PARAMS}
+        out = get_params(self)
         if isinstance(out["knots"], tuple | list):
             out["knots"] = [int(k) for k in out["knots"]]
         return out
 
     def set_params(self, **params: Any) -> SSF:
+        names = param_names(type(self))
         for name, value in params.items():
-            if name not in self._PARAMS:
+            if name not in names:
                 raise ValueError(f"unknown parameter {name!r}")
             setattr(self, name, value)
         return self
+
+    def check_params(self) -> None:
+        """Raise :class:`~fitting.base.InvalidParams` for values no fit can use."""
+        for name, least in (("components", 1), ("landmarks", 1), ("max_iter", 0),
+                            ("chunk_size", 1), ("block_size", 1)):
+            value = getattr(self, name)
+            if not _is_int(value) or value < least:
+                raise InvalidParams(f"{name} must be an integer >= {least}, got {value!r}", name)
+        for name in ("lambda_angular", "lambda_spatial", "tol", "ridge"):
+            value = getattr(self, name)
+            if not _is_real(value) or not value >= 0:
+                raise InvalidParams(f"{name} must be a number >= 0, got {value!r}", name)
+        try:
+            self._axes()
+        except (TypeError, ValueError) as exc:
+            raise InvalidParams(f"knots: {exc}", "knots") from None
 
     def _axes(self) -> tuple[Axis, ...]:
         knots = tuple(self.knots) if isinstance(self.knots, list) else self.knots
@@ -135,6 +156,8 @@ class SSF:
         map_chunks: ChunkMapper | None = None,
         warm_start: dict[str, NDArray[Any]] | None = None,
         eval_set: Samples | None = None,
+        backend: str | None = None,
+        threads: int | None = None,
     ) -> SSF:
         """Fit to one ``Samples`` or to a sequence of chunks (see the package docstring).
 
@@ -143,12 +166,31 @@ class SSF:
         ``eval_ser``/``eval_rms`` with ``eval_set``) and ``checkpoint``, a
         zero-argument function returning the resumable state as arrays; return
         True to stop. ``warm_start`` takes such a checkpoint and continues it.
+        ``backend`` and ``threads`` choose how the sample passes run (None: the process
+        default, see :func:`fitting.ssf.kernels.execution`); every chunk function carries
+        them, so they hold on whichever worker ``map_chunks`` runs it.
         """
+        self.check_params()
         if isinstance(samples, Samples):
             chunks: Sequence[Any] = split_samples(samples, int(self.chunk_size))
         else:
             chunks = list(samples)
-        result = fit_ssf(
+        run = Execution(backend, threads)
+        mapper = sequential_map if map_chunks is None else map_chunks
+
+        def mapped(fn: Callable[[Samples], R], handles: Sequence[Any], /) -> list[R]:
+            return mapper(partial(run, fn), handles)
+
+        with execution(backend, threads):
+            result = self._fit_chunks(chunks, n_texels, callback, mapped, warm_start, eval_set)
+        self._set_result(result)
+        return self
+
+    def _fit_chunks(self, chunks: Sequence[Any], n_texels: int | None,
+                    callback: Callback | None, map_chunks: ChunkMapper,
+                    warm_start: dict[str, NDArray[Any]] | None,
+                    eval_set: Samples | None) -> FitResult:
+        return fit_ssf(
             chunks,
             axes=self._axes(),
             components=int(self.components),
@@ -159,15 +201,13 @@ class SSF:
             tol=float(self.tol),
             seed=int(self.seed),
             n_texels=n_texels,
-            map_chunks=sequential_map if map_chunks is None else map_chunks,
+            map_chunks=map_chunks,
             callback=callback,
             warm_start=warm_start,
             eval_set=eval_set,
             ridge=float(self.ridge),
             block_size=int(self.block_size),
         )
-        self._set_result(result)
-        return self
 
     def _set_result(self, result: FitResult) -> None:
         self.result_ = result
@@ -184,7 +224,7 @@ class SSF:
 
     def _check_fitted(self) -> SSFState:
         if not hasattr(self, "state_"):
-            raise RuntimeError("SSF is not fitted; call fit() or from_arrays() first")
+            raise NotFittedError("SSF is not fitted; call fit() or from_arrays() first")
         state: SSFState = self.state_
         return state
 
@@ -257,11 +297,13 @@ class SSF:
         return out
 
     @classmethod
-    def from_arrays(cls, arrays: dict[str, Any]) -> SSF:
+    def from_arrays(cls, arrays: dict[str, Any], params: dict[str, Any] | None = None) -> SSF:
+        """Rebuild from :meth:`to_arrays`; ``params`` (hyper-parameters) override the
+        stored ones."""
         meta = arrays["meta"]
         if meta.get("format") != FORMAT or int(meta.get("version", -1)) > FORMAT_VERSION:
             raise ValueError(f"not a {FORMAT} v{FORMAT_VERSION} material: {meta.get('format')!r}")
-        params = dict(meta["params"])
+        params = {**meta["params"], **(params or {})}
         if isinstance(params.get("knots"), list):
             params["knots"] = tuple(params["knots"])
         model = cls(**params)

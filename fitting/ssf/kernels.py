@@ -31,18 +31,22 @@ passes through the fused kernels of ``fused``: per sub-block of
 (``cos θi Φ`` for the spatial pass) in float64 scratch of O(SUB · C), then
 per interval (per texel) the Gram block ``Σ (1−α, α)⊗(1−α, α) ⊗ (q qᵀ ∘
 S_t S_tᵀ)`` (``H_t``, ``r_t``) as vectorised sums over its samples; nothing
-of size n × C. A chunk is split into a fixed number of parts run on ``set_threads`` worker threads (the kernels release the
+of size n × C. A chunk is split into a fixed number of parts run on the fit's worker threads (the kernels release the
 GIL), so results do not depend on the thread count; the backends agree up to
-summation order (~1e-15 relative). Select with ``set_backend`` /
-``use_backend``; the public signatures are the same.
+summation order (~1e-15 relative). A fit selects both with
+``execution(backend, threads)`` (``SSF.fit(backend=…, threads=…)``), a
+context of its own, so fits on two threads of one process do not race on a
+global; the public signatures are the same.
 """
 
 from __future__ import annotations
 
 import os
+import threading
 from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
+from contextvars import ContextVar
 from dataclasses import dataclass, field
 from typing import TypeVar
 
@@ -64,68 +68,107 @@ DEFAULT_BLOCK = 32768
 DEFAULT_RIDGE = 1e-6
 
 BACKENDS = ("numba", "numpy")
-_backend = "numpy" if _fused is None else "numba"
+_default_backend = "numpy" if _fused is None else "numba"
+_default_threads = max(1, os.cpu_count() or 1)
+#: the (backend, threads) of the fit running in this context (None: the process default);
+#: a context variable, so two fits on two threads of one worker do not race on it
+_execution: ContextVar[tuple[str | None, int | None]] = ContextVar(
+    "ssf_execution", default=(None, None))
+_pools: dict[int, ThreadPoolExecutor] = {}
+_pools_lock = threading.Lock()
 
 
-def get_backend() -> str:
-    """The backend of the sample passes: ``"numba"`` (fused kernels) or ``"numpy"``."""
-    return _backend
-
-
-def set_backend(name: str) -> str:
-    """Select the backend of the sample passes for this process; returns the previous one.
-
-    ``"numpy"`` is the reference implementation (and the fallback without
-    numba); ``"numba"`` (the default when numba imports) runs the fused
-    kernels of ``fused``. Results agree up to floating-point rounding. (The
-    service sets it on workers from ``MATACQ_SSF_BACKEND``.)
-    """
-    global _backend
+def _check_backend(name: str) -> str:
     if name not in BACKENDS:
         raise ValueError(f"backend must be one of {BACKENDS}, got {name!r}")
     if name == "numba" and _fused is None:
         raise RuntimeError("the numba backend needs numba installed")
-    previous, _backend = _backend, name
+    return name
+
+
+def available_backends() -> tuple[str, ...]:
+    """The backends this process can run (``numpy`` always)."""
+    return BACKENDS if _fused is not None else ("numpy",)
+
+
+def get_backend() -> str:
+    """The backend of the sample passes here: ``"numba"`` (fused kernels) or ``"numpy"``."""
+    return _execution.get()[0] or _default_backend
+
+
+def _thread_count() -> int:
+    return _execution.get()[1] or _default_threads
+
+
+def set_backend(name: str) -> str:
+    """Select the default backend of the sample passes for this process; returns the
+    previous default.
+
+    ``"numpy"`` is the reference implementation (and the fallback without
+    numba); ``"numba"`` (the default when numba imports) runs the fused
+    kernels of ``fused``. Results agree up to floating-point rounding. A fit
+    chooses its own with :func:`execution` (``SSF.fit(backend=…)``), which
+    overrides this default in its context only.
+    """
+    global _default_backend
+    previous, _default_backend = _default_backend, _check_backend(name)
     return previous
-
-
-_threads = max(1, os.cpu_count() or 1)
-_pool: ThreadPoolExecutor | None = None
 
 
 def set_threads(n: int) -> int:
-    """Worker threads of one numba pass (default: the CPU count; the service sets it from
-    ``MATACQ_SSF_THREADS``).
+    """Default worker threads of one numba pass (initially the CPU count); returns the
+    previous default. A fit chooses its own with :func:`execution`.
 
     A pass splits its chunk into a fixed number of parts (``fused.PARTS``),
-    so the result does not depend on this. Returns the previous value.
+    so the result does not depend on this.
     """
-    global _threads, _pool
-    previous, _threads = _threads, max(1, int(n))
-    if _pool is not None and previous != _threads:
-        _pool.shutdown(wait=True)
-        _pool = None
+    global _default_threads
+    previous, _default_threads = _default_threads, max(1, int(n))
     return previous
+
+
+@contextmanager
+def execution(backend: str | None = None, threads: int | None = None) -> Iterator[None]:
+    """``with execution("numpy", 2): ...`` runs the passes of this context (this thread, or
+    this task) on that backend and thread count, then restores; None keeps the default."""
+    token = _execution.set((None if backend is None else _check_backend(backend),
+                            None if not threads else max(1, int(threads))))
+    try:
+        yield
+    finally:
+        _execution.reset(token)
+
+
+@dataclass(frozen=True)
+class Execution:
+    """A fit's backend and threads, carried by every chunk function it maps (picklable, so
+    the passes run the same way on any Dask worker): ``Execution(b, t)(fn, chunk)``."""
+
+    backend: str | None = None
+    threads: int | None = None
+
+    def __call__(self, fn: Callable[[Samples], R], chunk: Samples) -> R:
+        with execution(self.backend, self.threads):
+            return fn(chunk)
 
 
 def _map_parts(fn: Callable[[int], R], parts: int) -> list[R]:
     """``[fn(p) for p in range(parts)]``, on the worker threads (the kernels release the GIL)."""
-    global _pool
-    if _threads == 1 or parts == 1:
+    threads = _thread_count()
+    if threads == 1 or parts == 1:
         return [fn(p) for p in range(parts)]
-    if _pool is None:
-        _pool = ThreadPoolExecutor(_threads, thread_name_prefix="ssf")
-    return list(_pool.map(fn, range(parts)))
+    with _pools_lock:
+        pool = _pools.get(threads)
+        if pool is None:
+            pool = _pools[threads] = ThreadPoolExecutor(threads, thread_name_prefix="ssf")
+    return list(pool.map(fn, range(parts)))
 
 
 @contextmanager
 def use_backend(name: str) -> Iterator[str]:
-    """``with use_backend("numpy"): ...`` runs the passes on that backend, then restores."""
-    previous = set_backend(name)
-    try:
+    """``with use_backend("numpy"): ...`` runs the passes of this context on that backend."""
+    with execution(name):
         yield name
-    finally:
-        set_backend(previous)
 
 
 @dataclass(frozen=True)
@@ -301,7 +344,7 @@ def angular_normal_equations(
     ``A`` is (C·K_d, C·K_d), ``b`` is (C·K_d,), index ``c·K_d + j``. The data
     term of the chunk is ``Σ w‖v‖² − 2 xᵀb + xᵀAx``; sums over chunks add.
     """
-    if _backend == "numba":
+    if get_backend() == "numba":
         return _angular_numba(state, chunk, d, block_size)
     return _angular_numpy(state, chunk, d, block_size)
 
@@ -460,7 +503,7 @@ def spatial_normal_equations(
     state: SSFState, chunk: Samples, *, block_size: int = DEFAULT_BLOCK
 ) -> SpatialSystem:
     """``H_t`` and ``r_t`` for the texels of a chunk (texels may repeat across chunks: add)."""
-    if _backend == "numba":
+    if get_backend() == "numba":
         return _spatial_numba(state, chunk, block_size)
     return _spatial_numpy(state, chunk, block_size)
 
@@ -580,11 +623,11 @@ def spatial_update_chunk(
     else:
         lo, hi = texel_range
     out = np.zeros((hi - lo, state.components, 3))
-    if _backend == "numba" and system.texels.size:
+    if get_backend() == "numba" and system.texels.size:
         assert _fused is not None
         rows = (system.texels - lo).astype(np.int64)
         u = rows.shape[0]
-        parts = max(1, min(_threads, u // 256))
+        parts = max(1, min(_thread_count(), u // 256))
 
         def solve(p: int) -> None:  # disjoint texels per part
             assert _fused is not None

@@ -35,7 +35,7 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from .base import Callback, TensorModel, notify, observed_error
 from .completion import _row_normal_equations, _slicer, slice_mean_fill
@@ -85,7 +85,7 @@ class HalfDiffCompletion(TensorModel):
     Parameters: ``wo`` (V × 3 view directions), ``wi`` (L × 3 light directions),
     ``view_mode``, ``light_mode``, ``rank`` (components C), ``knots`` ([K₁ along
     θh, K₂ along θd]), ``smoothness`` (relative λ), ``cosine`` (model BRDF × cos θi),
-    ``n_iter``, ``tol``, ``seed``, ``dtype``.
+    ``max_iter``, ``tol``, ``seed``, ``dtype``.
     """
 
     name = "halfdiff"
@@ -95,7 +95,7 @@ class HalfDiffCompletion(TensorModel):
     def __init__(
         self, wo: list[list[float]] | None = None, wi: list[list[float]] | None = None,
         view_mode: int = 0, light_mode: int = 1, rank: int = 8, knots: list[int] | None = None,
-        smoothness: float = 1e-3, cosine: bool = True, n_iter: int = 30, tol: float = 1e-6,
+        smoothness: float = 1e-3, cosine: bool = True, max_iter: int = 30, tol: float = 1e-6,
         seed: int = 0, dtype: str = "float32",
     ) -> None:
         self.wo = wo
@@ -106,13 +106,20 @@ class HalfDiffCompletion(TensorModel):
         self.knots = knots
         self.smoothness = smoothness
         self.cosine = cosine
-        self.n_iter = n_iter
+        self.max_iter = max_iter
         self.tol = tol
         self.seed = seed
         self.dtype = dtype
 
     phi_: NDArray[Any]
     spatial_: NDArray[Any]
+
+    @classmethod
+    def directions_params(cls, wo: ArrayLike, wi: ArrayLike) -> dict[str, Any]:
+        """``wo``/``wi`` from a capture's per-texel local directions (``(V, T, 3)``,
+        ``(L, T, 3)``): one frame for the whole sample, their mean over texels."""
+        return {"wo": np.asarray(wo).mean(axis=1).tolist(),
+                "wi": np.asarray(wi).mean(axis=1).tolist()}
 
     def _geometry(self, shape: tuple[int, ...]) -> tuple[Array, list[int]]:
         """Angular design ``c · B`` (VL × K₁K₂) and the permutation (view, light, rest)."""
@@ -153,7 +160,7 @@ class HalfDiffCompletion(TensorModel):
         BtWB = B.T @ (rw[:, None] * B)
         errors: list[float] = []
         Phi = np.zeros((K, C))
-        for it in range(self.n_iter):
+        for it in range(self.max_iter):
             # angular values Φ (vec in C order: index k*C + c), exact row weights or EM refill
             # the system Φ ↦ BᵀWB Φ H + λ LᵀL Φ decouples in the eigenbasis of H = SᵀS
             lam_h, Q = np.linalg.eigh(S.T @ S)

@@ -25,17 +25,16 @@ end, so the reported size and the decompressed values agree.
 
 from __future__ import annotations
 
-import copy
-import inspect
-from collections.abc import Callable
 from typing import Any, ClassVar, Self
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from fitting.base import Callback, InvalidParams, NotFittedError, get_params
+
 from .ops import as_mask, as_tensor, index_shape, normalize_indices
 
-Callback = Callable[[int, dict[str, Any]], "bool | None"]
+__all__ = ["Callback", "InvalidParams", "NotFittedError", "TensorModel"]
 
 STORAGE_DTYPES: dict[str, type[np.floating[Any]]] = {
     "float16": np.float16,
@@ -58,10 +57,6 @@ def notify(callback: Callback | None, iteration: int, **info: Any) -> bool:
     return bool(callback(iteration, info)) if callback is not None else False
 
 
-class NotFittedError(RuntimeError):
-    """The model has no learnt state yet."""
-
-
 class TensorModel:
     """Base class: parameter handling, storage dtype, serialisation, index checks."""
 
@@ -74,13 +69,32 @@ class TensorModel:
 
     dtype: str
 
+    #: every subclass with a name, by name (how EM finds its inner model)
+    _by_name: ClassVar[dict[str, type[TensorModel]]] = {}
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        if cls.name:
+            TensorModel._by_name[cls.name] = cls
+
+    @classmethod
+    def model_class(cls, name: str) -> type[TensorModel]:
+        """The tensor model class called ``name``; ValueError when there is none."""
+        if name not in TensorModel._by_name:
+            raise InvalidParams(f"unknown tensor model {name!r}; known: "
+                                f"{sorted(TensorModel._by_name)}", "inner")
+        return TensorModel._by_name[name]
+
     # ---------------------------------------------------------------- params
     def get_params(self) -> dict[str, Any]:
         """The constructor arguments as plain data (a job's parameter record)."""
-        sig = inspect.signature(type(self).__init__)
-        return {
-            k: copy.deepcopy(getattr(self, k)) for k in sig.parameters if k != "self"
-        }
+        return get_params(self)
+
+    def check_params(self) -> None:
+        """Raise :class:`InvalidParams` for values ``fit`` would refuse whatever the data."""
+        if self.dtype not in STORAGE_DTYPES:
+            raise InvalidParams(
+                f"dtype must be one of {sorted(STORAGE_DTYPES)}, got {self.dtype!r}", "dtype")
 
     def __repr__(self) -> str:
         args = ", ".join(f"{k}={v!r}" for k, v in self.get_params().items())
@@ -98,12 +112,14 @@ class TensorModel:
                 f"model {self.name!r} fits complete tensors; use a completion model "
                 "(wcp, wtucker, halrtc, em-tucker, em-cp, halfdiff, ssf-complete) for missing entries"
             )
-        if self.dtype not in STORAGE_DTYPES:
-            raise ValueError(f"dtype must be one of {sorted(STORAGE_DTYPES)}, got {self.dtype!r}")
+        self.check_params()
+        self.__dict__.pop("n_iter_", None)
         self.shape_ = T.shape
         self._fit(T, M, callback)
         self._cast()
         self._loaded()
+        if not hasattr(self, "n_iter_"):  # models that track their error per iteration
+            self.n_iter_ = len(getattr(self, "errors_", ()))
         return self
 
     def _fit(self, X: NDArray[np.float64], mask: NDArray[np.bool_] | None, callback: Callback | None) -> None:
@@ -165,7 +181,7 @@ class TensorModel:
     @classmethod
     def from_arrays(cls, arrays: dict[str, NDArray[Any]], params: dict[str, Any]) -> Self:
         """Rebuild a fitted model from :meth:`to_arrays` and :meth:`get_params`."""
-        params = {k: v for k, v in params.items() if k != "model"}
+        params = {_RENAMED.get(k, k): v for k, v in params.items() if k != "model"}
         obj = cls(**params)
         obj.shape_ = tuple(int(s) for s in np.asarray(arrays["shape"]))
         for key in cls._state:
@@ -180,9 +196,21 @@ class TensorModel:
     def _loaded(self) -> None:
         """Hook: derive cached quantities from the stored state (after fit and load)."""
 
+    def refit(self, X: NDArray[np.float64], n_iter: int) -> None:
+        """Warm start: continue from the current state on a new complete tensor ``X`` for
+        about ``n_iter`` iterations (EM's inner step). The default fits again from scratch;
+        models with a cheaper warm start override it. The state stays in float64 (no cast);
+        cached quantities are refreshed."""
+        self._fit(X, None, None)
+        self._loaded()
+
     def _check_fitted(self) -> None:
         if not hasattr(self, "shape_"):
             raise NotFittedError(f"{type(self).__name__} is not fitted")
+
+
+#: parameters stored under an older name (materials written before the rename still load)
+_RENAMED = {"n_iter": "max_iter"}
 
 
 def _cast(a: NDArray[Any], dt: type[np.floating[Any]]) -> NDArray[Any]:

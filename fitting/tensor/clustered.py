@@ -202,7 +202,7 @@ class CTA(_ClusteredBase):
 
     Parameters: ``n_clusters``, ``mode`` (the clustered mode), ``ranks`` (per-mode
     Tucker ranks of every cluster; ``ranks[mode]`` is the coefficient length per
-    slice), ``n_iter`` (reassignment rounds), ``tucker_iter`` (HOOI sweeps per
+    slice), ``max_iter`` (reassignment rounds), ``tucker_iter`` (HOOI sweeps per
     cluster fit), ``seed`` (k-means), ``dtype``.
     """
 
@@ -210,12 +210,12 @@ class CTA(_ClusteredBase):
 
     def __init__(
         self, n_clusters: int = 8, mode: int = 0, ranks: list[int | None] | int | None = None,
-        n_iter: int = 10, tucker_iter: int = 5, seed: int = 0, dtype: str = "float32",
+        max_iter: int = 10, tucker_iter: int = 5, seed: int = 0, dtype: str = "float32",
     ) -> None:
         self.n_clusters = n_clusters
         self.mode = mode
         self.ranks = ranks
-        self.n_iter = n_iter
+        self.max_iter = max_iter
         self.tucker_iter = tucker_iter
         self.seed = seed
         self.dtype = dtype
@@ -228,7 +228,7 @@ class CTA(_ClusteredBase):
         labels, clusters = _cta_init(S, self.n_clusters, other_shape, ranks, self.tucker_iter,
                                      np.random.default_rng(self.seed))
         r_m = ranks[0]
-        for it in range(self.n_iter):
+        for it in range(self.max_iter):
             new, best = _reassign(S, sq, _stack_bases(clusters, r_m))
             if notify(callback, it, error=float(np.sqrt(max(best.sum(), 0.0) / sq.sum()))):
                 break
@@ -252,13 +252,13 @@ class KCTA(_ClusteredBase):
 
     def __init__(
         self, n_clusters: int = 8, k: int = 2, mode: int = 0, ranks: list[int | None] | int | None = None,
-        n_iter: int = 10, tucker_iter: int = 5, seed: int = 0, dtype: str = "float32",
+        max_iter: int = 10, tucker_iter: int = 5, seed: int = 0, dtype: str = "float32",
     ) -> None:
         self.n_clusters = n_clusters
         self.k = k
         self.mode = mode
         self.ranks = ranks
-        self.n_iter = n_iter
+        self.max_iter = max_iter
         self.tucker_iter = tucker_iter
         self.seed = seed
         self.dtype = dtype
@@ -278,7 +278,7 @@ class KCTA(_ClusteredBase):
         r = ranks[0]
         assign = labels[:, None]
         coef = np.zeros((I_m, k, r))
-        for it in range(self.n_iter):
+        for it in range(self.max_iter):
             Bs = _stack_bases(clusters, r)
             new, coef = self._omp(S, Bs, k)
             res_sq = sq - np.einsum("ikr,ikr->i", coef, coef)

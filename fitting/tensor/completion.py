@@ -42,7 +42,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from .base import Callback, TensorModel, notify, observed_error
+from .base import Callback, InvalidParams, TensorModel, notify, observed_error
 from .cp import CP, cp_als, cp_init, cp_to_tensor
 from .ops import fold, multi_mode_dot, svt, unfold
 from .tucker import Tucker, hosvd, resolve_ranks, tucker_to_tensor
@@ -265,7 +265,7 @@ def halrtc(
 class WeightedCP(TensorModel):
     """CP fitted to the observed entries only (row-wise weighted normal equations).
 
-    Parameters: ``rank``, ``n_iter``, ``tol`` (relative error improvement to stop),
+    Parameters: ``rank``, ``max_iter``, ``tol`` (relative error improvement to stop),
     ``ridge`` (relative Tikhonov term of each row solve), ``n_init`` (starts; the
     best observed error wins), ``seed``, ``dtype``.
     """
@@ -275,12 +275,12 @@ class WeightedCP(TensorModel):
     handles_missing = True
 
     def __init__(
-        self, rank: int = 10, n_iter: int = 100, tol: float = 1e-7, ridge: float = 1e-9,
+        self, rank: int = 10, max_iter: int = 100, tol: float = 1e-7, ridge: float = 1e-9,
         n_init: int = 4, seed: int = 0, dtype: str = "float32",
     ) -> None:
         self.rank = rank
         self.n_init = n_init
-        self.n_iter = n_iter
+        self.max_iter = max_iter
         self.tol = tol
         self.ridge = ridge
         self.seed = seed
@@ -292,7 +292,7 @@ class WeightedCP(TensorModel):
     def _fit(self, X: Array, mask: Mask | None, callback: Callback | None) -> None:
         M = np.ones(X.shape, dtype=bool) if mask is None else mask
         self.weights_, self.factors_, self.errors_ = weighted_cp_als(
-            X, M, self.rank, self.n_iter, self.tol, self.ridge, np.random.default_rng(self.seed), callback,
+            X, M, self.rank, self.max_iter, self.tol, self.ridge, np.random.default_rng(self.seed), callback,
             self.n_init,
         )
 
@@ -303,7 +303,7 @@ class WeightedCP(TensorModel):
 class WeightedTucker(TensorModel):
     """Tucker fitted to the observed entries only (weighted ALS + CG core update).
 
-    Parameters: ``ranks``, ``n_iter``, ``tol``, ``ridge``, ``n_cg`` (CG steps per
+    Parameters: ``ranks``, ``max_iter``, ``tol``, ``ridge``, ``n_cg`` (CG steps per
     core update), ``seed``, ``dtype``.
     """
 
@@ -312,11 +312,11 @@ class WeightedTucker(TensorModel):
     handles_missing = True
 
     def __init__(
-        self, ranks: list[int | None] | int | None = None, n_iter: int = 50, tol: float = 1e-7,
+        self, ranks: list[int | None] | int | None = None, max_iter: int = 50, tol: float = 1e-7,
         ridge: float = 1e-9, n_cg: int = 10, seed: int = 0, dtype: str = "float32",
     ) -> None:
         self.ranks = ranks
-        self.n_iter = n_iter
+        self.max_iter = max_iter
         self.tol = tol
         self.ridge = ridge
         self.n_cg = n_cg
@@ -330,7 +330,7 @@ class WeightedTucker(TensorModel):
         M = np.ones(X.shape, dtype=bool) if mask is None else mask
         ranks = resolve_ranks(X.shape, self.ranks)
         self.core_, self.factors_, self.errors_ = weighted_tucker_als(
-            X, M, ranks, self.n_iter, self.tol, self.ridge, self.n_cg, callback
+            X, M, ranks, self.max_iter, self.tol, self.ridge, self.n_cg, callback
         )
 
     _decompress = Tucker._decompress
@@ -405,15 +405,21 @@ class EM(TensorModel):
     model_: TensorModel
 
     def _make_inner(self) -> TensorModel:
-        from . import make_model  # the registry imports this module
-
+        cls = TensorModel.model_class(self.inner)
+        if issubclass(cls, EM):
+            raise InvalidParams("EM cannot wrap EM", "inner")
         params = dict(self.inner_params or {})
         params.setdefault("seed", self.seed)
         params["dtype"] = self.dtype
-        model = make_model({"model": self.inner, **params})
-        if isinstance(model, EM):
-            raise ValueError("EM cannot wrap EM")
-        return model
+        try:
+            return cls(**params)
+        except TypeError as exc:
+            raise InvalidParams(f"bad inner_params for {self.inner!r}: {exc}", "inner_params"
+                                ) from None
+
+    def check_params(self) -> None:
+        super().check_params()
+        self._make_inner().check_params()
 
     def _fit(self, X: Array, mask: Mask | None, callback: Callback | None) -> None:
         model = self._make_inner()
@@ -426,17 +432,14 @@ class EM(TensorModel):
         missing = ~mask
         Xf = slice_mean_fill(X, mask, self.fill_modes)
         model._fit(Xf, None, None)
+        model._loaded()  # cached quantities (e.g. STD's decoded dictionary) for _decompress
         scale = float(np.linalg.norm(X[mask])) / np.sqrt(mask.sum())
         it = 0
         for it in range(self.max_iter):
             Xh = np.asarray(model._decompress(), dtype=np.float64)
             change = float(np.sqrt(np.mean((Xh[missing] - Xf[missing]) ** 2))) / max(scale, 1e-300)
             Xf[missing] = Xh[missing]
-            refit = getattr(model, "_refit", None)
-            if refit is not None:
-                refit(Xf, self.inner_iter)
-            else:
-                model._fit(Xf, None, None)
+            model.refit(Xf, self.inner_iter)
             err = observed_error(X, Xh, mask)
             if notify(callback, it, error=err, change=change) or change < self.tol:
                 break

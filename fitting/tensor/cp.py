@@ -163,7 +163,7 @@ def _scaled(factors: list[Array], weights: Array) -> list[Array]:
 class CP(TensorModel):
     """CP compression by ALS.
 
-    Parameters: ``rank``, ``n_iter``, ``tol`` (stop on an error change below it),
+    Parameters: ``rank``, ``max_iter``, ``tol`` (stop on an error change below it),
     ``init`` ("svd" or "random"), ``line_search``, ``seed``, ``dtype``.
     """
 
@@ -173,7 +173,7 @@ class CP(TensorModel):
     def __init__(
         self,
         rank: int = 10,
-        n_iter: int = 100,
+        max_iter: int = 100,
         tol: float = 1e-8,
         init: str = "svd",
         line_search: bool = False,
@@ -181,7 +181,7 @@ class CP(TensorModel):
         dtype: str = "float32",
     ) -> None:
         self.rank = rank
-        self.n_iter = n_iter
+        self.max_iter = max_iter
         self.tol = tol
         self.init = init
         self.line_search = line_search
@@ -195,11 +195,11 @@ class CP(TensorModel):
         if self.rank < 1:
             raise ValueError(f"rank must be positive, got {self.rank}")
         self.weights_, self.factors_, self.errors_ = cp_als(
-            X, self.rank, self.n_iter, self.tol, self.init, np.random.default_rng(self.seed),
+            X, self.rank, self.max_iter, self.tol, self.init, np.random.default_rng(self.seed),
             self.line_search, callback,
         )
 
-    def _refit(self, X: Array, n_iter: int) -> None:
+    def refit(self, X: Array, n_iter: int) -> None:
         init = _scaled([np.asarray(U, np.float64) for U in self.factors_], np.asarray(self.weights_, np.float64))
         self.weights_, self.factors_, _ = cp_als(X, self.rank, n_iter, 0.0, init, None, self.line_search)
 

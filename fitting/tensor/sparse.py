@@ -176,7 +176,7 @@ class STD(TensorModel):
     Parameters: ``signal_modes`` (modes indexing the signals, default the largest
     mode), ``n_atoms`` and ``k`` (level-1 dictionary size and atoms per signal),
     ``split_mode`` (mode of the dictionary split off at level 2; None = one level),
-    ``n_atoms_2`` and ``k_2`` (level-2 size and atoms per column), ``n_iter``
+    ``n_atoms_2`` and ``k_2`` (level-2 size and atoms per column), ``max_iter``
     (K-SVD iterations per level), ``init`` ("data" or "svd"), ``seed``, ``dtype``.
     """
 
@@ -185,7 +185,7 @@ class STD(TensorModel):
 
     def __init__(
         self, n_atoms: int = 64, k: int = 4, signal_modes: list[int] | None = None,
-        split_mode: int | None = None, n_atoms_2: int = 32, k_2: int = 4, n_iter: int = 10,
+        split_mode: int | None = None, n_atoms_2: int = 32, k_2: int = 4, max_iter: int = 10,
         init: str = "data", seed: int = 0, dtype: str = "float32",
     ) -> None:
         self.n_atoms = n_atoms
@@ -194,7 +194,7 @@ class STD(TensorModel):
         self.split_mode = split_mode
         self.n_atoms_2 = n_atoms_2
         self.k_2 = k_2
-        self.n_iter = n_iter
+        self.max_iter = max_iter
         self.init = init
         self.seed = seed
         self.dtype = dtype
@@ -222,14 +222,14 @@ class STD(TensorModel):
         a = int(np.prod([X.shape[m] for m in atoms]))
         b = int(np.prod([X.shape[m] for m in split]))
         Y = X.transpose(atoms + split + sig).reshape(a * b, -1)
-        D1, idx, val, errs = ksvd(Y, self.n_atoms, self.k, self.n_iter, self.init, rng, callback)
+        D1, idx, val, errs = ksvd(Y, self.n_atoms, self.k, self.max_iter, self.init, rng, callback)
         n1 = D1.shape[1]
         if not split:
             self.dictionary_, self.idx_, self.val_ = D1, idx, val
             self.idx2_, self.val2_ = np.zeros((0, 0), np.int64), np.zeros((0, 0))
         else:
             Y2 = D1.reshape(a, b * n1)
-            D0, idx2, val2, _ = ksvd(Y2, self.n_atoms_2, self.k_2, self.n_iter, self.init, rng)
+            D0, idx2, val2, _ = ksvd(Y2, self.n_atoms_2, self.k_2, self.max_iter, self.init, rng)
             D1h = _apply(D0, idx2, val2).reshape(a * b, n1)
             nrm = np.linalg.norm(D1h, axis=0)
             nrm[nrm == 0] = 1.0

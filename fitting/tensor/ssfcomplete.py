@@ -71,6 +71,8 @@ class SSFCompletion(TensorModel):
     name = "ssf-complete"
     _state = ("coefficients", "factors")
     handles_missing = True
+    #: parameters kept among the arrays (``to_arrays``), not in a material's metadata
+    array_params = _DIRS
 
     def __init__(
         self, wo: Any = None, wi: Any = None, components: int = 8, knots: int | list[int] | None = None,
@@ -96,6 +98,11 @@ class SSFCompletion(TensorModel):
     factors_: list[NDArray[Any]]
     wo_: F32
     wi_: F32
+
+    @classmethod
+    def directions_params(cls, wo: Any, wi: Any) -> dict[str, Any]:
+        """``wo``/``wi`` from a capture's per-texel local directions: each texel's own."""
+        return {"wo": wo, "wi": wi}
 
     # --------------------------------------------------------------- helpers
     def _knots(self) -> int | tuple[int, ...] | None:

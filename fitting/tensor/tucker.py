@@ -145,7 +145,7 @@ def tucker_gather_rows(
 class Tucker(TensorModel):
     """Tucker compression by HOSVD + HOOI.
 
-    Parameters: ``ranks`` (one per mode; None = full), ``n_iter`` (HOOI sweeps),
+    Parameters: ``ranks`` (one per mode; None = full), ``max_iter`` (HOOI sweeps),
     ``tol`` (stop when the relative error improves by less), ``dtype`` (storage).
     Deterministic (HOSVD start); ``seed`` is kept for interface uniformity.
     """
@@ -156,13 +156,13 @@ class Tucker(TensorModel):
     def __init__(
         self,
         ranks: list[int | None] | int | None = None,
-        n_iter: int = 25,
+        max_iter: int = 25,
         tol: float = 1e-8,
         seed: int = 0,
         dtype: str = "float32",
     ) -> None:
         self.ranks = ranks
-        self.n_iter = n_iter
+        self.max_iter = max_iter
         self.tol = tol
         self.seed = seed
         self.dtype = dtype
@@ -172,10 +172,10 @@ class Tucker(TensorModel):
 
     def _fit(self, X: Array, mask: NDArray[np.bool_] | None, callback: Callback | None) -> None:
         ranks = resolve_ranks(X.shape, self.ranks)
-        self.core_, self.factors_, errs = hooi(X, ranks, self.n_iter, self.tol, callback=callback)
+        self.core_, self.factors_, errs = hooi(X, ranks, self.max_iter, self.tol, callback=callback)
         self.errors_ = errs
 
-    def _refit(self, X: Array, n_iter: int) -> None:
+    def refit(self, X: Array, n_iter: int) -> None:
         """Warm-started HOOI (used by EM)."""
         init = [np.asarray(U, dtype=np.float64) for U in self.factors_]
         self.core_, self.factors_, _ = hooi(X, [U.shape[1] for U in init], n_iter, 0.0, init=init)

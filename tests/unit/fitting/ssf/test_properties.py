@@ -9,6 +9,7 @@ from typing import Any
 import numpy as np
 import pytest
 
+from fitting.base import param_names
 from fitting.samples import Samples
 from fitting.ssf import (
     SSF,
@@ -31,7 +32,7 @@ PARAMS: dict[str, Any] = {"components": 3, "knots": (10, 6, 6), "max_iter": 6, "
 
 
 def fit(samples: Samples | Sequence[Any], **kw: Any) -> SSF:
-    params = PARAMS | {k: v for k, v in kw.items() if k in SSF()._PARAMS}
+    params = PARAMS | {k: v for k, v in kw.items() if k in param_names(SSF)}
     rest = {k: v for k, v in kw.items() if k not in params}
     return SSF(**params).fit(samples, **rest)
 

@@ -30,7 +30,7 @@ def test_cta_never_worse_than_one_tucker_of_equal_size(seed: int) -> None:
 def test_kcta_with_k1_equals_cta(seed: int) -> None:
     X = clustered((5, 6, 3), [10, 10, 10], rank=3, seed=seed)
     X += 0.1 * np.random.default_rng(seed).standard_normal(X.shape)
-    kw = dict(n_clusters=3, mode=2, ranks=[2, 2, 2, 2], n_iter=5, seed=seed)
+    kw = dict(n_clusters=3, mode=2, ranks=[2, 2, 2, 2], max_iter=5, seed=seed)
     a = CTA(**kw).fit(X)  # type: ignore[arg-type]
     b = KCTA(k=1, **kw).fit(X)  # type: ignore[arg-type]
     np.testing.assert_array_equal(a.to_arrays()["assign"], b.to_arrays()["assign"])
@@ -43,7 +43,7 @@ def test_kcta_uses_k_clusters_per_slice_and_sums_them() -> None:
     base = clustered((5, 6, 3), [40, 40], rank=2, seed=1)
     a, b = base[:, :, :40], base[:, :, 40:]
     X = np.concatenate([a, a + b[:, :, rng.permutation(40)]], axis=2)
-    kw = dict(n_clusters=2, mode=2, ranks=[2, 2, 2, 2], n_iter=10)
+    kw = dict(n_clusters=2, mode=2, ranks=[2, 2, 2, 2], max_iter=10)
     e1 = ser(KCTA(k=1, **kw).fit(X).decompress(), X)  # type: ignore[arg-type]
     e2 = ser(KCTA(k=2, **kw).fit(X).decompress(), X)  # type: ignore[arg-type]
     assert e2 < 0.5 * e1

@@ -101,7 +101,7 @@ def test_halfdiff_with_random_missing_uses_em_refill() -> None:
     # entries 0.23 (100 sweeps; observed-entry residual 0.8 %).
     X, wo, wi = half_diff_brdf(9, 9, 24, 1)
     M = np.random.default_rng(0).random(X.shape) >= 0.6
-    params = {"wo": wo.tolist(), "wi": wi.tolist(), "rank": 6, "knots": [10, 8], "n_iter": 100}
+    params = {"wo": wo.tolist(), "wi": wi.tolist(), "rank": 6, "knots": [10, 8], "max_iter": 100}
     assert _missing_ser("halfdiff", params, X, M) < 0.4
 
 

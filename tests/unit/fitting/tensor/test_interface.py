@@ -24,17 +24,17 @@ WO_T, WI_T = ((w / np.linalg.norm(w, axis=2, keepdims=True)).tolist() for w in _
 SMALL: dict[str, dict[str, Any]] = {
     "pca": {"rank": 3, "row_modes": [2]},
     "tucker": {"ranks": [3, 3, 4, 2]},
-    "cp": {"rank": 4, "n_iter": 30},
+    "cp": {"rank": 4, "max_iter": 30},
     "cta": {"n_clusters": 3, "mode": 2, "ranks": [2, 2, 2, 2]},
     "kcta": {"n_clusters": 3, "k": 2, "mode": 2, "ranks": [2, 2, 2, 2]},
-    "std": {"n_atoms": 8, "k": 3, "signal_modes": [2], "split_mode": 0, "n_atoms_2": 6, "k_2": 2, "n_iter": 3},
-    "wcp": {"rank": 3, "n_iter": 10, "n_init": 2},
-    "wtucker": {"ranks": [2, 2, 3, 2], "n_iter": 5},
+    "std": {"n_atoms": 8, "k": 3, "signal_modes": [2], "split_mode": 0, "n_atoms_2": 6, "k_2": 2, "max_iter": 3},
+    "wcp": {"rank": 3, "max_iter": 10, "n_init": 2},
+    "wtucker": {"ranks": [2, 2, 3, 2], "max_iter": 5},
     "halrtc": {"max_iter": 30},
     "em": {"inner": "pca", "inner_params": {"rank": 2, "row_modes": [2]}, "max_iter": 5},
     "em-tucker": {"inner_params": {"ranks": [2, 2, 3, 2]}, "max_iter": 5},
-    "em-cp": {"inner_params": {"rank": 3, "n_iter": 5}, "max_iter": 5},
-    "halfdiff": {"wo": WO, "wi": WI, "rank": 3, "knots": [6, 5], "n_iter": 5},
+    "em-cp": {"inner_params": {"rank": 3, "max_iter": 5}, "max_iter": 5},
+    "halfdiff": {"wo": WO, "wi": WI, "rank": 3, "knots": [6, 5], "max_iter": 5},
     "ssf-complete": {"wo": WO_T, "wi": WI_T, "components": 2, "knots": [6, 4, 4], "max_iter": 5},
 }
 

@@ -32,8 +32,8 @@ def test_full_rank_reproduces_input() -> None:
     models = [
         Tucker(ranks=None),
         PCA(rank=18, row_modes=[2, 3]),
-        STD(n_atoms=6, k=6, signal_modes=[0, 1, 3], n_iter=1),
-        CTA(n_clusters=1, mode=2, ranks=None, n_iter=1),
+        STD(n_atoms=6, k=6, signal_modes=[0, 1, 3], max_iter=1),
+        CTA(n_clusters=1, mode=2, ranks=None, max_iter=1),
         HaLRTC(),
     ]
     for model in models:
@@ -50,15 +50,15 @@ def test_low_rank_tucker_is_recovered(seed: int) -> None:
 @pytest.mark.parametrize("line_search", [False, True])
 def test_low_rank_cp_is_recovered(seed: int, line_search: bool) -> None:
     X = low_rank_cp((8, 9, 20, 3), 4, seed)
-    model = CP(rank=4, n_iter=500, tol=1e-12, line_search=line_search).fit(X)
+    model = CP(rank=4, max_iter=500, tol=1e-12, line_search=line_search).fit(X)
     assert ser(model.decompress(), X) < RECOVERY_SER
 
 
 def test_cp_line_search_takes_fewer_sweeps() -> None:
     # measured: the same seeds need fewer ALS sweeps with Bro's extrapolation
     X = low_rank_cp((8, 9, 20, 3), 4, 0) + 1e-3 * np.random.default_rng(9).standard_normal((8, 9, 20, 3))
-    plain = CP(rank=4, n_iter=500, tol=1e-10, init="random").fit(X)
-    fast = CP(rank=4, n_iter=500, tol=1e-10, init="random", line_search=True).fit(X)
+    plain = CP(rank=4, max_iter=500, tol=1e-10, init="random").fit(X)
+    fast = CP(rank=4, max_iter=500, tol=1e-10, init="random", line_search=True).fit(X)
     assert len(fast.errors_) < len(plain.errors_)
     assert fast.errors_[-1] <= plain.errors_[-1] * 1.001
 

@@ -50,7 +50,7 @@ def test_std_with_k_equal_dictionary_size_is_the_unconstrained_factorisation(
     A = rng.standard_normal((8 * 3, n)) @ rng.standard_normal((n, 40)) * 3
     A += 0.05 * rng.standard_normal(A.shape)
     X = A.reshape(8, 3, 40).transpose(0, 2, 1)  # (atoms 8, signals 40, atoms 3)
-    model = STD(n_atoms=n, k=n, signal_modes=[1], n_iter=n_iter, init=init, dtype="float64").fit(X)
+    model = STD(n_atoms=n, k=n, signal_modes=[1], max_iter=n_iter, init=init, dtype="float64").fit(X)
     Y = X.transpose(0, 2, 1).reshape(24, 40)
     s = np.linalg.svd(Y, compute_uv=False)
     best = float(np.sum(s[n:] ** 2)) / Y.size / float(np.mean(Y**2))
@@ -61,7 +61,7 @@ def test_std_with_k_equal_dictionary_size_is_the_unconstrained_factorisation(
 
 def test_sparse_codes_have_k_atoms_and_count_as_value_plus_index() -> None:
     X = np.random.default_rng(1).standard_normal((6, 5, 50, 3))
-    model = STD(n_atoms=20, k=3, signal_modes=[2], n_iter=3).fit(X)
+    model = STD(n_atoms=20, k=3, signal_modes=[2], max_iter=3).fit(X)
     arrays = model.to_arrays()
     assert arrays["idx"].shape == (50, 3) and arrays["idx"].dtype == np.uint8
     assert arrays["val"].shape == (50, 3) and arrays["val"].dtype == np.float32
@@ -76,5 +76,5 @@ def test_two_level_std_is_better_than_its_budget_in_pca() -> None:
     for j in range(200):
         codes[rng.choice(12, 2, replace=False), j] = rng.standard_normal(2)
     X = (atoms @ codes).reshape(5, 6, 200)
-    model = STD(n_atoms=12, k=2, signal_modes=[2], split_mode=1, n_atoms_2=10, k_2=4, n_iter=20).fit(X)
+    model = STD(n_atoms=12, k=2, signal_modes=[2], split_mode=1, n_atoms_2=10, k_2=4, max_iter=20).fit(X)
     assert ser(model.decompress(), X) < 0.05
