@@ -12,7 +12,7 @@ from fastapi.responses import HTMLResponse
 
 from service import __version__, errors
 from service.events import JobEvents
-from service.routes import captures, health, jobs, materials, pipeline, rigs, tokens, uploads
+from service.routes import captures, health, jobs, materials, models, pipeline, rigs, tokens, uploads
 from service.services import Services, render_job
 from service.settings import Settings, load_settings
 from storage import tokens as tokrepo
@@ -61,13 +61,14 @@ def create_app(settings: Settings | None = None, *, executor: bool = True) -> Fa
             {"name": "rigs", "description": "Versioned rig calibrations."},
             {"name": "tokens", "description": "API tokens and their scopes."},
             {"name": "pipeline", "description": "Registration, samples and fits of a capture."},
+            {"name": "models", "description": "The fit models and their parameters."},
             {"name": "materials", "description": "Fitted materials, their packages and share links."},
         ],
     )
     routers = [health.router, jobs.router, captures.router, uploads.router, captures.schemas_router,
                rigs.router,
                rigs.schema_router, tokens.router, materials.router, materials.shared,
-               pipeline.router, pipeline.artifacts]
+               pipeline.router, pipeline.artifacts, models.router]
     for r in routers:
         app.include_router(r)
     app.state.routers = routers

@@ -267,15 +267,9 @@ def commit(services: Services, capture_id: str, options: CommitOptions | None = 
     ``uploading`` with none of the chain's jobs (commit it again) or ``committed`` with all
     of them. ``options`` were checked when they were parsed (stages, every register and
     extract option); the fits' models and params are checked here."""
-    from service.jobs.fits import check_spec
-
     opts = options if options is not None else CommitOptions.model_validate({})
     for i, f in enumerate(opts.fit_requests()):
-        try:
-            check_spec(f.model, f.params)
-        except ValueError as exc:
-            raise ProblemError(422, "invalid fit request", [
-                {"file": None, "field": f"fits[{i}]", "reason": str(exc)}]) from None
+        f.check(f"fits[{i}]")
     with services.db.session() as s:
         cap = caprepo.get_capture(s, capture_id)
         if cap.state != "uploading":

@@ -9,6 +9,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validat
 
 from acquisition.extract_options import ExtractOptions
 from acquisition.registration.options import RegistrationOptions
+from service.errors import ProblemError
 
 JobState = Literal["queued", "running", "succeeded", "failed", "cancelled"]
 Stage = Literal["validate", "register", "extract"]
@@ -140,8 +141,26 @@ class FitRequest(BaseModel):
                      {"model": "tucker", "params": {"ranks": [8, 8, 32, 3]}}]})
     model: str = Field(description="A model of the irregular samples: microfacet (a GGX lobe "
                        "per texel) or ssf; or a dense-tensor model: pca, tucker, cp, cta, kcta, "
-                       "std, wcp, wtucker, halrtc, em, em-tucker, em-cp, halfdiff, ssf-complete")
-    params: dict[str, Any] = {}
+                       "std, wcp, wtucker, halrtc, em, em-tucker, em-cp, halfdiff, ssf-complete "
+                       "(`GET /v1/models` lists them with their parameters)")
+    params: dict[str, Any] = Field({}, description="The model's parameters; omitted ones take "
+                                   "the defaults `GET /v1/models` shows")
+
+    def check(self, where: str = "") -> None:
+        """Refuse (422) what the fit job would fail on: an unknown model, a parameter it does
+        not take (the reason lists the valid ones), or a value the model's own validation
+        refuses; the problem's field names the parameter (``<where>.params.<name>``)."""
+        from fitting.base import InvalidParams
+        from fitting.registry import check_params  # numba and scipy: only when checking
+
+        try:
+            check_params(self.model, self.params)
+        except InvalidParams as exc:
+            field = ("model" if exc.param == "model"
+                     else f"params.{exc.param}" if exc.param else "params")
+            raise ProblemError(422, f"invalid fit request: {exc}", [
+                {"file": None, "field": f"{where}.{field}" if where else field,
+                 "reason": str(exc)}]) from None
 
 
 class CommitOptions(BaseModel):

@@ -81,7 +81,7 @@ class TensorModel:
     def model_class(cls, name: str) -> type[TensorModel]:
         """The tensor model class called ``name``; ValueError when there is none."""
         if name not in TensorModel._by_name:
-            raise InvalidParams(f"unknown tensor model {name!r}; known: "
+            raise InvalidParams(f"inner: unknown tensor model {name!r}; known: "
                                 f"{sorted(TensorModel._by_name)}", "inner")
         return TensorModel._by_name[name]
 

@@ -228,7 +228,9 @@ class CTA(_ClusteredBase):
         labels, clusters = _cta_init(S, self.n_clusters, other_shape, ranks, self.tucker_iter,
                                      np.random.default_rng(self.seed))
         r_m = ranks[0]
+        self.n_iter_ = 0
         for it in range(self.max_iter):
+            self.n_iter_ = it + 1
             new, best = _reassign(S, sq, _stack_bases(clusters, r_m))
             if notify(callback, it, error=float(np.sqrt(max(best.sum(), 0.0) / sq.sum()))):
                 break
@@ -278,7 +280,9 @@ class KCTA(_ClusteredBase):
         r = ranks[0]
         assign = labels[:, None]
         coef = np.zeros((I_m, k, r))
+        self.n_iter_ = 0
         for it in range(self.max_iter):
+            self.n_iter_ = it + 1
             Bs = _stack_bases(clusters, r)
             new, coef = self._omp(S, Bs, k)
             res_sq = sq - np.einsum("ikr,ikr->i", coef, coef)

@@ -1,17 +1,19 @@
 """The ``fit`` job: a material model fitted to a capture's samples, published as a package.
 
-``params = {"model": name, "params": {...}}``. ``ssf`` fits the irregular samples
-(on the Dask cluster: a map over sample chunks); every other name is a dense-tensor
-model of ``fitting.tensor`` (completion or compression) fitted to the capture's
-``X[view, light, texel, channel]``. Both report SER/RMS on training data and on the
-held-out images they never saw, and checkpoint so a retried job resumes.
+``params = {"model": name, "params": {...}}``, ``name`` one of :mod:`fitting.registry`.
+The registry says what the model consumes: the irregular samples (read chunk by chunk on
+the Dask cluster for a ``chunked`` model, in memory otherwise) or the capture's dense
+``X[view, light, texel, channel]`` (with its local directions when the model needs them).
+Whichever it is, the job fits it once, reports SER/RMS on training data and on the
+held-out images it never saw (per image too; relit on the registered mesh for a model of
+the samples), checkpoints where the model can resume, and publishes the package. This
+module names no model.
 """
 
 from __future__ import annotations
 
 import io
 import json
-import math
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -20,7 +22,9 @@ import numpy as np
 
 from acquisition.jsonable import jsonable
 from acquisition.samples_store import SampleStore
+from fitting import registry
 from fitting.metrics import per_group_errors, rms, ser
+from fitting.registry import InvalidParams, ModelEntry
 from fitting.samples import Samples
 from service.jobs import JobContext, JobInputError, job_kind
 from service.jobs.pipeline import SAMPLES
@@ -28,11 +32,6 @@ from storage.materials import PACKAGE, REPORT
 from storage.package import split_model_arrays, write_package
 
 MAX_EVAL_SAMPLES = 500_000
-#: What a capture's ``ssf`` fit uses unless the request says otherwise. Captures see each
-#: texel from few directions, so the non-local spatial term and angular smoothness matter:
-#: on the tiny synthetic dome (7 samples/texel) they took the held-out SER from 0.38 to
-#: 0.15, on the planar one (22 samples/texel) from 0.24 to 0.17.
-SSF_JOB_DEFAULTS = {"components": 4, "lambda_spatial": 1.0, "lambda_angular": 0.1, "seed": 0}
 
 
 @dataclass(frozen=True)
@@ -45,33 +44,11 @@ class StoreChunks:
         return SampleStore.open(self.path).read_chunk(i, holdout=False)[0]
 
 
-#: Models fitted to the irregular samples themselves (not to a dense tensor).
-IRREGULAR_MODELS = ("ssf", "microfacet")
-#: What a ``microfacet`` fit uses unless the request says otherwise (the class defaults).
-MICROFACET_JOB_DEFAULTS: dict[str, Any] = {}
-
-
-def model_names() -> list[str]:
-    from fitting.tensor import REGISTRY
-
-    return [*IRREGULAR_MODELS, *sorted(REGISTRY)]
-
-
 def check_spec(model: str, params: dict[str, Any]) -> None:
-    """Raise ValueError for an unknown model or parameters it does not take."""
-    if model in IRREGULAR_MODELS:
-        if model == "ssf":
-            from fitting.ssf import SSF as cls
-        else:
-            from fitting.microfacet import Microfacet as cls  # type: ignore[assignment]
-        try:
-            cls(**params)
-        except (TypeError, ValueError) as exc:
-            raise ValueError(f"bad parameters for model {model!r}: {exc}") from None
-        return
-    from fitting.tensor import make_model
-
-    make_model({"model": model, **params})
+    """Raise :class:`~fitting.base.InvalidParams` (a ValueError; ``param`` names the
+    parameter where known) for an unknown model, a parameter it does not take, or a value
+    its own validation refuses: what a fit job would fail on, found before it is queued."""
+    registry.check_params(model, params)
 
 
 def samples_store(ctx: JobContext) -> SampleStore:
@@ -97,46 +74,6 @@ def _mapper(ctx: JobContext, loader: StoreChunks, n_chunks: int) -> tuple[Any, A
     return local, None
 
 
-def fit_ssf(ctx: JobContext, store: SampleStore, params: dict[str, Any]) -> dict[str, Any]:
-    from fitting.ssf import SSF, kernels
-
-    try:
-        kernels.set_backend(ctx.cfg.ssf_backend)
-    except RuntimeError:  # numba missing on this worker: the numpy reference still works
-        kernels.set_backend("numpy")
-    kernels.set_threads(ctx.cfg.ssf_threads or ctx.threads)  # what the worker was given
-
-    params = {**SSF_JOB_DEFAULTS, **params}
-    try:
-        model = SSF(**params)
-    except TypeError as exc:
-        raise JobInputError(f"bad parameters for model 'ssf': {exc}") from None
-    chunks = list(range(len(store.chunks())))
-    if not chunks or store.n_samples == 0:
-        raise JobInputError("the sample store is empty: no texel was seen lit")
-    held, held_image = heldout_samples(store)
-    max_iter = int(model.max_iter)
-    t0 = time.perf_counter()
-
-    def callback(it: int, info: dict[str, Any]) -> bool:
-        ctx.save_checkpoint(info["checkpoint"]())
-        msg = f"sweep {it}/{max_iter}: train SER {info['ser']:.4g}"
-        if "eval_ser" in info:
-            msg += f", held-out SER {info['eval_ser']:.4g}"
-        ctx.progress(min(it / max_iter, 0.99), msg)
-        return False
-
-    mapper, cm = _mapper(ctx, StoreChunks(str(store.path)), len(chunks))
-    try:
-        model.fit(chunks, n_texels=store.n_texels, callback=callback, map_chunks=mapper,
-                  warm_start=ctx.load_checkpoint(), eval_set=held if len(held) else None)
-    finally:
-        if cm is not None:
-            cm.__exit__(None, None, None)
-    return _publish_irregular(ctx, "ssf", model, store, held, held_image,
-                              time.perf_counter() - t0)
-
-
 def heldout_samples(store: SampleStore) -> tuple[Samples, np.ndarray]:
     """The held-out images' samples with weight (at most ``MAX_EVAL_SAMPLES``, seeded)."""
     held, held_image = store.read_all(holdout=True)
@@ -148,83 +85,200 @@ def heldout_samples(store: SampleStore) -> tuple[Samples, np.ndarray]:
     return held, held_image
 
 
-def fit_microfacet(ctx: JobContext, store: SampleStore, params: dict[str, Any]) -> dict[str, Any]:
-    """A microfacet lobe per texel (optionally with an SSF on the residual), in memory."""
-    from fitting.microfacet import Microfacet
+def _execution(ctx: JobContext) -> dict[str, Any]:
+    """The kernel backend and threads this job's fit runs with (passed to ``fit``: two
+    jobs on one worker may choose differently)."""
+    backend = ctx.cfg.ssf_backend
+    if backend not in registry.available_backends():  # numba missing here: the numpy reference works
+        backend = "numpy"
+    return {"backend": backend, "threads": ctx.cfg.ssf_threads or ctx.threads}
 
-    try:
-        model = Microfacet(**{**MICROFACET_JOB_DEFAULTS, **params})
-    except (TypeError, ValueError) as exc:
-        raise JobInputError(f"bad parameters for model 'microfacet': {exc}") from None
-    if store.n_samples == 0:
-        raise JobInputError("the sample store is empty: no texel was seen lit")
-    train, _ = store.read_all(holdout=False)
-    train = train.take(train.weight > 0)
-    held, held_image = heldout_samples(store)
-    t0 = time.perf_counter()
-    ctx.progress(0.02, f"fitting a microfacet lobe to {store.n_texels} texels "
-                 f"({len(train)} samples)")
+
+# ================================================================== what the model consumes
+
+class _SampleData:
+    """The irregular samples: training chunks (or all of them in memory), held-out samples."""
+
+    def __init__(self, ctx: JobContext, store: SampleStore, entry: ModelEntry) -> None:
+        if store.n_samples == 0 or not store.chunks():
+            raise JobInputError("the sample store is empty: no texel was seen lit")
+        self.ctx, self.store, self.entry = ctx, store, entry
+        self.held, self.held_image = heldout_samples(store)
+
+    def make(self, params: dict[str, Any]) -> Any:
+        return registry.make_model(self.entry.name, params)
+
+    def describe(self) -> str:
+        return f"{self.store.n_texels} texels ({self.store.n_samples} samples)"
+
+    def fit(self, model: Any, callback: Any) -> None:
+        store, ctx = self.store, self.ctx
+        kw: dict[str, Any] = {"n_texels": store.n_texels, "callback": callback,
+                              "eval_set": self.held if len(self.held) else None,
+                              **_execution(ctx)}
+        if not self.entry.chunked:
+            train, _ = store.read_all(holdout=False)
+            model.fit(train.take(train.weight > 0), **kw)
+            return
+        chunks = list(range(len(store.chunks())))
+        mapper, cm = _mapper(ctx, StoreChunks(str(store.path)), len(chunks))
+        try:
+            model.fit(chunks, map_chunks=mapper, warm_start=ctx.load_checkpoint(), **kw)
+        finally:
+            if cm is not None:
+                cm.__exit__(None, None, None)
+
+    def report(self, model: Any) -> dict[str, Any]:
+        store, held = self.store, self.held
+        history = [{k: v for k, v in h.items() if isinstance(v, int | float | bool)}
+                   for h in getattr(model, "history_", [])]
+        last = history[-1] if history else {}
+        out: dict[str, Any] = {
+            "samples": store.n_samples, "texels": store.n_texels,
+            "train": {"ser": last.get("ser"), "rms": last.get("rms")},
+            "heldout": {"ser": last.get("eval_ser"), "rms": last.get("eval_rms"),
+                        "samples": len(held), "images": store.holdout_images},
+            "history": history,
+        }
+        if len(held):
+            pred = model.predict(held.texel, held.wi, held.wo)
+            h = out["heldout"]
+            h["ser"] = ser(pred, held.value, held.weight[:, None])
+            h["rms"] = rms(pred, held.value, held.weight[:, None])
+            h["per_image"] = per_group_errors(pred, held.value, self.held_image, held.weight)
+            h["per_image"]["negative_fraction"] = float(
+                np.mean(model.predict_brdf(held.texel, held.wi, held.wo) < 0))
+        return out
+
+    def relit(self, model: Any) -> tuple[dict[str, Any] | None, list[str]]:
+        self.ctx.progress(0.99, "relighting held-out images", force=True)
+        return heldout_relit(self.ctx, model, self.store)
+
+    def package(self, model: Any) -> tuple[dict[str, Any], dict[str, Any]]:
+        return split_model_arrays(model.to_arrays())
+
+
+class _DenseData:
+    """The dense tensor with its observation mask, split into training and held-out entries."""
+
+    def __init__(self, ctx: JobContext, store: SampleStore, entry: ModelEntry) -> None:
+        dense = store.dense()
+        if dense is None:
+            raise JobInputError(
+                f"model {entry.name!r} needs a dense tensor, which only rigs with fixed cameras "
+                "and lights (dome, planar) give; fit a model of the irregular samples instead "
+                f"({', '.join(n for n, e in registry.MODELS.items() if e.consumes == 'samples')})")
+        self.ctx, self.entry, self.dense = ctx, entry, dense
+        self.X, self.mask = dense.read()
+        X, mask = self.X, self.mask
+        self.hold = np.broadcast_to((dense.holdout_mask[:, :, None] & mask)[..., None], X.shape)
+        self.train = np.broadcast_to(mask[..., None], X.shape) & ~self.hold
+        self.wrapped = False
+
+    def make(self, params: dict[str, Any]) -> Any:
+        directions = self.dense.directions() if "directions" in self.entry.needs else None
+        model, self.wrapped = registry.make_dense(
+            self.entry.name, params, complete=bool(self.train.all()), directions=directions)
+        return model
+
+    def describe(self) -> str:
+        return f"a {'×'.join(map(str, self.X.shape))} tensor"
+
+    def fit(self, model: Any, callback: Any) -> None:
+        with registry.execution(**_execution(self.ctx)):  # for a model with kernels inside
+            model.fit(self.X, mask=self.train, callback=callback)
+
+    def spec(self, model: Any) -> dict[str, Any]:
+        return {"model": model.name, **registry.stored_params(model)}
+
+    def report(self, model: Any) -> dict[str, Any]:
+        X, train, hold = self.X, self.train, self.hold
+        Xh = model.decompress()
+        out: dict[str, Any] = {
+            "spec": self.spec(model), "em_wrapped": self.wrapped, "shape": list(X.shape),
+            "raw_bytes": int(X.size) * 4, "observed_fraction": float(self.mask.mean()),
+            "train": {"ser": ser(Xh[train], X[train]), "rms": rms(Xh[train], X[train])},
+            "heldout": ({"ser": ser(Xh[hold], X[hold]), "rms": rms(Xh[hold], X[hold]),
+                         "entries": int(hold.sum())} if hold.any() else None),
+            "ratio": float(X.size * 4 / max(int(model.nbytes), 1)),
+        }
+        if hold.any():
+            image = np.broadcast_to(self.dense.image_ids[:, :, None, None], X.shape)
+            out["heldout"]["per_image"] = per_group_errors(Xh[hold][:, None], X[hold][:, None],
+                                                           image[hold])
+        return out
+
+    def relit(self, model: Any) -> tuple[dict[str, Any] | None, list[str]]:
+        return None, []  # a dense model is indexed by (view, light): it cannot be relit
+
+    def package(self, model: Any) -> tuple[dict[str, Any], dict[str, Any]]:
+        arrays, meta = split_model_arrays(model.to_arrays())
+        meta["spec"] = self.spec(model)
+        meta["views"], meta["lights"] = self.dense.view_ids, self.dense.light_ids
+        return arrays, meta
+
+
+def _callback(ctx: JobContext, model: Any) -> Any:
+    """Progress (and checkpoints, where the model offers them) after every iteration."""
+    cap = max(int(getattr(model, "max_iter", 0) or 0), 1)
 
     def callback(it: int, info: dict[str, Any]) -> bool:
-        stage = info.get("stage", "fit")
-        msg = f"{stage} step {it}: train SER {info['ser']:.4g}"
+        if "checkpoint" in info:
+            ctx.save_checkpoint(info["checkpoint"]())
+        fraction = float(info["fraction"]) if "fraction" in info else it / cap
+        msg = f"{info.get('stage', 'iteration')} {it}"
+        if "ser" in info:
+            msg += f": train SER {info['ser']:.4g}"
+        elif "error" in info:
+            msg += f": relative error {info['error']:.4g}"
         if "eval_ser" in info:
             msg += f", held-out SER {info['eval_ser']:.4g}"
-        ctx.progress(min(0.05 + 0.9 * float(info.get("fraction", 0.0)), 0.99), msg)
+        ctx.progress(min(0.05 + 0.9 * fraction, 0.99), msg)
         return False
 
+    return callback
+
+
+@job_kind("fit")
+def fit(ctx: JobContext) -> dict[str, Any]:
+    name = ctx.params.get("model")
+    params = ctx.params.get("params", {})
+    if not isinstance(params, dict):
+        raise JobInputError("params must be an object")
     try:
-        model.fit(train, n_texels=store.n_texels, callback=callback,
-                  eval_set=held if len(held) else None)
+        entry = registry.entry(name)
+    except InvalidParams as exc:
+        raise JobInputError(str(exc)) from None
+    store = samples_store(ctx)
+    data: _SampleData | _DenseData = (_SampleData if entry.consumes == "samples"
+                                      else _DenseData)(ctx, store, entry)
+    try:
+        model = data.make(params)
+        model.check_params()
+    except (TypeError, ValueError) as exc:
+        raise JobInputError(str(exc)) from None
+    ctx.progress(0.02, f"fitting {name} to {data.describe()}")
+    t0 = time.perf_counter()
+    try:
+        data.fit(model, _callback(ctx, model))
     except ValueError as exc:
-        raise JobInputError(f"microfacet: {exc}") from None
-    return _publish_irregular(ctx, "microfacet", model, store, held, held_image,
-                              time.perf_counter() - t0)
-
-
-def _publish_irregular(ctx: JobContext, name: str, model: Any, store: SampleStore,
-                       held: Samples, held_image: np.ndarray, seconds: float) -> dict[str, Any]:
-    """Report (training and held-out errors, per held-out image too) and package."""
-    history = [{k: v for k, v in h.items() if isinstance(v, int | float | bool)}
-               for h in getattr(model, "history_", [])]
-    last = history[-1] if history else {}
+        raise JobInputError(f"{name}: {exc}") from None
     report: dict[str, Any] = {
-        "model": name, "params": model.get_params(), "iterations": len(history),
-        "seconds": seconds, "nbytes": int(model.nbytes), "samples": store.n_samples,
-        "texels": store.n_texels,
-        "train": {"ser": last.get("ser"), "rms": last.get("rms")},
-        "heldout": {"ser": last.get("eval_ser"), "rms": last.get("eval_rms"),
-                    "samples": len(held), "images": store.holdout_images},
-        "history": history,
+        "model": name, "params": registry.stored_params(model),
+        "iterations": int(getattr(model, "n_iter_", 0)),
+        "seconds": time.perf_counter() - t0, "nbytes": int(model.nbytes),
+        **data.report(model),
     }
-    if len(held):
-        pred = model.predict(held.texel, held.wi, held.wo)
-        report["heldout"]["ser"] = ser(pred, held.value, held.weight[:, None])
-        report["heldout"]["rms"] = rms(pred, held.value, held.weight[:, None])
-        report["heldout"]["per_image"] = per_group_errors(pred, held.value, held_image,
-                                                          held.weight)
-        report["heldout"]["per_image"]["negative_fraction"] = float(
-            np.mean(model.predict_brdf(held.texel, held.wi, held.wo) < 0))
     report["warnings"] = quality_warnings(report, ctx.cfg.fit_warn_rel_rms)
-    ctx.progress(0.99, "relighting held-out images", force=True)
-    relit, relit_warnings = heldout_relit(ctx, model, store)
+    relit, relit_warnings = data.relit(model)
     if relit is not None:
         report["heldout"]["relit"] = relit
     report["warnings"] += relit_warnings
-    arrays, meta = split_model_arrays(model.to_arrays())
+    arrays, meta = data.package(model)
     return _publish(ctx, name, arrays, meta, report)
 
 
 # ============================================================================ held-out relit
-
-#: At most this many held-out images are relit per fit (the first by manifest index).
-MAX_RELIT_IMAGES = 8
-#: Rays per pixel side when relighting in the job (2 → 4 rays per pixel).
-RELIT_SUPERSAMPLE = 2
-#: Photos larger than this are relit at an integer reduction (block means) below it: on
-#: 2 shared cores a 1 MP image at 2×2 rays per pixel took 16 s (8 s of it ray casting).
-MAX_RELIT_PIXELS = 500_000
-
 
 def _ancestor_artifacts(ctx: JobContext, names: tuple[str, ...]) -> dict[str, Any] | None:
     """The artifacts of the nearest ancestor job (parents first, newest first among them)
@@ -249,13 +303,10 @@ def _ancestor_artifacts(ctx: JobContext, names: tuple[str, ...]) -> dict[str, An
 
 def heldout_relit(ctx: JobContext, model: Any, store: SampleStore
                   ) -> tuple[dict[str, Any] | None, list[str]]:
-    """The held-out images as a viewer would show the material: relit on the registered
-    mesh (:mod:`acquisition.relight`) from the registered cameras, against the photographs.
-
-    Per image the relative RMS and L1 over the pixels where the mesh is hit and the photo
-    or the prediction is non-zero, their median and p90, and an artefact
-    ``heldout/<view>_<light>.png`` (photo | prediction | error map). Never fails the fit:
-    what is missing becomes a warning."""
+    """The held-out images relit on the registered mesh
+    (:func:`acquisition.relight_report.relit_heldout`), the registration and the capture
+    found among the fit's ancestor jobs; pictures become ``heldout/*.png`` artifacts.
+    Never fails the fit: what is missing becomes a warning."""
     if not store.holdout_images:
         return None, []
     try:
@@ -270,11 +321,9 @@ def heldout_relit(ctx: JobContext, model: Any, store: SampleStore
 
 def _heldout_relit(ctx: JobContext, model: Any, store: SampleStore
                    ) -> tuple[dict[str, Any] | None, list[str]]:
-    from types import SimpleNamespace
-
-    from acquisition import relight as R
-    from acquisition.extract import ExtractOptions, _ImageSource, group_shots
+    from acquisition.extract import ExtractOptions
     from acquisition.registration import RegistrationOutputs, outputs
+    from acquisition.relight_report import relit_heldout
     from service.jobs.pipeline import _resolved, registered_capture
 
     arts = _ancestor_artifacts(ctx, (outputs.MESH, outputs.TEXELS, outputs.CAMERAS))
@@ -292,147 +341,21 @@ def _heldout_relit(ctx: JobContext, model: Any, store: SampleStore
     reg = RegistrationOutputs(mesh=ctx.blob_path(arts[outputs.MESH]),
                               cameras=ctx.blob_path(arts[outputs.CAMERAS]),
                               texels=ctx.tree_path(arts[outputs.TEXELS])).read()
-    mesh, texels = reg.mesh, reg.texels
-    if mesh.triangle_uvs is None:
-        return None, ["held-out images not relit: the registered mesh has no atlas (UVs)"]
-    if len(texels) != store.n_texels:
-        return None, [f"held-out images not relit: the registration's texel map has "
-                      f"{len(texels)} texels, the sample store {store.n_texels}"]
-    cams = {v: {"K": c.K, "cam_from_world": c.cam_from_world, "width": c.width,
-                "height": c.height, "distortion": c.distortion}
-            for v, c in reg.cameras.items() if c.registered and c.cam_from_world is not None}
-    surface = R.Surface(mesh.vertices, mesh.triangles, mesh.triangle_uvs, texels)
     _cap, capture, files = _resolved(ctx)
-    warnings: list[str] = []
-    per: list[dict[str, Any]] = []
-    t0 = time.perf_counter()
+
+    def put_image(name: str, png: bytes, meta: dict[str, Any]) -> None:
+        ctx.put_artifact(name, png, media_type="image/png", meta=meta)
+
     try:
-        capture = registered_capture(capture, reg)
-        shots = {s.id: s for s in group_shots(capture, opts.prefer)}
-        source = _ImageSource(capture, files.local, opts, warnings)
-        wanted = sorted(store.holdout_images)
-        missing = [i for i in wanted if i not in shots or shots[i].view not in cams]
-        if missing:
-            warnings.append(f"held-out images {missing} not relit: not in the registered "
-                            "capture")
-        todo = [shots[i] for i in wanted if i not in missing][:MAX_RELIT_IMAGES]
-        for n, shot in enumerate(todo):
-            ctx.check()
-            im = shot.images[0]
-            lpos = capture.light_position(im)
-            if lpos is None:
-                warnings.append(f"held-out image {shot.id} not relit: its light has no position")
-                continue
-            cam = cams[shot.view]
-            photo = source.read(shot).radiance.astype(np.float64)
-            w, h = int(cam["width"]), int(cam["height"])
-            if photo.shape[:2] != (h, w):
-                warnings.append(f"held-out image {shot.id} not relit: it is "
-                                f"{photo.shape[1]}×{photo.shape[0]}, its camera {w}×{h}")
-                continue
-            gain = source.vignetting(SimpleNamespace(width=w, height=h),  # type: ignore[arg-type]
-                                     capture.sensor_of(shot.view).id)
-            if gain is not None:
-                photo = np.nan_to_num(photo / gain, nan=0.0, posinf=0.0)
-            factor = max(1, math.ceil(math.sqrt(w * h / MAX_RELIT_PIXELS)))
-            cam, photo = R.reduce_camera(cam, factor), R.reduce_image(photo, factor)
-            intensity = np.asarray(capture.lights[shot.light].intensity, dtype=np.float64)
-            pred, hit = R.relight(surface, cam, np.asarray(lpos, dtype=np.float64), intensity,
-                                  model.predict, supersample=RELIT_SUPERSAMPLE)
-            mask = hit & ((np.abs(photo).sum(axis=2) > 0) | (np.abs(pred).sum(axis=2) > 0))
-            err = R.image_error(pred, photo, mask)
-            name = f"heldout/{shot.view}_{shot.light}.png"
-            png = R.encode_png(R.side_by_side(photo, pred, mask))
-            ctx.put_artifact(name, png, media_type="image/png",
-                             meta={"image": shot.id, "view": shot.view, "light": shot.light})
-            per.append({"image": shot.id, "view": shot.view, "light": shot.light,
-                        "file": im.file, "pixels": int(mask.sum()), "reduction": factor,
-                        **err, "artifact": name})
-            ctx.progress(0.99, f"relit held-out image {n + 1}/{len(todo)}")
+        return relit_heldout(model.predict, reg, registered_capture(capture, reg), files.local,
+                             store.holdout_images, store.n_texels, options=opts,
+                             put_image=put_image, check=ctx.check,
+                             progress=lambda msg: ctx.progress(0.99, msg))
     finally:
         files.cleanup()
-    if not per:
-        return None, warnings or ["held-out images not relit: none could be"]
-
-    def stat(key: str, q: float) -> float | None:
-        v = np.array([e[key] for e in per], dtype=np.float64)
-        v = v[np.isfinite(v)]
-        return float(np.percentile(v, q)) if v.size else None
-
-    relit = {"images": per, "rel_rms_median": stat("rel_rms", 50),
-             "rel_rms_p90": stat("rel_rms", 90), "rel_l1_median": stat("rel_l1", 50),
-             "rel_l1_p90": stat("rel_l1", 90), "supersample": RELIT_SUPERSAMPLE,
-             "max_images": MAX_RELIT_IMAGES, "seconds": time.perf_counter() - t0,
-             "method": "the material relit on the registered mesh from the registered "
-                       "cameras (bilinear texel taps, cast shadows, value·I/d²); errors over "
-                       "the pixels where the mesh is hit and the photo or prediction is "
-                       "non-zero"}
-    return relit, warnings
 
 
-def fit_tensor(ctx: JobContext, store: SampleStore, name: str, params: dict[str, Any]) -> dict[str, Any]:
-    from fitting.tensor import REGISTRY, make_model, model_spec
-
-    dense = store.dense()
-    if dense is None:
-        raise JobInputError(
-            f"model {name!r} needs a dense tensor, which only rigs with fixed cameras and lights "
-            "(dome, planar) give; fit 'ssf' to the irregular samples instead")
-    X, mask = dense.read()
-    hold = np.broadcast_to((dense.holdout_mask[:, :, None] & mask)[..., None], X.shape)
-    train = np.broadcast_to(mask[..., None], X.shape) & ~hold
-    spec: dict[str, Any] = {"model": name, **params}
-    if name in ("halfdiff", "ssf-complete") and "wo" not in params:
-        wo, wi = dense.directions()  # local directions of every (view|light, texel)
-        if name == "halfdiff":  # one frame for the whole sample
-            spec.update(wo=wo.mean(axis=1).tolist(), wi=wi.mean(axis=1).tolist())
-        else:  # each texel's own frame
-            spec.update(wo=wo, wi=wi)
-    cls = REGISTRY[name]
-    wrapped = not cls.handles_missing and not bool(train.all())
-    if wrapped:  # a compression model on a tensor with gaps: EM fills them
-        spec = {"model": "em", "inner": name, "inner_params": params}
-    try:
-        model = make_model(spec)
-    except ValueError as exc:
-        raise JobInputError(str(exc)) from None
-    t0 = time.perf_counter()
-
-    def callback(it: int, info: dict[str, Any]) -> bool:
-        ctx.progress(min(0.05 + 0.9 * it / max(int(getattr(model, "max_iter", 50)), 1), 0.99),
-                     f"iteration {it}")
-        return False
-
-    ctx.progress(0.02, f"fitting {name} to a {'×'.join(map(str, X.shape))} tensor")
-    try:
-        model.fit(X, mask=train, callback=callback)
-    except ValueError as exc:
-        raise JobInputError(f"{name}: {exc}") from None
-    seconds = time.perf_counter() - t0
-    Xh = model.decompress()
-    m3, h3 = train, hold
-    spec_out = {k: v for k, v in model_spec(model).items()
-                if not (k in ("wo", "wi") and name == "ssf-complete")}  # stored as arrays
-    report = {
-        "model": name, "spec": spec_out, "em_wrapped": wrapped, "seconds": seconds,
-        "nbytes": int(model.nbytes), "shape": list(X.shape),
-        "raw_bytes": int(X.size) * 4,
-        "observed_fraction": float(mask.mean()),
-        "train": {"ser": ser(Xh[m3], X[m3]), "rms": rms(Xh[m3], X[m3])},
-        "heldout": ({"ser": ser(Xh[h3], X[h3]), "rms": rms(Xh[h3], X[h3]),
-                     "entries": int(hold.sum())} if hold.any() else None),
-        "ratio": float(X.size * 4 / max(int(model.nbytes), 1)),
-    }
-    if hold.any():
-        image = np.broadcast_to(dense.image_ids[:, :, None, None], X.shape)
-        report["heldout"]["per_image"] = per_group_errors(Xh[h3][:, None], X[h3][:, None],
-                                                          image[h3])
-    report["warnings"] = quality_warnings(report, ctx.cfg.fit_warn_rel_rms)
-    arrays, meta = split_model_arrays(model.to_arrays())
-    meta["spec"] = spec_out
-    meta["views"], meta["lights"] = dense.view_ids, dense.light_ids
-    return _publish(ctx, name, arrays, meta, report)
-
+# ================================================================================ report
 
 def quality_warnings(report: dict[str, Any], limit: float) -> list[str]:
     """Warnings a user must see when a fit does not predict the images it did not see."""
@@ -468,19 +391,3 @@ def _publish(ctx: JobContext, model: str, arrays: dict[str, Any], meta: dict[str
         out["heldout"] = {**out["heldout"], "per_image": {
             k: v for k, v in out["heldout"]["per_image"].items() if k != "groups"}}
     return jsonable(out)
-
-
-@job_kind("fit")
-def fit(ctx: JobContext) -> dict[str, Any]:
-    name = ctx.params.get("model")
-    params = ctx.params.get("params", {})
-    if not isinstance(name, str) or name not in model_names():
-        raise JobInputError(f"unknown model {name!r}; known: {model_names()}")
-    if not isinstance(params, dict):
-        raise JobInputError("params must be an object")
-    store = samples_store(ctx)
-    if name == "ssf":
-        return fit_ssf(ctx, store, params)
-    if name == "microfacet":
-        return fit_microfacet(ctx, store, params)
-    return fit_tensor(ctx, store, name, params)

@@ -92,13 +92,7 @@ def samples(capture_id: str, services: ServicesDep, _: ReadToken) -> dict[str, A
                         422: {"description": "unknown model or parameters"}})
 async def create_fit(capture_id: str, body: FitRequest, services: ServicesDep,
                      _: UploadToken) -> dict[str, Any]:
-    from service.jobs.fits import check_spec
-
-    try:
-        check_spec(body.model, body.params)
-    except ValueError as exc:
-        raise ProblemError(422, "invalid fit request",
-                           [{"file": None, "field": "model", "reason": str(exc)}]) from None
+    body.check()
     extract = _latest(services, capture_id, "extract", states=("succeeded", "queued", "running"))
     if extract is None:
         raise ProblemError(409, "the capture has no extraction (queued, running or done) to fit: "

@@ -442,13 +442,34 @@ def test_commit_options_are_checked(embedded: Deployment, tiny: tuple[Path, dict
             r = c.post(url, json=body)
             assert refused(r, *named), (body, r.status_code, r.text)
         r = c.post(url, json={"fits": [{"model": "ssf", "params": {"rank": 3}}]})
-        assert r.status_code == 422 and problems(r)[0][1] == "fits[0]"
+        assert r.status_code == 422 and problems(r)[0][1] == "fits[0].params.rank"
         assert c.get(f"/v1/captures/{cap['id']}").json()["state"] == "uploading"
         assert c.get("/v1/jobs", params={"capture_id": cap["id"]}).json()["total"] == 0
         r = c.post(url, json={**VALIDATE_ONLY, "register": {"atlas_resolution": 512},
                               "extract": {"holdout_fraction": 0.2, "dense": False}})
         assert r.status_code == 202, r.text
         assert [embedded.job(j)["kind"] for j in r.json()["jobs"]] == ["validate"]
+
+
+def test_commit_runs_each_fit_models_own_validation(embedded: Deployment,
+                                                    tiny: tuple[Path, dict]) -> None:
+    """A fit whose model would refuse its parameters in the queue is refused at commit: the
+    problem names the parameter, an unknown one lists the valid ones; nothing is queued."""
+    root, manifest = tiny
+    with embedded.client() as c:
+        cap = create(c, manifest).json()
+        upload_all(c, cap, root)
+        url = f"/v1/captures/{cap['id']}/commit"
+        fit = {"model": "microfacet", "params": {"roughness_range": [0.9, 0.2]}}
+        r = c.post(url, json={"fits": [{"model": "ssf"}, fit]})
+        assert refused(r, "fits[1].params.roughness_range", "0 < lo < hi"), r.text
+        r = c.post(url, json={"fits": [{"model": "microfacet", "params": {"roughnes": 0.5}}]})
+        assert refused(r, "fits[0].params.roughnes", "valid parameters",
+                       "roughness_range", "max_iter"), r.text
+        r = c.post(url, json={"fits": [{"model": "nope"}]})
+        assert refused(r, "fits[0].model", "unknown model", "microfacet"), r.text
+        assert c.get(f"/v1/captures/{cap['id']}").json()["state"] == "uploading"
+        assert c.get("/v1/jobs", params={"capture_id": cap["id"]}).json()["total"] == 0
 
 
 def test_commit_schema_is_the_jobs_options(embedded: Deployment) -> None:

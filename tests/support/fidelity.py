@@ -448,12 +448,11 @@ FitFn = Callable[[Samples, int], Any]
 
 
 def default_fit(params: dict[str, Any] | None = None) -> FitFn:
-    """The ``fit`` job's SSF with its defaults (``service.jobs.fits.SSF_JOB_DEFAULTS``)."""
-    from fitting.ssf import SSF
-    from service.jobs.fits import SSF_JOB_DEFAULTS
+    """The ``fit`` job's SSF with its defaults (``fitting.registry.SSF_DEFAULTS``)."""
+    from fitting import registry
 
     def fit(train: Samples, n_texels: int) -> Any:
-        return SSF(**{**SSF_JOB_DEFAULTS, **(params or {})}).fit(train, n_texels=n_texels)
+        return registry.make_model("ssf", params or {}).fit(train, n_texels=n_texels)
 
     return fit
 
