@@ -12,7 +12,17 @@ from fastapi.responses import HTMLResponse
 
 from service import __version__, errors
 from service.events import JobEvents
-from service.routes import captures, health, jobs, materials, models, pipeline, rigs, tokens, uploads
+from service.routes import (
+    captures,
+    health,
+    jobs,
+    materials,
+    models,
+    pipeline,
+    rigs,
+    tokens,
+    uploads,
+)
 from service.services import Services, render_job
 from service.settings import Settings, load_settings
 from storage import tokens as tokrepo
