@@ -17,6 +17,7 @@ from service.routes import (
     health,
     jobs,
     materials,
+    models,
     pipeline,
     rigs,
     tokens,
@@ -71,13 +72,14 @@ def create_app(settings: Settings | None = None, *, executor: bool = True) -> Fa
             {"name": "rigs", "description": "Versioned rig calibrations."},
             {"name": "tokens", "description": "API tokens and their scopes."},
             {"name": "pipeline", "description": "Registration, samples and fits of a capture."},
+            {"name": "models", "description": "The fit models and their parameters."},
             {"name": "materials", "description": "Fitted materials, their packages and share links."},
         ],
     )
     routers = [health.router, jobs.router, captures.router, uploads.router, captures.schemas_router,
                rigs.router,
                rigs.schema_router, tokens.router, materials.router, materials.shared,
-               pipeline.router, pipeline.artifacts, viewer.router, viewer.shared]
+               pipeline.router, pipeline.artifacts, viewer.router, viewer.shared, models.router]
     for r in routers:
         app.include_router(r)
     app.state.routers = routers

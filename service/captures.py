@@ -272,15 +272,9 @@ def commit(services: Services, capture_id: str, options: CommitOptions | None = 
     ``uploading`` with none of the chain's jobs (commit it again) or ``committed`` with all
     of them. ``options`` were checked when they were parsed (stages, every register and
     extract option); the fits' models and params are checked here."""
-    from service.jobs.fits import check_spec
-
     opts = options if options is not None else CommitOptions.model_validate({})
     for i, f in enumerate(opts.fit_requests()):
-        try:
-            check_spec(f.model, f.params)
-        except ValueError as exc:
-            raise ProblemError(422, "invalid fit request", [
-                {"file": None, "field": f"fits[{i}]", "reason": str(exc)}]) from None
+        f.check(f"fits[{i}]")
     with services.db.session() as s:
         cap = caprepo.get_capture(s, capture_id)
         if cap.state != "uploading":
@@ -335,9 +329,10 @@ def fit_rig_problem(model: str, rig_kind: str) -> str | None:
 
     A dense-tensor model fits the (view × light × texel) tensor, which extraction writes
     only where the rig's views and lights are fixed (``RigProfile.fixed_directions``)."""
-    from fitting.tensor import REGISTRY  # numpy/scipy models: loaded when a fit is asked for
+    from fitting.registry import MODELS  # numpy/scipy models: loaded when a fit is asked for
 
-    if model not in REGISTRY or profile(rig_kind).fixed_directions:
+    known = MODELS.get(model)
+    if known is None or known.consumes != "dense" or profile(rig_kind).fixed_directions:
         return None
     fixed = names(kinds_where(lambda p: p.fixed_directions))
     return (f"model {model!r} needs a dense tensor, which only rigs with fixed cameras and "

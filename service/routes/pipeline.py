@@ -94,13 +94,7 @@ def samples(capture_id: str, services: ServicesDep, _: ReadToken) -> dict[str, A
                               "model on a rig without fixed directions"}})
 async def create_fit(capture_id: str, body: FitRequest, services: ServicesDep,
                      _: UploadToken) -> dict[str, Any]:
-    from service.jobs.fits import check_spec
-
-    try:
-        check_spec(body.model, body.params)
-    except ValueError as exc:
-        raise ProblemError(422, "invalid fit request",
-                           [{"file": None, "field": "model", "reason": str(exc)}]) from None
+    body.check()
     await asyncio.to_thread(captures.check_fit_rig, services, capture_id, body.model)
     extract = _latest(services, capture_id, "extract", states=("succeeded", "queued", "running"))
     if extract is None:
