@@ -21,6 +21,7 @@ from distributed import Future
 
 from service.executor import DaskExecutor
 from service.jobs.context import WorkerConfig
+from service.jobs.errors import is_worker_lost
 from service.jobs.worker import execute_job
 from service.settings import Settings
 from storage import jobs as jobrepo
@@ -155,7 +156,12 @@ class JobRunner:
                 exc = fut.exception(timeout=1)
             except Exception as e:
                 exc = e
-            reason = f"worker died: {type(exc).__name__}" if exc else "task lost"
+            if exc is None:
+                reason = "task lost"
+            elif is_worker_lost(exc):
+                reason = f"worker died: {type(exc).__name__}"
+            else:  # execute_job itself broke (its database, its import): the attempt is lost
+                reason = f"attempt broke: {type(exc).__name__}: {exc}"[:500]
             jobrepo.requeue_lost(self.db, job_id=job_id, attempt=inf.expected_attempts + 1,
                                  backoff_s=self.settings.job_retry_backoff_s, reason=reason)
 

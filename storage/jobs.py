@@ -17,7 +17,7 @@ requested never goes back to ``queued``: whatever ends its attempt ends it.
 from __future__ import annotations
 
 import datetime as dt
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -270,31 +270,49 @@ def finish_failed(
 ) -> str | None:
     """Record a failure of an attempt. Retryable failures requeue while attempts remain.
 
-    A job whose cancellation was requested ends ``cancelled`` (keeping the error).
-    Returns the new state, or None if the attempt no longer held the lease.
+    A job whose cancellation was requested ends ``cancelled`` (keeping the error), also
+    when the cancel lands between this function's read and its write: the write is
+    compare-and-set on the flag it read (:func:`_end_attempt`). Returns the new state, or
+    None if the attempt no longer held the lease.
     """
     now = utcnow()
-    with db.session() as s:
-        job = s.get(Job, job_id)
-        if job is None or job.state != "running" or job.attempts != attempt:
-            return None
+
+    def values(job: Job) -> dict[str, Any]:
         again = retryable and attempt < job.max_attempts
-        values: dict[str, Any] = {"error": error[:20000], "error_kind": error_kind, "heartbeat_at": None}
+        out: dict[str, Any] = {"error": error[:20000], "error_kind": error_kind,
+                               "heartbeat_at": None}
         if job.cancel_requested:  # asked to stop: never requeued, whatever ended the attempt
-            values.update(state="cancelled", message="cancelled", finished_at=now)
+            out.update(state="cancelled", message="cancelled", finished_at=now)
         elif again:
-            values.update(
-                state="queued",
-                message=f"attempt {attempt} failed; retrying",
-                not_before=now + dt.timedelta(seconds=backoff_s * attempt),
-                worker=None,
-            )
+            out.update(state="queued", message=f"attempt {attempt} failed; retrying",
+                       not_before=now + dt.timedelta(seconds=backoff_s * attempt), worker=None)
         else:
-            values.update(state="failed", message="failed", finished_at=now)
-        res = s.execute(update(Job).where(_held(job_id, attempt)).values(**values, **_bump()))
-        if res.rowcount != 1:  # type: ignore[attr-defined]
-            return None
-        return str(values["state"])
+            out.update(state="failed", message="failed", finished_at=now)
+        return out
+
+    return _end_attempt(db, job_id, attempt, values)
+
+
+def _end_attempt(db: Database, job_id: str, attempt: int,
+                 values: Callable[[Job], dict[str, Any]]) -> str | None:
+    """End running attempt ``attempt`` with ``values(job)``; returns the new state, or None
+    when the attempt no longer holds the lease.
+
+    The write is compare-and-set on the lease *and* on the ``cancel_requested`` flag the
+    values were computed from: a cancel asked meanwhile (the only change a held row can see)
+    makes it read the row again and end the job ``cancelled`` instead of requeuing it."""
+    while True:
+        with db.session() as s:
+            job = s.get(Job, job_id)
+            if job is None or job.state != "running" or job.attempts != attempt:
+                return None
+            cancel = bool(job.cancel_requested)
+            vals = values(job)
+            res = s.execute(update(Job)
+                            .where(_held(job_id, attempt), Job.cancel_requested.is_(cancel))
+                            .values(**vals, **_bump()))
+            if res.rowcount == 1:  # type: ignore[attr-defined]
+                return str(vals["state"])
 
 
 def finish_cancelled(db: Database, job_id: str, attempt: int) -> bool:
@@ -453,31 +471,25 @@ def requeue_lost(
         cond.append(or_(*alts))
     elif job_id is None:
         return []
-    moved = []
     with db.session() as s:
-        rows = s.execute(select(Job.id, Job.attempts, Job.max_attempts, Job.worker,
-                                Job.cancel_requested).where(*cond)).all()
-        for jid, att, max_att, worker, cancel in rows:
-            again = att < max_att
-            values: dict[str, Any] = {
-                "error": f"attempt {att}: {reason} ({worker})",
-                "error_kind": "lost",
-                "heartbeat_at": None,
-                "worker": None,
-            }
-            if cancel:
-                values.update(state="cancelled", message=f"cancelled ({reason})", finished_at=now)
-            elif again:
-                values.update(state="queued", message=f"{reason}; requeued",
-                              not_before=now + dt.timedelta(seconds=backoff_s * att))
+        rows = s.execute(select(Job.id, Job.attempts).where(*cond)).all()
+    moved = []
+    for jid, att in rows:
+        def values(job: Job, att: int = att) -> dict[str, Any]:
+            out: dict[str, Any] = {"error": f"attempt {att}: {reason} ({job.worker})",
+                                   "error_kind": "lost", "heartbeat_at": None, "worker": None}
+            if job.cancel_requested:
+                out.update(state="cancelled", message=f"cancelled ({reason})", finished_at=now)
+            elif att < job.max_attempts:
+                out.update(state="queued", message=f"{reason}; requeued",
+                           not_before=now + dt.timedelta(seconds=backoff_s * att))
             else:
-                values.update(state="failed", message=f"{reason}; out of attempts", finished_at=now)
-            res = s.execute(
-                update(Job).where(Job.id == jid, Job.attempts == att, Job.state == "running")
-                .values(**values, **_bump())
-            )
-            if res.rowcount == 1:  # type: ignore[attr-defined]
-                moved.append(jid)
+                out.update(state="failed", message=f"{reason}; out of attempts",
+                           finished_at=now)
+            return out
+
+        if _end_attempt(db, jid, att, values) is not None:
+            moved.append(jid)
     return moved
 
 

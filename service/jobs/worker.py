@@ -5,10 +5,13 @@ from __future__ import annotations
 import os
 import socket
 import traceback
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from storage import jobs as jobrepo
 from storage.db import Database
+
+if TYPE_CHECKING:
+    from service.jobs.context import JobContext
 
 
 def worker_identity() -> str:
@@ -49,14 +52,7 @@ def error_summary(exc: BaseException, limit: int = 8) -> str:
 
 def execute_job(job_id: str, expected_attempts: int, cfg_dict: dict[str, Any]) -> dict[str, Any]:
     """Run one attempt of a job. Safe to run twice: only one attempt can claim the row."""
-    from service.jobs import (
-        JobCancelled,
-        JobContext,
-        JobInputError,
-        RetryableError,
-        get_kind,
-        load_kinds,
-    )
+    from service.jobs import JobContext, get_kind, load_kinds
     from service.jobs.context import WorkerConfig, worker_threads
 
     cfg = WorkerConfig.from_dict(cfg_dict)
@@ -80,29 +76,34 @@ def execute_job(job_id: str, expected_attempts: int, cfg_dict: dict[str, Any]) -
     try:
         result = fn(ctx)
         ctx.check()
-    except JobCancelled as exc:
-        ctx.stop()
-        if ctx.lease_lost:
-            return {"status": "lease-lost"}
-        jobrepo.finish_cancelled(db, job_id, attempt)
-        return {"status": "cancelled", "reason": str(exc)}
-    except JobInputError as exc:
-        ctx.stop()
-        jobrepo.finish_failed(db, job_id, attempt, f"bad input: {exc}", error_kind="input",
-                              retryable=False, backoff_s=0)
-        return {"status": "failed"}
-    except (RetryableError, ConnectionError, TimeoutError) as exc:
-        ctx.stop()
-        state = jobrepo.finish_failed(db, job_id, attempt, error_summary(exc), error_kind="retryable",
-                                      retryable=True, backoff_s=cfg.retry_backoff_s)
-        return {"status": state or "lease-lost"}
     except Exception as exc:
         ctx.stop()
-        jobrepo.finish_failed(db, job_id, attempt, error_summary(exc), error_kind="error",
-                              retryable=False, backoff_s=0)
-        return {"status": "failed"}
+        return _record_failure(db, ctx, exc, cfg.retry_backoff_s)
     ctx.stop()
     if not isinstance(result, dict):
         result = {"value": result}
     ok = jobrepo.finish_succeeded(db, job_id, attempt, result, ctx.artifacts)
     return {"status": "succeeded" if ok else "lease-lost"}
+
+
+def _record_failure(db: Database, ctx: JobContext, exc: Exception, backoff_s: float) -> dict[str, Any]:
+    """End attempt ``ctx.attempt`` as :func:`~service.jobs.errors.classify` says: cancelled,
+    failed at once (bad input, a bug) or requeued (transient, a lost worker anywhere)."""
+    from service.jobs.errors import classify
+
+    job_id, attempt = ctx.job_id, ctx.attempt
+    kind = classify(exc)
+    if kind == "cancelled":
+        if ctx.lease_lost:
+            return {"status": "lease-lost"}
+        jobrepo.finish_cancelled(db, job_id, attempt)
+        return {"status": "cancelled", "reason": str(exc)}
+    if kind == "input":
+        jobrepo.finish_failed(db, job_id, attempt, f"bad input: {exc}", error_kind="input",
+                              retryable=False, backoff_s=0)
+        return {"status": "failed"}
+    retryable = kind == "retryable"
+    state = jobrepo.finish_failed(db, job_id, attempt, error_summary(exc), error_kind=kind,
+                                  retryable=retryable,
+                                  backoff_s=backoff_s if retryable else 0)
+    return {"status": state or "lease-lost"}

@@ -261,6 +261,16 @@ def test_cancelled_job_whose_worker_dies_stays_cancelled(dep: Deployment, tmp_pa
     assert (again["state"], again["attempts"]) == ("cancelled", 1) and len(_runs(log)) == 1
 
 
+def test_worker_killed_inside_an_inner_task_is_retried(dep: Deployment) -> None:
+    # The job's own worker lives; the inner task's worker dies (KilledWorker out of the
+    # job's future): infrastructure, so the job runs again instead of failing as a bug.
+    job = dep.submit("test.inner_worker_dies", max_attempts=3)
+    final = dep.wait_state(job["id"], {"succeeded", "failed"}, timeout=90)
+    assert final["state"] == "succeeded" and final["attempts"] == 2, final
+    assert final["result"]["inner"] == 3
+    _two_workers_again(dep)
+
+
 def test_finished_job_is_published_while_another_job_runs(dep: Deployment) -> None:
     # A job that ran inner Dask tasks (the SSF fit) gave up its worker slot; two long jobs
     # take both slots. It must be published when it ends, not when a slot frees up.

@@ -158,3 +158,29 @@ def threads_job(ctx: JobContext) -> dict[str, Any]:
 
     pools = {f"{p['user_api']}:{p['internal_api']}": p["num_threads"] for p in threadpool_info()}
     return {"pools": pools, "worker_threads": get_worker().state.nthreads, "ctx_threads": ctx.threads}
+
+
+def _kill_own_worker() -> None:
+    import signal
+
+    os.kill(os.getpid(), signal.SIGKILL)
+
+
+@job_kind("test.inner_worker_dies")
+def inner_worker_dies_job(ctx: JobContext) -> dict[str, Any]:
+    """On attempt 1, an inner Dask task (as the SSF fit submits) kills the *other* worker's
+    process, so the job itself lives on and sees the inner future fail; later attempts
+    run the inner task normally."""
+    from distributed import get_worker
+
+    me = get_worker().address
+    with ctx.dask_client() as client:
+        assert client is not None
+        others = sorted(w for w in client.scheduler_info(n_workers=-1)["workers"] if w != me)
+        if ctx.attempt == 1:
+            fut = client.submit(_kill_own_worker, workers=others, allow_other_workers=False,
+                                pure=False)
+        else:
+            fut = client.submit(_inner, ctx.attempt, pure=False)
+        inner = fut.result()
+    return {"attempt": ctx.attempt, "inner": inner, "killed": others[:1]}

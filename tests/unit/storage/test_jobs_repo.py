@@ -168,6 +168,39 @@ def test_cancelled_job_is_never_requeued(db: Database) -> None:
         assert jobrepo.runnable(db) == []
 
 
+@pytest.mark.parametrize("how", ["worker died", "retryable error"])
+def test_cancel_asked_while_the_attempt_is_being_ended_is_kept(db: Database, how: str) -> None:
+    # The cancel lands between the read of the row and the write that requeues it (a
+    # worker dying while the user presses cancel): the job still ends cancelled.
+    from sqlalchemy import event
+
+    job = make(db, max_attempts=3)
+    att = jobrepo.claim(db, job.id, 0, "w")
+    assert att == 1
+    engine = db.engine
+    fired: list[bool] = []
+
+    def cancel_first(conn, cursor, statement, params, context, executemany):  # type: ignore[no-untyped-def]
+        if statement.lstrip().upper().startswith("UPDATE JOBS") and not fired:
+            fired.append(True)
+            jobrepo.request_cancel(db, job.id)  # another connection, committed at once
+
+    event.listen(engine, "before_cursor_execute", cancel_first)
+    try:
+        if how == "worker died":
+            jobrepo.requeue_lost(db, job_id=job.id, attempt=att, reason="worker died")
+        else:
+            jobrepo.finish_failed(db, job.id, att, "x", error_kind="retryable", retryable=True,
+                                  backoff_s=0)
+    finally:
+        event.remove(engine, "before_cursor_execute", cancel_first)
+    assert fired
+    with db.session() as s:
+        j = jobrepo.get_job(s, job.id)
+        assert (j.state, j.attempts, j.cancel_requested) == ("cancelled", 1, True), j.message
+    assert jobrepo.runnable(db) == []
+
+
 def test_list_filters_and_pagination(db: Database) -> None:
     for i in range(7):
         make(db, "even" if i % 2 == 0 else "odd")
