@@ -88,7 +88,7 @@ def _mapper(ctx: JobContext, loader: StoreChunks, n_chunks: int) -> tuple[Any, A
         if client is not None:
             from service.jobs.dask_map import DaskChunkMapper
 
-            return DaskChunkMapper(client, loader), cm
+            return DaskChunkMapper(client, loader, ctx.attempt_dir("dask")), cm  # kernels' state
         cm.__exit__(None, None, None)
 
     def local(fn: Any, chunks: Any) -> list[Any]:
