@@ -68,8 +68,10 @@ import open3d as o3d
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
+from acquisition import extract_resume as resume
 from acquisition import hdr as hdrmod
 from acquisition.extract_options import ExtractOptions, Prefer
+from acquisition.extract_resume import BatchCheckpoint
 from acquisition.imageio import (
     EXR_SUFFIXES,
     ImageReadError,
@@ -941,11 +943,14 @@ class _ImageSource:
 def extract(capture: ResolvedCapture, texels: TexelMap, mesh_vertices: NDArray[np.floating],
             mesh_triangles: NDArray[np.integer], files: Callable[[str], Path], out: Path,
             options: ExtractOptions | None = None,
-            progress: Callable[[float, str], None] | None = None) -> ExtractReport:
+            progress: Callable[[float, str], None] | None = None,
+            checkpoint: BatchCheckpoint | None = None) -> ExtractReport:
     """Extract the samples of ``capture`` on ``texels`` into a sample store at ``out``.
 
     ``capture`` must carry the registered poses (see :func:`with_cameras`); ``files`` maps
-    a capture-relative path to a local file. Returns the report (statistics, warnings)."""
+    a capture-relative path to a local file. Returns the report (statistics, warnings).
+    With ``checkpoint``, every batch of shots is saved when extracted and the batches it
+    already holds are not extracted again (:mod:`acquisition.extract_resume`)."""
     opt = options or ExtractOptions()
     prog = progress or (lambda _f, _m: None)
     t_start = time.perf_counter()
@@ -977,6 +982,17 @@ def extract(capture: ResolvedCapture, texels: TexelMap, mesh_vertices: NDArray[n
     writer = SampleStoreWriter(out, geo.n, holdout_images=holdout, chunk_texels=opt.chunk_texels,
                                chunk_samples=opt.chunk_samples)
     t_pix = t_read = t_decode = 0.0
+    # batches a previous attempt saved go to the store as they were; the rest is extracted
+    key = resume.fingerprint(shots, geo.n, opt.to_dict(), holdout)
+    done = checkpoint.load(key) if checkpoint is not None else []
+    w0, first = len(warnings), len(done) * opt.batch_images
+    for b in done:
+        writer.append(**b.columns)
+    if done:
+        methods, source._debevec = resume.restore(done, report, warnings)
+        source.methods |= methods
+        prog(0.9 * min(1.0, first / max(1, len(shots))),
+             f"resumed after {min(first, len(shots))}/{len(shots)} images")
     # images are read (decoded, merged to HDR) one shot ahead on a worker thread, in
     # shot order, while the previous shot is extracted: at most two images in memory
     reader = ThreadPoolExecutor(max_workers=1, thread_name_prefix="extract-read")
@@ -989,11 +1005,12 @@ def extract(capture: ResolvedCapture, texels: TexelMap, mesh_vertices: NDArray[n
             return exc, time.perf_counter() - t0
 
     ahead: Future[tuple[hdrmod.HdrImage | Exception, float]] | None = \
-        reader.submit(read, shots[0]) if shots else None
-    si = 0
+        reader.submit(read, shots[first]) if first < len(shots) else None
+    si = first
     try:
-        for b0 in range(0, len(shots), opt.batch_images):
+        for b0 in range(first, len(shots), opt.batch_images):
             batch = shots[b0:b0 + opt.batch_images]
+            p0 = len(report.per_image)
             cols: dict[str, list[NDArray[Any]]] = {k: [] for k in
                                                    ("texel", "image", "wi", "wo", "value", "weight")}
             for shot in batch:
@@ -1016,8 +1033,14 @@ def extract(capture: ResolvedCapture, texels: TexelMap, mesh_vertices: NDArray[n
                 t_pix += time.perf_counter() - t1 - (geo.t_view + geo.t_light - g0)
                 for k in cols:
                     cols[k].append(res[k])
-            writer.append(**{k: np.concatenate(v) for k, v in cols.items()})
-            del cols
+            batch_cols = {k: np.concatenate(v) for k, v in cols.items()}
+            writer.append(**batch_cols)
+            if checkpoint is not None:
+                checkpoint.save(key, resume.ExtractedBatch(
+                    b0 // opt.batch_images, batch_cols,
+                    resume.snapshot(report, warnings, w0, p0, source.methods,
+                                    source._debevec)))
+            del cols, batch_cols
             prog(0.9 * min(1.0, (b0 + len(batch)) / max(1, len(shots))),
                  f"extracted {b0 + len(batch)}/{len(shots)} images")
         t_merge = time.perf_counter()

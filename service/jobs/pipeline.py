@@ -8,15 +8,19 @@ rig operator can act on; progress and cancellation go through the job context.
 
 from __future__ import annotations
 
+import io
 import json
 from dataclasses import replace
 from typing import TYPE_CHECKING, Any
+
+import numpy as np
 
 from acquisition.manifest import ManifestError, ResolvedCapture, resolve
 from service.jobs import JobContext, JobInputError, job_kind
 from service.jobs.files import capture_files, load_capture
 
 if TYPE_CHECKING:
+    from acquisition.extract_resume import ExtractedBatch
     from acquisition.registration import Registered
 
 # acquisition.registration (pycolmap, Open3D) and acquisition.extract (cv2) are imported
@@ -114,12 +118,15 @@ def extract_job(ctx: JobContext) -> dict[str, Any]:
         raise JobInputError(str(exc)) from None
     _cap, capture, files = _resolved(ctx)
     out = ctx.attempt_dir("extract") / SAMPLES
+    batches = JobBatches(ctx)
     try:
         report = extract(registered_capture(capture, reg), reg.texels, reg.mesh.vertices,
-                         reg.mesh.triangles, files.local, out, opts, _progress(ctx, 0.0, 0.97))
+                         reg.mesh.triangles, files.local, out, opts, _progress(ctx, 0.0, 0.97),
+                         checkpoint=batches)
     finally:
         files.cleanup()
     ctx.check()
+    batches.discard()  # the store is whole: its batches would only double its disk use
     summary = report.to_dict()
     ctx.put_tree(SAMPLES, out, meta={"texels": len(reg.texels)})
     ctx.put_artifact(REPORT, json.dumps(summary, indent=1).encode(),
@@ -127,3 +134,51 @@ def extract_job(ctx: JobContext) -> dict[str, Any]:
     keep = ("n_samples", "n_weighted", "n_texels", "n_images", "n_candidates", "masked",
             "holdout_images", "warnings")
     return {k: summary[k] for k in keep} | {"dense": summary["dense"] is not None}
+
+
+class JobBatches:
+    """The extract job's :class:`~acquisition.extract_resume.BatchCheckpoint`: each batch
+    is a blob (its columns and state in one ``.npz``), and the job's checkpoint lists the
+    blobs saved so far with the fingerprint they belong to, so the next attempt of the job
+    appends them instead of extracting those shots again."""
+
+    STAGE = "extract"
+
+    def __init__(self, ctx: JobContext) -> None:
+        self.ctx = ctx
+        self.blobs: list[str] = []
+
+    def load(self, fingerprint: str) -> list[ExtractedBatch]:
+        from acquisition.extract_resume import COLUMNS, ExtractedBatch
+
+        saved = self.ctx.load_checkpoint()
+        if (saved is None or str(saved.get("stage", "")) != self.STAGE
+                or str(saved.get("fingerprint", "")) != fingerprint):
+            return []
+        out = []
+        for i, sha in enumerate(str(x) for x in saved["batches"]):
+            if not self.ctx.blobs.exists(sha):  # a batch lost: extract from there on
+                break
+            with self.ctx.blobs.open(sha) as f, np.load(f, allow_pickle=False) as z:
+                cols = {k: z[k] for k in COLUMNS}
+                state = json.loads(z["state"].tobytes().decode())
+            out.append(ExtractedBatch(i, cols, state))
+            self.blobs.append(sha)
+        return out
+
+    def save(self, fingerprint: str, batch: ExtractedBatch) -> None:
+        from acquisition.jsonable import jsonable
+
+        buf = io.BytesIO()
+        state = np.frombuffer(json.dumps(jsonable(batch.state)).encode(), dtype=np.uint8)
+        np.savez(buf, state=state, **batch.columns)
+        self.blobs = [*self.blobs[:batch.index], self.ctx.blobs.put_bytes(buf.getvalue()).sha256]
+        self.ctx.save_checkpoint({"stage": np.array(self.STAGE),
+                                  "fingerprint": np.array(fingerprint),
+                                  "batches": np.array(self.blobs)})
+
+    def discard(self) -> None:
+        """Delete the batch blobs (a later attempt finding them gone extracts again)."""
+        for sha in self.blobs:
+            self.ctx.blobs.delete(sha)
+        self.blobs = []
