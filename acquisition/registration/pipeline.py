@@ -21,6 +21,7 @@ from numpy.typing import NDArray
 from acquisition.jsonable import jsonable
 from acquisition.manifest import ResolvedCapture, ResolvedSensor
 from acquisition.registration import geometry as geo
+from acquisition.registration import resume
 from acquisition.registration.atlas import atlas_coverage, texel_map, uv_atlas
 from acquisition.registration.errors import RegistrationError
 from acquisition.registration.images import FileMap, ViewImage, load_view_images
@@ -28,6 +29,7 @@ from acquisition.registration.model import SparseModel
 from acquisition.registration.mvs import MvsOptions, hull_mvs_mesh
 from acquisition.registration.options import RegistrationOptions
 from acquisition.registration.outputs import CameraResult, RegistrationOutputs
+from acquisition.registration.resume import RegistrationCheckpoint
 from acquisition.registration.sfm import load_colmap_model, run_sfm, triangulate_known
 from acquisition.registration.similarity import known_centres, to_rig_frame
 from acquisition.registration.texel_size import refit_side, texel_budget
@@ -61,23 +63,25 @@ def _noop(_f: float, _s: str) -> None:
 
 def register(capture: ResolvedCapture, files: FileMap,
              options: RegistrationOptions | None = None,
-             progress: Progress | None = None, *, workdir: str | Path | None = None
-             ) -> Registration:
+             progress: Progress | None = None, *, workdir: str | Path | None = None,
+             checkpoint: RegistrationCheckpoint | None = None) -> Registration:
     """Register ``capture``: cameras, mesh, UV atlas and texel map in the rig frame.
 
     ``files`` maps a capture-relative path to a readable local file (suffix preserved);
     ``progress(fraction, stage)`` is called from 0 to 1. Expected failures raise
     :class:`RegistrationError`; ``workdir`` keeps pycolmap's database and models (default: a
-    temporary folder removed afterwards).
+    temporary folder removed afterwards). With ``checkpoint``, the poses are saved once
+    known and, when it holds them already, not computed again
+    (:mod:`acquisition.registration.resume`).
     """
     opts = options or RegistrationOptions()
     opts.check()
     prog = progress or _noop
     if workdir is not None:
         Path(workdir).mkdir(parents=True, exist_ok=True)
-        return _register(capture, files, opts, prog, Path(workdir))
+        return _register(capture, files, opts, prog, Path(workdir), checkpoint)
     with tempfile.TemporaryDirectory(prefix="matacq-register-") as tmp:
-        return _register(capture, files, opts, prog, Path(tmp))
+        return _register(capture, files, opts, prog, Path(tmp), checkpoint)
 
 
 def _pose_strategy(capture: ResolvedCapture) -> str:
@@ -90,7 +94,8 @@ def _pose_strategy(capture: ResolvedCapture) -> str:
 
 
 def _register(capture: ResolvedCapture, files: FileMap, opts: RegistrationOptions,
-              progress: Progress, work: Path) -> Registration:
+              progress: Progress, work: Path,
+              checkpoint: RegistrationCheckpoint | None = None) -> Registration:
     timer = Timer()
     warnings: list[str] = []
     views = sorted(capture.views)
@@ -109,15 +114,21 @@ def _register(capture: ResolvedCapture, files: FileMap, opts: RegistrationOption
     if empty:
         warnings.append(f"no object found against the background in views {empty[:8]}")
 
-    # ---- poses
-    if strategy == "known":
+    # ---- poses (checkpointed: a retried job does not run structure from motion again)
+    key = resume.fingerprint(capture, opts)
+    saved = checkpoint.load(key) if checkpoint is not None else None
+    alignment: dict[str, Any]
+    if saved is not None:
+        progress(0.6, "poses from the checkpoint")
+        model, alignment = resume.poses_from_arrays(saved)
+    elif strategy == "known":
         if opts.triangulate_known or opts.refine_intrinsics:
             model = triangulate_known(capture, images, work, opts, timer, progress)
         else:
             model = SparseModel("rig", "known_poses",
                                 {v: np.asarray(capture.views[v].cam_from_world) for v in views},
                                 {}, np.zeros((0, 3)), np.zeros(0), np.zeros(0, dtype=np.int64))
-        alignment: dict[str, Any] = {"method": "known_poses", "scale": 1.0}
+        alignment = {"method": "known_poses", "scale": 1.0}
     else:
         if strategy == "colmap_model":
             with timer.stage("mapping"), timer.lib():
@@ -127,6 +138,8 @@ def _register(capture: ResolvedCapture, files: FileMap, opts: RegistrationOption
         progress(0.6, "similarity transform to the rig frame")
         with timer.stage("similarity"):
             model, alignment = to_rig_frame(model, capture, images)
+    if saved is None and checkpoint is not None:
+        checkpoint.save(key, resume.poses_to_arrays(model, alignment))
     warnings += model.warnings
 
     # ---- cameras

@@ -65,7 +65,7 @@ def register_job(ctx: JobContext) -> dict[str, Any]:
     try:
         opts = RegistrationOptions.from_params({"threads": ctx.cfg.colmap_threads, **ctx.params})
         reg = register(capture, files.local, opts, _progress(ctx, 0.0, 0.95),
-                       workdir=ctx.attempt_dir("colmap"))
+                       workdir=ctx.attempt_dir("colmap"), checkpoint=JobCheckpoint(ctx, "register"))
     except RegistrationError as exc:
         raise JobInputError(str(exc)) from None
     finally:
@@ -136,27 +136,43 @@ def extract_job(ctx: JobContext) -> dict[str, Any]:
     return {k: summary[k] for k in keep} | {"dense": summary["dense"] is not None}
 
 
+class JobCheckpoint:
+    """A stage's checkpoint kept as the job's own (``ctx.save_checkpoint``), tagged with the
+    stage and the fingerprint it is valid for; the registration's
+    :class:`~acquisition.registration.resume.RegistrationCheckpoint`."""
+
+    def __init__(self, ctx: JobContext, stage: str) -> None:
+        self.ctx, self.stage = ctx, stage
+
+    def load(self, fingerprint: str) -> dict[str, np.ndarray] | None:
+        saved = self.ctx.load_checkpoint()
+        if (saved is None or str(saved.get("stage", "")) != self.stage
+                or str(saved.get("fingerprint", "")) != fingerprint):
+            return None
+        return {k: v for k, v in saved.items() if k not in ("stage", "fingerprint")}
+
+    def save(self, fingerprint: str, arrays: dict[str, np.ndarray]) -> None:
+        self.ctx.save_checkpoint({**arrays, "stage": np.array(self.stage),
+                                  "fingerprint": np.array(fingerprint)})
+
+
 class JobBatches:
     """The extract job's :class:`~acquisition.extract_resume.BatchCheckpoint`: each batch
-    is a blob (its columns and state in one ``.npz``), and the job's checkpoint lists the
-    blobs saved so far with the fingerprint they belong to, so the next attempt of the job
+    is a blob (its columns and state in one ``.npz``), and the job's checkpoint
+    (:class:`JobCheckpoint`) lists the blobs saved so far, so the next attempt of the job
     appends them instead of extracting those shots again."""
-
-    STAGE = "extract"
 
     def __init__(self, ctx: JobContext) -> None:
         self.ctx = ctx
+        self.index = JobCheckpoint(ctx, "extract")
         self.blobs: list[str] = []
 
     def load(self, fingerprint: str) -> list[ExtractedBatch]:
         from acquisition.extract_resume import COLUMNS, ExtractedBatch
 
-        saved = self.ctx.load_checkpoint()
-        if (saved is None or str(saved.get("stage", "")) != self.STAGE
-                or str(saved.get("fingerprint", "")) != fingerprint):
-            return []
-        out = []
-        for i, sha in enumerate(str(x) for x in saved["batches"]):
+        saved = self.index.load(fingerprint)
+        out: list[ExtractedBatch] = []
+        for i, sha in enumerate(str(x) for x in (saved or {}).get("batches", [])):
             if not self.ctx.blobs.exists(sha):  # a batch lost: extract from there on
                 break
             with self.ctx.blobs.open(sha) as f, np.load(f, allow_pickle=False) as z:
@@ -173,9 +189,7 @@ class JobBatches:
         state = np.frombuffer(json.dumps(jsonable(batch.state)).encode(), dtype=np.uint8)
         np.savez(buf, state=state, **batch.columns)
         self.blobs = [*self.blobs[:batch.index], self.ctx.blobs.put_bytes(buf.getvalue()).sha256]
-        self.ctx.save_checkpoint({"stage": np.array(self.STAGE),
-                                  "fingerprint": np.array(fingerprint),
-                                  "batches": np.array(self.blobs)})
+        self.index.save(fingerprint, {"batches": np.array(self.blobs)})
 
     def discard(self) -> None:
         """Delete the batch blobs (a later attempt finding them gone extracts again)."""
