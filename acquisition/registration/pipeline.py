@@ -71,7 +71,7 @@ def register(capture: ResolvedCapture, files: FileMap,
     ``progress(fraction, stage)`` is called from 0 to 1. Expected failures raise
     :class:`RegistrationError`; ``workdir`` keeps pycolmap's database and models (default: a
     temporary folder removed afterwards). With ``checkpoint``, the poses are saved once
-    known and, when it holds them already, not computed again
+    known and the mesh once built, and what it holds already is not computed again
     (:mod:`acquisition.registration.resume`).
     """
     opts = options or RegistrationOptions()
@@ -138,8 +138,9 @@ def _register(capture: ResolvedCapture, files: FileMap, opts: RegistrationOption
         progress(0.6, "similarity transform to the rig frame")
         with timer.stage("similarity"):
             model, alignment = to_rig_frame(model, capture, images)
+    poses = resume.poses_to_arrays(model, alignment) if checkpoint is not None else {}
     if saved is None and checkpoint is not None:
-        checkpoint.save(key, resume.poses_to_arrays(model, alignment))
+        checkpoint.save(key, poses)
     warnings += model.warnings
 
     # ---- cameras
@@ -166,8 +167,12 @@ def _register(capture: ResolvedCapture, files: FileMap, opts: RegistrationOption
     geometry_info: dict[str, Any] = {"method": mode}
     pts = geo.good_points(model)
     stereo: NDArray[np.float64] | None = None
+    meshed = resume.mesh_from_arrays(saved) if saved is not None else None
     with timer.stage("meshing"):
-        if mode == "scan":
+        if meshed is not None:  # checkpointed after meshing: not computed again
+            mesh, stereo, geometry_info = meshed
+            progress(0.78, "mesh from the checkpoint")
+        elif mode == "scan":
             if capture.geometry is None:
                 raise RegistrationError("geometry='scan' but the capture has no uploaded scan",
                                         reason="bad_params", stage="meshing")
@@ -212,9 +217,11 @@ def _register(capture: ResolvedCapture, files: FileMap, opts: RegistrationOption
             with timer.lib():
                 mesh, info = geo.plane_mesh(model, cams, images, opts.seed)
             geometry_info.update(info)
-        if mode != "plane":
+        if mode != "plane" and meshed is None:
             with timer.lib():
                 mesh = geo.simplify(mesh, opts.target_triangles)
+    if meshed is None and checkpoint is not None:
+        checkpoint.save(key, {**poses, **resume.mesh_to_arrays(mesh, stereo, geometry_info)})
     progress(0.8, "UV atlas")
 
     # ---- atlas and texels

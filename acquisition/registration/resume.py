@@ -1,11 +1,13 @@
 """Checkpoints of a registration, so a retried ``register`` job does not redo its poses.
 
 :func:`acquisition.registration.register` takes an optional :class:`RegistrationCheckpoint`.
-When the poses are known (structure from motion or triangulation, then the similarity to
-the rig frame: the long native phase) it saves the sparse model and the alignment as a dict
-of arrays; a later attempt that loads them under the same :func:`fingerprint` (same views,
-images and options) skips that phase and goes on from the saved model. What follows is a
-function of the model and the images, so the outputs equal those of the run that saved it.
+It saves twice, each time everything so far as one dict of arrays: when the poses are
+known (structure from motion or triangulation, then the similarity to the rig frame) and
+when the mesh is built (hull, stereo, Poisson or the scan's alignment, simplified): the
+long native phases. A later attempt that loads them under the same :func:`fingerprint`
+(same views, images and options) skips what they hold and goes on from there. What follows
+is a function of the saved state and the images (the UV atlas aside, which Open3D lays out
+differently on every run), so the outputs equal those of an uninterrupted run.
 
 Pure: where the arrays are kept is the caller's business (the ``register`` job keeps them
 as the job's checkpoint, ``service.jobs.pipeline``).
@@ -22,11 +24,12 @@ from numpy.typing import NDArray
 
 from acquisition.jsonable import jsonable
 from acquisition.manifest import ResolvedCapture
+from acquisition.registration.geometry import Mesh
 from acquisition.registration.model import SparseModel
 from acquisition.registration.options import RegistrationOptions
 
-#: The phase a registration checkpoints (the only one for now: meshing re-runs).
-POSES = "poses"
+#: The phases a registration checkpoints after.
+POSES, MESH = "poses", "mesh"
 
 
 class RegistrationCheckpoint(Protocol):
@@ -82,3 +85,33 @@ def poses_from_arrays(arrays: dict[str, NDArray[Any]]) -> tuple[SparseModel, dic
         {k: int(v) for k, v in meta["keypoints"].items()}, list(meta["attempts"]),
         list(meta["warnings"]))
     return model, dict(meta["alignment"])
+
+
+def mesh_to_arrays(mesh: Mesh, stereo: NDArray[np.float64] | None,
+                   info: dict[str, Any]) -> dict[str, NDArray[Any]]:
+    """The built mesh, the stereo points and the geometry record (keys ``mesh_*``)."""
+    out: dict[str, NDArray[Any]] = {
+        "mesh_meta": _text({"phase": MESH, "info": info, "uvs": mesh.triangle_uvs is not None,
+                            "stereo": stereo is not None}),
+        "mesh_vertices": np.asarray(mesh.vertices, dtype=np.float64),
+        "mesh_triangles": np.asarray(mesh.triangles, dtype=np.int32),
+        "mesh_normals": np.asarray(mesh.vertex_normals, dtype=np.float64)}
+    if mesh.triangle_uvs is not None:
+        out["mesh_uvs"] = np.asarray(mesh.triangle_uvs, dtype=np.float64)
+    if stereo is not None:
+        out["mesh_stereo"] = np.asarray(stereo, dtype=np.float64)
+    return out
+
+
+def mesh_from_arrays(arrays: dict[str, NDArray[Any]]
+                     ) -> tuple[Mesh, NDArray[np.float64] | None, dict[str, Any]] | None:
+    """What :func:`mesh_to_arrays` saved, or None when the checkpoint has no mesh yet."""
+    if "mesh_meta" not in arrays:
+        return None
+    meta = json.loads(np.asarray(arrays["mesh_meta"], dtype=np.uint8).tobytes().decode())
+    mesh = Mesh(np.array(arrays["mesh_vertices"], dtype=np.float64),
+                np.array(arrays["mesh_triangles"], dtype=np.int32),
+                np.array(arrays["mesh_normals"], dtype=np.float64),
+                np.array(arrays["mesh_uvs"], dtype=np.float64) if meta["uvs"] else None)
+    stereo = np.array(arrays["mesh_stereo"], dtype=np.float64) if meta["stereo"] else None
+    return mesh, stereo, dict(meta["info"])

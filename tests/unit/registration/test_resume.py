@@ -1,5 +1,5 @@
-"""A retried registration resumes after structure from motion (its checkpoint) and equals
-an uninterrupted run (acquisition.registration.resume, the register job's JobCheckpoint)."""
+"""A retried registration resumes after structure from motion and after meshing (its
+checkpoints) and equals an uninterrupted run (acquisition.registration.resume, the register job's JobCheckpoint)."""
 
 from __future__ import annotations
 
@@ -40,7 +40,7 @@ def _contexts(tmp_path: Path) -> Any:
     migrate.upgrade(url)
     db = Database(url)
     with db.session() as s:
-        job_id = jobrepo.create_job(s, "register", max_attempts=2).id
+        job_id = jobrepo.create_job(s, "register", max_attempts=3).id
     cfg = WorkerConfig(database_url=url, data_dir=str(tmp_path / "data"), heartbeat_s=60,
                        progress_interval_s=0.0, retry_backoff_s=0.0)
 
@@ -75,30 +75,42 @@ def _same(a: Registration, b: Registration) -> None:
             == {k: v for k, v in b.report.items() if k not in skip})
 
 
-def test_retried_registration_does_not_run_sfm_again(small_sfm: Path, tmp_path: Path) -> None:
+def test_retried_registration_runs_no_phase_twice(small_sfm: Path, tmp_path: Path) -> None:
     from service.jobs.pipeline import JobCheckpoint
 
     cap, files = load(small_sfm), files_of(small_sfm.parent)
     attempt = _contexts(tmp_path)
 
-    class CrashAfterSave(JobCheckpoint):
+    class CrashAfter(JobCheckpoint):
+        """Dies right after saving the checkpoint of ``phase`` (the attempt's worker killed)."""
+
+        def __init__(self, ctx: Any, phase: str) -> None:
+            super().__init__(ctx, "register")
+            self.phase = phase
+
         def save(self, fingerprint: str, arrays: dict[str, np.ndarray]) -> None:
             super().save(fingerprint, arrays)
-            raise Crash("killed after the poses checkpoint")
+            if ("mesh_meta" in arrays) == (self.phase == "mesh"):
+                raise Crash(f"killed after the {self.phase} checkpoint")
 
-    first: list[str] = []
+    runs: list[list[str]] = [[], [], []]
     with pytest.raises(Crash):
-        register(cap, files, OPTS, lambda _f, s: first.append(s),
-                 checkpoint=CrashAfterSave(attempt(1), "register"))
-    assert any(s.startswith("mapping") for s in first)  # SfM ran, then the attempt died
-    assert "meshing" not in first
+        register(cap, files, OPTS, lambda _f, s: runs[0].append(s),
+                 checkpoint=CrashAfter(attempt(1), "poses"))
+    with pytest.raises(Crash):
+        register(cap, files, OPTS, lambda _f, s: runs[1].append(s),
+                 checkpoint=CrashAfter(attempt(2), "mesh"))
+    resumed = register(cap, files, OPTS, lambda _f, s: runs[2].append(s),
+                       checkpoint=JobCheckpoint(attempt(3), "register"))
 
-    second: list[str] = []
-    resumed = register(cap, files, OPTS, lambda _f, s: second.append(s),
-                       checkpoint=JobCheckpoint(attempt(2), "register"))
-    assert "poses from the checkpoint" in second
-    assert not [s for s in second if s.startswith(SFM_STAGES)], second
-    assert "meshing" in second
+    def ran_sfm(msgs: list[str]) -> bool:
+        return any(m.startswith(SFM_STAGES) for m in msgs)
+
+    assert ran_sfm(runs[0]) and "meshing" not in runs[0]  # SfM, then the worker died
+    assert not ran_sfm(runs[1]) and "poses from the checkpoint" in runs[1]
+    assert "mesh from the checkpoint" not in runs[1] and "UV atlas" not in runs[1]
+    assert not ran_sfm(runs[2]) and "mesh from the checkpoint" in runs[2], runs[2]
+    assert "UV atlas" in runs[2]
 
     _same(resumed, register(cap, files, OPTS))  # an uninterrupted run, no checkpoint
 
