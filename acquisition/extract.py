@@ -984,10 +984,12 @@ def extract(capture: ResolvedCapture, texels: TexelMap, mesh_vertices: NDArray[n
     t_pix = t_read = t_decode = 0.0
     # batches a previous attempt saved go to the store as they were; the rest is extracted
     key = resume.fingerprint(shots, geo.n, opt.to_dict(), holdout)
-    done = checkpoint.load(key) if checkpoint is not None else []
+    done: list[dict[str, Any]] = []
+    if checkpoint is not None:
+        done = checkpoint.load(key)
+        for i in range(len(done)):  # one batch in memory at a time
+            writer.append(**checkpoint.columns(i))
     w0, first = len(warnings), len(done) * opt.batch_images
-    for b in done:
-        writer.append(**b.columns)
     if done:
         methods, source._debevec = resume.restore(done, report, warnings)
         source.methods |= methods

@@ -6,8 +6,9 @@ batch of ``batch_images`` shots (view-major order: a batch is a chunk of views) 
 extraction had accumulated by then (report counters, per-image entries, warnings, HDR
 methods, a Debevec response). A later attempt loads the batches saved under the same
 :func:`fingerprint` (same shots, texels and options), appends their columns to its store in
-the same order, restores the accumulated state and extracts the rest only: the store and
-the report (timings aside) equal those of an uninterrupted run.
+the same order (one batch in memory at a time), restores the accumulated state and extracts
+the rest only: the store and the report (timings aside) equal those of an uninterrupted
+run.
 
 Pure: where batches are kept is the caller's business (the ``extract`` job keeps them as
 blobs named by the job's checkpoint, ``service.jobs.pipeline``).
@@ -44,10 +45,13 @@ class ExtractedBatch:
 
 
 class BatchCheckpoint(Protocol):
-    """Where an extraction keeps its batches (``load`` returns them in order, and only
-    those saved under ``fingerprint``; a gap ends the list)."""
+    """Where an extraction keeps its batches. ``load`` returns the states of the batches
+    saved under ``fingerprint``, in order (a gap ends the list); ``columns(i)`` reads the
+    columns of batch ``i`` of those, when the extraction appends them."""
 
-    def load(self, fingerprint: str) -> list[ExtractedBatch]: ...
+    def load(self, fingerprint: str) -> list[dict[str, Any]]: ...
+
+    def columns(self, index: int) -> dict[str, NDArray[Any]]: ...
 
     def save(self, fingerprint: str, batch: ExtractedBatch) -> None: ...
 
@@ -73,16 +77,16 @@ def snapshot(report: ExtractReport, warnings: list[str], since_warning: int,
             "debevec": None if debevec is None else np.asarray(debevec).tolist()}
 
 
-def restore(batches: Sequence[ExtractedBatch], report: ExtractReport, warnings: list[str]
+def restore(states: Sequence[dict[str, Any]], report: ExtractReport, warnings: list[str]
             ) -> tuple[set[str], NDArray[np.float32] | None]:
-    """Put the state of ``batches`` (done, in order) back into ``report`` and ``warnings``;
+    """Put the states of the batches done (in order) back into ``report`` and ``warnings``;
     returns the HDR methods and the Debevec response they had seen."""
-    last = batches[-1].state
+    last = states[-1]
     for k, v in last["counters"].items():
         setattr(report, k, int(v))
     report.masked.update({k: int(v) for k, v in last["masked"].items()})
-    for b in batches:
-        report.per_image.extend(b.state["per_image"])
+    for state in states:
+        report.per_image.extend(state["per_image"])
     warnings.extend(last["warnings"])
     deb = last.get("debevec")
     return set(last["methods"]), None if deb is None else np.asarray(deb, dtype=np.float32)

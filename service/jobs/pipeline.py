@@ -167,20 +167,22 @@ class JobBatches:
         self.index = JobCheckpoint(ctx, "extract")
         self.blobs: list[str] = []
 
-    def load(self, fingerprint: str) -> list[ExtractedBatch]:
-        from acquisition.extract_resume import COLUMNS, ExtractedBatch
-
+    def load(self, fingerprint: str) -> list[dict[str, Any]]:
         saved = self.index.load(fingerprint)
-        out: list[ExtractedBatch] = []
-        for i, sha in enumerate(str(x) for x in (saved or {}).get("batches", [])):
+        states: list[dict[str, Any]] = []
+        for sha in (str(x) for x in (saved or {}).get("batches", [])):
             if not self.ctx.blobs.exists(sha):  # a batch lost: extract from there on
                 break
             with self.ctx.blobs.open(sha) as f, np.load(f, allow_pickle=False) as z:
-                cols = {k: z[k] for k in COLUMNS}
-                state = json.loads(z["state"].tobytes().decode())
-            out.append(ExtractedBatch(i, cols, state))
+                states.append(json.loads(z["state"].tobytes().decode()))  # not the columns
             self.blobs.append(sha)
-        return out
+        return states
+
+    def columns(self, index: int) -> dict[str, np.ndarray]:
+        from acquisition.extract_resume import COLUMNS
+
+        with self.ctx.blobs.open(self.blobs[index]) as f, np.load(f, allow_pickle=False) as z:
+            return {k: z[k] for k in COLUMNS}
 
     def save(self, fingerprint: str, batch: ExtractedBatch) -> None:
         from acquisition.jsonable import jsonable

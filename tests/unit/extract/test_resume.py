@@ -29,8 +29,12 @@ class MemoryBatches:
         self.saved: dict[str, list[ExtractedBatch]] = {}
         self.crash_after = crash_after
 
-    def load(self, fingerprint: str) -> list[ExtractedBatch]:
-        return list(self.saved.get(fingerprint, []))
+    def load(self, fingerprint: str) -> list[dict[str, Any]]:
+        self.loaded = list(self.saved.get(fingerprint, []))
+        return [b.state for b in self.loaded]
+
+    def columns(self, index: int) -> dict[str, np.ndarray]:
+        return self.loaded[index].columns
 
     def save(self, fingerprint: str, batch: ExtractedBatch) -> None:
         done = self.saved.setdefault(fingerprint, [])
