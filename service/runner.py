@@ -32,6 +32,7 @@ from service.executor import DaskExecutor, WorkerSlot
 from service.jobs import load_kinds
 from service.jobs import resources as jobres
 from service.jobs.context import WorkerConfig
+from service.jobs.errors import is_worker_lost
 from service.jobs.resources import Resources, gib
 from service.jobs.worker import execute_job
 from service.settings import Settings
@@ -296,7 +297,12 @@ class JobRunner:
                 exc = fut.exception(timeout=1)
             except Exception as e:
                 exc = e
-            reason = f"worker died: {type(exc).__name__}" if exc else "task lost"
+            if exc is None:
+                reason = "task lost"
+            elif is_worker_lost(exc):
+                reason = f"worker died: {type(exc).__name__}"
+            else:  # execute_job itself broke (its database, its import): the attempt is lost
+                reason = f"attempt broke: {type(exc).__name__}: {exc}"[:500]
             jobrepo.requeue_lost(self.db, job_id=job_id, attempt=inf.expected_attempts + 1,
                                  backoff_s=self.settings.job_retry_backoff_s, reason=reason)
 
