@@ -5,9 +5,8 @@ For every image (an EXR, or an LDR bracket merged to HDR: a *shot*) and every te
 
 1. **Projection.** The texel centre goes into the camera frame with ``cam_from_world``
    (3×4, world → camera, COLMAP/OpenCV axes: x right, y down, z forward) and through the
-   sensor's lens model with ``cv2.projectPoints``. COLMAP puts pixel centres at +0.5, so
-   the OpenCV matrix is ``K`` with ``cx − 0.5, cy − 0.5``: in the resulting coordinates the
-   centre of pixel (row r, column c) is (c, r). A texel is a candidate when it projects
+   sensor's lens model (:class:`~acquisition.camera.Camera`, ``cv2.projectPoints``) to
+   *index* coordinates, in which the centre of pixel (row r, column c) is (c, r). A texel is a candidate when it projects
    inside [0, W−1] × [0, H−1] (both bilinear taps inside), lies in front of the camera,
    and faces it (shading normal · direction to camera > 0).
 2. **Visibility.** A ray camera → texel centre is cast into the mesh (Open3D
@@ -69,6 +68,7 @@ from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
 from acquisition import hdr as hdrmod
+from acquisition.camera import Camera
 from acquisition.extract_options import ExtractOptions, Prefer
 from acquisition.imageio import (
     EXR_SUFFIXES,
@@ -482,67 +482,6 @@ def _local_dirs_kernel(targets: F32, pos: F32, frames: F32, lo: int, hi: int
 # ============================================================================ geometry
 
 
-class _Sensor:
-    """OpenCV form of a COLMAP sensor, and its pixel rays (camera frame), cached."""
-
-    def __init__(self, s: ResolvedSensor) -> None:
-        self.width, self.height = int(s.width), int(s.height)
-        k = np.array(s.K, dtype=np.float64)
-        k[0, 2] -= 0.5
-        k[1, 2] -= 0.5
-        self.K_cv = k
-        self.dist = np.asarray(s.distortion, dtype=np.float64)
-        self.distorted = bool(np.any(self.dist != 0))
-        self.f = float(0.5 * (k[0, 0] + k[1, 1]))
-        self._rays: F32 | None = None
-        self.r2_max = math.inf
-        if self.distorted:
-            # normalised radius of the image border: beyond it projectPoints may fold back
-            w, h = self.width, self.height
-            xs = np.linspace(-0.5, w - 0.5, 64)
-            ys = np.linspace(-0.5, h - 0.5, 64)
-            border = np.concatenate([np.stack([xs, np.full_like(xs, -0.5)], 1),
-                                     np.stack([xs, np.full_like(xs, h - 0.5)], 1),
-                                     np.stack([np.full_like(ys, -0.5), ys], 1),
-                                     np.stack([np.full_like(ys, w - 0.5), ys], 1)])
-            und = self.undistort(border)
-            self.r2_max = float(np.max(np.sum(und**2, axis=1))) * 1.2
-
-    def undistort(self, px: NDArray[np.float64]) -> NDArray[np.float64]:
-        """OpenCV pixel coordinates (N,2) → normalised camera coordinates (N,2)."""
-        if not self.distorted:
-            k = self.K_cv
-            return np.stack([(px[:, 0] - k[0, 2]) / k[0, 0], (px[:, 1] - k[1, 2]) / k[1, 1]], 1)
-        und = cv2.undistortPointsIter(px.reshape(-1, 1, 2).astype(np.float64), self.K_cv,
-                                      self.dist, None, None,
-                                      (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12))
-        return und.reshape(-1, 2)
-
-    def rays(self) -> F32:
-        """(H·W, 3) unit camera-frame directions through every pixel centre."""
-        if self._rays is None:
-            cols, rows = np.meshgrid(np.arange(self.width, dtype=np.float64),
-                                     np.arange(self.height, dtype=np.float64))
-            xy = self.undistort(np.stack([cols.ravel(), rows.ravel()], 1))
-            d = np.concatenate([xy, np.ones((xy.shape[0], 1))], axis=1)
-            d /= np.linalg.norm(d, axis=1, keepdims=True)
-            self._rays = d.astype(np.float32)
-        return self._rays
-
-    def project(self, x_cam: F32) -> NDArray[np.float64]:
-        """Camera-frame points (N,3), z > 0 → OpenCV pixel coordinates (N,2)."""
-        if x_cam.shape[0] == 0:
-            return np.zeros((0, 2))
-        if not self.distorted:
-            k = self.K_cv
-            z = x_cam[:, 2].astype(np.float64)
-            return np.stack([k[0, 0] * x_cam[:, 0] / z + k[0, 2],
-                             k[1, 1] * x_cam[:, 1] / z + k[1, 2]], 1)
-        pts, _ = cv2.projectPoints(x_cam.astype(np.float64).reshape(-1, 1, 3), np.zeros(3),
-                                   np.zeros(3), self.K_cv, self.dist)
-        return pts.reshape(-1, 2)
-
-
 def _tensor(a: NDArray[Any]) -> o3d.core.Tensor:
     return o3d.core.Tensor(np.ascontiguousarray(a, dtype=np.float32))
 
@@ -594,7 +533,7 @@ class _Geometry:
         diag = float(np.linalg.norm(v.max(0) - v.min(0))) if v.size else 1.0
         self.shadow_offset = (options.shadow_offset if options.shadow_offset is not None
                               else 1e-4 * diag)
-        self.sensors: dict[str, _Sensor] = {}
+        self.sensors: dict[str, Camera] = {}
         self._view_key: str | None = None
         self._view: _ViewGeometry | None = None
         self._lights: OrderedDict[bytes, tuple[NDArray[np.bool_], NDArray[np.bool_]]] = \
@@ -609,13 +548,15 @@ class _Geometry:
         self.index_image = np.ascontiguousarray(
             texels.image(np.arange(self.n, dtype=np.int64), fill=-1))
 
-    def sensor(self, s: ResolvedSensor) -> _Sensor:
+    def sensor(self, s: ResolvedSensor) -> Camera:
+        """The camera of sensor ``s`` (its pixel rays cached with it)."""
         if s.id not in self.sensors:
-            self.sensors[s.id] = _Sensor(s)
+            self.sensors[s.id] = Camera.from_sensor(s.model, s.params, s.width, s.height,
+                                                    name=s.id)
         return self.sensors[s.id]
 
     # ---- per view
-    def view(self, key: str, pose: NDArray[np.float64], sensor: _Sensor) -> _ViewGeometry:
+    def view(self, key: str, pose: NDArray[np.float64], sensor: Camera) -> _ViewGeometry:
         if self._view_key == key and self._view is not None:
             return self._view
         t0 = time.perf_counter()
@@ -624,15 +565,14 @@ class _Geometry:
         self.t_view += time.perf_counter() - t0
         return self._view
 
-    def _compute_view(self, pose: NDArray[np.float64], sensor: _Sensor) -> _ViewGeometry:
+    def _compute_view(self, pose: NDArray[np.float64], sensor: Camera) -> _ViewGeometry:
         opt = self.opt
         r = pose[:, :3].astype(np.float32)
         t = pose[:, 3].astype(np.float32)
         c = (-pose[:, :3].T @ pose[:, 3]).astype(np.float32)
         w, h = sensor.width, sensor.height
-        cand, xc = _front_kernel(self.pos, self.normal, r, t, c,
-                                 sensor.r2_max if sensor.distorted else math.inf)
-        px = sensor.project(xc)
+        cand, xc = _front_kernel(self.pos, self.normal, r, t, c, sensor.max_radius2)
+        px = sensor.index_from_cam(xc)
         inside = (px[:, 0] >= 0) & (px[:, 0] <= w - 1) & (px[:, 1] >= 0) & (px[:, 1] <= h - 1)
         cand, xc, px = cand[inside], xc[inside], px[inside]
         n_in_view = int(cand.size)
@@ -666,11 +606,11 @@ class _Geometry:
         # visible texels' projections, widened by 3× the largest projected texel side
         # (+4 px): a footprint pixel hits within one side of its texel's centre, and
         # every bilinear tap is inside; outside the box the depth map stays empty
-        margin = int(math.ceil(3.0 * float(np.max(self.side[idx] * sensor.f / xc[:, 2])))) + 4
+        margin = int(math.ceil(3.0 * float(np.max(self.side[idx] * sensor.focal / xc[:, 2])))) + 4
         bx0, by0 = (max(0, int(np.floor(px[:, j].min())) - margin) for j in (0, 1))
         bx1 = min(w, int(np.ceil(px[:, 0].max())) + margin + 1)
         by1 = min(h, int(np.ceil(px[:, 1].max())) + margin + 1)
-        dirs, prays, pix = _pixel_rays_kernel(c, sensor.rays(), r, w, by0, by1, bx0, bx1)
+        dirs, prays, pix = _pixel_rays_kernel(c, sensor.pixel_cam_rays, r, w, by0, by1, bx0, bx1)
         ans = self.scene.cast_rays(o3d.core.Tensor(prays))
         depth = np.full(w * h, np.inf, dtype=np.float32)
         depth[pix] = ans["t_hit"].numpy()
@@ -681,7 +621,7 @@ class _Geometry:
             # depth map says (background, an occluding edge) makes the read mixed
             mixed = _mixed_kernel(idx, self.pos, self.frames, c, taps,
                                   tap_w.astype(np.float32), dirs, depth, self.side, dist,
-                                  np.float32(sensor.f))
+                                  np.float32(sensor.focal))
         if opt.footprint == "auto":
             # footprint: every pixel whose ray hits the surface within a texel's (3D
             # Voronoi) cell belongs to that texel; texels with enough such pixels read
@@ -894,7 +834,7 @@ class _ImageSource:
                 self._curve[bits] = ResponseCurve(np.repeat(codes[:, None], 3, axis=1))
         return self._curve[bits]
 
-    def vignetting(self, sensor: _Sensor, sensor_id: str) -> F32 | None:
+    def vignetting(self, sensor: Camera, sensor_id: str) -> F32 | None:
         if sensor_id not in self._vignetting:
             name = (self.opt.vignetting or {}).get(sensor_id)
             gain: F32 | None = None

@@ -44,56 +44,16 @@ from pydantic import (
 )
 
 from acquisition import strictjson
+from acquisition.camera import (  # the lens tables live with the camera; re-exported
+    CAMERA_MODELS,
+    OPENCV_DISTORTION,
+    camera_model_problem,
+    intrinsics,
+    opencv_distortion,
+)
 
 FORMAT_VERSION = "1.0"
 SCHEMA_ID = "https://matacq.example/schemas/capture/1.0"
-
-#: COLMAP camera models and their parameter counts (order as in COLMAP's ``models.h``).
-CAMERA_MODELS: dict[str, tuple[str, ...]] = {
-    "SIMPLE_PINHOLE": ("f", "cx", "cy"),
-    "PINHOLE": ("fx", "fy", "cx", "cy"),
-    "SIMPLE_RADIAL": ("f", "cx", "cy", "k"),
-    "RADIAL": ("f", "cx", "cy", "k1", "k2"),
-    "OPENCV": ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2"),
-    "OPENCV_FISHEYE": ("fx", "fy", "cx", "cy", "k1", "k2", "k3", "k4"),
-    "FULL_OPENCV": (
-        "fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6",
-    ),
-    "FOV": ("fx", "fy", "cx", "cy", "omega"),
-    "SIMPLE_RADIAL_FISHEYE": ("f", "cx", "cy", "k"),
-    "RADIAL_FISHEYE": ("f", "cx", "cy", "k1", "k2"),
-    "THIN_PRISM_FISHEYE": (
-        "fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3", "k4", "sx1", "sy1",
-    ),
-}
-#: The camera models the projection path handles (OpenCV's pinhole camera with its
-#: Brown–Conrady / rational distortion, used by registration, stereo and extraction), each
-#: with the COLMAP params that form OpenCV's distortion vector (k1, k2, p1, p2[, k3, k4,
-#: k5, k6]; zero-padded to four). The other COLMAP models (OPENCV_FISHEYE, FOV,
-#: SIMPLE_RADIAL_FISHEYE, RADIAL_FISHEYE, THIN_PRISM_FISHEYE) have no counterpart there and
-#: are refused: projecting them as a pinhole would silently put samples at wrong pixels.
-OPENCV_DISTORTION: dict[str, tuple[str, ...]] = {
-    "SIMPLE_PINHOLE": (),
-    "PINHOLE": (),
-    "SIMPLE_RADIAL": ("k",),
-    "RADIAL": ("k1", "k2"),
-    "OPENCV": ("k1", "k2", "p1", "p2"),
-    "FULL_OPENCV": ("k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6"),
-}
-
-
-def camera_model_problem(model: str) -> str | None:
-    """Why ``model`` cannot be projected (None if it can)."""
-    if model in OPENCV_DISTORTION:
-        return None
-    supported = ", ".join(OPENCV_DISTORTION)
-    if model in CAMERA_MODELS:
-        return (f"camera model {model} is not supported: registration and extraction project "
-                f"with OpenCV's pinhole model and its radial-tangential distortion, which has "
-                f"no {model}; supported: {supported} (undistort the images, or calibrate the "
-                "lens with OPENCV or FULL_OPENCV)")
-    return f"unknown camera model {model!r}; supported: {supported}"
-
 
 IMAGE_SUFFIXES = {".exr": "image/x-exr", ".png": "image/png", ".jpg": "image/jpeg",
                   ".jpeg": "image/jpeg", ".tif": "image/tiff", ".tiff": "image/tiff"}
@@ -782,11 +742,7 @@ class ResolvedSensor:
     @property
     def K(self) -> NDArray[np.float64]:
         """3×3 intrinsics in the COLMAP convention (pixel centres at +0.5)."""
-        names = CAMERA_MODELS[self.model]
-        p = dict(zip(names, self.params.tolist(), strict=True))
-        fx = p.get("fx", p.get("f"))
-        fy = p.get("fy", p.get("f"))
-        return np.array([[fx, 0.0, p["cx"]], [0.0, fy, p["cy"]], [0.0, 0.0, 1.0]])
+        return intrinsics(self.model, self.params)
 
     @property
     def distortion(self) -> NDArray[np.float64]:
@@ -795,9 +751,7 @@ class ResolvedSensor:
         problem = camera_model_problem(self.model)
         if problem is not None:
             raise ValueError(f"sensor {self.id!r}: {problem}")
-        p = dict(zip(CAMERA_MODELS[self.model], self.params.tolist(), strict=True))
-        d = [p[k] for k in OPENCV_DISTORTION[self.model]]
-        return np.array(d + [0.0] * (4 - len(d)), dtype=np.float64)
+        return opencv_distortion(self.model, self.params)
 
 
 @dataclass(frozen=True)

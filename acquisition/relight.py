@@ -25,6 +25,7 @@ import open3d as o3d
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
+from acquisition.camera import Camera, subpixel_offsets
 from acquisition.synthetic import pixel_rays
 from acquisition.texels import TexelMap
 
@@ -120,16 +121,14 @@ class Surface:
 
 def subpixel_rays(k: F64, pose: F64, width: int, height: int, distortion: Any,
                   supersample: int) -> list[tuple[F64, F64]]:
-    """Ray bundles through ``supersample²`` stratified points of every pixel (pixel-centre
-    rays of cameras whose principal point is shifted by the sub-pixel offset)."""
-    out = []
-    for i in range(supersample):
-        for j in range(supersample):
-            kk = np.array(k, dtype=np.float64)
-            kk[0, 2] += 0.5 - (j + 0.5) / supersample
-            kk[1, 2] += 0.5 - (i + 0.5) / supersample
-            out.append(pixel_rays(kk, pose, width, height, distortion))
-    return out
+    """Ray bundles (world origins and unit directions, pixels row-major) through the
+    ``supersample²`` stratified points of every pixel (:func:`subpixel_offsets`)."""
+    dist = np.zeros(4) if distortion is None else np.asarray(distortion, dtype=np.float64)
+    cam = Camera(np.asarray(k, dtype=np.float64), dist, np.asarray(pose, dtype=np.float64),
+                 width, height)
+    offsets = subpixel_offsets(supersample)
+    return [cam.rays(cam.pixel_grid(offset=(float(dx), float(dy))))
+            for dy in offsets for dx in offsets]
 
 
 def cast(surface: Surface, o: F64, d: F64) -> tuple[Any, NDArray[np.bool_]]:

@@ -50,6 +50,7 @@ from numpy.typing import NDArray
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
+from acquisition.camera import Camera
 from acquisition.imageio import ResponseCurve, write_exr, write_ldr
 from acquisition.manifest import (
     FORMAT_VERSION,
@@ -66,6 +67,7 @@ from acquisition.manifest import (
     View,
     to_json,
 )
+from acquisition.texels import texel_centre_uv
 
 F64 = NDArray[np.float64]
 RigKind = Literal["dome", "coaxial", "planar"]
@@ -386,7 +388,7 @@ class GroundTruth:
         t = self.texture_size
         texel = np.asarray(texel, dtype=np.int64).reshape(-1)
         row, col = np.divmod(texel, t)
-        return np.stack([(col + 0.5) / t, 1.0 - (row + 0.5) / t], axis=1)
+        return texel_centre_uv(row, col, (t, t))
 
     def brdf(self, texel_or_uv: NDArray[Any], wi: NDArray[np.floating],
              wo: NDArray[np.floating]) -> F64:
@@ -477,26 +479,11 @@ class GroundTruth:
 
 def pixel_rays(K: F64, cam_from_world: F64, width: int, height: int,
                distortion: Sequence[float] | None = None) -> tuple[F64, F64]:
-    """Rays through pixel centres (COLMAP convention: centre of pixel (r, c) at (c+.5, r+.5))."""
-    cols, rows = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
-    u, v = cols.ravel() + 0.5, rows.ravel() + 0.5
-    if distortion is not None and any(distortion):
-        k_cv = np.array(K, dtype=np.float64)
-        k_cv[0, 2] -= 0.5
-        k_cv[1, 2] -= 0.5
-        pts = np.stack([u - 0.5, v - 0.5], axis=1).reshape(-1, 1, 2)
-        und = cv2.undistortPointsIter(pts, k_cv, np.asarray(distortion, dtype=np.float64), None, None,
-                                      (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12))
-        x, y = und[:, 0, 0], und[:, 0, 1]
-    else:
-        x = (u - K[0, 2]) / K[0, 0]
-        y = (v - K[1, 2]) / K[1, 1]
-    d_cam = np.stack([x, y, np.ones_like(x)], axis=1)
-    r, t = cam_from_world[:, :3], cam_from_world[:, 3]
-    d = d_cam @ r  # Rᵀ d_cam for each row
-    d /= np.linalg.norm(d, axis=1, keepdims=True)
-    o = np.broadcast_to(-r.T @ t, d.shape).copy()
-    return o, d
+    """World origins and unit directions (H·W, 3) of the rays through every pixel centre,
+    row-major (:meth:`acquisition.camera.Camera.rays`)."""
+    dist = np.zeros(4) if distortion is None else np.asarray(distortion, dtype=np.float64)
+    return Camera(np.asarray(K, dtype=np.float64), dist,
+                  np.asarray(cam_from_world, dtype=np.float64), width, height).rays()
 
 
 def load_ground_truth(directory: str | Path) -> GroundTruth:

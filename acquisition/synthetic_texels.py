@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from acquisition.synthetic import GroundTruth, _rasterise_uv
-from acquisition.texels import TexelMap
+from acquisition.texels import TexelMap, texel_centre_uv
 
 
 def texel_map_from_ground_truth(gt: GroundTruth, size: int | None = None) -> TexelMap:
@@ -32,7 +32,7 @@ def texel_map_from_ground_truth(gt: GroundTruth, size: int | None = None) -> Tex
     e1, e2 = uvt[:, 1] - uvt[:, 0], uvt[:, 2] - uvt[:, 0]
     area_uv = 0.5 * np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
     area = area3 / area_uv / (s * s)
-    uv = np.stack([(cols + 0.5) / s, 1.0 - (rows + 0.5) / s], axis=1)
+    uv = texel_centre_uv(rows, cols, (s, s))
     f32 = np.float32
     return TexelMap(
         position=surf["point"].astype(f32), normal=surf["normal"].astype(f32),

@@ -20,6 +20,16 @@ from numpy.typing import NDArray
 ARRAYS = ("position", "normal", "tangent", "bitangent", "uv", "ij", "area")
 
 
+def texel_centre_uv(rows: NDArray[np.integer], cols: NDArray[np.integer],
+                    resolution: tuple[int, int]) -> NDArray[np.float64]:
+    """(N, 2) UV of the centres of atlas texels (rows[i], cols[i]) of an (H, W) atlas:
+    ``u = (col + ½) / W``, ``v = 1 − (row + ½) / H`` (v up, row 0 at the top)."""
+    h, w = resolution
+    r = np.asarray(rows, dtype=np.float64)
+    c = np.asarray(cols, dtype=np.float64)
+    return np.stack([(c + 0.5) / w, 1.0 - (r + 0.5) / h], axis=-1)
+
+
 @dataclass
 class TexelMap:
     position: NDArray[np.float32]  # (T, 3) rig frame, metres

@@ -15,7 +15,7 @@ from numpy.typing import NDArray
 
 from acquisition.registration.errors import RegistrationError
 from acquisition.registration.geometry import Mesh
-from acquisition.texels import TexelMap
+from acquisition.texels import TexelMap, texel_centre_uv
 
 F64 = NDArray[np.float64]
 
@@ -66,8 +66,7 @@ def texel_map(mesh: Mesh, resolution: int | tuple[int, int]) -> TexelMap:
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(tm)
     rows, cols = np.meshgrid(np.arange(h), np.arange(w), indexing="ij")
-    u = (cols.ravel() + 0.5) / w
-    v = 1.0 - (rows.ravel() + 0.5) / h
+    u, v = texel_centre_uv(rows.ravel(), cols.ravel(), (h, w)).T
     rays = np.zeros((u.size, 6), dtype=np.float32)
     rays[:, 0], rays[:, 1], rays[:, 2], rays[:, 5] = u, v, 1.0, -1.0
     ans = scene.cast_rays(o3d.core.Tensor(rays))

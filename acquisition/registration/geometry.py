@@ -26,6 +26,7 @@ from scipy import ndimage
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
+from acquisition.camera import Camera, index_from_pixel
 from acquisition.manifest import ResolvedCapture
 from acquisition.registration.errors import RegistrationError
 from acquisition.registration.images import ViewImage
@@ -74,44 +75,11 @@ class Mesh:
         return scene
 
 
-@dataclass
-class Camera:
-    K: F64  # COLMAP convention (pixel centres at +0.5)
-    distortion: F64  # OpenCV k1, k2, p1, p2[, …]
-    cam_from_world: F64  # 3×4
-    width: int
-    height: int
-
-    @property
-    def centre(self) -> F64:
-        return -self.cam_from_world[:, :3].T @ self.cam_from_world[:, 3]
-
-    def project(self, x: F64) -> tuple[F64, F64]:
-        """Pixels (N,2) in COLMAP convention and depth (N,) of world points (N,3)."""
-        r, t = self.cam_from_world[:, :3], self.cam_from_world[:, 3]
-        xc = x @ r.T + t
-        z = xc[:, 2]
-        k_cv = self.K.copy()
-        k_cv[:2, 2] -= 0.5
-        if np.any(self.distortion):
-            rvec = np.zeros(3)
-            safe = np.where(z[:, None] > 1e-9, xc, np.array([0.0, 0.0, 1.0]))
-            uv, _ = cv2.projectPoints(safe.reshape(-1, 1, 3), rvec, np.zeros(3), k_cv,
-                                      self.distortion.astype(np.float64))
-            uv = uv.reshape(-1, 2)
-        else:
-            zz = np.where(np.abs(z) > 1e-12, z, 1e-12)
-            uv = np.stack([k_cv[0, 0] * xc[:, 0] / zz + k_cv[0, 2],
-                           k_cv[1, 1] * xc[:, 1] / zz + k_cv[1, 2]], axis=1)
-        return uv + 0.5, z
-
-
 def cameras_for(capture: ResolvedCapture, model: SparseModel) -> dict[str, Camera]:
     out = {}
     for v, pose in model.cam_from_world.items():
         s = capture.sensor_of(v)
-        out[v] = Camera(K=s.K, distortion=s.distortion, cam_from_world=pose, width=s.width,
-                        height=s.height)
+        out[v] = Camera.from_sensor(s.model, s.params, s.width, s.height, pose, name=s.id)
     return out
 
 
@@ -139,7 +107,7 @@ def _hull_field(points: F64, cams: Sequence[Camera], sdfs: Sequence[NDArray[np.f
             uv[:, 1] < cam.height)
         d = np.full(points.shape[0], -np.inf)
         if inside.any():
-            px = ndimage.map_coordinates(sd, [uv[inside, 1] - 0.5, uv[inside, 0] - 0.5],
+            px = ndimage.map_coordinates(sd, index_from_pixel(uv[inside]).T[::-1],
                                          order=1, mode="nearest")
             d[inside] = px * z[inside] / cam.K[0, 0]
         for k in range(outvoted + 1):  # insert d into the sorted top list
@@ -247,7 +215,7 @@ def rim_samples(cams: dict[str, Camera], images: dict[str, ViewImage], model: Sp
         ok = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0) & (
             uv[:, 1] < cam.height) & (np.sum(n * (cam.centre - p), axis=1) >= 0)
         if ok.any():
-            px = ndimage.map_coordinates(sd, [uv[ok, 1] - 0.5, uv[ok, 0] - 0.5], order=1)
+            px = ndimage.map_coordinates(sd, index_from_pixel(uv[ok]).T[::-1], order=1)
             keep[np.flatnonzero(ok)[px <= rim_px]] = True
     return p[keep]
 
@@ -656,6 +624,6 @@ def support_masks(mesh: Mesh, cams: dict[str, Camera], images: dict[str, ViewIma
             ok = seen & (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0) & (
                 uv[:, 1] < cam.height)
             if ok.any():
-                px = ndimage.map_coordinates(sd, [uv[ok, 1] - 0.5, uv[ok, 0] - 0.5], order=1)
+                px = ndimage.map_coordinates(sd, index_from_pixel(uv[ok]).T[::-1], order=1)
                 rim[np.flatnonzero(ok)[px <= rim_px]] = True
     return near, rim

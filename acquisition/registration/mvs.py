@@ -31,7 +31,6 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
-import cv2
 import numba
 import numpy as np
 import open3d as o3d
@@ -39,8 +38,8 @@ from numpy.typing import NDArray
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
+from acquisition.camera import PIXEL_CENTRE, Camera, pixel_centres
 from acquisition.registration.geometry import (
-    Camera,
     Mesh,
     box_object_size,
     hull_samples,
@@ -97,7 +96,8 @@ class DepthMap:
 def _project(x: float, y: float, z: float, r: F64, t: F64, k: F64, d: F64
              ) -> tuple[float, float, bool]:
     """World point → pixel (COLMAP convention), OpenCV model (k1, k2, p1, p2, k3..k6;
-    ``d[8]`` = 0 marks a camera without distortion)."""
+    ``d[8]`` = 0 marks a camera without distortion): the numba twin of
+    :meth:`acquisition.camera.Camera.project`, ``k, d`` from its ``kernel_intrinsics``."""
     xc = r[0, 0] * x + r[0, 1] * y + r[0, 2] * z + t[0]
     yc = r[1, 0] * x + r[1, 1] * y + r[1, 2] * z + t[1]
     zc = r[2, 0] * x + r[2, 1] * y + r[2, 2] * z + t[2]
@@ -118,8 +118,9 @@ def _project(x: float, y: float, z: float, r: F64, t: F64, k: F64, d: F64
 
 @numba.njit(cache=True, nogil=True, inline="always")
 def _bilinear(img: NDArray[np.float32], h: int, w: int, u: float, v: float) -> float:
-    fx = u - 0.5
-    fy = v - 0.5
+    """``img`` at COLMAP pixel coordinates (u, v), bilinear; NaN outside."""
+    fx = u - PIXEL_CENTRE  # index coordinates (acquisition.camera)
+    fy = v - PIXEL_CENTRE
     if fx < 0.0 or fy < 0.0 or fx > w - 1.001 or fy > h - 1.001:
         return np.nan
     ix = int(fx)
@@ -286,20 +287,6 @@ def _slant(dirs: F64, centre_dir: F64, normal: F64) -> F64:
     return np.where(bad, 1.0, f)
 
 
-def _normalised(cam: Camera, uv: F64) -> F64:
-    """Pixels (COLMAP convention) → normalised camera coordinates (undistorted)."""
-    k_cv = cam.K.copy()
-    k_cv[:2, 2] -= 0.5
-    pts = (uv - 0.5).reshape(-1, 1, 2).astype(np.float64)
-    if np.any(cam.distortion):
-        und = cv2.undistortPointsIter(pts, k_cv, np.asarray(cam.distortion, np.float64), None,
-                                      None, (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS,
-                                             30, 1e-10))
-        return und.reshape(-1, 2)
-    xy = (pts.reshape(-1, 2) - k_cv[:2, 2]) / np.array([k_cv[0, 0], k_cv[1, 1]])
-    return xy
-
-
 def depth_maps(hull: Mesh, cams: dict[str, Camera], images: dict[str, ViewImage], size: float,
                opts: MvsOptions, progress: Callable[[int, int], None] | None = None,
                timer: Timer | None = None) -> tuple[list[DepthMap], dict[str, Any]]:
@@ -318,12 +305,9 @@ def depth_maps(hull: Mesh, cams: dict[str, Camera], images: dict[str, ViewImage]
         sizes[i] = g.shape
     rot = np.ascontiguousarray(np.stack([c.cam_from_world[:, :3] for c in cl]), np.float64)
     trans = np.ascontiguousarray(np.stack([c.cam_from_world[:, 3] for c in cl]), np.float64)
-    kmat = np.array([[c.K[0, 0], c.K[1, 1], c.K[0, 2], c.K[1, 2]] for c in cl])
-    dist = np.zeros((len(views), 9))  # OpenCV k1 k2 p1 p2 k3 k4 k5 k6, "distorted" flag
-    for i, c in enumerate(cl):
-        d = np.asarray(c.distortion, dtype=np.float64).ravel()[:8]
-        dist[i, :d.size] = d
-        dist[i, 8] = float(np.any(d != 0))
+    kernel = [c.kernel_intrinsics() for c in cl]
+    kmat = np.array([k for k, _ in kernel])
+    dist = np.array([d for _, d in kernel])  # OpenCV k1 k2 p1 p2 k3 k4 k5 k6, "distorted" flag
     nbrs = _neighbours(cl, hull.vertices.mean(axis=0))
     scene = hull.scene()
     off = np.arange(-PATCH_HALF, PATCH_HALF + 1, dtype=np.float64)
@@ -340,8 +324,8 @@ def depth_maps(hull: Mesh, cams: dict[str, Camera], images: dict[str, ViewImage]
         rr, cc = rr[keep], cc[keep]
         if rr.size == 0 or np.all(nbrs[i] < 0):
             continue
-        uv = np.stack([cc + 0.5, rr + 0.5], axis=1)
-        xy = _normalised(cam, (uv[:, None, :] + patch[None, :, :]).reshape(-1, 2))
+        uv = pixel_centres(rr, cc)
+        xy = cam.cam_from_img((uv[:, None, :] + patch[None, :, :]).reshape(-1, 2))
         r_wc = cam.cam_from_world[:, :3].T  # world from camera rotation
         dirs = (np.concatenate([xy, np.ones((xy.shape[0], 1))], axis=1) @ r_wc.T).reshape(
             len(rr), -1, 3)

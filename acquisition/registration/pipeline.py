@@ -18,8 +18,9 @@ import numpy as np
 import open3d as o3d
 from numpy.typing import NDArray
 
+from acquisition.camera import intrinsics, opencv_distortion
 from acquisition.jsonable import jsonable
-from acquisition.manifest import ResolvedCapture, ResolvedSensor
+from acquisition.manifest import ResolvedCapture
 from acquisition.registration import geometry as geo
 from acquisition.registration.atlas import atlas_coverage, texel_map, uv_atlas
 from acquisition.registration.errors import RegistrationError
@@ -48,11 +49,6 @@ class Registration:
     texels: TexelMap
     points: F64  # (N,3) sparse points in the rig frame
     report: dict[str, Any] = field(default_factory=dict)
-
-
-def _k_and_distortion(model: str, params: F64) -> tuple[F64, F64]:
-    s = ResolvedSensor("x", model, 1, 1, np.asarray(params, dtype=np.float64))
-    return s.K, s.distortion
 
 
 def _noop(_f: float, _s: str) -> None:
@@ -134,7 +130,7 @@ def _register(capture: ResolvedCapture, files: FileMap, opts: RegistrationOption
     for v in views:
         s = capture.sensor_of(v)
         mname, params = model.intrinsics.get(s.id, (s.model, s.params))
-        k, dist = _k_and_distortion(mname, params)
+        k, dist = intrinsics(mname, params), opencv_distortion(mname, params)
         pose = model.cam_from_world.get(v)
         src = "none" if pose is None else (
             "manifest" if model.source == "known_poses" else model.source)

@@ -18,6 +18,7 @@ import numpy as np
 import pycolmap
 from numpy.typing import NDArray
 
+from acquisition.camera import colmap_to_opencv
 from acquisition.manifest import BaselineReference, BoardReference, ResolvedCapture
 from acquisition.registration.errors import RegistrationError
 from acquisition.registration.images import ViewImage
@@ -226,8 +227,7 @@ def _board_frame(model: SparseModel, capture: ResolvedCapture, images: dict[str,
             continue
         rows = []
         for v, xy in obs:
-            k = capture.sensor_of(v).K.copy()
-            k[:2, 2] -= 0.5  # OpenCV pixel convention of the detections
+            k = colmap_to_opencv(capture.sensor_of(v).K)  # the detections' convention
             p = k @ model.cam_from_world[v]
             rows += [xy[0] * p[2] - p[0], xy[1] * p[2] - p[1]]
         _, _, vt = np.linalg.svd(np.asarray(rows))

@@ -27,6 +27,8 @@ import numpy as np
 import open3d as o3d
 from numpy.typing import NDArray
 
+from acquisition.camera import Camera
+
 F64 = NDArray[np.float64]
 
 #: Smallest and largest automatic atlas side (texels).
@@ -51,12 +53,11 @@ def _surface_points(vertices: F64, triangles: NDArray[np.integer], n: int,
 
 
 def texel_budget(vertices: F64, triangles: NDArray[np.integer],
-                 cameras: Mapping[str, Any], images: Sequence[tuple[str, F64]], *,
+                 cameras: Mapping[str, Camera], images: Sequence[tuple[str, F64]], *,
                  texel_footprint: float = 1.0, fill: float = DEFAULT_FILL,
                  n_points: int = 4000, seed: int = 0) -> dict[str, Any]:
     """The texel count and atlas side for a mesh seen by ``cameras`` (view id →
-    ``acquisition.registration.geometry.Camera``-like: ``K``, ``cam_from_world``,
-    ``width``, ``height``), and the samples per texel expected from ``images`` (one
+    :class:`~acquisition.camera.Camera`), and the samples per texel expected from ``images`` (one
     ``(view id, light position)`` per image)."""
     verts = np.asarray(vertices, dtype=np.float64)
     tris = np.asarray(triangles, dtype=np.int64)
@@ -73,18 +74,14 @@ def texel_budget(vertices: F64, triangles: NDArray[np.integer],
     # ---- pixel footprint: every few pixels of every view, cast at the mesh
     foot: list[F64] = []
     for cam in cameras.values():
-        pose = np.asarray(cam.cam_from_world, dtype=np.float64)
         k = np.asarray(cam.K, dtype=np.float64)
         step = max(1, int(math.sqrt(cam.width * cam.height / 4096)))
-        cols, rows = np.meshgrid(np.arange(0, cam.width, step) + 0.5,
-                                 np.arange(0, cam.height, step) + 0.5)
-        d_cam = np.stack([(cols.ravel() - k[0, 2]) / k[0, 0], (rows.ravel() - k[1, 2]) / k[1, 1],
-                          np.ones(cols.size)], axis=1)
-        r, t = pose[:, :3], pose[:, 3]
-        d = d_cam @ r
-        o = np.broadcast_to(-r.T @ t, d.shape)
+        d_cam = cam.cam_rays(cam.pixel_grid(step))
+        d_cam /= d_cam[:, 2:3]  # unit z in the camera frame: the hit's t is its depth
+        d = d_cam @ cam.cam_from_world[:, :3]
+        o = np.broadcast_to(cam.centre, d.shape)
         hit = scene.cast_rays(o3d.core.Tensor(np.concatenate([o, d], 1).astype(np.float32)))
-        z = hit["t_hit"].numpy().astype(np.float64)  # d has unit z in the camera frame
+        z = hit["t_hit"].numpy().astype(np.float64)
         z = z[np.isfinite(z)]
         if z.size:
             foot.append(z**2 / (k[0, 0] * k[1, 1]))
@@ -100,15 +97,9 @@ def texel_budget(vertices: F64, triangles: NDArray[np.integer],
     origin = pts + 1e-4 * size * nrm
     seen: dict[str, NDArray[np.bool_]] = {}
     for vid, cam in cameras.items():
-        pose = np.asarray(cam.cam_from_world, dtype=np.float64)
-        k = np.asarray(cam.K, dtype=np.float64)
-        pc = pts @ pose[:, :3].T + pose[:, 3]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            u = k[0, 0] * pc[:, 0] / pc[:, 2] + k[0, 2]
-            v = k[1, 1] * pc[:, 1] / pc[:, 2] + k[1, 2]
-        centre = -pose[:, :3].T @ pose[:, 3]
-        to_c = centre[None, :] - origin
-        ok = (pc[:, 2] > 0) & (u >= 0) & (u < cam.width) & (v >= 0) & (v < cam.height)
+        uv, z = cam.project(pts)
+        to_c = cam.centre[None, :] - origin
+        ok = (z > 0) & cam.in_image(uv)
         ok &= np.sum(to_c * nrm, axis=1) > 0
         occ = scene.test_occlusions(o3d.core.Tensor(np.concatenate([origin, to_c], 1)
                                                     .astype(np.float32)), tnear=0.0,
