@@ -27,6 +27,10 @@ class Timer:
         finally:
             self.stages[name] = self.stages.get(name, 0.0) + time.perf_counter() - t0
 
+    def add(self, name: str, seconds: float) -> None:
+        """Count ``seconds`` timed elsewhere (another thread) to stage ``name``."""
+        self.stages[name] = self.stages.get(name, 0.0) + seconds
+
     @contextmanager
     def lib(self) -> Iterator[None]:
         self._depth += 1

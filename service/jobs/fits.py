@@ -273,7 +273,7 @@ def _heldout_relit(ctx: JobContext, model: Any, store: SampleStore
     from types import SimpleNamespace
 
     from acquisition import relight as R
-    from acquisition.extract import ExtractOptions, _ImageSource, group_shots
+    from acquisition.extract import ExtractOptions, ImageSource, group_shots
     from acquisition.registration import RegistrationOutputs, outputs
     from service.jobs.pipeline import _resolved, registered_capture
 
@@ -309,7 +309,7 @@ def _heldout_relit(ctx: JobContext, model: Any, store: SampleStore
     try:
         capture = registered_capture(capture, reg)
         shots = {s.id: s for s in group_shots(capture, opts.prefer)}
-        source = _ImageSource(capture, files.local, opts, warnings)
+        source = ImageSource(capture, files.local, opts, warnings)
         wanted = sorted(store.holdout_images)
         missing = [i for i in wanted if i not in shots or shots[i].view not in cams]
         if missing:

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from acquisition import extract as X
+from acquisition.extract import kernels as X
 from acquisition.samples_store import _stable_order
 
 
@@ -33,7 +33,7 @@ def test_footprint_csr_matches_stable_sort() -> None:
     r_taps = np.concatenate([taps[keep], np.repeat(f_pix[:, None], 4, axis=1)])
     r_w = np.concatenate([tap_w[keep], f_w])
     order = np.argsort(owner, kind="stable")
-    t2, w2, o2, n2 = X._footprint_csr_kernel(taps, tap_w, has, f_owner, f_pix)
+    t2, w2, o2, n2 = X.footprint_csr_kernel(taps, tap_w, has, f_owner, f_pix)
     np.testing.assert_array_equal(t2, r_taps[order])
     np.testing.assert_array_equal(w2, r_w[order])
     np.testing.assert_array_equal(o2, owner[order])
@@ -57,13 +57,13 @@ def test_shot_and_light_kernels_match_numpy() -> None:
     lp = np.array([0.3, 2.0, 1.5], np.float32)
     inten = np.array([2.0, np.nan, 0.5], np.float32)  # a NaN channel: invalid, value 0
     sel = np.sort(rng.choice(k, size=120, replace=False)).astype(np.int64)
-    wi, d2 = X._light_kernel(sel, pos, frames, lp)
+    wi, d2 = X.light_kernel(sel, pos, frames, lp)
     to_l = lp[None] - pos[sel]
     r_d2 = np.einsum("ij,ij->i", to_l, to_l)
     np.testing.assert_allclose(d2, r_d2, rtol=1e-6)
     r_wi = np.einsum("kij,kj->ki", frames[sel], to_l / np.sqrt(r_d2)[:, None])
     np.testing.assert_allclose(wi, r_wi, rtol=1e-5, atol=1e-6)
-    value, c_t, s_t = X._shot_kernel(sel, start, taps, tap_w, rad, conf, status, True, d2,
+    value, c_t, s_t = X.shot_kernel(sel, start, taps, tap_w, rad, conf, status, True, d2,
                                      inten, 3)
     sub = sum(rad[taps[:, j]] * tap_w[:, j, None] for j in range(4))
     sub_c = sum(conf[taps[:, j]] * tap_w[:, j] for j in range(4))
@@ -82,7 +82,7 @@ def test_degenerate_geometry_does_not_raise() -> None:
     """A light (or target) exactly at a texel: inf/NaN as numpy would give, no exception."""
     pos = np.zeros((2, 3), np.float32)
     frames = np.tile(np.eye(3, dtype=np.float32), (2, 1, 1))
-    wi, d2 = X._light_kernel(np.arange(2, dtype=np.int64), pos, frames, np.zeros(3, np.float32))
+    wi, d2 = X.light_kernel(np.arange(2, dtype=np.int64), pos, frames, np.zeros(3, np.float32))
     assert d2[0] == 0 and not np.isfinite(wi).all()
-    out = X._local_dirs_kernel(np.zeros((1, 3), np.float32), pos, frames, 0, 2)
+    out = X.local_dirs_kernel(np.zeros((1, 3), np.float32), pos, frames, 0, 2)
     assert out.shape == (1, 2, 3)
