@@ -62,3 +62,18 @@ def test_report_is_json_and_consistent(dome: Run) -> None:
     assert 0 < st["angular_coverage"]["fraction_of_bins"] <= 1
     assert st["samples_per_texel"]["max"] <= rep["n_shots"]
     assert sum(st["samples_per_texel"]["histogram"]["counts"]) == rep["n_texels"]
+
+
+def test_distorted_lens_accuracy(tmp_path_factory: pytest.TempPathFactory) -> None:
+    """An OPENCV lens with radial and tangential distortion: projection and pixel rays go
+    through the lens (acquisition.camera), so the samples are as accurate as a pinhole's."""
+    from acquisition.synthetic import render_capture
+
+    from .conftest import run_extract
+
+    m = render_capture("planar", tmp_path_factory.mktemp("xdist"), size="tiny", seed=0,
+                       n_views=3, n_lights=3, texture_size=128, image_size=256,
+                       registration=False, distortion=(-0.08, 0.02, 0.001, -0.001))
+    run = run_extract(m, tmp_path_factory.mktemp("xdist_out") / "samples.zarr")
+    assert run.capture.sensors["cam"].model == "OPENCV"
+    _check(run, "distorted")
