@@ -172,10 +172,6 @@ class Camera:
         return cls(intrinsics(model, params), opencv_distortion(model, params), pose,
                    int(width), int(height))
 
-    def with_pose(self, cam_from_world: ArrayLike) -> Camera:
-        return Camera(self.K, self.distortion, np.asarray(cam_from_world, dtype=np.float64),
-                      self.width, self.height)
-
     # ---- intrinsics
     @cached_property
     def K_cv(self) -> F64:
