@@ -22,7 +22,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from acquisition import relight as R
-from acquisition.extract import ExtractOptions, _ImageSource, group_shots
+from acquisition.extract import ExtractOptions, ImageSource, group_shots
 from acquisition.manifest import ResolvedCapture
 
 if TYPE_CHECKING:
@@ -79,7 +79,7 @@ def relit_heldout(
     per: list[dict[str, Any]] = []
     t0 = time.perf_counter()
     shots = {s.id: s for s in group_shots(capture, opts.prefer)}
-    source = _ImageSource(capture, local, opts, warnings)
+    source = ImageSource(capture, local, opts, warnings)
     wanted = sorted(holdout_images)
     missing = [i for i in wanted if i not in shots or shots[i].view not in cams]
     if missing:
@@ -98,7 +98,7 @@ def relit_heldout(
 
 
 def _relit_image(predict: R.Predict, surface: R.Surface, capture: ResolvedCapture,
-                 source: _ImageSource, shot: Any, cam: Mapping[str, Any], put_image: PutImage,
+                 source: ImageSource, shot: Any, cam: Mapping[str, Any], put_image: PutImage,
                  warnings: list[str]) -> dict[str, Any] | None:
     """One held-out image relit and compared (None, with a warning, when it cannot be)."""
     im = shot.images[0]
