@@ -33,6 +33,7 @@ from typing import Any
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from acquisition.rig import RigKind, profile  # noqa: E402
 from tests.support import fidelity as F  # noqa: E402
 from tests.support.pbr import cached_pbr_capture, load_pbr_ground_truth  # noqa: E402
 
@@ -86,7 +87,7 @@ def run_rig(rig: str, size: str, fits: list[str], work: Path, sfm: bool) -> list
           f"{len(reg.texels)} texels", flush=True)
     levels.append(("chain known poses", reg, F.extract_store(reg, manifest,
                                                              work / f"{rig}-reg.zarr"), False))
-    if sfm and rig == "coaxial":
+    if sfm and not profile(rig).needs_view_poses:  # SfM finds the poses (coaxial)
         m2 = cached_pbr_capture(rig, poses="unknown", **SIZES[size][rig])  # type: ignore[arg-type]
         cap2 = F.load_capture(m2)
         try:
@@ -101,7 +102,7 @@ def run_rig(rig: str, size: str, fits: list[str], work: Path, sfm: bool) -> list
         for fit in fits:
             t = time.perf_counter()
             r = F.evaluate_level(name, gt, geom, store, manifest if name != "chain SfM" else m2,
-                                 fit_fn(fit), exact=exact, off_slice=rig == "coaxial",
+                                 fit_fn(fit), exact=exact, off_slice=profile(rig).light_frame == "camera",
                                  max_heldout_images=8, max_texels=1500)
             row = {"rig": rig, "fit": fit, **r.row(), "seconds": time.perf_counter() - t}
             rows.append(row)
@@ -140,7 +141,7 @@ def table(rows: list[dict[str, Any]]) -> str:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--rigs", nargs="+", default=["dome", "coaxial", "planar"])
+    ap.add_argument("--rigs", nargs="+", default=[k.value for k in RigKind])
     ap.add_argument("--size", choices=sorted(SIZES), default="ci")
     ap.add_argument("--fits", nargs="+", default=["ssf"])
     ap.add_argument("--no-sfm", action="store_true", help="skip the coaxial SfM level")

@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from acquisition import rig as rigs
 from acquisition.jsonable import jsonable
 from acquisition.samples_store import SampleStore
 from fitting import registry
@@ -166,7 +167,8 @@ class _DenseData:
         if dense is None:
             raise JobInputError(
                 f"model {entry.name!r} needs a dense tensor, which only rigs with fixed cameras "
-                "and lights (dome, planar) give; fit a model of the irregular samples instead "
+                f"and lights ({rigs.names(rigs.kinds_where(lambda p: p.fixed_directions))}) "
+                "give; fit a model of the irregular samples instead "
                 f"({', '.join(n for n, e in registry.MODELS.items() if e.consumes == 'samples')})")
         self.ctx, self.entry, self.dense = ctx, entry, dense
         self.X, self.mask = dense.read()
