@@ -129,6 +129,26 @@ def list_jobs(
     return list(session.scalars(q.limit(limit).offset(offset))), total
 
 
+def nearest_ancestor_artifacts(session: Session, job_id: str,
+                               names: Sequence[str]) -> dict[str, dict[str, Any]] | None:
+    """The artifacts (name → ``{sha256, size, meta}``) of the nearest ancestor of ``job_id``
+    that produced every one of ``names``: parents first, the newest first among one
+    generation; None when no ancestor did."""
+    frontier, seen = [job_id], {job_id}
+    while frontier:
+        parents = parents_of(session, frontier)
+        level = [p for jid in frontier for p in parents[jid] if p not in seen]
+        seen.update(level)
+        level.sort(key=lambda pid: get_job(session, pid).created_at, reverse=True)
+        for pid in level:
+            arts = {a.name: {"sha256": a.sha256, "size": a.size, "meta": dict(a.meta or {})}
+                    for a in artifacts_of(session, pid)}
+            if all(n in arts for n in names):
+                return arts
+        frontier = level
+    return None
+
+
 def artifacts_of(session: Session, job_id: str) -> list[Artifact]:
     return list(session.scalars(select(Artifact).where(Artifact.job_id == job_id).order_by(Artifact.name)))
 

@@ -283,24 +283,11 @@ def fit(ctx: JobContext) -> dict[str, Any]:
 # ============================================================================ held-out relit
 
 def _ancestor_artifacts(ctx: JobContext, names: tuple[str, ...]) -> dict[str, Any] | None:
-    """The artifacts of the nearest ancestor job (parents first, newest first among them)
-    that produced all of ``names``; None when none did."""
+    """The artifacts of the nearest ancestor job that produced all of ``names``."""
     from storage import jobs as jobrepo
 
     with ctx.db.session() as s:
-        frontier, seen = [ctx.job_id], {ctx.job_id}
-        while frontier:
-            parents = jobrepo.parents_of(s, frontier)
-            level = [p for jid in frontier for p in parents[jid] if p not in seen]
-            seen.update(level)
-            level.sort(key=lambda pid: jobrepo.get_job(s, pid).created_at, reverse=True)
-            for pid in level:
-                arts = {a.name: {"sha256": a.sha256, "size": a.size, "meta": a.meta}
-                        for a in jobrepo.artifacts_of(s, pid)}
-                if all(n in arts for n in names):
-                    return arts
-            frontier = level
-    return None
+        return jobrepo.nearest_ancestor_artifacts(s, ctx.job_id, names)
 
 
 def heldout_relit(ctx: JobContext, model: Any, store: SampleStore

@@ -39,22 +39,13 @@ _RESPONSES: dict[int | str, dict[str, Any]] = {
 
 def registration_of(services: Services, job_id: str) -> dict[str, Any]:
     """Artifacts (name → sha256, meta) of the nearest ancestor of ``job_id`` that produced
-    both a mesh and a texel map (parents first, newest first among them); 409 when none."""
+    both a mesh and a texel map; 409 when none."""
     with services.db.session() as s:
-        frontier, seen = [job_id], {job_id}
-        while frontier:
-            parents = jobrepo.parents_of(s, frontier)
-            level = [p for jid in frontier for p in parents[jid] if p not in seen]
-            seen.update(level)
-            level.sort(key=lambda pid: jobrepo.get_job(s, pid).created_at, reverse=True)
-            for pid in level:
-                arts = {a.name: {"sha256": a.sha256, "meta": dict(a.meta or {})}
-                        for a in jobrepo.artifacts_of(s, pid)}
-                if MESH in arts and TEXELS in arts:
-                    return arts
-            frontier = level
-    raise ProblemError(409, f"material {job_id} descends from no registration with a mesh "
-                       "and a texel map: the viewer has no geometry to draw it on")
+        arts = jobrepo.nearest_ancestor_artifacts(s, job_id, (MESH, TEXELS))
+    if arts is None:
+        raise ProblemError(409, f"material {job_id} descends from no registration with a mesh "
+                           "and a texel map: the viewer has no geometry to draw it on")
+    return arts
 
 
 def _mesh(services: Services, job_id: str) -> FileResponse:
