@@ -222,13 +222,15 @@ class _DenseData:
 
 def _callback(ctx: JobContext, model: Any) -> Any:
     """Progress (and checkpoints, where the model offers them) after every iteration."""
-    cap = max(int(getattr(model, "max_iter", 0) or 0), 1)
+    max_iter = int(getattr(model, "max_iter", 0) or 0)
+    cap = max(max_iter, 1)
 
     def callback(it: int, info: dict[str, Any]) -> bool:
         if "checkpoint" in info:
             ctx.save_checkpoint(info["checkpoint"]())
         fraction = float(info["fraction"]) if "fraction" in info else it / cap
-        msg = f"{info.get('stage', 'iteration')} {it}"
+        msg = f"{info.get('stage', 'iteration')} {it}" + (f" of at most {max_iter}"
+                                                           if max_iter else "")
         if "ser" in info:
             msg += f": train SER {info['ser']:.4g}"
         elif "error" in info:
