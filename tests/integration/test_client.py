@@ -126,7 +126,10 @@ def test_cli_uploads_commits_and_follows(embedded: Deployment, tmp_path: Path) -
     assert json.loads(listing.stdout)["items"][0]["state"] == "succeeded"
     # a server's refusal: its message, exit 1, no traceback
     bad = matacq("fit", "0" * 32, "microfacet", "--param", "roughness_range=[2,1]", **env)
-    assert bad.returncode == 1 and "404" in bad.stderr and "Traceback" not in bad.stderr
+    assert bad.returncode == 1 and "Traceback" not in bad.stderr, bad.stderr
+    assert "422" in bad.stderr and "params.roughness_range" in bad.stderr, bad.stderr
+    nocap = matacq("fit", "0" * 32, "microfacet", **env)
+    assert nocap.returncode == 1 and "404" in nocap.stderr, nocap.stderr
     gone = matacq("jobs", "list", "--url", "http://127.0.0.1:9", **env)
     assert gone.returncode == 3 and "cannot reach" in gone.stderr
 
