@@ -247,8 +247,12 @@ def _fit(f: JobFacts, lim: Limits) -> Resources:
     params = f.params.get("params") if isinstance(f.params.get("params"), dict) else {}
     assert isinstance(params, dict)
     base = 256 * MiB
-    if model == "ssf":
-        comps = _int(params.get("components")) or 4
+    from fitting.registry import MODELS  # what the model consumes, not its name
+
+    entry = MODELS.get(model)
+    if entry is not None and entry.consumes == "samples" and entry.chunked:  # the SSF
+        comps = (_int(params.get("components"))
+                 or _int(entry.param_defaults().get("components")) or 4)
         chunk = min(n, _int(f.parent_params("extract").get("chunk_samples")) or (1 << 21))
         held = min(n, 500_000)
         per_texel = 32 * (comps * comps + 3 * comps) + 64  # four copies of gram + rhs, float64
@@ -257,7 +261,7 @@ def _fit(f: JobFacts, lim: Limits) -> Resources:
                          f"256 MiB + 4 × {chunk} samples + 2 × {held} held-out samples × "
                          f"{SAMPLE_BYTES} B + {per_texel} B × {texels} texels "
                          f"({comps} components)")
-    if model == "microfacet":
+    if entry is not None and entry.consumes == "samples":  # a per-texel lobe (microfacet)
         mem = base + 6 * SAMPLE_BYTES * n + 512 * texels
         return Resources(mem, None,
                          f"256 MiB + 6 × {n} samples × {SAMPLE_BYTES} B + 512 B × {texels} texels")

@@ -118,7 +118,10 @@ def test_a_quick_job_committed_after_long_ones_starts_before_them(runner: JobRun
     quick = submit(runner, "test.hold_quick", memory=64 * MiB, threads=None, seconds=0.1)
     out = finals(runner, [*blockers, *longs, quick])
     starts = [r["result"]["start"] for r in out]
-    assert starts[-1] < min(starts[2:5]), out
+    # both blockers end together, so two slots free at once: the quick job is placed in
+    # that first pass (beside one long job, which may start a few ms earlier); first in,
+    # first out would start it fourth, after all three long ones
+    assert starts[-1] < sorted(starts[2:5])[1], out
 
 
 def test_a_queued_job_says_what_it_waits_for(runner: JobRunner) -> None:
