@@ -9,6 +9,11 @@ The header names the model, its JSON-able parameters, the colour space, and
 for every array its dtype (``<f2``, ``<f4``, ``<i4`` …), shape and byte
 offset from the start of the data section. Arrays are written in the order
 given (coarse first), so a viewer can start rendering before the rest arrives.
+
+Versions (docs/material-format.md, "Format versions"): the writer writes ``VERSION``;
+readers dispatch on the u32 after the magic through ``READERS`` (version → header reader),
+so a package written by an older version stays readable after a bump. A new version adds
+its reader to the table and keeps the old ones.
 """
 
 from __future__ import annotations
@@ -16,7 +21,7 @@ from __future__ import annotations
 import io
 import json
 import struct
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any, BinaryIO
 
 import numpy as np
@@ -86,17 +91,48 @@ def package_bytes(**kw: Any) -> bytes:
     return buf.getvalue()
 
 
-def read_header(data: bytes | memoryview) -> tuple[dict[str, Any], int]:
-    """The header and the offset of the data section."""
-    mv = memoryview(data)
-    if bytes(mv[:4]) != MAGIC:
-        raise PackageError("not a matacq material package")
-    version, n = struct.unpack("<II", mv[4:12])
-    if version != VERSION:
-        raise PackageError(f"package format version {version} is not supported")
-    header = json.loads(bytes(mv[12: 12 + n]))
+HeaderReader = Callable[[memoryview], tuple[dict[str, Any], int]]
+
+
+def _read_header_v1(mv: memoryview) -> tuple[dict[str, Any], int]:
+    """Version 1: u32 header length, UTF-8 JSON header, data section at the next multiple
+    of 16; array offsets relative to the data section."""
+    if len(mv) < 12:
+        raise PackageError("package truncated before its header length")
+    (n,) = struct.unpack("<I", mv[8:12])
+    if len(mv) < 12 + n:
+        raise PackageError("package truncated inside its header")
+    try:
+        header = json.loads(bytes(mv[12: 12 + n]))
+    except ValueError as exc:
+        raise PackageError(f"package header is not JSON: {exc}") from None
     start = 12 + n
     return header, start + _pad(start)
+
+
+#: Header readers by format version. Each returns ``(header, data start)`` with the header
+#: in the current shape (a reader of an old version converts), so ``read_package`` and the
+#: callers need not know the version.
+READERS: dict[int, HeaderReader] = {1: _read_header_v1}
+
+
+def format_version(data: bytes | memoryview) -> int:
+    """The format version of a package (the u32 after the magic)."""
+    mv = memoryview(data)
+    if len(mv) < 8 or bytes(mv[:4]) != MAGIC:
+        raise PackageError("not a matacq material package")
+    return int(struct.unpack("<I", mv[4:8])[0])
+
+
+def read_header(data: bytes | memoryview) -> tuple[dict[str, Any], int]:
+    """The header and the offset of the data section, by the reader of the package's
+    format version."""
+    version = format_version(data)
+    reader = READERS.get(version)
+    if reader is None:
+        raise PackageError(f"package format version {version} is not supported (this reader "
+                           f"knows {sorted(READERS)})")
+    return reader(memoryview(data))
 
 
 def read_package(data: bytes | memoryview) -> tuple[dict[str, Any], dict[str, NDArray[Any]]]:
