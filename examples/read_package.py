@@ -1,0 +1,92 @@
+"""Read a matacq material package and evaluate a ``microfacet`` material, with numpy only.
+
+No matacq code is imported: this is docs/material-format.md turned into code, for anyone
+taking a package into another tool. Usage::
+
+    python examples/read_package.py material.mtqm TEXEL WI_X WI_Y WI_Z WO_X WO_Y WO_Z
+
+prints the value ``cos θi · ρ`` (RGB, linear sRGB primaries) at that texel for the local
+directions ``ωi`` (towards the light) and ``ωo`` (towards the camera), normal +z.
+
+Scope: package format version 1; the ``microfacet`` model's lobe. A package with a residual
+SSF (arrays ``residual/…``) is refused rather than evaluated without it.
+"""
+
+from __future__ import annotations
+
+import json
+import struct
+import sys
+from typing import Any
+
+import numpy as np
+
+MAGIC = b"MTQM"
+
+
+def read_package(data: bytes) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+    """``(header, arrays)`` of a format-1 package (docs/material-format.md, "Container")."""
+    if data[:4] != MAGIC:
+        raise ValueError("not a matacq material package")
+    version, n = struct.unpack("<II", data[4:12])
+    if version != 1:
+        raise ValueError(f"this reader knows package format 1, not {version}")
+    header = json.loads(data[12: 12 + n].decode("utf-8"))
+    start = (12 + n + 15) // 16 * 16
+    arrays = {}
+    for e in header["arrays"]:
+        lo = start + e["offset"]
+        arrays[e["name"]] = np.frombuffer(data, dtype=e["dtype"], count=int(np.prod(e["shape"])),
+                                          offset=lo).reshape(e["shape"])
+    return header, arrays
+
+
+def microfacet_value(arrays: dict[str, np.ndarray], texel: np.ndarray, wi: np.ndarray,
+                     wo: np.ndarray) -> np.ndarray:
+    """``cos θi · ρ`` (N, 3) at texels (N,) and local unit-or-not directions (N, 3)."""
+    if any(k.startswith("residual/") for k in arrays):
+        raise ValueError("the package has a residual SSF; this reader evaluates the lobe only")
+    t = np.asarray(texel, dtype=np.int64)
+    i = np.asarray(wi, dtype=np.float64)
+    o = np.asarray(wo, dtype=np.float64)
+    i = i / np.linalg.norm(i, axis=1, keepdims=True)
+    o = o / np.linalg.norm(o, axis=1, keepdims=True)
+    h = i + o
+    h = h / np.maximum(np.linalg.norm(h, axis=1, keepdims=True), 1e-30)
+    ci, co = i[:, 2], o[:, 2]
+    up = (ci > 0) & (co > 0)
+    ci_s, co_s = np.where(up, ci, 1.0), np.where(up, co, 1.0)
+    a = arrays["diffuse"][t].astype(np.float64)
+    b = arrays["specular"][t].astype(np.float64)
+    c = arrays["edge"][t].astype(np.float64)
+    alpha = arrays["roughness"][t].astype(np.float64) ** 2
+    a2 = alpha * alpha
+    ch = np.clip(h[:, 2], 0.0, 1.0)
+    d = a2 / (np.pi * (ch * ch * (a2 - 1.0) + 1.0) ** 2)
+    tan2_i = np.maximum(1.0 - ci_s**2, 0.0) / ci_s**2
+    tan2_o = np.maximum(1.0 - co_s**2, 0.0) / co_s**2
+    g2 = 1.0 / (0.5 * np.sqrt(1.0 + a2 * tan2_i) + 0.5 * np.sqrt(1.0 + a2 * tan2_o))
+    spec = d * g2 / (4.0 * ci_s * co_s)
+    s = (1.0 - np.clip(np.sum(i * h, axis=1), 0.0, 1.0)) ** 5
+    rho = a / np.pi + spec[:, None] * (b * (1.0 - s[:, None]) + c * s[:, None])
+    return np.where(up[:, None], ci_s[:, None] * rho, 0.0)
+
+
+def main(argv: list[str]) -> int:
+    if len(argv) != 9:
+        print(__doc__, file=sys.stderr)
+        return 2
+    with open(argv[1], "rb") as f:
+        header, arrays = read_package(f.read())
+    if header["model"] != "microfacet":
+        print(f"this example evaluates microfacet materials, not {header['model']!r}",
+              file=sys.stderr)
+        return 1
+    v = [float(x) for x in argv[3:]]
+    out = microfacet_value(arrays, np.array([int(argv[2])]), np.array([v[:3]]), np.array([v[3:]]))
+    print(" ".join(f"{x:.9g}" for x in out[0]))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main(sys.argv))

@@ -1,0 +1,72 @@
+"""examples/read_package.py (numpy only) agrees with the project's own evaluation."""
+
+from __future__ import annotations
+
+import ast
+import importlib.util
+import subprocess
+import sys
+from pathlib import Path
+from types import ModuleType
+
+import numpy as np
+
+from acquisition.jsonable import jsonable
+from fitting.microfacet import Microfacet
+from fitting.registry import load_model
+from storage.package import package_bytes, read_package, split_model_arrays
+
+ROOT = Path(__file__).parents[2]
+EXAMPLE = ROOT / "examples" / "read_package.py"
+
+
+def _example() -> ModuleType:
+    spec = importlib.util.spec_from_file_location("read_package_example", EXAMPLE)
+    assert spec and spec.loader
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_the_example_imports_no_project_code() -> None:
+    tree = ast.parse(EXAMPLE.read_text())
+    names = {a.name.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.Import)
+             for a in n.names}
+    names |= {n.module.split(".")[0] for n in ast.walk(tree)
+              if isinstance(n, ast.ImportFrom) and n.module}
+    assert names <= {"__future__", "json", "struct", "sys", "typing", "numpy"}, names
+
+
+def test_numpy_reader_matches_the_model_at_random_points() -> None:
+    rng = np.random.default_rng(7)
+    t = 300
+    model = Microfacet.from_arrays({
+        "diffuse": rng.uniform(0, 0.9, (t, 3)), "specular": rng.uniform(0.02, 0.9, (t, 3)),
+        "edge": rng.uniform(0.5, 1.0, (t, 3)), "roughness": rng.uniform(0.08, 1.0, t),
+        "meta": {"format": "matacq.microfacet", "version": 1,
+                 "params": Microfacet().get_params()}})
+    arrays, meta = split_model_arrays(model.to_arrays())
+    data = package_bytes(model="microfacet", arrays=arrays, meta=jsonable(meta))
+    header, stored = read_package(data)
+    ours = load_model("microfacet", {**stored, **header["meta"]}, {})
+    n = 1000
+    texel = rng.integers(0, t, n)
+    wi, wo = rng.normal(size=(n, 3)), rng.normal(size=(n, 3))
+    wi[:900, 2], wo[:900, 2] = np.abs(wi[:900, 2]), np.abs(wo[:900, 2])  # 10 % may be below
+    want = ours.predict(texel, wi, wo)
+    ex = _example()
+    hdr, arr = ex.read_package(data)
+    assert hdr == header
+    got = ex.microfacet_value(arr, texel, wi, wo)
+    assert (want > 0).any(axis=1).sum() > 800 and (want == 0).all(axis=1).sum() > 20
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-12)
+
+
+def test_command_line_on_the_stored_fixture() -> None:
+    fixture = ROOT / "tests" / "fixtures" / "packages" / "microfacet-v1.mtqm"
+    header, arrays = read_package(fixture.read_bytes())
+    want = load_model("microfacet", {**arrays, **header["meta"]}, {}).predict(
+        [5], [[0.2, 0.1, 0.9]], [[-0.3, 0.2, 0.8]])[0]
+    out = subprocess.run([sys.executable, str(EXAMPLE), str(fixture), "5", "0.2", "0.1", "0.9",
+                          "-0.3", "0.2", "0.8"], capture_output=True, text=True, check=True)
+    np.testing.assert_allclose([float(x) for x in out.stdout.split()], want, rtol=1e-6)
