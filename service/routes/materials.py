@@ -2,12 +2,13 @@ from __future__ import annotations
 
 from typing import Any
 
-from fastapi import APIRouter, HTTPException, Response, status
-from fastapi.responses import FileResponse
+from fastapi import APIRouter, HTTPException, Request, Response, status
 from pydantic import BaseModel
 
 from service.auth import ReadToken, UploadToken
 from service.deps import Limit, Offset, ServicesDep
+from service.errors import ProblemError
+from service.http_cache import CACHED_RESPONSES, derived_etag, immutable_response
 from service.inputs import StrictRoute
 from service.services import Services
 from storage import materials as matrepo
@@ -92,12 +93,24 @@ def get_material(job_id: str, services: ServicesDep, _: ReadToken) -> dict[str, 
     return _public(services, job, art, header=True)
 
 
+#: The package download's documented answers (docs/api.md: caching, ranges, gzip).
+PACKAGE_RESPONSES: dict[int | str, dict[str, Any]] = {
+    200: {"content": {MEDIA: {}}, "description": "The package (gzip-coded when the client "
+          "accepts it and it saves ≥ 10 %); strong ETag = the package's sha256"},
+    **CACHED_RESPONSES}
+
+
+def _package(request: Request, services: Services, art: Any, name: str, *, public: bool
+             ) -> Response:
+    return immutable_response(request, services.blobs.path(art.sha256), etag=art.sha256,
+                              media_type=MEDIA, public=public, filename=name)
+
+
 @router.get("/{job_id}/package", summary="The material package (binary; JSON header + arrays)",
-            response_class=FileResponse, responses={200: {"content": {MEDIA: {}}}, 404: {}})
-def get_package(job_id: str, services: ServicesDep, _: ReadToken) -> FileResponse:
+            response_class=Response, responses={**PACKAGE_RESPONSES, **NO_MATERIAL})
+def get_package(job_id: str, request: Request, services: ServicesDep, _: ReadToken) -> Response:
     _job, art = _get(services, job_id)
-    return FileResponse(services.blobs.path(art.sha256), media_type=MEDIA,
-                        filename=f"{job_id}.mtqm")
+    return _package(request, services, art, f"{job_id}.mtqm", public=False)
 
 
 @router.post("/{job_id}/shares", status_code=status.HTTP_201_CREATED, response_model=SharePublic,
@@ -144,8 +157,91 @@ def get_shared(secret: str, services: ServicesDep) -> dict[str, Any]:
     return _public(services, job, art, header=True, secret=secret)
 
 
-@shared.get("/{secret}/package", summary="A shared material's package",
-            response_class=FileResponse, responses={200: {"content": {MEDIA: {}}}, **NO_SHARE})
-def get_shared_package(secret: str, services: ServicesDep) -> FileResponse:
-    _job, art = _shared(services, secret)
-    return FileResponse(services.blobs.path(art.sha256), media_type=MEDIA)
+@shared.get("/{secret}/package", summary="A shared material's package (cached publicly: "
+            "the link is the credential)", response_class=Response,
+            responses={**PACKAGE_RESPONSES, **NO_SHARE})
+def get_shared_package(secret: str, request: Request, services: ServicesDep) -> Response:
+    job, art = _shared(services, secret)
+    return _package(request, services, art, f"{job.id}.mtqm", public=True)
+
+
+# ----------------------------------------------------------------------------- exports
+# (docs/material-format.md, "npz export" and "EXR export"; cached as the package is)
+
+NPZ_ETAG = "npz/1"
+EXR_ETAG = "exr/1"
+EXPORT_RESPONSES: dict[int | str, dict[str, Any]] = {
+    **NO_MATERIAL, **CACHED_RESPONSES,
+    409: {"description": "the material's stored data cannot be read (or, for EXR, it "
+          "descends from no registration: no atlas to bake on)"}}
+
+
+def _registration(services: Services, job_id: str) -> dict[str, Any] | None:
+    from service.routes.viewer import MESH, TEXELS
+    from storage import jobs as jobrepo
+
+    with services.db.session() as s:
+        return jobrepo.nearest_ancestor_artifacts(s, job_id, (MESH, TEXELS))
+
+
+def _texel_map(services: Services, reg: dict[str, Any]) -> Any:
+    from acquisition.texels import TexelMap
+    from service.routes.viewer import TEXELS
+
+    return TexelMap.load(services.settings.data_dir / reg[TEXELS]["meta"]["path"])
+
+
+@router.get("/{job_id}/export/npz", summary="The material as numpy .npz: its arrays, the texel "
+            "map and a JSON `metadata` entry (docs/material-format.md)", response_class=Response,
+            responses={200: {"content": {"application/x-npz": {}}}, **EXPORT_RESPONSES})
+def export_npz(job_id: str, request: Request, services: ServicesDep, _: ReadToken) -> Response:
+    from service.export_npz import npz_bytes
+    from service.routes.viewer import TEXELS
+    from storage.package import read_package
+
+    _job, art = _get(services, job_id)
+    reg = _registration(services, job_id)
+
+    def body() -> bytes:
+        try:
+            header, arrays = read_package(services.blobs.path(art.sha256).read_bytes())
+            return npz_bytes(header, arrays, None if reg is None else _texel_map(services, reg))
+        except (OSError, ValueError, KeyError) as exc:
+            raise ProblemError(409, f"material {job_id} cannot be exported: {exc}") from None
+
+    etag = derived_etag(NPZ_ETAG, art.sha256, *([reg[TEXELS]["sha256"]] if reg else []))
+    return immutable_response(request, body, etag=etag, media_type="application/x-npz",
+                              public=False, filename=f"{job_id}.npz")
+
+
+@router.get("/{job_id}/export/exr", summary="A microfacet material's parameter maps baked into "
+            "its UV atlas as one multi-channel OpenEXR (docs/material-format.md)",
+            response_class=Response,
+            responses={200: {"content": {"image/x-exr": {}}}, **EXPORT_RESPONSES,
+                       422: {"description": "the material is not a microfacet one"}})
+def export_exr(job_id: str, request: Request, services: ServicesDep, _: ReadToken) -> Response:
+    from service.export_exr import exr_bytes
+    from service.routes.viewer import TEXELS
+    from storage.package import read_package
+
+    job, art = _get(services, job_id)
+    model = job.params.get("model", "")
+    if model != "microfacet":
+        raise ProblemError(422, f"only microfacet materials export as EXR maps; {job_id} is "
+                           f"{model!r}", [{"file": None, "field": "model",
+                                           "reason": "not microfacet"}])
+    reg = _registration(services, job_id)
+    if reg is None:
+        raise ProblemError(409, f"material {job_id} descends from no registration: there is "
+                           "no UV atlas to bake its maps on")
+
+    def body() -> bytes:
+        try:
+            header, arrays = read_package(services.blobs.path(art.sha256).read_bytes())
+            return exr_bytes(header, _texel_map(services, reg), arrays)
+        except (OSError, ValueError, KeyError) as exc:
+            raise ProblemError(409, f"material {job_id} cannot be exported: {exc}") from None
+
+    etag = derived_etag(EXR_ETAG, art.sha256, reg[TEXELS]["sha256"])
+    return immutable_response(request, body, etag=etag, media_type="image/x-exr",
+                              public=False, filename=f"{job_id}.exr")

@@ -13,12 +13,13 @@ import io
 from pathlib import Path
 from typing import Any
 
-from fastapi import APIRouter, HTTPException, Response
+from fastapi import APIRouter, HTTPException, Request, Response
 from fastapi.responses import FileResponse
 
 from service.auth import ReadToken
 from service.deps import ServicesDep
 from service.errors import ProblemError
+from service.http_cache import CACHED_RESPONSES, derived_etag, immutable_response
 from service.inputs import StrictRoute
 from service.routes.materials import _get, _shared
 from service.services import Services
@@ -34,7 +35,11 @@ TEXEL_MAP_MEDIA = "application/vnd.matacq.material"
 _RESPONSES: dict[int | str, dict[str, Any]] = {
     404: {"description": "no such material (or share link)"},
     409: {"description": "the material's fit descends from no registration (mesh and texel map)"},
+    **CACHED_RESPONSES,
 }
+#: Bumped when what a derived download holds changes (its ETag is over this and its inputs).
+TEXELS_ETAG = "texel-map/1"
+GLB_ETAG = "glb/1"
 
 
 def registration_of(services: Services, job_id: str) -> dict[str, Any]:
@@ -48,10 +53,12 @@ def registration_of(services: Services, job_id: str) -> dict[str, Any]:
     return arts
 
 
-def _mesh(services: Services, job_id: str) -> FileResponse:
+def _mesh(request: Request, services: Services, job_id: str, public: bool) -> Response:
     arts = registration_of(services, job_id)
-    return FileResponse(services.blobs.path(arts[MESH]["sha256"]), media_type="application/x-ply",
-                        filename=f"{job_id}.ply", headers={"Cache-Control": "private, max-age=3600"})
+    sha = arts[MESH]["sha256"]
+    return immutable_response(request, services.blobs.path(sha), etag=sha,
+                              media_type="application/x-ply", public=public,
+                              filename=f"{job_id}.ply")
 
 
 def texel_map_bytes(tree: Path) -> bytes:
@@ -67,45 +74,49 @@ def texel_map_bytes(tree: Path) -> bytes:
     return buf.getvalue()
 
 
-def _texels(services: Services, job_id: str) -> Response:
+def _texels(request: Request, services: Services, job_id: str, public: bool) -> Response:
     arts = registration_of(services, job_id)
     tree = services.settings.data_dir / arts[TEXELS]["meta"]["path"]
-    try:
-        data = texel_map_bytes(tree)
-    except (OSError, ValueError, KeyError) as exc:
-        raise ProblemError(409, f"the texel map of material {job_id} cannot be read: {exc}") \
-            from None
-    return Response(data, media_type=TEXEL_MAP_MEDIA,
-                    headers={"Cache-Control": "private, max-age=3600"})
+
+    def body() -> bytes:
+        try:
+            return texel_map_bytes(tree)
+        except (OSError, ValueError, KeyError) as exc:
+            raise ProblemError(409, f"the texel map of material {job_id} cannot be read: {exc}") \
+                from None
+
+    return immutable_response(request, body, etag=derived_etag(TEXELS_ETAG, arts[TEXELS]["sha256"]),
+                              media_type=TEXEL_MAP_MEDIA, public=public)
 
 
 @router.get("/{job_id}/mesh.ply", summary="The registered mesh the material is mapped on (PLY "
-            "with per-face UVs)", response_class=FileResponse, responses=_RESPONSES)
-def material_mesh(job_id: str, services: ServicesDep, _: ReadToken) -> FileResponse:
+            "with per-face UVs)", response_class=Response, responses=_RESPONSES)
+def material_mesh(job_id: str, request: Request, services: ServicesDep, _: ReadToken) -> Response:
     _get(services, job_id)
-    return _mesh(services, job_id)
+    return _mesh(request, services, job_id, public=False)
 
 
 @router.get("/{job_id}/texels", summary="The material's texel map: atlas row/column and normal "
             "per texel (package container, docs/material-format.md)", response_class=Response,
             responses={200: {"content": {TEXEL_MAP_MEDIA: {}}}, **_RESPONSES})
-def material_texels(job_id: str, services: ServicesDep, _: ReadToken) -> Response:
+def material_texels(job_id: str, request: Request, services: ServicesDep, _: ReadToken
+                    ) -> Response:
     _get(services, job_id)
-    return _texels(services, job_id)
+    return _texels(request, services, job_id, public=False)
 
 
-@shared.get("/{secret}/mesh.ply", summary="A shared material's mesh", response_class=FileResponse,
+@shared.get("/{secret}/mesh.ply", summary="A shared material's mesh", response_class=Response,
             responses=_RESPONSES)
-def shared_mesh(secret: str, services: ServicesDep) -> FileResponse:
+def shared_mesh(secret: str, request: Request, services: ServicesDep) -> Response:
     job, _art = _shared(services, secret)
-    return _mesh(services, job.id)
+    return _mesh(request, services, job.id, public=True)
 
 
 @shared.get("/{secret}/texels", summary="A shared material's texel map", response_class=Response,
             responses={200: {"content": {TEXEL_MAP_MEDIA: {}}}, **_RESPONSES})
-def shared_texels(secret: str, services: ServicesDep) -> Response:
+def shared_texels(secret: str, request: Request, services: ServicesDep) -> Response:
     job, _art = _shared(services, secret)
-    return _texels(services, job.id)
+    return _texels(request, services, job.id, public=True)
 
 
 @router.get("/{job_id}/export/glb", summary="The material as glTF 2.0 binary: the registered "
@@ -113,7 +124,7 @@ def shared_texels(secret: str, services: ServicesDep) -> Response:
             "in docs/material-format.md)", response_class=Response,
             responses={200: {"content": {"model/gltf-binary": {}}}, **_RESPONSES,
                        422: {"description": "the material is not a microfacet one"}})
-def export_glb(job_id: str, services: ServicesDep, _: ReadToken) -> Response:
+def export_glb(job_id: str, request: Request, services: ServicesDep, _: ReadToken) -> Response:
     from acquisition.registration.outputs import read_ply
     from acquisition.texels import TexelMap
     from service.export_glb import glb_bytes
@@ -125,15 +136,19 @@ def export_glb(job_id: str, services: ServicesDep, _: ReadToken) -> Response:
         raise ProblemError(422, f"only microfacet materials export as glTF; {job_id} is {model!r}",
                            [{"file": None, "field": "model", "reason": "not microfacet"}])
     arts = registration_of(services, job_id)
-    try:
-        mesh = read_ply(services.blobs.path(arts[MESH]["sha256"]))
-        texels = TexelMap.load(services.settings.data_dir / arts[TEXELS]["meta"]["path"])
-        _header, arrays = read_package(services.blobs.path(art.sha256).read_bytes())
-        data = glb_bytes(mesh, texels, arrays)
-    except (OSError, ValueError, KeyError) as exc:
-        raise ProblemError(409, f"material {job_id} cannot be exported: {exc}") from None
-    return Response(data, media_type="model/gltf-binary",
-                    headers={"Content-Disposition": f'attachment; filename="{job_id}.glb"'})
+
+    def body() -> bytes:
+        try:
+            mesh = read_ply(services.blobs.path(arts[MESH]["sha256"]))
+            texels = TexelMap.load(services.settings.data_dir / arts[TEXELS]["meta"]["path"])
+            _header, arrays = read_package(services.blobs.path(art.sha256).read_bytes())
+            return glb_bytes(mesh, texels, arrays)
+        except (OSError, ValueError, KeyError) as exc:
+            raise ProblemError(409, f"material {job_id} cannot be exported: {exc}") from None
+
+    etag = derived_etag(GLB_ETAG, art.sha256, arts[MESH]["sha256"], arts[TEXELS]["sha256"])
+    return immutable_response(request, body, etag=etag, media_type="model/gltf-binary",
+                              public=False, filename=f"{job_id}.glb")
 
 
 def mount_pages(app: Any, web_root: Path) -> None:
