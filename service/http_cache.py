@@ -1,4 +1,5 @@
-"""Conditional, ranged and compressed responses for immutable downloads (docs/api-caching.md).
+"""Conditional, ranged and compressed responses for immutable downloads
+(docs/material-format.md, "Downloads over HTTP").
 
 Every material download (package, mesh, texel map, exports) is a function of content
 hashes the store already has, so its strong ``ETag`` is known before the body is built:

@@ -93,7 +93,7 @@ def get_material(job_id: str, services: ServicesDep, _: ReadToken) -> dict[str, 
     return _public(services, job, art, header=True)
 
 
-#: The package download's documented answers (docs/api.md: caching, ranges, gzip).
+#: The package download's documented answers (docs/material-format.md, "Downloads over HTTP").
 PACKAGE_RESPONSES: dict[int | str, dict[str, Any]] = {
     200: {"content": {MEDIA: {}}, "description": "The package (gzip-coded when the client "
           "accepts it and it saves ≥ 10 %); strong ETag = the package's sha256"},
