@@ -92,11 +92,19 @@ _gzip_cache = _GzipCache(GZIP_CACHE_BYTES)
 
 
 def _accepts_gzip(header: str) -> bool:
+    """Whether ``Accept-Encoding`` gives gzip a q > 0 (an explicit ``gzip`` entry wins over
+    ``*``)."""
+    q: dict[str, float] = {}
     for part in header.split(","):
         name, _, params = part.strip().partition(";")
-        if name.strip().lower() in ("gzip", "x-gzip", "*"):
-            q = re.search(r"q\s*=\s*([0-9.]+)", params)
-            return q is None or float(q.group(1)) > 0
+        m = re.search(r"q\s*=\s*([0-9.]+)", params)
+        try:
+            q[name.strip().lower()] = float(m.group(1)) if m else 1.0
+        except ValueError:
+            continue
+    for name in ("gzip", "x-gzip", "*"):
+        if name in q:
+            return q[name] > 0
     return False
 
 
