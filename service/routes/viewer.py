@@ -3,7 +3,7 @@ the fit descends from (docs/material-format.md, "Texel ↔ UV"), by material id 
 
 The fit's package holds per-texel arrays only; which atlas pixel a texel is, and its normal,
 live in the ``texels.zarr`` of the nearest ``register`` ancestor of the fit job. The texel
-endpoint sends those two arrays (``ij``, ``normal``) in the package container, so the
+endpoint sends those arrays (``ij``, ``normal``, ``tangent``) in the package container, so the
 viewer lays the parameters out on the atlas itself (T-sized downloads, not H×W ones).
 """
 
@@ -55,13 +55,14 @@ def _mesh(services: Services, job_id: str) -> FileResponse:
 
 
 def texel_map_bytes(tree: Path) -> bytes:
-    """The texel map's atlas rows/columns and normals in the package container."""
+    """The texel map's atlas rows/columns, normals and tangents in the package container."""
     from acquisition.texels import TexelMap
 
     tm = TexelMap.load(tree)
     buf = io.BytesIO()
     write_package(buf, model="texel-map", arrays={"ij": tm.ij.astype("<i4"),
-                                                  "normal": tm.normal.astype("<f4")},
+                                                  "normal": tm.normal.astype("<f4"),
+                                                  "tangent": tm.tangent.astype("<f4")},
                   meta={"resolution": [int(tm.resolution[0]), int(tm.resolution[1])],
                         "n_texels": len(tm)})
     return buf.getvalue()

@@ -1,4 +1,5 @@
-"""docs/material-format.md states the microfacet package schema that the fit job writes."""
+"""docs/material-format.md states the package schemas (microfacet, ssf) that the fit job writes,
+and its formulas are the models' predictions."""
 
 from __future__ import annotations
 
@@ -7,9 +8,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pytest
 
 from acquisition.jsonable import jsonable
 from fitting.microfacet import Microfacet
+from fitting.ssf import SSF, make_axes
+from fitting.ssf.schema import META_KEYS, package_schema
 from storage.package import package_bytes, read_package, split_model_arrays
 
 DOC = Path(__file__).resolve().parents[2] / "docs" / "material-format.md"
@@ -87,3 +91,114 @@ def test_documented_formula_is_predict_brdf() -> None:
         m.specular_[tex] * (1 - s) + m.edge_[tex] * s)
     rho = np.where(((ci > 0) & (co > 0))[:, None], rho, 0.0)
     np.testing.assert_allclose(m.predict_brdf(tex, wi, wo), rho, rtol=1e-9, atol=1e-12)
+
+
+# ------------------------------------------------------------------ ssf
+
+def _ssf(t: int, anisotropic: bool = False, components: int = 3) -> SSF:
+    """An SSF with random factors and coefficients (the format, not a fit, is under test)."""
+    rng = np.random.default_rng(4)
+    axes = make_axes((7, 5, 6, 8)[: 4 if anisotropic else 3], anisotropic)
+    arrays: dict[str, Any] = {
+        "coefficients": rng.uniform(0, 1, (t, components, 3)),
+        "meta": {"format": "matacq.ssf", "version": 1,
+                 "params": SSF(components=components, knots=tuple(a.knots for a in axes),
+                               anisotropic=anisotropic).get_params(),
+                 "axes": [{"name": a.name, "warp": a.warp, "range": [0.0, a.hi],
+                           "knots": a.knots} for a in axes], "n_iter": 3, "converged": True}}
+    for a in axes:
+        arrays[f"factor_{a.name}"] = rng.uniform(0.2, 1.5, (components, a.knots))
+    return SSF.from_arrays(arrays)
+
+
+def _symbolic_shape(text: str) -> tuple[str | int, ...]:
+    inner = text.strip("()").replace(" ", "")
+    return tuple(int(d) if d.isdigit() else d for d in inner.split(",") if d)
+
+
+@pytest.mark.parametrize("anisotropic", [False, True])
+def test_ssf_arrays_match_the_declared_and_documented_schema(anisotropic: bool) -> None:
+    t, c = 6, 3
+    model = _ssf(t, anisotropic, c)
+    schema = package_schema(anisotropic)
+    doc = {r[0].strip("`"): (_symbolic_shape(r[1]), r[2]) for r in _table("schema:ssf")}
+    if not anisotropic:
+        doc = {k: v for k, v in doc.items() if not k.endswith("phi_h")}
+    # the page and the declaration agree: names, shapes, dtypes
+    assert {k: (s.shape, s.dtype) for k, s in schema.items()} == doc
+    arrays, meta = split_model_arrays(model.to_arrays())
+    assert list(arrays) == list(schema)  # the declared order is the written order
+    sizes: dict[str | int, int] = {"T": t, "C": c}
+    sizes.update({f"K_{a.name}": a.knots for a in model.axes_})
+    for name, a in arrays.items():
+        assert a.shape == tuple(sizes.get(d, d) for d in schema[name].shape), name
+    header, back = read_package(package_bytes(model="ssf", arrays=arrays, meta=jsonable(meta)))
+    assert header["model"] == "ssf" and set(header["meta"]) == {"meta"}
+    for e in header["arrays"]:
+        assert e["dtype"] == DTYPES[schema[e["name"]].dtype] and e["offset"] % 16 == 0
+    m = header["meta"]["meta"]
+    assert set(m) == set(META_KEYS) == {r[0].strip("`") for r in _table("meta:ssf")}
+    assert m["n_texels"] == t and m["components"] == c
+    assert [a["name"] for a in m["axes"]] == [a.name for a in model.axes_]
+    # the knot positions in the package are the documented formulas
+    for ax in m["axes"]:
+        k, hi, j = ax["knots"], ax["range"][1], np.arange(ax["knots"])
+        want = {"sqrt": hi * (j / (k - 1)) ** 2, "linear": hi * j / (k - 1),
+                "periodic": hi * j / k}[ax["warp"]]
+        np.testing.assert_allclose(back[f"knots_{ax['name']}"], want, rtol=1e-6, atol=1e-7)
+
+
+def _documented_ssf_value(header: dict[str, Any], arrays: dict[str, Any], tex: Any, wi: Any,
+                          wo: Any) -> Any:
+    """The page's angles, factor lookup and sum, in numpy, from the package alone."""
+    h = wi + wo
+    h /= np.linalg.norm(h, axis=1, keepdims=True)
+    st = np.hypot(h[:, 0], h[:, 1])
+    flat = st < 1e-6
+    cp = np.where(flat, 1.0, h[:, 0] / np.where(flat, 1, st))
+    sp = np.where(flat, 0.0, h[:, 1] / np.where(flat, 1, st))
+    ang = {"theta_h": np.arccos(np.clip(h[:, 2], -1, 1)),
+           "theta_d": np.arccos(np.clip(np.sum(wi * h, axis=1), -1, 1)),
+           "phi_h": np.mod(np.arctan2(sp, cp), 2 * np.pi)}
+    dx = h[:, 2] * (cp * wi[:, 0] + sp * wi[:, 1]) - st * wi[:, 2]
+    dy = cp * wi[:, 1] - sp * wi[:, 0]
+    ang["phi_d"] = np.mod(np.arctan2(dy, dx), np.pi)
+    meta = header["meta"]["meta"]
+    prod = np.ones((len(tex), meta["components"]))
+    for ax in meta["axes"]:
+        k, hi, a = ax["knots"], ax["range"][1], ang[ax["name"]]
+        if ax["warp"] == "periodic":
+            x = k * a / hi
+        else:
+            u = np.clip(a, 0, hi) / hi
+            x = (k - 1) * (np.sqrt(u) if ax["warp"] == "sqrt" else u)
+        lo = np.floor(x).astype(int)
+        al = x - lo
+        if ax["warp"] == "periodic":
+            lo, hi_i = lo % k, (lo + 1) % k
+        else:
+            top = lo > k - 2
+            lo[top], al[top] = k - 2, 1.0
+            hi_i = lo + 1
+        f = np.asarray(arrays[f"factor_{ax['name']}"], dtype=np.float64)
+        prod *= (1 - al)[:, None] * f[:, lo].T + al[:, None] * f[:, hi_i].T
+    rho = np.einsum("nc,nck->nk", prod, np.asarray(arrays["coefficients"], np.float64)[tex])
+    return np.maximum(wi[:, 2], 0)[:, None] * rho
+
+
+@pytest.mark.parametrize("anisotropic", [False, True])
+def test_documented_ssf_value_is_predict(anisotropic: bool) -> None:
+    model = _ssf(9, anisotropic)
+    arrays, meta = split_model_arrays(model.to_arrays())
+    header, back = read_package(package_bytes(model="ssf", arrays=arrays, meta=jsonable(meta)))
+    rng = np.random.default_rng(5)
+    wi = rng.normal(size=(500, 3))
+    wo = rng.normal(size=(500, 3))
+    wi[:, 2], wo[:, 2] = np.abs(wi[:, 2]), np.abs(wo[:, 2])
+    wi[:20] = wo[:20] = [0.0, 0.0, 1.0]  # θh = 0: the φh convention
+    wi /= np.linalg.norm(wi, axis=1, keepdims=True)
+    wo /= np.linalg.norm(wo, axis=1, keepdims=True)
+    tex = rng.integers(0, 9, 500)
+    got = _documented_ssf_value(header, back, tex, wi, wo)
+    # float32 package arrays against the float64 model
+    np.testing.assert_allclose(got, model.predict(tex, wi, wo), rtol=1e-5, atol=1e-7)
