@@ -1,4 +1,5 @@
-"""The material viewer in a real browser: its pixels are the Python model's relit values.
+"""The material viewer in a real browser: its pixels are the Python model's relit values
+(``microfacet`` and ``ssf``).
 
 The material is published without running the pipeline: a planar quad with a UV atlas
 (``acquisition.registration.atlas.texel_map`` rasterises its texel map), written as a
@@ -7,7 +8,10 @@ The material is published without running the pipeline: a planar quad with a UV 
 published through a real ``JobContext`` and ``finish_succeeded``. The reference is
 ``acquisition.relight.relight_rays`` (the held-out report's renderer) with
 ``Microfacet.predict`` through the pixel centres of the viewer's camera, then the viewer's
-display transform: ``sRGB(clamp(2^EV · L, 0, 1))``.
+display transform: ``sRGB(clamp(2^EV · L, 0, 1))``. The SSF is fitted (small: 3 components,
+knots 12×6×6) to samples of the quad's microfacet material at random direction pairs; what is
+under test is that the viewer draws the fitted SSF as ``SSF.predict`` evaluates it, not the
+fit's fidelity.
 """
 
 from __future__ import annotations
@@ -27,6 +31,8 @@ from acquisition.registration.outputs import write_ply
 from acquisition.relight import Surface, relight_rays
 from acquisition.texels import TexelMap
 from fitting.microfacet import Microfacet
+from fitting.samples import Samples
+from fitting.ssf import SSF
 from service.jobs.context import JobContext, WorkerConfig
 from storage import jobs as jobrepo
 from storage.materials import PACKAGE
@@ -45,6 +51,7 @@ FOVY = 50.0
 EV = -1.0
 LIGHTS = [np.array([-0.02, 0.05, 0.08]), np.array([0.08, 0.05, 0.04])]
 INTENSITY = np.array([0.01, 0.009, 0.008])
+SUB = 1 / 32  # pixels: the sub-pixel displacement the SSF comparison allows (see there)
 
 
 def _quad() -> Mesh:
@@ -89,8 +96,10 @@ def _publish(services: Any, kind: str, params: dict[str, Any], parents: list[str
     return ctx.job_id
 
 
-def publish_material(services: Any, mesh: Mesh, texels: TexelMap, model: Microfacet,
-                     with_registration: bool = True, name: str = "microfacet") -> str:
+def publish_material(services: Any, mesh: Mesh, texels: TexelMap, model: Microfacet | SSF,
+                     with_registration: bool = True, name: str | None = None) -> str:
+    kind = model.to_arrays()["meta"]["model"]  # what the package holds
+    name = name or kind  # the fit job's model parameter
     parents = []
     if with_registration:
         def register(ctx: JobContext) -> dict[str, Any]:
@@ -106,24 +115,25 @@ def publish_material(services: Any, mesh: Mesh, texels: TexelMap, model: Microfa
     def fit(ctx: JobContext) -> dict[str, Any]:
         arrays, meta = split_model_arrays(model.to_arrays())
         buf = io.BytesIO()
-        write_package(buf, model="microfacet", arrays=arrays, meta=jsonable(meta))
+        write_package(buf, model=kind, arrays=arrays, meta=jsonable(meta))
         ctx.put_artifact(PACKAGE, buf.getvalue(), media_type="application/vnd.matacq.material",
-                         meta={"model": "microfacet"})
-        return {"model": "microfacet"}
+                         meta={"model": kind})
+        return {"model": kind}
 
     return _publish(services, "fit", {"model": name, "params": {}}, parents, fit)
 
 
-def pixel_rays(eye: np.ndarray, target: np.ndarray, fovy: float, w: int, h: int
-               ) -> tuple[np.ndarray, np.ndarray]:
-    """Rays through the pixel centres (rows top to bottom) of the viewer's perspective
-    camera (z up, vertical field of view ``fovy``)."""
+def pixel_rays(eye: np.ndarray, target: np.ndarray, fovy: float, w: int, h: int,
+               shift: tuple[float, float] = (0.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:
+    """Rays through the pixel centres (rows top to bottom), moved by ``shift`` pixels
+    (right, down), of the viewer's perspective camera (z up, vertical field of view
+    ``fovy``)."""
     f = (target - eye) / np.linalg.norm(target - eye)
     r = np.cross(f, [0.0, 0.0, 1.0])
     r /= np.linalg.norm(r)
     u = np.cross(r, f)
     th = math.tan(math.radians(fovy) / 2)
-    px, py = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
+    px, py = np.meshgrid(np.arange(w) + 0.5 + shift[0], np.arange(h) + 0.5 + shift[1])
     x = (2 * px / w - 1) * th * w / h
     y = (1 - 2 * py / h) * th
     d = f[None, :] + x.reshape(-1, 1) * r[None, :] + y.reshape(-1, 1) * u[None, :]
@@ -135,10 +145,11 @@ def srgb(x: np.ndarray) -> np.ndarray:
     return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(np.maximum(x, 0), 1 / 2.4) - 0.055)
 
 
-def expected(surface: Surface, model: Microfacet, light: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def expected(surface: Surface, model: Microfacet | SSF, light: np.ndarray,
+             shift: tuple[float, float] = (0.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:
     """Displayed values (H, W, 3) and the interior-hit mask (centre and 4 neighbours hit)."""
     w, h = SIZE
-    o, d = pixel_rays(EYE, TARGET, FOVY, w, h)
+    o, d = pixel_rays(EYE, TARGET, FOVY, w, h, shift)
     radiance = relight_rays(surface, o, d, light, INTENSITY, model.predict).reshape(h, w, 3)
     # hit: the ray meets the quad's plane inside it
     t = -o[:, 2] / d[:, 2]
@@ -275,9 +286,10 @@ def test_viewer_endpoints_and_links(embedded: Deployment, page: Any,
         r = c.get(f"/v1/materials/{lone}/texels")
         assert r.status_code == 409 and "no registration" in r.json()["detail"]
         assert c.get("/v1/materials/nope/texels").status_code == 404
+        np.testing.assert_allclose(arrays["tangent"], texels.tangent)
         # a model the viewer cannot draw: no viewer link, no glTF
         other = publish_material(embedded.services, quad_material["mesh"], texels,
-                                 quad_material["model"], name="ssf")
+                                 quad_material["model"], name="pca")
         assert c.get(f"/v1/materials/{other}").json()["viewer_url"] is None
         r = c.get(f"/v1/materials/{other}/export/glb")
         assert r.status_code == 422 and "only microfacet" in r.json()["detail"]
@@ -297,6 +309,94 @@ def test_viewer_endpoints_and_links(embedded: Deployment, page: Any,
     page.wait_for_function("window.dashboard && window.dashboard.ready", timeout=30_000)
     link = page.wait_for_selector(f"#materials tr[data-id='{mid}'] a.viewer", timeout=30_000)
     assert link.get_attribute("href") == f"/viewer/{mid}"
+
+
+def _fit_ssf(texels: TexelMap, truth: Microfacet) -> SSF:
+    """A small SSF fitted to 150 random direction pairs per texel of ``truth``."""
+    rng = np.random.default_rng(7)
+    t, n = len(texels), 150
+
+    def hemisphere(k: int) -> np.ndarray:
+        w = rng.normal(size=(k, 3))
+        w[:, 2] = np.abs(w[:, 2]) + 0.05
+        return w / np.linalg.norm(w, axis=1, keepdims=True)
+
+    tex = np.repeat(np.arange(t), n)
+    wi, wo = hemisphere(t * n), hemisphere(t * n)
+    samples = Samples.from_arrays(tex, wi, wo, truth.predict(tex, wi, wo))
+    return SSF(components=3, knots=(12, 6, 6), max_iter=10).fit(samples, n_texels=t,
+                                                                  backend="numpy")
+
+
+@pytest.fixture(scope="module")
+def ssf_material(embedded: Deployment, quad_material: dict[str, Any]) -> dict[str, Any]:
+    model = _fit_ssf(quad_material["texels"], quad_material["model"])
+    mid = publish_material(embedded.services, quad_material["mesh"], quad_material["texels"],
+                           model)
+    return {**quad_material, "id": mid, "model": model}
+
+
+def test_ssf_viewer_pixels_are_the_python_model(embedded: Deployment, page: Any,
+                                                ssf_material: dict[str, Any]) -> None:
+    m: SSF = ssf_material["model"]
+    _open(page, embedded.base_url + f"/viewer/{ssf_material['id']}#token={ADMIN}")
+    assert page.evaluate("window.viewer.atlas.model") == "ssf"
+    w, h = SIZE
+    page.evaluate("([w, h, e, t, f, ev]) => { window.viewer.resize(w, h);"
+                  " window.viewer.set({camera: {eye: e, target: t, fovy: f}, exposure: ev}); }",
+                  [w, h, EYE.tolist(), TARGET.tolist(), FOVY, EV])
+
+    # models/ssf.js on the CPU is SSF.predict at 1000 random (texel, ωi, ωo), local frame;
+    # θh = 0 (ωi = ωo) and grazing pairs included
+    rng = np.random.default_rng(8)
+    n = 1000
+    wi, wo = rng.normal(size=(n, 3)), rng.normal(size=(n, 3))
+    wi[:, 2], wo[:, 2] = np.abs(wi[:, 2]), np.abs(wo[:, 2])
+    wo[:50] = wi[:50]
+    wi[50:100, 2] *= 1e-3
+    wi /= np.linalg.norm(wi, axis=1, keepdims=True)
+    wo /= np.linalg.norm(wo, axis=1, keepdims=True)
+    tex = rng.integers(0, len(ssf_material["texels"]), n)
+    js = np.asarray(page.evaluate(
+        "([t, wi, wo]) => t.map((x, k) => window.viewer.atlas.localValue(x, wi[k], wo[k]))",
+        [tex.tolist(), wi.tolist(), wo.tolist()]))
+    want = m.predict(tex, wi, wo)
+    # the package is float32: ~1e-7 relative; 1e-4 of the largest value is the bound
+    rel = np.abs(js - want).max() / np.abs(want).max()
+    assert rel < 1e-4, f"JS CPU evaluation off by {rel:.2g} (relative to the largest value)"
+
+    shown = []
+    for light in LIGHTS:
+        want_px, inner = expected(ssf_material["surface"], m, light)
+        assert inner.sum() > 0.4 * w * h and (want_px[inner] < 0.98).mean() > 0.95
+        flt, u8 = _render(page, light)
+        # The fitted θh factor has a kink at every knot and, through the sqrt warp, a cusp at
+        # the mirror direction (value ~ √θh): there the displayed value changes by up to 0.3
+        # per pixel, and the rasteriser's sub-pixel vertex snapping alone moves it by ~5e-3
+        # (measured: the GPU pixel is the reference shifted by ~1/64 px). So each pixel is
+        # held to 5e-4 plus how far the reference moves within ±1/32 px (``spread``), and
+        # the pixels where the reference is smooth (spread < 5e-4) to 1e-3 flat.
+        # Measured: max 5.0e-3 (at the cusp), median 7e-5; smooth pixels max 3.4e-4; nowhere
+        # beyond the spread.
+        spread = np.zeros_like(want_px)
+        for shift in ((SUB, 0.0), (-SUB, 0.0), (0.0, SUB), (0.0, -SUB)):
+            spread = np.maximum(spread, np.abs(expected(ssf_material["surface"], m, light,
+                                                        shift)[0] - want_px))
+        err = np.abs(flt - want_px)
+        smooth = inner & (spread.max(axis=2) < 5e-4)
+        print(f"ssf light {light}: float max |err| {err[inner].max():.2g}, median "
+              f"{np.median(err[inner]):.2g} over {inner.sum()} pixels; smooth pixels "
+              f"({smooth.sum()}) max {err[smooth].max():.2g}; JS CPU max rel {rel:.2g}")
+        assert smooth.sum() > 0.5 * inner.sum()
+        assert err[smooth].max() < 1e-3, f"float target off by {err[smooth].max():.2g}"
+        excess = (err - spread)[inner]
+        print(f"  beyond the sub-pixel spread: max {excess.max():.2g}")
+        assert excess.max() < 5e-4, f"float target off by {excess.max():.2g} beyond the " \
+            f"sub-pixel spread (light {light})"
+        err8 = np.abs(u8 - np.round(255 * want_px))[smooth]
+        assert err8.max() <= 1, f"8-bit canvas off by {err8.max()} levels (light {light})"
+        shown.append(flt)
+    assert np.abs(shown[0] - shown[1])[inner].max() > 0.1  # the light moved the pixels
 
 
 def _glb(data: bytes) -> tuple[dict[str, Any], bytes]:

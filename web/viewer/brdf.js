@@ -82,7 +82,8 @@ export function atlasTaps(u, v, H, W) {
 }
 
 // Radiance (RGB) at surface point `pos` with atlas coordinates (u, v), seen from `eye`, under a
-// point light {position, intensity}; `texel(row, col)` returns {params, normal} or null.
+// point light {position, intensity}; `material.value(row, col, wi, wo)` (models/common.js) is
+// cos θi · ρ of the texel at (row, col) for world directions, or null where it is no texel.
 export function shade(material, pos, u, v, eye, light) {
   const taps = atlasTaps(u, v, material.H, material.W);
   const toL = [0, 1, 2].map((k) => light.position[k] - pos[k]);
@@ -92,12 +93,11 @@ export function shade(material, pos, u, v, eye, light) {
   const out = [0, 0, 0];
   let tot = 0;
   for (const t of taps) {
-    const tex = material.texel(t.row, t.col);
-    if (!tex || t.w <= 0) continue;
+    if (t.w <= 0) continue;
+    const val = material.value(t.row, t.col, wi, wo);
+    if (!val) continue;
     tot += t.w;
-    const rho = microfacetBrdf(tex.params, tex.normal, wi, wo);
-    const ci = dot(tex.normal, wi);
-    for (let k = 0; k < 3; k++) out[k] += t.w * rho[k] * ci;
+    for (let k = 0; k < 3; k++) out[k] += t.w * val[k];
   }
   if (tot <= 0) return [0, 0, 0];
   return out.map((x, k) => (x / tot) * light.intensity[k] / d2);

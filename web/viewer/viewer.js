@@ -1,5 +1,8 @@
-// The material viewer: the registered mesh with the microfacet BRDF evaluated per fragment
-// from per-texel parameter textures on the mesh's UV atlas (docs/material-format.md).
+// The material viewer: the registered mesh with its material evaluated per fragment from
+// per-texel textures on the mesh's UV atlas (docs/material-format.md). One module per model
+// in models/ (picked by the package's model name) gives the textures, the GLSL of the value
+// at an atlas pixel and the same evaluation on the CPU; this file does the atlas filtering,
+// the camera, the light and the display transform.
 // /viewer/{material_id} (token from "#token=…" or the dashboard's localStorage) or
 // /viewer/shared/{secret} (the link is the credential). Drag: orbit; shift+drag or right
 // drag: move the light; wheel: zoom; the slider: exposure (EV). window.viewer drives it from
@@ -54,41 +57,20 @@ async function fetchOk(url, token, as = "json") {
   return as === "json" ? r.json() : r.arrayBuffer();
 }
 
-// ------------------------------------------------------------------ material on the atlas
-// RGBA32F images of the atlas: A = diffuse.rgb, roughness; B = F0.rgb, 1 on texels;
-// C = F90.rgb; N = the texel normal. Pixels that are no texel stay 0 (B.a = 0).
-export function atlasImages(pkg, texels) {
-  const [H, W] = texels.header.meta.resolution;
-  const a = pkg.arrays;
-  const need = ["diffuse", "specular", "edge", "roughness"];
-  for (const k of need) if (!a[k]) throw new Error(`the package has no array ${k}`);
-  const T = a.roughness.shape[0];
-  if (texels.arrays.ij.shape[0] !== T) {
-    throw new Error(`the texel map has ${texels.arrays.ij.shape[0]} texels, the material ${T}`);
+// ------------------------------------------------------------------ models
+// The model modules by package model name (docs/material-format.md); each exports build().
+export const MODELS = {
+  microfacet: () => import("./models/microfacet.js"),
+  ssf: () => import("./models/ssf.js"),
+};
+
+// The material (models/common.js) of a package and texel map, by the package's model.
+export async function buildMaterial(pkg, texels) {
+  const model = pkg.header.model;
+  if (!MODELS[model]) {
+    throw new Error(`the viewer draws ${Object.keys(MODELS).join(", ")} materials; this one is ${model}`);
   }
-  const img = () => new Float32Array(H * W * 4);
-  const A = img(); const B = img(); const C = img(); const N = img();
-  const ij = texels.arrays.ij.data;
-  const n = texels.arrays.normal.data;
-  for (let t = 0; t < T; t++) {
-    const p = (ij[2 * t] * W + ij[2 * t + 1]) * 4;
-    for (let k = 0; k < 3; k++) {
-      A[p + k] = a.diffuse.data[3 * t + k];
-      B[p + k] = a.specular.data[3 * t + k];
-      C[p + k] = a.edge.data[3 * t + k];
-      N[p + k] = n[3 * t + k];
-    }
-    A[p + 3] = a.roughness.data[t];
-    B[p + 3] = 1;
-  }
-  const texel = (row, col) => {
-    if (row < 0 || col < 0 || row >= H || col >= W) return null;
-    const p = (row * W + col) * 4;
-    if (B[p + 3] < 0.5) return null;
-    return { params: { diffuse: [A[p], A[p + 1], A[p + 2]], specular: [B[p], B[p + 1], B[p + 2]],
-      edge: [C[p], C[p + 1], C[p + 2]], roughness: A[p + 3] }, normal: [N[p], N[p + 1], N[p + 2]] };
-  };
-  return { H, W, A, B, C, N, texel, T };
+  return (await MODELS[model]()).build(pkg, texels);
 }
 
 // ------------------------------------------------------------------ GL
@@ -98,15 +80,15 @@ uniform mat4 uViewProj;
 out vec3 vPos; out vec2 vUV;
 void main() { vPos = aPos; vUV = aUV; gl_Position = uViewProj * vec4(aPos, 1.0); }`;
 
-const FS = `#version 300 es
+const fragmentShader = (material) => `#version 300 es
 precision highp float; precision highp int; precision highp sampler2D;
 in vec3 vPos; in vec2 vUV;
-uniform sampler2D uA, uB, uC, uN;
 uniform ivec2 uSize;  // W, H
 uniform vec3 uEye, uLight, uIntensity;
 uniform float uExposure;  // 2^EV
 out vec4 outColor;
 ${BRDF.GLSL}
+${material.glsl}
 void main() {
   float W = float(uSize.x), H = float(uSize.y);
   float x = clamp(vUV.x * W - 0.5, -1.0, W), y = clamp((1.0 - vUV.y) * H - 0.5, -1.0, H);
@@ -120,12 +102,9 @@ void main() {
     float w = ((k & 1) == 1 ? fx : 1.0 - fx) * ((k >> 1) == 1 ? fy : 1.0 - fy);
     if (col < 0 || row < 0 || col >= uSize.x || row >= uSize.y || w <= 0.0) continue;
     ivec2 p = ivec2(col, row);
-    vec4 B = texelFetch(uB, p, 0);
-    if (B.a < 0.5) continue;
-    vec4 A = texelFetch(uA, p, 0);
-    vec3 C = texelFetch(uC, p, 0).rgb, n = texelFetch(uN, p, 0).xyz;
+    if (!isTexel(p)) continue;
     tot += w;
-    sum += w * microfacetBrdf(A.rgb, B.rgb, C, A.a, n, wi, wo) * dot(n, wi);
+    sum += w * texelValue(p, wi, wo);
   }
   vec3 L = tot > 0.0 ? sum / tot * uIntensity / d2 : vec3(0.0);
   outColor = vec4(srgbEncode(clamp(L * uExposure, 0.0, 1.0)), 1.0);
@@ -139,15 +118,25 @@ function compile(gl, type, src) {
   return s;
 }
 
-function floatTexture(gl, W, H, data) {
+// A texture of a model's description (models/common.js): RGBA32F or R32F, 2D or a 2D array,
+// NEAREST (atlas images, read with texelFetch) or LINEAR (the angular lookups).
+function uploadTexture(gl, d) {
   const t = gl.createTexture();
-  gl.bindTexture(gl.TEXTURE_2D, t);
+  const target = d.kind === "array" ? gl.TEXTURE_2D_ARRAY : gl.TEXTURE_2D;
+  const [internal, format] = d.format === "r32f" ? [gl.R32F, gl.RED] : [gl.RGBA32F, gl.RGBA];
+  gl.bindTexture(target, t);
   gl.pixelStorei(gl.UNPACK_ALIGNMENT, 1);
-  gl.texImage2D(gl.TEXTURE_2D, 0, gl.RGBA32F, W, H, 0, gl.RGBA, gl.FLOAT, data);
-  for (const p of [gl.TEXTURE_MIN_FILTER, gl.TEXTURE_MAG_FILTER]) gl.texParameteri(gl.TEXTURE_2D, p, gl.NEAREST);
-  gl.texParameteri(gl.TEXTURE_2D, gl.TEXTURE_WRAP_S, gl.CLAMP_TO_EDGE);
-  gl.texParameteri(gl.TEXTURE_2D, gl.TEXTURE_WRAP_T, gl.CLAMP_TO_EDGE);
-  return t;
+  if (d.kind === "array") {
+    gl.texImage3D(target, 0, internal, d.width, d.height, d.layers, 0, format, gl.FLOAT, d.data);
+  } else {
+    gl.texImage2D(target, 0, internal, d.width, d.height, 0, format, gl.FLOAT, d.data);
+  }
+  const filter = d.linear ? gl.LINEAR : gl.NEAREST;
+  gl.texParameteri(target, gl.TEXTURE_MIN_FILTER, filter);
+  gl.texParameteri(target, gl.TEXTURE_MAG_FILTER, filter);
+  gl.texParameteri(target, gl.TEXTURE_WRAP_S, gl.CLAMP_TO_EDGE);
+  gl.texParameteri(target, gl.TEXTURE_WRAP_T, gl.CLAMP_TO_EDGE);
+  return { texture: t, target, name: d.name };
 }
 
 // ------------------------------------------------------------------ camera maths
@@ -186,14 +175,17 @@ class Viewer {
     if (!gl) throw new Error("this browser has no WebGL2");
     this.gl = gl;
     this.float = Boolean(gl.getExtension("EXT_color_buffer_float"));
+    if (material.textures.some((d) => d.linear) && !gl.getExtension("OES_texture_float_linear")) {
+      throw new Error("this browser cannot filter float textures (OES_texture_float_linear)");
+    }
     const prog = gl.createProgram();
     gl.attachShader(prog, compile(gl, gl.VERTEX_SHADER, VS));
-    gl.attachShader(prog, compile(gl, gl.FRAGMENT_SHADER, FS));
+    gl.attachShader(prog, compile(gl, gl.FRAGMENT_SHADER, fragmentShader(material)));
     gl.linkProgram(prog);
     if (!gl.getProgramParameter(prog, gl.LINK_STATUS)) throw new Error(gl.getProgramInfoLog(prog));
     this.prog = prog;
-    this.loc = Object.fromEntries(["uViewProj", "uA", "uB", "uC", "uN", "uSize", "uEye", "uLight",
-      "uIntensity", "uExposure"].map((n) => [n, gl.getUniformLocation(prog, n)]));
+    this.loc = Object.fromEntries(["uViewProj", "uSize", "uEye", "uLight", "uIntensity",
+      "uExposure", ...material.textures.map((d) => d.name)].map((n) => [n, gl.getUniformLocation(prog, n)]));
     this.vao = gl.createVertexArray();
     gl.bindVertexArray(this.vao);
     const attr = (name, data, size) => {
@@ -208,8 +200,7 @@ class Viewer {
     attr("aUV", mesh.uv, 2);
     this.count = mesh.triangles * 3;
     this.material = material;
-    this.tex = [material.A, material.B, material.C, material.N].map(
-      (d) => floatTexture(gl, material.W, material.H, d));
+    this.tex = material.textures.map((d) => uploadTexture(gl, d));
     // bounds: where the camera and light start
     const lo = [Infinity, Infinity, Infinity]; const hi = [-Infinity, -Infinity, -Infinity];
     for (let i = 0; i < mesh.position.length; i += 3) {
@@ -255,8 +246,8 @@ class Viewer {
       c.distance + 4 * this.size));
     this.tex.forEach((t, i) => {
       gl.activeTexture(gl.TEXTURE0 + i);
-      gl.bindTexture(gl.TEXTURE_2D, t);
-      gl.uniform1i([this.loc.uA, this.loc.uB, this.loc.uC, this.loc.uN][i], i);
+      gl.bindTexture(t.target, t.texture);
+      gl.uniform1i(this.loc[t.name], i);
     });
     gl.uniform2i(this.loc.uSize, this.material.W, this.material.H);
     gl.uniform3fv(this.loc.uEye, eye);
@@ -381,22 +372,23 @@ async function main() {
   const token = src.shared ? "" : tokenFromFragment();
   setStatus("loading…");
   const mat = await fetchOk(src.url, token);
-  if (mat.model !== "microfacet") throw new Error(`the viewer draws microfacet materials; this one is ${mat.model}`);
   const [pkgBuf, texBuf, plyBuf] = await Promise.all([fetchOk(mat.package_url, token, "bytes"),
     fetchOk(mat.texels_url, token, "bytes"), fetchOk(mat.mesh_url, token, "bytes")]);
   const pkg = readPackage(pkgBuf);
-  const material = atlasImages(pkg, readPackage(texBuf));
+  const material = await buildMaterial(pkg, readPackage(texBuf));
   const mesh = parsePly(plyBuf);
   if (!mesh.hasUV) throw new Error("the registered mesh has no UVs: nothing maps it to texels");
   const canvas = $("#view");
   fitCanvas(canvas);
   const v = new Viewer(canvas, mesh, material);
   const redraw = controls(v);
-  const residual = pkg.header.arrays.some((a) => a.name.startsWith("residual/"));
-  $("#title").textContent = `${mat.model} · ${material.T} texels · ${mesh.triangles} triangles`
-    + (residual ? " · residual SSF not shown" : "");
+  $("#title").textContent = `${pkg.header.model} · ${material.T} texels · ${mesh.triangles} triangles`
+    + (material.info ? ` · ${material.info}` : "");
   Object.assign(window.viewer, {
     material: mat, atlas: material, mesh, eye: () => v.eye(),
+    // the CPU evaluation of the same model: value at atlas pixel (row, col), world directions
+    value: (row, col, wi, wo) => material.value(row, col, wi, wo),
+    shade: (pos, u, vv, eye, light) => BRDF.shade(material, pos, u, vv, eye, light),
     set({ camera, light, exposure } = {}) {
       if (camera) {
         if (camera.eye) {  // an eye and a target: the orbit that puts the camera there

@@ -1,0 +1,59 @@
+// What every model module shares: the texel map's atlas layout (docs/material-format.md,
+// "Texel ↔ UV") and texture descriptions the viewer uploads as they are.
+//
+// A model module exports `name` and `build(pkg, texels)`, which returns a material:
+//   {H, W, T, model, textures, glsl, texelIndex(row, col), value(row, col, wi, wo), info}
+// - textures: [{name, kind: "2d" | "array", width, height, layers, format: "rgba32f" | "r32f",
+//   data: Float32Array, linear}] bound to the sampler uniforms of the same name;
+// - glsl: declares those samplers and defines `bool isTexel(ivec2 p)` and
+//   `vec3 texelValue(ivec2 p, vec3 wi, vec3 wo)`: cos θi · ρ at atlas pixel p for unit
+//   directions in the rig (world) frame, 0 where either is below the texel's horizon;
+//   the viewer's shader (PI and srgbEncode from brdf.js precede it) does the atlas filtering;
+// - value(row, col, wi, wo): the same on the CPU (float64), null where (row, col) is no texel.
+
+// Texel index of each atlas pixel (−1: no texel), checking the texel map against the package.
+export function atlasIndex(texels, T) {
+  const [H, W] = texels.header.meta.resolution;
+  const ij = texels.arrays.ij;
+  if (ij.shape[0] !== T) throw new Error(`the texel map has ${ij.shape[0]} texels, the material ${T}`);
+  const index = new Int32Array(H * W).fill(-1);
+  for (let t = 0; t < T; t++) index[ij.data[2 * t] * W + ij.data[2 * t + 1]] = t;
+  const texelIndex = (row, col) => (row < 0 || col < 0 || row >= H || col >= W ? -1 : index[row * W + col]);
+  return { H, W, index, texelIndex };
+}
+
+const cross = (a, b) => [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]];
+
+// Per-texel frames (rows tangent, bitangent = normal × tangent, normal) from the texel map; a
+// map without tangents (older service) gets any tangent ⟂ normal (enough for isotropic models).
+export function texelFrames(texels, T) {
+  const n = texels.arrays.normal.data;
+  const tg = texels.arrays.tangent ? texels.arrays.tangent.data : null;
+  const frames = new Float64Array(T * 9);
+  for (let t = 0; t < T; t++) {
+    const nn = [n[3 * t], n[3 * t + 1], n[3 * t + 2]];
+    let tt;
+    if (tg) tt = [tg[3 * t], tg[3 * t + 1], tg[3 * t + 2]];
+    else {
+      const a = Math.abs(nn[0]) < 0.9 ? [1, 0, 0] : [0, 1, 0];
+      const c = cross(a, nn);
+      const l = Math.hypot(...c);
+      tt = cross(nn, c.map((x) => x / l));
+    }
+    frames.set([...tt, ...cross(nn, tt), ...nn], 9 * t);
+  }
+  return { frames, hasTangent: Boolean(tg) };
+}
+
+// A world direction in texel t's local frame.
+export function toLocal(frames, t, w) {
+  const f = frames.subarray(9 * t, 9 * t + 9);
+  return [0, 1, 2].map((r) => f[3 * r] * w[0] + f[3 * r + 1] * w[1] + f[3 * r + 2] * w[2]);
+}
+
+// An H × W RGBA32F atlas image: each texel's 4 values from fill(t) (4 numbers), 0 elsewhere.
+export function atlasImage(H, W, T, ij, fill) {
+  const img = new Float32Array(H * W * 4);
+  for (let t = 0; t < T; t++) img.set(fill(t), (ij[2 * t] * W + ij[2 * t + 1]) * 4);
+  return img;
+}

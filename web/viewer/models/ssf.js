@@ -1,0 +1,162 @@
+// The `ssf` model (fitting/ssf/, docs/material-format.md "ssf"): per texel
+//   value_k = cos θi · Σ_c S[t, c, k] · Π_d f_c,d(a_d),   a = (θh, θd, φd[, φh])
+// with each factor piecewise linear in a warped angle coordinate.
+// On the GPU: the factors are 1D lookups with linear filtering, one R32F texture per axis of
+// (K + 1) × C texels (row c = component c; a periodic axis repeats knot 0 in column K), and
+// the coefficients an RGBA32F texture array on the atlas, layer c = S[·, c, :] (alpha 1 on
+// texels); the texel frame is two atlas textures (normal, tangent). On the CPU: the same
+// formula in float64, with the two-tap interpolation of fitting/ssf/angles.py.
+
+import { atlasImage, atlasIndex, texelFrames, toLocal } from "./common.js";
+
+export const name = "ssf";
+const HALF_PI = Math.PI / 2;
+
+// Rusinkiewicz angles of local unit directions (fitting/ssf/angles.py half_difference):
+// {theta_h, theta_d, phi_d, phi_h, cos_i}.
+export function halfDifference(wi, wo) {
+  let hx = wi[0] + wo[0]; let hy = wi[1] + wo[1]; let hz = wi[2] + wo[2];
+  const rxy2 = hx * hx + hy * hy;
+  const inv = 1 / Math.sqrt(Math.max(rxy2 + hz * hz, 1e-30));
+  hx *= inv; hy *= inv; hz *= inv;
+  const r = Math.sqrt(rxy2) * inv;
+  const flat = r < 1e-6;
+  const cx = flat ? 1 : hx / r;
+  const sy = flat ? 0 : hy / r;
+  const cosD = wi[0] * hx + wi[1] * hy + wi[2] * hz;
+  const acos = (x) => Math.acos(Math.min(Math.max(x, -1), 1));
+  const mod = (x, m) => ((x % m) + m) % m;
+  const dx = hz * (cx * wi[0] + sy * wi[1]) - r * wi[2];
+  const dy = cx * wi[1] - sy * wi[0];
+  return { theta_h: acos(hz), theta_d: acos(cosD), phi_d: mod(Math.atan2(dy, dx), Math.PI),
+    phi_h: mod(Math.atan2(sy, cx), 2 * Math.PI), cos_i: Math.max(wi[2], 0) };
+}
+
+// Index coordinate x (in knot intervals) of angle a on an axis {warp, range, knots}.
+export function knotCoordinate(axis, a) {
+  const k = axis.knots; const hi = axis.range[1];
+  if (axis.warp === "periodic") return (a * k) / hi;
+  const u = Math.min(Math.max(a, 0), hi) / hi;
+  return (k - 1) * (axis.warp === "sqrt" ? Math.sqrt(u) : u);
+}
+
+// Two-tap linear interpolation of factor row c (a Float32Array (C, K), C order) at x.
+function factorAt(f, K, c, x, periodic) {
+  let lo = Math.floor(x); let al = x - lo; let hi;
+  if (periodic) { lo = ((lo % K) + K) % K; hi = (lo + 1) % K; }
+  else { if (lo > K - 2) { lo = K - 2; al = 1; } hi = lo + 1; }
+  return (1 - al) * f[c * K + lo] + al * f[c * K + hi];
+}
+
+// value_k (cos θi · ρ̃_k) of texel t at local directions wi, wo: the model on the CPU.
+export function ssfValue(m, t, wi, wo) {
+  const ang = halfDifference(wi, wo);
+  const out = [0, 0, 0];
+  for (let c = 0; c < m.C; c++) {
+    let p = 1;
+    m.axes.forEach((ax, d) => {
+      p *= factorAt(m.factors[d], ax.knots, c, knotCoordinate(ax, ang[ax.name]), ax.warp === "periodic");
+    });
+    for (let k = 0; k < 3; k++) out[k] += p * m.S[(t * m.C + c) * 3 + k];
+  }
+  return out.map((x) => x * ang.cos_i);
+}
+
+function glsl(axes, C) {
+  const samplers = axes.map((_, d) => `uF${d}`).join(", ");
+  const lit = (x) => (Number.isInteger(x) ? x.toFixed(1) : String(x));  // a GLSL float literal
+  const component = { theta_h: "x", theta_d: "y", phi_d: "z", phi_h: "w" };
+  const coord = (ax) => {
+    const k = lit(ax.knots); const hi = lit(ax.range[1]); const a = `ang.${component[ax.name]}`;
+    if (ax.warp === "periodic") return `${a} * (${k} / ${hi})`;
+    const u = `clamp(${a} / ${hi}, 0.0, 1.0)`;
+    return `(${k} - 1.0) * ${ax.warp === "sqrt" ? `sqrt(${u})` : u}`;
+  };
+  const lookups = axes.map((ax, d) => `  float s${d} = (${coord(ax)} + 0.5) / ${lit(ax.knots + 1)};`).join("\n");
+  const product = axes.map((_, d) => `texture(uF${d}, vec2(s${d}, tc)).r`).join(" * ");
+  return /* glsl */ `
+precision highp sampler2DArray;
+uniform sampler2DArray uS;
+uniform sampler2D uFrameN, uFrameT, ${samplers};
+bool isTexel(ivec2 p) { return texelFetch(uFrameN, p, 0).a >= 0.5; }
+// (θh, θd, φd, φh) of local unit directions, as fitting/ssf/angles.py; θ from atan2 of
+// (sin, cos), which keeps float32 accurate near θh = 0 where the sqrt warp is steep.
+vec4 ssfAngles(vec3 wi, vec3 wo) {
+  vec3 h = normalize(wi + wo);
+  float st = length(h.xy);
+  bool flat_ = st < 1e-6;
+  float cp = flat_ ? 1.0 : h.x / st, sp = flat_ ? 0.0 : h.y / st;
+  float dx = h.z * (cp * wi.x + sp * wi.y) - st * wi.z, dy = cp * wi.y - sp * wi.x;
+  return vec4(atan(st, h.z), atan(length(cross(wi, h)), dot(wi, h)), mod(atan(dy, dx), PI),
+              mod(atan(sp, cp), 2.0 * PI));
+}
+vec3 texelValue(ivec2 p, vec3 wiW, vec3 woW) {
+  vec3 n = texelFetch(uFrameN, p, 0).xyz, t = texelFetch(uFrameT, p, 0).xyz, b = cross(n, t);
+  vec3 wi = vec3(dot(t, wiW), dot(b, wiW), dot(n, wiW));
+  vec3 wo = vec3(dot(t, woW), dot(b, woW), dot(n, woW));
+  if (wi.z <= 0.0 || wo.z <= 0.0) return vec3(0.0);
+  vec4 ang = ssfAngles(wi, wo);
+${lookups}
+  vec3 sum = vec3(0.0);
+  for (int c = 0; c < ${C}; c++) {
+    float tc = (float(c) + 0.5) / ${lit(C)};
+    sum += ${product} * texelFetch(uS, ivec3(p, c), 0).rgb;
+  }
+  return wi.z * sum;
+}`;
+}
+
+export function build(pkg, texels) {
+  const meta = pkg.header.meta && pkg.header.meta.meta;
+  if (!meta || meta.format !== "matacq.ssf") throw new Error("not an ssf package (header.meta.meta.format)");
+  if (meta.version > 1) throw new Error(`ssf package version ${meta.version} is newer than this viewer`);
+  const a = pkg.arrays;
+  if (!a.coefficients) throw new Error("the package has no array coefficients");
+  const [T, C, three] = a.coefficients.shape;
+  if (three !== 3) throw new Error(`coefficients must be (T, C, 3), got (${a.coefficients.shape})`);
+  const axes = meta.axes;
+  const factors = axes.map((ax) => {
+    const f = a[`factor_${ax.name}`];
+    if (!f) throw new Error(`the package has no array factor_${ax.name}`);
+    if (f.shape[0] !== C || f.shape[1] !== ax.knots) {
+      throw new Error(`factor_${ax.name} is (${f.shape}), the header says (${C}, ${ax.knots})`);
+    }
+    return f.data;
+  });
+  const { H, W, texelIndex } = atlasIndex(texels, T);
+  const { frames, hasTangent } = texelFrames(texels, T);
+  if (axes.length === 4 && !hasTangent) throw new Error("an anisotropic ssf needs the texel tangents");
+  const ij = texels.arrays.ij.data;
+  const S = a.coefficients.data;
+  // coefficient layers: layer c of the atlas array holds S[t, c, :], alpha 1
+  const layers = new Float32Array(C * H * W * 4);
+  for (let c = 0; c < C; c++) {
+    layers.set(atlasImage(H, W, T, ij, (t) => [S[(t * C + c) * 3], S[(t * C + c) * 3 + 1],
+      S[(t * C + c) * 3 + 2], 1]), c * H * W * 4);
+  }
+  const frameImg = (row) => atlasImage(H, W, T, ij, (t) => [...frames.subarray(9 * t + 3 * row, 9 * t + 3 * row + 3), 1]);
+  const textures = [
+    { name: "uS", kind: "array", width: W, height: H, layers: C, format: "rgba32f", linear: false, data: layers },
+    { name: "uFrameN", kind: "2d", width: W, height: H, format: "rgba32f", linear: false, data: frameImg(2) },
+    { name: "uFrameT", kind: "2d", width: W, height: H, format: "rgba32f", linear: false, data: frameImg(0) },
+    ...axes.map((ax, d) => {
+      const K = ax.knots; const img = new Float32Array((K + 1) * C);
+      for (let c = 0; c < C; c++) {
+        img.set(factors[d].subarray(c * K, (c + 1) * K), c * (K + 1));
+        img[c * (K + 1) + K] = ax.warp === "periodic" ? factors[d][c * K] : factors[d][c * K + K - 1];
+      }
+      return { name: `uF${d}`, kind: "2d", width: K + 1, height: C, format: "r32f", linear: true, data: img };
+    }),
+  ];
+  const model = { C, T, axes, factors, S };
+  const localValue = (t, wi, wo) => ssfValue(model, t, wi, wo);
+  const value = (row, col, wiW, woW) => {
+    const t = texelIndex(row, col);
+    if (t < 0) return null;
+    const wi = toLocal(frames, t, wiW); const wo = toLocal(frames, t, woW);
+    if (wi[2] <= 0 || wo[2] <= 0) return [0, 0, 0];
+    return localValue(t, wi, wo);
+  };
+  return { model: name, H, W, T, C, axes, textures, glsl: glsl(axes, C), texelIndex, value,
+    localValue, info: `${C} components, knots ${axes.map((x) => x.knots).join("×")}` };
+}
