@@ -29,6 +29,7 @@ from acquisition.registration.atlas import texel_map
 from acquisition.registration.geometry import Mesh
 from acquisition.registration.outputs import write_ply
 from acquisition.relight import Surface, relight_rays
+from acquisition.rig import RigKind
 from acquisition.texels import TexelMap
 from fitting.microfacet import Microfacet
 from fitting.samples import Samples
@@ -36,7 +37,7 @@ from fitting.ssf import SSF
 from service.jobs.context import JobContext, WorkerConfig
 from storage import jobs as jobrepo
 from storage.materials import PACKAGE
-from storage.models import Job, JobParent, utcnow
+from storage.models import Capture, Job, JobParent, utcnow
 from storage.package import read_package, split_model_arrays, write_package
 from tests.integration.conftest import ADMIN, Deployment
 
@@ -76,13 +77,13 @@ def _model(texels: TexelMap) -> Microfacet:
 
 
 def _publish(services: Any, kind: str, params: dict[str, Any], parents: list[str],
-             put: Any) -> str:
+             put: Any, capture_id: str | None = None) -> str:
     """A job that ran elsewhere, published as a worker publishes one (outputs, then
     ``finish_succeeded``). Inserted as running, so the service's runner never claims it."""
     now = utcnow()
     with services.db.session() as s:
         job = Job(kind=kind, params=params, state="running", attempts=1, worker="test",
-                  started_at=now, heartbeat_at=now)
+                  started_at=now, heartbeat_at=now, capture_id=capture_id)
         s.add(job)
         s.flush()
         for p in parents:
@@ -97,7 +98,8 @@ def _publish(services: Any, kind: str, params: dict[str, Any], parents: list[str
 
 
 def publish_material(services: Any, mesh: Mesh, texels: TexelMap, model: Microfacet | SSF,
-                     with_registration: bool = True, name: str | None = None) -> str:
+                     with_registration: bool = True, name: str | None = None,
+                     capture_id: str | None = None) -> str:
     kind = model.to_arrays()["meta"]["model"]  # what the package holds
     name = name or kind  # the fit job's model parameter
     parents = []
@@ -110,7 +112,7 @@ def publish_material(services: Any, mesh: Mesh, texels: TexelMap, model: Microfa
             ctx.put_tree("texels.zarr", ctx.attempt_dir("texels.zarr"))
             return {"texels": len(texels)}
 
-        parents.append(_publish(services, "register", {}, [], register))
+        parents.append(_publish(services, "register", {}, [], register, capture_id))
 
     def fit(ctx: JobContext) -> dict[str, Any]:
         arrays, meta = split_model_arrays(model.to_arrays())
@@ -120,7 +122,7 @@ def publish_material(services: Any, mesh: Mesh, texels: TexelMap, model: Microfa
                          meta={"model": kind})
         return {"model": kind}
 
-    return _publish(services, "fit", {"model": name, "params": {}}, parents, fit)
+    return _publish(services, "fit", {"model": name, "params": {}}, parents, fit, capture_id)
 
 
 def pixel_rays(eye: np.ndarray, target: np.ndarray, fovy: float, w: int, h: int,
@@ -333,7 +335,7 @@ def ssf_material(embedded: Deployment, quad_material: dict[str, Any]) -> dict[st
     model = _fit_ssf(quad_material["texels"], quad_material["model"])
     mid = publish_material(embedded.services, quad_material["mesh"], quad_material["texels"],
                            model)
-    return {**quad_material, "id": mid, "model": model}
+    return {**quad_material, "id": mid, "model": model, "truth": quad_material["model"]}
 
 
 def test_ssf_viewer_pixels_are_the_python_model(embedded: Deployment, page: Any,
@@ -397,6 +399,52 @@ def test_ssf_viewer_pixels_are_the_python_model(embedded: Deployment, page: Any,
         assert err8.max() <= 1, f"8-bit canvas off by {err8.max()} levels (light {light})"
         shown.append(flt)
     assert np.abs(shown[0] - shown[1])[inner].max() > 0.1  # the light moved the pixels
+
+
+def test_model_switch_between_the_fits_of_a_capture(embedded: Deployment, page: Any,
+                                                     ssf_material: dict[str, Any]) -> None:
+    """A capture with a microfacet and an SSF fit: the viewer lists both and swaps in place."""
+    services = embedded.services
+    with services.db.session() as s:
+        cap = Capture(rig_kind=RigKind.PLANAR.value, state="committed", name="two fits")
+        s.add(cap)
+        s.flush()
+        cid = cap.id
+    args = (services, ssf_material["mesh"], ssf_material["texels"])
+    micro = publish_material(*args, ssf_material["truth"], capture_id=cid)
+    ssf = publish_material(*args, ssf_material["model"], capture_id=cid)
+    with embedded.client() as c:  # what the switch lists
+        assert {m["id"] for m in c.get(f"/v1/materials?capture_id={cid}").json()["items"]} \
+            == {micro, ssf}
+    _open(page, embedded.base_url + f"/viewer/{micro}#token={ADMIN}")
+    sel = page.wait_for_selector("#model-switch", state="visible", timeout=30_000)
+    options = sel.eval_on_selector_all("option", "os => os.map(o => [o.value, o.textContent])")
+    assert {v for v, _ in options} == {micro, ssf}
+    assert dict(options)[ssf].startswith("ssf")
+    w, h = SIZE
+    page.evaluate("([w, h, e, t, f, ev]) => { window.viewer.resize(w, h);"
+                  " window.viewer.set({camera: {eye: e, target: t, fovy: f}, exposure: ev}); }",
+                  [w, h, EYE.tolist(), TARGET.tolist(), FOVY, EV])
+    page.select_option("#model-switch", ssf)
+    page.wait_for_function(f"window.viewer.ready && window.viewer.material.id === '{ssf}'",
+                           timeout=60_000)
+    assert page.evaluate("window.viewer.error") is None
+    assert page.evaluate("window.viewer.atlas.model") == "ssf"
+    assert page.evaluate("location.pathname") == f"/viewer/{ssf}"
+    np.testing.assert_allclose(page.evaluate("window.viewer.eye()"), EYE, atol=1e-12)  # kept
+    # the switched-in material draws as the SSF (away from the highlight's cusp)
+    light = LIGHTS[1]
+    want, inner = expected(ssf_material["surface"], ssf_material["model"], light)
+    flt, _ = _render(page, light)
+    spread = np.abs(expected(ssf_material["surface"], ssf_material["model"], light,
+                             (SUB, SUB))[0] - want).max(axis=2)
+    smooth = inner & (spread < 5e-4)
+    assert smooth.sum() > 0.5 * inner.sum()
+    assert np.abs(flt - want)[smooth].max() < 1e-3
+    page.select_option("#model-switch", micro)
+    page.wait_for_function(f"window.viewer.ready && window.viewer.material.id === '{micro}'",
+                           timeout=60_000)
+    assert page.evaluate("window.viewer.atlas.model") == "microfacet"
 
 
 def _glb(data: bytes) -> tuple[dict[str, Any], bytes]:

@@ -4,9 +4,10 @@
 // at an atlas pixel and the same evaluation on the CPU; this file does the atlas filtering,
 // the camera, the light and the display transform.
 // /viewer/{material_id} (token from "#token=…" or the dashboard's localStorage) or
-// /viewer/shared/{secret} (the link is the credential). Drag: orbit; shift+drag or right
-// drag: move the light; wheel: zoom; the slider: exposure (EV). window.viewer drives it from
-// tests: set({camera, light, exposure}), resize(w, h), renderOnce(), readPixels(), readFloat().
+// /viewer/shared/{secret} (the link is the credential). With several drawable fits of the
+// same capture, a model switch (#model-switch) loads another in place. Drag: orbit;
+// shift+drag or right drag: move the light; wheel: zoom; the slider: exposure (EV).
+// window.viewer drives it from tests: set({camera, light, exposure}), resize(w, h), renderOnce(), readPixels(), readFloat().
 
 import * as BRDF from "./brdf.js";
 import { readPackage } from "./package.js";
@@ -175,7 +176,18 @@ class Viewer {
     if (!gl) throw new Error("this browser has no WebGL2");
     this.gl = gl;
     this.float = Boolean(gl.getExtension("EXT_color_buffer_float"));
-    if (material.textures.some((d) => d.linear) && !gl.getExtension("OES_texture_float_linear")) {
+    this.floatLinear = Boolean(gl.getExtension("OES_texture_float_linear"));
+    this.load(mesh, material);
+    const c = state.camera;
+    c.target = this.centre;
+    c.distance = 2 * this.size;
+    this.placeLight(0.3, 0.9, 1.5 * this.size);
+  }
+
+  // The mesh and material to draw (the model switch calls it again; camera and light stay).
+  load(mesh, material) {
+    const gl = this.gl;
+    if (material.textures.some((d) => d.linear) && !this.floatLinear) {
       throw new Error("this browser cannot filter float textures (OES_texture_float_linear)");
     }
     const prog = gl.createProgram();
@@ -183,13 +195,16 @@ class Viewer {
     gl.attachShader(prog, compile(gl, gl.FRAGMENT_SHADER, fragmentShader(material)));
     gl.linkProgram(prog);
     if (!gl.getProgramParameter(prog, gl.LINK_STATUS)) throw new Error(gl.getProgramInfoLog(prog));
+    this.release();
     this.prog = prog;
     this.loc = Object.fromEntries(["uViewProj", "uSize", "uEye", "uLight", "uIntensity",
       "uExposure", ...material.textures.map((d) => d.name)].map((n) => [n, gl.getUniformLocation(prog, n)]));
     this.vao = gl.createVertexArray();
     gl.bindVertexArray(this.vao);
+    this.buffers = [];
     const attr = (name, data, size) => {
       const b = gl.createBuffer();
+      this.buffers.push(b);
       gl.bindBuffer(gl.ARRAY_BUFFER, b);
       gl.bufferData(gl.ARRAY_BUFFER, data, gl.STATIC_DRAW);
       const l = gl.getAttribLocation(prog, name);
@@ -209,10 +224,16 @@ class Viewer {
       }
     }
     this.size = Math.max(hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]) || 1;
-    const c = state.camera;
-    c.target = [0, 1, 2].map((k) => (lo[k] + hi[k]) / 2);
-    c.distance = 2 * this.size;
-    this.placeLight(0.3, 0.9, 1.5 * this.size);
+    this.centre = [0, 1, 2].map((k) => (lo[k] + hi[k]) / 2);
+  }
+
+  release() {
+    const gl = this.gl;
+    if (!this.prog) return;
+    gl.deleteProgram(this.prog);
+    gl.deleteVertexArray(this.vao);
+    this.buffers.forEach((b) => gl.deleteBuffer(b));
+    this.tex.forEach((t) => gl.deleteTexture(t.texture));
   }
 
   placeLight(azimuth, elevation, distance) {
@@ -367,28 +388,61 @@ function info(v) {
   $("#light").textContent = `light at (${l})`;
 }
 
-async function main() {
-  const src = source();
-  const token = src.shared ? "" : tokenFromFragment();
-  setStatus("loading…");
-  const mat = await fetchOk(src.url, token);
+// Package, texel map and mesh of a material record: {pkg, material, mesh}.
+async function loadMaterial(mat, token) {
   const [pkgBuf, texBuf, plyBuf] = await Promise.all([fetchOk(mat.package_url, token, "bytes"),
     fetchOk(mat.texels_url, token, "bytes"), fetchOk(mat.mesh_url, token, "bytes")]);
   const pkg = readPackage(pkgBuf);
   const material = await buildMaterial(pkg, readPackage(texBuf));
   const mesh = parsePly(plyBuf);
   if (!mesh.hasUV) throw new Error("the registered mesh has no UVs: nothing maps it to texels");
+  return { pkg, material, mesh };
+}
+
+function showTitle(pkg, material, mesh) {
+  $("#title").textContent = `${pkg.header.model} · ${material.T} texels · ${mesh.triangles} triangles`
+    + (material.info ? ` · ${material.info}` : "");
+}
+
+// The model switch: the other materials the viewer can draw that were fitted to the same
+// capture (GET /v1/materials?capture_id=…), newest first; choosing one loads it in place
+// (camera, light and exposure stay) and puts its id in the address.
+async function modelSwitch(mat, token, onPick) {
+  const sel = $("#model-switch");
+  if (!mat.capture_id || !sel) return [];
+  const list = await fetchOk(`/v1/materials?capture_id=${encodeURIComponent(mat.capture_id)}&limit=100`,
+    token);
+  const items = list.items.filter((m) => MODELS[m.model]);
+  if (!items.some((m) => m.id === mat.id)) items.unshift(mat);
+  if (items.length < 2) return items;
+  sel.replaceChildren(...items.map((m) => {
+    const o = document.createElement("option");
+    o.value = m.id;
+    o.textContent = `${m.model}${m.created_at ? ` · ${m.created_at.slice(0, 16).replace("T", " ")}` : ""}`;
+    o.selected = m.id === mat.id;
+    return o;
+  }));
+  sel.hidden = false;
+  sel.addEventListener("change", () => onPick(items.find((m) => m.id === sel.value)));
+  return items;
+}
+
+async function main() {
+  const src = source();
+  const token = src.shared ? "" : tokenFromFragment();
+  setStatus("loading…");
+  const mat = await fetchOk(src.url, token);
+  const { pkg, material, mesh } = await loadMaterial(mat, token);
   const canvas = $("#view");
   fitCanvas(canvas);
   const v = new Viewer(canvas, mesh, material);
   const redraw = controls(v);
-  $("#title").textContent = `${pkg.header.model} · ${material.T} texels · ${mesh.triangles} triangles`
-    + (material.info ? ` · ${material.info}` : "");
+  showTitle(pkg, material, mesh);
   Object.assign(window.viewer, {
     material: mat, atlas: material, mesh, eye: () => v.eye(),
     // the CPU evaluation of the same model: value at atlas pixel (row, col), world directions
-    value: (row, col, wi, wo) => material.value(row, col, wi, wo),
-    shade: (pos, u, vv, eye, light) => BRDF.shade(material, pos, u, vv, eye, light),
+    value: (row, col, wi, wo) => window.viewer.atlas.value(row, col, wi, wo),
+    shade: (pos, u, vv, eye, light) => BRDF.shade(window.viewer.atlas, pos, u, vv, eye, light),
     set({ camera, light, exposure } = {}) {
       if (camera) {
         if (camera.eye) {  // an eye and a target: the orbit that puts the camera there
@@ -409,7 +463,30 @@ async function main() {
     readPixels: () => Array.from(v.readPixels()),
     readFloat: () => Array.from(v.readFloat()),
     redraw,
+    choices: [],
   });
+  const pick = async (other) => {
+    window.viewer.ready = false;
+    setStatus(`loading ${other.model}…`);
+    try {
+      const next = await loadMaterial(other, token);
+      v.load(next.mesh, next.material);
+      Object.assign(window.viewer, { material: other, atlas: next.material, mesh: next.mesh });
+      showTitle(next.pkg, next.material, next.mesh);
+      history.replaceState(null, "", `/viewer/${other.id}${location.hash}`);
+      v.draw();
+      info(v);
+      setStatus("ready", "ok");
+      window.viewer.ready = true;
+    } catch (e) {
+      window.viewer.error = String(e.message || e);
+      setStatus(window.viewer.error, "error");
+    }
+  };
+  if (!src.shared) {  // a share link is one material: no listing of the capture's others
+    const items = await modelSwitch(mat, token, pick).catch(() => []);  // then no switch
+    window.viewer.choices = items.map((m) => ({ id: m.id, model: m.model }));
+  }
   v.draw();
   info(v);
   setStatus("ready", "ok");
