@@ -11,11 +11,13 @@ published through a real ``JobContext`` and ``finish_succeeded``. The reference 
 display transform: ``sRGB(clamp(2^EV · L, 0, 1))``. The SSF is fitted (small: 3 components,
 knots 12×6×6) to samples of the quad's microfacet material at random direction pairs; what is
 under test is that the viewer draws the fitted SSF as ``SSF.predict`` evaluates it, not the
-fit's fidelity.
+fit's fidelity. An anisotropic SSF (with φh) is drawn on the same quad with tangents turned
+about the normal across the atlas, so that the texel frame the viewer reads matters.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import math
 from pathlib import Path
@@ -313,7 +315,7 @@ def test_viewer_endpoints_and_links(embedded: Deployment, page: Any,
     assert link.get_attribute("href") == f"/viewer/{mid}"
 
 
-def _fit_ssf(texels: TexelMap, truth: Microfacet) -> SSF:
+def _fit_ssf(texels: TexelMap, truth: Microfacet, anisotropic: bool = False) -> SSF:
     """A small SSF fitted to 150 random direction pairs per texel of ``truth``."""
     rng = np.random.default_rng(7)
     t, n = len(texels), 150
@@ -326,20 +328,44 @@ def _fit_ssf(texels: TexelMap, truth: Microfacet) -> SSF:
     tex = np.repeat(np.arange(t), n)
     wi, wo = hemisphere(t * n), hemisphere(t * n)
     samples = Samples.from_arrays(tex, wi, wo, truth.predict(tex, wi, wo))
-    return SSF(components=3, knots=(12, 6, 6), max_iter=10).fit(samples, n_texels=t,
-                                                                  backend="numpy")
+    knots = (12, 6, 6, 8) if anisotropic else (12, 6, 6)
+    return SSF(components=3, knots=knots, anisotropic=anisotropic, max_iter=10).fit(
+        samples, n_texels=t, backend="numpy")
+
+
+def _ssf_material(embedded: Deployment, quad_material: dict[str, Any],
+                  anisotropic: bool) -> dict[str, Any]:
+    texels: TexelMap = quad_material["texels"]
+    surface = quad_material["surface"]
+    if anisotropic:  # tangents turned about the normal, by an angle that varies over the atlas
+        a = 0.3 + 2.0 * texels.uv[:, 0].astype(float)
+        tangent = np.stack([np.cos(a), np.sin(a), np.zeros_like(a)], 1).astype(np.float32)
+        texels = dataclasses.replace(texels, tangent=tangent,
+                                     bitangent=np.cross(texels.normal, tangent))
+        mesh = quad_material["mesh"]
+        surface = Surface(mesh.vertices, mesh.triangles, mesh.triangle_uvs, texels)
+    model = _fit_ssf(texels, quad_material["model"], anisotropic)
+    mid = publish_material(embedded.services, quad_material["mesh"], texels, model)
+    return {**quad_material, "id": mid, "model": model, "truth": quad_material["model"],
+            "texels": texels, "surface": surface}
 
 
 @pytest.fixture(scope="module")
 def ssf_material(embedded: Deployment, quad_material: dict[str, Any]) -> dict[str, Any]:
-    model = _fit_ssf(quad_material["texels"], quad_material["model"])
-    mid = publish_material(embedded.services, quad_material["mesh"], quad_material["texels"],
-                           model)
-    return {**quad_material, "id": mid, "model": model, "truth": quad_material["model"]}
+    return _ssf_material(embedded, quad_material, False)
 
 
-def test_ssf_viewer_pixels_are_the_python_model(embedded: Deployment, page: Any,
-                                                ssf_material: dict[str, Any]) -> None:
+@pytest.fixture(scope="module")
+def anisotropic_ssf_material(embedded: Deployment, quad_material: dict[str, Any]
+                             ) -> dict[str, Any]:
+    """With φh: the texel's tangent (from the texel endpoint) enters the angles."""
+    return _ssf_material(embedded, quad_material, True)
+
+
+@pytest.mark.parametrize("which", ["ssf_material", "anisotropic_ssf_material"])
+def test_ssf_viewer_pixels_are_the_python_model(embedded: Deployment, page: Any, which: str,
+                                                request: pytest.FixtureRequest) -> None:
+    ssf_material: dict[str, Any] = request.getfixturevalue(which)
     m: SSF = ssf_material["model"]
     _open(page, embedded.base_url + f"/viewer/{ssf_material['id']}#token={ADMIN}")
     assert page.evaluate("window.viewer.atlas.model") == "ssf"
@@ -378,15 +404,16 @@ def test_ssf_viewer_pixels_are_the_python_model(embedded: Deployment, page: Any,
         # (measured: the GPU pixel is the reference shifted by ~1/64 px). So each pixel is
         # held to 5e-4 plus how far the reference moves within ±1/32 px (``spread``), and
         # the pixels where the reference is smooth (spread < 5e-4) to 1e-3 flat.
-        # Measured: max 5.0e-3 (at the cusp), median 7e-5; smooth pixels max 3.4e-4; nowhere
-        # beyond the spread.
+        # Measured (isotropic; anisotropic alike): max 5.0e-3 (3.3e-3) at the cusp, median
+        # 7e-5, smooth pixels max 3.4e-4 (3.0e-4); nowhere beyond the spread. Ignoring the
+        # tangent frame in the shader gives 2e-2 on the smooth pixels of the anisotropic one.
         spread = np.zeros_like(want_px)
         for shift in ((SUB, 0.0), (-SUB, 0.0), (0.0, SUB), (0.0, -SUB)):
             spread = np.maximum(spread, np.abs(expected(ssf_material["surface"], m, light,
                                                         shift)[0] - want_px))
         err = np.abs(flt - want_px)
         smooth = inner & (spread.max(axis=2) < 5e-4)
-        print(f"ssf light {light}: float max |err| {err[inner].max():.2g}, median "
+        print(f"{which} light {light}: float max |err| {err[inner].max():.2g}, median "
               f"{np.median(err[inner]):.2g} over {inner.sum()} pixels; smooth pixels "
               f"({smooth.sum()}) max {err[smooth].max():.2g}; JS CPU max rel {rel:.2g}")
         assert smooth.sum() > 0.5 * inner.sum()
