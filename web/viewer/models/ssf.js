@@ -115,6 +115,12 @@ export function build(pkg, texels) {
   const [T, C, three] = a.coefficients.shape;
   if (three !== 3) throw new Error(`coefficients must be (T, C, 3), got (${a.coefficients.shape})`);
   const axes = meta.axes;
+  const known = { theta_h: ["sqrt"], theta_d: ["linear"], phi_d: ["periodic"], phi_h: ["periodic"] };
+  for (const ax of axes) {
+    if (!(known[ax.name] || []).includes(ax.warp)) {
+      throw new Error(`ssf axis ${ax.name} with warp ${ax.warp} is not one this viewer knows`);
+    }
+  }
   const factors = axes.map((ax) => {
     const f = a[`factor_${ax.name}`];
     if (!f) throw new Error(`the package has no array factor_${ax.name}`);
