@@ -1,9 +1,13 @@
-// The material viewer: the registered mesh with the microfacet BRDF evaluated per fragment
-// from per-texel parameter textures on the mesh's UV atlas (docs/material-format.md).
+// The material viewer: the registered mesh with its material evaluated per fragment from
+// per-texel textures on the mesh's UV atlas (docs/material-format.md). One module per model
+// in models/ (picked by the package's model name) gives the textures, the GLSL of the value
+// at an atlas pixel and the same evaluation on the CPU; this file does the atlas filtering,
+// the camera, the light and the display transform.
 // /viewer/{material_id} (token from "#token=…" or the dashboard's localStorage) or
-// /viewer/shared/{secret} (the link is the credential). Drag: orbit; shift+drag or right
-// drag: move the light; wheel: zoom; the slider: exposure (EV). window.viewer drives it from
-// tests: set({camera, light, exposure}), resize(w, h), renderOnce(), readPixels(), readFloat().
+// /viewer/shared/{secret} (the link is the credential). With several drawable fits of the
+// same capture, a model switch (#model-switch) loads another in place. Drag: orbit;
+// shift+drag or right drag: move the light; wheel: zoom; the slider: exposure (EV).
+// window.viewer drives it from tests: set({camera, light, exposure}), resize(w, h), renderOnce(), readPixels(), readFloat().
 
 import * as BRDF from "./brdf.js";
 import { readPackage } from "./package.js";
@@ -54,41 +58,20 @@ async function fetchOk(url, token, as = "json") {
   return as === "json" ? r.json() : r.arrayBuffer();
 }
 
-// ------------------------------------------------------------------ material on the atlas
-// RGBA32F images of the atlas: A = diffuse.rgb, roughness; B = F0.rgb, 1 on texels;
-// C = F90.rgb; N = the texel normal. Pixels that are no texel stay 0 (B.a = 0).
-export function atlasImages(pkg, texels) {
-  const [H, W] = texels.header.meta.resolution;
-  const a = pkg.arrays;
-  const need = ["diffuse", "specular", "edge", "roughness"];
-  for (const k of need) if (!a[k]) throw new Error(`the package has no array ${k}`);
-  const T = a.roughness.shape[0];
-  if (texels.arrays.ij.shape[0] !== T) {
-    throw new Error(`the texel map has ${texels.arrays.ij.shape[0]} texels, the material ${T}`);
+// ------------------------------------------------------------------ models
+// The model modules by package model name (docs/material-format.md); each exports build().
+export const MODELS = {
+  microfacet: () => import("./models/microfacet.js"),
+  ssf: () => import("./models/ssf.js"),
+};
+
+// The material (models/common.js) of a package and texel map, by the package's model.
+export async function buildMaterial(pkg, texels) {
+  const model = pkg.header.model;
+  if (!MODELS[model]) {
+    throw new Error(`the viewer draws ${Object.keys(MODELS).join(", ")} materials; this one is ${model}`);
   }
-  const img = () => new Float32Array(H * W * 4);
-  const A = img(); const B = img(); const C = img(); const N = img();
-  const ij = texels.arrays.ij.data;
-  const n = texels.arrays.normal.data;
-  for (let t = 0; t < T; t++) {
-    const p = (ij[2 * t] * W + ij[2 * t + 1]) * 4;
-    for (let k = 0; k < 3; k++) {
-      A[p + k] = a.diffuse.data[3 * t + k];
-      B[p + k] = a.specular.data[3 * t + k];
-      C[p + k] = a.edge.data[3 * t + k];
-      N[p + k] = n[3 * t + k];
-    }
-    A[p + 3] = a.roughness.data[t];
-    B[p + 3] = 1;
-  }
-  const texel = (row, col) => {
-    if (row < 0 || col < 0 || row >= H || col >= W) return null;
-    const p = (row * W + col) * 4;
-    if (B[p + 3] < 0.5) return null;
-    return { params: { diffuse: [A[p], A[p + 1], A[p + 2]], specular: [B[p], B[p + 1], B[p + 2]],
-      edge: [C[p], C[p + 1], C[p + 2]], roughness: A[p + 3] }, normal: [N[p], N[p + 1], N[p + 2]] };
-  };
-  return { H, W, A, B, C, N, texel, T };
+  return (await MODELS[model]()).build(pkg, texels);
 }
 
 // ------------------------------------------------------------------ GL
@@ -98,15 +81,15 @@ uniform mat4 uViewProj;
 out vec3 vPos; out vec2 vUV;
 void main() { vPos = aPos; vUV = aUV; gl_Position = uViewProj * vec4(aPos, 1.0); }`;
 
-const FS = `#version 300 es
+const fragmentShader = (material) => `#version 300 es
 precision highp float; precision highp int; precision highp sampler2D;
 in vec3 vPos; in vec2 vUV;
-uniform sampler2D uA, uB, uC, uN;
 uniform ivec2 uSize;  // W, H
 uniform vec3 uEye, uLight, uIntensity;
 uniform float uExposure;  // 2^EV
 out vec4 outColor;
 ${BRDF.GLSL}
+${material.glsl}
 void main() {
   float W = float(uSize.x), H = float(uSize.y);
   float x = clamp(vUV.x * W - 0.5, -1.0, W), y = clamp((1.0 - vUV.y) * H - 0.5, -1.0, H);
@@ -120,12 +103,9 @@ void main() {
     float w = ((k & 1) == 1 ? fx : 1.0 - fx) * ((k >> 1) == 1 ? fy : 1.0 - fy);
     if (col < 0 || row < 0 || col >= uSize.x || row >= uSize.y || w <= 0.0) continue;
     ivec2 p = ivec2(col, row);
-    vec4 B = texelFetch(uB, p, 0);
-    if (B.a < 0.5) continue;
-    vec4 A = texelFetch(uA, p, 0);
-    vec3 C = texelFetch(uC, p, 0).rgb, n = texelFetch(uN, p, 0).xyz;
+    if (!isTexel(p)) continue;
     tot += w;
-    sum += w * microfacetBrdf(A.rgb, B.rgb, C, A.a, n, wi, wo) * dot(n, wi);
+    sum += w * texelValue(p, wi, wo);
   }
   vec3 L = tot > 0.0 ? sum / tot * uIntensity / d2 : vec3(0.0);
   outColor = vec4(srgbEncode(clamp(L * uExposure, 0.0, 1.0)), 1.0);
@@ -139,15 +119,25 @@ function compile(gl, type, src) {
   return s;
 }
 
-function floatTexture(gl, W, H, data) {
+// A texture of a model's description (models/common.js): RGBA32F or R32F, 2D or a 2D array,
+// NEAREST (atlas images, read with texelFetch) or LINEAR (the angular lookups).
+function uploadTexture(gl, d) {
   const t = gl.createTexture();
-  gl.bindTexture(gl.TEXTURE_2D, t);
+  const target = d.kind === "array" ? gl.TEXTURE_2D_ARRAY : gl.TEXTURE_2D;
+  const [internal, format] = d.format === "r32f" ? [gl.R32F, gl.RED] : [gl.RGBA32F, gl.RGBA];
+  gl.bindTexture(target, t);
   gl.pixelStorei(gl.UNPACK_ALIGNMENT, 1);
-  gl.texImage2D(gl.TEXTURE_2D, 0, gl.RGBA32F, W, H, 0, gl.RGBA, gl.FLOAT, data);
-  for (const p of [gl.TEXTURE_MIN_FILTER, gl.TEXTURE_MAG_FILTER]) gl.texParameteri(gl.TEXTURE_2D, p, gl.NEAREST);
-  gl.texParameteri(gl.TEXTURE_2D, gl.TEXTURE_WRAP_S, gl.CLAMP_TO_EDGE);
-  gl.texParameteri(gl.TEXTURE_2D, gl.TEXTURE_WRAP_T, gl.CLAMP_TO_EDGE);
-  return t;
+  if (d.kind === "array") {
+    gl.texImage3D(target, 0, internal, d.width, d.height, d.layers, 0, format, gl.FLOAT, d.data);
+  } else {
+    gl.texImage2D(target, 0, internal, d.width, d.height, 0, format, gl.FLOAT, d.data);
+  }
+  const filter = d.linear ? gl.LINEAR : gl.NEAREST;
+  gl.texParameteri(target, gl.TEXTURE_MIN_FILTER, filter);
+  gl.texParameteri(target, gl.TEXTURE_MAG_FILTER, filter);
+  gl.texParameteri(target, gl.TEXTURE_WRAP_S, gl.CLAMP_TO_EDGE);
+  gl.texParameteri(target, gl.TEXTURE_WRAP_T, gl.CLAMP_TO_EDGE);
+  return { texture: t, target, name: d.name };
 }
 
 // ------------------------------------------------------------------ camera maths
@@ -186,18 +176,35 @@ class Viewer {
     if (!gl) throw new Error("this browser has no WebGL2");
     this.gl = gl;
     this.float = Boolean(gl.getExtension("EXT_color_buffer_float"));
+    this.floatLinear = Boolean(gl.getExtension("OES_texture_float_linear"));
+    this.load(mesh, material);
+    const c = state.camera;
+    c.target = this.centre;
+    c.distance = 2 * this.size;
+    this.placeLight(0.3, 0.9, 1.5 * this.size);
+  }
+
+  // The mesh and material to draw (the model switch calls it again; camera and light stay).
+  load(mesh, material) {
+    const gl = this.gl;
+    if (material.textures.some((d) => d.linear) && !this.floatLinear) {
+      throw new Error("this browser cannot filter float textures (OES_texture_float_linear)");
+    }
     const prog = gl.createProgram();
     gl.attachShader(prog, compile(gl, gl.VERTEX_SHADER, VS));
-    gl.attachShader(prog, compile(gl, gl.FRAGMENT_SHADER, FS));
+    gl.attachShader(prog, compile(gl, gl.FRAGMENT_SHADER, fragmentShader(material)));
     gl.linkProgram(prog);
     if (!gl.getProgramParameter(prog, gl.LINK_STATUS)) throw new Error(gl.getProgramInfoLog(prog));
+    this.release();
     this.prog = prog;
-    this.loc = Object.fromEntries(["uViewProj", "uA", "uB", "uC", "uN", "uSize", "uEye", "uLight",
-      "uIntensity", "uExposure"].map((n) => [n, gl.getUniformLocation(prog, n)]));
+    this.loc = Object.fromEntries(["uViewProj", "uSize", "uEye", "uLight", "uIntensity",
+      "uExposure", ...material.textures.map((d) => d.name)].map((n) => [n, gl.getUniformLocation(prog, n)]));
     this.vao = gl.createVertexArray();
     gl.bindVertexArray(this.vao);
+    this.buffers = [];
     const attr = (name, data, size) => {
       const b = gl.createBuffer();
+      this.buffers.push(b);
       gl.bindBuffer(gl.ARRAY_BUFFER, b);
       gl.bufferData(gl.ARRAY_BUFFER, data, gl.STATIC_DRAW);
       const l = gl.getAttribLocation(prog, name);
@@ -208,8 +215,7 @@ class Viewer {
     attr("aUV", mesh.uv, 2);
     this.count = mesh.triangles * 3;
     this.material = material;
-    this.tex = [material.A, material.B, material.C, material.N].map(
-      (d) => floatTexture(gl, material.W, material.H, d));
+    this.tex = material.textures.map((d) => uploadTexture(gl, d));
     // bounds: where the camera and light start
     const lo = [Infinity, Infinity, Infinity]; const hi = [-Infinity, -Infinity, -Infinity];
     for (let i = 0; i < mesh.position.length; i += 3) {
@@ -218,10 +224,16 @@ class Viewer {
       }
     }
     this.size = Math.max(hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]) || 1;
-    const c = state.camera;
-    c.target = [0, 1, 2].map((k) => (lo[k] + hi[k]) / 2);
-    c.distance = 2 * this.size;
-    this.placeLight(0.3, 0.9, 1.5 * this.size);
+    this.centre = [0, 1, 2].map((k) => (lo[k] + hi[k]) / 2);
+  }
+
+  release() {
+    const gl = this.gl;
+    if (!this.prog) return;
+    gl.deleteProgram(this.prog);
+    gl.deleteVertexArray(this.vao);
+    this.buffers.forEach((b) => gl.deleteBuffer(b));
+    this.tex.forEach((t) => gl.deleteTexture(t.texture));
   }
 
   placeLight(azimuth, elevation, distance) {
@@ -255,8 +267,8 @@ class Viewer {
       c.distance + 4 * this.size));
     this.tex.forEach((t, i) => {
       gl.activeTexture(gl.TEXTURE0 + i);
-      gl.bindTexture(gl.TEXTURE_2D, t);
-      gl.uniform1i([this.loc.uA, this.loc.uB, this.loc.uC, this.loc.uN][i], i);
+      gl.bindTexture(t.target, t.texture);
+      gl.uniform1i(this.loc[t.name], i);
     });
     gl.uniform2i(this.loc.uSize, this.material.W, this.material.H);
     gl.uniform3fv(this.loc.uEye, eye);
@@ -376,27 +388,61 @@ function info(v) {
   $("#light").textContent = `light at (${l})`;
 }
 
+// Package, texel map and mesh of a material record: {pkg, material, mesh}.
+async function loadMaterial(mat, token) {
+  const [pkgBuf, texBuf, plyBuf] = await Promise.all([fetchOk(mat.package_url, token, "bytes"),
+    fetchOk(mat.texels_url, token, "bytes"), fetchOk(mat.mesh_url, token, "bytes")]);
+  const pkg = readPackage(pkgBuf);
+  const material = await buildMaterial(pkg, readPackage(texBuf));
+  const mesh = parsePly(plyBuf);
+  if (!mesh.hasUV) throw new Error("the registered mesh has no UVs: nothing maps it to texels");
+  return { pkg, material, mesh };
+}
+
+function showTitle(pkg, material, mesh) {
+  $("#title").textContent = `${pkg.header.model} · ${material.T} texels · ${mesh.triangles} triangles`
+    + (material.info ? ` · ${material.info}` : "");
+}
+
+// The model switch: the other materials the viewer can draw that were fitted to the same
+// capture (GET /v1/materials?capture_id=…), newest first; choosing one loads it in place
+// (camera, light and exposure stay) and puts its id in the address.
+async function modelSwitch(mat, token, onPick) {
+  const sel = $("#model-switch");
+  if (!mat.capture_id || !sel) return [];
+  const list = await fetchOk(`/v1/materials?capture_id=${encodeURIComponent(mat.capture_id)}&limit=100`,
+    token);
+  const items = list.items.filter((m) => MODELS[m.model]);
+  if (!items.some((m) => m.id === mat.id)) items.unshift(mat);
+  if (items.length < 2) return items;
+  sel.replaceChildren(...items.map((m) => {
+    const o = document.createElement("option");
+    o.value = m.id;
+    o.textContent = `${m.model}${m.created_at ? ` · ${m.created_at.slice(0, 16).replace("T", " ")}` : ""}`;
+    o.selected = m.id === mat.id;
+    return o;
+  }));
+  sel.hidden = false;
+  sel.addEventListener("change", () => onPick(items.find((m) => m.id === sel.value)));
+  return items;
+}
+
 async function main() {
   const src = source();
   const token = src.shared ? "" : tokenFromFragment();
   setStatus("loading…");
   const mat = await fetchOk(src.url, token);
-  if (mat.model !== "microfacet") throw new Error(`the viewer draws microfacet materials; this one is ${mat.model}`);
-  const [pkgBuf, texBuf, plyBuf] = await Promise.all([fetchOk(mat.package_url, token, "bytes"),
-    fetchOk(mat.texels_url, token, "bytes"), fetchOk(mat.mesh_url, token, "bytes")]);
-  const pkg = readPackage(pkgBuf);
-  const material = atlasImages(pkg, readPackage(texBuf));
-  const mesh = parsePly(plyBuf);
-  if (!mesh.hasUV) throw new Error("the registered mesh has no UVs: nothing maps it to texels");
+  const { pkg, material, mesh } = await loadMaterial(mat, token);
   const canvas = $("#view");
   fitCanvas(canvas);
   const v = new Viewer(canvas, mesh, material);
   const redraw = controls(v);
-  const residual = pkg.header.arrays.some((a) => a.name.startsWith("residual/"));
-  $("#title").textContent = `${mat.model} · ${material.T} texels · ${mesh.triangles} triangles`
-    + (residual ? " · residual SSF not shown" : "");
+  showTitle(pkg, material, mesh);
   Object.assign(window.viewer, {
     material: mat, atlas: material, mesh, eye: () => v.eye(),
+    // the CPU evaluation of the same model: value at atlas pixel (row, col), world directions
+    value: (row, col, wi, wo) => window.viewer.atlas.value(row, col, wi, wo),
+    shade: (pos, u, vv, eye, light) => BRDF.shade(window.viewer.atlas, pos, u, vv, eye, light),
     set({ camera, light, exposure } = {}) {
       if (camera) {
         if (camera.eye) {  // an eye and a target: the orbit that puts the camera there
@@ -417,7 +463,30 @@ async function main() {
     readPixels: () => Array.from(v.readPixels()),
     readFloat: () => Array.from(v.readFloat()),
     redraw,
+    choices: [],
   });
+  const pick = async (other) => {
+    window.viewer.ready = false;
+    setStatus(`loading ${other.model}…`);
+    try {
+      const next = await loadMaterial(other, token);
+      v.load(next.mesh, next.material);
+      Object.assign(window.viewer, { material: other, atlas: next.material, mesh: next.mesh });
+      showTitle(next.pkg, next.material, next.mesh);
+      history.replaceState(null, "", `/viewer/${other.id}${location.hash}`);
+      v.draw();
+      info(v);
+      setStatus("ready", "ok");
+      window.viewer.ready = true;
+    } catch (e) {
+      window.viewer.error = String(e.message || e);
+      setStatus(window.viewer.error, "error");
+    }
+  };
+  if (!src.shared) {  // a share link is one material: no listing of the capture's others
+    const items = await modelSwitch(mat, token, pick).catch(() => []);  // then no switch
+    window.viewer.choices = items.map((m) => ({ id: m.id, model: m.model }));
+  }
   v.draw();
   info(v);
   setStatus("ready", "ok");
