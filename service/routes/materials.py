@@ -21,7 +21,7 @@ NO_MATERIAL: dict[int | str, dict[str, Any]] = {404: {"description": "no such ma
 NO_SHARE: dict[int | str, dict[str, Any]] = {
     404: {"description": "no such shared material (the link is wrong or was revoked)"}}
 #: Models the web viewer draws (docs/material-format.md); the others get no viewer_url.
-VIEWER_MODELS = ("microfacet",)
+VIEWER_MODELS = ("microfacet", "ssf")  # the modules under web/viewer/models/
 
 
 class MaterialPublic(BaseModel):
