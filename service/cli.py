@@ -126,7 +126,7 @@ def jobs_show(job_id: str) -> None:
     with db.session() as s:
         try:
             typer.echo(json.dumps(_job_dict(jobrepo.get_job(s, job_id)), indent=2))
-        except jobrepo.JobNotFound:
+        except jobrepo.NotFound:
             typer.echo(f"no job {job_id}", err=True)
             raise typer.Exit(1) from None
 
@@ -139,7 +139,7 @@ def jobs_cancel(job_id: str) -> None:
     _, db = _db()
     try:
         job = jobrepo.request_cancel(db, job_id)
-    except (jobrepo.JobNotFound, jobrepo.InvalidTransition) as exc:
+    except (jobrepo.NotFound, jobrepo.InvalidTransition) as exc:
         typer.echo(f"cannot cancel: {exc}", err=True)
         raise typer.Exit(1) from None
     typer.echo(f"{job.id} {job.state} ({job.message})")
@@ -153,7 +153,7 @@ def jobs_retry(job_id: str) -> None:
     settings, db = _db()
     try:
         job = jobrepo.retry(db, job_id, settings.job_max_attempts)
-    except (jobrepo.JobNotFound, jobrepo.InvalidTransition) as exc:
+    except (jobrepo.NotFound, jobrepo.InvalidTransition) as exc:
         typer.echo(f"cannot retry: {exc}", err=True)
         raise typer.Exit(1) from None
     typer.echo(f"{job.id} {job.state}")

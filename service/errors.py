@@ -18,14 +18,16 @@ from __future__ import annotations
 import errno
 import json
 import logging
-from collections.abc import Sequence
-from typing import Any
+from collections.abc import Mapping, Sequence
+from typing import TypedDict
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel
 from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from storage.errors import NotFound
 
 log = logging.getLogger("matacq")
 
@@ -43,43 +45,63 @@ class ProblemsPublic(BaseModel):
     problems: list[ProblemPublic] = []
 
 
+class Problem(TypedDict):
+    """A problem as the answer carries it (:class:`ProblemPublic`'s fields)."""
+
+    file: str | None
+    field: str
+    reason: str
+
+
+#: what a problem may be given as: a model with ``file``, ``field``, ``reason`` (e.g.
+#: ``acquisition.manifest.Problem``) or a mapping of them
+ProblemLike = BaseModel | Mapping[str, object]
+
+
+def as_problem(p: ProblemLike) -> Problem:
+    d = p.model_dump() if isinstance(p, BaseModel) else p
+    file = d.get("file")
+    return {"file": None if file is None else str(file), "field": str(d.get("field") or "$"),
+            "reason": str(d.get("reason") or "")}
+
+
 class ProblemError(Exception):
-    def __init__(self, status: int, detail: str, problems: Sequence[Any] = (),
+    def __init__(self, status: int, detail: str, problems: Sequence[ProblemLike] = (),
                  headers: dict[str, str] | None = None) -> None:
         super().__init__(detail)
         self.status = status
         self.detail = detail
-        self.problems = [p if isinstance(p, dict) else p.model_dump() for p in problems]
+        self.problems: list[Problem] = [as_problem(p) for p in problems]
         self.headers = headers or {}
 
 
 class ProblemResponse(JSONResponse):
     """JSON that always encodes: text that is not Unicode (a lone surrogate) is escaped."""
 
-    def render(self, content: Any) -> bytes:
+    def render(self, content: object) -> bytes:
         return json.dumps(content, ensure_ascii=False, allow_nan=False,
                           separators=(",", ":")).encode("utf-8", "backslashreplace")
 
 
-def problem_response(status: int, detail: str, problems: Sequence[dict[str, Any]] = (),
+def problem_response(status: int, detail: str, problems: Sequence[ProblemLike] = (),
                      headers: dict[str, str] | None = None) -> ProblemResponse:
-    return ProblemResponse({"detail": detail, "problems": list(problems)}, status_code=status,
-                           headers=headers)
+    return ProblemResponse({"detail": detail, "problems": [as_problem(p) for p in problems]},
+                           status_code=status, headers=headers)
 
 
-def _field(loc: Sequence[Any]) -> str:
+def _field(loc: Sequence[str | int]) -> str:
     out = ""
     for part in loc:
         out += f"[{part}]" if isinstance(part, int) else (f".{part}" if out else str(part))
     return out or "$"
 
 
-def validation_problems(exc: RequestValidationError) -> list[dict[str, Any]]:
-    out = []
+def validation_problems(exc: RequestValidationError) -> list[Problem]:
+    out: list[Problem] = []
     for e in exc.errors():
         reason = str(e.get("msg", "invalid")).removeprefix("Value error, ")
         if e.get("type") == "json_invalid":
-            loc: Sequence[Any] = ("body",)
+            loc: Sequence[str | int] = ("body",)
             reason = f"malformed JSON: {e.get('ctx', {}).get('error', reason)}"
         else:
             loc = e.get("loc", ())
@@ -148,7 +170,8 @@ def install(app: FastAPI) -> None:
     @app.exception_handler(RequestValidationError)
     async def _invalid(_: Request, exc: RequestValidationError) -> ProblemResponse:
         problems = validation_problems(exc)
-        first = problems[0] if problems else {"field": "$", "reason": "invalid"}
+        first: Problem = problems[0] if problems else {"file": None, "field": "$",
+                                                      "reason": "invalid"}
         more = f" (+{len(problems) - 1} more)" if len(problems) > 1 else ""
         return problem_response(422, f"invalid request: {first['field']}: {first['reason']}{more}",
                                 problems)
@@ -159,19 +182,12 @@ def install(app: FastAPI) -> None:
         return problem_response(exc.status_code, detail, getattr(exc, "problems", ()),
                                 dict(exc.headers or {}))
 
-    from storage import captures as caprepo
-    from storage import jobs as jobrepo
-    from storage import materials as matrepo
-
-    async def _gone(_: Request, exc: Exception) -> ProblemResponse:
-        # a record the request had found was deleted under it (e.g. the capture of a
-        # file that is being uploaded): the resource is gone, which is the client's 404
-        if isinstance(exc, jobrepo.JobNotFound):
-            return problem_response(404, f"no job {exc.args[0] if exc.args else ''}".strip())
-        return problem_response(404, str(exc) or "not found")
-
-    for cls in (caprepo.NotFound, jobrepo.JobNotFound, matrepo.NotFound):
-        app.add_exception_handler(cls, _gone)
+    @app.exception_handler(NotFound)
+    async def _not_found(_: Request, exc: NotFound) -> ProblemResponse:
+        # the one translation of a storage lookup that found nothing: the id in the path
+        # names nothing, or the record was deleted under the request (the capture of a file
+        # that is being uploaded); either way the resource is gone, the client's 404
+        return problem_response(404, str(exc))
 
     from sqlalchemy.exc import DBAPIError
 

@@ -9,14 +9,22 @@ from typing import Any
 from sqlalchemy import delete, func, insert, select, update
 from sqlalchemy.orm import Session
 
-from storage.models import Artifact, Capture, CaptureFile, Job, Rig, RigVersion, utcnow
+from storage.errors import NotFound as NotFound  # re-exported: `caprepo.NotFound` is the same class
+from storage.models import (
+    Artifact,
+    Capture,
+    CaptureFile,
+    CaptureState,
+    FileState,
+    Job,
+    JobState,
+    Rig,
+    RigVersion,
+    utcnow,
+)
 
 #: media type of a tree artifact: a folder, not a blob (its sha256 hashes a listing)
 TREE = "application/x-directory"
-
-
-class NotFound(LookupError):
-    pass
 
 
 class Conflict(ValueError):
@@ -26,12 +34,12 @@ class Conflict(ValueError):
 def get_capture(session: Session, capture_id: str) -> Capture:
     cap = session.get(Capture, capture_id)
     if cap is None:
-        raise NotFound(f"no capture {capture_id}")
+        raise NotFound("capture", capture_id)
     return cap
 
 
 def list_captures(session: Session, *, limit: int = 50, offset: int = 0,
-                  state: str | None = None) -> tuple[list[Capture], int]:
+                  state: CaptureState | None = None) -> tuple[list[Capture], int]:
     q = select(Capture).order_by(Capture.created_at.desc(), Capture.id)
     c = select(func.count()).select_from(Capture)
     if state is not None:
@@ -56,7 +64,7 @@ def create_capture(session: Session, *, name: str, rig_kind: str, manifest: dict
 def get_file(session: Session, capture_id: str, file_id: int) -> CaptureFile:
     row = session.get(CaptureFile, file_id)
     if row is None or row.capture_id != capture_id:
-        raise NotFound(f"capture {capture_id} has no file {file_id}")
+        raise NotFound("file", file_id, f"capture {capture_id} has no file {file_id}")
     return row
 
 
@@ -67,8 +75,9 @@ def file_by_path(session: Session, capture_id: str, path: str) -> CaptureFile | 
 
 
 def set_received(session: Session, file_id: int, received: int) -> None:
-    state = "partial" if received else "pending"
-    session.execute(update(CaptureFile).where(CaptureFile.id == file_id, CaptureFile.state != "complete")
+    state = FileState.PARTIAL if received else FileState.PENDING
+    session.execute(update(CaptureFile).where(CaptureFile.id == file_id,
+                                              CaptureFile.state != FileState.COMPLETE)
                     .values(received=received, state=state))
 
 
@@ -76,12 +85,13 @@ def complete_file(session: Session, file_id: int, problems: list[dict[str, Any]]
     row = session.get(CaptureFile, file_id)
     assert row is not None
     row.received = row.size
-    row.state = "complete"
+    row.state = FileState.COMPLETE
     row.problems = problems
     row.completed_at = utcnow()
 
 
-def set_state(session: Session, capture_id: str, state: str, *, expect: str | None = None) -> None:
+def set_state(session: Session, capture_id: str, state: CaptureState, *,
+              expect: CaptureState | None = None) -> None:
     q = update(Capture).where(Capture.id == capture_id)
     if expect is not None:
         q = q.where(Capture.state == expect)
@@ -99,7 +109,7 @@ def blobs_used_elsewhere(session: Session, capture_id: str, digests: Iterable[st
     mine = select(Job.id).where(Job.capture_id == capture_id)
     in_files = session.scalars(select(CaptureFile.sha256).where(
         CaptureFile.sha256.in_(ds), CaptureFile.capture_id != capture_id,
-        CaptureFile.state == "complete"))
+        CaptureFile.state == FileState.COMPLETE))
     in_artifacts = session.scalars(select(Artifact.sha256).where(
         Artifact.sha256.in_(ds), Artifact.job_id.not_in(mine)))
     in_checkpoints = session.scalars(select(Job.checkpoint).where(
@@ -120,7 +130,7 @@ def capture_digests(session: Session, capture_id: str) -> set[str]:
     """The blobs a capture's rows refer to: its completed files, its jobs' artifacts and
     checkpoints (reads only)."""
     files = session.scalars(select(CaptureFile.sha256).where(
-        CaptureFile.capture_id == capture_id, CaptureFile.state == "complete"))
+        CaptureFile.capture_id == capture_id, CaptureFile.state == FileState.COMPLETE))
     jobs = select(Job.id).where(Job.capture_id == capture_id)
     arts = session.scalars(select(Artifact.sha256).where(Artifact.job_id.in_(jobs),
                                                          Artifact.media_type != TREE))
@@ -135,10 +145,10 @@ def delete_capture(session: Session, capture_id: str) -> Deleted:
     out = Deleted(capture_digests(session, capture_id),
                   list(session.scalars(select(Job.id).where(Job.capture_id == capture_id))))
     session.execute(update(Job).where(Job.capture_id == capture_id,
-                                      Job.state.in_(("queued", "running")))
+                                      Job.state.in_((JobState.QUEUED, JobState.RUNNING)))
                     .values(cancel_requested=True))
-    session.execute(update(Job).where(Job.capture_id == capture_id, Job.state == "queued")
-                    .values(state="cancelled", message="capture deleted", finished_at=utcnow(),
+    session.execute(update(Job).where(Job.capture_id == capture_id, Job.state == JobState.QUEUED)
+                    .values(state=JobState.CANCELLED, message="capture deleted", finished_at=utcnow(),
                             version=Job.version + 1, updated_at=utcnow()))
     if out.job_ids:
         session.execute(delete(Artifact).where(Artifact.job_id.in_(out.job_ids)))
@@ -178,7 +188,7 @@ def get_rig_version(session: Session, rig_id: str, version: int | None = None) -
         RigVersion.version.desc()).limit(1)
     rv = session.scalar(q)
     if rv is None:
-        raise NotFound(f"no rig {rig_id}" + (f" version {version}" if version else ""))
+        raise NotFound("rig", rig_id, f"no rig {rig_id}" + (f" version {version}" if version else ""))
     return rv
 
 

@@ -41,7 +41,7 @@ from sqlalchemy import func, select
 
 from storage.blobs import FileBlobStore
 from storage.db import Database
-from storage.models import Artifact, Capture, CaptureFile, Job
+from storage.models import Artifact, Capture, CaptureFile, CaptureState, Job, JobState
 
 log = logging.getLogger("matacq.gc")
 T = TypeVar("T")
@@ -133,14 +133,14 @@ def _published_trees(metas: Iterable[object]) -> set[str]:
     return out
 
 
-def _collect_job(d: Path, state: str, attempts: int, keep: set[str], data_dir: Path,
+def _collect_job(d: Path, state: JobState, attempts: int, keep: set[str], data_dir: Path,
                  report: GcReport) -> None:
     for entry in list(os.scandir(d)):
         m = _ATTEMPT.match(entry.name)
         if m is None:
             continue  # nothing an attempt writes: not ours to judge
         n = int(m.group(1))
-        if n > attempts or (state == "running" and n == attempts):
+        if n > attempts or (state == JobState.RUNNING and n == attempts):
             continue  # the live attempt, or one newer than the row we read
         _prune(Path(entry.path), keep, data_dir, report)
     with contextlib.suppress(OSError):  # only if empty: a new attempt may be starting
@@ -175,7 +175,7 @@ def collect_uploads(db: Database, data_dir: Path) -> GcReport:
     for chunk in _batches(names):
         with db.session() as s:
             live = set(s.scalars(select(Capture.id).where(Capture.id.in_(chunk),
-                                                          Capture.state == "uploading")))
+                                                          Capture.state == CaptureState.UPLOADING)))
         for cid in chunk:
             if cid not in live:
                 report.bytes_freed += _remove(root / cid)
@@ -193,7 +193,7 @@ def collect_job_tmp(db: Database, data_dir: Path) -> GcReport:
     for chunk in _batches(found):
         with db.session() as s:
             running = set(s.scalars(select(Job.id).where(Job.id.in_([j for j, _ in chunk]),
-                                                         Job.state == "running")))
+                                                         Job.state == JobState.RUNNING)))
         for jid, path in chunk:
             if jid not in running:
                 report.bytes_freed += _remove(Path(path))
@@ -209,7 +209,7 @@ def blob_cutoff(db: Database, grace_s: float) -> float:
     grace period, or possibly staged by an attempt that is still running."""
     cutoff = time.time() - grace_s
     with db.session() as s:
-        oldest = s.scalar(select(func.min(Job.started_at)).where(Job.state == "running"))
+        oldest = s.scalar(select(func.min(Job.started_at)).where(Job.state == JobState.RUNNING))
     if oldest is not None:
         cutoff = min(cutoff, oldest.timestamp() - max(grace_s, 1.0))
     return cutoff
@@ -224,7 +224,7 @@ def referenced(db: Database, digests: Sequence[str]) -> set[str]:
             out.update(s.scalars(select(CaptureFile.sha256).where(CaptureFile.sha256.in_(chunk))))
             out.update(s.scalars(select(Artifact.sha256).where(Artifact.sha256.in_(chunk))))
             out.update(c for c in s.scalars(select(Job.checkpoint).where(
-                Job.checkpoint.in_(chunk), Job.state != "succeeded")) if c)
+                Job.checkpoint.in_(chunk), Job.state != JobState.SUCCEEDED)) if c)
     return out
 
 

@@ -19,21 +19,25 @@ from __future__ import annotations
 import datetime as dt
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypedDict
 
 from sqlalchemy import and_, case, func, literal, or_, select, update
 from sqlalchemy.orm import Session, aliased
 
 from storage.db import Database
-from storage.models import FINAL_STATES, JOB_STATES, Artifact, Capture, Job, JobParent, utcnow
-
-
-class JobNotFound(LookupError):
-    pass
-
-
-class CaptureNotFound(LookupError):
-    """A job names a capture that does not exist."""
+from storage.errors import NotFound as NotFound  # re-exported: `jobrepo.NotFound` is the same class
+from storage.models import (
+    FINAL_STATES,
+    JOB_STATES,
+    PARENT_ERRORS,
+    Artifact,
+    Capture,
+    ErrorKind,
+    Job,
+    JobParent,
+    JobState,
+    utcnow,
+)
 
 
 class InvalidTransition(ValueError):
@@ -64,7 +68,7 @@ def create_job(
     max_attempts: int = 3,
 ) -> Job:
     if capture_id is not None and session.get(Capture, capture_id) is None:
-        raise CaptureNotFound(capture_id)
+        raise NotFound("capture", capture_id)
     job = Job(
         kind=kind,
         params=dict(params or {}),
@@ -77,7 +81,7 @@ def create_job(
     session.flush()
     for pid in dict.fromkeys(parents):
         if session.get(Job, pid) is None:
-            raise JobNotFound(pid)
+            raise NotFound("job", pid)
         session.add(JobParent(job_id=job.id, parent_id=pid))
     session.flush()
     return job
@@ -86,7 +90,7 @@ def create_job(
 def get_job(session: Session, job_id: str) -> Job:
     job = session.get(Job, job_id)
     if job is None:
-        raise JobNotFound(job_id)
+        raise NotFound("job", job_id)
     return job
 
 
@@ -106,7 +110,7 @@ def parents_of(session: Session, job_ids: Iterable[str]) -> dict[str, list[str]]
 def list_jobs(
     session: Session,
     *,
-    state: str | None = None,
+    state: JobState | None = None,
     kind: str | None = None,
     capture_id: str | None = None,
     limit: int = 50,
@@ -129,8 +133,16 @@ def list_jobs(
     return list(session.scalars(q.limit(limit).offset(offset))), total
 
 
+class ArtifactRef(TypedDict):
+    """Where an artifact's bytes are: its blob (``sha256``, ``size``) and its ``meta``."""
+
+    sha256: str
+    size: int
+    meta: dict[str, Any]
+
+
 def nearest_ancestor_artifacts(session: Session, job_id: str,
-                               names: Sequence[str]) -> dict[str, dict[str, Any]] | None:
+                               names: Sequence[str]) -> dict[str, ArtifactRef] | None:
     """The artifacts (name → ``{sha256, size, meta}``) of the nearest ancestor of ``job_id``
     that produced every one of ``names``: parents first, the newest first among one
     generation; None when no ancestor did."""
@@ -141,7 +153,7 @@ def nearest_ancestor_artifacts(session: Session, job_id: str,
         seen.update(level)
         level.sort(key=lambda pid: get_job(session, pid).created_at, reverse=True)
         for pid in level:
-            arts = {a.name: {"sha256": a.sha256, "size": a.size, "meta": dict(a.meta or {})}
+            arts = {a.name: ArtifactRef(sha256=a.sha256, size=a.size, meta=dict(a.meta or {}))
                     for a in artifacts_of(session, pid)}
             if all(n in arts for n in names):
                 return arts
@@ -162,9 +174,10 @@ def claim(db: Database, job_id: str, expected_attempts: int, worker: str) -> int
     with db.session() as s:
         res = s.execute(
             update(Job)
-            .where(Job.id == job_id, Job.state == "queued", Job.attempts == expected_attempts)
+            .where(Job.id == job_id, Job.state == JobState.QUEUED,
+                   Job.attempts == expected_attempts)
             .values(
-                state="running",
+                state=JobState.RUNNING,
                 attempts=expected_attempts + 1,
                 worker=worker,
                 started_at=now,
@@ -179,7 +192,7 @@ def claim(db: Database, job_id: str, expected_attempts: int, worker: str) -> int
 
 
 def _held(job_id: str, attempt: int) -> Any:
-    return and_(Job.id == job_id, Job.attempts == attempt, Job.state == "running")
+    return and_(Job.id == job_id, Job.attempts == attempt, Job.state == JobState.RUNNING)
 
 
 def heartbeat(db: Database, job_id: str, attempt: int) -> tuple[bool, bool]:
@@ -251,7 +264,7 @@ def finish_succeeded(
             update(Job)
             .where(_held(job_id, attempt))
             .values(
-                state="succeeded",
+                state=JobState.SUCCEEDED,
                 progress=1.0,
                 message="done",
                 result=result,
@@ -284,10 +297,10 @@ def finish_failed(
     attempt: int,
     error: str,
     *,
-    error_kind: str,
+    error_kind: ErrorKind,
     retryable: bool,
     backoff_s: float,
-) -> str | None:
+) -> JobState | None:
     """Record a failure of an attempt. Retryable failures requeue while attempts remain.
 
     A job whose cancellation was requested ends ``cancelled`` (keeping the error), also
@@ -302,19 +315,19 @@ def finish_failed(
         out: dict[str, Any] = {"error": error[:20000], "error_kind": error_kind,
                                "heartbeat_at": None}
         if job.cancel_requested:  # asked to stop: never requeued, whatever ended the attempt
-            out.update(state="cancelled", message="cancelled", finished_at=now)
+            out.update(state=JobState.CANCELLED, message="cancelled", finished_at=now)
         elif again:
-            out.update(state="queued", message=f"attempt {attempt} failed; retrying",
+            out.update(state=JobState.QUEUED, message=f"attempt {attempt} failed; retrying",
                        not_before=now + dt.timedelta(seconds=backoff_s * attempt), worker=None)
         else:
-            out.update(state="failed", message="failed", finished_at=now)
+            out.update(state=JobState.FAILED, message="failed", finished_at=now)
         return out
 
     return _end_attempt(db, job_id, attempt, values)
 
 
 def _end_attempt(db: Database, job_id: str, attempt: int,
-                 values: Callable[[Job], dict[str, Any]]) -> str | None:
+                 values: Callable[[Job], dict[str, Any]]) -> JobState | None:
     """End running attempt ``attempt`` with ``values(job)``; returns the new state, or None
     when the attempt no longer holds the lease.
 
@@ -324,7 +337,7 @@ def _end_attempt(db: Database, job_id: str, attempt: int,
     while True:
         with db.session() as s:
             job = s.get(Job, job_id)
-            if job is None or job.state != "running" or job.attempts != attempt:
+            if job is None or job.state != JobState.RUNNING or job.attempts != attempt:
                 return None
             cancel = bool(job.cancel_requested)
             vals = values(job)
@@ -332,7 +345,7 @@ def _end_attempt(db: Database, job_id: str, attempt: int,
                             .where(_held(job_id, attempt), Job.cancel_requested.is_(cancel))
                             .values(**vals, **_bump()))
             if res.rowcount == 1:  # type: ignore[attr-defined]
-                return str(vals["state"])
+                return JobState(vals["state"])
 
 
 def finish_cancelled(db: Database, job_id: str, attempt: int) -> bool:
@@ -340,7 +353,7 @@ def finish_cancelled(db: Database, job_id: str, attempt: int) -> bool:
         res = s.execute(
             update(Job)
             .where(_held(job_id, attempt))
-            .values(state="cancelled", message="cancelled", finished_at=utcnow(),
+            .values(state=JobState.CANCELLED, message="cancelled", finished_at=utcnow(),
                     heartbeat_at=None, **_bump())
         )
         return res.rowcount == 1  # type: ignore[attr-defined]
@@ -360,14 +373,14 @@ def request_cancel(db: Database, job_id: str) -> Job:
             raise InvalidTransition(f"job {job_id} is already {job.state}")
         res = s.execute(
             update(Job)
-            .where(Job.id == job_id, Job.state == "queued")
-            .values(state="cancelled", cancel_requested=True, message="cancelled",
+            .where(Job.id == job_id, Job.state == JobState.QUEUED)
+            .values(state=JobState.CANCELLED, cancel_requested=True, message="cancelled",
                     finished_at=utcnow(), **_bump())
         )
         if res.rowcount != 1:  # type: ignore[attr-defined]
             res = s.execute(
                 update(Job)
-                .where(Job.id == job_id, Job.state == "running")
+                .where(Job.id == job_id, Job.state == JobState.RUNNING)
                 .values(cancel_requested=True, message="cancelling", **_bump())
             )
         if res.rowcount != 1:  # type: ignore[attr-defined]
@@ -381,7 +394,7 @@ def retry(db: Database, job_id: str, extra_attempts: int) -> Job:
     """Requeue a failed or cancelled job, and the descendants that ended because of it."""
     with db.session() as s:
         job = get_job(s, job_id)
-        if job.state not in ("failed", "cancelled"):
+        if job.state not in (JobState.FAILED, JobState.CANCELLED):
             raise InvalidTransition(f"only failed or cancelled jobs can be retried (job is {job.state})")
         todo = [job_id]
         seen: set[str] = set()
@@ -391,14 +404,14 @@ def retry(db: Database, job_id: str, extra_attempts: int) -> Job:
                 continue
             seen.add(jid)
             j = get_job(s, jid)
-            if jid != job_id and j.error_kind not in ("parent", "cancelled-parent"):
+            if jid != job_id and j.error_kind not in PARENT_ERRORS:
                 continue
-            if j.state not in ("failed", "cancelled"):
+            if j.state not in (JobState.FAILED, JobState.CANCELLED):
                 continue
             s.execute(
                 update(Job)
                 .where(Job.id == jid)
-                .values(state="queued", cancel_requested=False, error=None, error_kind=None,
+                .values(state=JobState.QUEUED, cancel_requested=False, error=None, error_kind=None,
                         message="queued (retry)", finished_at=None, not_before=None, worker=None,
                         max_attempts=j.attempts + extra_attempts, **_bump())
             )
@@ -427,7 +440,7 @@ def runnable(db: Database, limit: int = 100, *,
     blocked = (
         select(JobParent.job_id)
         .join(parent, parent.id == JobParent.parent_id)
-        .where(parent.state != "succeeded")
+        .where(parent.state != JobState.SUCCEEDED)
     )
     prio = (case(dict(priorities), value=Job.kind, else_=default_priority) if priorities
             else literal(default_priority))
@@ -437,13 +450,13 @@ def runnable(db: Database, limit: int = 100, *,
                capture.label("capture"), Job.created_at.label("created_at"),
                func.row_number().over(partition_by=(capture, prio),
                                       order_by=(Job.created_at, Job.id)).label("turn"))
-        .where(Job.state == "queued", or_(Job.not_before.is_(None), Job.not_before <= now))
+        .where(Job.state == JobState.QUEUED, or_(Job.not_before.is_(None), Job.not_before <= now))
         .where(Job.id.not_in(blocked))
         .subquery()
     )
     busy = (
         select(capture.label("capture"), prio.label("prio"), func.count().label("n"))
-        .where(Job.state == "running")
+        .where(Job.state == JobState.RUNNING)
         .group_by(capture, prio)
         .subquery()
     )
@@ -458,13 +471,14 @@ def runnable(db: Database, limit: int = 100, *,
         return [(i, a) for i, a in s.execute(q)]
 
 
-def fail_queued(db: Database, job_id: str, error: str, *, error_kind: str, message: str) -> bool:
+def fail_queued(db: Database, job_id: str, error: str, *, error_kind: ErrorKind,
+                message: str) -> bool:
     """Fail a queued job before any attempt (the runner's admission: it can never fit).
     Compare-and-set on ``queued``; never retried."""
     with db.session() as s:
         res = s.execute(
-            update(Job).where(Job.id == job_id, Job.state == "queued")
-            .values(state="failed", error=error[:20000], error_kind=error_kind,
+            update(Job).where(Job.id == job_id, Job.state == JobState.QUEUED)
+            .values(state=JobState.FAILED, error=error[:20000], error_kind=error_kind,
                     message=message[:2000], finished_at=utcnow(), **_bump())
         )
         return res.rowcount == 1  # type: ignore[attr-defined]
@@ -473,7 +487,7 @@ def fail_queued(db: Database, job_id: str, error: str, *, error_kind: str, messa
 def note_queued(db: Database, job_id: str, message: str) -> bool:
     """Set the message of a job that is still queued (what it waits for)."""
     with db.session() as s:
-        res = s.execute(update(Job).where(Job.id == job_id, Job.state == "queued")
+        res = s.execute(update(Job).where(Job.id == job_id, Job.state == JobState.QUEUED)
                         .values(message=message[:2000], **_bump()))
         return res.rowcount == 1  # type: ignore[attr-defined]
 
@@ -481,7 +495,7 @@ def note_queued(db: Database, job_id: str, message: str) -> bool:
 def running_workers(db: Database) -> dict[str, str]:
     """``{job id: worker}`` of the running jobs (whoever's runner started them)."""
     with db.session() as s:
-        rows = s.execute(select(Job.id, Job.worker).where(Job.state == "running")).all()
+        rows = s.execute(select(Job.id, Job.worker).where(Job.state == JobState.RUNNING)).all()
     return {i: w for i, w in rows if w}
 
 
@@ -492,19 +506,19 @@ def fail_orphans(db: Database) -> list[str]:
         select(Job.id, parent.id, parent.state)
         .join(JobParent, JobParent.job_id == Job.id)
         .join(parent, parent.id == JobParent.parent_id)
-        .where(Job.state == "queued", parent.state.in_(("failed", "cancelled")))
+        .where(Job.state == JobState.QUEUED, parent.state.in_((JobState.FAILED, JobState.CANCELLED)))
     )
     ended = []
     with db.session() as s:
         for jid, pid, pstate in s.execute(q).all():
-            cancelled = pstate == "cancelled"
+            cancelled = pstate == JobState.CANCELLED
             res = s.execute(
                 update(Job)
-                .where(Job.id == jid, Job.state == "queued")
+                .where(Job.id == jid, Job.state == JobState.QUEUED)
                 .values(
-                    state="cancelled" if cancelled else "failed",
+                    state=JobState.CANCELLED if cancelled else JobState.FAILED,
                     error=f"parent job {pid} {pstate}",
-                    error_kind="cancelled-parent" if cancelled else "parent",
+                    error_kind=ErrorKind.CANCELLED_PARENT if cancelled else ErrorKind.PARENT,
                     message=f"parent {pstate}",
                     finished_at=utcnow(),
                     **_bump(),
@@ -532,7 +546,7 @@ def requeue_lost(
     ``cancelled`` (a cancelled job is never requeued).
     """
     now = utcnow()
-    cond: list[Any] = [Job.state == "running"]
+    cond: list[Any] = [Job.state == JobState.RUNNING]
     if job_id is not None:
         cond.append(Job.id == job_id)
     if attempt is not None:
@@ -552,14 +566,15 @@ def requeue_lost(
     for jid, att in rows:
         def values(job: Job, att: int = att) -> dict[str, Any]:
             out: dict[str, Any] = {"error": f"attempt {att}: {reason} ({job.worker})",
-                                   "error_kind": "lost", "heartbeat_at": None, "worker": None}
+                                   "error_kind": ErrorKind.LOST, "heartbeat_at": None,
+                                   "worker": None}
             if job.cancel_requested:
-                out.update(state="cancelled", message=f"cancelled ({reason})", finished_at=now)
+                out.update(state=JobState.CANCELLED, message=f"cancelled ({reason})", finished_at=now)
             elif att < job.max_attempts:
-                out.update(state="queued", message=f"{reason}; requeued",
+                out.update(state=JobState.QUEUED, message=f"{reason}; requeued",
                            not_before=now + dt.timedelta(seconds=backoff_s * att))
             else:
-                out.update(state="failed", message=f"{reason}; out of attempts",
+                out.update(state=JobState.FAILED, message=f"{reason}; out of attempts",
                            finished_at=now)
             return out
 
@@ -574,9 +589,9 @@ def changed_since(db: Database, since: dt.datetime, limit: int = 500) -> list[Jo
         return list(s.scalars(q))
 
 
-def counts_by_state(db: Database) -> dict[str, int]:
+def counts_by_state(db: Database) -> dict[JobState, int]:
     with db.session() as s:
         rows = s.execute(select(Job.state, func.count()).group_by(Job.state)).all()
     out = dict.fromkeys(JOB_STATES, 0)
-    out.update({st: int(n) for st, n in rows})
+    out.update({JobState(st): int(n) for st, n in rows})
     return out

@@ -8,20 +8,17 @@ import secrets
 from sqlalchemy import func, select, update
 from sqlalchemy.orm import Session
 
-from storage.models import Artifact, Job, Share
+from storage.errors import NotFound as NotFound  # re-exported: `matrepo.NotFound` is the same class
+from storage.models import Artifact, Job, JobState, Share
 
 PACKAGE = "material.mtqm"
 REPORT = "report.json"
 FIT_KIND = "fit"
 
 
-class NotFound(LookupError):
-    pass
-
-
 def _materials(capture_id: str | None = None):  # type: ignore[no-untyped-def]
     q = (select(Job, Artifact).join(Artifact, Artifact.job_id == Job.id)
-         .where(Job.kind == FIT_KIND, Job.state == "succeeded", Artifact.name == PACKAGE))
+         .where(Job.kind == FIT_KIND, Job.state == JobState.SUCCEEDED, Artifact.name == PACKAGE))
     return q.where(Job.capture_id == capture_id) if capture_id else q
 
 
@@ -36,7 +33,7 @@ def list_materials(session: Session, capture_id: str | None = None, limit: int =
 def get_material(session: Session, job_id: str) -> tuple[Job, Artifact]:
     row = session.execute(_materials().where(Job.id == job_id)).first()
     if row is None:
-        raise NotFound(f"no material {job_id}")
+        raise NotFound("material", job_id)
     return row[0], row[1]
 
 

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import datetime as dt
 import uuid
-from typing import Any
+from enum import StrEnum
+from typing import Any, TypeVar
 
 from sqlalchemy import (
     JSON,
@@ -50,6 +51,79 @@ class UTCDateTime(TypeDecorator[dt.datetime]):
         return value.replace(tzinfo=dt.UTC) if value.tzinfo is None else value.astimezone(dt.UTC)
 
 
+class JobState(StrEnum):
+    """``queued → running → succeeded | failed | cancelled`` (``storage/jobs.py``)."""
+
+    QUEUED = "queued"
+    RUNNING = "running"
+    SUCCEEDED = "succeeded"
+    FAILED = "failed"
+    CANCELLED = "cancelled"
+
+
+JOB_STATES = tuple(JobState)
+FINAL_STATES = frozenset({JobState.SUCCEEDED, JobState.FAILED, JobState.CANCELLED})
+
+
+class ErrorKind(StrEnum):
+    """Why a job ended ``failed`` (or ``cancelled``), as stored in ``jobs.error_kind``."""
+
+    #: bad input: fails at once, a retry would not fix it
+    INPUT = "input"
+    #: transient or infrastructure: requeued while attempts remain
+    RETRYABLE = "retryable"
+    #: a bug in the job: fails at once
+    ERROR = "error"
+    #: too big for every worker (the runner's admission)
+    RESOURCES = "resources"
+    #: a parent job failed
+    PARENT = "parent"
+    #: a parent job was cancelled
+    CANCELLED_PARENT = "cancelled-parent"
+    #: the attempt's worker or lease was lost
+    LOST = "lost"
+
+
+#: error kinds that a retry of the job they name re-queues too (its dependants)
+PARENT_ERRORS = frozenset({ErrorKind.PARENT, ErrorKind.CANCELLED_PARENT})
+
+
+class CaptureState(StrEnum):
+    """A capture takes files while ``uploading``; ``committed`` queued its processing."""
+
+    UPLOADING = "uploading"
+    COMMITTED = "committed"
+
+
+class FileState(StrEnum):
+    """A declared file: nothing received, part of it, or all of it (checked)."""
+
+    PENDING = "pending"
+    PARTIAL = "partial"
+    COMPLETE = "complete"
+
+
+E = TypeVar("E", bound=StrEnum)
+
+
+class StrEnumType(TypeDecorator[E]):
+    """A :class:`StrEnum` stored as its value in a ``VARCHAR`` (no database enum type, so
+    adding a member needs no migration); rows read back as members."""
+
+    impl = String
+    cache_ok = True
+
+    def __init__(self, enum: type[E], length: int) -> None:
+        super().__init__(length)
+        self.enum = enum
+
+    def process_bind_param(self, value: E | str | None, dialect: Any) -> str | None:
+        return None if value is None else self.enum(value).value
+
+    def process_result_value(self, value: str | None, dialect: Any) -> E | None:
+        return None if value is None else self.enum(value)
+
+
 class Base(DeclarativeBase):
     type_annotation_map = {dict[str, Any]: JSON, list[Any]: JSON, dt.datetime: UTCDateTime}
 
@@ -60,7 +134,8 @@ class Capture(Base):
     id: Mapped[str] = mapped_column(String(32), primary_key=True, default=new_id)
     name: Mapped[str] = mapped_column(String(200), default="")
     rig_kind: Mapped[str] = mapped_column(String(16))
-    state: Mapped[str] = mapped_column(String(16), default="uploading")
+    state: Mapped[CaptureState] = mapped_column(StrEnumType(CaptureState, 16),
+                                                default=CaptureState.UPLOADING)
     manifest: Mapped[dict[str, Any]] = mapped_column(default=dict)
     rig_id: Mapped[str | None] = mapped_column(String(128), default=None)
     rig_version: Mapped[int | None] = mapped_column(Integer, default=None)
@@ -84,7 +159,7 @@ class CaptureFile(Base):
     size: Mapped[int] = mapped_column(BigInteger)
     sha256: Mapped[str] = mapped_column(String(64))
     received: Mapped[int] = mapped_column(BigInteger, default=0)
-    state: Mapped[str] = mapped_column(String(16), default="pending")
+    state: Mapped[FileState] = mapped_column(StrEnumType(FileState, 16), default=FileState.PENDING)
     problems: Mapped[list[Any]] = mapped_column(default=list)
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
     completed_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime, default=None)
@@ -111,10 +186,6 @@ class RigVersion(Base):
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
 
 
-JOB_STATES = ("queued", "running", "succeeded", "failed", "cancelled")
-FINAL_STATES = frozenset({"succeeded", "failed", "cancelled"})
-
-
 class Job(Base):
     __tablename__ = "jobs"
     __table_args__ = (
@@ -130,7 +201,7 @@ class Job(Base):
     )
     inputs: Mapped[dict[str, Any]] = mapped_column(default=dict)
     params: Mapped[dict[str, Any]] = mapped_column(default=dict)
-    state: Mapped[str] = mapped_column(String(16), default="queued")
+    state: Mapped[JobState] = mapped_column(StrEnumType(JobState, 16), default=JobState.QUEUED)
     progress: Mapped[float] = mapped_column(Float, default=0.0)
     message: Mapped[str] = mapped_column(Text, default="")
     attempts: Mapped[int] = mapped_column(Integer, default=0)
@@ -138,7 +209,7 @@ class Job(Base):
     worker: Mapped[str | None] = mapped_column(String(256), default=None)
     cancel_requested: Mapped[bool] = mapped_column(Boolean, default=False)
     error: Mapped[str | None] = mapped_column(Text, default=None)
-    error_kind: Mapped[str | None] = mapped_column(String(32), default=None)
+    error_kind: Mapped[ErrorKind | None] = mapped_column(StrEnumType(ErrorKind, 32), default=None)
     result: Mapped[dict[str, Any] | None] = mapped_column(JSON, default=None)
     checkpoint: Mapped[str | None] = mapped_column(String(64), default=None)
     version: Mapped[int] = mapped_column(Integer, default=1)

@@ -155,7 +155,7 @@ def facts_of(db: Database, job_ids: Iterable[str],
         for jid in ids:
             try:
                 job = jobrepo.get_job(s, jid)
-            except jobrepo.JobNotFound:
+            except jobrepo.NotFound:
                 continue
             cap = None
             if job.capture_id is not None:

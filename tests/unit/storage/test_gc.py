@@ -27,7 +27,7 @@ def _job(db: Database, *, fails: int = 0, then: str = "running", checkpoint: str
         jid = jobrepo.create_job(s, "k", max_attempts=10).id
     for n in range(fails):
         assert jobrepo.claim(db, jid, n, "w") == n + 1
-        assert jobrepo.finish_failed(db, jid, n + 1, "boom", error_kind="retry", retryable=True,
+        assert jobrepo.finish_failed(db, jid, n + 1, "boom", error_kind="retryable", retryable=True,
                                      backoff_s=0) == "queued"
     if then == "queued":
         return jid

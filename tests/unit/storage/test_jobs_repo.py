@@ -213,7 +213,7 @@ def test_list_filters_and_pagination(db: Database) -> None:
 
 
 def test_unknown_parent(db: Database) -> None:
-    with pytest.raises(jobrepo.JobNotFound), db.session() as s:
+    with pytest.raises(jobrepo.NotFound), db.session() as s:
         jobrepo.create_job(s, "k", parents=["nope"])
 
 
