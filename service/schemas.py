@@ -1,20 +1,48 @@
-"""API shapes, named as a family: ``JobPublic``, ``JobsPublic``, ``JobCreate``…"""
+"""Every API shape, named as a family: ``JobCreate`` (a request body), ``JobPublic`` (one
+resource as answered), ``JobsPublic`` (a page of them). Routes build their answers with the
+models' ``of(…)`` constructors from storage rows; no route defines a schema of its own.
+
+``JsonValue`` marks what is arbitrary JSON by design (a job's params and result, a
+manifest, a fit report); everything else has a field of its own.
+"""
 
 from __future__ import annotations
 
 import datetime as dt
-from typing import Any, Literal
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    JsonValue,
+    ValidationInfo,
+    field_validator,
+)
 
 from acquisition.extract_options import ExtractOptions
 from acquisition.registration.options import RegistrationOptions
-from service.errors import ProblemError
+from service.errors import ProblemError, ProblemPublic
+from storage.models import CaptureState, ErrorKind, FileState, JobState
 
-JobState = Literal["queued", "running", "succeeded", "failed", "cancelled"]
+if TYPE_CHECKING:
+    from storage.models import Artifact, Capture, CaptureFile, Job, RigVersion, Share, Token
+
+#: a JSON object whose members are the caller's (params, results, reports, manifests)
+JsonObject = dict[str, JsonValue]
+
 Stage = Literal["validate", "register", "extract"]
 #: the chain a commit queues (a prefix of it), then any fits
 PIPELINE: tuple[Stage, ...] = ("validate", "register", "extract")
+
+__all__ = [
+    "PIPELINE", "ArtifactPublic", "CapturePublic", "CapturesPublic", "CheckPublic",
+    "CommitOptions", "ErrorKind", "FilePublic", "FitRequest", "HealthPublic", "JobCreate",
+    "JobPublic", "JobState", "JobsPublic", "JsonObject", "MaterialPublic", "MaterialsPublic",
+    "ModelPublic", "ReconstructionPublic", "RigPublic", "RigRefPublic", "RigVersionPublic",
+    "SamplesPublic", "SharePublic", "Stage", "TokenCreate", "TokenCreated", "TokenPublic",
+]
 
 
 class ArtifactPublic(BaseModel):
@@ -22,7 +50,7 @@ class ArtifactPublic(BaseModel):
     sha256: str
     size: int
     media_type: str
-    meta: dict[str, Any] = {}
+    meta: JsonObject = {}
 
 
 class JobPublic(BaseModel):
@@ -63,12 +91,12 @@ class JobPublic(BaseModel):
     max_attempts: int
     worker: str | None = None
     cancel_requested: bool = False
-    params: dict[str, Any] = {}
-    inputs: dict[str, Any] = {}
+    params: JsonObject = {}
+    inputs: JsonObject = {}
     parents: list[str] = []
     error: str | None = None
-    error_kind: str | None = None
-    result: dict[str, Any] | None = None
+    error_kind: ErrorKind | None = None
+    result: JsonObject | None = None
     artifacts: list[ArtifactPublic] = []
     version: int
     created_at: dt.datetime
@@ -76,6 +104,14 @@ class JobPublic(BaseModel):
     started_at: dt.datetime | None = None
     finished_at: dt.datetime | None = None
     not_before: dt.datetime | None = None
+
+    @classmethod
+    def of(cls, job: Job, parents: Sequence[str] = (),
+           artifacts: Sequence[Artifact] = ()) -> JobPublic:
+        pub = cls.model_validate(job, from_attributes=True)
+        pub.parents = list(parents)
+        pub.artifacts = [ArtifactPublic.model_validate(a, from_attributes=True) for a in artifacts]
+        return pub
 
 
 class JobsPublic(BaseModel):
@@ -93,8 +129,8 @@ class JobCreate(BaseModel):
     )
 
     kind: str = Field(min_length=1, max_length=64)
-    params: dict[str, Any] = {}
-    inputs: dict[str, Any] = {}
+    params: JsonObject = {}
+    inputs: JsonObject = {}
     capture_id: str | None = None
     parents: list[str] = []
     max_attempts: int | None = Field(None, ge=1, le=100)
@@ -138,12 +174,8 @@ class HealthPublic(BaseModel):
     checks: dict[str, CheckPublic]
 
 
-class ErrorPublic(BaseModel):
-    detail: Any
-
-
 #: What a commit without ``fits`` queues (see ``bench/fidelity.py`` for why).
-DEFAULT_FITS: tuple[tuple[str, dict[str, Any]], ...] = (("microfacet", {}),)
+DEFAULT_FITS: tuple[tuple[str, JsonObject], ...] = (("microfacet", {}),)
 
 
 class FitRequest(BaseModel):
@@ -154,7 +186,7 @@ class FitRequest(BaseModel):
                        "per texel) or ssf; or a dense-tensor model: pca, tucker, cp, cta, kcta, "
                        "std, wcp, wtucker, halrtc, em, em-tucker, em-cp, halfdiff, ssf-complete "
                        "(`GET /v1/models` lists them with their parameters)")
-    params: dict[str, Any] = Field({}, description="The model's parameters; omitted ones take "
+    params: JsonObject = Field({}, description="The model's parameters; omitted ones take "
                                    "the defaults `GET /v1/models` shows")
 
     def check(self, where: str = "") -> None:
@@ -220,7 +252,7 @@ class CommitOptions(BaseModel):
             return []
         return [FitRequest(model=m, params=dict(p)) for m, p in DEFAULT_FITS]
 
-    def params_of(self, stage: Stage) -> dict[str, Any]:
+    def params_of(self, stage: Stage) -> JsonObject:
         """The job params of ``stage``: only the options the client gave (the job fills in
         the defaults, some of which come from the service's settings)."""
         if stage == "register":
@@ -228,3 +260,247 @@ class CommitOptions(BaseModel):
         if stage == "extract":
             return self.extract.model_dump(mode="json", exclude_unset=True)
         return {}
+
+
+# --- captures ------------------------------------------------------------------------
+
+
+class FilePublic(BaseModel):
+    id: int
+    path: str
+    role: str
+    size: int
+    sha256: str
+    received: int
+    state: FileState
+    upload_url: str
+    problems: list[ProblemPublic] = []
+
+    @classmethod
+    def of(cls, capture_id: str, f: CaptureFile) -> FilePublic:
+        return cls(id=f.id, path=f.path, role=f.role, size=f.size, sha256=f.sha256,
+                   received=f.received, state=f.state,
+                   problems=[ProblemPublic.model_validate(p) for p in f.problems or []],
+                   upload_url=f"/v1/captures/{capture_id}/files/{f.id}")
+
+
+class RigRefPublic(BaseModel):
+    """The rig calibration a capture was declared with."""
+
+    id: str
+    version: int | None = None
+
+
+class CapturePublic(BaseModel):
+    id: str
+    name: str
+    rig_kind: str
+    state: CaptureState
+    rig: RigRefPublic | None = None
+    total_bytes: int
+    received_bytes: int
+    files_total: int
+    files_complete: int
+    created_at: str
+    updated_at: str
+    files: list[FilePublic] | None = None
+    jobs: list[str] | None = None
+
+    @classmethod
+    def of(cls, cap: Capture, *, files: bool = False,
+           jobs: list[str] | None = None) -> CapturePublic:
+        rows = cap.files
+        return cls(
+            id=cap.id, name=cap.name, rig_kind=cap.rig_kind, state=cap.state,
+            rig=RigRefPublic(id=cap.rig_id, version=cap.rig_version) if cap.rig_id else None,
+            total_bytes=cap.total_bytes, received_bytes=sum(f.received for f in rows),
+            files_total=len(rows),
+            files_complete=sum(f.state == FileState.COMPLETE for f in rows),
+            created_at=cap.created_at.isoformat(), updated_at=cap.updated_at.isoformat(),
+            files=[FilePublic.of(cap.id, f) for f in rows] if files else None, jobs=jobs)
+
+
+class CapturesPublic(BaseModel):
+    items: list[CapturePublic]
+    total: int
+    limit: int
+    offset: int
+
+
+# --- a capture's processing results ---------------------------------------------------
+
+
+class ReconstructionPublic(BaseModel):
+    """The register job's outcome; the files are that job's artifacts."""
+
+    job: str
+    summary: JsonObject | None = Field(description="The register job's result")
+    report: JsonObject | None = Field(description="The registration report (report.json)")
+    mesh_url: str
+    cameras_url: str
+    points_url: str
+    report_url: str
+
+    @classmethod
+    def of(cls, job: Job, report: JsonObject | None) -> ReconstructionPublic:
+        base = f"/v1/jobs/{job.id}/artifacts"
+        return cls(job=job.id, summary=job.result, report=report,
+                   mesh_url=f"{base}/mesh.ply", cameras_url=f"{base}/cameras.json",
+                   points_url=f"{base}/points.ply", report_url=f"{base}/report.json")
+
+
+class SamplesPublic(BaseModel):
+    """The extract job's outcome: its result and the parts of its report.json."""
+
+    job: str
+    summary: JsonObject | None = Field(description="The extract job's result")
+    stats: JsonValue = None
+    dense: JsonValue = None
+    masked: JsonValue = None
+    holdout_images: JsonValue = None
+    warnings: JsonValue = None
+    timings_s: JsonValue = None
+    report_url: str
+
+    @classmethod
+    def of(cls, job: Job, report: JsonObject) -> SamplesPublic:
+        return cls(job=job.id, summary=job.result, stats=report.get("stats"),
+                   dense=report.get("dense"), masked=report.get("masked"),
+                   holdout_images=report.get("holdout_images"),
+                   warnings=report.get("warnings"), timings_s=report.get("timings_s"),
+                   report_url=f"/v1/jobs/{job.id}/artifacts/report.json")
+
+
+# --- materials ------------------------------------------------------------------------
+
+#: Models the web viewer draws (docs/material-format.md); the others get no viewer_url.
+VIEWER_MODELS = ("microfacet",)
+
+
+class MaterialPublic(BaseModel):
+    id: str
+    capture_id: str | None
+    model: str
+    params: JsonObject
+    size: int
+    created_at: str | None
+    report: JsonObject | None
+    header: JsonObject | None = None
+    package_url: str
+    viewer_url: str | None = None
+    """The web viewer's page for this material (null for models it cannot draw)."""
+    mesh_url: str
+    texels_url: str
+
+    @classmethod
+    def of(cls, job: Job, art: Artifact, *, header: JsonObject | None = None,
+           secret: str | None = None) -> MaterialPublic:
+        """``secret``: the answer of a share link (its URLs go through the link)."""
+        base = f"/v1/shared/{secret}" if secret else f"/v1/materials/{job.id}"
+        model = str(job.params.get("model", ""))
+        viewer = (None if model not in VIEWER_MODELS
+                  else f"/viewer/shared/{secret}" if secret else f"/viewer/{job.id}")
+        return cls(id=job.id, capture_id=job.capture_id, model=model,
+                   params=job.params.get("params", {}), size=art.size,
+                   created_at=job.finished_at.isoformat() if job.finished_at else None,
+                   report=job.result, header=header, package_url=f"{base}/package",
+                   viewer_url=viewer, mesh_url=f"{base}/mesh.ply", texels_url=f"{base}/texels")
+
+
+class MaterialsPublic(BaseModel):
+    items: list[MaterialPublic]
+    total: int
+
+
+class SharePublic(BaseModel):
+    id: str
+    url: str | None = None
+    created_at: str
+    revoked: bool
+
+    @classmethod
+    def of(cls, share: Share, secret: str | None = None) -> SharePublic:
+        """``secret``: only in the answer that creates the link."""
+        return cls(id=share.id, url=f"/v1/shared/{secret}" if secret else None,
+                   created_at=share.created_at.isoformat(), revoked=share.revoked)
+
+
+# --- fit models -----------------------------------------------------------------------
+
+
+class ModelPublic(BaseModel):
+    model_config = ConfigDict(json_schema_extra={"examples": [{
+        "name": "ssf", "summary": "Sum of separable functions fitted to irregular samples "
+        "(ALGORITHMS.md §2).", "consumes": "samples", "needs": [],
+        "params": {"type": "object", "additionalProperties": False, "properties": {
+            "components": {"type": "integer", "default": 4}}}}]})
+
+    name: str
+    summary: str = Field(description="The first line of the model's documentation")
+    consumes: Literal["samples", "dense"] = Field(description=(
+        "What the model is fitted to: the irregular samples (every rig) or the dense "
+        "(view, light, texel, channel) tensor (rigs with fixed cameras and lights)"))
+    needs: list[str] = Field(description=(
+        "Extra data the fit job gives the model (`directions`: the capture's local view and "
+        "light directions)"))
+    params: JsonObject = Field(description=(
+        "JSON Schema of the model's `params` (a fit request's), with the defaults a fit uses"))
+
+
+# --- rigs -----------------------------------------------------------------------------
+
+
+class RigVersionPublic(BaseModel):
+    id: str
+    version: int
+    kind: str
+    created_at: str
+    calibration: JsonObject
+
+    @classmethod
+    def of(cls, rv: RigVersion, kind: str | None = None) -> RigVersionPublic:
+        """``kind``: the rig's (default: the one the calibration names)."""
+        return cls(id=rv.rig_id, version=rv.version,
+                   kind=kind if kind is not None else str(rv.calibration.get("kind", "")),
+                   created_at=rv.created_at.isoformat(), calibration=rv.calibration)
+
+
+class RigPublic(BaseModel):
+    id: str
+    kind: str
+    latest_version: int
+    versions: list[int] = []
+
+
+# --- tokens ---------------------------------------------------------------------------
+
+
+class TokenCreate(BaseModel):
+    model_config = ConfigDict(extra="forbid", json_schema_extra={
+        "examples": [{"scopes": ["upload"], "name": "dome rig 2"}]})
+    scopes: list[Literal["read", "upload", "admin"]] = Field(min_length=1)
+    name: str = Field("", max_length=200)
+
+
+class TokenPublic(BaseModel):
+    id: str
+    name: str
+    scopes: list[str]
+    created_at: str
+    last_used_at: str | None = None
+    revoked: bool
+
+    @classmethod
+    def of(cls, t: Token) -> TokenPublic:
+        return cls(id=t.id, name=t.name, scopes=list(t.scopes),
+                   created_at=t.created_at.isoformat(),
+                   last_used_at=t.last_used_at.isoformat() if t.last_used_at else None,
+                   revoked=t.revoked)
+
+
+class TokenCreated(TokenPublic):
+    token: str = Field(description="The secret. It is shown only in this answer.")
+
+    @classmethod
+    def created(cls, t: Token, secret: str) -> TokenCreated:
+        return cls(**TokenPublic.of(t).model_dump(), token=secret)

@@ -32,4 +32,12 @@ PROBLEMS: dict[int | str, dict[str, Any]] = {
     415: {"model": ProblemsPublic, "description": "wrong content type"},
     422: {"model": ProblemsPublic, "description": "the manifest has problems (file, field, reason)"},
 }
-NOT_FOUND = {404: {"description": "no such capture"}}
+
+
+def refusal(status: int, description: str) -> dict[int | str, dict[str, Any]]:
+    """The OpenAPI ``responses`` entry of a refusal: its status, what it means, and the one
+    error body (:class:`ProblemsPublic`); merge several with ``{**a, **b}``."""
+    return {status: {"model": ProblemsPublic, "description": description}}
+
+
+NOT_FOUND = refusal(404, "no such capture")

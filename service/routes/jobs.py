@@ -2,38 +2,39 @@ from __future__ import annotations
 
 import asyncio
 import json
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Mapping
 from typing import Any
 
-from fastapi import APIRouter, HTTPException, Request, status
+from fastapi import APIRouter, Request, status
 from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session
 from sse_starlette import EventSourceResponse, ServerSentEvent
 
 from service.auth import AdminToken, ReadToken, UploadToken
 from service.deps import Limit, Offset, ServicesDep, SessionDep
+from service.errors import ProblemError
 from service.inputs import StrictRoute
 from service.jobs import get_kind
-from service.schemas import JobCreate, JobPublic, JobsPublic, JobState
-from service.services import Services, render_job
+from service.routes.common import refusal
+from service.schemas import JobCreate, JobPublic, JobsPublic
+from service.services import Services
 from storage import jobs as jobrepo
-from storage.models import FINAL_STATES, Capture
+from storage.errors import NotFound
+from storage.models import FINAL_STATES, Capture, Job, JobState
 
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"], route_class=StrictRoute)
 
-NOT_FOUND = {404: {"description": "no such job"}}
+NOT_FOUND = refusal(404, "no such job")
 
 
-def _public(session: Any, job: Any) -> dict[str, Any]:
+def _public(session: Session, job: Job) -> JobPublic:
     parents = jobrepo.parents_of(session, [job.id])[job.id]
-    return render_job(job, parents, jobrepo.artifacts_of(session, job.id))
+    return JobPublic.of(job, parents, jobrepo.artifacts_of(session, job.id))
 
 
-def _load(services: Any, job_id: str) -> dict[str, Any]:
+def _load(services: Services, job_id: str) -> JobPublic:
     with services.db.session() as s:
-        try:
-            return _public(s, jobrepo.get_job(s, job_id))
-        except jobrepo.JobNotFound:
-            raise HTTPException(404, f"no job {job_id}") from None
+        return _public(s, jobrepo.get_job(s, job_id))
 
 
 @router.get("", response_model=JobsPublic, summary="List jobs, newest first")
@@ -45,19 +46,14 @@ def list_jobs(
     capture_id: str | None = None,
     limit: Limit = 50,
     offset: Offset = 0,
-) -> dict[str, Any]:
+) -> JobsPublic:
     items, total = jobrepo.list_jobs(
         session, state=state, kind=kind, capture_id=capture_id, limit=limit, offset=offset
     )
     parents = jobrepo.parents_of(session, [j.id for j in items])
     nxt = offset + len(items)
-    return {
-        "items": [render_job(j, parents[j.id]) for j in items],
-        "total": total,
-        "limit": limit,
-        "offset": offset,
-        "next_offset": nxt if nxt < total else None,
-    }
+    return JobsPublic(items=[JobPublic.of(j, parents[j.id]) for j in items], total=total,
+                      limit=limit, offset=offset, next_offset=nxt if nxt < total else None)
 
 
 @router.post(
@@ -67,9 +63,9 @@ def list_jobs(
     summary="Queue a job of a registered kind (operators; the pipeline queues its own)",
     responses={422: {"description": "unknown kind, parent or capture"}},
 )
-def create_job(body: JobCreate, services: ServicesDep, _: AdminToken) -> dict[str, Any]:
+def create_job(body: JobCreate, services: ServicesDep, _: AdminToken) -> JobPublic:
     if get_kind(body.kind) is None:
-        raise HTTPException(422, f"unknown job kind {body.kind!r}")
+        raise ProblemError(422, f"unknown job kind {body.kind!r}")
     try:
         job = services.submit(
             body.kind,
@@ -79,14 +75,13 @@ def create_job(body: JobCreate, services: ServicesDep, _: AdminToken) -> dict[st
             parents=body.parents,
             **({"max_attempts": body.max_attempts} if body.max_attempts else {}),
         )
-    except jobrepo.JobNotFound as exc:
-        raise HTTPException(422, f"unknown parent job {exc.args[0]}") from None
-    except jobrepo.CaptureNotFound as exc:
-        raise HTTPException(422, f"unknown capture {exc.args[0]}") from None
+    except NotFound as exc:  # named by the body, not the path: a 422, not a 404
+        what = "parent job" if exc.kind == "job" else exc.kind
+        raise ProblemError(422, f"unknown {what} {exc.key}") from None
     except IntegrityError:  # the capture was deleted between the check and the insert
         if body.capture_id is None or _capture_exists(services, body.capture_id):
             raise
-        raise HTTPException(422, f"unknown capture {body.capture_id}") from None
+        raise ProblemError(422, f"unknown capture {body.capture_id}") from None
     return _load(services, job.id)
 
 
@@ -95,7 +90,7 @@ def _capture_exists(services: Services, capture_id: str) -> bool:
         return s.get(Capture, capture_id) is not None
 
 
-SSE_DOC = {
+SSE_DOC: dict[int | str, dict[str, Any]] = {
     200: {
         "description": "text/event-stream: a `snapshot` event, then a `job` event per change",
         "content": {"text/event-stream": {"example": 'event: job\ndata: {"id": "…", "state": "running"}\n\n'}},
@@ -114,13 +109,13 @@ async def all_events(
     assert services.events is not None
     queue = services.events.subscribe()
 
-    def snapshot() -> list[dict[str, Any]]:
+    def snapshot() -> list[JobPublic]:
         with services.db.session() as s:
             items, _total = jobrepo.list_jobs(s, capture_id=capture_id, kind=kind, limit=200)
             parents = jobrepo.parents_of(s, [j.id for j in items])
-            return [render_job(j, parents[j.id]) for j in items]
+            return [JobPublic.of(j, parents[j.id]) for j in items]
 
-    def wanted(ev: dict[str, Any]) -> bool:
+    def wanted(ev: Mapping[str, object]) -> bool:
         return (capture_id is None or ev["capture_id"] == capture_id) and (
             kind is None or ev["kind"] == kind
         )
@@ -128,8 +123,9 @@ async def all_events(
     async def stream() -> AsyncIterator[ServerSentEvent]:
         try:
             snap = await asyncio.to_thread(snapshot)
-            sent = {j["id"]: j["version"] for j in snap}
-            yield ServerSentEvent(json.dumps(snap), event="snapshot")
+            sent = {j.id: j.version for j in snap}
+            yield ServerSentEvent(json.dumps([j.model_dump(mode="json") for j in snap]),
+                                  event="snapshot")
             while True:
                 ev = await queue.get()
                 if wanted(ev) and sent.get(ev["id"], 0) < ev["version"]:
@@ -142,7 +138,7 @@ async def all_events(
 
 
 @router.get("/{job_id}", response_model=JobPublic, summary="One job", responses=NOT_FOUND)
-def get_job(job_id: str, services: ServicesDep, _: ReadToken) -> dict[str, Any]:
+def get_job(job_id: str, services: ServicesDep, _: ReadToken) -> JobPublic:
     return _load(services, job_id)
 
 
@@ -158,9 +154,9 @@ async def job_events(job_id: str, services: ServicesDep, _: ReadToken) -> EventS
 
     async def stream() -> AsyncIterator[ServerSentEvent]:
         try:
-            version = snap["version"]
-            yield ServerSentEvent(json.dumps(snap), event="snapshot")
-            state = snap["state"]
+            version = snap.version
+            yield ServerSentEvent(json.dumps(snap.model_dump(mode="json")), event="snapshot")
+            state: str = snap.state
             while state not in FINAL_STATES:
                 ev = await queue.get()
                 if ev["id"] != job_id or ev["version"] <= version:
@@ -180,13 +176,11 @@ async def job_events(job_id: str, services: ServicesDep, _: ReadToken) -> EventS
     summary="Cancel a queued job, or ask a running one to stop at its next check",
     responses={**NOT_FOUND, 409: {"description": "the job has already ended"}},
 )
-def cancel_job(job_id: str, services: ServicesDep, _: UploadToken) -> dict[str, Any]:
+def cancel_job(job_id: str, services: ServicesDep, _: UploadToken) -> JobPublic:
     try:
         jobrepo.request_cancel(services.db, job_id)
-    except jobrepo.JobNotFound:
-        raise HTTPException(404, f"no job {job_id}") from None
     except jobrepo.InvalidTransition as exc:
-        raise HTTPException(409, str(exc)) from None
+        raise ProblemError(409, str(exc)) from None
     return _load(services, job_id)
 
 
@@ -196,13 +190,11 @@ def cancel_job(job_id: str, services: ServicesDep, _: UploadToken) -> dict[str, 
     summary="Requeue a failed or cancelled job (and the dependants it stopped)",
     responses={**NOT_FOUND, 409: {"description": "the job is not failed or cancelled"}},
 )
-def retry_job(job_id: str, services: ServicesDep, _: UploadToken) -> dict[str, Any]:
+def retry_job(job_id: str, services: ServicesDep, _: UploadToken) -> JobPublic:
     try:
         jobrepo.retry(services.db, job_id, services.settings.job_max_attempts)
-    except jobrepo.JobNotFound:
-        raise HTTPException(404, f"no job {job_id}") from None
     except jobrepo.InvalidTransition as exc:
-        raise HTTPException(409, str(exc)) from None
+        raise ProblemError(409, str(exc)) from None
     if services.runner is not None:
         services.runner.wake()
     return _load(services, job_id)

@@ -4,42 +4,30 @@ from __future__ import annotations
 
 import functools
 import typing
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any
 
 from fastapi import APIRouter
-from pydantic import BaseModel, ConfigDict, Field, create_model
+from pydantic import ConfigDict, create_model
 
 from service.auth import ReadToken
 from service.inputs import StrictRoute
+from service.schemas import JsonObject, ModelPublic
+
+if TYPE_CHECKING:
+    from fitting.registry import ModelEntry
 
 router = APIRouter(prefix="/v1/models", tags=["models"], route_class=StrictRoute)
 
 
-class ModelPublic(BaseModel):
-    model_config = ConfigDict(json_schema_extra={"examples": [{
-        "name": "ssf", "summary": "Sum of separable functions fitted to irregular samples "
-        "(ALGORITHMS.md §2).", "consumes": "samples", "needs": [],
-        "params": {"type": "object", "additionalProperties": False, "properties": {
-            "components": {"type": "integer", "default": 4}}}}]})
-
-    name: str
-    summary: str = Field(description="The first line of the model's documentation")
-    consumes: Literal["samples", "dense"] = Field(description=(
-        "What the model is fitted to: the irregular samples (every rig) or the dense "
-        "(view, light, texel, channel) tensor (rigs with fixed cameras and lights)"))
-    needs: list[str] = Field(description=(
-        "Extra data the fit job gives the model (`directions`: the capture's local view and "
-        "light directions)"))
-    params: dict[str, Any] = Field(description=(
-        "JSON Schema of the model's `params` (a fit request's), with the defaults a fit uses"))
-
-
-def _params_schema(entry: Any) -> dict[str, Any]:
+def _params_schema(entry: ModelEntry) -> JsonObject:
     """JSON Schema of ``entry``'s hyper-parameters, from its constructor's annotations."""
-    hints = typing.get_type_hints(entry.cls.__init__)
+    hints = typing.get_type_hints(entry.cls.__init__)  # type: ignore[misc]
     defaults = entry.param_defaults()
-    fields: dict[str, Any] = {k: (hints.get(k, Any), defaults[k]) for k in entry.params}
-    model = create_model(f"{entry.cls.__name__}Params", __config__=ConfigDict(
+    # field name → (annotation, default): the annotations are the constructor's, any type
+    fields: dict[str, tuple[Any, object]] = {k: (hints.get(k, Any), defaults[k])
+                                             for k in entry.params}
+    # (mypy matches ``**fields`` against create_model's ``__config__``-style options too)
+    model = create_model(f"{entry.cls.__name__}Params", __config__=ConfigDict(  # type: ignore[call-overload]
         extra="forbid", arbitrary_types_allowed=True), **fields)
     schema = model.model_json_schema()
     schema.pop("title", None)

@@ -4,9 +4,8 @@ from __future__ import annotations
 
 import asyncio
 import json
-from typing import Any
 
-from fastapi import APIRouter, HTTPException, status
+from fastapi import APIRouter, status
 from fastapi.responses import FileResponse
 from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
@@ -16,33 +15,36 @@ from service.auth import ReadToken, UploadToken
 from service.deps import ServicesDep
 from service.errors import ProblemError
 from service.inputs import StrictRoute
-from service.routes.captures import FitRequest
-from service.services import Services, render_job
+from service.routes.common import refusal
+from service.schemas import FitRequest, JobPublic, JsonObject, ReconstructionPublic, SamplesPublic
+from service.services import Services
 from storage import captures as caprepo
 from storage import jobs as jobrepo
-from storage.models import Artifact, Job
+from storage.errors import NotFound
+from storage.models import Artifact, Job, JobState
 
 router = APIRouter(prefix="/v1/captures", tags=["pipeline"], route_class=StrictRoute)
 artifacts = APIRouter(prefix="/v1/jobs", tags=["jobs"], route_class=StrictRoute)
+_NO_CAPTURE = refusal(404, "no such capture, or it has no such job")
 
 
-def _latest(services: Services, capture_id: str, kind: str, *, states: tuple[str, ...]) -> Job | None:
+def _latest(services: Services, capture_id: str, kind: str, *,
+            states: tuple[JobState, ...]) -> Job | None:
     with services.db.session() as s:
-        try:
-            caprepo.get_capture(s, capture_id)
-        except caprepo.NotFound:
-            raise HTTPException(404, f"no capture {capture_id}") from None
+        caprepo.get_capture(s, capture_id)
         return s.scalar(select(Job).where(Job.capture_id == capture_id, Job.kind == kind,
                                           Job.state.in_(states))
                         .order_by(Job.created_at.desc()).limit(1))
 
 
 def _stage(services: Services, capture_id: str, kind: str) -> tuple[Job, dict[str, Artifact]]:
-    job = _latest(services, capture_id, kind, states=("succeeded",))
+    job = _latest(services, capture_id, kind, states=(JobState.SUCCEEDED,))
     if job is None:
-        pending = _latest(services, capture_id, kind, states=("queued", "running", "failed"))
+        pending = _latest(services, capture_id, kind,
+                          states=(JobState.QUEUED, JobState.RUNNING, JobState.FAILED))
         if pending is None:
-            raise HTTPException(404, f"capture {capture_id} has no {kind} job: commit it first")
+            raise NotFound(kind, capture_id, f"capture {capture_id} has no {kind} job: "
+                           "commit it first")
         raise ProblemError(409, f"the {kind} job {pending.id} is {pending.state}"
                            + (f": {pending.error}" if pending.error else ""))
     with services.db.session() as s:
@@ -50,7 +52,7 @@ def _stage(services: Services, capture_id: str, kind: str) -> tuple[Job, dict[st
     return job, arts
 
 
-def _report(services: Services, art: Artifact | None) -> dict[str, Any] | None:
+def _report(services: Services, art: Artifact | None) -> JsonObject | None:
     if art is None:
         return None
     with services.blobs.open(art.sha256) as f:
@@ -59,13 +61,11 @@ def _report(services: Services, art: Artifact | None) -> dict[str, Any] | None:
 
 @router.get("/{capture_id}/reconstruction", summary="The registered geometry: views, errors, "
             "mesh and texel-map summary, and the registration report",
-            responses={404: {}, 409: {"description": "registration not done (yet), or failed"}})
-def reconstruction(capture_id: str, services: ServicesDep, _: ReadToken) -> dict[str, Any]:
+            responses={**_NO_CAPTURE,
+                       409: {"description": "registration not done (yet), or failed"}})
+def reconstruction(capture_id: str, services: ServicesDep, _: ReadToken) -> ReconstructionPublic:
     job, arts = _stage(services, capture_id, "register")
-    base = f"/v1/jobs/{job.id}/artifacts"
-    return {"job": job.id, "summary": job.result, "report": _report(services, arts.get("report.json")),
-            "mesh_url": f"{base}/mesh.ply", "cameras_url": f"{base}/cameras.json",
-            "points_url": f"{base}/points.ply", "report_url": f"{base}/report.json"}
+    return ReconstructionPublic.of(job, _report(services, arts.get("report.json")))
 
 
 @router.get("/{capture_id}/reconstruction/mesh.ply", summary="The registered mesh (PLY with UVs)",
@@ -77,26 +77,24 @@ def reconstruction_mesh(capture_id: str, services: ServicesDep, _: ReadToken) ->
 
 
 @router.get("/{capture_id}/samples", summary="Statistics of the extracted samples (and the dense "
-            "tensor, where the rig has one)", responses={404: {}, 409: {}})
-def samples(capture_id: str, services: ServicesDep, _: ReadToken) -> dict[str, Any]:
+            "tensor, where the rig has one)", responses={**_NO_CAPTURE, 409: {}})
+def samples(capture_id: str, services: ServicesDep, _: ReadToken) -> SamplesPublic:
     job, arts = _stage(services, capture_id, "extract")
-    report = _report(services, arts.get("report.json")) or {}
-    return {"job": job.id, "summary": job.result, "stats": report.get("stats"),
-            "dense": report.get("dense"), "masked": report.get("masked"),
-            "holdout_images": report.get("holdout_images"), "warnings": report.get("warnings"),
-            "timings_s": report.get("timings_s"), "report_url": f"/v1/jobs/{job.id}/artifacts/report.json"}
+    return SamplesPublic.of(job, _report(services, arts.get("report.json")) or {})
 
 
 @router.post("/{capture_id}/fits", status_code=status.HTTP_202_ACCEPTED,
              summary="Queue a fit (SSF, completion or compression) on the capture's samples",
-             responses={404: {}, 409: {"description": "the capture has no extraction to fit"},
+             response_model=JobPublic,
+             responses={**_NO_CAPTURE, 409: {"description": "the capture has no extraction to fit"},
                         422: {"description": "unknown model or parameters, or a dense-tensor "
                               "model on a rig without fixed directions"}})
 async def create_fit(capture_id: str, body: FitRequest, services: ServicesDep,
-                     _: UploadToken) -> dict[str, Any]:
+                     _: UploadToken) -> JobPublic:
     body.check()
     await asyncio.to_thread(captures.check_fit_rig, services, capture_id, body.model)
-    extract = _latest(services, capture_id, "extract", states=("succeeded", "queued", "running"))
+    extract = _latest(services, capture_id, "extract",
+                      states=(JobState.SUCCEEDED, JobState.QUEUED, JobState.RUNNING))
     if extract is None:
         raise ProblemError(409, "the capture has no extraction (queued, running or done) to fit: "
                            "commit it first, or retry its failed jobs")
@@ -104,24 +102,26 @@ async def create_fit(capture_id: str, body: FitRequest, services: ServicesDep,
         job_id = await asyncio.to_thread(captures.submit_fit, services, capture_id, extract.id,
                                          body.model, body.params)
     except IntegrityError:  # the capture (or its extraction) was deleted since the lookup
-        raise HTTPException(404, f"no capture {capture_id}") from None
+        raise NotFound("capture", capture_id) from None
     with services.db.session() as s:
-        return render_job(jobrepo.get_job(s, job_id), [extract.id])
+        return JobPublic.of(jobrepo.get_job(s, job_id), [extract.id])
 
 
-@router.get("/{capture_id}/fits", summary="The fit jobs of a capture, newest first")
-def list_fits(capture_id: str, services: ServicesDep, _: ReadToken) -> list[dict[str, Any]]:
+@router.get("/{capture_id}/fits", summary="The fit jobs of a capture, newest first",
+            response_model=list[JobPublic])
+def list_fits(capture_id: str, services: ServicesDep, _: ReadToken) -> list[JobPublic]:
     with services.db.session() as s:
         items, _total = jobrepo.list_jobs(s, kind="fit", capture_id=capture_id, limit=500)
-        return [render_job(j) for j in items]
+        return [JobPublic.of(j) for j in items]
 
 
 @artifacts.get("/{job_id}/artifacts/{name:path}", summary="Download one output of a job",
-               response_class=FileResponse, responses={404: {}})
+               response_class=FileResponse,
+               responses=refusal(404, "no such output"))
 def job_artifact(job_id: str, name: str, services: ServicesDep, _: ReadToken) -> FileResponse:
     with services.db.session() as s:
         art = s.scalar(select(Artifact).where(Artifact.job_id == job_id, Artifact.name == name))
     if art is None or art.media_type == "application/x-directory":
-        raise HTTPException(404, f"job {job_id} has no downloadable output {name!r}")
+        raise NotFound("artifact", name, f"job {job_id} has no downloadable output {name!r}")
     return FileResponse(services.blobs.path(art.sha256), media_type=art.media_type,
                         filename=name.rsplit("/", 1)[-1])

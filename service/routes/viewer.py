@@ -11,18 +11,19 @@ from __future__ import annotations
 
 import io
 from pathlib import Path
-from typing import Any
 
-from fastapi import APIRouter, HTTPException, Response
+from fastapi import APIRouter, FastAPI, HTTPException, Response
 from fastapi.responses import FileResponse
 
 from service.auth import ReadToken
 from service.deps import ServicesDep
 from service.errors import ProblemError
 from service.inputs import StrictRoute
+from service.routes.common import refusal
 from service.routes.materials import _get, _shared
 from service.services import Services
 from storage import jobs as jobrepo
+from storage.jobs import ArtifactRef
 from storage.package import write_package
 
 router = APIRouter(prefix="/v1/materials", tags=["materials"], route_class=StrictRoute)
@@ -31,13 +32,13 @@ shared = APIRouter(prefix="/v1/shared", tags=["materials"], route_class=StrictRo
 MESH = "mesh.ply"
 TEXELS = "texels.zarr"
 TEXEL_MAP_MEDIA = "application/vnd.matacq.material"
-_RESPONSES: dict[int | str, dict[str, Any]] = {
-    404: {"description": "no such material (or share link)"},
-    409: {"description": "the material's fit descends from no registration (mesh and texel map)"},
+_RESPONSES = {
+    **refusal(404, "no such material (or share link)"),
+    **refusal(409, "the material's fit descends from no registration (mesh and texel map)"),
 }
 
 
-def registration_of(services: Services, job_id: str) -> dict[str, Any]:
+def registration_of(services: Services, job_id: str) -> dict[str, ArtifactRef]:
     """Artifacts (name → sha256, meta) of the nearest ancestor of ``job_id`` that produced
     both a mesh and a texel map; 409 when none."""
     with services.db.session() as s:
@@ -112,7 +113,7 @@ def shared_texels(secret: str, services: ServicesDep) -> Response:
             "mesh with baseColor and metallicRoughness textures (microfacet materials; mapping "
             "in docs/material-format.md)", response_class=Response,
             responses={200: {"content": {"model/gltf-binary": {}}}, **_RESPONSES,
-                       422: {"description": "the material is not a microfacet one"}})
+                       **refusal(422, "the material is not a microfacet one")})
 def export_glb(job_id: str, services: ServicesDep, _: ReadToken) -> Response:
     from acquisition.registration.outputs import read_ply
     from acquisition.texels import TexelMap
@@ -136,7 +137,7 @@ def export_glb(job_id: str, services: ServicesDep, _: ReadToken) -> Response:
                     headers={"Content-Disposition": f'attachment; filename="{job_id}.glb"'})
 
 
-def mount_pages(app: Any, web_root: Path) -> None:
+def mount_pages(app: FastAPI, web_root: Path) -> None:
     """``/viewer/{material_id}`` and ``/viewer/shared/{secret}``: the viewer page (it reads
     which from its address); its modules under ``/viewer/static/``."""
     from fastapi.staticfiles import StaticFiles
