@@ -39,9 +39,10 @@ from typing import IO, Any
 
 from acquisition.manifest import nfc
 from service import captures
-from service.errors import ProblemError
+from service.errors import Problem, ProblemError, as_problem
 from service.services import Services
 from storage import captures as caprepo
+from storage.models import CaptureState, FileState
 
 CHUNK = 1 << 20
 INPUT_CHUNK = 64 << 10  # compressed bytes inflated at a time: the ratio guard's step
@@ -79,7 +80,7 @@ class Extraction:
     max_ratio: float
     accepted: list[str] = field(default_factory=list)
     skipped: list[str] = field(default_factory=list)
-    problems: list[dict[str, Any]] = field(default_factory=list)
+    problems: list[Problem] = field(default_factory=list)
     seen: set[str] = field(default_factory=set)
     staged: list[Staged] = field(default_factory=list)
     entries: int = 0
@@ -126,7 +127,7 @@ class Extraction:
             self.problems.append({"file": name, "field": "archive",
                                   "reason": "not declared in the manifest; skipped"})
             return None
-        if f["state"] == "complete":
+        if f["state"] == FileState.COMPLETE:
             self.skipped.append(name)
             return None
         if size != f["size"]:
@@ -188,7 +189,7 @@ class Extraction:
         with self.services.db.session() as s:
             row = caprepo.get_file(s, self.capture_id, st.file["id"])
             part = captures.part_path(self.services, row)
-            if row.state == "complete":  # a PATCH finished it meanwhile
+            if row.state == FileState.COMPLETE:  # a PATCH finished it meanwhile
                 self.skipped.append(st.name)
                 return
         lock = captures.try_lock_part(part)
@@ -204,9 +205,9 @@ class Extraction:
             return
         finally:
             lock.close()
-        st.file["state"] = "complete"
+        st.file["state"] = FileState.COMPLETE
         self.accepted.append(st.name)
-        self.problems.extend(probs)
+        self.problems.extend(as_problem(p) for p in probs)
 
     def result(self) -> dict[str, Any]:
         return {"accepted": self.accepted, "already_present": self.skipped,
@@ -507,7 +508,7 @@ def _extract_zip(ex: Extraction, zf: zipfile.ZipFile) -> None:
 def new_extraction(services: Services, capture_id: str) -> Extraction:
     with services.db.session() as s:
         cap = caprepo.get_capture(s, capture_id)
-        if cap.state != "uploading":
+        if cap.state != CaptureState.UPLOADING:
             raise ProblemError(409, f"capture is already {cap.state}")
         files = {f.path: {"id": f.id, "size": f.size, "sha256": f.sha256, "state": f.state}
                  for f in cap.files}

@@ -35,7 +35,7 @@ from service.schemas import CommitOptions
 from service.services import Services
 from storage import captures as caprepo
 from storage import jobs as jobrepo
-from storage.models import Capture, CaptureFile
+from storage.models import Capture, CaptureFile, CaptureState, FileState
 
 log = logging.getLogger("matacq")
 
@@ -256,7 +256,7 @@ def commit_problems(cap: Capture, manifest: CaptureManifest, rig: RigCalibration
                          "reason": f"rig {cap.rig_id} version {cap.rig_version} no longer exists"})
     index = {f.path: i for i, f in enumerate(manifest.files)}
     for row in cap.files:
-        if row.state != "complete":
+        if row.state != FileState.COMPLETE:
             problems.append({"file": row.path, "field": f"files[{index.get(row.path, '?')}]",
                              "reason": f"not uploaded (received {row.received} of {row.size} bytes)"})
         problems.extend(row.problems or [])
@@ -277,7 +277,7 @@ def commit(services: Services, capture_id: str, options: CommitOptions | None = 
         f.check(f"fits[{i}]")
     with services.db.session() as s:
         cap = caprepo.get_capture(s, capture_id)
-        if cap.state != "uploading":
+        if cap.state != CaptureState.UPLOADING:
             raise ProblemError(409, f"capture is already {cap.state}")
         manifest = manifest_of(cap)
         problems = commit_problems(cap, manifest, load_rig(services, manifest))
@@ -291,7 +291,7 @@ def commit(services: Services, capture_id: str, options: CommitOptions | None = 
                            problems)
     with services.db.session() as s:
         try:
-            caprepo.set_state(s, capture_id, "committed", expect="uploading")
+            caprepo.set_state(s, capture_id, CaptureState.COMMITTED, expect=CaptureState.UPLOADING)
         except caprepo.Conflict:
             raise ProblemError(409, "capture was committed concurrently") from None
         jobs = _create_chain(s, services, capture_id, opts)

@@ -103,10 +103,14 @@ def jobs_list(
 ) -> None:
     """List jobs, newest first."""
     from storage import jobs as jobrepo
+    from storage.models import JobState
 
+    if state is not None and state not in set(JobState):
+        raise typer.BadParameter(f"one of {', '.join(JobState)}", param_hint="--state")
     _, db = _db()
     with db.session() as s:
-        items, total = jobrepo.list_jobs(s, state=state, kind=kind, capture_id=capture, limit=limit)
+        items, total = jobrepo.list_jobs(s, state=JobState(state) if state else None, kind=kind,
+                                         capture_id=capture, limit=limit)
         rows = [_job_dict(j) for j in items]
     if as_json:
         typer.echo(json.dumps({"items": rows, "total": total}, indent=2))

@@ -38,6 +38,7 @@ from service.jobs.worker import execute_job
 from service.settings import Settings
 from storage import jobs as jobrepo
 from storage.db import Database
+from storage.models import ErrorKind
 
 log = logging.getLogger("matacq.runner")
 
@@ -221,7 +222,7 @@ class JobRunner:
             why = adm.never_fits(res)
             if why is not None:
                 if jobrepo.fail_queued(self.db, job_id, f"too big for every worker: {why}",
-                                       error_kind="resources", message="too big for every worker"):
+                                       error_kind=ErrorKind.RESOURCES, message="too big for every worker"):
                     log.warning("job %s is too big for every worker: %s", job_id, why)
                 continue
             worker = adm.place(res)

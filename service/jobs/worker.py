@@ -9,6 +9,7 @@ from typing import TYPE_CHECKING, Any
 
 from storage import jobs as jobrepo
 from storage.db import Database
+from storage.models import ErrorKind
 
 if TYPE_CHECKING:
     from service.jobs.context import JobContext
@@ -70,7 +71,7 @@ def execute_job(job_id: str, expected_attempts: int, cfg_dict: dict[str, Any]) -
     fn = get_kind(job.kind)
     if fn is None:
         jobrepo.finish_failed(db, job_id, attempt, f"unknown job kind {job.kind!r}",
-                              error_kind="input", retryable=False, backoff_s=0)
+                              error_kind=ErrorKind.INPUT, retryable=False, backoff_s=0)
         return {"status": "failed"}
     ctx.start()
     try:
@@ -99,11 +100,11 @@ def _record_failure(db: Database, ctx: JobContext, exc: Exception, backoff_s: fl
         jobrepo.finish_cancelled(db, job_id, attempt)
         return {"status": "cancelled", "reason": str(exc)}
     if kind == "input":
-        jobrepo.finish_failed(db, job_id, attempt, f"bad input: {exc}", error_kind="input",
+        jobrepo.finish_failed(db, job_id, attempt, f"bad input: {exc}", error_kind=ErrorKind.INPUT,
                               retryable=False, backoff_s=0)
         return {"status": "failed"}
     retryable = kind == "retryable"
-    state = jobrepo.finish_failed(db, job_id, attempt, error_summary(exc), error_kind=kind,
+    state = jobrepo.finish_failed(db, job_id, attempt, error_summary(exc), error_kind=ErrorKind(kind),
                                   retryable=retryable,
                                   backoff_s=backoff_s if retryable else 0)
     return {"status": state or "lease-lost"}

@@ -22,7 +22,7 @@ from service.inputs import StrictRoute
 from service.routes.common import NOT_FOUND, PROBLEMS
 from service.services import Services
 from storage import captures as caprepo
-from storage.models import Capture, CaptureFile
+from storage.models import Capture, CaptureFile, CaptureState, FileState
 
 router = APIRouter(prefix="/v1/captures", tags=["uploads"], route_class=StrictRoute)
 TUS_VERSION = "1.0.0"
@@ -156,7 +156,7 @@ def tus_options(capture_id: str, file_id: DbId, services: ServicesDep) -> Respon
              status_code=200, responses=NOT_FOUND)
 def tus_head(capture_id: str, file_id: DbId, services: ServicesDep, _: UploadToken) -> Response:
     _cap, row = _tus_file(services, capture_id, file_id)
-    offset = row.size if row.state == "complete" else _offset(services, row)
+    offset = row.size if row.state == FileState.COMPLETE else _offset(services, row)
     return Response(status_code=200, headers={
         **TUS_HEADERS, "Upload-Offset": str(offset), "Upload-Length": str(row.size),
         "Cache-Control": "no-store"})
@@ -226,9 +226,9 @@ async def tus_patch(capture_id: str, file_id: DbId, request: Request, services: 
         raise ProblemError(400, f"unsupported checksum algorithm {checksum[0]!r}; use one of "
                            f"{list(CHECKSUMS)}", headers=TUS_HEADERS)
     cap, row = await asyncio.to_thread(_tus_file, services, capture_id, file_id)
-    if cap.state != "uploading":
+    if cap.state != CaptureState.UPLOADING:
         raise ProblemError(409, f"capture is already {cap.state}", headers=TUS_HEADERS)
-    if row.state == "complete":
+    if row.state == FileState.COMPLETE:
         raise ProblemError(409, "file is already complete", headers={
             **TUS_HEADERS, "Upload-Offset": str(row.size)})
     length = h.get("content-length")
