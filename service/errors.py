@@ -1,9 +1,10 @@
 """Every error answer has one shape, ``{detail: str, problems: [{file, field, reason}]}``.
 
 :func:`install` makes FastAPI's own errors (request validation, ``HTTPException``, unknown
-routes and methods), the project's :class:`ProblemError` and records that vanished while a
-request used them (a capture deleted during an upload) answer in that shape, and renders
-it so that any text can be encoded.
+routes and methods), the project's :class:`ProblemError` and the storage's one
+:class:`~storage.errors.NotFound` (404: a lookup named nothing, or the record vanished while
+a request used it, e.g. a capture deleted during an upload) answer in that shape, and
+renders it so that any text can be encoded. Routes raise; none translates a lookup by hand.
 
 A write that the storage refuses answers in the same shape, from one place
 (:func:`storage_problem`): no space left (``ENOSPC``, ``EDQUOT``, SQLite's "database or

@@ -28,12 +28,10 @@ log = logging.getLogger("matacq")
 
 def render_job(job: Job, parents: list[str] | None = None,
                artifacts: list[Any] | None = None) -> dict[str, Any]:
-    from service.schemas import ArtifactPublic, JobPublic
+    """``JobPublic.of`` as JSON (the events stream and the CLI send dicts)."""
+    from service.schemas import JobPublic
 
-    pub = JobPublic.model_validate(job, from_attributes=True)
-    pub.parents = parents or []
-    pub.artifacts = [ArtifactPublic.model_validate(a, from_attributes=True) for a in artifacts or []]
-    return pub.model_dump(mode="json")
+    return JobPublic.of(job, parents or (), artifacts or ()).model_dump(mode="json")
 
 
 def _gib(n: int) -> str:

@@ -43,7 +43,7 @@ def _stage(services: Services, capture_id: str, kind: str) -> tuple[Job, dict[st
         pending = _latest(services, capture_id, kind,
                           states=(JobState.QUEUED, JobState.RUNNING, JobState.FAILED))
         if pending is None:
-            raise NotFound(kind, capture_id, f"capture {capture_id} has no {kind} job: "
+            raise NotFound(f"{kind} job", capture_id, f"capture {capture_id} has no {kind} job: "
                            "commit it first")
         raise ProblemError(409, f"the {kind} job {pending.id} is {pending.state}"
                            + (f": {pending.error}" if pending.error else ""))
