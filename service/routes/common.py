@@ -27,9 +27,20 @@ def require_json(request: Request) -> None:
         raise ProblemError(415, f"expected Content-Type application/json, got {ctype or 'none'!r}")
 
 
-PROBLEMS: dict[int | str, dict[str, Any]] = {
+#: FastAPI's type of an operation's documented ``responses``.
+Responses = dict[int | str, dict[str, Any]]
+
+PROBLEMS: Responses = {
     413: {"model": ProblemsPublic, "description": "too large"},
     415: {"model": ProblemsPublic, "description": "wrong content type"},
     422: {"model": ProblemsPublic, "description": "the manifest has problems (file, field, reason)"},
 }
-NOT_FOUND = {404: {"description": "no such capture"}}
+
+
+def refusal(status: int, description: str) -> Responses:
+    """The OpenAPI ``responses`` entry of a refusal: its status, what it means, and the one
+    error body (:class:`ProblemsPublic`); merge several with ``{**a, **b}``."""
+    return {status: {"model": ProblemsPublic, "description": description}}
+
+
+NOT_FOUND = refusal(404, "no such capture")

@@ -1,106 +1,70 @@
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING
 
-from fastapi import APIRouter, HTTPException, Request, Response, status
-from pydantic import BaseModel
+from fastapi import APIRouter, Request, Response, status
 
 from service.auth import ReadToken, UploadToken
 from service.deps import Limit, Offset, ServicesDep
 from service.errors import ProblemError
 from service.http_cache import CACHED_RESPONSES, derived_etag, immutable_response
 from service.inputs import StrictRoute
+from service.routes.common import Responses, refusal
+from service.schemas import JsonObject, MaterialPublic, MaterialsPublic, SharePublic
 from service.services import Services
 from storage import materials as matrepo
+from storage.errors import NotFound
+from storage.jobs import ArtifactRef
+from storage.models import Artifact, Job
 from storage.package import read_header
+
+if TYPE_CHECKING:
+    from acquisition.texels import TexelMap
 
 router = APIRouter(prefix="/v1/materials", tags=["materials"], route_class=StrictRoute)
 shared = APIRouter(prefix="/v1/shared", tags=["materials"], route_class=StrictRoute)
 MEDIA = "application/vnd.matacq.material"
-NO_MATERIAL: dict[int | str, dict[str, Any]] = {404: {"description": "no such material"}}
-NO_SHARE: dict[int | str, dict[str, Any]] = {
-    404: {"description": "no such shared material (the link is wrong or was revoked)"}}
-#: Models the web viewer draws (docs/material-format.md); the others get no viewer_url.
-VIEWER_MODELS = ("microfacet", "ssf")  # the modules under web/viewer/models/
+NO_MATERIAL = refusal(404, "no such material")
+NO_SHARE = refusal(404, "no such shared material (the link is wrong or was revoked)")
 
 
-class MaterialPublic(BaseModel):
-    id: str
-    capture_id: str | None
-    model: str
-    params: dict[str, Any]
-    size: int
-    created_at: str | None
-    report: dict[str, Any] | None
-    header: dict[str, Any] | None = None
-    package_url: str
-    viewer_url: str | None = None
-    """The web viewer's page for this material (null for models it cannot draw)."""
-    mesh_url: str
-    texels_url: str
-
-
-class MaterialsPublic(BaseModel):
-    items: list[MaterialPublic]
-    total: int
-
-
-class SharePublic(BaseModel):
-    id: str
-    url: str | None = None
-    created_at: str
-    revoked: bool
-
-
-def _public(services: Services, job: Any, art: Any, *, header: bool = False,
-            secret: str | None = None) -> dict[str, Any]:
-    base = f"/v1/shared/{secret}" if secret else f"/v1/materials/{job.id}"
-    model = job.params.get("model", "")
-    out = {"id": job.id, "capture_id": job.capture_id, "model": model,
-           "params": job.params.get("params", {}), "size": art.size,
-           "created_at": job.finished_at.isoformat() if job.finished_at else None,
-           "report": job.result, "package_url": f"{base}/package",
-           "viewer_url": None if model not in VIEWER_MODELS
-           else (f"/viewer/shared/{secret}" if secret else f"/viewer/{job.id}"),
-           "mesh_url": f"{base}/mesh.ply", "texels_url": f"{base}/texels"}
+def _public(services: Services, job: Job, art: Artifact, *, header: bool = False,
+            secret: str | None = None) -> MaterialPublic:
+    head: JsonObject | None = None
     if header:
         with services.blobs.open(art.sha256) as f:
-            head = f.read(1 << 20)
-        out["header"] = read_header(head)[0]
-    return out
+            head = read_header(f.read(1 << 20))[0]
+    return MaterialPublic.of(job, art, header=head, secret=secret)
 
 
-def _get(services: Services, job_id: str) -> tuple[Any, Any]:
+def _get(services: Services, job_id: str) -> tuple[Job, Artifact]:
     with services.db.session() as s:
-        try:
-            return matrepo.get_material(s, job_id)
-        except matrepo.NotFound:
-            raise HTTPException(404, f"no material {job_id}") from None
+        return matrepo.get_material(s, job_id)
 
 
 @router.get("", response_model=MaterialsPublic, summary="Materials (results of succeeded fits)")
 def list_materials(services: ServicesDep, _: ReadToken, capture_id: str | None = None,
-                   limit: Limit = 50, offset: Offset = 0) -> dict[str, Any]:
+                   limit: Limit = 50, offset: Offset = 0) -> MaterialsPublic:
     with services.db.session() as s:
         rows, total = matrepo.list_materials(s, capture_id, limit, offset)
-        return {"items": [_public(services, j, a) for j, a in rows], "total": total}
+        return MaterialsPublic(items=[_public(services, j, a) for j, a in rows], total=total)
 
 
 @router.get("/{job_id}", response_model=MaterialPublic, summary="One material with its header and "
             "fit report", responses=NO_MATERIAL)
-def get_material(job_id: str, services: ServicesDep, _: ReadToken) -> dict[str, Any]:
+def get_material(job_id: str, services: ServicesDep, _: ReadToken) -> MaterialPublic:
     job, art = _get(services, job_id)
     return _public(services, job, art, header=True)
 
 
 #: The package download's documented answers (docs/material-format.md, "Downloads over HTTP").
-PACKAGE_RESPONSES: dict[int | str, dict[str, Any]] = {
+PACKAGE_RESPONSES: Responses = {
     200: {"content": {MEDIA: {}}, "description": "The package (gzip-coded when the client "
           "accepts it and it saves ≥ 10 %); strong ETag = the package's sha256"},
     **CACHED_RESPONSES}
 
 
-def _package(request: Request, services: Services, art: Any, name: str, *, public: bool
+def _package(request: Request, services: Services, art: Artifact, name: str, *, public: bool
              ) -> Response:
     return immutable_response(request, services.blobs.path(art.sha256), etag=art.sha256,
                               media_type=MEDIA, public=public, filename=name)
@@ -116,43 +80,41 @@ def get_package(job_id: str, request: Request, services: ServicesDep, _: ReadTok
 @router.post("/{job_id}/shares", status_code=status.HTTP_201_CREATED, response_model=SharePublic,
              summary="Create an unguessable read-only link to this material",
              responses=NO_MATERIAL)
-def create_share(job_id: str, services: ServicesDep, _: UploadToken) -> dict[str, Any]:
+def create_share(job_id: str, services: ServicesDep, _: UploadToken) -> SharePublic:
     _get(services, job_id)
     with services.db.session() as s:
         share, secret = matrepo.create_share(s, job_id)
-        return {"id": share.id, "url": f"/v1/shared/{secret}", "created_at": share.created_at.isoformat(),
-                "revoked": False}
+        return SharePublic.of(share, secret)
 
 
 @router.get("/{job_id}/shares", response_model=list[SharePublic], summary="This material's links "
             "(their secrets are not shown again)", responses=NO_MATERIAL)
-def list_shares(job_id: str, services: ServicesDep, _: UploadToken) -> list[dict[str, Any]]:
+def list_shares(job_id: str, services: ServicesDep, _: UploadToken) -> list[SharePublic]:
     _get(services, job_id)  # 404 unless it is a material
     with services.db.session() as s:
-        return [{"id": sh.id, "created_at": sh.created_at.isoformat(), "revoked": sh.revoked}
-                for sh in matrepo.list_shares(s, job_id)]
+        return [SharePublic.of(sh) for sh in matrepo.list_shares(s, job_id)]
 
 
 @router.delete("/{job_id}/shares/{share_id}", status_code=204, summary="Revoke a link",
-               responses={404: {"description": "no such share of this material"}})
+               responses=refusal(404, "no such share of this material"))
 def revoke_share(job_id: str, share_id: str, services: ServicesDep, _: UploadToken) -> Response:
     with services.db.session() as s:
         if not matrepo.revoke_share(s, job_id, share_id):
-            raise HTTPException(404, f"no share {share_id} of material {job_id}")
+            raise NotFound("share", share_id, f"no share {share_id} of material {job_id}")
     return Response(status_code=204)
 
 
-def _shared(services: Services, secret: str) -> tuple[Any, Any]:
+def _shared(services: Services, secret: str) -> tuple[Job, Artifact]:
     with services.db.session() as s:
         job_id = matrepo.resolve_share(s, secret)
     if job_id is None:
-        raise HTTPException(404, "no such shared material (the link is wrong or was revoked)")
+        raise NotFound("share", "", "no such shared material (the link is wrong or was revoked)")
     return _get(services, job_id)
 
 
 @shared.get("/{secret}", response_model=MaterialPublic, summary="A shared material (no token: "
             "the link is the credential)", responses=NO_SHARE)
-def get_shared(secret: str, services: ServicesDep) -> dict[str, Any]:
+def get_shared(secret: str, services: ServicesDep) -> MaterialPublic:
     job, art = _shared(services, secret)
     return _public(services, job, art, header=True, secret=secret)
 
@@ -170,13 +132,13 @@ def get_shared_package(secret: str, request: Request, services: ServicesDep) -> 
 
 NPZ_ETAG = "npz/1"
 EXR_ETAG = "exr/1"
-EXPORT_RESPONSES: dict[int | str, dict[str, Any]] = {
+EXPORT_RESPONSES: Responses = {
     **NO_MATERIAL, **CACHED_RESPONSES,
-    409: {"description": "the material's stored data cannot be read (or, for EXR, it "
-          "descends from no registration: no atlas to bake on)"}}
+    **refusal(409, "the material's stored data cannot be read (or, for EXR, it descends from "
+              "no registration: no atlas to bake on)")}
 
 
-def _registration(services: Services, job_id: str) -> dict[str, Any] | None:
+def _registration(services: Services, job_id: str) -> dict[str, ArtifactRef] | None:
     from service.routes.viewer import MESH, TEXELS
     from storage import jobs as jobrepo
 
@@ -184,7 +146,7 @@ def _registration(services: Services, job_id: str) -> dict[str, Any] | None:
         return jobrepo.nearest_ancestor_artifacts(s, job_id, (MESH, TEXELS))
 
 
-def _texel_map(services: Services, reg: dict[str, Any]) -> Any:
+def _texel_map(services: Services, reg: dict[str, ArtifactRef]) -> TexelMap:
     from acquisition.texels import TexelMap
     from service.routes.viewer import TEXELS
 
@@ -218,7 +180,7 @@ def export_npz(job_id: str, request: Request, services: ServicesDep, _: ReadToke
             "its UV atlas as one multi-channel OpenEXR (docs/material-format.md)",
             response_class=Response,
             responses={200: {"content": {"image/x-exr": {}}}, **EXPORT_RESPONSES,
-                       422: {"description": "the material is not a microfacet one"}})
+                       **refusal(422, "the material is not a microfacet one")})
 def export_exr(job_id: str, request: Request, services: ServicesDep, _: ReadToken) -> Response:
     from service.export_exr import exr_bytes
     from service.routes.viewer import TEXELS

@@ -11,9 +11,8 @@ from __future__ import annotations
 
 import io
 from pathlib import Path
-from typing import Any
 
-from fastapi import APIRouter, HTTPException, Request, Response
+from fastapi import APIRouter, FastAPI, HTTPException, Request, Response
 from fastapi.responses import FileResponse
 
 from service.auth import ReadToken
@@ -21,9 +20,11 @@ from service.deps import ServicesDep
 from service.errors import ProblemError
 from service.http_cache import CACHED_RESPONSES, derived_etag, immutable_response
 from service.inputs import StrictRoute
+from service.routes.common import refusal
 from service.routes.materials import _get, _shared
 from service.services import Services
 from storage import jobs as jobrepo
+from storage.jobs import ArtifactRef
 from storage.package import write_package
 
 router = APIRouter(prefix="/v1/materials", tags=["materials"], route_class=StrictRoute)
@@ -32,9 +33,9 @@ shared = APIRouter(prefix="/v1/shared", tags=["materials"], route_class=StrictRo
 MESH = "mesh.ply"
 TEXELS = "texels.zarr"
 TEXEL_MAP_MEDIA = "application/vnd.matacq.material"
-_RESPONSES: dict[int | str, dict[str, Any]] = {
-    404: {"description": "no such material (or share link)"},
-    409: {"description": "the material's fit descends from no registration (mesh and texel map)"},
+_RESPONSES = {
+    **refusal(404, "no such material (or share link)"),
+    **refusal(409, "the material's fit descends from no registration (mesh and texel map)"),
     **CACHED_RESPONSES,
 }
 #: Bumped when what a derived download holds changes (its ETag is over this and its inputs).
@@ -42,7 +43,7 @@ TEXELS_ETAG = "texel-map/1"
 GLB_ETAG = "glb/1"
 
 
-def registration_of(services: Services, job_id: str) -> dict[str, Any]:
+def registration_of(services: Services, job_id: str) -> dict[str, ArtifactRef]:
     """Artifacts (name → sha256, meta) of the nearest ancestor of ``job_id`` that produced
     both a mesh and a texel map; 409 when none."""
     with services.db.session() as s:
@@ -124,7 +125,7 @@ def shared_texels(secret: str, request: Request, services: ServicesDep) -> Respo
             "mesh with baseColor and metallicRoughness textures (microfacet materials; mapping "
             "in docs/material-format.md)", response_class=Response,
             responses={200: {"content": {"model/gltf-binary": {}}}, **_RESPONSES,
-                       422: {"description": "the material is not a microfacet one"}})
+                       **refusal(422, "the material is not a microfacet one")})
 def export_glb(job_id: str, request: Request, services: ServicesDep, _: ReadToken) -> Response:
     from acquisition.registration.outputs import read_ply
     from acquisition.texels import TexelMap
@@ -152,7 +153,7 @@ def export_glb(job_id: str, request: Request, services: ServicesDep, _: ReadToke
                               public=False, filename=f"{job_id}.glb")
 
 
-def mount_pages(app: Any, web_root: Path) -> None:
+def mount_pages(app: FastAPI, web_root: Path) -> None:
     """``/viewer/{material_id}`` and ``/viewer/shared/{secret}``: the viewer page (it reads
     which from its address); its modules under ``/viewer/static/``."""
     from fastapi.staticfiles import StaticFiles

@@ -42,8 +42,8 @@ def _kill_everything(srv: ServeProcess) -> int:
     return len(procs)
 
 
-def _sweep(job: dict[str, Any]) -> int:
-    found = re.search(r"sweep (\d+)", job.get("message") or "")
+def _iteration(job: dict[str, Any]) -> int:
+    found = re.search(r"(\d+) of at most", job.get("message") or "")
     return int(found.group(1)) if found else 0
 
 
@@ -75,8 +75,8 @@ def test_service_killed_mid_fit_ends_with_the_uninterrupted_material(tmp_path: P
             commit = c.commit(cap["id"], {"register": {"atlas_resolution": 128}, "fits": [SSF]})
             fit_id = commit["jobs"][-1]
             assert c.job(fit_id)["kind"] == "fit"
-            running = _wait(c, fit_id, lambda j: j["state"] == "running" and _sweep(j) >= 2,
-                            900, "the fit to pass its second sweep")
+            running = _wait(c, fit_id, lambda j: j["state"] == "running" and _iteration(j) >= 2,
+                            900, "the fit to pass its second iteration")
     except BaseException:
         srv.stop()
         raise
