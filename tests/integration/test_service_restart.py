@@ -101,9 +101,9 @@ def test_service_killed_mid_fit_ends_with_the_uninterrupted_material(tmp_path: P
     a, b = resumed["result"], plain["result"]
     print("resumed", a["heldout"], "uninterrupted", b["heldout"])
     # The checkpoint holds the whole state after a sweep and the sweeps are deterministic
-    # (threads pinned), so the resumed fit should match the uninterrupted one; the stated
-    # tolerance is 1 % of the held-out SER (measured: see the printed numbers).
-    assert a["heldout"]["ser"] == pytest.approx(b["heldout"]["ser"], rel=1e-2), (a, b)
-    assert a["train"]["ser"] == pytest.approx(b["train"]["ser"], rel=1e-2), (a, b)
+    # (threads pinned), so the resumed fit matches the uninterrupted one: measured equal to
+    # the last digit (held-out SER 0.15379147461 both); the tolerance is 1e-6 relative.
+    assert a["heldout"]["ser"] == pytest.approx(b["heldout"]["ser"], rel=1e-6), (a, b)
+    assert a["train"]["ser"] == pytest.approx(b["train"]["ser"], rel=1e-6), (a, b)
     assert a["heldout"]["ser"] < 0.3, a
     assert {fit_id, again["id"]} <= materials, materials
