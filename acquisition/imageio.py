@@ -155,7 +155,7 @@ def _read_ldr_codes(path: Path) -> tuple[NDArray[np.integer], int]:
         img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
     else:
         raise ImageReadError(f"unsupported channel count {img.shape[2]}")
-    return img, bits
+    return np.asarray(img, dtype=np.uint8 if bits == 8 else np.uint16), bits
 
 
 def read_image(path: str | Path, encoding: str = "linear",
@@ -210,7 +210,7 @@ def write_exr(path: str | Path, rgb: NDArray[np.floating], half: bool = False) -
 def write_ldr(path: str | Path, codes: NDArray[np.integer], bits: int = 8) -> None:
     """Write integer RGB codes as PNG/TIFF (8 or 16 bit) or JPEG (8 bit)."""
     dtype = np.uint8 if bits == 8 else np.uint16
-    arr = np.clip(np.asarray(codes), 0, 2**bits - 1).astype(dtype)
+    arr: NDArray[np.unsignedinteger] = np.clip(np.asarray(codes), 0, 2**bits - 1).astype(dtype)
     bgr = cv2.cvtColor(arr, cv2.COLOR_RGB2BGR)
     params: list[int] = []
     if Path(path).suffix.lower() == ".png":

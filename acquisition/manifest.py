@@ -28,7 +28,7 @@ from collections import Counter
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import PurePosixPath
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -53,7 +53,7 @@ from acquisition.camera import (  # the lens tables live with the camera; re-exp
 )
 from acquisition.rig import RigKind, RigProfile, kinds_where, names, profile
 
-FORMAT_VERSION = "1.0"
+FORMAT_VERSION: Literal["1.0"] = "1.0"
 SCHEMA_ID = "https://matacq.example/schemas/capture/1.0"
 
 IMAGE_SUFFIXES = {".exr": "image/x-exr", ".png": "image/png", ".jpg": "image/jpeg",
@@ -513,10 +513,19 @@ def _check_views(views: Sequence[View], prefix: str, kind: RigKind,
     return out
 
 
+class _HasId(Protocol):
+    """A sensor, view or light: what the duplicate-id checks read."""
+
+    @property
+    def id(self) -> str: ...
+
+
 def rig_problems(rig: RigCalibration) -> list[Problem]:
     """Semantic problems of a rig calibration (duplicate ids, unknown sensors, lights)."""
     out: list[Problem] = []
-    for name, items in (("sensors", rig.sensors), ("views", rig.views), ("lights", rig.lights)):
+    groups: tuple[tuple[str, Sequence[_HasId]], ...] = (
+        ("sensors", rig.sensors), ("views", rig.views), ("lights", rig.lights))
+    for name, items in groups:
         dup = _duplicates([x.id for x in items])
         for i, x in enumerate(items):
             if x.id in dup:
@@ -562,9 +571,11 @@ def manifest_problems(manifest: CaptureManifest, rig: RigCalibration | None = No
                            reason="a rig calibration was supplied but the manifest does not reference one"))
 
     # --- ids: manifest entries must not collide with each other or with the rig's
-    for name, mine, theirs in (("sensors", manifest.sensors, rig_sensors),
-                               ("views", manifest.views, rig_views),
-                               ("lights", manifest.lights, rig_lights)):
+    pairs: tuple[tuple[str, Sequence[_HasId], Sequence[_HasId]], ...] = (
+        ("sensors", manifest.sensors, rig_sensors),
+        ("views", manifest.views, rig_views),
+        ("lights", manifest.lights, rig_lights))
+    for name, mine, theirs in pairs:
         dup = _duplicates([x.id for x in mine])
         rig_ids = {x.id for x in theirs}
         for i, x in enumerate(mine):

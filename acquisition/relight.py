@@ -26,6 +26,7 @@ from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
 from acquisition.camera import Camera, subpixel_offsets
+from acquisition.o3dtensor import tensor
 from acquisition.synthetic import pixel_rays
 from acquisition.texels import TexelMap
 
@@ -40,7 +41,7 @@ class Surface:
     """A mesh with its atlas (triangle UVs, v up) and the texel map rasterised on it."""
 
     vertices: F64  # (V, 3)
-    triangles: NDArray[np.int64]  # (F, 3)
+    triangles: NDArray[np.integer]  # (F, 3)
     triangle_uvs: F64  # (F, 3, 2), v up
     texels: TexelMap
     _scene: Any = field(default=None, repr=False)
@@ -59,8 +60,8 @@ class Surface:
     def scene(self) -> o3d.t.geometry.RaycastingScene:
         if self._scene is None:
             mesh = o3d.t.geometry.TriangleMesh()
-            mesh.vertex.positions = o3d.core.Tensor(self.vertices.astype(np.float32))
-            mesh.triangle.indices = o3d.core.Tensor(self.triangles.astype(np.uint32))
+            mesh.vertex.positions = tensor(self.vertices.astype(np.float32))
+            mesh.triangle.indices = tensor(self.triangles.astype(np.uint32))
             self._scene = o3d.t.geometry.RaycastingScene()
             self._scene.add_triangles(mesh)
         return self._scene
@@ -73,7 +74,7 @@ class Surface:
     def frames(self) -> F64:
         if self._frames is None:
             self._frames = self.texels.frames().astype(np.float64)
-        return self._frames  # type: ignore[no-any-return]
+        return self._frames
 
     def texel_taps(self, prim: NDArray[np.int64], bary: F64, filter: Filter = "bilinear"
                    ) -> tuple[NDArray[np.int64], F64]:
@@ -134,7 +135,7 @@ def subpixel_rays(k: F64, pose: F64, width: int, height: int, distortion: Any,
 def cast(surface: Surface, o: F64, d: F64) -> tuple[Any, NDArray[np.bool_]]:
     """Open3D's ray-cast answer for rays ``o + t d`` and which of them hit."""
     ans = surface.scene().cast_rays(
-        o3d.core.Tensor(np.concatenate([o, d], 1).astype(np.float32)))
+        tensor(np.concatenate([o, d], 1).astype(np.float32)))
     return ans, np.isfinite(ans["t_hit"].numpy())
 
 
@@ -159,7 +160,7 @@ def relight_rays(surface: Surface, o: F64, d: F64, light_position: F64, intensit
     face_n *= np.sign(np.sum(face_n * wo_w, axis=1, keepdims=True))  # towards the camera
     so = p + 1e-4 * surface.size * face_n
     rays = np.concatenate([so, light_position[None, :] - so], 1).astype(np.float32)
-    lit = ~surface.scene().test_occlusions(o3d.core.Tensor(rays), tnear=0.0, tfar=1.0).numpy()
+    lit = ~surface.scene().test_occlusions(tensor(rays), tnear=0.0, tfar=1.0).numpy()
     frames = surface.frames()
     val = np.zeros((p.shape[0], 3))
     for k in range(taps.shape[1]):
@@ -220,7 +221,7 @@ def reduce_image(image: F64, factor: int) -> F64:
         return image
     h, w = image.shape[0] // factor, image.shape[1] // factor
     x = np.asarray(image, dtype=np.float64)[:h * factor, :w * factor]
-    return x.reshape(h, factor, w, factor, *x.shape[2:]).mean(axis=(1, 3))  # type: ignore[no-any-return]
+    return x.reshape(h, factor, w, factor, *x.shape[2:]).mean(axis=(1, 3))
 
 
 def image_error(pred: F64, photo: F64, mask: NDArray[np.bool_]) -> dict[str, float]:

@@ -44,6 +44,8 @@ import numba
 import numpy as np
 import zarr
 from numpy.typing import NDArray
+from zarr.codecs import BloscCodec, BloscShuffle
+from zarr.core.common import JSON
 
 from fitting.samples import Samples
 
@@ -92,7 +94,7 @@ def _stable_order(keys: NDArray[np.integer], lo: int, hi: int) -> NDArray[np.int
 
 
 def _compressors() -> Any:
-    return [zarr.codecs.BloscCodec(cname="lz4", clevel=3, shuffle=zarr.codecs.BloscShuffle.shuffle)]
+    return [BloscCodec(cname="lz4", clevel=3, shuffle=BloscShuffle.shuffle)]
 
 
 def half_diff_angles(wi: NDArray[np.floating], wo: NDArray[np.floating]
@@ -128,7 +130,7 @@ def plan_chunks(counts: NDArray[np.integer], chunk_texels: int, chunk_samples: i
     return out
 
 
-def _samples_per_texel(counts: NDArray[np.integer]) -> dict[str, Any]:
+def _samples_per_texel(counts: NDArray[np.integer]) -> dict[str, JSON]:
     c = np.asarray(counts, dtype=np.int64)
     if c.size == 0:
         return {"min": 0, "median": 0.0, "mean": 0.0, "max": 0, "zero": 0,
@@ -253,7 +255,7 @@ class SampleStoreWriter:
             arrays[k] = root.create_array(k, shape=shape, chunks=chunk, dtype=dt,
                                           compressors=_compressors())
         offsets = np.concatenate([[0], np.cumsum(self.counts)]).astype(np.int64)
-        small = {"texel_offsets": offsets, "counts": self.counts.astype(np.int32),
+        small: dict[str, NDArray[np.integer]] = {"texel_offsets": offsets, "counts": self.counts.astype(np.int32),
                  "counts_weighted": self.counts_weighted.astype(np.int32)}
         for k, v in small.items():
             root.create_array(k, data=v, chunks=(max(1, min(v.shape[0], 1 << 20)),),
@@ -318,7 +320,7 @@ class SampleStoreWriter:
                     progress((ci + 1) / len(chunks))
         writer.close()
         seen = self.counts_weighted > 0
-        stats = {
+        stats: dict[str, JSON] = {
             "n_samples": n_total, "n_weighted": n_weighted,
             "n_holdout": int(sum(int(np.isin(r["image"], self.holdout).sum()) for r in runs))
             if self.holdout.size else 0,
@@ -446,7 +448,10 @@ class DenseTensor:
     def open(cls, path: str | Path) -> DenseTensor:
         g = zarr.open_group(str(path), mode="r")
         if "dense" in g and g.attrs.get("format") == FORMAT:
-            g = g["dense"]
+            dense = g["dense"]
+            if not isinstance(dense, zarr.Group):
+                raise ValueError(f"{path}: 'dense' is not a group")
+            g = dense
         if g.attrs.get("format") != DENSE_FORMAT:
             raise ValueError(f"{path} holds no matacq dense tensor")
         return cls(g)
@@ -523,13 +528,13 @@ def write_dense(store: SampleStore, view_ids: Sequence[str], light_ids: Sequence
     lut_v = np.full(max(pair_of_image, default=-1) + 2, -1, dtype=np.int64)
     lut_l = lut_v.copy()
     image_ids = np.full((nv, nl), -1, dtype=np.int64)
-    for img, (vi, li) in pair_of_image.items():
-        lut_v[img], lut_l[img] = vi, li
-        image_ids[vi, li] = img
+    for image, (view, light) in pair_of_image.items():
+        lut_v[image], lut_l[image] = view, light
+        image_ids[view, light] = image
     hold = set(store.holdout_images)
     holdout_pairs = np.zeros((nv, nl), dtype=bool)
-    for img, (vi, li) in pair_of_image.items():
-        holdout_pairs[vi, li] = img in hold
+    for image, (view, light) in pair_of_image.items():
+        holdout_pairs[view, light] = image in hold
     off = store.texel_offsets
     for lo in range(0, t, ct):
         hi = min(lo + ct, t)

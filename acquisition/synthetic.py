@@ -67,6 +67,7 @@ from acquisition.manifest import (
     View,
     to_json,
 )
+from acquisition.o3dtensor import tensor
 from acquisition.rig import RigKind, kinds_where, names, profile, rig_kind
 from acquisition.texels import texel_centre_uv
 
@@ -382,7 +383,7 @@ def _make_maps(points: F64, valid: NDArray[np.bool_], cell_size: float, region_s
     seeds = points[vidx[rng.choice(vidx.size, size=min(n_cells, vidx.size), replace=False)]]
     dd, nearest = cKDTree(seeds).query(points, k=2)
     cell = nearest[:, 0]
-    bright = rng.uniform(0.25, 1.0, size=seeds.shape[0])
+    bright = rng.uniform(0.25, 1.0, size=(seeds.shape[0],))
     tint = rng.uniform(0.75, 1.25, size=(seeds.shape[0], 3))
     fine = np.tanh(2.0 * _sinusoids(rng, 10, 1.5 * cell_size, 4.0 * cell_size)(points))
     # dark cell borders: corners and edges for feature detectors
@@ -464,8 +465,8 @@ class GroundTruth:
     def scene(self) -> o3d.t.geometry.RaycastingScene:
         if self._scene is None:
             mesh = o3d.t.geometry.TriangleMesh()
-            mesh.vertex.positions = o3d.core.Tensor(self.vertices.astype(np.float32))
-            mesh.triangle.indices = o3d.core.Tensor(self.triangles.astype(np.uint32))
+            mesh.vertex.positions = tensor(self.vertices.astype(np.float32))
+            mesh.triangle.indices = tensor(self.triangles.astype(np.uint32))
             scene = o3d.t.geometry.RaycastingScene()
             scene.add_triangles(mesh)
             self._scene = scene
@@ -496,7 +497,7 @@ class GroundTruth:
     def closest(self, points: NDArray[np.floating]) -> dict[str, F64]:
         """:meth:`surface` at the closest mesh points, plus ``distance``."""
         q = np.asarray(points, dtype=np.float32).reshape(-1, 3)
-        ans = self.scene().compute_closest_points(o3d.core.Tensor(q))
+        ans = self.scene().compute_closest_points(tensor(q))
         out = self.surface(ans["primitive_ids"].numpy(), ans["primitive_uvs"].numpy())
         out["distance"] = np.linalg.norm(out["point"] - q, axis=1)
         return out
@@ -518,7 +519,7 @@ class GroundTruth:
         o = np.asarray(points, dtype=np.float64) + SHADOW_EPS * np.asarray(face_normals)
         d = np.asarray(light_position, dtype=np.float64)[None, :] - o
         rays = np.concatenate([o, d], axis=1).astype(np.float32)
-        return self.scene().test_occlusions(o3d.core.Tensor(rays), tnear=0.0, tfar=1.0).numpy()
+        return self.scene().test_occlusions(tensor(rays), tnear=0.0, tfar=1.0).numpy()
 
     def camera_rays(self, view: str) -> tuple[F64, F64]:
         """World ray origins and unit directions (H·W, 3) through every pixel centre."""
@@ -530,7 +531,7 @@ class GroundTruth:
         """Ray-cast a view: ``hit`` (H,W) and the :meth:`surface` of every hit pixel."""
         o, d = self.camera_rays(view)
         rays = np.concatenate([o, d], axis=1).astype(np.float32)
-        ans = self.scene().cast_rays(o3d.core.Tensor(rays))
+        ans = self.scene().cast_rays(tensor(rays))
         hit = np.isfinite(ans["t_hit"].numpy())
         surf = self.surface(ans["primitive_ids"].numpy()[hit], ans["primitive_uvs"].numpy()[hit])
         cam = self.cameras[view]
@@ -690,6 +691,12 @@ def _shade(gt: GroundTruth, surf: dict[str, F64], cam_centre: F64, light_pos: F6
     return f * (intensity[None, :] * (cos_i * lit / d2)[:, None])
 
 
+#: what the manifest says of the views' poses (``render_capture(poses=…)``)
+PoseMode = Literal["known", "approximate", "unknown"]
+#: whether and how the mesh is uploaded with the capture (``render_capture(geometry=…)``)
+GeometryMode = Literal["none", "rig", "unknown"]
+
+
 def render_capture(
     rig: RigKind | str,
     out_dir: str | Path,
@@ -703,8 +710,8 @@ def render_capture(
     n_lights: int | None = None,
     image_size: int | None = None,
     texture_size: int | None = None,
-    poses: Literal["known", "approximate", "unknown"] = "known",
-    geometry: Literal["none", "rig", "unknown"] = "none",
+    poses: PoseMode = "known",
+    geometry: GeometryMode = "none",
     registration: bool = True,
     distortion: Sequence[float] | None = None,
     view_step_deg: float = 18.0,

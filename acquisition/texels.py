@@ -77,7 +77,17 @@ class TexelMap:
         attrs = dict(root.attrs)
         if attrs.get("format") != "matacq.texels/1":
             raise ValueError(f"{path} is not a matacq texel map")
-        arrays = {name: np.asarray(root[name][...]) for name in ARRAYS}
-        res = tuple(int(x) for x in attrs.pop("resolution"))
+        arrays = {name: _read_array(root, name) for name in ARRAYS}
+        res = attrs.pop("resolution")
+        if not (isinstance(res, list | tuple) and len(res) == 2
+                and isinstance(h := res[0], int) and isinstance(w := res[1], int)):
+            raise ValueError(f"{path}: resolution {res!r} is not two integers")
         attrs.pop("format")
-        return cls(**arrays, resolution=(res[0], res[1]), attrs=attrs)
+        return cls(**arrays, resolution=(h, w), attrs=attrs)
+
+
+def _read_array(root: zarr.Group, name: str) -> NDArray[Any]:
+    node = root[name]
+    if not isinstance(node, zarr.Array):
+        raise ValueError(f"{root.store_path}: {name!r} is not an array")
+    return np.asarray(node[...])

@@ -9,6 +9,7 @@ from typing import Any
 
 from fastapi import FastAPI, Request
 from fastapi.responses import HTMLResponse
+from fastapi.routing import APIRoute
 
 from service import __version__, errors
 from service.events import JobEvents
@@ -188,7 +189,7 @@ def _document_wire_formats(app: FastAPI) -> None:
     app.openapi = openapi  # type: ignore[method-assign]
 
 
-def route_scope(route: Any) -> str:
+def route_scope(route: APIRoute) -> str:
     """The scope a route needs (``public`` when it takes no token)."""
     from fastapi.dependencies.models import Dependant
 
@@ -206,13 +207,11 @@ def route_scope(route: Any) -> str:
 
 
 def _document_scopes(app: FastAPI, spec: dict[str, Any]) -> None:
-    from fastapi.routing import APIRoute
-
     for route in (r for router in app.state.routers for r in router.routes):
         if not isinstance(route, APIRoute):
             continue
         scope = route_scope(route)
-        for method in route.methods:
+        for method in route.methods or ():
             op = spec["paths"].get(route.path_format, {}).get(method.lower())
             if op is not None:
                 op["x-matacq-scope"] = scope

@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import logging
 import sys
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 
@@ -13,6 +13,11 @@ from acquisition import rig as rigs
 from service import __version__
 from service import cli_remote as remote
 from service.settings import load_settings
+
+if TYPE_CHECKING:
+    from service.settings import Settings
+    from storage.db import Database
+    from storage.models import Job
 
 app = typer.Typer(no_args_is_help=True, add_completion=False, help="matacq: captures in, materials out.")
 db_app = typer.Typer(no_args_is_help=True, help="Database schema (this machine's database).")
@@ -35,7 +40,7 @@ app.command("demo")(remote.demo)
 _POSELESS = rigs.names(rigs.kinds_where(lambda p: not p.needs_view_poses))
 
 
-def _db():  # type: ignore[no-untyped-def]
+def _db() -> tuple[Settings, Database]:
     from storage import migrate
     from storage.db import Database
 
@@ -87,7 +92,7 @@ def db_upgrade(revision: str = "head") -> None:
     typer.echo(f"database at revision {migrate.current_revision(settings.db_url)}")
 
 
-def _job_dict(job) -> dict:  # type: ignore[no-untyped-def]
+def _job_dict(job: Job) -> dict[str, object]:
     from service.services import render_job
 
     return render_job(job)
@@ -216,16 +221,25 @@ def synth(
     lights: Annotated[int | None, typer.Option(help="Override the number of lights")] = None,
 ) -> None:
     """Render a synthetic capture of a known material (manifest + images + ground_truth/)."""
-    from acquisition.synthetic import SIZES, render_capture
+    from typing import get_args
+
+    from acquisition.synthetic import SIZES, GeometryMode, PoseMode, render_capture
+
+    pose_modes: dict[str, PoseMode] = {m: m for m in get_args(PoseMode)}
+    geometry_modes: dict[str, GeometryMode] = {m: m for m in get_args(GeometryMode)}
 
     if rig not in set(rigs.RigKind):
         raise typer.BadParameter(f"--rig must be {rigs.names()}")
     if size not in SIZES:
         raise typer.BadParameter(f"--size must be one of {sorted(SIZES)}")
+    if poses not in pose_modes:
+        raise typer.BadParameter(f"--poses must be one of {sorted(pose_modes)}")
+    if geometry not in geometry_modes:
+        raise typer.BadParameter(f"--geometry must be one of {sorted(geometry_modes)}")
     br = tuple(float(x) for x in brackets.split(",") if x.strip()) or None
     path = render_capture(rig, out, size=size, seed=seed, noise=noise, brackets=br,
-                          poses=poses, geometry=geometry, n_views=views,  # type: ignore[arg-type]
-                          n_lights=lights)
+                          poses=pose_modes[poses], geometry=geometry_modes[geometry],
+                          n_views=views, n_lights=lights)
     typer.echo(str(path))
 
 

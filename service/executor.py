@@ -86,7 +86,7 @@ class DaskExecutor:
         return "local" if self.cluster is not None else "remote"
 
     def submit(self, fn: Callable[..., Any], *args: Any, key_prefix: str,
-               worker: str | None = None) -> Future:
+               worker: str | None = None) -> Future[Any]:
         """Submit a task; with ``worker``, only that worker may run it (the runner admitted
         the job against that worker's memory and threads)."""
         key = f"{key_prefix}-{uuid.uuid4().hex[:8]}"

@@ -60,7 +60,8 @@ class ImageSource:
             if name:
                 g = read_image(self.files(name))
                 if g.shape[:2] != (sensor.height, sensor.width):
-                    g = cv2.resize(g, (sensor.width, sensor.height), interpolation=cv2.INTER_LINEAR)
+                    g = np.asarray(cv2.resize(g, (sensor.width, sensor.height),
+                                              interpolation=cv2.INTER_LINEAR), dtype=np.float32)
                 gain = np.where(g > 1e-6, g, np.nan).astype(np.float32)
             self._vignetting[sensor_id] = gain
         return self._vignetting[sensor_id]

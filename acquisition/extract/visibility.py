@@ -34,6 +34,7 @@ from acquisition.extract.kernels import (
 )
 from acquisition.extract_options import ExtractOptions
 from acquisition.manifest import ResolvedSensor
+from acquisition.o3dtensor import tensor
 from acquisition.texels import TexelMap
 
 F32 = NDArray[np.float32]
@@ -41,7 +42,7 @@ I64 = NDArray[np.int64]
 
 
 def _tensor(a: NDArray[Any]) -> o3d.core.Tensor:
-    return o3d.core.Tensor(np.ascontiguousarray(a, dtype=np.float32))
+    return tensor(np.ascontiguousarray(a, dtype=np.float32))
 
 
 @dataclass
@@ -85,7 +86,7 @@ class Geometry:
         self.n = int(self.pos.shape[0])
         mesh = o3d.t.geometry.TriangleMesh()
         mesh.vertex.positions = _tensor(np.asarray(vertices))
-        mesh.triangle.indices = o3d.core.Tensor(np.ascontiguousarray(triangles, dtype=np.uint32))
+        mesh.triangle.indices = tensor(np.ascontiguousarray(triangles, dtype=np.uint32))
         self.scene = o3d.t.geometry.RaycastingScene()
         self.scene.add_triangles(mesh)
         v = np.asarray(vertices, dtype=np.float64)
@@ -168,7 +169,7 @@ class Geometry:
         bx1 = min(w, int(np.ceil(px[:, 0].max())) + margin + 1)
         by1 = min(h, int(np.ceil(px[:, 1].max())) + margin + 1)
         dirs, prays, pix = pixel_rays_kernel(c, sensor.pixel_cam_rays, r, w, by0, by1, bx0, bx1)
-        ans = self.scene.cast_rays(o3d.core.Tensor(prays))
+        ans = self.scene.cast_rays(tensor(prays))
         depth = np.full(w * h, np.inf, dtype=np.float32)
         depth[pix] = ans["t_hit"].numpy()
         prim = np.full(w * h, -1, dtype=np.int64)

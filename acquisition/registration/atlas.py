@@ -27,6 +27,7 @@ import numpy as np
 import open3d as o3d
 from numpy.typing import NDArray
 
+from acquisition.o3dtensor import tensor
 from acquisition.registration.errors import RegistrationError
 from acquisition.registration.geometry import Mesh
 from acquisition.texels import TexelMap, texel_centre_uv
@@ -48,8 +49,8 @@ def uv_atlas(mesh: Mesh, resolution: int, partitions: int, gutter: float,
     if method == "charts":
         return chart_atlas(mesh, resolution, gutter)
     t = o3d.t.geometry.TriangleMesh()
-    t.vertex.positions = o3d.core.Tensor(mesh.vertices.astype(np.float32))
-    t.triangle.indices = o3d.core.Tensor(mesh.triangles.astype(np.int64))
+    t.vertex.positions = tensor(mesh.vertices.astype(np.float32))
+    t.triangle.indices = tensor(mesh.triangles.astype(np.int64))
     try:
         stretch, charts, _ = t.compute_uvatlas(size=resolution, gutter=gutter,
                                                parallel_partitions=max(1, partitions),
@@ -243,15 +244,15 @@ def texel_map(mesh: Mesh, resolution: int | tuple[int, int]) -> TexelMap:
     f = uvs.shape[0]
     flat = np.concatenate([uvs.reshape(-1, 2), np.zeros((3 * f, 1))], axis=1)
     tm = o3d.t.geometry.TriangleMesh()
-    tm.vertex.positions = o3d.core.Tensor(flat.astype(np.float32))
-    tm.triangle.indices = o3d.core.Tensor(np.arange(3 * f, dtype=np.uint32).reshape(f, 3))
+    tm.vertex.positions = tensor(flat.astype(np.float32))
+    tm.triangle.indices = tensor(np.arange(3 * f, dtype=np.uint32).reshape(f, 3))
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(tm)
     rows, cols = np.meshgrid(np.arange(h), np.arange(w), indexing="ij")
     u, v = texel_centre_uv(rows.ravel(), cols.ravel(), (h, w)).T
     rays = np.zeros((u.size, 6), dtype=np.float32)
     rays[:, 0], rays[:, 1], rays[:, 2], rays[:, 5] = u, v, 1.0, -1.0
-    ans = scene.cast_rays(o3d.core.Tensor(rays))
+    ans = scene.cast_rays(tensor(rays))
     hit = np.isfinite(ans["t_hit"].numpy())
     prim = ans["primitive_ids"].numpy()[hit].astype(np.int64)
     buv = ans["primitive_uvs"].numpy()[hit].astype(np.float64)

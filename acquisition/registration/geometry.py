@@ -16,7 +16,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, TypedDict
 
 import cv2
 import numpy as np
@@ -28,6 +28,7 @@ from scipy.spatial.transform import Rotation
 
 from acquisition.camera import Camera, index_from_pixel
 from acquisition.manifest import ResolvedCapture
+from acquisition.o3dtensor import tensor
 from acquisition.registration.errors import RegistrationError
 from acquisition.registration.images import ViewImage
 from acquisition.registration.model import SparseModel
@@ -68,8 +69,8 @@ class Mesh:
 
     def scene(self) -> o3d.t.geometry.RaycastingScene:
         t = o3d.t.geometry.TriangleMesh()
-        t.vertex.positions = o3d.core.Tensor(self.vertices.astype(np.float32))
-        t.triangle.indices = o3d.core.Tensor(self.triangles.astype(np.uint32))
+        t.vertex.positions = tensor(self.vertices.astype(np.float32))
+        t.triangle.indices = tensor(self.triangles.astype(np.uint32))
         scene = o3d.t.geometry.RaycastingScene()
         scene.add_triangles(t)
         return scene
@@ -220,6 +221,14 @@ def rim_samples(cams: dict[str, Camera], images: dict[str, ViewImage], model: Sp
     return p[keep]
 
 
+class _Try(TypedDict):
+    """One ICP start of :func:`align_scan` (reported with a failed alignment)."""
+
+    start: str
+    fitness: float
+    rmse_m: float
+
+
 def poisson(points: F64, normals: F64, depth: int, threads: int,
             density_quantile: float = 0.0, max_distance: float | None = None) -> Mesh:
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
@@ -227,15 +236,15 @@ def poisson(points: F64, normals: F64, depth: int, threads: int,
     with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
         mesh, dens = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(
             pcd, depth=depth, n_threads=threads)
-    dens = np.asarray(dens)
-    drop = np.zeros(dens.shape[0], dtype=bool)
+    density = np.asarray(dens, dtype=np.float64)
+    drop = np.zeros(density.shape[0], dtype=np.bool_)
     if density_quantile > 0:
-        drop |= dens < np.quantile(dens, density_quantile)
+        drop = drop | (density < np.quantile(density, density_quantile))
     if max_distance is not None:
         d, _ = cKDTree(points).query(np.asarray(mesh.vertices))
-        drop |= d > max_distance
+        drop = drop | (d > max_distance)
     if drop.any():
-        mesh.remove_vertices_by_mask(drop)
+        mesh.remove_vertices_by_mask(drop.tolist())
     mesh = largest_component(mesh)
     if len(mesh.triangles) == 0:
         raise RegistrationError("surface reconstruction produced an empty mesh",
@@ -248,10 +257,10 @@ def largest_component(mesh: o3d.geometry.TriangleMesh) -> o3d.geometry.TriangleM
         return mesh
     with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
         clusters, counts, _ = mesh.cluster_connected_triangles()
-    clusters = np.asarray(clusters)
-    counts = np.asarray(counts)
-    if counts.size > 1:
-        mesh.remove_triangles_by_mask(clusters != int(np.argmax(counts)))
+    cluster_of = np.asarray(clusters)
+    sizes = np.asarray(counts)
+    if sizes.size > 1:
+        mesh.remove_triangles_by_mask((cluster_of != int(np.argmax(sizes))).tolist())
         mesh.remove_unreferenced_vertices()
     return mesh
 
@@ -353,7 +362,7 @@ def points_mesh(model: SparseModel, cams: dict[str, Camera], depth: int, threads
 
 
 def load_scan(path: Path) -> o3d.geometry.TriangleMesh:
-    mesh = o3d.io.read_triangle_mesh(str(path))
+    mesh = o3d.io.read_triangle_mesh(path)
     if len(mesh.triangles) == 0:
         raise RegistrationError(f"the uploaded scan {path.name!r} has no triangles",
                                 reason="bad_input", stage="meshing")
@@ -391,7 +400,7 @@ def align_scan(scan: o3d.geometry.TriangleMesh, points: F64, seed: int, threads:
         down = pcd.voxel_down_sample(v)
         down.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2.5 * v, max_nn=30))
         f = reg.compute_fpfh_feature(down, o3d.geometry.KDTreeSearchParamHybrid(
-            radius=6 * v, max_nn=100))
+            radius=6 * v, max_nn=100), range(len(down.points)))
         return down, f
 
     src_d, src_f = features(src, voxel)
@@ -417,7 +426,7 @@ def align_scan(scan: o3d.geometry.TriangleMesh, points: F64, seed: int, threads:
         m[:3, 3] = c_tgt - rot @ c_src
         starts.append((f"rotation{k}", m))
     best: tuple[float, str, F64] | None = None
-    records = []
+    records: list[_Try] = []
     for name, t in starts:
         for dist in (0.15 * size, 2.0 * voxel, 0.75 * voxel):
             icp = reg.registration_icp(src_d, tgt, dist, t, point_to_plane,
@@ -442,7 +451,7 @@ def align_scan(scan: o3d.geometry.TriangleMesh, points: F64, seed: int, threads:
             f"{best[0]:.0%}); check that the scan is of this object and in metres, or declare "
             "its frame 'rig'", reason="alignment_failed", stage="alignment",
             details={"tries": records})
-    return np.linalg.inv(scan_from_rig), {
+    return np.asarray(np.linalg.inv(scan_from_rig), dtype=np.float64), {
         "voxel_m": voxel, "start": best[1], "fitness": best[0],
         "fine_fitness": float(icp.fitness), "fine_inlier_rmse_m": float(icp.inlier_rmse),
         "candidates": sorted(records, key=lambda r: -r["fitness"])[:5]}
@@ -560,7 +569,7 @@ def view_coverage(mesh: Mesh, cams: dict[str, Camera]) -> dict[str, float]:
         inframe = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0) & (
             uv[:, 1] < cam.height)
         rays = np.concatenate([np.broadcast_to(c, d.shape), d], axis=1).astype(np.float32)
-        ans = scene.cast_rays(o3d.core.Tensor(rays))
+        ans = scene.cast_rays(tensor(rays))
         hit = ans["primitive_ids"].numpy().astype(np.int64) == np.arange(len(cen))
         seen = front & inframe & hit
         out[view] = float(area[seen].sum() / total) if total > 0 else 0.0
@@ -576,7 +585,7 @@ def visible_triangles(mesh: Mesh, cams: dict[str, Camera]) -> NDArray[np.bool_]:
     for cam in cams.values():
         d = cen - cam.centre
         rays = np.concatenate([np.broadcast_to(cam.centre, d.shape), d], 1).astype(np.float32)
-        hit = scene.cast_rays(o3d.core.Tensor(rays))["primitive_ids"].numpy().astype(
+        hit = scene.cast_rays(tensor(rays))["primitive_ids"].numpy().astype(
             np.int64) == np.arange(len(cen))
         any_seen |= hit & (np.sum(fn * d, axis=1) < 0)
     return any_seen

@@ -39,6 +39,7 @@ from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from acquisition.camera import PIXEL_CENTRE, Camera, pixel_centres
+from acquisition.o3dtensor import tensor
 from acquisition.registration.geometry import (
     Mesh,
     box_object_size,
@@ -248,7 +249,7 @@ def _sweep_threads(threads: int, centre: F64, dirs: F64, fac: F64, ref: F64, z_l
     rays are independent, so the result does not depend on the thread count)."""
     n = ref.shape[0]
     if threads <= 1 or n < 256:
-        return sweep(centre, dirs, fac, ref, z_lo, z_hi, dz, *rest)  # type: ignore[no-any-return]
+        return sweep(centre, dirs, fac, ref, z_lo, z_hi, dz, *rest)
     bounds = np.linspace(0, n, threads + 1).astype(int)
     with ThreadPoolExecutor(threads) as pool:
         parts = list(pool.map(lambda ab: sweep(centre, dirs[ab[0]:ab[1]], fac[ab[0]:ab[1]],
@@ -333,7 +334,7 @@ def depth_maps(hull: Mesh, cams: dict[str, Camera], images: dict[str, ViewImage]
         unit = centre_dir / np.linalg.norm(centre_dir, axis=1, keepdims=True)
         o = np.broadcast_to(cam.centre, unit.shape)
         with timer.lib():
-            hit = scene.cast_rays(o3d.core.Tensor(np.concatenate([o, unit], 1).astype(
+            hit = scene.cast_rays(tensor(np.concatenate([o, unit], 1).astype(
                 np.float32)))["t_hit"].numpy().astype(np.float64)
         sel = np.isfinite(hit)  # rays that enter the hull
         rr, cc, dirs, centre_dir, unit, hit = (a[sel] for a in (rr, cc, dirs, centre_dir, unit,
@@ -342,7 +343,7 @@ def depth_maps(hull: Mesh, cams: dict[str, Camera], images: dict[str, ViewImage]
         # where the ray leaves the hull: cast again from just inside the entry point
         start = o + (hit[:, None] + 1e-4 * size) * unit
         with timer.lib():
-            hit2 = scene.cast_rays(o3d.core.Tensor(np.concatenate([start, unit], 1).astype(
+            hit2 = scene.cast_rays(tensor(np.concatenate([start, unit], 1).astype(
                 np.float32)))["t_hit"].numpy().astype(np.float64)
         exit_t = np.where(np.isfinite(hit2), hit + 1e-4 * size + hit2, hit + size)
         scale = np.linalg.norm(centre_dir, axis=1)  # ray length per unit camera z
@@ -359,7 +360,7 @@ def depth_maps(hull: Mesh, cams: dict[str, Camera], images: dict[str, ViewImage]
         if opts.slanted:
             entry = o + hit[:, None] * unit
             with timer.lib():
-                hn = np.asarray(scene.compute_closest_points(o3d.core.Tensor(
+                hn = np.asarray(scene.compute_closest_points(tensor(
                     entry.astype(np.float32)))["primitive_normals"].numpy(), dtype=np.float64)
             fac = np.stack([np.ones((len(rr), dirs.shape[1])),
                             _slant(dirs, centre_dir, hn)], axis=1)

@@ -15,12 +15,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import open3d as o3d
 from numpy.typing import NDArray
 
 from acquisition.camera import intrinsics, opencv_distortion
 from acquisition.jsonable import jsonable
 from acquisition.manifest import ResolvedCapture
+from acquisition.o3dtensor import tensor
 from acquisition.registration import geometry as geo
 from acquisition.registration import resume
 from acquisition.registration.atlas import atlas_coverage, texel_map, uv_atlas
@@ -188,7 +188,7 @@ def _register(capture: ResolvedCapture, files: FileMap, opts: RegistrationOption
             if pts.shape[0]:
                 with timer.lib():
                     d = np.abs(mesh.scene().compute_distance(
-                        o3d.core.Tensor(pts.astype(np.float32))).numpy())
+                        tensor(pts.astype(np.float32))).numpy())
                 geometry_info["points_to_scan_m"] = {"mean": float(d.mean()),
                                                      "median": float(np.median(d))}
         elif mode == "hull" and opts.mvs:

@@ -358,9 +358,11 @@ def load_colmap_model(capture: ResolvedCapture, files: FileMap, work: Path) -> S
     names: dict[str, str] = {}
     for v in capture.views:
         names[v] = v
-    for im in [*capture.images, *capture.registration_images]:
-        for key in (im.file, Path(im.file).name, Path(im.file).stem):
-            names.setdefault(key, im.view)
+    image_views = [(im.file, im.view) for im in capture.images]
+    image_views += [(im.file, im.view) for im in capture.registration_images]
+    for file, view in image_views:
+        for key in (file, Path(file).name, Path(file).stem):
+            names.setdefault(key, view)
 
     def view_of(name: str) -> str | None:
         return names.get(name) or names.get(Path(name).stem) or names.get(Path(name).name)

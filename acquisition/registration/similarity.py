@@ -101,7 +101,7 @@ def _axes_meeting_point(model: SparseModel) -> F64:
         p = np.eye(3) - np.outer(d, d)
         a += p
         b += p @ c
-    return np.linalg.solve(a, b)
+    return np.asarray(np.linalg.solve(a, b), dtype=np.float64)
 
 
 def _residuals(model: SparseModel, known: dict[str, F64]) -> dict[str, Any]:
@@ -185,9 +185,9 @@ def _board_points(grey: NDArray[np.uint8], sr: BoardReference) -> dict[int, F64]
                             strict=True):
                 out[int(i)] = c.astype(np.float64)
     else:
-        corners, ids, _ = aruco.ArucoDetector(dictionary).detectMarkers(grey)
-        if ids is not None:
-            for c, i in zip(corners, np.asarray(ids).ravel(), strict=True):
+        markers, marker_ids, _ = aruco.ArucoDetector(dictionary).detectMarkers(grey)
+        if marker_ids is not None:
+            for c, i in zip(markers, np.asarray(marker_ids).ravel(), strict=True):
                 for k, xy in enumerate(np.asarray(c).reshape(4, 2)):
                     out[int(i) * 4 + k] = xy.astype(np.float64)
     return out
@@ -203,9 +203,9 @@ def _board_object_points(sr: BoardReference) -> dict[int, F64]:
         for i, p in enumerate(np.asarray(board.getChessboardCorners()).reshape(-1, 3)):
             out[i] = p.astype(np.float64)
     else:
-        board = aruco.GridBoard((sr.squares_x, sr.squares_y), sr.marker_length,
-                                sr.square_length - sr.marker_length, dictionary)
-        for mid, pts in zip(np.asarray(board.getIds()).ravel(), board.getObjPoints(),
+        grid = aruco.GridBoard((sr.squares_x, sr.squares_y), sr.marker_length,
+                               sr.square_length - sr.marker_length, dictionary)
+        for mid, pts in zip(np.asarray(grid.getIds()).ravel(), grid.getObjPoints(),
                             strict=True):
             for k, p in enumerate(np.asarray(pts).reshape(4, 3)):
                 out[int(mid) * 4 + k] = p.astype(np.float64)

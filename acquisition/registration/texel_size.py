@@ -28,6 +28,7 @@ import open3d as o3d
 from numpy.typing import NDArray
 
 from acquisition.camera import Camera
+from acquisition.o3dtensor import tensor
 
 F64 = NDArray[np.float64]
 
@@ -62,8 +63,8 @@ def texel_budget(vertices: F64, triangles: NDArray[np.integer],
     verts = np.asarray(vertices, dtype=np.float64)
     tris = np.asarray(triangles, dtype=np.int64)
     mesh = o3d.t.geometry.TriangleMesh()
-    mesh.vertex.positions = o3d.core.Tensor(verts.astype(np.float32))
-    mesh.triangle.indices = o3d.core.Tensor(tris.astype(np.uint32))
+    mesh.vertex.positions = tensor(verts.astype(np.float32))
+    mesh.triangle.indices = tensor(tris.astype(np.uint32))
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(mesh)
     p = verts[tris]
@@ -80,7 +81,7 @@ def texel_budget(vertices: F64, triangles: NDArray[np.integer],
         d_cam /= d_cam[:, 2:3]  # unit z in the camera frame: the hit's t is its depth
         d = d_cam @ cam.cam_from_world[:, :3]
         o = np.broadcast_to(cam.centre, d.shape)
-        hit = scene.cast_rays(o3d.core.Tensor(np.concatenate([o, d], 1).astype(np.float32)))
+        hit = scene.cast_rays(tensor(np.concatenate([o, d], 1).astype(np.float32)))
         z = hit["t_hit"].numpy().astype(np.float64)
         z = z[np.isfinite(z)]
         if z.size:
@@ -101,7 +102,7 @@ def texel_budget(vertices: F64, triangles: NDArray[np.integer],
         to_c = cam.centre[None, :] - origin
         ok = (z > 0) & cam.in_image(uv)
         ok &= np.sum(to_c * nrm, axis=1) > 0
-        occ = scene.test_occlusions(o3d.core.Tensor(np.concatenate([origin, to_c], 1)
+        occ = scene.test_occlusions(tensor(np.concatenate([origin, to_c], 1)
                                                     .astype(np.float32)), tnear=0.0,
                                     tfar=1.0).numpy()
         seen[vid] = ok & ~occ
@@ -115,7 +116,7 @@ def texel_budget(vertices: F64, triangles: NDArray[np.integer],
         if key not in lit_cache:
             to_l = lp[None, :] - origin
             lit = np.sum(to_l * nrm, axis=1) > 0
-            occ = scene.test_occlusions(o3d.core.Tensor(np.concatenate([origin, to_l], 1)
+            occ = scene.test_occlusions(tensor(np.concatenate([origin, to_l], 1)
                                                         .astype(np.float32)), tnear=0.0,
                                         tfar=1.0).numpy()
             lit_cache[key] = lit & ~occ

@@ -236,7 +236,7 @@ class JobContext:
     # -- checkpoints -------------------------------------------------------------------
     def save_checkpoint(self, arrays: dict[str, np.ndarray]) -> None:
         buf = io.BytesIO()
-        np.savez(buf, **arrays)
+        np.savez(buf, allow_pickle=False, **arrays)
         ref = self.blobs.put_bytes(buf.getvalue())
         if jobrepo.set_checkpoint(self.db, self.job_id, self.attempt, ref.sha256):
             self._checkpoint_sha = ref.sha256

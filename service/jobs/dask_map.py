@@ -102,7 +102,7 @@ class SpilledCall:
 
     def load(self) -> Callable[..., Any]:
         """The callable, its arrays backed by copy-on-write maps of the files."""
-        bufs = [memoryview(np.memmap(p, dtype=np.uint8, mode="c")) for p in self.buffers]
+        bufs = [np.memmap(p, dtype=np.uint8, mode="c").data for p in self.buffers]
         fn: Callable[..., Any] = pickle.loads(self.skeleton, buffers=bufs)
         return fn
 

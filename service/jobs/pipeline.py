@@ -189,7 +189,7 @@ class JobBatches:
 
         buf = io.BytesIO()
         state = np.frombuffer(json.dumps(jsonable(batch.state)).encode(), dtype=np.uint8)
-        np.savez(buf, state=state, **batch.columns)
+        np.savez(buf, allow_pickle=False, state=state, **batch.columns)
         self.blobs = [*self.blobs[:batch.index], self.ctx.blobs.put_bytes(buf.getvalue()).sha256]
         self.index.save(fingerprint, {"batches": np.array(self.blobs)})
 
