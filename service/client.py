@@ -33,7 +33,7 @@ import json
 import os
 import random
 import time
-from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Generator, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -262,7 +262,7 @@ class Client:
     def retry_job(self, job_id: str) -> dict[str, Any]:
         return dict(self._json("POST", f"/v1/jobs/{job_id}/retry"))
 
-    def events(self, *, capture_id: str | None = None) -> Iterator[tuple[str, Any]]:
+    def events(self, *, capture_id: str | None = None) -> Generator[tuple[str, Any], None, None]:
         """The server's job events, as ``(event, data)``: first ``("snapshot", [jobs])``,
         then ``("job", job)`` per change. Ends when the server closes the stream."""
         params = {"capture_id": capture_id} if capture_id else {}
@@ -391,7 +391,7 @@ class Client:
 def parse_sse(lines: Iterable[str]) -> Iterator[tuple[str, Any]]:
     """Server-sent events from text lines: ``(event, data)``, data parsed as JSON where it
     is JSON. Comment lines (pings) are skipped; an event ends at a blank line."""
-    event, data = "message", []
+    event, data = "message", list[str]()
     for line in lines:
         line = line.rstrip("\r")
         if not line:

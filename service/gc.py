@@ -9,13 +9,13 @@ from collections.abc import Iterable
 
 from service.settings import Settings
 from storage import gc
-from storage.blobs import FileBlobStore
+from storage.blobs import BlobStore
 from storage.db import Database
 
 log = logging.getLogger("matacq.gc")
 
 
-def collect(settings: Settings, db: Database, blobs: FileBlobStore,
+def collect(settings: Settings, db: Database, blobs: BlobStore,
             job_ids: Iterable[str] | None = None) -> gc.GcReport:
     return gc.collect(db, settings.data_dir, blobs, grace_s=settings.gc_grace_s, job_ids=job_ids)
 
@@ -23,7 +23,7 @@ def collect(settings: Settings, db: Database, blobs: FileBlobStore,
 class GarbageCollector:
     """Runs :func:`collect` every ``settings.gc_interval_s`` (never when it is 0)."""
 
-    def __init__(self, settings: Settings, db: Database, blobs: FileBlobStore) -> None:
+    def __init__(self, settings: Settings, db: Database, blobs: BlobStore) -> None:
         self.settings, self.db, self.blobs = settings, db, blobs
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None

@@ -7,6 +7,12 @@ whole blob or nothing under ``sha256/``; stale temporaries are swept by
 :meth:`FileBlobStore.sweep_tmp`. Two writers of the same content both succeed:
 the rename is atomic and the bytes are identical. A blob's mtime is when it was
 last installed or touched; ``storage/gc.py`` removes blobs no row refers to.
+
+A *tree* is a folder stored whole (a zarr store: the texel map, the sample store),
+named by :func:`tree_digest`, a hash of every file's relative path, size and content
+(never of mtimes). :class:`BlobStore` is the type the rest of matacq uses; a consumer
+that needs a file-system path (a ``FileResponse``, a symlink, zarr) asks for it with
+:meth:`BlobStore.local_path` or :meth:`BlobStore.tree_path`, the one local capability.
 """
 
 from __future__ import annotations
@@ -16,6 +22,7 @@ import hashlib
 import mmap
 import os
 import re
+import shutil
 import tempfile
 import time
 from collections.abc import Iterable, Iterator
@@ -61,8 +68,51 @@ def check_digest(sha256: str) -> str:
     return digest
 
 
+@dataclass(frozen=True)
+class StoredItem:
+    """A blob or tree the store holds, for the garbage collector."""
+
+    sha256: str
+    mtime: float
+
+
+def tree_digest(root: Path) -> BlobRef:
+    """The content hash of a folder: sha256 over ``path\\0size\\0sha256(bytes)\\n`` of each
+    regular file, in the order of their relative POSIX paths; ``size`` is the total.
+
+    Files are streamed (memory stays at one chunk plus the listing); symbolic links and
+    anything but files and folders are refused, so a tree cannot reach outside itself."""
+    root = Path(root)
+    if not root.is_dir() or root.is_symlink():
+        raise BlobError(f"{root} is not a folder")
+    files: list[tuple[str, Path]] = []
+    for top, dirs, names in os.walk(root):
+        for name in [*dirs, *names]:
+            p = Path(top) / name
+            if p.is_symlink():
+                raise BlobError(f"{p} is a symbolic link: a tree holds files only")
+        for name in names:
+            p = Path(top) / name
+            if not p.is_file():
+                raise BlobError(f"{p} is not a regular file")
+            files.append((p.relative_to(root).as_posix(), p))
+    files.sort()
+    h = hashlib.sha256()
+    total = 0
+    for rel, p in files:
+        fh = hashlib.sha256()
+        size = 0
+        with open(p, "rb") as f:
+            while chunk := f.read(CHUNK):
+                fh.update(chunk)
+                size += len(chunk)
+        total += size
+        h.update(f"{rel}\0{size}\0{fh.hexdigest()}\n".encode())
+    return BlobRef(h.hexdigest(), total)
+
+
 class BlobStore(Protocol):
-    """What the rest of matacq needs from blob storage."""
+    """What the rest of matacq needs from blob storage (blobs and trees, by digest)."""
 
     def put_stream(
         self, chunks: Iterable[bytes], expected_sha256: str | None = None, max_size: int | None = None
@@ -80,7 +130,32 @@ class BlobStore(Protocol):
 
     def iter_chunks(self, sha256: str, chunk_size: int = CHUNK) -> Iterator[bytes]: ...
 
+    def touch(self, sha256: str) -> bool: ...
+
+    def local_path(self, sha256: str) -> Path:
+        """A local file holding the blob's bytes, for consumers that need a path."""
+        ...
+
+    def put_tree(self, path: Path) -> BlobRef:
+        """Move the folder ``path`` into the store, named by :func:`tree_digest`."""
+        ...
+
+    def tree_path(self, sha256: str) -> Path:
+        """The stored tree's folder (read it, never write it); BlobNotFound if absent."""
+        ...
+
     def delete(self, sha256: str) -> bool: ...
+
+    def stored(self) -> Iterator[StoredItem]:
+        """Every blob and tree the store holds."""
+        ...
+
+    def remove_stale(self, sha256: str, cutoff: float) -> int | None:
+        """Remove a blob or tree last installed before ``cutoff`` (epoch seconds); the
+        bytes freed, or None when it is gone or newer (installed again meanwhile)."""
+        ...
+
+    def sweep_tmp(self, older_than_s: float = 3600.0) -> int: ...
 
     def check(self) -> None: ...
 
@@ -142,12 +217,57 @@ class FileBlobStore:
         self.root = Path(root)
         self.tmp_dir = self.root / "tmp"
         self.objects = self.root / "sha256"
+        self.trees = self.root / "trees"
         self.tmp_dir.mkdir(parents=True, exist_ok=True)
         self.objects.mkdir(parents=True, exist_ok=True)
+        self.trees.mkdir(parents=True, exist_ok=True)
 
     def path(self, sha256: str) -> Path:
         d = check_digest(sha256)
         return self.objects / d[:2] / d[2:4] / d
+
+    def local_path(self, sha256: str) -> Path:
+        return self.path(sha256)
+
+    def _tree_dir(self, sha256: str) -> Path:
+        d = check_digest(sha256)
+        return self.trees / d[:2] / d[2:4] / d
+
+    def put_tree(self, path: Path) -> BlobRef:
+        """Hash the folder and move it in (``trees/ab/cd/<digest>/``); if that tree is
+        stored already, the folder is removed and the stored one touched. A folder on
+        another file system is copied into ``tmp/`` first, so the install stays a rename."""
+        path = Path(path)
+        ref = tree_digest(path)
+        dest = self._tree_dir(ref.sha256)
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        if dest.is_dir():
+            shutil.rmtree(path)
+            os.utime(dest)
+            return ref
+        src = path
+        if os.stat(path).st_dev != os.stat(self.tmp_dir).st_dev:
+            src = Path(tempfile.mkdtemp(dir=self.tmp_dir, prefix="t-")) / "tree"
+            shutil.copytree(path, src, symlinks=True)
+        os.utime(src)  # a tree's mtime says when it was last installed, as a blob's
+        try:
+            os.replace(src, dest)
+        except OSError:
+            if not dest.is_dir():
+                raise
+            shutil.rmtree(src)  # another writer installed the same tree first
+        if src != path:
+            shutil.rmtree(path)
+            with contextlib.suppress(OSError):
+                src.parent.rmdir()
+        _fsync_dir(dest.parent)
+        return ref
+
+    def tree_path(self, sha256: str) -> Path:
+        d = self._tree_dir(sha256)
+        if not d.is_dir():
+            raise BlobNotFound(sha256)
+        return d
 
     def writer(self, max_size: int | None = None) -> BlobWriter:
         return BlobWriter(self, max_size)
@@ -162,11 +282,11 @@ class FileBlobStore:
     def touch(self, sha256: str) -> bool:
         """Mark a stored blob as just used (a new row is about to refer to it), so the
         garbage collector's grace period covers it; False if it is not stored."""
-        try:
-            os.utime(self.path(sha256))
-            return True
-        except FileNotFoundError:
-            return False
+        for p in (self.path(sha256), self._tree_dir(sha256)):
+            with contextlib.suppress(FileNotFoundError):
+                os.utime(p)
+                return True
+        return False
 
     def put_stream(
         self, chunks: Iterable[bytes], expected_sha256: str | None = None, max_size: int | None = None
@@ -234,11 +354,50 @@ class FileBlobStore:
                 mm.close()
 
     def delete(self, sha256: str) -> bool:
+        """Remove a blob, or a tree of that digest; False if neither is stored."""
         try:
             self.path(sha256).unlink()
             return True
         except FileNotFoundError:
-            return False
+            pass
+        tree = self._tree_dir(sha256)
+        if tree.is_dir():
+            shutil.rmtree(tree, ignore_errors=True)
+            return True
+        return False
+
+    def stored(self) -> Iterator[StoredItem]:
+        for top, _dirs, files in os.walk(self.objects):
+            for name in files:
+                if _HEX64.match(name):
+                    with contextlib.suppress(FileNotFoundError):
+                        yield StoredItem(name, os.stat(os.path.join(top, name)).st_mtime)
+        for top, dirs, _files in os.walk(self.trees):
+            if top.count(os.sep) - str(self.trees).count(os.sep) == 2:  # trees/ab/cd
+                for name in dirs:
+                    if _HEX64.match(name):
+                        with contextlib.suppress(FileNotFoundError):
+                            yield StoredItem(name, os.stat(os.path.join(top, name)).st_mtime)
+                dirs.clear()  # never walk into a tree
+
+    def remove_stale(self, sha256: str, cutoff: float) -> int | None:
+        for p in (self.path(sha256), self._tree_dir(sha256)):
+            try:
+                st = os.stat(p)
+            except FileNotFoundError:
+                continue
+            if st.st_mtime >= cutoff:  # installed again meanwhile (same bytes, new use)
+                return None
+            if p.is_dir():
+                size = _tree_size(p)
+                shutil.rmtree(p, ignore_errors=True)
+                return size
+            try:
+                os.unlink(p)
+            except FileNotFoundError:
+                return None
+            return st.st_size
+        return None
 
     def sweep_tmp(self, older_than_s: float = 3600.0) -> int:
         """Remove temporaries left by crashed writers; returns how many were removed."""
@@ -258,6 +417,15 @@ class FileBlobStore:
             w.abort()
         if not os.access(self.objects, os.W_OK):
             raise BlobError(f"{self.objects} is not writable")
+
+
+def _tree_size(path: Path) -> int:
+    total = 0
+    for top, _dirs, files in os.walk(path):
+        for name in files:
+            with contextlib.suppress(FileNotFoundError):
+                total += os.lstat(os.path.join(top, name)).st_size
+    return total
 
 
 def _fsync_dir(path: Path) -> None:

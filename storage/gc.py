@@ -6,11 +6,12 @@ What lives there, and when it becomes garbage:
   work dir, registration and extraction outputs. Of a **running** job, only the live
   attempt's folder is kept (older attempts were superseded). Of a **queued** job (waiting
   for a retry) none is kept: the next attempt gets a new number. Of a **finished** job
-  only the folders its artifacts publish (``put_tree``: the texel map, the sample store)
-  are kept; work dirs and copies already stored as blobs go. An attempt numbered above the
+  nothing is kept but the folders that artifacts published before trees moved into the
+  blob store name in their ``meta.path``; work dirs and copies already stored go. An attempt numbered above the
   row's ``attempts`` (one that started after the row was read) is never touched, and a
   folder whose job has no row goes once it is older than the grace period.
-* ``blobs/sha256/…`` — a blob no capture file, artifact or checkpoint (of a job that may
+* ``blobs/sha256/…`` and ``blobs/trees/…`` — a blob or tree (``put_tree``: the texel
+  map, the sample store) no capture file, artifact or checkpoint (of a job that may
   still resume: not succeeded) refers to. Blobs installed less than the grace period
   ago, or since the oldest running attempt started (its outputs are staged as blobs
   before they are published), are kept.
@@ -39,17 +40,16 @@ from typing import TypeVar
 
 from sqlalchemy import func, select
 
-from storage.blobs import FileBlobStore
+from storage.blobs import BlobStore
 from storage.db import Database
 from storage.models import Artifact, Capture, CaptureFile, Job
 
 log = logging.getLogger("matacq.gc")
 T = TypeVar("T")
 
-#: media type of a tree artifact (``JobContext.put_tree``): a folder under the data dir
+#: media type of a tree artifact (``JobContext.put_tree``): a folder in the blob store
 TREE = "application/x-directory"
 _ATTEMPT = re.compile(r"^a([1-9][0-9]*)$")
-_HEX64 = re.compile(r"^[0-9a-f]{64}$")
 _JOB_TMP = re.compile(r"^job-([0-9a-f]{32})-")
 _BATCH = 500
 
@@ -75,7 +75,7 @@ class GcReport:
         return self.attempt_paths + self.job_dirs + self.upload_dirs + self.tmp_dirs + self.blobs
 
 
-def collect(db: Database, data_dir: Path, blobs: FileBlobStore, *, grace_s: float = 3600.0,
+def collect(db: Database, data_dir: Path, blobs: BlobStore, *, grace_s: float = 3600.0,
             job_ids: Iterable[str] | None = None) -> GcReport:
     """Remove the garbage of the data dir (see the module's doc).
 
@@ -228,35 +228,21 @@ def referenced(db: Database, digests: Sequence[str]) -> set[str]:
     return out
 
 
-def collect_blobs(db: Database, blobs: FileBlobStore, *, grace_s: float) -> GcReport:
+def collect_blobs(db: Database, blobs: BlobStore, *, grace_s: float) -> GcReport:
+    """Blobs and trees no row refers to, installed before :func:`blob_cutoff`."""
     report = GcReport()
     cutoff = blob_cutoff(db, grace_s)
-    old = [(d, p) for d, p, mtime in _blob_files(blobs.objects) if mtime < cutoff]
+    old = [item.sha256 for item in blobs.stored() if item.mtime < cutoff]
     for chunk in _batches(old):
-        used = referenced(db, [d for d, _ in chunk])
-        for digest, path in chunk:
+        used = referenced(db, chunk)
+        for digest in chunk:
             if digest in used:
                 continue
-            try:
-                st = os.stat(path)
-                if st.st_mtime >= cutoff:  # installed again meanwhile (same bytes, new use)
-                    continue
-                os.unlink(path)
-            except FileNotFoundError:
-                continue
-            report.blobs += 1
-            report.bytes_freed += st.st_size
+            freed = blobs.remove_stale(digest, cutoff)
+            if freed is not None:
+                report.blobs += 1
+                report.bytes_freed += freed
     return report
-
-
-def _blob_files(objects: Path) -> Iterator[tuple[str, str, float]]:
-    """(digest, path, mtime) of every blob under ``objects`` (``ab/cd/<digest>``)."""
-    for top, _dirs, files in os.walk(objects):
-        for name in files:
-            if _HEX64.match(name):
-                path = os.path.join(top, name)
-                with contextlib.suppress(FileNotFoundError):
-                    yield name, path, os.stat(path).st_mtime
 
 
 # --- helpers -------------------------------------------------------------------------------

@@ -2,26 +2,32 @@
 
 from __future__ import annotations
 
+import datetime as dt
 import io
 import os
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, TypedDict
 
 import numpy as np
 
 from service.jobs.errors import JobCancelled, JobInputError
 from storage import jobs as jobrepo
-from storage.blobs import FileBlobStore
+from storage.blobs import BlobNotFound, BlobStore, FileBlobStore
 from storage.db import Database
 from storage.models import Job
 
+#: media type of a tree artifact (:meth:`JobContext.put_tree`): a folder in the blob store
+TREE = "application/x-directory"
+
 if TYPE_CHECKING:
     from collections.abc import Iterable
+
+    from distributed import Client
 
 
 @dataclass(frozen=True)
@@ -39,12 +45,31 @@ class WorkerConfig:
     ssf_threads: int = 0
     fit_warn_rel_rms: float = 0.25
 
-    def to_dict(self) -> dict[str, Any]:
+    def to_dict(self) -> dict[str, object]:
+        """Plain values (a list for the modules), for a Dask task's arguments."""
         return {**self.__dict__, "job_modules": list(self.job_modules)}
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> WorkerConfig:
+    def from_dict(cls, d: Mapping[str, Any]) -> WorkerConfig:
         return cls(**{**d, "job_modules": tuple(d.get("job_modules", ()))})
+
+
+class ParentArtifact(TypedDict):
+    """One output of a parent job, as :meth:`JobContext.parent_outputs` lists it."""
+
+    sha256: str
+    size: int
+    meta: dict[str, object]
+
+
+class ParentOutput(TypedDict):
+    """A parent job's result and outputs (by artifact name)."""
+
+    id: str
+    kind: str
+    result: Mapping[str, object] | None
+    artifacts: dict[str, ParentArtifact]
+    created_at: dt.datetime
 
 
 def worker_threads() -> int:
@@ -72,7 +97,7 @@ class JobContext:
         self.cfg = cfg
         self.db = db
         self.data_dir = Path(cfg.data_dir)
-        self.blobs = FileBlobStore(self.data_dir / "blobs")
+        self.blobs: BlobStore = FileBlobStore(self.data_dir / "blobs")
         self._checkpoint_sha = job.checkpoint
         self._artifacts: dict[str, jobrepo.ArtifactSpec] = {}
         self._last_write = 0.0
@@ -131,7 +156,7 @@ class JobContext:
 
     # -- Dask from inside a job ---------------------------------------------------------
     @contextmanager
-    def dask_client(self) -> Iterator[Any]:
+    def dask_client(self) -> Iterator[Client | None]:
         """A client of the cluster this job runs on, or None when it runs outside Dask.
 
         The job's thread secedes from the worker's pool, so that the tasks it submits can
@@ -159,7 +184,7 @@ class JobContext:
         data: bytes | Path | Iterable[bytes],
         *,
         media_type: str = "application/octet-stream",
-        meta: dict[str, Any] | None = None,
+        meta: Mapping[str, object] | None = None,
     ) -> jobrepo.ArtifactSpec:
         """Store bytes as a blob and stage it as an output published with the result."""
         if isinstance(data, bytes):
@@ -177,54 +202,54 @@ class JobContext:
 
         Outputs too big or too structured for one blob (zarr stores) are written here and
         published with :meth:`put_tree`; a zombie attempt writes only under its own number,
-        so it can never touch what a newer attempt published."""
+        so it can never touch what a newer attempt staged."""
         d = self.data_dir / "jobs" / self.job_id / f"a{self.attempt}" / name
         d.mkdir(parents=True, exist_ok=True)
         return d
 
-    def put_tree(self, name: str, path: Path, *, meta: dict[str, Any] | None = None) -> jobrepo.ArtifactSpec:
-        """Stage a folder written under :meth:`attempt_dir` as an output."""
-        import hashlib
-
-        h = hashlib.sha256()
-        total = 0
-        for p in sorted(path.rglob("*")):
-            if p.is_file():
-                size = p.stat().st_size
-                total += size
-                h.update(f"{p.relative_to(path).as_posix()}\t{size}\n".encode())
-        rel = path.resolve().relative_to(self.data_dir.resolve()).as_posix()
-        spec = jobrepo.ArtifactSpec(name, h.hexdigest(), total, "application/x-directory",
-                                    {"path": rel, **(meta or {})})
+    def put_tree(self, name: str, path: Path, *, meta: Mapping[str, object] | None = None
+                 ) -> jobrepo.ArtifactSpec:
+        """Move a folder written under :meth:`attempt_dir` into the blob store (named by
+        its content hash, :func:`storage.blobs.tree_digest`) and stage it as an output.
+        The folder is gone from ``path`` afterwards: read it with :meth:`tree_path`."""
+        ref = self.blobs.put_tree(path)
+        spec = jobrepo.ArtifactSpec(name, ref.sha256, ref.size, TREE, dict(meta or {}))
         self._artifacts[name] = spec
         return spec
 
-    def tree_path(self, artifact: dict[str, Any]) -> Path:
-        """The folder of a tree artifact of a parent (see :meth:`parent_outputs`)."""
-        return self.data_dir / artifact["meta"]["path"]
+    def tree_path(self, artifact: ParentArtifact) -> Path:
+        """The folder of a tree artifact of a parent (see :meth:`parent_outputs`); one
+        published before trees moved into the store is where its ``meta.path`` says."""
+        try:
+            return self.blobs.tree_path(artifact["sha256"])
+        except BlobNotFound:
+            legacy = artifact["meta"].get("path")
+            if isinstance(legacy, str) and legacy:
+                return self.data_dir / legacy
+            raise JobInputError(f"the folder of {artifact['sha256'][:12]} is gone") from None
 
-    def blob_path(self, artifact: dict[str, Any]) -> Path:
-        return self.blobs.path(artifact["sha256"])
+    def blob_path(self, artifact: ParentArtifact) -> Path:
+        return self.blobs.local_path(artifact["sha256"])
 
     @property
     def artifacts(self) -> list[jobrepo.ArtifactSpec]:
         return list(self._artifacts.values())
 
-    def parent_outputs(self) -> list[dict[str, Any]]:
+    def parent_outputs(self) -> list[ParentOutput]:
         """Result and artifacts of each parent job, in creation order."""
         with self.db.session() as s:
             parents = jobrepo.parents_of(s, [self.job_id])[self.job_id]
-            out = []
+            out: list[ParentOutput] = []
             for pid in parents:
                 p = jobrepo.get_job(s, pid)
-                arts = {a.name: {"sha256": a.sha256, "size": a.size, "meta": a.meta}
+                arts = {a.name: ParentArtifact(sha256=a.sha256, size=a.size, meta=dict(a.meta))
                         for a in jobrepo.artifacts_of(s, pid)}
-                out.append({"id": p.id, "kind": p.kind, "result": p.result, "artifacts": arts,
-                            "created_at": p.created_at})
+                out.append(ParentOutput(id=p.id, kind=p.kind, result=p.result, artifacts=arts,
+                                        created_at=p.created_at))
         out.sort(key=lambda d: d["created_at"])
         return out
 
-    def parent_artifacts(self, name: str, hint: str = "") -> dict[str, Any]:
+    def parent_artifacts(self, name: str, hint: str = "") -> dict[str, ParentArtifact]:
         """The outputs of the newest parent that produced ``name`` (a bad-input failure
         naming it when none did)."""
         for parent in reversed(self.parent_outputs()):

@@ -55,7 +55,7 @@ class CaptureFiles:
         sha = self.by_path.get(rel)
         if sha is None:
             raise JobInputError(f"file {rel!r} is not part of the capture")
-        target = self.ctx.blobs.path(sha)
+        target = self.ctx.blobs.local_path(sha)
         if not target.exists():
             raise JobInputError(f"file {rel!r} (blob {sha[:12]}…) is missing from the blob store")
         link = self.dir / (sha[:16] + PurePosixPath(rel).suffix.lower())

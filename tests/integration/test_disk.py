@@ -220,6 +220,12 @@ def _attempts(log: Path, job_id: str) -> dict[int, str]:
     return {d["attempt"]: d["blob"] for d in lines if d["job"] == job_id}
 
 
+def _tree(dep: Deployment, job_id: str) -> Path:
+    """The folder a job published as its ``tree`` artifact (in the blob store)."""
+    sha = {a["name"]: a["sha256"] for a in dep.job(job_id)["artifacts"]}["tree"]
+    return dep.services.blobs.tree_path(sha)
+
+
 def test_gc_removes_dead_outputs_and_keeps_live_ones(dep: Deployment, tmp_path: Path) -> None:
     services = dep.services
     blobs: FileBlobStore = services.blobs
@@ -236,10 +242,9 @@ def test_gc_removes_dead_outputs_and_keeps_live_ones(dep: Deployment, tmp_path: 
 
     report = services.collect_garbage()
     assert report.removed > 0 and report.bytes_freed > 0
-    # the retried job: its failed attempt and its work dir go, what it published stays
-    assert not (jobs / retried["id"] / "a1").exists()
-    assert not (jobs / retried["id"] / "a2" / "work").exists()
-    assert (jobs / retried["id"] / "a2" / "tree" / "part0.bin").is_file()
+    # the retried job: its attempts' folders go, what it published (in the store) stays
+    assert not (jobs / retried["id"]).exists()
+    assert (_tree(dep, retried["id"]) / "part0.bin").is_file()
     assert not blobs.exists(r_blobs[1]) and blobs.exists(r_blobs[2])
     # the failed job: nothing of it is left
     assert not (jobs / failed["id"]).exists()
@@ -262,8 +267,8 @@ def test_gc_removes_dead_outputs_and_keeps_live_ones(dep: Deployment, tmp_path: 
     done = dep.wait_state(running["id"], {"succeeded", "failed"})
     assert done["state"] == "succeeded", done["error"]
     services.collect_garbage()
-    assert blobs.exists(staged) and (live / "tree" / "part0.bin").is_file()
-    assert not (live / "work").exists()
+    assert blobs.exists(staged) and (_tree(dep, running["id"]) / "part0.bin").is_file()
+    assert not (live / "work").exists() and not (live / "tree").exists()
     with dep.client() as c:  # what it published is served
         r = c.get(f"/v1/jobs/{running['id']}/artifacts/out.bin")
         assert r.status_code == 200 and len(r.content) == 8192, r.text
@@ -278,10 +283,13 @@ def test_deleting_a_capture_removes_its_jobs_outputs(dep: Deployment, tmp_path: 
     job = dep.submit("test.outputs", params={"log": str(log)}, capture_id=cap["id"])
     assert dep.wait_state(job["id"], {"succeeded", "failed"})["state"] == "succeeded"
     blob = _attempts(log, job["id"])[1]
-    assert services.blobs.exists(blob) and (jobs / job["id"] / "a1" / "tree").is_dir()
+    tree = _tree(dep, job["id"])
+    assert services.blobs.exists(blob) and (tree / "part0.bin").is_file()
     with dep.client() as c:
         assert c.delete(f"/v1/captures/{cap['id']}").status_code == 204
     assert not services.blobs.exists(blob)
     assert not (jobs / job["id"]).exists()
+    services.collect_garbage()  # its stored tree: no row names it any more
+    assert not tree.exists()
     after = dep.job(job["id"])  # the job's row stays, as history, without outputs
     assert after["state"] == "succeeded" and after["artifacts"] == []

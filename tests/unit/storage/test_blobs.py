@@ -11,7 +11,15 @@ from pathlib import Path
 
 import pytest
 
-from storage.blobs import BlobNotFound, DigestMismatch, FileBlobStore, SizeLimitExceeded
+from storage.blobs import (
+    BlobError,
+    BlobNotFound,
+    BlobStore,
+    DigestMismatch,
+    FileBlobStore,
+    SizeLimitExceeded,
+    tree_digest,
+)
 
 
 def digest(b: bytes) -> str:
@@ -130,3 +138,62 @@ def test_sweep_keeps_fresh_temporaries(tmp_path: Path) -> None:
     os.utime(w.tmp_path, (old, old))
     assert store.sweep_tmp(older_than_s=3600) == 1
     w.abort()
+
+
+def _tree(root: Path) -> Path:
+    (root / "c" / "0").mkdir(parents=True)
+    (root / ".zattrs").write_text('{"format": "x"}')
+    (root / "c" / "0" / "0").write_bytes(os.urandom(3 << 20))  # more than one read chunk
+    (root / "c" / "0" / "1").write_bytes(b"")
+    return root
+
+
+def test_tree_digest_hashes_content_not_mtimes(tmp_path: Path) -> None:
+    tree = _tree(tmp_path / "t")
+    ref = tree_digest(tree)
+    assert ref.size == (3 << 20) + len('{"format": "x"}')
+    for p in tree.rglob("*"):
+        os.utime(p, (1.0, 1.0))
+    assert tree_digest(tree) == ref  # mtimes are not content
+    big = tree / "c" / "0" / "0"
+    data = bytearray(big.read_bytes())
+    data[(2 << 20) + 7] ^= 1  # one bit of one byte, past the first chunk
+    big.write_bytes(bytes(data))
+    assert tree_digest(tree).sha256 != ref.sha256 and tree_digest(tree).size == ref.size
+    data[(2 << 20) + 7] ^= 1
+    big.write_bytes(bytes(data))
+    assert tree_digest(tree) == ref
+    (tree / "c" / "0" / "1").rename(tree / "c" / "0" / "2")  # a name is content too
+    assert tree_digest(tree).sha256 != ref.sha256
+
+
+def test_tree_digest_refuses_links(tmp_path: Path) -> None:
+    tree = _tree(tmp_path / "t")
+    (tree / "link").symlink_to(tmp_path / "elsewhere")
+    with pytest.raises(BlobError, match="symbolic link"):
+        tree_digest(tree)
+
+
+def test_put_tree_moves_the_folder_in(tmp_path: Path) -> None:
+    store: BlobStore = FileBlobStore(tmp_path / "blobs")
+    tree = _tree(tmp_path / "jobs" / "t")
+    files = {p.relative_to(tree).as_posix(): p.read_bytes() for p in tree.rglob("*")
+             if p.is_file()}
+    ref = store.put_tree(tree)
+    assert ref == tree_digest(store.tree_path(ref.sha256)) and not tree.exists()
+    stored = store.tree_path(ref.sha256)
+    assert {p.relative_to(stored).as_posix(): p.read_bytes() for p in stored.rglob("*")
+            if p.is_file()} == files
+    assert [i.sha256 for i in store.stored()] == [ref.sha256]
+    again = _tree(tmp_path / "jobs" / "u")  # other bytes: another tree
+    other = store.put_tree(again)
+    assert other.sha256 != ref.sha256
+    for rel, data in files.items():  # the same bytes again: stored once, source removed
+        (tmp_path / "v" / rel).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / "v" / rel).write_bytes(data)
+    assert store.put_tree(tmp_path / "v") == ref and not (tmp_path / "v").exists()
+    assert store.remove_stale(ref.sha256, time.time() - 60) is None  # just installed
+    assert store.remove_stale(ref.sha256, time.time() + 60) == ref.size
+    with pytest.raises(BlobNotFound):
+        store.tree_path(ref.sha256)
+    assert store.delete(other.sha256) and not store.delete(other.sha256)

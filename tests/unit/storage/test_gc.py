@@ -135,6 +135,28 @@ def test_blobs_uploads_and_temporaries(db: Database, tmp_path: Path) -> None:
     assert gc.collect(db, root, blobs, grace_s=600).blobs == 0
 
 
+def _stored_tree(blobs: FileBlobStore, root: Path, content: bytes, age_s: float) -> str:
+    (root / "c").mkdir(parents=True)
+    (root / "c" / "0").write_bytes(content)
+    ref = blobs.put_tree(root)
+    _old(blobs.tree_path(ref.sha256), age_s)
+    return ref.sha256
+
+
+def test_trees_in_the_blob_store(db: Database, tmp_path: Path) -> None:
+    """A stored tree (``put_tree``) is garbage as a blob is: once no artifact names it."""
+    blobs = FileBlobStore(tmp_path / "blobs")
+    published = _stored_tree(blobs, tmp_path / "w1", b"texels", 86400)
+    dropped = _stored_tree(blobs, tmp_path / "w2", b"samples of a deleted job", 86400)
+    young = _stored_tree(blobs, tmp_path / "w3", b"staged a minute ago", 60)
+    _job(db, then="succeeded", artifacts=(jobrepo.ArtifactSpec("t", published, 6, gc.TREE),))
+    report = gc.collect(db, tmp_path, blobs, grace_s=600)
+    assert report.blobs == 1 and report.bytes_freed == len(b"samples of a deleted job")
+    assert {i.sha256 for i in blobs.stored()} == {published, young} and dropped not in {
+        i.sha256 for i in blobs.stored()}
+    assert (blobs.tree_path(published) / "c" / "0").read_bytes() == b"texels"
+
+
 def test_the_service_collects_periodically(db: Database, tmp_path: Path) -> None:
     from service.gc import GarbageCollector
     from service.settings import Settings
