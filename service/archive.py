@@ -32,10 +32,10 @@ import threading
 import uuid
 import zipfile
 import zlib
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
-from typing import IO, Any
+from typing import IO, Any, TypedDict
 
 from acquisition.manifest import nfc
 from service import captures
@@ -61,11 +61,30 @@ def safe_name(raw: str) -> str | None:
 
 
 @dataclass
+class DeclaredFile:
+    """A file the manifest declares, as the extraction tracks it."""
+
+    id: int
+    size: int
+    sha256: str | None
+    state: str
+
+
+class ArchiveResult(TypedDict):
+    """What an archive upload did (the body of its answer)."""
+
+    accepted: list[str]
+    already_present: list[str]
+    problems: list[Mapping[str, object]]
+    entries: int
+
+
+@dataclass
 class Staged:
     """An entry's bytes, written and hashed, waiting for the archive to be read whole."""
 
     name: str
-    file: dict[str, Any]
+    file: DeclaredFile
     path: Path
     sha256: str
 
@@ -74,12 +93,12 @@ class Staged:
 class Extraction:
     services: Services
     capture_id: str
-    files: dict[str, Any]  # path -> {id, size, sha256, state}
+    files: dict[str, DeclaredFile]  # by declared path
     max_entries: int
     max_ratio: float
     accepted: list[str] = field(default_factory=list)
     skipped: list[str] = field(default_factory=list)
-    problems: list[dict[str, Any]] = field(default_factory=list)
+    problems: list[Mapping[str, object]] = field(default_factory=list)
     seen: set[str] = field(default_factory=set)
     staged: list[Staged] = field(default_factory=list)
     entries: int = 0
@@ -88,7 +107,7 @@ class Extraction:
 
     @property
     def declared(self) -> int:
-        return sum(f["size"] for f in self.files.values())
+        return sum(f.size for f in self.files.values())
 
     @property
     def budget(self) -> int:
@@ -126,12 +145,12 @@ class Extraction:
             self.problems.append({"file": name, "field": "archive",
                                   "reason": "not declared in the manifest; skipped"})
             return None
-        if f["state"] == "complete":
+        if f.state == "complete":
             self.skipped.append(name)
             return None
-        if size != f["size"]:
+        if size != f.size:
             self.problems.append({"file": name, "field": "archive",
-                                  "reason": f"entry has {size} bytes, the manifest declares {f['size']}"})
+                                  "reason": f"entry has {size} bytes, the manifest declares {f.size}"})
             return None
         return name
 
@@ -148,7 +167,7 @@ class Extraction:
         """Stage an entry: its bytes to a file of this request's own, hashed on the way."""
         f = self.files[name]
         dest = (captures.upload_dir(self.services, self.capture_id)
-                / f"archive-{self.stage_id}-{f['id']}{PurePosixPath(name).suffix.lower()}")
+                / f"archive-{self.stage_id}-{f.id}{PurePosixPath(name).suffix.lower()}")
         try:
             n, digest = _copy(read, size, dest)
         except BaseException:
@@ -158,12 +177,12 @@ class Extraction:
             dest.unlink(missing_ok=True)
             raise self.reject(413, f"entry {name!r} expands beyond its declared size "
                               "(archive bomb?)", name)
-        if n != size or digest != f["sha256"]:
+        if n != size or digest != f.sha256:
             dest.unlink(missing_ok=True)
             self.problems.append({"file": name, "field": "archive", "reason":
                                   f"entry ended after {n} of {size} bytes" if n != size else
                                   f"entry has sha256 {digest}, the manifest declares "
-                                  f"{f['sha256']}; skipped"})
+                                  f"{f.sha256}; skipped"})
             return
         self.staged.append(Staged(name, f, dest, digest))
 
@@ -186,7 +205,7 @@ class Extraction:
 
     def _store(self, st: Staged) -> None:
         with self.services.db.session() as s:
-            row = caprepo.get_file(s, self.capture_id, st.file["id"])
+            row = caprepo.get_file(s, self.capture_id, st.file.id)
             part = captures.part_path(self.services, row)
             if row.state == "complete":  # a PATCH finished it meanwhile
                 self.skipped.append(st.name)
@@ -197,18 +216,18 @@ class Extraction:
                                   "another upload of this file is in progress; entry skipped"})
             return
         try:
-            probs = captures.finish_file(self.services, self.capture_id, st.file["id"], st.path,
+            probs = captures.finish_file(self.services, self.capture_id, st.file.id, st.path,
                                          st.sha256)
         except ProblemError as exc:
             self.problems.extend(exc.problems)
             return
         finally:
             lock.close()
-        st.file["state"] = "complete"
+        st.file.state = "complete"
         self.accepted.append(st.name)
         self.problems.extend(probs)
 
-    def result(self) -> dict[str, Any]:
+    def result(self) -> ArchiveResult:
         return {"accepted": self.accepted, "already_present": self.skipped,
                 "problems": self.problems, "entries": self.entries}
 
@@ -358,9 +377,10 @@ class Inflater:
                 raise EOFError(f"the {self.kind} stream ends early")
 
 
-def extract_tar(ex: Extraction, reader: QueueReader) -> dict[str, Any]:
+def extract_tar(ex: Extraction, reader: QueueReader) -> ArchiveResult:
     stream = Inflater(reader, ex.check_inflated)
     try:
+        # typeshed's file object also has write/tell/seek, which stream mode ("r|") never calls
         tf = tarfile.open(fileobj=stream, mode="r|", bufsize=CHUNK)  # type: ignore[call-overload]
     except tarfile.TarError as exc:
         raise ex.reject(422, f"not a readable tar archive: {exc}") from None
@@ -391,7 +411,7 @@ class TarStream:
         self.ex = ex
         self.q: queue.Queue[bytes | None] = queue.Queue(maxsize=8)
         self.reader = QueueReader(self.q)
-        self.outcome: dict[str, Any] | None = None
+        self.outcome: ArchiveResult | None = None
         self.error: BaseException | None = None
         self.thread = threading.Thread(target=self._run, name=name, daemon=True)
         self.thread.start()
@@ -432,7 +452,7 @@ class TarStream:
         self.cancel()
         self.thread.join(30)
 
-    async def close(self, *, complete: bool) -> dict[str, Any]:
+    async def close(self, *, complete: bool) -> ArchiveResult:
         """End the stream (cancelled unless the body arrived ``complete``), wait for the
         thread, and return its result or raise its error (``Cancelled`` if it was
         cancelled before the archive ended)."""
@@ -451,7 +471,7 @@ class TarStream:
         return self.outcome
 
 
-def extract_zip(ex: Extraction, path: Path) -> dict[str, Any]:
+def extract_zip(ex: Extraction, path: Path) -> ArchiveResult:
     try:
         zf = zipfile.ZipFile(path)
     except (zipfile.BadZipFile, OSError) as exc:
@@ -509,7 +529,6 @@ def new_extraction(services: Services, capture_id: str) -> Extraction:
         cap = caprepo.get_capture(s, capture_id)
         if cap.state != "uploading":
             raise ProblemError(409, f"capture is already {cap.state}")
-        files = {f.path: {"id": f.id, "size": f.size, "sha256": f.sha256, "state": f.state}
-                 for f in cap.files}
+        files = {f.path: DeclaredFile(f.id, f.size, f.sha256, f.state) for f in cap.files}
     st = services.settings
     return Extraction(services, capture_id, files, st.max_archive_entries, st.max_archive_ratio)

@@ -12,7 +12,7 @@ import json
 import sys
 import tempfile
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Annotated, Any
@@ -22,6 +22,7 @@ import typer
 
 from acquisition import rig as rigs
 from service.client import DEFAULT_URL, ApiError, Client
+from service.wire import JobJSON
 
 capture_app = typer.Typer(no_args_is_help=True, help="Captures on a server.")
 jobs_app = typer.Typer(no_args_is_help=True, help="Follow and steer a server's jobs.")
@@ -85,18 +86,18 @@ class JobBoard:
     def __init__(self, out: Any = None) -> None:
         self.out = out or sys.stdout
         self.tty = bool(getattr(self.out, "isatty", lambda: False)())
-        self.jobs: dict[str, dict[str, Any]] = {}
+        self.jobs: dict[str, JobJSON] = {}
         self.drawn = 0
 
     @staticmethod
-    def line(j: dict[str, Any]) -> str:
+    def line(j: JobJSON) -> str:
         p = float(j.get("progress") or 0.0)
-        msg = (j.get("error") or {}).get("message") if j["state"] == "failed" else j.get("message")
+        msg = j.get("error") if j["state"] == "failed" else j.get("message")
         model = (j.get("params") or {}).get("model")
         kind = f"{j['kind']}:{model}" if model else j["kind"]
         return f"{j['id'][:8]} {kind:18} {j['state']:10} {_bar(p)} {p:4.0%}  {msg or ''}"
 
-    def update(self, j: dict[str, Any]) -> None:
+    def update(self, j: JobJSON) -> None:
         self.jobs[j["id"]] = j
         if not self.tty:
             self.out.write(self.line(j) + "\n")
@@ -110,16 +111,16 @@ class JobBoard:
 
 
 def _follow(c: Client, job_ids: list[str], capture_id: str | None = None,
-            timeout_s: float | None = None) -> dict[str, dict[str, Any]]:
+            timeout_s: float | None = None) -> dict[str, JobJSON]:
     board = JobBoard()
     final = c.wait(job_ids, capture_id=capture_id, timeout_s=timeout_s, on_change=board.update)
     return final
 
 
-def _parse_params(pairs: list[str]) -> dict[str, Any]:
+def _parse_params(pairs: list[str]) -> dict[str, object]:
     """``k=v`` pairs; ``v`` is read as JSON where it is JSON (``4``, ``[8,8]``, ``true``),
     as a string otherwise."""
-    out: dict[str, Any] = {}
+    out: dict[str, object] = {}
     for pair in pairs:
         key, sep, value = pair.partition("=")
         if not sep or not key:
@@ -131,27 +132,32 @@ def _parse_params(pairs: list[str]) -> dict[str, Any]:
     return out
 
 
-def _summary(job: dict[str, Any]) -> str:
+def _object(value: object) -> Mapping[str, object]:
+    """``value`` if it is a JSON object, else an empty one (a field the server left out)."""
+    return value if isinstance(value, dict) else {}
+
+
+def _summary(job: JobJSON) -> str:
     """One line of a finished fit: model, held-out errors and warnings."""
-    res = job.get("result") or {}
-    held = res.get("heldout") or {}
-    per = held.get("per_image") or {}
-    relit = held.get("relit") or {}
+    res = _object(job.get("result"))
+    held = _object(res.get("heldout"))
+    per = _object(held.get("per_image"))
+    relit = _object(held.get("relit"))
     parts = [f"model {res.get('model') or (job.get('params') or {}).get('model')}"]
     if per.get("rel_rms_median") is not None:
         parts.append(f"held-out samples rel. RMS median {per['rel_rms_median']:.1%} "
                      f"(p90 {per.get('rel_rms_p90', float('nan')):.1%})")
     if relit.get("rel_rms_median") is not None:
         parts.append(f"held-out images relit rel. RMS median {relit['rel_rms_median']:.1%}")
-    if res.get("package_bytes"):
-        parts.append(f"package {res['package_bytes'] / 1e6:.2f} MB")
+    if isinstance(size := res.get("package_bytes"), int | float) and size:
+        parts.append(f"package {size / 1e6:.2f} MB")
     return ", ".join(parts)
 
 
-def _exit_on_failure(final: dict[str, dict[str, Any]]) -> None:
+def _exit_on_failure(final: dict[str, JobJSON]) -> None:
     bad = [j for j in final.values() if j["state"] != "succeeded"]
     for j in bad:
-        err = (j.get("error") or {}).get("message") or j.get("message") or ""
+        err = j.get("error") or j.get("message") or ""
         typer.echo(f"job {j['id']} ({j['kind']}) {j['state']}: {err}", err=True)
     if bad:
         raise typer.Exit(1)
@@ -392,7 +398,8 @@ def demo(
         fits = [j for j in final.values() if j["kind"] == "fit"]
         for j in fits:
             typer.echo(f"material {j['id']}: {_summary(j)}")
-            for w in (j.get("result") or {}).get("warnings") or []:
+            warnings = _object(j.get("result")).get("warnings")
+            for w in warnings if isinstance(warnings, list) else []:
                 typer.echo(f"  warning: {w}")
             typer.echo(f"  {c.material_url(j['id'])}")
         typer.echo(f"dashboard: {c.dashboard_url()}  ({time.monotonic() - t0:.0f} s in all)")

@@ -40,6 +40,8 @@ from typing import Any
 
 import httpx
 
+from service.wire import CaptureJSON, HealthJSON, JobJSON, MaterialJSON, ModelJSON, ShareJSON
+
 FINAL_STATES = frozenset({"succeeded", "failed", "cancelled"})
 RETRY_STATUS = frozenset({429, 502, 503, 504})
 DEFAULT_URL = "http://127.0.0.1:8000"
@@ -147,22 +149,26 @@ class Client:
 
     # ------------------------------------------------------------------ service
 
-    def health(self) -> dict[str, Any]:
+    def health(self) -> HealthJSON:
         """``GET /healthz`` (answered whatever the status: a 503 body says what is wrong)."""
-        return dict(self._json("GET", "/healthz", ok=(503,)))
+        health: HealthJSON = self._json("GET", "/healthz", ok=(503,))
+        return health
 
     # ------------------------------------------------------------------ captures
 
-    def create_capture(self, manifest: Mapping[str, Any]) -> dict[str, Any]:
+    def create_capture(self, manifest: Mapping[str, object]) -> CaptureJSON:
         """Declare a capture (``POST /v1/captures``); the answer lists each file's
         ``upload_url`` and whether its bytes are already stored."""
-        return dict(self._json("POST", "/v1/captures", json=manifest))
+        cap: CaptureJSON = self._json("POST", "/v1/captures", json=manifest)
+        return cap
 
-    def capture(self, capture_id: str) -> dict[str, Any]:
-        return dict(self._json("GET", f"/v1/captures/{capture_id}"))
+    def capture(self, capture_id: str) -> CaptureJSON:
+        cap: CaptureJSON = self._json("GET", f"/v1/captures/{capture_id}")
+        return cap
 
-    def captures(self, limit: int = 50) -> list[dict[str, Any]]:
-        return list(self._json("GET", "/v1/captures", params={"limit": limit})["items"])
+    def captures(self, limit: int = 50) -> list[CaptureJSON]:
+        caps: list[CaptureJSON] = self._json("GET", "/v1/captures", params={"limit": limit})["items"]
+        return caps
 
     def delete_capture(self, capture_id: str) -> None:
         self._send("DELETE", f"/v1/captures/{capture_id}", idempotent=True, ok=(404,))
@@ -217,7 +223,7 @@ class Client:
 
     def upload_capture(self, folder: str | os.PathLike[str],
                        manifest: Mapping[str, Any] | str | os.PathLike[str] | None = None, *,
-                       progress: UploadProgress | None = None) -> dict[str, Any]:
+                       progress: UploadProgress | None = None) -> CaptureJSON:
         """Declare the capture in ``folder`` (its ``manifest.json`` unless ``manifest`` is
         given, as a mapping or a path) and upload each file the server does not already
         have. Returns the capture as the server then reports it."""
@@ -233,34 +239,40 @@ class Client:
             raise FileNotFoundError(f"{len(missing)} declared file(s) not under {folder}: "
                                     + ", ".join(missing[:5]))
         cap = self.create_capture(manifest)
-        for f in cap["files"]:
+        for f in cap["files"] or ():
             if f["state"] != "complete":
                 self.upload_file(f["upload_url"], folder / f["path"], progress=progress,
                                  name=f["path"])
         return self.capture(cap["id"])
 
-    def commit(self, capture_id: str, options: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    def commit(self, capture_id: str, options: Mapping[str, object] | None = None) -> CaptureJSON:
         """Check every file and queue the chain (``POST …/commit``); the answer is the
         capture with ``jobs``, the ids of the chain it queued. ``options``: the commit body
         (stages, register, extract, fits)."""
-        return dict(self._json("POST", f"/v1/captures/{capture_id}/commit", json=options or {}))
+        cap: CaptureJSON = self._json("POST", f"/v1/captures/{capture_id}/commit",
+                                      json=options or {})
+        return cap
 
     # ------------------------------------------------------------------ jobs
 
-    def job(self, job_id: str) -> dict[str, Any]:
-        return dict(self._json("GET", f"/v1/jobs/{job_id}"))
+    def job(self, job_id: str) -> JobJSON:
+        job: JobJSON = self._json("GET", f"/v1/jobs/{job_id}")
+        return job
 
     def jobs(self, *, capture_id: str | None = None, state: str | None = None,
-             kind: str | None = None, limit: int = 50) -> list[dict[str, Any]]:
+             kind: str | None = None, limit: int = 50) -> list[JobJSON]:
         params = {k: v for k, v in {"capture_id": capture_id, "state": state, "kind": kind,
                                     "limit": limit}.items() if v is not None}
-        return list(self._json("GET", "/v1/jobs", params=params)["items"])
+        jobs: list[JobJSON] = self._json("GET", "/v1/jobs", params=params)["items"]
+        return jobs
 
-    def cancel(self, job_id: str) -> dict[str, Any]:
-        return dict(self._json("POST", f"/v1/jobs/{job_id}/cancel"))
+    def cancel(self, job_id: str) -> JobJSON:
+        job: JobJSON = self._json("POST", f"/v1/jobs/{job_id}/cancel")
+        return job
 
-    def retry_job(self, job_id: str) -> dict[str, Any]:
-        return dict(self._json("POST", f"/v1/jobs/{job_id}/retry"))
+    def retry_job(self, job_id: str) -> JobJSON:
+        job: JobJSON = self._json("POST", f"/v1/jobs/{job_id}/retry")
+        return job
 
     def events(self, *, capture_id: str | None = None) -> Generator[tuple[str, Any], None, None]:
         """The server's job events, as ``(event, data)``: first ``("snapshot", [jobs])``,
@@ -274,7 +286,7 @@ class Client:
             yield from parse_sse(r.iter_lines())
 
     def follow(self, job_ids: Iterable[str], *, capture_id: str | None = None,
-               timeout_s: float | None = None) -> Iterator[dict[str, Any]]:
+               timeout_s: float | None = None) -> Iterator[JobJSON]:
         """Yield each change of the given jobs (their current state first) until all have
         ended; reconnects when the stream drops. Raises ``TimeoutError`` after
         ``timeout_s``."""
@@ -288,7 +300,8 @@ class Client:
             try:
                 stream = self.events(capture_id=capture_id)
                 for event, data in stream:
-                    batch = data if event == "snapshot" else [data] if event == "job" else []
+                    batch: list[JobJSON] = (data if event == "snapshot" else
+                                            [data] if event == "job" else [])
                     if event == "snapshot":  # jobs older than the snapshot's window: ask
                         have = {j["id"] for j in batch}
                         batch = batch + [self.job(i) for i in pending - have]
@@ -311,9 +324,9 @@ class Client:
 
     def wait(self, job_ids: Iterable[str], *, capture_id: str | None = None,
              timeout_s: float | None = None,
-             on_change: Callable[[dict[str, Any]], None] | None = None) -> dict[str, dict[str, Any]]:
+             on_change: Callable[[JobJSON], None] | None = None) -> dict[str, JobJSON]:
         """Block until every job has ended; returns the final record of each."""
-        final: dict[str, dict[str, Any]] = {}
+        final: dict[str, JobJSON] = {}
         for j in self.follow(job_ids, capture_id=capture_id, timeout_s=timeout_s):
             if on_change is not None:
                 on_change(j)
@@ -327,34 +340,40 @@ class Client:
 
     # ------------------------------------------------------------------ fits, materials
 
-    def models(self) -> Any:
+    def models(self) -> list[ModelJSON]:
         """``GET /v1/models`` where the server has it."""
-        return self._json("GET", "/v1/models")
+        models: list[ModelJSON] = self._json("GET", "/v1/models")
+        return models
 
     def queue_fit(self, capture_id: str, model: str,
-                  params: Mapping[str, Any] | None = None) -> dict[str, Any]:
+                  params: Mapping[str, object] | None = None) -> JobJSON:
         """Queue one more fit of a committed capture's samples; returns the job."""
-        return dict(self._json("POST", f"/v1/captures/{capture_id}/fits",
-                               json={"model": model, "params": dict(params or {})}))
+        job: JobJSON = self._json("POST", f"/v1/captures/{capture_id}/fits",
+                                  json={"model": model, "params": dict(params or {})})
+        return job
 
-    def fits(self, capture_id: str) -> list[dict[str, Any]]:
-        return list(self._json("GET", f"/v1/captures/{capture_id}/fits"))
+    def fits(self, capture_id: str) -> list[JobJSON]:
+        jobs: list[JobJSON] = self._json("GET", f"/v1/captures/{capture_id}/fits")
+        return jobs
 
-    def materials(self, *, capture_id: str | None = None, limit: int = 50) -> list[dict[str, Any]]:
-        params: dict[str, Any] = {"limit": limit}
+    def materials(self, *, capture_id: str | None = None, limit: int = 50) -> list[MaterialJSON]:
+        params: dict[str, str | int] = {"limit": limit}
         if capture_id:
             params["capture_id"] = capture_id
-        return list(self._json("GET", "/v1/materials", params=params)["items"])
+        items: list[MaterialJSON] = self._json("GET", "/v1/materials", params=params)["items"]
+        return items
 
-    def material(self, material_id: str) -> dict[str, Any]:
-        return dict(self._json("GET", f"/v1/materials/{material_id}"))
+    def material(self, material_id: str) -> MaterialJSON:
+        material: MaterialJSON = self._json("GET", f"/v1/materials/{material_id}")
+        return material
 
     def download_package(self, material_id: str, dest: str | os.PathLike[str]) -> Path:
         """The material package (``.mtqm``: JSON header + arrays) written to ``dest``."""
         return self._download(f"/v1/materials/{material_id}/package", Path(dest))
 
-    def share(self, material_id: str) -> dict[str, Any]:
-        return dict(self._json("POST", f"/v1/materials/{material_id}/shares"))
+    def share(self, material_id: str) -> ShareJSON:
+        link: ShareJSON = self._json("POST", f"/v1/materials/{material_id}/shares")
+        return link
 
     def _download(self, path: str, dest: Path) -> Path:
         dest.parent.mkdir(parents=True, exist_ok=True)

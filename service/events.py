@@ -11,8 +11,7 @@ from __future__ import annotations
 import asyncio
 import datetime as dt
 import logging
-from collections.abc import Callable
-from typing import Any
+from collections.abc import Callable, Mapping
 
 from storage import jobs as jobrepo
 from storage.db import Database
@@ -23,12 +22,12 @@ MARGIN = dt.timedelta(seconds=5)
 
 
 class JobEvents:
-    def __init__(self, db: Database, render: Callable[[Job], dict[str, Any]],
+    def __init__(self, db: Database, render: Callable[[Job], Mapping[str, object]],
                  interval_s: float = 0.25) -> None:
         self.db = db
         self.render = render
         self.interval_s = interval_s
-        self._subs: set[asyncio.Queue[dict[str, Any]]] = set()
+        self._subs: set[asyncio.Queue[Mapping[str, object]]] = set()
         self._seen: dict[str, int] = {}
         self._since = dt.datetime.now(dt.UTC) - MARGIN
         self._task: asyncio.Task[None] | None = None
@@ -44,15 +43,15 @@ class JobEvents:
             except asyncio.CancelledError:
                 pass
 
-    def subscribe(self) -> asyncio.Queue[dict[str, Any]]:
-        q: asyncio.Queue[dict[str, Any]] = asyncio.Queue(maxsize=10000)
+    def subscribe(self) -> asyncio.Queue[Mapping[str, object]]:
+        q: asyncio.Queue[Mapping[str, object]] = asyncio.Queue(maxsize=10000)
         self._subs.add(q)
         return q
 
-    def unsubscribe(self, q: asyncio.Queue[dict[str, Any]]) -> None:
+    def unsubscribe(self, q: asyncio.Queue[Mapping[str, object]]) -> None:
         self._subs.discard(q)
 
-    def _poll(self) -> list[dict[str, Any]]:
+    def _poll(self) -> list[Mapping[str, object]]:
         rows = jobrepo.changed_since(self.db, self._since - MARGIN, limit=5000)
         out = []
         for job in rows:

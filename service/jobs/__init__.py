@@ -11,13 +11,13 @@ only if the attempt still holds its lease.
 from __future__ import annotations
 
 import importlib
-from collections.abc import Callable
-from typing import Any
+from collections.abc import Callable, Mapping
 
 from service.jobs.context import JobContext
 from service.jobs.errors import JobCancelled, JobError, JobInputError, RetryableError
 
-JobFunction = Callable[[JobContext], dict[str, Any]]
+#: a job kind: its context in, its result (a JSON object, stored on the job row) out
+JobFunction = Callable[[JobContext], Mapping[str, object]]
 
 _REGISTRY: dict[str, JobFunction] = {}
 BUILTIN_MODULES = ("service.jobs.builtin", "service.jobs.pipeline", "service.jobs.fits")

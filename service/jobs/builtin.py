@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-from typing import Any
 
 import numpy as np
 
@@ -24,7 +23,7 @@ def _view_spacing_deg(centres: list[np.ndarray]) -> list[float]:
 
 
 @job_kind("validate")
-def validate(ctx: JobContext) -> dict[str, Any]:
+def validate(ctx: JobContext) -> dict[str, object]:
     """Per-image exposure statistics and capture-level warnings, stored as a report."""
     from acquisition.imageio import read_codes, read_image
     from acquisition.manifest import ManifestError, resolve

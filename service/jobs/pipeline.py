@@ -52,7 +52,7 @@ def _progress(ctx: JobContext, lo: float, hi: float) -> Any:
 
 
 @job_kind("register")
-def register_job(ctx: JobContext) -> dict[str, Any]:
+def register_job(ctx: JobContext) -> dict[str, object]:
     from acquisition.registration import (
         RegistrationError,
         RegistrationOptions,
@@ -104,7 +104,7 @@ def registered_capture(capture: ResolvedCapture, reg: Registered) -> ResolvedCap
 
 
 @job_kind("extract")
-def extract_job(ctx: JobContext) -> dict[str, Any]:
+def extract_job(ctx: JobContext) -> dict[str, object]:
     from acquisition.extract import ExtractOptions, extract
     from acquisition.registration import RegistrationOutputs, outputs
 

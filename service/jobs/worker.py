@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import socket
 import traceback
+from collections.abc import Mapping
 from typing import TYPE_CHECKING, Any
 
 from storage import jobs as jobrepo
@@ -50,7 +51,8 @@ def error_summary(exc: BaseException, limit: int = 8) -> str:
     return f"{type(exc).__name__}: {exc}\nTraceback (innermost last):\n{frames}".rstrip()
 
 
-def execute_job(job_id: str, expected_attempts: int, cfg_dict: dict[str, Any]) -> dict[str, Any]:
+def execute_job(job_id: str, expected_attempts: int, cfg_dict: Mapping[str, Any]
+                ) -> dict[str, str]:
     """Run one attempt of a job. Safe to run twice: only one attempt can claim the row."""
     from service.jobs import JobContext, get_kind, load_kinds
     from service.jobs.context import WorkerConfig, worker_threads
@@ -80,13 +82,14 @@ def execute_job(job_id: str, expected_attempts: int, cfg_dict: dict[str, Any]) -
         ctx.stop()
         return _record_failure(db, ctx, exc, cfg.retry_backoff_s)
     ctx.stop()
-    if not isinstance(result, dict):
-        result = {"value": result}
-    ok = jobrepo.finish_succeeded(db, job_id, attempt, result, ctx.artifacts)
+    # a kind outside the registry's typing (a plugin) may still return a bare value
+    out = dict(result) if isinstance(result, Mapping) else {"value": result}
+    ok = jobrepo.finish_succeeded(db, job_id, attempt, out, ctx.artifacts)
     return {"status": "succeeded" if ok else "lease-lost"}
 
 
-def _record_failure(db: Database, ctx: JobContext, exc: Exception, backoff_s: float) -> dict[str, Any]:
+def _record_failure(db: Database, ctx: JobContext, exc: Exception, backoff_s: float
+                    ) -> dict[str, str]:
     """End attempt ``ctx.attempt`` as :func:`~service.jobs.errors.classify` says: cancelled,
     failed at once (bad input, a bug) or requeued (transient, a lost worker anywhere)."""
     from service.jobs.errors import classify
