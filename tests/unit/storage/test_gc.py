@@ -152,8 +152,8 @@ def test_trees_in_the_blob_store(db: Database, tmp_path: Path) -> None:
     _job(db, then="succeeded", artifacts=(jobrepo.ArtifactSpec("t", published, 6, gc.TREE),))
     report = gc.collect(db, tmp_path, blobs, grace_s=600)
     assert report.blobs == 1 and report.bytes_freed == len(b"samples of a deleted job")
-    assert {i.sha256 for i in blobs.stored()} == {published, young} and dropped not in {
-        i.sha256 for i in blobs.stored()}
+    assert {i.sha256 for i in blobs.stored()} == {published, young}
+    assert not blobs.delete(dropped)  # removed already
     assert (blobs.tree_path(published) / "c" / "0").read_bytes() == b"texels"
 
 
