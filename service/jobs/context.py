@@ -213,7 +213,11 @@ class JobContext:
         its content hash, :func:`storage.blobs.tree_digest`) and stage it as an output.
         The folder is gone from ``path`` afterwards: read it with :meth:`tree_path`."""
         ref = self.blobs.put_tree(path)
-        spec = jobrepo.ArtifactSpec(name, ref.sha256, ref.size, TREE, dict(meta or {}))
+        # routes/viewer.py still opens a tree at data_dir / meta["path"]: keep saying where
+        # it is stored until it asks the store (tree_path) instead
+        where = self.blobs.tree_path(ref.sha256).resolve().relative_to(self.data_dir.resolve())
+        spec = jobrepo.ArtifactSpec(name, ref.sha256, ref.size, TREE,
+                                    {**(meta or {}), "path": where.as_posix()})
         self._artifacts[name] = spec
         return spec
 
