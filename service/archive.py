@@ -35,7 +35,7 @@ import zlib
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
-from typing import IO, Any
+from typing import IO, Any, TypedDict
 
 from acquisition.manifest import nfc
 from service import captures
@@ -62,11 +62,30 @@ def safe_name(raw: str) -> str | None:
 
 
 @dataclass
+class DeclaredFile:
+    """A file the manifest declares, as the extraction tracks it."""
+
+    id: int
+    size: int
+    sha256: str | None
+    state: str
+
+
+class ArchiveResult(TypedDict):
+    """What an archive upload did (the body of its answer)."""
+
+    accepted: list[str]
+    already_present: list[str]
+    problems: list[Problem]
+    entries: int
+
+
+@dataclass
 class Staged:
     """An entry's bytes, written and hashed, waiting for the archive to be read whole."""
 
     name: str
-    file: dict[str, Any]
+    file: DeclaredFile
     path: Path
     sha256: str
 
@@ -75,7 +94,7 @@ class Staged:
 class Extraction:
     services: Services
     capture_id: str
-    files: dict[str, Any]  # path -> {id, size, sha256, state}
+    files: dict[str, DeclaredFile]  # by declared path
     max_entries: int
     max_ratio: float
     accepted: list[str] = field(default_factory=list)
@@ -89,7 +108,7 @@ class Extraction:
 
     @property
     def declared(self) -> int:
-        return sum(f["size"] for f in self.files.values())
+        return sum(f.size for f in self.files.values())
 
     @property
     def budget(self) -> int:
@@ -127,12 +146,12 @@ class Extraction:
             self.problems.append({"file": name, "field": "archive",
                                   "reason": "not declared in the manifest; skipped"})
             return None
-        if f["state"] == FileState.COMPLETE:
+        if f.state == FileState.COMPLETE:
             self.skipped.append(name)
             return None
-        if size != f["size"]:
+        if size != f.size:
             self.problems.append({"file": name, "field": "archive",
-                                  "reason": f"entry has {size} bytes, the manifest declares {f['size']}"})
+                                  "reason": f"entry has {size} bytes, the manifest declares {f.size}"})
             return None
         return name
 
@@ -149,7 +168,7 @@ class Extraction:
         """Stage an entry: its bytes to a file of this request's own, hashed on the way."""
         f = self.files[name]
         dest = (captures.upload_dir(self.services, self.capture_id)
-                / f"archive-{self.stage_id}-{f['id']}{PurePosixPath(name).suffix.lower()}")
+                / f"archive-{self.stage_id}-{f.id}{PurePosixPath(name).suffix.lower()}")
         try:
             n, digest = _copy(read, size, dest)
         except BaseException:
@@ -159,12 +178,12 @@ class Extraction:
             dest.unlink(missing_ok=True)
             raise self.reject(413, f"entry {name!r} expands beyond its declared size "
                               "(archive bomb?)", name)
-        if n != size or digest != f["sha256"]:
+        if n != size or digest != f.sha256:
             dest.unlink(missing_ok=True)
             self.problems.append({"file": name, "field": "archive", "reason":
                                   f"entry ended after {n} of {size} bytes" if n != size else
                                   f"entry has sha256 {digest}, the manifest declares "
-                                  f"{f['sha256']}; skipped"})
+                                  f"{f.sha256}; skipped"})
             return
         self.staged.append(Staged(name, f, dest, digest))
 
@@ -187,7 +206,7 @@ class Extraction:
 
     def _store(self, st: Staged) -> None:
         with self.services.db.session() as s:
-            row = caprepo.get_file(s, self.capture_id, st.file["id"])
+            row = caprepo.get_file(s, self.capture_id, st.file.id)
             part = captures.part_path(self.services, row)
             if row.state == FileState.COMPLETE:  # a PATCH finished it meanwhile
                 self.skipped.append(st.name)
@@ -198,18 +217,18 @@ class Extraction:
                                   "another upload of this file is in progress; entry skipped"})
             return
         try:
-            probs = captures.finish_file(self.services, self.capture_id, st.file["id"], st.path,
+            probs = captures.finish_file(self.services, self.capture_id, st.file.id, st.path,
                                          st.sha256)
         except ProblemError as exc:
             self.problems.extend(exc.problems)
             return
         finally:
             lock.close()
-        st.file["state"] = FileState.COMPLETE
+        st.file.state = FileState.COMPLETE
         self.accepted.append(st.name)
         self.problems.extend(as_problem(p) for p in probs)
 
-    def result(self) -> dict[str, Any]:
+    def result(self) -> ArchiveResult:
         return {"accepted": self.accepted, "already_present": self.skipped,
                 "problems": self.problems, "entries": self.entries}
 
@@ -359,9 +378,10 @@ class Inflater:
                 raise EOFError(f"the {self.kind} stream ends early")
 
 
-def extract_tar(ex: Extraction, reader: QueueReader) -> dict[str, Any]:
+def extract_tar(ex: Extraction, reader: QueueReader) -> ArchiveResult:
     stream = Inflater(reader, ex.check_inflated)
     try:
+        # typeshed's file object also has write/tell/seek, which stream mode ("r|") never calls
         tf = tarfile.open(fileobj=stream, mode="r|", bufsize=CHUNK)  # type: ignore[call-overload]
     except tarfile.TarError as exc:
         raise ex.reject(422, f"not a readable tar archive: {exc}") from None
@@ -392,7 +412,7 @@ class TarStream:
         self.ex = ex
         self.q: queue.Queue[bytes | None] = queue.Queue(maxsize=8)
         self.reader = QueueReader(self.q)
-        self.outcome: dict[str, Any] | None = None
+        self.outcome: ArchiveResult | None = None
         self.error: BaseException | None = None
         self.thread = threading.Thread(target=self._run, name=name, daemon=True)
         self.thread.start()
@@ -433,7 +453,7 @@ class TarStream:
         self.cancel()
         self.thread.join(30)
 
-    async def close(self, *, complete: bool) -> dict[str, Any]:
+    async def close(self, *, complete: bool) -> ArchiveResult:
         """End the stream (cancelled unless the body arrived ``complete``), wait for the
         thread, and return its result or raise its error (``Cancelled`` if it was
         cancelled before the archive ended)."""
@@ -452,7 +472,7 @@ class TarStream:
         return self.outcome
 
 
-def extract_zip(ex: Extraction, path: Path) -> dict[str, Any]:
+def extract_zip(ex: Extraction, path: Path) -> ArchiveResult:
     try:
         zf = zipfile.ZipFile(path)
     except (zipfile.BadZipFile, OSError) as exc:
@@ -510,7 +530,6 @@ def new_extraction(services: Services, capture_id: str) -> Extraction:
         cap = caprepo.get_capture(s, capture_id)
         if cap.state != CaptureState.UPLOADING:
             raise ProblemError(409, f"capture is already {cap.state}")
-        files = {f.path: {"id": f.id, "size": f.size, "sha256": f.sha256, "state": f.state}
-                 for f in cap.files}
+        files = {f.path: DeclaredFile(f.id, f.size, f.sha256, f.state) for f in cap.files}
     st = services.settings
     return Extraction(services, capture_id, files, st.max_archive_entries, st.max_archive_ratio)

@@ -52,7 +52,7 @@ def _progress(ctx: JobContext, lo: float, hi: float) -> Any:
 
 
 @job_kind("register")
-def register_job(ctx: JobContext) -> dict[str, Any]:
+def register_job(ctx: JobContext) -> dict[str, object]:
     from acquisition.registration import (
         RegistrationError,
         RegistrationOptions,
@@ -104,7 +104,7 @@ def registered_capture(capture: ResolvedCapture, reg: Registered) -> ResolvedCap
 
 
 @job_kind("extract")
-def extract_job(ctx: JobContext) -> dict[str, Any]:
+def extract_job(ctx: JobContext) -> dict[str, object]:
     from acquisition.extract import ExtractOptions, extract
     from acquisition.registration import RegistrationOutputs, outputs
 
@@ -189,7 +189,7 @@ class JobBatches:
 
         buf = io.BytesIO()
         state = np.frombuffer(json.dumps(jsonable(batch.state)).encode(), dtype=np.uint8)
-        np.savez(buf, state=state, **batch.columns)
+        np.savez(buf, allow_pickle=False, state=state, **batch.columns)
         self.blobs = [*self.blobs[:batch.index], self.ctx.blobs.put_bytes(buf.getvalue()).sha256]
         self.index.save(fingerprint, {"batches": np.array(self.blobs)})
 
