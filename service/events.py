@@ -12,6 +12,7 @@ import asyncio
 import datetime as dt
 import logging
 from collections.abc import Callable, Mapping
+from typing import TypedDict, cast
 
 from storage import jobs as jobrepo
 from storage.db import Database
@@ -21,13 +22,24 @@ log = logging.getLogger("matacq.events")
 MARGIN = dt.timedelta(seconds=5)
 
 
+class JobEvent(TypedDict):
+    """A job change as subscribers get it: the job's public JSON (``JobPublic``), of which
+    these are the keys the streams filter on."""
+
+    id: str
+    version: int
+    state: str
+    kind: str
+    capture_id: str | None
+
+
 class JobEvents:
     def __init__(self, db: Database, render: Callable[[Job], Mapping[str, object]],
                  interval_s: float = 0.25) -> None:
         self.db = db
         self.render = render
         self.interval_s = interval_s
-        self._subs: set[asyncio.Queue[Mapping[str, object]]] = set()
+        self._subs: set[asyncio.Queue[JobEvent]] = set()
         self._seen: dict[str, int] = {}
         self._since = dt.datetime.now(dt.UTC) - MARGIN
         self._task: asyncio.Task[None] | None = None
@@ -43,22 +55,22 @@ class JobEvents:
             except asyncio.CancelledError:
                 pass
 
-    def subscribe(self) -> asyncio.Queue[Mapping[str, object]]:
-        q: asyncio.Queue[Mapping[str, object]] = asyncio.Queue(maxsize=10000)
+    def subscribe(self) -> asyncio.Queue[JobEvent]:
+        q: asyncio.Queue[JobEvent] = asyncio.Queue(maxsize=10000)
         self._subs.add(q)
         return q
 
-    def unsubscribe(self, q: asyncio.Queue[Mapping[str, object]]) -> None:
+    def unsubscribe(self, q: asyncio.Queue[JobEvent]) -> None:
         self._subs.discard(q)
 
-    def _poll(self) -> list[Mapping[str, object]]:
+    def _poll(self) -> list[JobEvent]:
         rows = jobrepo.changed_since(self.db, self._since - MARGIN, limit=5000)
-        out = []
+        out: list[JobEvent] = []
         for job in rows:
             if self._seen.get(job.id, 0) >= job.version:
                 continue
             self._seen[job.id] = job.version
-            out.append(self.render(job))
+            out.append(cast(JobEvent, self.render(job)))  # JobPublic's JSON
             if job.updated_at > self._since:
                 self._since = job.updated_at
         return out

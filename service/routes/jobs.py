@@ -2,7 +2,7 @@ from __future__ import annotations
 
 import asyncio
 import json
-from collections.abc import AsyncIterator, Mapping
+from collections.abc import AsyncIterator
 from typing import Any
 
 from fastapi import APIRouter, Request, status
@@ -13,6 +13,7 @@ from sse_starlette import EventSourceResponse, ServerSentEvent
 from service.auth import AdminToken, ReadToken, UploadToken
 from service.deps import Limit, Offset, ServicesDep, SessionDep
 from service.errors import ProblemError
+from service.events import JobEvent
 from service.inputs import StrictRoute
 from service.jobs import get_kind
 from service.routes.common import refusal
@@ -115,7 +116,7 @@ async def all_events(
             parents = jobrepo.parents_of(s, [j.id for j in items])
             return [JobPublic.of(j, parents[j.id]) for j in items]
 
-    def wanted(ev: Mapping[str, object]) -> bool:
+    def wanted(ev: JobEvent) -> bool:
         return (capture_id is None or ev["capture_id"] == capture_id) and (
             kind is None or ev["kind"] == kind
         )
