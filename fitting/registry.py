@@ -37,6 +37,7 @@ from fitting.ssf import SSF
 from fitting.ssf.kernels import available_backends, execution
 from fitting.tensor import EM
 from fitting.tensor import REGISTRY as TENSOR_MODELS
+from fitting.tensor.budget import Estimate
 
 Consumes = Literal["samples", "dense"]
 
@@ -69,6 +70,12 @@ class ModelEntry:
     def summary(self) -> str:
         """The first line of the model's docstring."""
         return (inspect.getdoc(self.cls) or "").split("\n", 1)[0]
+
+    @property
+    def param_bounds(self) -> dict[str, dict[str, float]]:
+        """JSON Schema bounds of the parameters that have them (the budget ``ratio``)."""
+        bounds = getattr(self.cls, "param_bounds", {})
+        return {k: dict(v) for k, v in bounds.items() if k in self.params}
 
     def param_defaults(self) -> dict[str, Any]:
         """Every hyper-parameter with the value a fit uses when the request omits it."""
@@ -160,6 +167,25 @@ def make_dense(name: str, params: Mapping[str, Any], *, complete: bool,
     return make_model(name, spec), False
 
 
+def estimate(name: str, params: Mapping[str, Any], shape: tuple[int, ...], *,
+             complete: bool = False) -> Estimate | None:
+    """Peak memory and package size of fitting dense model ``name`` with ``params`` to a
+    tensor of ``shape`` (``(views, lights, texels, channels)``), from the shape alone
+    (:mod:`fitting.tensor.budget`); as :func:`make_dense` builds it (a compression model on
+    a tensor with gaps, ``complete`` False, inside EM). None for a model of the samples.
+    Raises :class:`InvalidParams` as :func:`make_model` does."""
+    e = entry(name)
+    if e.consumes != "dense":
+        return None
+    model, _wrapped = make_dense(name, params, complete=complete)
+    try:
+        return model.estimate(tuple(int(s) for s in shape))  # type: ignore[no-any-return]
+    except InvalidParams:
+        raise
+    except (TypeError, ValueError) as exc:
+        raise InvalidParams(f"model {name!r}: {exc}") from None
+
+
 def stored_params(model: Any) -> dict[str, Any]:
     """``get_params()`` without the parameters the model stores among its arrays
     (``array_params``), as a material's metadata keeps them."""
@@ -172,6 +198,6 @@ def load_model(name: str, arrays: Mapping[str, Any], params: Mapping[str, Any]) 
     return entry(name).cls.from_arrays(dict(arrays), dict(params))  # type: ignore[attr-defined]
 
 
-__all__ = ["MODELS", "SSF_DEFAULTS", "InvalidParams", "ModelEntry", "UnknownModel",
-           "available_backends", "check_params", "entry", "execution", "load_model",
+__all__ = ["MODELS", "SSF_DEFAULTS", "Estimate", "InvalidParams", "ModelEntry", "UnknownModel",
+           "available_backends", "check_params", "entry", "estimate", "execution", "load_model",
            "make_dense", "make_model", "model_names", "stored_params"]

@@ -38,7 +38,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from .base import Callback, TensorModel, notify, observed_error
-from .completion import _row_normal_equations, _slicer, slice_mean_fill
+from .budget import DEFAULT_RATIO, Estimate, budget_floats, clip, entries, gib
+from .completion import _row_normal_equations, _slicer, normal_equations_peak, slice_mean_fill
 
 Array = NDArray[np.float64]
 
@@ -83,9 +84,13 @@ class HalfDiffCompletion(TensorModel):
     """Smooth half/difference-angle factorisation for (view, light, …) tensors.
 
     Parameters: ``wo`` (V × 3 view directions), ``wi`` (L × 3 light directions),
-    ``view_mode``, ``light_mode``, ``rank`` (components C), ``knots`` ([K₁ along
-    θh, K₂ along θd]), ``smoothness`` (relative λ), ``cosine`` (model BRDF × cos θi),
-    ``max_iter``, ``tol``, ``seed``, ``dtype``.
+    ``view_mode``, ``light_mode``, ``rank`` (components C; None: from ``ratio``),
+    ``ratio`` (package size ÷ the tensor's), ``knots`` ([K₁ along θh, K₂ along θd]),
+    ``smoothness`` (relative λ), ``cosine`` (model BRDF × cos θi), ``max_iter``, ``tol``,
+    ``seed``, ``dtype``.
+
+    Budget: the package holds ``C · (K₁K₂ + P)`` floats (``P``: the entries of one
+    (view, light) pair), so ``C = ⌊ratio · V·L·P / (K₁K₂ + P)⌋``, clipped to [1, 32].
     """
 
     name = "halfdiff"
@@ -94,7 +99,8 @@ class HalfDiffCompletion(TensorModel):
 
     def __init__(
         self, wo: list[list[float]] | None = None, wi: list[list[float]] | None = None,
-        view_mode: int = 0, light_mode: int = 1, rank: int = 8, knots: list[int] | None = None,
+        view_mode: int = 0, light_mode: int = 1, rank: int | None = None,
+        ratio: float | None = DEFAULT_RATIO, knots: list[int] | None = None,
         smoothness: float = 1e-3, cosine: bool = True, max_iter: int = 30, tol: float = 1e-6,
         seed: int = 0, dtype: str = "float32",
     ) -> None:
@@ -103,6 +109,7 @@ class HalfDiffCompletion(TensorModel):
         self.view_mode = view_mode
         self.light_mode = light_mode
         self.rank = rank
+        self.ratio = ratio
         self.knots = knots
         self.smoothness = smoothness
         self.cosine = cosine
@@ -139,11 +146,40 @@ class HalfDiffCompletion(TensorModel):
         rest = [m for m in range(len(shape)) if m not in (v, li)]
         return B, [v, li, *rest]
 
+    def _knot_count(self) -> int:
+        k1, k2 = self.knots if self.knots is not None else (12, 10)
+        return int(k1) * int(k2)
+
+    def resolved_rank(self, shape: tuple[int, ...]) -> int:
+        """The components ``fit`` uses on ``shape``: ``rank``, else from the budget."""
+        if self.rank is not None:
+            if self.rank < 1:
+                raise ValueError(f"rank must be positive, got {self.rank}")
+            return int(self.rank)
+        if self.ratio is None:
+            raise ValueError("halfdiff needs a rank or a ratio")
+        v, li = self.view_mode % len(shape), self.light_mode % len(shape)
+        P = entries(shape) // (shape[v] * shape[li])
+        return clip(budget_floats(shape, self.ratio) / (self._knot_count() + P), 1, 32)
+
+    def estimate(self, shape: tuple[int, ...]) -> Estimate:
+        C = self.resolved_rank(shape)
+        v, li = self.view_mode % len(shape), self.light_mode % len(shape)
+        E, VL = entries(shape), shape[v] * shape[li]
+        P, K = E // VL, self._knot_count()
+        ne = normal_equations_peak((P, VL), [C, C])
+        gram = min(VL, P) ** 2
+        peak = self._input_bytes(shape) + 8 * (12 * E + 2 * gram + VL * K + 4 * K * K) + ne
+        return Estimate(peak, self._package(C * (K + P), shape),
+                        f"{C} components of {K} knots and {P} spatial entries; peak "
+                        f"{gib(peak)}: 13 float64 copies of the {E}-entry tensor and "
+                        f"{gib(ne)} of row normal equations")
+
     def _fit(self, X: Array, mask: NDArray[np.bool_] | None, callback: Callback | None) -> None:
         B, perm = self._geometry(X.shape)
         k1, k2 = self.knots if self.knots is not None else (12, 10)
         K = k1 * k2
-        C = self.rank
+        C = self.resolved_rank(X.shape)
         Xm = X.transpose(perm).reshape(B.shape[0], -1)  # (VL, P)
         M = np.ones(Xm.shape, bool) if mask is None else mask.transpose(perm).reshape(Xm.shape)
         row_const = bool(np.all(M.all(axis=1) | ~M.any(axis=1)))

@@ -25,6 +25,7 @@ end, so the reported size and the decompressed values agree.
 
 from __future__ import annotations
 
+import math
 from typing import Any, ClassVar, Self
 
 import numpy as np
@@ -32,6 +33,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from fitting.base import Callback, InvalidParams, NotFittedError, get_params
 
+from .budget import RATIO_BOUNDS, Estimate, check_ratio, entries, itemsize
 from .ops import as_mask, as_tensor, index_shape, normalize_indices
 
 __all__ = ["Callback", "InvalidParams", "NotFittedError", "TensorModel"]
@@ -69,6 +71,9 @@ class TensorModel:
 
     dtype: str
 
+    #: JSON Schema bounds of numeric parameters (``GET /v1/models`` merges them in)
+    param_bounds: ClassVar[dict[str, dict[str, float]]] = {"ratio": RATIO_BOUNDS}
+
     #: every subclass with a name, by name (how EM finds its inner model)
     _by_name: ClassVar[dict[str, type[TensorModel]]] = {}
 
@@ -95,6 +100,25 @@ class TensorModel:
         if self.dtype not in STORAGE_DTYPES:
             raise InvalidParams(
                 f"dtype must be one of {sorted(STORAGE_DTYPES)}, got {self.dtype!r}", "dtype")
+        try:
+            check_ratio(getattr(self, "ratio", None))
+        except ValueError as exc:
+            raise InvalidParams(str(exc), "ratio") from None
+
+    # -------------------------------------------------------------- estimate
+    def estimate(self, shape: tuple[int, ...]) -> Estimate:
+        """Peak memory and package size of fitting this model to a tensor of ``shape``
+        (:mod:`fitting.tensor.budget`); from the shape and the params only."""
+        raise NotImplementedError(f"{type(self).__name__} has no estimate")
+
+    def _input_bytes(self, shape: tuple[int, ...]) -> int:
+        """What ``fit`` itself copies: the float64 tensor and the boolean mask."""
+        return 9 * entries(shape)
+
+    def _package(self, floats: float, shape: tuple[int, ...], extra: int = 0) -> int:
+        """Package bytes: ``floats`` in the storage dtype, ``extra`` bytes, and the shape."""
+        lists = sum(1 for k in self._state if k == "factors")  # a list: its count, int64
+        return int(math.ceil(floats)) * itemsize(self.dtype) + extra + 8 * (len(shape) + lists)
 
     def __repr__(self) -> str:
         args = ", ".join(f"{k}={v!r}" for k, v in self.get_params().items())

@@ -27,12 +27,14 @@ one entry costs ``k · prod(cluster ranks)`` multiply-adds.
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from .base import Callback, TensorModel, index_dtype, notify
+from .budget import DEFAULT_RATIO, Estimate, budget_floats, entries, gib, grow_ranks, index_bytes
 from .ops import kmeans, multi_mode_dot, unfold
 from .tucker import hooi, resolve_ranks, tucker_gather_rows
 
@@ -121,26 +123,83 @@ def _pack(
     return cores, factors
 
 
+def clustered_floats(shape: tuple[int, ...], m: int, n: int, k: int, ranks: list[int]) -> int:
+    """Stored floats of ``n`` clusters along mode ``m`` with per-mode ``ranks`` (original
+    mode order) and ``k`` clusters per slice: cores ``n · r_m · Π_o r_o``, factors
+    ``n · Σ_o I_o r_o``, coefficients ``I_m · k · r_m``."""
+    other = [o for o in range(len(shape)) if o != m]
+    core = ranks[m] * math.prod(ranks[o] for o in other)
+    return n * (core + sum(shape[o] * ranks[o] for o in other)) + shape[m] * k * ranks[m]
+
+
 class _ClusteredBase(TensorModel):
-    """Shared storage and decompression of CTA and K-CTA."""
+    """Shared storage and decompression of CTA and K-CTA.
+
+    Budget: where ``ranks`` is None and ``ratio`` is set, the per-mode cluster ranks grow
+    (:func:`~fitting.tensor.budget.grow_ranks`) while :func:`clustered_floats` stays
+    within ``ratio × entries`` (with ``r_m ≤ Π_o r_o``, the most a cluster's core can
+    use); ``n_clusters`` (at most the slices) and ``k`` stay as given."""
 
     _state = ("cores", "factors", "assign", "coef")
 
     mode: int
     n_clusters: int
+    ratio: float | None
     ranks: list[int | None] | int | None
     cores_: NDArray[Any]
     factors_: list[NDArray[Any]]
     assign_: NDArray[Any]  # (I_m, k)
     coef_: NDArray[Any]  # (I_m, k, r_m)
 
-    def _check(self, X: Array) -> tuple[int, list[int]]:
-        m = self.mode if self.mode >= 0 else X.ndim + self.mode
-        if not 0 <= m < X.ndim:
-            raise ValueError(f"mode {self.mode} out of range for {X.ndim} modes")
-        ranks = resolve_ranks(X.shape, self.ranks)
+    def _k(self) -> int:
+        return 1
+
+    def _mode(self, ndim: int) -> int:
+        m = self.mode if self.mode >= 0 else ndim + self.mode
+        if not 0 <= m < ndim:
+            raise ValueError(f"mode {self.mode} out of range for {ndim} modes")
+        return m
+
+    def resolved_ranks(self, shape: tuple[int, ...]) -> list[int]:
+        """Per-mode cluster ranks (original mode order) that ``fit`` uses on ``shape``."""
+        m = self._mode(len(shape))
         if self.n_clusters < 1:
             raise ValueError("n_clusters must be positive")
+        if self.ranks is not None or self.ratio is None:
+            return resolve_ranks(shape, self.ranks)
+        n, k = min(self.n_clusters, shape[m]), min(self._k(), self.n_clusters)
+        other = [o for o in range(len(shape)) if o != m]
+        caps = [min(s, math.prod(shape[o] for o in other)) if i == m else s
+                for i, s in enumerate(shape)]
+
+        def cost(r: list[int]) -> float:
+            if r[m] > math.prod(r[o] for o in other):
+                return math.inf
+            return clustered_floats(shape, m, n, k, r)
+
+        return grow_ranks(caps, cost, budget_floats(shape, self.ratio))
+
+    def estimate(self, shape: tuple[int, ...]) -> Estimate:
+        m = self._mode(len(shape))
+        ranks = self.resolved_ranks(shape)
+        n, k = min(self.n_clusters, shape[m]), min(self._k(), self.n_clusters)
+        E, I_m = entries(shape), shape[m]
+        J, r = E // I_m, ranks[m]
+        floats = clustered_floats(shape, m, n, k, ranks)
+        # S and its squares, the stacked bases (n × J × r) twice, every slice's assigned
+        # bases gathered (I_m × k × J × r), projections I_m × n × r, K-CTA's block Gram,
+        # and one cluster's HOOI (5 tensor copies of its slices, at most all of them)
+        work = (7 * E + 3 * n * J * r + k * E * r + 3 * I_m * n * r
+                + (n * r) ** 2 + 2 * I_m * (k * r) ** 2 + 2 * min(J, I_m) ** 2)
+        peak = self._input_bytes(shape) + 8 * work
+        return Estimate(peak, self._package(floats, shape, I_m * k * index_bytes(n)),
+                        f"{n} clusters along mode {m}, ranks {ranks}, {k} per slice; peak "
+                        f"{gib(peak)}: 7 float64 copies of the {E}-entry tensor and every "
+                        f"slice's {k} basis(es) gathered ({k}·{E}·{r} floats)")
+
+    def _check(self, X: Array) -> tuple[int, list[int]]:
+        m = self._mode(X.ndim)
+        ranks = self.resolved_ranks(X.shape)
         return m, [ranks[m], *(r for o, r in enumerate(ranks) if o != m)]
 
     def _store(self, clusters: list[_Cluster], assign: NDArray[np.int64], coef: Array, r_m: int) -> None:
@@ -202,7 +261,8 @@ class CTA(_ClusteredBase):
 
     Parameters: ``n_clusters``, ``mode`` (the clustered mode), ``ranks`` (per-mode
     Tucker ranks of every cluster; ``ranks[mode]`` is the coefficient length per
-    slice), ``max_iter`` (reassignment rounds), ``tucker_iter`` (HOOI sweeps per
+    slice; None: from ``ratio``, or full where ``ratio`` is None too), ``ratio``
+    (package size ÷ the tensor's, see :class:`_ClusteredBase`), ``max_iter`` (reassignment rounds), ``tucker_iter`` (HOOI sweeps per
     cluster fit), ``seed`` (k-means), ``dtype``.
     """
 
@@ -210,11 +270,13 @@ class CTA(_ClusteredBase):
 
     def __init__(
         self, n_clusters: int = 8, mode: int = 0, ranks: list[int | None] | int | None = None,
-        max_iter: int = 10, tucker_iter: int = 5, seed: int = 0, dtype: str = "float32",
+        ratio: float | None = DEFAULT_RATIO, max_iter: int = 10, tucker_iter: int = 5,
+        seed: int = 0, dtype: str = "float32",
     ) -> None:
         self.n_clusters = n_clusters
         self.mode = mode
         self.ranks = ranks
+        self.ratio = ratio
         self.max_iter = max_iter
         self.tucker_iter = tucker_iter
         self.seed = seed
@@ -252,14 +314,19 @@ class KCTA(_ClusteredBase):
 
     name = "kcta"
 
+    def _k(self) -> int:
+        return max(1, int(self.k))
+
     def __init__(
         self, n_clusters: int = 8, k: int = 2, mode: int = 0, ranks: list[int | None] | int | None = None,
-        max_iter: int = 10, tucker_iter: int = 5, seed: int = 0, dtype: str = "float32",
+        ratio: float | None = DEFAULT_RATIO, max_iter: int = 10, tucker_iter: int = 5,
+        seed: int = 0, dtype: str = "float32",
     ) -> None:
         self.n_clusters = n_clusters
         self.k = k
         self.mode = mode
         self.ranks = ranks
+        self.ratio = ratio
         self.max_iter = max_iter
         self.tucker_iter = tucker_iter
         self.seed = seed

@@ -36,6 +36,8 @@ the callback.
 
 from __future__ import annotations
 
+import inspect
+import math
 from collections.abc import Callable
 from typing import Any
 
@@ -43,9 +45,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .base import Callback, InvalidParams, TensorModel, notify, observed_error
-from .cp import CP, cp_als, cp_init, cp_to_tensor
+from .budget import DEFAULT_RATIO, Estimate, entries, gib
+from .cp import CP, cp_als, cp_init, cp_rank, cp_to_tensor
 from .ops import fold, multi_mode_dot, svt, unfold
-from .tucker import Tucker, hosvd, resolve_ranks, tucker_to_tensor
+from .tucker import Tucker, budget_ranks, hosvd, tucker_floats, tucker_to_tensor
 
 Array = NDArray[np.float64]
 Mask = NDArray[np.bool_]
@@ -83,6 +86,19 @@ def _row_normal_equations(
         A += Wc @ (K[:, :, None] * K[:, None, :]).reshape(j1 - j0, R * R)
         b += (Wc * Xn[:, j0:j1]) @ K
     return A.reshape(n_rows, R, R), b
+
+
+def normal_equations_peak(shape: tuple[int, ...], width: list[int], chunk_floats: int = 1 << 23) -> int:
+    """Float64 bytes of :func:`_row_normal_equations` on every mode ``n`` (design width
+    ``width[n]``), the largest: ``A`` (rows × R², twice with the ridge added), ``b``, and one
+    column chunk's outer products and weighted data."""
+    E = math.prod(shape)
+    worst = 0
+    for n, R in enumerate(width):
+        rows = shape[n]
+        step = min(E // rows, max(1, chunk_floats // (R * R + rows)))
+        worst = max(worst, 3 * rows * R * R + 2 * rows * R + 2 * step * (R * R + R) + 2 * rows * step)
+    return 8 * worst
 
 
 def _solve_rows(A: Array, b: Array, ridge: float) -> Array:
@@ -265,9 +281,10 @@ def halrtc(
 class WeightedCP(TensorModel):
     """CP fitted to the observed entries only (row-wise weighted normal equations).
 
-    Parameters: ``rank``, ``max_iter``, ``tol`` (relative error improvement to stop),
-    ``ridge`` (relative Tikhonov term of each row solve), ``n_init`` (starts; the
-    best observed error wins), ``seed``, ``dtype``.
+    Parameters: ``rank`` (None: from ``ratio`` as CP, :func:`~fitting.tensor.cp.cp_rank`),
+    ``ratio`` (package size ÷ the tensor's), ``max_iter``, ``tol`` (relative error
+    improvement to stop), ``ridge`` (relative Tikhonov term of each row solve), ``n_init``
+    (starts; the best observed error wins), ``seed``, ``dtype``.
     """
 
     name = "wcp"
@@ -275,10 +292,12 @@ class WeightedCP(TensorModel):
     handles_missing = True
 
     def __init__(
-        self, rank: int = 10, max_iter: int = 100, tol: float = 1e-7, ridge: float = 1e-9,
-        n_init: int = 4, seed: int = 0, dtype: str = "float32",
+        self, rank: int | None = None, ratio: float | None = DEFAULT_RATIO, max_iter: int = 100,
+        tol: float = 1e-7, ridge: float = 1e-9, n_init: int = 4, seed: int = 0,
+        dtype: str = "float32",
     ) -> None:
         self.rank = rank
+        self.ratio = ratio
         self.n_init = n_init
         self.max_iter = max_iter
         self.tol = tol
@@ -289,10 +308,19 @@ class WeightedCP(TensorModel):
     weights_: NDArray[Any]
     factors_: list[NDArray[Any]]
 
+    def estimate(self, shape: tuple[int, ...]) -> Estimate:
+        r = cp_rank(shape, self.rank, self.ratio)
+        E = entries(shape)
+        ne = normal_equations_peak(shape, [r] * len(shape))
+        peak = self._input_bytes(shape) + 8 * (9 * E + 4 * r * sum(shape)) + ne
+        return Estimate(peak, self._package(r * (sum(shape) + 1), shape),
+                        f"rank {r}; peak {gib(peak)}: 10 float64 copies of the {E}-entry "
+                        f"tensor and {gib(ne)} of row normal equations")
+
     def _fit(self, X: Array, mask: Mask | None, callback: Callback | None) -> None:
         M = np.ones(X.shape, dtype=bool) if mask is None else mask
         self.weights_, self.factors_, self.errors_ = weighted_cp_als(
-            X, M, self.rank, self.max_iter, self.tol, self.ridge, np.random.default_rng(self.seed), callback,
+            X, M, cp_rank(X.shape, self.rank, self.ratio), self.max_iter, self.tol, self.ridge, np.random.default_rng(self.seed), callback,
             self.n_init,
         )
 
@@ -303,8 +331,9 @@ class WeightedCP(TensorModel):
 class WeightedTucker(TensorModel):
     """Tucker fitted to the observed entries only (weighted ALS + CG core update).
 
-    Parameters: ``ranks``, ``max_iter``, ``tol``, ``ridge``, ``n_cg`` (CG steps per
-    core update), ``seed``, ``dtype``.
+    Parameters: ``ranks`` (None: from ``ratio`` as Tucker,
+    :func:`~fitting.tensor.tucker.budget_ranks`), ``ratio``, ``max_iter``, ``tol``,
+    ``ridge``, ``n_cg`` (CG steps per core update), ``seed``, ``dtype``.
     """
 
     name = "wtucker"
@@ -312,10 +341,12 @@ class WeightedTucker(TensorModel):
     handles_missing = True
 
     def __init__(
-        self, ranks: list[int | None] | int | None = None, max_iter: int = 50, tol: float = 1e-7,
-        ridge: float = 1e-9, n_cg: int = 10, seed: int = 0, dtype: str = "float32",
+        self, ranks: list[int | None] | int | None = None, ratio: float | None = DEFAULT_RATIO,
+        max_iter: int = 50, tol: float = 1e-7, ridge: float = 1e-9, n_cg: int = 10, seed: int = 0,
+        dtype: str = "float32",
     ) -> None:
         self.ranks = ranks
+        self.ratio = ratio
         self.max_iter = max_iter
         self.tol = tol
         self.ridge = ridge
@@ -326,9 +357,21 @@ class WeightedTucker(TensorModel):
     core_: NDArray[Any]
     factors_: list[NDArray[Any]]
 
+    def estimate(self, shape: tuple[int, ...]) -> Estimate:
+        ranks = budget_ranks(shape, self.ranks, self.ratio)
+        E = entries(shape)
+        design = max(E // s * r for s, r in zip(shape, ranks, strict=True))
+        gram = max(min(s, E // s) ** 2 for s in shape)
+        ne = normal_equations_peak(shape, ranks)
+        peak = (self._input_bytes(shape) + 8 * (12 * E + 2 * design + 2 * gram
+                                                + 4 * tucker_floats(shape, ranks)) + ne)
+        return Estimate(peak, self._package(tucker_floats(shape, ranks), shape),
+                        f"ranks {ranks}; peak {gib(peak)}: 13 float64 copies of the {E}-entry "
+                        f"tensor, {design} design floats ×2, {gib(ne)} of row normal equations")
+
     def _fit(self, X: Array, mask: Mask | None, callback: Callback | None) -> None:
         M = np.ones(X.shape, dtype=bool) if mask is None else mask
-        ranks = resolve_ranks(X.shape, self.ranks)
+        ranks = budget_ranks(X.shape, self.ranks, self.ratio)
         self.core_, self.factors_, self.errors_ = weighted_tucker_als(
             X, M, ranks, self.max_iter, self.tol, self.ridge, self.n_cg, callback
         )
@@ -363,6 +406,15 @@ class HaLRTC(TensorModel):
 
     tensor_: NDArray[Any]
 
+    def estimate(self, shape: tuple[int, ...]) -> Estimate:
+        """No budget: the package is the completed tensor itself (ratio 1)."""
+        E, N = entries(shape), len(shape)
+        gram = max(min(s, E // s) ** 2 for s in shape)
+        peak = self._input_bytes(shape) + 8 * ((3 * N + 12) * E + 2 * gram)
+        return Estimate(peak, self._package(E, shape),
+                        f"the completed tensor ({E} entries); peak {gib(peak)}: {3 * N + 13} "
+                        "float64 copies of the tensor (ADMM's multipliers and iterates)")
+
     def _fit(self, X: Array, mask: Mask | None, callback: Callback | None) -> None:
         M = np.ones(X.shape, dtype=bool) if mask is None else mask
         self.tensor_, self.n_iter_ = halrtc(X, M, self.alpha, self.beta, self.rho, self.max_iter, self.tol, callback)
@@ -382,7 +434,8 @@ class EM(TensorModel):
     (warm-started sweeps of the inner model per EM iteration), ``tol`` (stop when
     the missing entries change by less than ``tol·‖X_Ω‖/√|Ω|`` in RMS),
     ``fill_modes`` (slices for the initial per-slice means; None = largest mode),
-    ``seed``, ``dtype`` (passed to the inner model).
+    ``ratio`` (the inner model's budget where ``inner_params`` does not set one; None:
+    the inner model's default), ``seed``, ``dtype`` (passed to the inner model).
     """
 
     name = "em"
@@ -390,8 +443,8 @@ class EM(TensorModel):
 
     def __init__(
         self, inner: str = "tucker", inner_params: dict[str, Any] | None = None, max_iter: int = 50,
-        inner_iter: int = 2, tol: float = 1e-5, fill_modes: list[int] | None = None, seed: int = 0,
-        dtype: str = "float32",
+        inner_iter: int = 2, tol: float = 1e-5, fill_modes: list[int] | None = None,
+        ratio: float | None = DEFAULT_RATIO, seed: int = 0, dtype: str = "float32",
     ) -> None:
         self.inner = inner
         self.inner_params = inner_params
@@ -399,6 +452,7 @@ class EM(TensorModel):
         self.inner_iter = inner_iter
         self.tol = tol
         self.fill_modes = fill_modes
+        self.ratio = ratio
         self.seed = seed
         self.dtype = dtype
 
@@ -410,6 +464,8 @@ class EM(TensorModel):
             raise InvalidParams("EM cannot wrap EM", "inner")
         params = dict(self.inner_params or {})
         params.setdefault("seed", self.seed)
+        if self.ratio is not None and "ratio" in inspect.signature(cls).parameters:
+            params.setdefault("ratio", self.ratio)
         params["dtype"] = self.dtype
         try:
             return cls(**params)
@@ -420,6 +476,16 @@ class EM(TensorModel):
     def check_params(self) -> None:
         super().check_params()
         self._make_inner().check_params()
+
+    def estimate(self, shape: tuple[int, ...]) -> Estimate:
+        """The inner model's, plus EM's filled tensor, reconstruction and their difference
+        (three float64 copies) and the missing-entry mask."""
+        inner = self._make_inner().estimate(shape)
+        E = entries(shape)
+        peak = inner.peak_bytes + 8 * 4 * E + 2 * E
+        return Estimate(peak, inner.package_bytes,
+                        f"EM around {self.inner} (+ {gib(8 * 4 * E)} of filled copies): "
+                        f"{inner.basis}")
 
     def _fit(self, X: Array, mask: Mask | None, callback: Callback | None) -> None:
         model = self._make_inner()
@@ -476,10 +542,11 @@ class EMTucker(EM):
 
     def __init__(
         self, inner: str = "tucker", inner_params: dict[str, Any] | None = None, max_iter: int = 50,
-        inner_iter: int = 2, tol: float = 1e-5, fill_modes: list[int] | None = None, seed: int = 0,
-        dtype: str = "float32",
+        inner_iter: int = 2, tol: float = 1e-5, fill_modes: list[int] | None = None,
+        ratio: float | None = DEFAULT_RATIO, seed: int = 0, dtype: str = "float32",
     ) -> None:
-        super().__init__(inner, inner_params, max_iter, inner_iter, tol, fill_modes, seed, dtype)
+        super().__init__(inner, inner_params, max_iter, inner_iter, tol, fill_modes, ratio, seed,
+                         dtype)
 
 
 class EMCP(EM):
@@ -489,8 +556,9 @@ class EMCP(EM):
 
     def __init__(
         self, inner: str = "cp", inner_params: dict[str, Any] | None = None, max_iter: int = 50,
-        inner_iter: int = 2, tol: float = 1e-5, fill_modes: list[int] | None = None, seed: int = 0,
-        dtype: str = "float32",
+        inner_iter: int = 2, tol: float = 1e-5, fill_modes: list[int] | None = None,
+        ratio: float | None = DEFAULT_RATIO, seed: int = 0, dtype: str = "float32",
     ) -> None:
-        super().__init__(inner, inner_params, max_iter, inner_iter, tol, fill_modes, seed, dtype)
+        super().__init__(inner, inner_params, max_iter, inner_iter, tol, fill_modes, ratio, seed,
+                         dtype)
 

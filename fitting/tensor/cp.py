@@ -16,6 +16,7 @@ Random access costs ``N·R`` multiply-adds per entry.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from typing import Any
 
@@ -23,6 +24,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .base import Callback, TensorModel, notify
+from .budget import DEFAULT_RATIO, Estimate, budget_floats, clip, gib
 from .ops import khatri_rao, leading_left_singular_vectors, unfold
 
 Array = NDArray[np.float64]
@@ -61,6 +63,31 @@ def cp_gather(weights: NDArray[Any], factors: Sequence[NDArray[Any]], idx: Seque
     for U, i in zip(factors[1:], idx[1:], strict=True):
         P *= np.asarray(U, dtype=dt)[i]
     return P.sum(axis=1)
+
+
+def cp_rank(shape: Sequence[int], rank: int | None, ratio: float | None) -> int:
+    """The rank a CP-family fit uses: the given one, else ``⌊ratio · Π I_n / (Σ I_n + 1)⌋``
+    (the package holds ``R · (Σ I_n + 1)`` floats), at least 1."""
+    if rank is not None:
+        if rank < 1:
+            raise ValueError(f"rank must be positive, got {rank}")
+        return int(rank)
+    if ratio is None:
+        raise ValueError("a CP model needs a rank or a ratio")
+    return clip(budget_floats(shape, ratio) / (sum(shape) + 1), 1, 1 << 20)
+
+
+def cp_peak(shape: Sequence[int], rank: int) -> tuple[int, str]:
+    """Float64 bytes CP-ALS holds at its peak: the squared tensor and the reconstruction's
+    Khatri-Rao products (≈ 3 tensor copies), the MTTKRP's first contraction (``R`` by the
+    tensor without its largest mode) twice, the SVD start's Gram matrices and the factors
+    (current, previous and extrapolated)."""
+    E = math.prod(shape)
+    part = rank * E // max(shape)
+    gram = max(min(s, E // max(s, 1)) ** 2 for s in shape)
+    peak = 8 * (4 * E + 2 * part + 2 * gram + 4 * rank * (sum(shape) + rank))
+    return peak, (f"4 float64 copies of the {E}-entry tensor, 2 × {part} MTTKRP floats, "
+                  f"a {math.isqrt(gram)}² Gram matrix")
 
 
 def _grams(factors: Sequence[Array]) -> list[Array]:
@@ -163,7 +190,8 @@ def _scaled(factors: list[Array], weights: Array) -> list[Array]:
 class CP(TensorModel):
     """CP compression by ALS.
 
-    Parameters: ``rank``, ``max_iter``, ``tol`` (stop on an error change below it),
+    Parameters: ``rank`` (None: from ``ratio``, :func:`cp_rank`), ``ratio`` (package
+    size ÷ the tensor's), ``max_iter``, ``tol`` (stop on an error change below it),
     ``init`` ("svd" or "random"), ``line_search``, ``seed``, ``dtype``.
     """
 
@@ -172,7 +200,8 @@ class CP(TensorModel):
 
     def __init__(
         self,
-        rank: int = 10,
+        rank: int | None = None,
+        ratio: float | None = DEFAULT_RATIO,
         max_iter: int = 100,
         tol: float = 1e-8,
         init: str = "svd",
@@ -181,6 +210,7 @@ class CP(TensorModel):
         dtype: str = "float32",
     ) -> None:
         self.rank = rank
+        self.ratio = ratio
         self.max_iter = max_iter
         self.tol = tol
         self.init = init
@@ -191,17 +221,24 @@ class CP(TensorModel):
     weights_: NDArray[Any]
     factors_: list[NDArray[Any]]
 
+    def estimate(self, shape: tuple[int, ...]) -> Estimate:
+        r = cp_rank(shape, self.rank, self.ratio)
+        peak, why = cp_peak(shape, r)
+        peak += self._input_bytes(shape)
+        return Estimate(peak, self._package(r * (sum(shape) + 1), shape),
+                        f"rank {r}; peak {gib(peak)}: {why}")
+
     def _fit(self, X: Array, mask: NDArray[np.bool_] | None, callback: Callback | None) -> None:
-        if self.rank < 1:
-            raise ValueError(f"rank must be positive, got {self.rank}")
+        rank = cp_rank(X.shape, self.rank, self.ratio)
         self.weights_, self.factors_, self.errors_ = cp_als(
-            X, self.rank, self.max_iter, self.tol, self.init, np.random.default_rng(self.seed),
+            X, rank, self.max_iter, self.tol, self.init, np.random.default_rng(self.seed),
             self.line_search, callback,
         )
 
     def refit(self, X: Array, n_iter: int) -> None:
         init = _scaled([np.asarray(U, np.float64) for U in self.factors_], np.asarray(self.weights_, np.float64))
-        self.weights_, self.factors_, _ = cp_als(X, self.rank, n_iter, 0.0, init, None, self.line_search)
+        self.weights_, self.factors_, _ = cp_als(X, self.weights_.shape[0], n_iter, 0.0, init,
+                                                 None, self.line_search)
 
     def _decompress(self) -> NDArray[Any]:
         dt = self.compute_dtype

@@ -18,6 +18,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .base import Callback, TensorModel, notify
+from .budget import DEFAULT_RATIO, Estimate, budget_floats, clip, entries, gib
 
 Array = NDArray[np.float64]
 
@@ -41,9 +42,13 @@ def low_rank_factor(A: Array, rank: int) -> tuple[Array, Array]:
 class PCA(TensorModel):
     """PCA of the unfolding whose rows are ``row_modes`` (default: the largest mode).
 
-    Parameters: ``rank``, ``row_modes`` (list of modes forming the rows, in C
+    Parameters: ``rank`` (None: from ``ratio``), ``ratio`` (package size ÷ the tensor's,
+    :mod:`~fitting.tensor.budget`), ``row_modes`` (list of modes forming the rows, in C
     order), ``center`` (subtract the mean row), ``seed`` (unused: deterministic),
     ``dtype``.
+
+    Budget: with ``R`` rows and ``C`` columns the package holds ``rank·(R + C) + C``
+    floats, so ``rank = ⌊(ratio·R·C − C) / (R + C)⌋`` (at least 1, at most ``min(R, C)``).
     """
 
     name = "pca"
@@ -51,13 +56,15 @@ class PCA(TensorModel):
 
     def __init__(
         self,
-        rank: int = 8,
+        rank: int | None = None,
+        ratio: float | None = DEFAULT_RATIO,
         row_modes: list[int] | None = None,
         center: bool = True,
         seed: int = 0,
         dtype: str = "float32",
     ) -> None:
         self.rank = rank
+        self.ratio = ratio
         self.row_modes = row_modes
         self.center = center
         self.seed = seed
@@ -74,14 +81,37 @@ class PCA(TensorModel):
         cols = [m for m in range(len(shape)) if m not in rows]
         return rows, cols
 
+    def _sides(self, shape: tuple[int, ...]) -> tuple[int, int]:
+        rows, cols = self._layout(shape)
+        return int(np.prod([shape[m] for m in rows])), int(np.prod([shape[m] for m in cols]))
+
+    def resolved_rank(self, shape: tuple[int, ...]) -> int:
+        """The rank ``fit`` uses on ``shape``: the given one, else from the budget."""
+        R, C = self._sides(shape)
+        if self.rank is not None:
+            if self.rank < 1:
+                raise ValueError(f"rank must be positive, got {self.rank}")
+            return min(int(self.rank), R, C)
+        if self.ratio is None:
+            raise ValueError("pca needs a rank or a ratio")
+        return clip((budget_floats(shape, self.ratio) - C) / (R + C), 1, min(R, C))
+
+    def estimate(self, shape: tuple[int, ...]) -> Estimate:
+        R, C = self._sides(shape)
+        r = self.resolved_rank(shape)
+        E = entries(shape)
+        peak = self._input_bytes(shape) + 8 * (5 * E + 2 * min(R, C) ** 2 + 3 * r * (R + C))
+        return Estimate(peak, self._package(r * (R + C) + C, shape),
+                        f"rank {r} of a {R} × {C} unfolding; peak: 6 float64 copies of the "
+                        f"{E}-entry tensor and a {min(R, C)}² Gram matrix ({gib(peak)})")
+
     def _fit(self, X: Array, mask: NDArray[np.bool_] | None, callback: Callback | None) -> None:
-        if self.rank < 1:
-            raise ValueError(f"rank must be positive, got {self.rank}")
+        rank = self.resolved_rank(X.shape)
         rows, cols = self._layout(X.shape)
         n_rows = int(np.prod([X.shape[m] for m in rows]))
         A = X.transpose(rows + cols).reshape(n_rows, -1)
         mean = A.mean(axis=0) if self.center else np.zeros(A.shape[1])
-        U, V = low_rank_factor(A - mean, self.rank)
+        U, V = low_rank_factor(A - mean, rank)
         self.scores_, self.components_, self.mean_ = U, np.ascontiguousarray(V), mean
         approx = U @ V.T + mean
         err = float(np.linalg.norm(A - approx)) / max(float(np.linalg.norm(A)), 1e-300)

@@ -39,6 +39,16 @@ import scipy.sparse as sp
 from numpy.typing import NDArray
 
 from .base import Callback, TensorModel, index_dtype, notify
+from .budget import (
+    DEFAULT_RATIO,
+    Estimate,
+    budget_floats,
+    clip,
+    entries,
+    gib,
+    index_bytes,
+    itemsize,
+)
 
 Array = NDArray[np.float64]
 
@@ -177,19 +187,28 @@ class STD(TensorModel):
     mode), ``n_atoms`` and ``k`` (level-1 dictionary size and atoms per signal),
     ``split_mode`` (mode of the dictionary split off at level 2; None = one level),
     ``n_atoms_2`` and ``k_2`` (level-2 size and atoms per column), ``max_iter``
-    (K-SVD iterations per level), ``init`` ("data" or "svd"), ``seed``, ``dtype``.
+    (K-SVD iterations per level), ``init`` ("data" or "svd"), ``seed``, ``dtype``;
+    ``ratio``: package size ÷ the tensor's, used where ``n_atoms`` or ``k`` is None.
+
+    Budget (one level; ``d`` rows per atom, ``S`` signals, ``q`` bytes a float, ``i`` an
+    index): the package is ``d·n_atoms·q + S·k·(q + i)`` bytes of the ``ratio·d·S·q``
+    allowed. ``n_atoms`` (None) takes at most a quarter of it: ``⌊ratio·S/4⌋`` clipped to
+    [2, 256] and to ``S``; ``k`` (None) the rest: ``⌊(ratio·d·S·q − d·n_atoms·q) /
+    (S·(q + i))⌋`` clipped to [1, min(n_atoms, d)].
     """
 
     name = "std"
     _state = ("dictionary", "idx", "val", "idx2", "val2")
 
     def __init__(
-        self, n_atoms: int = 64, k: int = 4, signal_modes: list[int] | None = None,
-        split_mode: int | None = None, n_atoms_2: int = 32, k_2: int = 4, max_iter: int = 10,
-        init: str = "data", seed: int = 0, dtype: str = "float32",
+        self, n_atoms: int | None = None, k: int | None = None, ratio: float | None = DEFAULT_RATIO,
+        signal_modes: list[int] | None = None, split_mode: int | None = None, n_atoms_2: int = 32,
+        k_2: int = 4, max_iter: int = 10, init: str = "data", seed: int = 0,
+        dtype: str = "float32",
     ) -> None:
         self.n_atoms = n_atoms
         self.k = k
+        self.ratio = ratio
         self.signal_modes = signal_modes
         self.split_mode = split_mode
         self.n_atoms_2 = n_atoms_2
@@ -216,13 +235,61 @@ class STD(TensorModel):
             raise ValueError("no mode left for the dictionary atoms")
         return atoms, split, sig
 
+    def _sizes(self, shape: tuple[int, ...]) -> tuple[int, int, int]:
+        """``(a, b, S)``: rows of an atom's modes, of the split mode, and the signals."""
+        atoms, split, sig = self._layout(shape)
+        return (int(np.prod([shape[m] for m in atoms])), int(np.prod([shape[m] for m in split])),
+                int(np.prod([shape[m] for m in sig])))
+
+    def resolved(self, shape: tuple[int, ...]) -> tuple[int, int]:
+        """``(n_atoms, k)`` that ``fit`` uses on ``shape``: the given ones, else the budget's."""
+        a, b, S = self._sizes(shape)
+        d = a * b
+        n_atoms, k = self.n_atoms, self.k
+        if (n_atoms is None or k is None) and self.ratio is None:
+            raise ValueError("std needs n_atoms and k, or a ratio")
+        if n_atoms is None:
+            n_atoms = clip(float(self.ratio or 0) * S / 4, 2, min(256, max(S, 2)))
+        if k is None:
+            q, i = itemsize(self.dtype), index_bytes(n_atoms)
+            room = budget_floats(shape, float(self.ratio or 0)) * q - d * n_atoms * q
+            k = clip(room / (S * (q + i)), 1, max(1, min(n_atoms, d)))
+        if n_atoms < 1 or k < 1:
+            raise ValueError(f"n_atoms and k must be positive, got {n_atoms}, {k}")
+        return int(n_atoms), int(k)
+
+    def estimate(self, shape: tuple[int, ...]) -> Estimate:
+        a, b, S = self._sizes(shape)
+        d = a * b
+        n, k = self.resolved(shape)
+        k1 = min(k, n, d)
+        q = itemsize(self.dtype)
+        codes = S * k1 * (q + index_bytes(n))
+        if self.split_mode is None:
+            package = self._package(d * n, shape, codes)
+        else:
+            n2, k2 = self.n_atoms_2, min(self.k_2, self.n_atoms_2, a)
+            package = self._package(a * n2, shape, codes + b * n * k2 * (q + index_bytes(n2)))
+        E = entries(shape)
+        chunk = min(S, 1024)
+        # Y, its residual R, the products of the codes (twice) and their squares; DᵀY and the
+        # batch OMP's per-chunk score, Gram rows and inverse
+        work = (7 * E + 3 * n * S + n * n + chunk * n * (k1 + 4) + chunk * k1 * k1
+                + 2 * S * k1)
+        peak = self._input_bytes(shape) + 8 * work
+        return Estimate(peak, package,
+                        f"{n} atoms of {d} rows, {k1} per signal, {S} signals; peak "
+                        f"{gib(peak)}: 8 float64 copies of the {E}-entry tensor and "
+                        f"3 × {n} × {S} atom correlations")
+
     def _fit(self, X: Array, mask: NDArray[np.bool_] | None, callback: Callback | None) -> None:
         atoms, split, sig = self._layout(X.shape)
+        n_atoms, k = self.resolved(X.shape)
         rng = np.random.default_rng(self.seed)
         a = int(np.prod([X.shape[m] for m in atoms]))
         b = int(np.prod([X.shape[m] for m in split]))
         Y = X.transpose(atoms + split + sig).reshape(a * b, -1)
-        D1, idx, val, errs = ksvd(Y, self.n_atoms, self.k, self.max_iter, self.init, rng, callback)
+        D1, idx, val, errs = ksvd(Y, n_atoms, k, self.max_iter, self.init, rng, callback)
         n1 = D1.shape[1]
         if not split:
             self.dictionary_, self.idx_, self.val_ = D1, idx, val
@@ -234,7 +301,7 @@ class STD(TensorModel):
             nrm = np.linalg.norm(D1h, axis=0)
             nrm[nrm == 0] = 1.0
             val2 = val2 / np.tile(nrm, b)[:, None]  # column (b, j1) of χ₂ scaled by 1/ν_{j1}
-            idx, val = batch_omp(D1h / nrm, Y, self.k)
+            idx, val = batch_omp(D1h / nrm, Y, k)
             self.dictionary_, self.idx_, self.val_, self.idx2_, self.val2_ = D0, idx, val, idx2, val2
         self.idx_ = self.idx_.astype(index_dtype(n1))
         self.idx2_ = self.idx2_.astype(index_dtype(max(self.dictionary_.shape[1], 1)))
@@ -244,7 +311,9 @@ class STD(TensorModel):
         dt = self.compute_dtype
         if self.idx2_.size:  # decode D₁ = D₀ χ₂, reshaped (A·B) × n₁
             D1 = _apply(self.dictionary_.astype(dt), self.idx2_, self.val2_.astype(dt))
-            self._decoded = np.ascontiguousarray(D1.reshape(-1, self.n_atoms))
+            _atoms, split, _sig = self._layout(self.shape_)
+            n1 = self.idx2_.shape[0] // int(np.prod([self.shape_[m] for m in split]))
+            self._decoded = np.ascontiguousarray(D1.reshape(-1, n1))
         else:
             self._decoded = np.ascontiguousarray(self.dictionary_.astype(dt))
 

@@ -27,6 +27,9 @@ one texel lies, in (θh, θd, φd), inside the domain that other configurations
 - ``nbytes`` counts the material only (coefficients ``T × C × 3`` and the
   angular factors, in ``dtype``), not the directions, which are the capture's
   geometry.
+- Budget: the material holds ``T · C · 3`` coefficients and ``C · Σ knots`` factor
+  values, so where ``components`` is None ``C = ⌊(ratio · V·L·T·3) / (3T + Σ knots)⌋``,
+  clipped to [1, 8] (the SSF's cost grows with C²).
 - Random access costs one SSF evaluation per entry (D two-tap lookups and a
   C-term sum).
 """
@@ -42,6 +45,7 @@ from fitting.samples import Samples
 from fitting.ssf import SSF, SSFState, make_axes, predict_values
 
 from .base import Callback, TensorModel, notify
+from .budget import DEFAULT_RATIO, Estimate, budget_floats, clip, entries, gib
 
 Array = NDArray[np.float64]
 F32 = NDArray[np.float32]
@@ -65,7 +69,8 @@ class SSFCompletion(TensorModel):
     Parameters: ``wo`` (V × T × 3 or V × 3), ``wi`` (L × T × 3 or L × 3), and
     the SSF's ``components``, ``knots``, ``anisotropic``, ``lambda_angular``,
     ``lambda_spatial``, ``landmarks``, ``max_iter``, ``tol``, ``seed``,
-    ``ridge`` (None: the SSF default); ``dtype`` of the stored material.
+    ``ridge`` (None: the SSF default); ``dtype`` of the stored material; ``ratio``
+    (package size ÷ the tensor's) sets ``components`` where that is None.
     """
 
     name = "ssf-complete"
@@ -75,7 +80,8 @@ class SSFCompletion(TensorModel):
     array_params = _DIRS
 
     def __init__(
-        self, wo: Any = None, wi: Any = None, components: int = 8, knots: int | list[int] | None = None,
+        self, wo: Any = None, wi: Any = None, components: int | None = None,
+        ratio: float | None = DEFAULT_RATIO, knots: int | list[int] | None = None,
         anisotropic: bool = False, lambda_angular: float = 1e-3, lambda_spatial: float = 0.0,
         landmarks: int = 64, max_iter: int = 30, tol: float = 1e-4, seed: int = 0,
         ridge: float | None = None, dtype: str = "float32",
@@ -83,6 +89,7 @@ class SSFCompletion(TensorModel):
         self.wo = wo
         self.wi = wi
         self.components = components
+        self.ratio = ratio
         self.knots = knots
         self.anisotropic = anisotropic
         self.lambda_angular = lambda_angular
@@ -108,10 +115,39 @@ class SSFCompletion(TensorModel):
     def _knots(self) -> int | tuple[int, ...] | None:
         return tuple(self.knots) if isinstance(self.knots, list | tuple) else self.knots
 
-    def _ssf(self) -> SSF:
+    def _knot_sum(self) -> int:
+        return sum(a.knots for a in make_axes(self._knots(), bool(self.anisotropic)))
+
+    def resolved_components(self, shape: tuple[int, ...]) -> int:
+        """The SSF components ``fit`` uses on ``shape``: ``components``, else the budget's."""
+        if self.components is not None:
+            return int(self.components)
+        if self.ratio is None:
+            raise ValueError("ssf-complete needs components or a ratio")
+        T = shape[2] if len(shape) == 4 else 1
+        return clip(budget_floats(shape, self.ratio) / (3 * T + self._knot_sum()), 1, 8)
+
+    def estimate(self, shape: tuple[int, ...]) -> Estimate:
+        if len(shape) != 4:
+            raise ValueError(f"ssf-complete needs a (views, lights, texels, 3) tensor, got {shape}")
+        V, L, T, _ = shape
+        C = self.resolved_components(shape)
+        E, n = entries(shape), V * L * T
+        dirs = 4 * 3 * (V + L) * T  # wo, wi (float32) travel with the package
+        package = self._package(T * C * 3 + C * self._knot_sum(), shape, dirs)
+        # the directions as float32 (V+L)·T·3, the samples (index arrays, gathered
+        # directions and values, 3 × 8 + 48 B each) and the SSF's own per-sample and
+        # per-texel work (≈ 4 copies of the samples, normal equations of C² + 3C float64)
+        work = dirs + 8 * 3 * n + 4 * 48 * n + T * (32 * (C * C + 3 * C) + 64)
+        peak = self._input_bytes(shape) + work
+        return Estimate(peak, package,
+                        f"{C} components, {T} texels (with the {gib(dirs)} of directions); "
+                        f"peak {gib(peak)}: the {E}-entry tensor, {n} samples × 48 B × 5")
+
+    def _ssf(self, shape: tuple[int, ...]) -> SSF:
         extra: dict[str, Any] = {} if self.ridge is None else {"ridge": float(self.ridge)}
         return SSF(
-            components=int(self.components), knots=self._knots(), anisotropic=bool(self.anisotropic),
+            components=self.resolved_components(shape), knots=self._knots(), anisotropic=bool(self.anisotropic),
             lambda_angular=float(self.lambda_angular), lambda_spatial=float(self.lambda_spatial),
             landmarks=int(self.landmarks), max_iter=int(self.max_iter), tol=float(self.tol),
             seed=int(self.seed), **extra,
@@ -142,7 +178,7 @@ class SSFCompletion(TensorModel):
             # SSF's ser is mean squared error / mean power on the samples: error = sqrt
             return notify(callback, it, error=float(np.sqrt(max(float(info["ser"]), 0.0))), loss=info["loss"])
 
-        ssf = self._ssf().fit(samples, n_texels=T, callback=cb)
+        ssf = self._ssf(X.shape).fit(samples, n_texels=T, callback=cb)
         self.coefficients_ = np.asarray(ssf.coefficients_, dtype=np.float64)
         self.factors_ = [np.asarray(f, dtype=np.float64) for f in ssf.factors_]
         self.history_ = ssf.history_

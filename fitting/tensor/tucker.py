@@ -15,6 +15,7 @@ entries it costs ``prod(ranks)`` multiply-adds per entry.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from typing import Any
 
@@ -22,6 +23,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .base import Callback, TensorModel, notify
+from .budget import DEFAULT_RATIO, Estimate, budget_floats, gib, grow_ranks
 from .ops import leading_left_singular_vectors, multi_mode_dot, unfold
 
 Array = NDArray[np.float64]
@@ -39,6 +41,40 @@ def resolve_ranks(shape: Sequence[int], ranks: Sequence[int | None] | int | None
             raise ValueError(f"ranks must be positive, got {list(ranks)}")
         out.append(s if r is None else min(int(r), s))
     return out
+
+
+def tucker_floats(shape: Sequence[int], ranks: Sequence[int]) -> int:
+    """Stored floats of a Tucker model: factors ``Σ I_n r_n`` and core ``Π r_n``."""
+    return sum(s * r for s, r in zip(shape, ranks, strict=True)) + math.prod(ranks)
+
+
+def useful_caps(shape: Sequence[int]) -> list[int]:
+    """The largest useful rank per mode: ``min(I_n, Π_{m≠n} I_m)``."""
+    E = math.prod(shape)
+    return [max(1, min(s, E // max(s, 1))) for s in shape]
+
+
+def budget_ranks(shape: Sequence[int], ranks: Sequence[int | None] | int | None,
+                 ratio: float | None) -> list[int]:
+    """The ranks a Tucker-family fit uses: the given ones (clipped; None = full), or, where
+    ``ranks`` is None and ``ratio`` is set, grown until ``Σ I_n r_n + Π r_n`` reaches
+    ``ratio × entries`` floats (:func:`fitting.tensor.budget.grow_ranks`)."""
+    if ranks is not None or ratio is None:
+        return resolve_ranks(shape, ranks)
+    F = budget_floats(shape, ratio)
+    return grow_ranks(useful_caps(shape), lambda r: tucker_floats(shape, r), F)
+
+
+def tucker_peak(shape: Sequence[int], ranks: Sequence[int]) -> tuple[int, str]:
+    """Float64 bytes HOSVD + HOOI hold at their peak: the squared tensor and up to four
+    partial products of its size, each truncated mode's Gram matrix (the smaller side of
+    its unfolding, twice for the eigensolver), and the factors and core three times."""
+    E = math.prod(shape)
+    gram = max((min(s, E // max(s, 1)) ** 2 for s, r in zip(shape, ranks, strict=True)
+                if r < s), default=0)
+    peak = 8 * (5 * E + 2 * gram + 3 * tucker_floats(shape, ranks))
+    return peak, f"5 float64 copies of the {E}-entry tensor, a {math.isqrt(gram)}² Gram " \
+                 f"matrix and {tucker_floats(shape, ranks)} factor and core floats ×3"
 
 
 def hosvd(X: Array, ranks: Sequence[int]) -> tuple[Array, list[Array]]:
@@ -145,9 +181,12 @@ def tucker_gather_rows(
 class Tucker(TensorModel):
     """Tucker compression by HOSVD + HOOI.
 
-    Parameters: ``ranks`` (one per mode; None = full), ``max_iter`` (HOOI sweeps),
-    ``tol`` (stop when the relative error improves by less), ``dtype`` (storage).
-    Deterministic (HOSVD start); ``seed`` is kept for interface uniformity.
+    Parameters: ``ranks`` (one per mode, an entry None = that mode full; None: from
+    ``ratio``, or all full where ``ratio`` is None too), ``ratio`` (package size ÷ the
+    tensor's: ``Σ I_n r_n + Π r_n ≈ ratio · Π I_n`` floats, :func:`budget_ranks`),
+    ``max_iter`` (HOOI sweeps), ``tol`` (stop when the relative error improves by less),
+    ``dtype`` (storage). Deterministic (HOSVD start); ``seed`` is kept for interface
+    uniformity.
     """
 
     name = "tucker"
@@ -156,12 +195,14 @@ class Tucker(TensorModel):
     def __init__(
         self,
         ranks: list[int | None] | int | None = None,
+        ratio: float | None = DEFAULT_RATIO,
         max_iter: int = 25,
         tol: float = 1e-8,
         seed: int = 0,
         dtype: str = "float32",
     ) -> None:
         self.ranks = ranks
+        self.ratio = ratio
         self.max_iter = max_iter
         self.tol = tol
         self.seed = seed
@@ -170,8 +211,19 @@ class Tucker(TensorModel):
     core_: NDArray[Any]
     factors_: list[NDArray[Any]]
 
+    def resolved_ranks(self, shape: Sequence[int]) -> list[int]:
+        """The ranks ``fit`` uses on ``shape`` (:func:`budget_ranks`)."""
+        return budget_ranks(shape, self.ranks, self.ratio)
+
+    def estimate(self, shape: tuple[int, ...]) -> Estimate:
+        ranks = self.resolved_ranks(shape)
+        peak, why = tucker_peak(shape, ranks)
+        peak += self._input_bytes(shape)
+        return Estimate(peak, self._package(tucker_floats(shape, ranks), shape),
+                        f"ranks {ranks}; peak {gib(peak)}: {why}")
+
     def _fit(self, X: Array, mask: NDArray[np.bool_] | None, callback: Callback | None) -> None:
-        ranks = resolve_ranks(X.shape, self.ranks)
+        ranks = self.resolved_ranks(X.shape)
         self.core_, self.factors_, errs = hooi(X, ranks, self.max_iter, self.tol, callback=callback)
         self.errors_ = errs
 
