@@ -286,6 +286,9 @@ def commit(services: Services, capture_id: str, options: CommitOptions | None = 
                if (why := fit_rig_problem(f.model, manifest.rig.kind)) is not None]
     if refused:
         raise ProblemError(422, "invalid fit request", refused)
+    from service.fit_budget import check_commit_fits  # memory and package limits
+
+    check_commit_fits(services, capture_id, opts.params_of("register"), opts.fit_requests())
     if problems:
         raise ProblemError(422, f"capture has {len(problems)} problem(s); nothing was committed",
                            problems)

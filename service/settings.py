@@ -46,6 +46,13 @@ class Settings(BaseSettings):
         0.8, gt=0, le=1, description="The runner admits jobs on a worker while their estimated "
         "memory stays within this fraction of the worker's memory limit (Dask pauses a worker "
         "at 0.8). A job whose estimate exceeds it on every worker fails at once.")
+    fit_max_memory_bytes: int = Field(
+        0, ge=0, description="A fit whose estimated peak memory exceeds this is refused (422) "
+        "before it is queued; 0 = what admission allows on the largest worker "
+        "(MATACQ_ADMISSION_MEMORY_FRACTION of its memory limit).")
+    fit_max_package_bytes: int = Field(
+        1 * GiB, ge=1, description="A fit whose estimated package (the material's arrays) "
+        "exceeds this is refused (422) before it is queued.")
     host: str = Field("127.0.0.1", description="Address the HTTP server binds.")
     port: int = Field(8000, ge=1, le=65535, description="Port the HTTP server binds.")
     max_upload_bytes: int = Field(

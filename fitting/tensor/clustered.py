@@ -34,7 +34,16 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .base import Callback, TensorModel, index_dtype, notify
-from .budget import DEFAULT_RATIO, Estimate, budget_floats, entries, gib, grow_ranks, index_bytes
+from .budget import (
+    DEFAULT_RATIO,
+    Estimate,
+    budget_floats,
+    entries,
+    gib,
+    grow_ranks,
+    index_bytes,
+    itemsize,
+)
 from .ops import kmeans, multi_mode_dot, unfold
 from .tucker import hooi, resolve_ranks, tucker_gather_rows
 
@@ -172,10 +181,12 @@ class _ClusteredBase(TensorModel):
         caps = [min(s, math.prod(shape[o] for o in other)) if i == m else s
                 for i, s in enumerate(shape)]
 
+        index_floats = shape[m] * k * index_bytes(n) / itemsize(self.dtype)  # the labels
+
         def cost(r: list[int]) -> float:
             if r[m] > math.prod(r[o] for o in other):
                 return math.inf
-            return clustered_floats(shape, m, n, k, r)
+            return clustered_floats(shape, m, n, k, r) + index_floats
 
         return grow_ranks(caps, cost, budget_floats(shape, self.ratio))
 

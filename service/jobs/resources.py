@@ -235,11 +235,10 @@ def _fit(f: JobFacts, lim: Limits) -> Resources:
     map spreads the rest) and the held-out set, and per texel its normal equations (a
     components² Gram matrix and components × RGB right-hand side, float64, four copies);
     ``microfacet``: every training sample in memory, twice (read, then the weighted subset),
-    plus its per-sample working arrays (≈ 3× the samples); a dense model: the tensor
-    X[view, light, texel, RGB] (12 B an entry) sixteen times over (X, the masks, the
-    reconstruction, the masked copies and the model's float64 copies: a rank-[4, 4, 16, 3]
-    Tucker fit of a 37 MiB 8 × 8 × 50 000 tensor peaked 545 MiB above its imports), and for Tucker-ranked
-    models their factors (:func:`tucker_bytes`)."""
+    plus its per-sample working arrays (≈ 3× the samples); a dense model: what the job holds
+    beside it (:data:`DENSE_JOB_BYTES` an entry) and the model's own estimate of its peak
+    from the tensor's shape (:func:`dense_fit`; a rank-[4, 4, 16, 3] Tucker fit of a
+    37 MiB 8 × 8 × 50 000 × 3 tensor peaked 545 MiB above its imports)."""
     ex = f.parent_result("extract")
     n = _int(ex.get("n_samples"))
     texels = _int(ex.get("n_texels"))
@@ -266,45 +265,39 @@ def _fit(f: JobFacts, lim: Limits) -> Resources:
         return Resources(mem, None,
                          f"256 MiB + 6 × {n} samples × {SAMPLE_BYTES} B + 512 B × {texels} texels")
     c = f.capture or CaptureFacts()
-    shape = (c.views, c.lights, texels, 3)
-    entries = c.views * c.lights * texels
-    mem = base + 16 * 12 * entries
-    basis = (f"256 MiB + 16 × 12 B × {c.views} views × {c.lights} lights × {texels} texels "
-             "(dense tensor)")
-    inner, inner_params = model, params
-    if model == "em" and isinstance(params.get("inner"), str):
-        inner = str(params["inner"])
-        ip = params.get("inner_params")
-        inner_params = ip if isinstance(ip, dict) else {}
-    if inner in TUCKER_RANKED and entries:
-        nested = inner_params.get("inner_params")  # em-tucker takes its ranks there
-        ranks = inner_params.get("ranks", nested.get("ranks") if isinstance(nested, dict)
-                                 else None)
-        t = tucker_bytes(shape, ranks)
-        mem += t
-        basis += f" + {gib(t)} of Tucker factors, core and Gram matrices (ranks " \
-                 f"{ranks or 'full'})"
-    return Resources(mem, None, basis)
+    return dense_fit(model, params, (c.views, c.lights, texels, 3))[0]
 
 
-#: Dense models with Tucker factors: a mode at full rank (the default) gets a size² factor
-#: (``np.eye``), which for the texel mode is the whole machine and more.
-TUCKER_RANKED = frozenset({"tucker", "wtucker", "em-tucker", "cta", "kcta"})
+#: What the fit job itself holds per tensor entry besides the model's own work: the float32
+#: tensor (4 B), its training and held-out masks (2 B), and the float32 reconstruction with
+#: the float64 residuals it scores (4 + 2 × 8 B), rounded up.
+DENSE_JOB_BYTES = 32
 
 
-def tucker_bytes(shape: tuple[int, ...], ranks: Any) -> int:
-    """float64 factors (size × rank per mode) and core (∏ ranks), twice each (the fit keeps
-    the previous iterate), and each mode's Gram matrix of the smaller side of its unfolding
-    (``fitting.tensor.ops.leading_left_singular_vectors``). Ranks as the models take them:
-    None (full), one int for every mode, or one per mode (None = full)."""
-    if not isinstance(ranks, list) or len(ranks) != len(shape):
-        ranks = [ranks if isinstance(ranks, int) else None] * len(shape)
-    rs = [s if not isinstance(r, int) or r <= 0 else min(r, s) for r, s in zip(ranks, shape,
-                                                                             strict=True)]
-    total = math.prod(shape)
-    factors = sum(s * r for s, r in zip(shape, rs, strict=True))
-    gram = sum(min(s, total // max(s, 1)) ** 2 for s in shape)
-    return 8 * (2 * factors + 2 * math.prod(rs) + gram)
+def dense_fit(model: str, params: Mapping[str, Any], shape: tuple[int, ...]
+              ) -> tuple[Resources, Any]:
+    """The resources of fitting dense model ``model`` to a tensor of ``shape``, and the
+    model's own :class:`~fitting.tensor.budget.Estimate` (its peak and package, from
+    ``fitting.registry.estimate``: one source for admission and the check before queueing,
+    ``service/fit_budget.py``). The estimate is None where the params are invalid (the job
+    reports them) or the shape is empty; the memory is then the tensor's alone."""
+    from fitting.base import InvalidParams
+    from fitting.registry import estimate as model_estimate
+
+    entries = math.prod(shape)
+    mem = 256 * MiB + DENSE_JOB_BYTES * entries
+    basis = (f"256 MiB + {DENSE_JOB_BYTES} B × {'×'.join(map(str, shape))} entries "
+             "(the job's tensor, masks and reconstruction)")
+    est = None
+    if entries:
+        try:
+            est = model_estimate(model, params, shape)
+        except InvalidParams:
+            est = None
+    if est is not None:
+        mem += est.peak_bytes
+        basis += f" + {gib(est.peak_bytes)} of the model's fit ({est.basis})"
+    return Resources(mem, None, basis), est
 
 
 declare("validate", priority=INTERACTIVE, estimate=_validate)

@@ -11,7 +11,7 @@ from fastapi.responses import FileResponse
 from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 
-from service import captures
+from service import captures, fit_budget
 from service.auth import ReadToken, UploadToken
 from service.deps import ServicesDep
 from service.errors import ProblemError
@@ -90,12 +90,16 @@ def samples(capture_id: str, services: ServicesDep, _: ReadToken) -> dict[str, A
 @router.post("/{capture_id}/fits", status_code=status.HTTP_202_ACCEPTED,
              summary="Queue a fit (SSF, completion or compression) on the capture's samples",
              responses={404: {}, 409: {"description": "the capture has no extraction to fit"},
-                        422: {"description": "unknown model or parameters, or a dense-tensor "
-                              "model on a rig without fixed directions"}})
+                        422: {"description": "unknown model or parameters, a dense-tensor "
+                              "model on a rig without fixed directions, or a fit whose "
+                              "estimated memory or package exceeds its limit (the reason "
+                              "states the estimate and the limit)"}})
 async def create_fit(capture_id: str, body: FitRequest, services: ServicesDep,
                      _: UploadToken) -> dict[str, Any]:
     body.check()
     await asyncio.to_thread(captures.check_fit_rig, services, capture_id, body.model)
+    await asyncio.to_thread(fit_budget.check_capture_fit, services, capture_id, body.model,
+                            body.params)
     extract = _latest(services, capture_id, "extract", states=("succeeded", "queued", "running"))
     if extract is None:
         raise ProblemError(409, "the capture has no extraction (queued, running or done) to fit: "

@@ -53,7 +53,7 @@ def test_estimates_come_from_the_manifest_the_rig_and_the_parents_results(db: Da
             "tucker": _job(db, "fit", cap, (ext,), model="tucker",
                            params={"ranks": [3, 4, 16, 3]}),
             "tucker_full": _job(db, "fit", cap, (ext,), model="em",
-                                params={"inner": "tucker", "inner_params": {}}),
+                                params={"inner": "tucker", "inner_params": {"ratio": None}}),
             "em_tucker": _job(db, "fit", cap, (ext,), model="em-tucker",
                               params={"inner_params": {"ranks": [3, 4, 16, 3]}}),
             "register": reg}
@@ -70,11 +70,14 @@ def test_estimates_come_from_the_manifest_the_rig_and_the_parents_results(db: Da
     assert est["microfacet"].memory == 256 * MiB + 6 * 48 * 50_000_000 + 512 * 1_000_000
     assert est["microfacet"].threads is None
     assert est["ssf"].memory < 2 * GiB < est["microfacet"].memory
-    # a dense model: the views × lights × texels × RGB float32 tensor, sixteen times, and
-    # the Tucker factors of its ranks: small when given, the texel mode² when full
-    dense = 256 * MiB + 16 * 12 * 3 * 4 * 1_000_000
-    assert dense < est["tucker"].memory < dense + 2 * 8 * 16 * 1_000_000 + 64 * MiB  # U_texel
-    assert "3 views × 4 lights × 1000000 texels" in est["tucker"].basis
+    # a dense model: the job's 32 B an entry of the views × lights × texels × RGB tensor,
+    # and the model's own estimate (fitting.registry.estimate): inside EM (the tensor has
+    # gaps), Tucker's input and five float64 copies, EM's four, and the factors of its ranks
+    E = 3 * 4 * 1_000_000 * 3
+    dense = 256 * MiB + 32 * E
+    assert dense + (9 + 40 + 34) * E < est["tucker"].memory < dense + 100 * E + 64 * MiB
+    assert "3×4×1000000×3 entries" in est["tucker"].basis and "ranks [3, 4, 16, 3]" in \
+        est["tucker"].basis
     assert est["tucker_full"].memory > 2 * 8 * 1_000_000**2  # np.eye(texels), float64
     assert est["em_tucker"].memory == est["tucker"].memory  # its ranks are in inner_params
 

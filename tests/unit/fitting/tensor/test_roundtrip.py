@@ -30,10 +30,10 @@ def test_unfold_fold_convention() -> None:
 def test_full_rank_reproduces_input() -> None:
     X = np.random.default_rng(0).standard_normal((4, 5, 6, 3))
     models = [
-        Tucker(ranks=None),
+        Tucker(ranks=None, ratio=None),  # no budget: full ranks
         PCA(rank=18, row_modes=[2, 3]),
         STD(n_atoms=6, k=6, signal_modes=[0, 1, 3], max_iter=1),
-        CTA(n_clusters=1, mode=2, ranks=None, max_iter=1),
+        CTA(n_clusters=1, mode=2, ranks=None, ratio=None, max_iter=1),
         HaLRTC(),
     ]
     for model in models:
