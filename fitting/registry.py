@@ -179,7 +179,7 @@ def estimate(name: str, params: Mapping[str, Any], shape: tuple[int, ...], *,
         return None
     model, _wrapped = make_dense(name, params, complete=complete)
     try:
-        return model.estimate(tuple(int(s) for s in shape))  # type: ignore[no-any-return]
+        return model.estimate(tuple(int(s) for s in shape))
     except InvalidParams:
         raise
     except (TypeError, ValueError) as exc:

@@ -43,8 +43,13 @@ def _params_schema(entry: Any) -> dict[str, Any]:
         extra="forbid", arbitrary_types_allowed=True), **fields)
     schema = model.model_json_schema()
     schema.pop("title", None)
-    for prop in schema.get("properties", {}).values():
+    for name, prop in schema.get("properties", {}).items():
         prop.pop("title", None)
+        bounds = entry.param_bounds.get(name)
+        if bounds:  # a nullable number (`anyOf`): the bounds go on its number branch
+            branches = [b for b in prop.get("anyOf", [prop]) if b.get("type") == "number"]
+            for b in branches:
+                b.update(bounds)
     return schema
 
 

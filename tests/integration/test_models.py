@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import jsonschema
+import pytest
 
 from fitting import registry
 from tests.integration.conftest import Deployment
@@ -29,5 +30,13 @@ def test_models_lists_the_registry_with_param_schemas(embedded: Deployment) -> N
         assert not schema["additionalProperties"]
     ssf = models["ssf"]["params"]["properties"]
     assert ssf["components"] == {"default": 4, "type": "integer"}  # the fit job's default
+    for name in ("pca", "tucker", "cp", "cta", "std", "wcp", "wtucker", "em", "halfdiff",
+                 "ssf-complete"):  # the size budget: the default of every dense model
+        ratio = models[name]["params"]["properties"]["ratio"]
+        assert ratio["default"] == 1 / 16, name
+        number = next(b for b in ratio["anyOf"] if b.get("type") == "number")
+        assert number["exclusiveMinimum"] == 0 and number["maximum"] == 1, name
+        with pytest.raises(jsonschema.ValidationError):
+            jsonschema.validate({"ratio": 1.5}, models[name]["params"])
     rr = models["microfacet"]["params"]["properties"]["roughness_range"]
     assert rr["default"] == [0.1, 1.0] and rr["minItems"] == rr["maxItems"] == 2
