@@ -10,7 +10,7 @@ from fastapi.responses import FileResponse
 from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 
-from service import captures
+from service import captures, fit_budget
 from service.auth import ReadToken, UploadToken
 from service.deps import ServicesDep
 from service.errors import ProblemError
@@ -86,13 +86,18 @@ def samples(capture_id: str, services: ServicesDep, _: ReadToken) -> SamplesPubl
 @router.post("/{capture_id}/fits", status_code=status.HTTP_202_ACCEPTED,
              summary="Queue a fit (SSF, completion or compression) on the capture's samples",
              response_model=JobPublic,
-             responses={**_NO_CAPTURE, 409: {"description": "the capture has no extraction to fit"},
-                        422: {"description": "unknown model or parameters, or a dense-tensor "
-                              "model on a rig without fixed directions"}})
+             responses={**_NO_CAPTURE,
+                        **refusal(409, "the capture has no extraction to fit"),
+                        **refusal(422, "unknown model or parameters, a dense-tensor model on a "
+                                  "rig without fixed directions, or a fit whose estimated "
+                                  "memory or package exceeds its limit (the reason states the "
+                                  "estimate and the limit)")})
 async def create_fit(capture_id: str, body: FitRequest, services: ServicesDep,
                      _: UploadToken) -> JobPublic:
     body.check()
     await asyncio.to_thread(captures.check_fit_rig, services, capture_id, body.model)
+    await asyncio.to_thread(fit_budget.check_capture_fit, services, capture_id, body.model,
+                            body.params)
     extract = _latest(services, capture_id, "extract",
                       states=(JobState.SUCCEEDED, JobState.QUEUED, JobState.RUNNING))
     if extract is None:
