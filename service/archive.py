@@ -38,7 +38,7 @@ from pathlib import Path, PurePosixPath
 from typing import IO, Any
 
 from acquisition.manifest import nfc
-from service import captures
+from service import captures, uploads
 from service.errors import ProblemError
 from service.services import Services
 from storage import captures as caprepo
@@ -187,11 +187,11 @@ class Extraction:
     def _store(self, st: Staged) -> None:
         with self.services.db.session() as s:
             row = caprepo.get_file(s, self.capture_id, st.file["id"])
-            part = captures.part_path(self.services, row)
+            part = uploads.part_path(self.services, row)
             if row.state == "complete":  # a PATCH finished it meanwhile
                 self.skipped.append(st.name)
                 return
-        lock = captures.try_lock_part(part)
+        lock = uploads.try_lock_part(part)
         if lock is None:
             self.problems.append({"file": st.name, "field": "archive", "reason":
                                   "another upload of this file is in progress; entry skipped"})

@@ -8,14 +8,9 @@ only gathers what is already known and answers quickly even for big captures.
 from __future__ import annotations
 
 import contextlib
-import fcntl
-import hashlib
 import logging
 import os
 import shutil
-import threading
-import time
-from collections.abc import Iterator
 from pathlib import Path, PurePosixPath
 from typing import Any
 
@@ -142,10 +137,6 @@ def upload_dir(services: Services, capture_id: str) -> Path:
     return d
 
 
-def part_path(services: Services, row: CaptureFile) -> Path:
-    return upload_dir(services, row.capture_id) / f"{row.id}{PurePosixPath(row.path).suffix.lower()}"
-
-
 def manifest_of(cap: Capture) -> CaptureManifest:
     return CaptureManifest.model_validate(cap.manifest)
 
@@ -170,80 +161,6 @@ def finish_file(services: Services, capture_id: str, file_id: int, local: Path, 
     with services.db.session() as s:
         caprepo.complete_file(s, file_id, problems)
     return problems
-
-
-# --- resumable upload state ------------------------------------------------------------
-
-_hashers: dict[int, tuple[int, Any]] = {}
-_hashers_lock = threading.Lock()
-
-
-def hasher_at(file_id: int, path: Path, offset: int) -> Any:
-    """A sha256 of the first ``offset`` bytes of ``path``: kept from the last PATCH if it
-    ended there, else recomputed from disk (after a restart, or another process)."""
-    with _hashers_lock:
-        kept = _hashers.pop(file_id, None)
-    if kept is not None and kept[0] == offset:
-        return kept[1]
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        remaining = offset
-        while remaining:
-            chunk = f.read(min(remaining, 1 << 22))
-            if not chunk:
-                break
-            h.update(chunk)
-            remaining -= len(chunk)
-    return h
-
-
-def keep_hasher(file_id: int, offset: int, h: Any) -> None:
-    with _hashers_lock:
-        _hashers[file_id] = (offset, h)
-
-
-def try_lock_part(path: Path) -> Any | None:
-    """The part file opened (created if missing) under an exclusive lock, or None if
-    another upload of the same file (PATCH or archive, any process) holds it."""
-    f = open(path, "r+b" if path.exists() else "w+b")
-    try:
-        fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except BlockingIOError:
-        f.close()
-        return None
-    return f
-
-
-def settled_size(path: Path, wait_s: float = 2.0) -> int:
-    """The part file's size once no upload holds it (waits up to ``wait_s`` for a request
-    that is still writing, e.g. one whose client just dropped); 0 if there is none."""
-    try:
-        f = open(path, "rb")
-    except FileNotFoundError:
-        return 0
-    with f:
-        deadline = time.monotonic() + wait_s
-        while True:
-            try:
-                fcntl.flock(f.fileno(), fcntl.LOCK_SH | fcntl.LOCK_NB)
-                break
-            except BlockingIOError:
-                if time.monotonic() >= deadline:
-                    break  # still busy: report what is there; a PATCH will get 409
-                time.sleep(0.02)
-        return os.fstat(f.fileno()).st_size
-
-
-@contextlib.contextmanager
-def locked_part(path: Path) -> Iterator[Any]:
-    """Open a part file under an exclusive lock, or raise 409 if it is busy."""
-    f = try_lock_part(path)
-    if f is None:
-        raise ProblemError(409, "another upload of this file is in progress")
-    try:
-        yield f
-    finally:
-        f.close()
 
 
 # --- commit and delete -------------------------------------------------------------------

@@ -4,17 +4,15 @@ archives of many declared files. Both stream to disk; nothing holds a whole file
 from __future__ import annotations
 
 import asyncio
-import base64
-import hashlib
-import os
 import shutil
 import uuid
+from collections.abc import AsyncIterator
 from typing import Any
 
 from fastapi import APIRouter, HTTPException, Request, Response
 from starlette.requests import ClientDisconnect
 
-from service import archive, captures
+from service import archive, captures, uploads
 from service.auth import UploadToken
 from service.deps import DbId, ServicesDep
 from service.errors import ProblemError
@@ -22,12 +20,10 @@ from service.inputs import StrictRoute
 from service.routes.common import NOT_FOUND, PROBLEMS
 from service.services import Services
 from storage import captures as caprepo
-from storage.models import Capture, CaptureFile
 
 router = APIRouter(prefix="/v1/captures", tags=["uploads"], route_class=StrictRoute)
 TUS_VERSION = "1.0.0"
-CHECKSUMS = {"sha256": hashlib.sha256, "sha1": hashlib.sha1, "md5": hashlib.md5}
-WRITE_BUFFER = 4 << 20
+WRITE_BUFFER = uploads.WRITE_BUFFER
 
 
 ARCHIVE_TYPES = {
@@ -129,18 +125,14 @@ async def _zip(ex: archive.Extraction, request: Request, services: Services, cap
 
 
 # --- resumable uploads: the tus 1.0 core protocol with the checksum extension ----------------
+# (the protocol itself is service/uploads.py; here only its headers in and answers out)
 
 TUS_HEADERS = {"Tus-Resumable": TUS_VERSION}
 
 
-def _tus_file(services: Services, capture_id: str, file_id: int) -> tuple[Capture, CaptureFile]:
-    with services.db.session() as s:
-        try:
-            row = caprepo.get_file(s, capture_id, file_id)
-            cap = caprepo.get_capture(s, capture_id)
-        except caprepo.NotFound as exc:
-            raise HTTPException(404, str(exc), headers=TUS_HEADERS) from None
-        return cap, row
+def _refused(exc: uploads.Refused) -> ProblemError:
+    offset = {} if exc.offset is None else {"Upload-Offset": str(exc.offset)}
+    return ProblemError(exc.status, exc.detail, headers={**TUS_HEADERS, **offset})
 
 
 @router.options("/{capture_id}/files/{file_id}", summary="tus discovery: versions and extensions",
@@ -148,44 +140,28 @@ def _tus_file(services: Services, capture_id: str, file_id: int) -> tuple[Captur
 def tus_options(capture_id: str, file_id: DbId, services: ServicesDep) -> Response:
     return Response(status_code=204, headers={
         **TUS_HEADERS, "Tus-Version": TUS_VERSION, "Tus-Extension": "checksum",
-        "Tus-Checksum-Algorithm": ",".join(CHECKSUMS),
+        "Tus-Checksum-Algorithm": ",".join(uploads.CHECKSUMS),
         "Tus-Max-Size": str(services.settings.max_upload_bytes)})
 
 
 @router.head("/{capture_id}/files/{file_id}", summary="tus: the offset to resume from",
              status_code=200, responses=NOT_FOUND)
 def tus_head(capture_id: str, file_id: DbId, services: ServicesDep, _: UploadToken) -> Response:
-    _cap, row = _tus_file(services, capture_id, file_id)
-    offset = row.size if row.state == "complete" else _offset(services, row)
+    try:
+        offset, length = uploads.resume_offset(services, capture_id, file_id)
+    except caprepo.NotFound as exc:
+        raise HTTPException(404, str(exc), headers=TUS_HEADERS) from None
     return Response(status_code=200, headers={
-        **TUS_HEADERS, "Upload-Offset": str(offset), "Upload-Length": str(row.size),
+        **TUS_HEADERS, "Upload-Offset": str(offset), "Upload-Length": str(length),
         "Cache-Control": "no-store"})
 
 
-def _record_received(services: Services, capture_id: str, file_id: int, end: int) -> None:
-    """Note a PATCH's new offset; 404 if the capture was deleted while it streamed."""
-    with services.db.session() as s:
-        try:
-            caprepo.get_file(s, capture_id, file_id)
-        except caprepo.NotFound as exc:
-            raise HTTPException(404, f"{exc} (deleted during the upload)",
-                                headers=TUS_HEADERS) from None
-        caprepo.set_received(s, file_id, end)
-
-
-def _offset(services: Services, row: CaptureFile) -> int:
-    # settled: a PATCH whose client dropped may still be writing what it had received
-    return captures.settled_size(captures.part_path(services, row))
-
-
-def _parse_checksum(value: str | None) -> tuple[str, bytes] | None:
-    if not value:
-        return None
+async def _body(request: Request) -> AsyncIterator[bytes]:
     try:
-        algo, b64 = value.strip().split(" ", 1)
-        return algo.lower(), base64.b64decode(b64.strip(), validate=True)
-    except ValueError:
-        raise ProblemError(400, "Upload-Checksum must be '<algorithm> <base64 digest>'") from None
+        async for chunk in request.stream():
+            yield chunk
+    except ClientDisconnect:
+        raise uploads.BodyCut from None
 
 
 @router.patch(
@@ -221,79 +197,14 @@ async def tus_patch(capture_id: str, file_id: DbId, request: Request, services: 
     except (KeyError, ValueError):
         raise ProblemError(400, "Upload-Offset header (an integer) is required",
                            headers=TUS_HEADERS) from None
-    checksum = _parse_checksum(h.get("upload-checksum"))
-    if checksum and checksum[0] not in CHECKSUMS:
-        raise ProblemError(400, f"unsupported checksum algorithm {checksum[0]!r}; use one of "
-                           f"{list(CHECKSUMS)}", headers=TUS_HEADERS)
-    cap, row = await asyncio.to_thread(_tus_file, services, capture_id, file_id)
-    if cap.state != "uploading":
-        raise ProblemError(409, f"capture is already {cap.state}", headers=TUS_HEADERS)
-    if row.state == "complete":
-        raise ProblemError(409, "file is already complete", headers={
-            **TUS_HEADERS, "Upload-Offset": str(row.size)})
     length = h.get("content-length")
-    if length is not None and length.isdigit() and offset + int(length) > row.size:
-        raise ProblemError(413, f"{offset} + {length} bytes is more than the declared "
-                           f"{row.size}", headers=TUS_HEADERS)
-    path = captures.part_path(services, row)
-    with captures.locked_part(path) as f:
-        current = os.fstat(f.fileno()).st_size
-        if offset != current:
-            raise ProblemError(409, f"Upload-Offset {offset} does not match the server's "
-                               f"offset {current}", headers={**TUS_HEADERS, "Upload-Offset": str(current)})
-        hasher = await asyncio.to_thread(captures.hasher_at, row.id, path, offset)
-        chunk_hash = CHECKSUMS[checksum[0]]() if checksum else None
-        f.seek(offset)
-        written = 0
-        pending: list[bytes] = []
-        pending_bytes = 0
-
-        def flush(chunks: list[bytes]) -> None:
-            for data in chunks:
-                f.write(data)
-                hasher.update(data)
-                if chunk_hash is not None:
-                    chunk_hash.update(data)
-
-        # double buffering: the next batch is received while the last one is written/hashed
-        inflight: asyncio.Task[None] | None = None
-        disconnected = False
-        try:
-            async for chunk in request.stream():
-                if offset + written + pending_bytes + len(chunk) > row.size:
-                    if inflight is not None:
-                        await inflight
-                    f.truncate(offset)
-                    raise ProblemError(413, f"more bytes than the declared {row.size}",
-                                       headers=TUS_HEADERS)
-                pending.append(chunk)
-                pending_bytes += len(chunk)
-                if pending_bytes >= WRITE_BUFFER:
-                    if inflight is not None:
-                        await inflight
-                    batch, pending = pending, []
-                    inflight = asyncio.create_task(asyncio.to_thread(flush, batch))
-                    written += pending_bytes
-                    pending_bytes = 0
-        except ClientDisconnect:
-            disconnected = True
-        if inflight is not None:
-            await inflight
-        if pending:
-            await asyncio.to_thread(flush, pending)
-            written += pending_bytes
-        end = offset + written
-        if checksum and (disconnected or chunk_hash is None or chunk_hash.digest() != checksum[1]):
-            f.truncate(offset)  # a chunk that cannot be verified is discarded whole
-            if not disconnected:
-                raise ProblemError(460, f"{checksum[0]} of this request's bytes does not match "
-                                   "Upload-Checksum; they were discarded",
-                                   headers={**TUS_HEADERS, "Upload-Offset": str(offset)})
-            return Response(status_code=204)
-        await asyncio.to_thread(os.fsync, f.fileno())
-        captures.keep_hasher(row.id, end, hasher)
-    await asyncio.to_thread(_record_received, services, capture_id, row.id, end)
-    if end == row.size:
-        await asyncio.to_thread(captures.finish_file, services, capture_id, row.id, path,
-                                hasher.hexdigest())
-    return Response(status_code=204, headers={**TUS_HEADERS, "Upload-Offset": str(end)})
+    try:
+        done = await uploads.patch(
+            services, capture_id, file_id, offset, _body(request),
+            checksum=uploads.Checksum.parse(h.get("upload-checksum")),
+            length=int(length) if length is not None and length.isdigit() else None)
+    except uploads.Refused as exc:
+        raise _refused(exc) from None
+    if done.phase is uploads.Phase.DISCARDED:  # cut short with a checksum: the client is gone
+        return Response(status_code=204)
+    return Response(status_code=204, headers={**TUS_HEADERS, "Upload-Offset": str(done.offset)})
