@@ -11,7 +11,6 @@ from fastapi import FastAPI, Request
 from fastapi.responses import HTMLResponse
 
 from service import __version__, errors
-from service.events import JobEvents
 from service.routes import (
     captures,
     health,
@@ -24,7 +23,7 @@ from service.routes import (
     uploads,
     viewer,
 )
-from service.services import Services, render_job
+from service.services import Services
 from service.settings import Settings, load_settings
 from storage import tokens as tokrepo
 
@@ -48,13 +47,14 @@ def create_app(settings: Settings | None = None, *, executor: bool = True) -> Fa
         if settings.admin_token:
             with services.db.session() as s:
                 tokrepo.ensure_token(s, settings.admin_token, ["admin"], "MATACQ_ADMIN_TOKEN")
-        services.events = JobEvents(services.db, render_job)
-        services.events.start()
+        events = services.events
+        assert events is not None  # Services.open makes them; they run on this event loop
+        events.start()
         app.state.services = services
         try:
             yield
         finally:
-            await services.events.stop()
+            await events.stop()
             services.close()
 
     app = FastAPI(

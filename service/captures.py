@@ -26,11 +26,11 @@ from acquisition.manifest import (
 from acquisition.rig import kinds_where, names, profile
 from acquisition.validate import ImageCheck, check_image, image_checks
 from service.errors import ProblemError
-from service.schemas import CommitOptions
+from service.schemas import CommitOptions, FitRequest
 from service.services import Services
 from storage import captures as caprepo
 from storage import jobs as jobrepo
-from storage.models import Capture, CaptureFile
+from storage.models import Capture, CaptureFile, Job
 
 log = logging.getLogger("matacq")
 
@@ -268,11 +268,26 @@ def check_fit_rig(services: Services, capture_id: str, model: str) -> None:
                            [{"file": None, "field": "model", "reason": why}])
 
 
-def submit_fit(services: Services, capture_id: str, extract_id: str, model: str,
-               params: dict[str, Any]) -> str:
-    job = services.submit("fit", capture_id=capture_id, parents=[extract_id],
-                          params=fit_params(model, params))
-    return job.id
+def queue_fit(services: Services, capture_id: str, fit: FitRequest) -> tuple[Job, str]:
+    """Queue ``fit`` on the capture's newest extraction that has not failed: (the fit job,
+    the extraction's id). 422 where the rig cannot give the model its input, 409 where
+    there is no extraction, ``caprepo.NotFound`` where there is no capture (also one
+    deleted meanwhile)."""
+    check_fit_rig(services, capture_id, fit.model)
+    with services.db.session() as s:
+        caprepo.get_capture(s, capture_id)
+        extract = jobrepo.latest_job(s, capture_id, "extract",
+                                     states=("succeeded", "queued", "running"))
+    if extract is None:
+        raise ProblemError(409, "the capture has no extraction (queued, running or done) to fit: "
+                           "commit it first, or retry its failed jobs")
+    try:
+        job = services.submit("fit", capture_id=capture_id, parents=[extract.id],
+                              params=fit_params(fit.model, fit.params))
+    except (jobrepo.CaptureNotFound, jobrepo.JobNotFound):
+        raise caprepo.NotFound(f"no capture {capture_id}") from None
+    with services.db.session() as s:  # as stored (its defaults and server-side values)
+        return jobrepo.get_job(s, job.id), extract.id
 
 
 def delete(services: Services, capture_id: str) -> int:

@@ -140,6 +140,11 @@ class JobRunner:
         if self._thread is not None:
             self._thread.join(timeout=30)
 
+    @property
+    def alive(self) -> bool:
+        """Whether the runner's thread is running (started and not ended)."""
+        return self._thread is not None and self._thread.is_alive()
+
     def wake(self) -> None:
         """Look for work now (called after a job was created or retried)."""
         self._wake.set()
@@ -151,12 +156,7 @@ class JobRunner:
         except Exception as exc:
             log.warning("cannot list workers: %s", exc)
             return []
-        with self.db.session() as s:
-            from sqlalchemy import select
-
-            from storage.models import Job
-
-            workers = set(s.scalars(select(Job.worker).where(Job.state == "running")))
+        workers = set(jobrepo.running_workers(self.db).values())
         dead = {w for w in workers if w and "://" in w and w not in alive}
         if not dead:
             return []

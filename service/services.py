@@ -5,9 +5,9 @@ from __future__ import annotations
 import logging
 import os
 from collections.abc import Iterable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal, NotRequired, TypedDict
 
 from service.events import JobEvents
 from service.executor import DaskExecutor
@@ -40,7 +40,15 @@ def _gib(n: int) -> str:
     return f"{n / (1 << 30):.1f} GiB" if n >= 1 << 28 else f"{n / (1 << 20):.1f} MiB"
 
 
-def disk_check(data_dir: Path, min_free: int) -> dict[str, Any]:
+class Check(TypedDict):
+    """One component's health."""
+
+    status: Literal["ok", "degraded", "error"]
+    detail: str
+    free_bytes: NotRequired[int]
+
+
+def disk_check(data_dir: Path, min_free: int) -> Check:
     """Free space of the data dir's file system: ``degraded`` below ``min_free`` bytes
     (writes will soon answer 507), ``error`` when it cannot be looked at."""
     try:
@@ -64,7 +72,6 @@ class Services:
     runner: JobRunner | None = None
     events: JobEvents | None = None
     gc: GarbageCollector | None = None
-    extra: dict[str, Any] = field(default_factory=dict)
 
     @classmethod
     def open(cls, settings: Settings, *, executor: bool = True) -> Services:
@@ -74,7 +81,7 @@ class Services:
         db = Database(settings.db_url)
         blobs = FileBlobStore(settings.blob_dir)
         blobs.sweep_tmp()
-        svc = cls(settings=settings, db=db, blobs=blobs)
+        svc = cls(settings=settings, db=db, blobs=blobs, events=JobEvents(db, render_job))
         if executor:
             svc.executor = DaskExecutor(
                 settings.dask_scheduler,
@@ -103,21 +110,17 @@ class Services:
             self.executor.close()
 
     def submit(self, kind: str, **kw: Any) -> Job:
-        """Create a job row (the row exists before anything runs) and wake the runner."""
+        """Create a job row (the row exists before anything runs) and wake the runner.
+        ``jobrepo.CaptureNotFound`` / ``JobNotFound`` where its capture or a parent is gone."""
         kw.setdefault("max_attempts", self.settings.job_max_attempts)
-        with self.db.session() as s:
-            job = jobrepo.create_job(s, kind, **kw)
+        job = jobrepo.submit_job(self.db, kind, **kw)
         if self.runner is not None:
             self.runner.wake()
         return job
 
-    def health(self) -> dict[str, dict[str, Any]]:
-        checks: dict[str, dict[str, Any]] = {}
-        try:
-            from sqlalchemy import text
-
-            with self.db.session() as s:
-                s.execute(text("SELECT 1"))
+    def health(self) -> dict[str, Check]:
+        checks: dict[str, Check] = {}
+        try:  # reading the schema revision is the database's round trip
             rev = migrate.current_revision(engine=self.db.engine)
             head = migrate.head_revision()
             ok = rev == head
@@ -135,10 +138,9 @@ class Services:
         checks["disk"] = disk_check(self.settings.data_dir, self.settings.health_min_free_bytes)
         if self.executor is None:
             checks["executor"] = {"status": "error", "detail": "no executor in this process"}
+        elif self.runner is not None and not self.runner.alive:
+            checks["executor"] = {"status": "error", "detail": "job runner thread is not running"}
         else:
             h = self.executor.health()
-            if self.runner is not None and (self.runner._thread is None
-                                            or not self.runner._thread.is_alive()):
-                h = {"status": "error", "detail": "job runner thread is not running"}
             checks["executor"] = {"status": h["status"], "detail": h["detail"]}
         return checks

@@ -9,6 +9,7 @@ from typing import Any
 from sqlalchemy import delete, func, insert, select, update
 from sqlalchemy.orm import Session
 
+from storage import jobs as jobrepo
 from storage.models import Artifact, Capture, CaptureFile, Job, Rig, RigVersion, utcnow
 
 #: media type of a tree artifact: a folder, not a blob (its sha256 hashes a listing)
@@ -132,17 +133,8 @@ def delete_capture(session: Session, capture_id: str) -> Deleted:
     """Delete a capture's rows and its jobs' outputs (artifacts, checkpoints); its queued
     jobs are cancelled and its running ones asked to stop. The job rows stay (history)."""
     get_capture(session, capture_id)
-    out = Deleted(capture_digests(session, capture_id),
-                  list(session.scalars(select(Job.id).where(Job.capture_id == capture_id))))
-    session.execute(update(Job).where(Job.capture_id == capture_id,
-                                      Job.state.in_(("queued", "running")))
-                    .values(cancel_requested=True))
-    session.execute(update(Job).where(Job.capture_id == capture_id, Job.state == "queued")
-                    .values(state="cancelled", message="capture deleted", finished_at=utcnow(),
-                            version=Job.version + 1, updated_at=utcnow()))
-    if out.job_ids:
-        session.execute(delete(Artifact).where(Artifact.job_id.in_(out.job_ids)))
-        session.execute(update(Job).where(Job.id.in_(out.job_ids)).values(checkpoint=None))
+    digests = capture_digests(session, capture_id)  # before the outputs' rows go
+    out = Deleted(digests, jobrepo.end_capture_jobs(session, capture_id, "capture deleted"))
     # the files' rows go in one statement (the ORM cascade loads each of them first)
     session.execute(delete(CaptureFile).where(CaptureFile.capture_id == capture_id))
     session.execute(delete(Capture).where(Capture.id == capture_id))

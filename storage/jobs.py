@@ -21,7 +21,8 @@ from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
-from sqlalchemy import and_, case, func, literal, or_, select, update
+from sqlalchemy import and_, case, delete, func, literal, or_, select, update
+from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, aliased
 
 from storage.db import Database
@@ -81,6 +82,24 @@ def create_job(
         session.add(JobParent(job_id=job.id, parent_id=pid))
     session.flush()
     return job
+
+
+def submit_job(db: Database, kind: str, *, capture_id: str | None = None,
+               parents: Sequence[str] = (), **kw: Any) -> Job:
+    """:func:`create_job` in a transaction of its own. A capture or parent deleted between
+    the check and the commit is :class:`CaptureNotFound` / :class:`JobNotFound` too, not
+    the database's foreign-key error."""
+    try:
+        with db.session() as s:
+            return create_job(s, kind, capture_id=capture_id, parents=parents, **kw)
+    except IntegrityError:
+        with db.session() as s:
+            if capture_id is not None and s.get(Capture, capture_id) is None:
+                raise CaptureNotFound(capture_id) from None
+            for pid in parents:
+                if s.get(Job, pid) is None:
+                    raise JobNotFound(pid) from None
+        raise
 
 
 def get_job(session: Session, job_id: str) -> Job:
@@ -151,6 +170,19 @@ def nearest_ancestor_artifacts(session: Session, job_id: str,
 
 def artifacts_of(session: Session, job_id: str) -> list[Artifact]:
     return list(session.scalars(select(Artifact).where(Artifact.job_id == job_id).order_by(Artifact.name)))
+
+
+def artifact(session: Session, job_id: str, name: str) -> Artifact | None:
+    """Job ``job_id``'s output called ``name``, if it has one."""
+    return session.scalar(select(Artifact).where(Artifact.job_id == job_id, Artifact.name == name))
+
+
+def latest_job(session: Session, capture_id: str, kind: str, *,
+               states: Sequence[str]) -> Job | None:
+    """The newest job of ``kind`` on capture ``capture_id`` in one of ``states``."""
+    return session.scalar(select(Job).where(Job.capture_id == capture_id, Job.kind == kind,
+                                            Job.state.in_(list(states)))
+                          .order_by(Job.created_at.desc()).limit(1))
 
 
 # --- the attempt's side (runs on a worker) -------------------------------------------
@@ -375,6 +407,24 @@ def request_cancel(db: Database, job_id: str) -> Job:
             raise InvalidTransition(f"job {job_id} is already {state}")
     with db.session() as s:
         return get_job(s, job_id)
+
+
+def end_capture_jobs(session: Session, capture_id: str, message: str) -> list[str]:
+    """The capture is going: cancel its queued jobs, ask its running ones to stop, and drop
+    every output of its jobs (artifacts, checkpoints; the job rows stay as history).
+    Returns the ids of all its jobs. In ``session``: one transaction with the deletion."""
+    job_ids = list(session.scalars(select(Job.id).where(Job.capture_id == capture_id)))
+    if not job_ids:
+        return job_ids
+    session.execute(update(Job).where(Job.capture_id == capture_id,
+                                      Job.state.in_(("queued", "running")))
+                    .values(cancel_requested=True))
+    session.execute(update(Job).where(Job.capture_id == capture_id, Job.state == "queued")
+                    .values(state="cancelled", message=message, finished_at=utcnow(),
+                            **_bump()))
+    session.execute(delete(Artifact).where(Artifact.job_id.in_(job_ids)))
+    session.execute(update(Job).where(Job.id.in_(job_ids)).values(checkpoint=None))
+    return job_ids
 
 
 def retry(db: Database, job_id: str, extra_attempts: int) -> Job:

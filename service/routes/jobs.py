@@ -6,7 +6,6 @@ from collections.abc import AsyncIterator
 from typing import Any
 
 from fastapi import APIRouter, HTTPException, Request, status
-from sqlalchemy.exc import IntegrityError
 from sse_starlette import EventSourceResponse, ServerSentEvent
 
 from service.auth import AdminToken, ReadToken, UploadToken
@@ -14,9 +13,9 @@ from service.deps import Limit, Offset, ServicesDep, SessionDep
 from service.inputs import StrictRoute
 from service.jobs import get_kind
 from service.schemas import JobCreate, JobPublic, JobsPublic, JobState
-from service.services import Services, render_job
+from service.services import render_job
 from storage import jobs as jobrepo
-from storage.models import FINAL_STATES, Capture
+from storage.models import FINAL_STATES
 
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"], route_class=StrictRoute)
 
@@ -83,16 +82,7 @@ def create_job(body: JobCreate, services: ServicesDep, _: AdminToken) -> dict[st
         raise HTTPException(422, f"unknown parent job {exc.args[0]}") from None
     except jobrepo.CaptureNotFound as exc:
         raise HTTPException(422, f"unknown capture {exc.args[0]}") from None
-    except IntegrityError:  # the capture was deleted between the check and the insert
-        if body.capture_id is None or _capture_exists(services, body.capture_id):
-            raise
-        raise HTTPException(422, f"unknown capture {body.capture_id}") from None
     return _load(services, job.id)
-
-
-def _capture_exists(services: Services, capture_id: str) -> bool:
-    with services.db.session() as s:
-        return s.get(Capture, capture_id) is not None
 
 
 SSE_DOC = {

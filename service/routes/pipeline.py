@@ -8,8 +8,6 @@ from typing import Any
 
 from fastapi import APIRouter, HTTPException, status
 from fastapi.responses import FileResponse
-from sqlalchemy import select
-from sqlalchemy.exc import IntegrityError
 
 from service import captures
 from service.auth import ReadToken, UploadToken
@@ -32,9 +30,7 @@ def _latest(services: Services, capture_id: str, kind: str, *, states: tuple[str
             caprepo.get_capture(s, capture_id)
         except caprepo.NotFound:
             raise HTTPException(404, f"no capture {capture_id}") from None
-        return s.scalar(select(Job).where(Job.capture_id == capture_id, Job.kind == kind,
-                                          Job.state.in_(states))
-                        .order_by(Job.created_at.desc()).limit(1))
+        return jobrepo.latest_job(s, capture_id, kind, states=states)
 
 
 def _stage(services: Services, capture_id: str, kind: str) -> tuple[Job, dict[str, Artifact]]:
@@ -95,18 +91,11 @@ def samples(capture_id: str, services: ServicesDep, _: ReadToken) -> dict[str, A
 async def create_fit(capture_id: str, body: FitRequest, services: ServicesDep,
                      _: UploadToken) -> dict[str, Any]:
     body.check()
-    await asyncio.to_thread(captures.check_fit_rig, services, capture_id, body.model)
-    extract = _latest(services, capture_id, "extract", states=("succeeded", "queued", "running"))
-    if extract is None:
-        raise ProblemError(409, "the capture has no extraction (queued, running or done) to fit: "
-                           "commit it first, or retry its failed jobs")
     try:
-        job_id = await asyncio.to_thread(captures.submit_fit, services, capture_id, extract.id,
-                                         body.model, body.params)
-    except IntegrityError:  # the capture (or its extraction) was deleted since the lookup
+        job, extract_id = await asyncio.to_thread(captures.queue_fit, services, capture_id, body)
+    except caprepo.NotFound:
         raise HTTPException(404, f"no capture {capture_id}") from None
-    with services.db.session() as s:
-        return render_job(jobrepo.get_job(s, job_id), [extract.id])
+    return render_job(job, [extract_id])
 
 
 @router.get("/{capture_id}/fits", summary="The fit jobs of a capture, newest first")
@@ -120,7 +109,7 @@ def list_fits(capture_id: str, services: ServicesDep, _: ReadToken) -> list[dict
                response_class=FileResponse, responses={404: {}})
 def job_artifact(job_id: str, name: str, services: ServicesDep, _: ReadToken) -> FileResponse:
     with services.db.session() as s:
-        art = s.scalar(select(Artifact).where(Artifact.job_id == job_id, Artifact.name == name))
+        art = jobrepo.artifact(s, job_id, name)
     if art is None or art.media_type == "application/x-directory":
         raise HTTPException(404, f"job {job_id} has no downloadable output {name!r}")
     return FileResponse(services.blobs.path(art.sha256), media_type=art.media_type,
