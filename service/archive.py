@@ -35,13 +35,23 @@ import zlib
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
-from typing import IO, Any
+from typing import IO, Any, TypedDict
 
 from acquisition.manifest import nfc
 from service import captures, uploads
 from service.errors import ProblemError
 from service.services import Services
 from storage import captures as caprepo
+
+
+class ArchiveResult(TypedDict):
+    """What an archive upload answers."""
+
+    accepted: list[str]
+    already_present: list[str]
+    problems: list[dict[str, Any]]
+    entries: int
+
 
 CHUNK = 1 << 20
 INPUT_CHUNK = 64 << 10  # compressed bytes inflated at a time: the ratio guard's step
@@ -206,9 +216,9 @@ class Extraction:
             lock.close()
         st.file["state"] = "complete"
         self.accepted.append(st.name)
-        self.problems.extend(probs)
+        self.problems.extend(dict(p) for p in probs)
 
-    def result(self) -> dict[str, Any]:
+    def result(self) -> ArchiveResult:
         return {"accepted": self.accepted, "already_present": self.skipped,
                 "problems": self.problems, "entries": self.entries}
 
@@ -358,7 +368,7 @@ class Inflater:
                 raise EOFError(f"the {self.kind} stream ends early")
 
 
-def extract_tar(ex: Extraction, reader: QueueReader) -> dict[str, Any]:
+def extract_tar(ex: Extraction, reader: QueueReader) -> ArchiveResult:
     stream = Inflater(reader, ex.check_inflated)
     try:
         tf = tarfile.open(fileobj=stream, mode="r|", bufsize=CHUNK)  # type: ignore[call-overload]
@@ -391,7 +401,7 @@ class TarStream:
         self.ex = ex
         self.q: queue.Queue[bytes | None] = queue.Queue(maxsize=8)
         self.reader = QueueReader(self.q)
-        self.outcome: dict[str, Any] | None = None
+        self.outcome: ArchiveResult | None = None
         self.error: BaseException | None = None
         self.thread = threading.Thread(target=self._run, name=name, daemon=True)
         self.thread.start()
@@ -432,7 +442,7 @@ class TarStream:
         self.cancel()
         self.thread.join(30)
 
-    async def close(self, *, complete: bool) -> dict[str, Any]:
+    async def close(self, *, complete: bool) -> ArchiveResult:
         """End the stream (cancelled unless the body arrived ``complete``), wait for the
         thread, and return its result or raise its error (``Cancelled`` if it was
         cancelled before the archive ended)."""
@@ -451,7 +461,7 @@ class TarStream:
         return self.outcome
 
 
-def extract_zip(ex: Extraction, path: Path) -> dict[str, Any]:
+def extract_zip(ex: Extraction, path: Path) -> ArchiveResult:
     try:
         zf = zipfile.ZipFile(path)
     except (zipfile.BadZipFile, OSError) as exc:

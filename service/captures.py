@@ -12,7 +12,7 @@ import logging
 import os
 import shutil
 from pathlib import Path, PurePosixPath
-from typing import Any
+from typing import Any, TypedDict
 
 from sqlalchemy.orm import Session
 
@@ -35,6 +35,18 @@ from storage.models import Capture, CaptureFile, Job
 log = logging.getLogger("matacq")
 
 
+class ProblemRecord(TypedDict):
+    """A :class:`Problem` as a file row stores it and an answer lists it."""
+
+    file: str | None
+    field: str
+    reason: str
+
+
+def _record(p: Problem) -> ProblemRecord:
+    return {"file": p.file, "field": p.field, "reason": p.reason}
+
+
 def load_rig(services: Services, manifest: CaptureManifest) -> RigCalibration | None:
     ref = manifest.rig.calibration
     if ref is None:
@@ -48,7 +60,7 @@ def load_rig(services: Services, manifest: CaptureManifest) -> RigCalibration | 
 
 
 def file_roles(manifest: CaptureManifest) -> dict[str, str]:
-    roles = {f.path: f.role or "other" for f in manifest.files}
+    roles: dict[str, str] = {f.path: f.role or "other" for f in manifest.files}
     for im in manifest.images:
         roles[im.file] = "image"
     for r in manifest.registration_images:
@@ -112,11 +124,12 @@ def create_capture(services: Services, body: bytes) -> Capture:
         return cap
 
 
-def _inspect_path(path: Path, check: ImageCheck | None) -> list[dict[str, Any]]:
-    return [] if check is None else [p.model_dump() for p in check_image(path, check)]
+def _inspect_path(path: Path, check: ImageCheck | None) -> list[ProblemRecord]:
+    return [] if check is None else [_record(p) for p in check_image(path, check)]
 
 
-def _inspect_blob(services: Services, row: CaptureFile, check: ImageCheck | None) -> list[dict[str, Any]]:
+def _inspect_blob(services: Services, row: CaptureFile,
+                  check: ImageCheck | None) -> list[ProblemRecord]:
     if check is None:
         return []
     # the decoders pick the format by suffix: look at the blob through a named link
@@ -141,7 +154,8 @@ def manifest_of(cap: Capture) -> CaptureManifest:
     return CaptureManifest.model_validate(cap.manifest)
 
 
-def finish_file(services: Services, capture_id: str, file_id: int, local: Path, digest: str) -> list[dict[str, Any]]:
+def finish_file(services: Services, capture_id: str, file_id: int, local: Path,
+                digest: str) -> list[ProblemRecord]:
     """A file's bytes are all in ``local`` with sha256 ``digest``: verify, inspect, store."""
     with services.db.session() as s:
         row = caprepo.get_file(s, capture_id, file_id)
@@ -166,8 +180,9 @@ def finish_file(services: Services, capture_id: str, file_id: int, local: Path, 
 # --- commit and delete -------------------------------------------------------------------
 
 
-def commit_problems(cap: Capture, manifest: CaptureManifest, rig: RigCalibration | None) -> list[dict[str, Any]]:
-    problems = [p.model_dump() for p in manifest_problems(manifest, rig)]
+def commit_problems(cap: Capture, manifest: CaptureManifest,
+                    rig: RigCalibration | None) -> list[ProblemRecord]:
+    problems = [_record(p) for p in manifest_problems(manifest, rig)]
     if cap.rig_id and rig is None:
         problems.append({"file": None, "field": "rig.calibration",
                          "reason": f"rig {cap.rig_id} version {cap.rig_version} no longer exists"})

@@ -24,9 +24,7 @@ import logging
 import threading
 import time
 from dataclasses import dataclass
-from typing import Any
-
-from distributed import Future
+from typing import Any, Protocol
 
 from service.executor import DaskExecutor, WorkerSlot
 from service.jobs import load_kinds
@@ -42,10 +40,23 @@ from storage.db import Database
 log = logging.getLogger("matacq.runner")
 
 
+class TaskFuture(Protocol):
+    """What the runner uses of a ``distributed.Future`` (whose methods are untyped)."""
+
+    @property
+    def key(self) -> object: ...  # a str for the tasks the runner submits (key_prefix)
+    @property
+    def status(self) -> str | None: ...
+
+    def done(self) -> bool: ...
+    def cancel(self) -> None: ...
+    def exception(self, timeout: float | None = None) -> BaseException | None: ...
+
+
 @dataclass
 class _InFlight:
     expected_attempts: int
-    future: Future
+    future: TaskFuture
     submitted: float
     worker: str | None = None
     resources: Resources = jobres.DEFAULT
@@ -278,8 +289,9 @@ class JobRunner:
         except Exception as exc:  # scheduler unreachable: leases fall back to heartbeats
             log.warning("cannot ask the scheduler what runs: %s", exc)
             return []
-        held = [(job_id, inf.expected_attempts + 1, running[inf.future.key])
-                for job_id, inf in self._inflight.items() if inf.future.key in running]
+        held = [(job_id, inf.expected_attempts + 1, running[key])
+                for job_id, inf in self._inflight.items()
+                if isinstance(key := inf.future.key, str) and key in running]
         return jobrepo.renew_leases(self.db, held) if held else []
 
     def _collect(self) -> None:

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -73,12 +73,13 @@ def set_received(session: Session, file_id: int, received: int) -> None:
                     .values(received=received, state=state))
 
 
-def complete_file(session: Session, file_id: int, problems: list[dict[str, Any]]) -> None:
+def complete_file(session: Session, file_id: int,
+                  problems: Sequence[Mapping[str, object]]) -> None:
     row = session.get(CaptureFile, file_id)
     assert row is not None
     row.received = row.size
     row.state = "complete"
-    row.problems = problems
+    row.problems = [dict(p) for p in problems]
     row.completed_at = utcnow()
 
 

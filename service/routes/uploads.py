@@ -26,6 +26,9 @@ TUS_VERSION = "1.0.0"
 WRITE_BUFFER = uploads.WRITE_BUFFER
 
 
+#: the 404 of these routes (``NOT_FOUND``, typed as FastAPI's ``responses`` want it)
+_NOT_FOUND: dict[int | str, dict[str, Any]] = {404: NOT_FOUND[404]}
+
 ARCHIVE_TYPES = {
     "application/x-tar": "tar", "application/tar": "tar", "application/gzip": "tar",
     "application/x-gzip": "tar", "application/x-gtar": "tar", "application/x-bzip2": "tar",
@@ -36,7 +39,7 @@ ARCHIVE_TYPES = {
 @router.post(
     "/{capture_id}/archive",
     summary="Upload many declared files at once as a tar (optionally compressed) or zip archive",
-    responses={**NOT_FOUND, **PROBLEMS, 409: {"description": "already committed"}},
+    responses={**_NOT_FOUND, **PROBLEMS, 409: {"description": "already committed"}},
     openapi_extra={"requestBody": {"required": True, "content": {
         t: {"schema": {"type": "string", "format": "binary"}} for t in
         ("application/x-tar", "application/gzip", "application/zip")}}},
@@ -54,9 +57,9 @@ async def upload_archive(capture_id: str, request: Request, services: ServicesDe
         raise HTTPException(404, f"no capture {capture_id}") from None
     limit = ex.budget * 2 + (1 << 20)
     try:
-        if kind == "zip":
-            return await _zip(ex, request, services, capture_id, limit)
-        return await _tar(ex, request, capture_id, limit)
+        done = await (_zip(ex, request, services, capture_id, limit) if kind == "zip"
+                      else _tar(ex, request, capture_id, limit))
+        return dict(done)
     except (caprepo.NotFound, OSError):
         if await asyncio.to_thread(_capture_exists, services, capture_id):
             raise
@@ -74,7 +77,7 @@ def _capture_exists(services: Services, capture_id: str) -> bool:
 
 
 async def _tar(ex: archive.Extraction, request: Request, capture_id: str,
-               limit: int) -> dict[str, Any]:
+               limit: int) -> archive.ArchiveResult:
     """Stream the body into a tar extraction thread; the thread ends before the answer.
     Once the extraction has failed, the rest of the body (up to ``limit``) is read and
     dropped, so the client can send it all and read the answer."""
@@ -104,7 +107,7 @@ async def _tar(ex: archive.Extraction, request: Request, capture_id: str,
 
 
 async def _zip(ex: archive.Extraction, request: Request, services: Services, capture_id: str,
-               limit: int) -> dict[str, Any]:
+               limit: int) -> archive.ArchiveResult:
     spool = captures.upload_dir(services, capture_id) / f"archive-{uuid.uuid4().hex}.zip"
     try:
         size = 0
@@ -118,7 +121,7 @@ async def _zip(ex: archive.Extraction, request: Request, services: Services, cap
                 if len(buf) >= WRITE_BUFFER:
                     await asyncio.to_thread(f.write, bytes(buf))
                     buf.clear()
-            f.write(buf)
+            await asyncio.to_thread(f.write, bytes(buf))
         return await asyncio.to_thread(archive.extract_zip, ex, spool)
     finally:
         spool.unlink(missing_ok=True)
@@ -145,7 +148,7 @@ def tus_options(capture_id: str, file_id: DbId, services: ServicesDep) -> Respon
 
 
 @router.head("/{capture_id}/files/{file_id}", summary="tus: the offset to resume from",
-             status_code=200, responses=NOT_FOUND)
+             status_code=200, responses=_NOT_FOUND)
 def tus_head(capture_id: str, file_id: DbId, services: ServicesDep, _: UploadToken) -> Response:
     try:
         offset, length = uploads.resume_offset(services, capture_id, file_id)
@@ -168,7 +171,7 @@ async def _body(request: Request) -> AsyncIterator[bytes]:
     "/{capture_id}/files/{file_id}",
     status_code=204,
     summary="tus: append bytes at Upload-Offset (Content-Type application/offset+octet-stream)",
-    responses={**NOT_FOUND, 400: {"description": "Upload-Offset or Upload-Checksum missing or "
+    responses={**_NOT_FOUND, 400: {"description": "Upload-Offset or Upload-Checksum missing or "
                                               "malformed, or an unsupported checksum algorithm"},
                409: {"description": "wrong offset, busy, or capture committed"},
                412: {"description": "unsupported Tus-Resumable version"},
