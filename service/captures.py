@@ -8,16 +8,11 @@ only gathers what is already known and answers quickly even for big captures.
 from __future__ import annotations
 
 import contextlib
-import fcntl
-import hashlib
 import logging
 import os
 import shutil
-import threading
-import time
-from collections.abc import Iterator
 from pathlib import Path, PurePosixPath
-from typing import Any
+from typing import Any, TypedDict
 
 from sqlalchemy.orm import Session
 
@@ -31,13 +26,26 @@ from acquisition.manifest import (
 from acquisition.rig import kinds_where, names, profile
 from acquisition.validate import ImageCheck, check_image, image_checks
 from service.errors import ProblemError
-from service.schemas import CommitOptions
+from service.schemas import CommitOptions, FitRequest
 from service.services import Services
 from storage import captures as caprepo
 from storage import jobs as jobrepo
-from storage.models import Capture, CaptureFile, CaptureState, FileState
+from storage.errors import NotFound
+from storage.models import Capture, CaptureFile, CaptureState, FileState, Job, JobState
 
 log = logging.getLogger("matacq")
+
+
+class ProblemRecord(TypedDict):
+    """A :class:`Problem` as a file row stores it and an answer lists it."""
+
+    file: str | None
+    field: str
+    reason: str
+
+
+def _record(p: Problem) -> ProblemRecord:
+    return {"file": p.file, "field": p.field, "reason": p.reason}
 
 
 def load_rig(services: Services, manifest: CaptureManifest) -> RigCalibration | None:
@@ -53,7 +61,7 @@ def load_rig(services: Services, manifest: CaptureManifest) -> RigCalibration | 
 
 
 def file_roles(manifest: CaptureManifest) -> dict[str, str]:
-    roles = {f.path: f.role or "other" for f in manifest.files}
+    roles: dict[str, str] = {f.path: f.role or "other" for f in manifest.files}
     for im in manifest.images:
         roles[im.file] = "image"
     for r in manifest.registration_images:
@@ -117,11 +125,12 @@ def create_capture(services: Services, body: bytes) -> Capture:
         return cap
 
 
-def _inspect_path(path: Path, check: ImageCheck | None) -> list[dict[str, Any]]:
-    return [] if check is None else [p.model_dump() for p in check_image(path, check)]
+def _inspect_path(path: Path, check: ImageCheck | None) -> list[ProblemRecord]:
+    return [] if check is None else [_record(p) for p in check_image(path, check)]
 
 
-def _inspect_blob(services: Services, row: CaptureFile, check: ImageCheck | None) -> list[dict[str, Any]]:
+def _inspect_blob(services: Services, row: CaptureFile,
+                  check: ImageCheck | None) -> list[ProblemRecord]:
     if check is None:
         return []
     # the decoders pick the format by suffix: look at the blob through a named link
@@ -142,15 +151,12 @@ def upload_dir(services: Services, capture_id: str) -> Path:
     return d
 
 
-def part_path(services: Services, row: CaptureFile) -> Path:
-    return upload_dir(services, row.capture_id) / f"{row.id}{PurePosixPath(row.path).suffix.lower()}"
-
-
 def manifest_of(cap: Capture) -> CaptureManifest:
     return CaptureManifest.model_validate(cap.manifest)
 
 
-def finish_file(services: Services, capture_id: str, file_id: int, local: Path, digest: str) -> list[dict[str, Any]]:
+def finish_file(services: Services, capture_id: str, file_id: int, local: Path,
+                digest: str) -> list[ProblemRecord]:
     """A file's bytes are all in ``local`` with sha256 ``digest``: verify, inspect, store."""
     with services.db.session() as s:
         row = caprepo.get_file(s, capture_id, file_id)
@@ -172,85 +178,12 @@ def finish_file(services: Services, capture_id: str, file_id: int, local: Path, 
     return problems
 
 
-# --- resumable upload state ------------------------------------------------------------
-
-_hashers: dict[int, tuple[int, Any]] = {}
-_hashers_lock = threading.Lock()
-
-
-def hasher_at(file_id: int, path: Path, offset: int) -> Any:
-    """A sha256 of the first ``offset`` bytes of ``path``: kept from the last PATCH if it
-    ended there, else recomputed from disk (after a restart, or another process)."""
-    with _hashers_lock:
-        kept = _hashers.pop(file_id, None)
-    if kept is not None and kept[0] == offset:
-        return kept[1]
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        remaining = offset
-        while remaining:
-            chunk = f.read(min(remaining, 1 << 22))
-            if not chunk:
-                break
-            h.update(chunk)
-            remaining -= len(chunk)
-    return h
-
-
-def keep_hasher(file_id: int, offset: int, h: Any) -> None:
-    with _hashers_lock:
-        _hashers[file_id] = (offset, h)
-
-
-def try_lock_part(path: Path) -> Any | None:
-    """The part file opened (created if missing) under an exclusive lock, or None if
-    another upload of the same file (PATCH or archive, any process) holds it."""
-    f = open(path, "r+b" if path.exists() else "w+b")
-    try:
-        fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except BlockingIOError:
-        f.close()
-        return None
-    return f
-
-
-def settled_size(path: Path, wait_s: float = 2.0) -> int:
-    """The part file's size once no upload holds it (waits up to ``wait_s`` for a request
-    that is still writing, e.g. one whose client just dropped); 0 if there is none."""
-    try:
-        f = open(path, "rb")
-    except FileNotFoundError:
-        return 0
-    with f:
-        deadline = time.monotonic() + wait_s
-        while True:
-            try:
-                fcntl.flock(f.fileno(), fcntl.LOCK_SH | fcntl.LOCK_NB)
-                break
-            except BlockingIOError:
-                if time.monotonic() >= deadline:
-                    break  # still busy: report what is there; a PATCH will get 409
-                time.sleep(0.02)
-        return os.fstat(f.fileno()).st_size
-
-
-@contextlib.contextmanager
-def locked_part(path: Path) -> Iterator[Any]:
-    """Open a part file under an exclusive lock, or raise 409 if it is busy."""
-    f = try_lock_part(path)
-    if f is None:
-        raise ProblemError(409, "another upload of this file is in progress")
-    try:
-        yield f
-    finally:
-        f.close()
-
-
 # --- commit and delete -------------------------------------------------------------------
 
 
-def commit_problems(cap: Capture, manifest: CaptureManifest, rig: RigCalibration | None) -> list[dict[str, Any]]:
-    problems = [p.model_dump() for p in manifest_problems(manifest, rig)]
+def commit_problems(cap: Capture, manifest: CaptureManifest,
+                    rig: RigCalibration | None) -> list[ProblemRecord]:
+    problems = [_record(p) for p in manifest_problems(manifest, rig)]
     if cap.rig_id and rig is None:
         problems.append({"file": None, "field": "rig.calibration",
                          "reason": f"rig {cap.rig_id} version {cap.rig_version} no longer exists"})
@@ -354,11 +287,29 @@ def check_fit_rig(services: Services, capture_id: str, model: str) -> None:
                            [{"file": None, "field": "model", "reason": why}])
 
 
-def submit_fit(services: Services, capture_id: str, extract_id: str, model: str,
-               params: dict[str, Any]) -> str:
-    job = services.submit("fit", capture_id=capture_id, parents=[extract_id],
-                          params=fit_params(model, params))
-    return job.id
+def queue_fit(services: Services, capture_id: str, fit: FitRequest) -> tuple[Job, str]:
+    """Queue ``fit`` on the capture's newest extraction that has not failed: (the fit job,
+    the extraction's id). 422 where the rig cannot give the model its input, 409 where
+    there is no extraction, ``caprepo.NotFound`` where there is no capture (also one
+    deleted meanwhile)."""
+    from service.fit_budget import check_capture_fit  # memory and package limits
+
+    check_fit_rig(services, capture_id, fit.model)
+    check_capture_fit(services, capture_id, fit.model, fit.params)
+    with services.db.session() as s:
+        caprepo.get_capture(s, capture_id)
+        extract = jobrepo.latest_job(s, capture_id, "extract",
+                                     states=(JobState.SUCCEEDED, JobState.QUEUED, JobState.RUNNING))
+    if extract is None:
+        raise ProblemError(409, "the capture has no extraction (queued, running or done) to fit: "
+                           "commit it first, or retry its failed jobs")
+    try:
+        job = services.submit("fit", capture_id=capture_id, parents=[extract.id],
+                              params=fit_params(fit.model, fit.params))
+    except NotFound:  # the capture (or its extraction) was deleted since the lookup
+        raise NotFound("capture", capture_id) from None
+    with services.db.session() as s:  # as stored (its defaults and server-side values)
+        return jobrepo.get_job(s, job.id), extract.id
 
 
 def delete(services: Services, capture_id: str) -> int:

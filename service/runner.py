@@ -24,9 +24,7 @@ import logging
 import threading
 import time
 from dataclasses import dataclass
-from typing import Any
-
-from distributed import Future
+from typing import Any, Protocol
 
 from service.executor import DaskExecutor, WorkerSlot
 from service.jobs import load_kinds
@@ -43,10 +41,23 @@ from storage.models import ErrorKind
 log = logging.getLogger("matacq.runner")
 
 
+class TaskFuture(Protocol):
+    """What the runner uses of a ``distributed.Future`` (whose methods are untyped)."""
+
+    @property
+    def key(self) -> object: ...  # a str for the tasks the runner submits (key_prefix)
+    @property
+    def status(self) -> str | None: ...
+
+    def done(self) -> bool: ...
+    def cancel(self) -> None: ...
+    def exception(self, timeout: float | None = None) -> BaseException | None: ...
+
+
 @dataclass
 class _InFlight:
     expected_attempts: int
-    future: Future
+    future: TaskFuture
     submitted: float
     worker: str | None = None
     resources: Resources = jobres.DEFAULT
@@ -141,6 +152,11 @@ class JobRunner:
         if self._thread is not None:
             self._thread.join(timeout=30)
 
+    @property
+    def alive(self) -> bool:
+        """Whether the runner's thread is running (started and not ended)."""
+        return self._thread is not None and self._thread.is_alive()
+
     def wake(self) -> None:
         """Look for work now (called after a job was created or retried)."""
         self._wake.set()
@@ -152,12 +168,7 @@ class JobRunner:
         except Exception as exc:
             log.warning("cannot list workers: %s", exc)
             return []
-        with self.db.session() as s:
-            from sqlalchemy import select
-
-            from storage.models import Job
-
-            workers = set(s.scalars(select(Job.worker).where(Job.state == "running")))
+        workers = set(jobrepo.running_workers(self.db).values())
         dead = {w for w in workers if w and "://" in w and w not in alive}
         if not dead:
             return []
@@ -279,8 +290,9 @@ class JobRunner:
         except Exception as exc:  # scheduler unreachable: leases fall back to heartbeats
             log.warning("cannot ask the scheduler what runs: %s", exc)
             return []
-        held = [(job_id, inf.expected_attempts + 1, running[inf.future.key])
-                for job_id, inf in self._inflight.items() if inf.future.key in running]
+        held = [(job_id, inf.expected_attempts + 1, running[key])
+                for job_id, inf in self._inflight.items()
+                if isinstance(key := inf.future.key, str) and key in running]
         return jobrepo.renew_leases(self.db, held) if held else []
 
     def _collect(self) -> None:

@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 from sqlalchemy import delete, func, insert, select, update
 from sqlalchemy.orm import Session
 
+from storage import jobs as jobrepo
 from storage.errors import NotFound as NotFound  # re-exported: `caprepo.NotFound` is the same class
 from storage.models import (
     Artifact,
@@ -17,7 +18,6 @@ from storage.models import (
     CaptureState,
     FileState,
     Job,
-    JobState,
     Rig,
     RigVersion,
     utcnow,
@@ -81,12 +81,13 @@ def set_received(session: Session, file_id: int, received: int) -> None:
                     .values(received=received, state=state))
 
 
-def complete_file(session: Session, file_id: int, problems: list[dict[str, Any]]) -> None:
+def complete_file(session: Session, file_id: int,
+                  problems: Sequence[Mapping[str, object]]) -> None:
     row = session.get(CaptureFile, file_id)
     assert row is not None
     row.received = row.size
     row.state = FileState.COMPLETE
-    row.problems = problems
+    row.problems = [dict(p) for p in problems]
     row.completed_at = utcnow()
 
 
@@ -142,17 +143,8 @@ def delete_capture(session: Session, capture_id: str) -> Deleted:
     """Delete a capture's rows and its jobs' outputs (artifacts, checkpoints); its queued
     jobs are cancelled and its running ones asked to stop. The job rows stay (history)."""
     get_capture(session, capture_id)
-    out = Deleted(capture_digests(session, capture_id),
-                  list(session.scalars(select(Job.id).where(Job.capture_id == capture_id))))
-    session.execute(update(Job).where(Job.capture_id == capture_id,
-                                      Job.state.in_((JobState.QUEUED, JobState.RUNNING)))
-                    .values(cancel_requested=True))
-    session.execute(update(Job).where(Job.capture_id == capture_id, Job.state == JobState.QUEUED)
-                    .values(state=JobState.CANCELLED, message="capture deleted", finished_at=utcnow(),
-                            version=Job.version + 1, updated_at=utcnow()))
-    if out.job_ids:
-        session.execute(delete(Artifact).where(Artifact.job_id.in_(out.job_ids)))
-        session.execute(update(Job).where(Job.id.in_(out.job_ids)).values(checkpoint=None))
+    digests = capture_digests(session, capture_id)  # before the outputs' rows go
+    out = Deleted(digests, jobrepo.end_capture_jobs(session, capture_id, "capture deleted"))
     # the files' rows go in one statement (the ORM cascade loads each of them first)
     session.execute(delete(CaptureFile).where(CaptureFile.capture_id == capture_id))
     session.execute(delete(Capture).where(Capture.id == capture_id))

@@ -6,7 +6,6 @@ from collections.abc import AsyncIterator
 from typing import Any
 
 from fastapi import APIRouter, Request, status
-from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 from sse_starlette import EventSourceResponse, ServerSentEvent
 
@@ -21,7 +20,7 @@ from service.schemas import JobCreate, JobPublic, JobsPublic
 from service.services import Services
 from storage import jobs as jobrepo
 from storage.errors import NotFound
-from storage.models import FINAL_STATES, Capture, Job, JobState
+from storage.models import FINAL_STATES, Job, JobState
 
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"], route_class=StrictRoute)
 
@@ -79,16 +78,7 @@ def create_job(body: JobCreate, services: ServicesDep, _: AdminToken) -> JobPubl
     except NotFound as exc:  # named by the body, not the path: a 422, not a 404
         what = "parent job" if exc.kind == "job" else exc.kind
         raise ProblemError(422, f"unknown {what} {exc.key}") from None
-    except IntegrityError:  # the capture was deleted between the check and the insert
-        if body.capture_id is None or _capture_exists(services, body.capture_id):
-            raise
-        raise ProblemError(422, f"unknown capture {body.capture_id}") from None
     return _load(services, job.id)
-
-
-def _capture_exists(services: Services, capture_id: str) -> bool:
-    with services.db.session() as s:
-        return s.get(Capture, capture_id) is not None
 
 
 SSE_DOC: dict[int | str, dict[str, Any]] = {

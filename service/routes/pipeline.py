@@ -7,10 +7,8 @@ import json
 
 from fastapi import APIRouter, status
 from fastapi.responses import FileResponse
-from sqlalchemy import select
-from sqlalchemy.exc import IntegrityError
 
-from service import captures, fit_budget
+from service import captures
 from service.auth import ReadToken, UploadToken
 from service.deps import ServicesDep
 from service.errors import ProblemError
@@ -32,9 +30,7 @@ def _latest(services: Services, capture_id: str, kind: str, *,
             states: tuple[JobState, ...]) -> Job | None:
     with services.db.session() as s:
         caprepo.get_capture(s, capture_id)
-        return s.scalar(select(Job).where(Job.capture_id == capture_id, Job.kind == kind,
-                                          Job.state.in_(states))
-                        .order_by(Job.created_at.desc()).limit(1))
+        return jobrepo.latest_job(s, capture_id, kind, states=states)
 
 
 def _stage(services: Services, capture_id: str, kind: str) -> tuple[Job, dict[str, Artifact]]:
@@ -95,21 +91,8 @@ def samples(capture_id: str, services: ServicesDep, _: ReadToken) -> SamplesPubl
 async def create_fit(capture_id: str, body: FitRequest, services: ServicesDep,
                      _: UploadToken) -> JobPublic:
     body.check()
-    await asyncio.to_thread(captures.check_fit_rig, services, capture_id, body.model)
-    await asyncio.to_thread(fit_budget.check_capture_fit, services, capture_id, body.model,
-                            body.params)
-    extract = _latest(services, capture_id, "extract",
-                      states=(JobState.SUCCEEDED, JobState.QUEUED, JobState.RUNNING))
-    if extract is None:
-        raise ProblemError(409, "the capture has no extraction (queued, running or done) to fit: "
-                           "commit it first, or retry its failed jobs")
-    try:
-        job_id = await asyncio.to_thread(captures.submit_fit, services, capture_id, extract.id,
-                                         body.model, body.params)
-    except IntegrityError:  # the capture (or its extraction) was deleted since the lookup
-        raise NotFound("capture", capture_id) from None
-    with services.db.session() as s:
-        return JobPublic.of(jobrepo.get_job(s, job_id), [extract.id])
+    job, extract_id = await asyncio.to_thread(captures.queue_fit, services, capture_id, body)
+    return JobPublic.of(job, [extract_id])
 
 
 @router.get("/{capture_id}/fits", summary="The fit jobs of a capture, newest first",
@@ -125,7 +108,7 @@ def list_fits(capture_id: str, services: ServicesDep, _: ReadToken) -> list[JobP
                responses=refusal(404, "no such output"))
 def job_artifact(job_id: str, name: str, services: ServicesDep, _: ReadToken) -> FileResponse:
     with services.db.session() as s:
-        art = s.scalar(select(Artifact).where(Artifact.job_id == job_id, Artifact.name == name))
+        art = jobrepo.artifact(s, job_id, name)
     if art is None or art.media_type == "application/x-directory":
         raise NotFound("artifact", name, f"job {job_id} has no downloadable output {name!r}")
     return FileResponse(services.blobs.path(art.sha256), media_type=art.media_type,
