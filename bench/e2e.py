@@ -90,7 +90,8 @@ def main() -> None:
     work = Path(tempfile.mkdtemp(prefix="matacq-bench-e2e-"))
     try:
         t0 = time.perf_counter()
-        manifest = render_capture(args.rig, work / "capture", size=args.size, seed=0)
+        render_capture(args.rig, work / "capture", size=args.size, seed=0)
+        manifest = json.loads((work / "capture" / "manifest.json").read_text())
         t_render = time.perf_counter() - t0
         images = [work / "capture" / f["path"] for f in manifest["files"]
                   if f.get("role", "image") == "image"]
