@@ -10,11 +10,17 @@ viewer lays the parameters out on the atlas itself (T-sized downloads, not H×W 
 from __future__ import annotations
 
 import io
+import math
+import struct
+from dataclasses import dataclass
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
+import numpy as np
 from fastapi import APIRouter, HTTPException, Request, Response
 from fastapi.responses import FileResponse
+from pydantic import BaseModel
 
 from service.auth import ReadToken
 from service.deps import ServicesDep
@@ -150,6 +156,280 @@ def export_glb(job_id: str, request: Request, services: ServicesDep, _: ReadToke
     etag = derived_etag(GLB_ETAG, art.sha256, arts[MESH]["sha256"], arts[TEXELS]["sha256"])
     return immutable_response(request, body, etag=etag, media_type="model/gltf-binary",
                               public=False, filename=f"{job_id}.glb")
+
+
+# ============================================================================ photo comparison
+# The shots a material can be compared with: the registered views × lights of the capture it
+# was fitted to, as the fit's held-out report relights them (acquisition/relight_report.py):
+# the registration's poses and refined lenses, the photo as linear radiance (per second, the
+# extraction's HDR merge and vignetting correction), reduced by block means when large.
+
+CAMERAS = "cameras.json"
+SAMPLES = "samples.zarr"
+EXTRACT_REPORT = "report.json"
+PHOTO_MEDIA = "application/vnd.matacq.image"
+#: ``MTQI``, version, width, height, channels (little-endian uint32), then float32 LE pixels
+#: (rows top to bottom, channels interleaved): linear radiance of the reduced photo.
+PHOTO_MAGIC = b"MTQI"
+PHOTO_HEADER = struct.Struct("<4sIIII")
+PHOTO_ETAG = "photo/1"
+#: Photos larger than this are served (and their cameras listed) at an integer reduction.
+PHOTO_MAX_PIXELS = 512 * 512
+_SHOT_RESPONSES: dict[int | str, dict[str, Any]] = {
+    **_RESPONSES,
+    409: {"description": "the material's fit descends from no registration with cameras, or "
+          "its capture cannot be read back (missing files, invalid manifest)"},
+}
+
+
+class ShotCamera(BaseModel):
+    """A registered camera, at the size its photo is served. Rig frame (metres), the mesh's
+    frame; OpenCV axes (x right, y down, z forward); ``K`` in the COLMAP convention (pixel
+    (r, c) spans [c, c+1] × [r, r+1], its centre at +0.5), so a point X projects to
+    u = (K (R X + t))₀ / (K (R X + t))₂ on [0, width]."""
+
+    width: int
+    height: int
+    K: list[list[float]]
+    cam_from_world: list[list[float]]
+    distortion: list[float]
+    eye: list[float]
+    reduction: int
+    sensor: str
+
+
+class ShotPublic(BaseModel):
+    id: int
+    view: str
+    light: str
+    file: str
+    heldout: bool
+    light_position: list[float]
+    intensity: list[float]
+    camera: ShotCamera
+    photo_url: str
+
+
+class ShotsPublic(BaseModel):
+    items: list[ShotPublic]
+    heldout: list[int]
+    photo_format: str
+
+
+@dataclass
+class _Comparison:
+    capture: Any  # ResolvedCapture with the registered poses and lenses
+    shots: dict[int, Any]  # shot id → Shot (registered views only)
+    heldout: list[int]
+    options: Any  # ExtractOptions
+    files: dict[str, str]  # capture path → sha256
+    cameras_sha: str
+    options_sha: str
+
+
+def _comparison(services: Services, job: Any) -> _Comparison:
+    """The capture, registration and extraction options of a material's fit; 409 saying what
+    is missing."""
+    import json
+
+    from acquisition.extract import ExtractOptions, group_shots
+    from acquisition.manifest import CaptureManifest, RigCalibration, resolve
+    from acquisition.registration.outputs import read_cameras
+    from service.jobs.pipeline import registered_capture
+    from storage import captures as caprepo
+
+    with services.db.session() as s:
+        reg = jobrepo.nearest_ancestor_artifacts(s, job.id, (MESH, TEXELS, CAMERAS))
+        ext = jobrepo.nearest_ancestor_artifacts(s, job.id, (SAMPLES,)) or {}
+        cap = None
+        if job.capture_id is not None:
+            try:
+                cap = caprepo.get_capture(s, job.capture_id)
+            except caprepo.NotFound:
+                cap = None
+        if cap is not None:
+            files = {f.path: f.sha256 for f in cap.files}
+            manifest, rig_id, rig_version = cap.manifest, cap.rig_id, cap.rig_version
+            calibration = (None if rig_id is None else
+                           caprepo.get_rig_version(s, rig_id, rig_version).calibration)
+    if reg is None:
+        raise ProblemError(409, f"material {job.id} descends from no registration with cameras: "
+                           "there are no registered shots to compare it with")
+    if cap is None:
+        raise ProblemError(409, f"material {job.id} has no capture to compare it with")
+    heldout: list[int] = []
+    opts = ExtractOptions.from_params({})
+    options_sha = ""
+    if EXTRACT_REPORT in ext:
+        options_sha = ext[EXTRACT_REPORT]["sha256"]
+        try:
+            rep = json.loads(services.blobs.path(options_sha).read_bytes())
+            opts = ExtractOptions.from_params(rep.get("options") or {})
+            heldout = sorted(int(i) for i in rep.get("holdout_images") or [])
+        except (OSError, ValueError, TypeError) as exc:
+            raise ProblemError(409, f"the extraction report of material {job.id} cannot be "
+                               f"read: {exc}") from None
+    try:
+        cameras = read_cameras(services.blobs.path(reg[CAMERAS]["sha256"]))
+        from acquisition.registration.outputs import Registered, read_ply
+        from acquisition.texels import TexelMap
+
+        registered = Registered(cameras=cameras, mesh=read_ply(services.blobs.path(
+            reg[MESH]["sha256"])), texels=TexelMap.load(
+            services.settings.data_dir / reg[TEXELS]["meta"]["path"]))
+        rig = None if calibration is None else RigCalibration.model_validate(calibration)
+        capture = registered_capture(resolve(CaptureManifest.model_validate(manifest), rig),
+                                     registered)
+    except Exception as exc:  # manifest, registration or files no longer readable: say so
+        raise ProblemError(409, f"the capture of material {job.id} cannot be read back for "
+                           f"comparison: {type(exc).__name__}: {exc}") from None
+    shots = {s.id: s for s in group_shots(capture, opts.prefer)}
+    return _Comparison(capture, shots, heldout, opts, files, reg[CAMERAS]["sha256"], options_sha)
+
+
+def _reduction(w: int, h: int) -> int:
+    return max(1, math.ceil(math.sqrt(w * h / PHOTO_MAX_PIXELS)))
+
+
+def _shot_public(cmp: _Comparison, shot: Any, url: str) -> dict[str, Any] | None:
+    """A shot's listing entry (None when its light has no position: not relightable)."""
+    from acquisition.relight import reduce_camera
+
+    im = shot.images[0]
+    lpos = cmp.capture.light_position(im)
+    if lpos is None:
+        return None
+    view = cmp.capture.views[shot.view]
+    sensor = cmp.capture.sensor_of(shot.view)
+    from acquisition.camera import Camera
+
+    cam = Camera.from_sensor(sensor.model, sensor.params, sensor.width, sensor.height,
+                             view.cam_from_world)
+    factor = _reduction(cam.width, cam.height)
+    red = reduce_camera({"K": cam.K, "width": cam.width, "height": cam.height}, factor)
+    return {"id": shot.id, "view": shot.view, "light": shot.light, "file": im.file,
+            "heldout": shot.id in cmp.heldout,
+            "light_position": np.asarray(lpos, dtype=float).tolist(),
+            "intensity": np.asarray(cmp.capture.lights[shot.light].intensity,
+                                    dtype=float).tolist(),
+            "camera": {"width": red["width"], "height": red["height"],
+                       "K": np.asarray(red["K"], dtype=float).tolist(),
+                       "cam_from_world": cam.cam_from_world.tolist(),
+                       "distortion": cam.dist.tolist(), "eye": cam.centre.tolist(),
+                       "reduction": factor, "sensor": view.sensor},
+            "photo_url": f"{url}/shots/{shot.id}/photo"}
+
+
+def _shots(services: Services, job: Any, url: str) -> dict[str, Any]:
+    cmp = _comparison(services, job)
+    items = [e for s in cmp.shots.values() if (e := _shot_public(cmp, s, url)) is not None]
+    items.sort(key=lambda e: (not e["heldout"], e["id"]))
+    return {"items": items, "heldout": cmp.heldout,
+            "photo_format": "MTQI: 4-byte magic, uint32 version (1), width, height, channels "
+            "(3), little-endian; then float32 LE linear radiance per second, rows top to bottom"}
+
+
+def photo_bytes(image: np.ndarray) -> bytes:
+    """An (H, W, 3) linear image in the ``MTQI`` container (:data:`PHOTO_HEADER`)."""
+    h, w, c = image.shape
+    return PHOTO_HEADER.pack(PHOTO_MAGIC, 1, w, h, c) + np.ascontiguousarray(
+        image, dtype="<f4").tobytes()
+
+
+def read_photo(data: bytes) -> np.ndarray:
+    """The (H, W, 3) float32 image of :func:`photo_bytes`."""
+    magic, version, w, h, c = PHOTO_HEADER.unpack_from(data, 0)
+    if magic != PHOTO_MAGIC or version != 1:
+        raise ValueError("not an MTQI/1 image")
+    return np.frombuffer(data, dtype="<f4", count=w * h * c,
+                         offset=PHOTO_HEADER.size).reshape(h, w, c)
+
+
+def _photo(request: Request, services: Services, job: Any, shot_id: int, public: bool
+           ) -> Response:
+    from acquisition.extract import ImageSource
+    from acquisition.relight import reduce_image
+    from service.jobs.files import CaptureFiles
+
+    cmp = _comparison(services, job)
+    shot = cmp.shots.get(shot_id)
+    if shot is None:
+        raise HTTPException(404, f"material {job.id} has no registered shot {shot_id}")
+    sensor = cmp.capture.sensor_of(shot.view)
+    factor = _reduction(sensor.width, sensor.height)
+    vig = (cmp.options.vignetting or {}).get(sensor.id)
+    digests = [cmp.files.get(im.file, im.file) for im in shot.images]
+    if vig:
+        digests.append(cmp.files.get(vig, vig))
+
+    def body() -> bytes:
+        ctx = SimpleNamespace(blobs=services.blobs, data_dir=services.settings.data_dir,
+                              job_id=job.id)
+        files = CaptureFiles(ctx, SimpleNamespace(files=[SimpleNamespace(path=p, sha256=h)
+                                                         for p, h in cmp.files.items()]))
+        warnings: list[str] = []
+        try:
+            source = ImageSource(cmp.capture, files.local, cmp.options, warnings)
+            photo = source.read(shot).radiance.astype(np.float64)
+            if photo.shape[:2] != (sensor.height, sensor.width):
+                raise ValueError(f"it is {photo.shape[1]}×{photo.shape[0]}, its camera "
+                                 f"{sensor.width}×{sensor.height}")
+            gain = source.vignetting(SimpleNamespace(width=sensor.width,  # type: ignore[arg-type]
+                                                     height=sensor.height), sensor.id)
+            if gain is not None:
+                photo = np.nan_to_num(photo / gain, nan=0.0, posinf=0.0)
+            return photo_bytes(reduce_image(photo, factor)[..., :3])
+        except Exception as exc:  # a file gone or unreadable: the capture's problem, say so
+            raise ProblemError(409, f"the photo of shot {shot_id} of material {job.id} cannot "
+                               f"be read: {type(exc).__name__}: {exc}") from None
+        finally:
+            files.cleanup()
+
+    etag = derived_etag(PHOTO_ETAG, cmp.cameras_sha, cmp.options_sha, str(factor), *digests)
+    return immutable_response(request, body, etag=etag, media_type=PHOTO_MEDIA, public=public)
+
+
+@router.get("/{job_id}/shots", response_model=ShotsPublic, summary="The registered shots "
+            "(camera × light) the material can be compared with, held-out ones first",
+            description="Each shot's camera at the size its photo is served (``camera``: rig "
+            "frame, OpenCV axes, COLMAP ``K``; see ShotCamera), its light (position in the rig "
+            "frame, RGB intensity: a photo's radiance is value · intensity / d²) and whether "
+            "the fit held it out. The viewer snaps to one with a pinhole projection "
+            "(distortion, listed, is not drawn).", responses=_SHOT_RESPONSES)
+def material_shots(job_id: str, services: ServicesDep, _: ReadToken) -> dict[str, Any]:
+    job, _art = _get(services, job_id)
+    return _shots(services, job, f"/v1/materials/{job_id}")
+
+
+@router.get("/{job_id}/shots/{shot_id}/photo", summary="A shot's photo as linear radiance "
+            "(MTQI float32 container), reduced by block means when over 512² pixels",
+            response_class=Response, description="Header: `MTQI`, then version (1), width, "
+            "height, channels (3) as little-endian uint32; then float32 little-endian RGB "
+            "radiance per second (the extraction's HDR merge, vignetting removed), rows top to "
+            "bottom. Same ETag/Range/304 caching as the other material downloads.",
+            responses={200: {"content": {PHOTO_MEDIA: {}}}, **_SHOT_RESPONSES,
+                       404: {"description": "no such material, or no such registered shot"}})
+def material_shot_photo(job_id: str, shot_id: int, request: Request, services: ServicesDep,
+                        _: ReadToken) -> Response:
+    job, _art = _get(services, job_id)
+    return _photo(request, services, job, shot_id, public=False)
+
+
+@shared.get("/{secret}/shots", response_model=ShotsPublic, summary="A shared material's "
+            "comparison shots", responses=_SHOT_RESPONSES)
+def shared_shots(secret: str, services: ServicesDep) -> dict[str, Any]:
+    job, _art = _shared(services, secret)
+    return _shots(services, job, f"/v1/shared/{secret}")
+
+
+@shared.get("/{secret}/shots/{shot_id}/photo", summary="A shared material's shot photo "
+            "(MTQI float32)", response_class=Response,
+            responses={200: {"content": {PHOTO_MEDIA: {}}}, **_SHOT_RESPONSES,
+                       404: {"description": "no such share link, or no such registered shot"}})
+def shared_shot_photo(secret: str, shot_id: int, request: Request, services: ServicesDep
+                      ) -> Response:
+    job, _art = _shared(services, secret)
+    return _photo(request, services, job, shot_id, public=True)
 
 
 def mount_pages(app: Any, web_root: Path) -> None:
