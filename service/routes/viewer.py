@@ -175,6 +175,11 @@ PHOTO_HEADER = struct.Struct("<4sIIII")
 PHOTO_ETAG = "photo/1"
 #: Photos larger than this are served (and their cameras listed) at an integer reduction.
 PHOTO_MAX_PIXELS = 512 * 512
+_LIST_RESPONSES: dict[int | str, dict[str, Any]] = {
+    404: _RESPONSES[404],
+    409: {"description": "the material's fit descends from no registration with cameras, or "
+          "its capture cannot be read back (missing files, invalid manifest)"},
+}
 _SHOT_RESPONSES: dict[int | str, dict[str, Any]] = {
     **_RESPONSES,
     409: {"description": "the material's fit descends from no registration with cameras, or "
@@ -395,7 +400,7 @@ def _photo(request: Request, services: Services, job: Any, shot_id: int, public:
             "frame, OpenCV axes, COLMAP ``K``; see ShotCamera), its light (position in the rig "
             "frame, RGB intensity: a photo's radiance is value · intensity / d²) and whether "
             "the fit held it out. The viewer snaps to one with a pinhole projection "
-            "(distortion, listed, is not drawn).", responses=_SHOT_RESPONSES)
+            "(distortion, listed, is not drawn).", responses=_LIST_RESPONSES)
 def material_shots(job_id: str, services: ServicesDep, _: ReadToken) -> dict[str, Any]:
     job, _art = _get(services, job_id)
     return _shots(services, job, f"/v1/materials/{job_id}")
@@ -416,7 +421,7 @@ def material_shot_photo(job_id: str, shot_id: int, request: Request, services: S
 
 
 @shared.get("/{secret}/shots", response_model=ShotsPublic, summary="A shared material's "
-            "comparison shots", responses=_SHOT_RESPONSES)
+            "comparison shots", responses=_LIST_RESPONSES)
 def shared_shots(secret: str, services: ServicesDep) -> dict[str, Any]:
     job, _art = _shared(services, secret)
     return _shots(services, job, f"/v1/shared/{secret}")
