@@ -7,11 +7,14 @@
 // /viewer/shared/{secret} (the link is the credential). With several drawable fits of the
 // same capture, a model switch (#model-switch) loads another in place. Drag: orbit;
 // shift+drag or right drag: move the light; wheel: zoom; the slider: exposure (EV).
-// window.viewer drives it from tests: set({camera, light, exposure}), resize(w, h), renderOnce(), readPixels(), readFloat().
+// A registered shot (compare.js: photo comparison) replaces the orbit camera by its own
+// (state.shot: K, cam_from_world, width, height) until the camera is dragged.
+// window.viewer drives it from tests: set({camera, light, exposure}), resize(w, h), renderOnce(), readPixels(), readFloat(), readLinear().
 
 import * as BRDF from "./brdf.js";
 import { readPackage } from "./package.js";
 import { parsePly } from "./ply.js";
+import { initCompare } from "./compare.js";
 
 const $ = (s) => document.querySelector(s);
 const state = {
@@ -19,6 +22,7 @@ const state = {
   light: { position: [0, 0, 1], intensity: [1, 1, 1] },
   exposure: 0,
   fixedSize: false,
+  shot: null,  // a registered camera the view is snapped to (compare.js), or null: the orbit
 };
 window.viewer = { ready: false, error: null, brdf: BRDF, state };
 
@@ -87,6 +91,7 @@ in vec3 vPos; in vec2 vUV;
 uniform ivec2 uSize;  // W, H
 uniform vec3 uEye, uLight, uIntensity;
 uniform float uExposure;  // 2^EV
+uniform int uLinear;  // 1: linear radiance, unclamped, alpha 1 on the mesh (photo comparison)
 out vec4 outColor;
 ${BRDF.GLSL}
 ${material.glsl}
@@ -108,7 +113,7 @@ void main() {
     sum += w * texelValue(p, wi, wo);
   }
   vec3 L = tot > 0.0 ? sum / tot * uIntensity / d2 : vec3(0.0);
-  outColor = vec4(srgbEncode(clamp(L * uExposure, 0.0, 1.0)), 1.0);
+  outColor = uLinear == 1 ? vec4(L, 1.0) : vec4(srgbEncode(clamp(L * uExposure, 0.0, 1.0)), 1.0);
 }`;
 
 function compile(gl, type, src) {
@@ -168,6 +173,26 @@ export function viewProj(eye, target, fovyDeg, aspect, near, far) {
   return out;
 }
 
+// Column-major view-projection of a registered camera (service/routes/viewer.py, ShotCamera):
+// cam_from_world [R | t] (OpenCV axes: x right, y down, z forward) and K in the COLMAP
+// convention (pixel corners at integers, so u ∈ [0, W] maps straight onto NDC [−1, 1]):
+// x_ndc = 2u/W − 1, y_ndc = 1 − 2v/H, clip w = z_cam. Distortion is not drawn.
+export function shotViewProj(shot, near, far) {
+  const { K, cam_from_world: P, width: W, height: H } = shot;
+  const a = (far + near) / (far - near); const b = (-2 * far * near) / (far - near);
+  const rows = [  // clip = M · [R t] · X, M's rows
+    [2 * K[0][0] / W, 2 * K[0][1] / W, 2 * K[0][2] / W - 1, 0],
+    [0, -2 * K[1][1] / H, 1 - 2 * K[1][2] / H, 0],
+    [0, 0, a, b],
+    [0, 0, 1, 0]];
+  const E = [...P, [0, 0, 0, 1]];
+  const out = new Array(16).fill(0);
+  for (let i = 0; i < 4; i++) for (let j = 0; j < 4; j++) for (let k = 0; k < 4; k++) {
+    out[j * 4 + i] += rows[i][k] * E[k][j];
+  }
+  return out;
+}
+
 // ------------------------------------------------------------------ the viewer
 class Viewer {
   constructor(canvas, mesh, material) {
@@ -198,7 +223,7 @@ class Viewer {
     this.release();
     this.prog = prog;
     this.loc = Object.fromEntries(["uViewProj", "uSize", "uEye", "uLight", "uIntensity",
-      "uExposure", ...material.textures.map((d) => d.name)].map((n) => [n, gl.getUniformLocation(prog, n)]));
+      "uExposure", "uLinear", ...material.textures.map((d) => d.name)].map((n) => [n, gl.getUniformLocation(prog, n)]));
     this.vao = gl.createVertexArray();
     gl.bindVertexArray(this.vao);
     this.buffers = [];
@@ -250,21 +275,29 @@ class Viewer {
     return { azimuth: Math.atan2(d[1], d[0]), elevation: Math.asin(d[2] / r), distance: r };
   }
 
-  eye() { return eyeOf(state.camera); }
+  eye() { return state.shot ? state.shot.eye : eyeOf(state.camera); }
 
-  draw(framebuffer = null, w = this.canvas.width, h = this.canvas.height) {
+  // near, far and the view-projection of the current camera (the orbit or a snapped shot)
+  projection(w, h, far) {
+    const c = state.camera;
+    const eye = this.eye();
+    const dist = state.shot ? Math.hypot(...sub(this.centre, eye)) : c.distance;
+    const near = Math.max(dist - 2 * this.size, dist * 1e-3, 1e-4);
+    const f = far ?? dist + 4 * this.size;
+    return state.shot ? shotViewProj(state.shot, near, f) : viewProj(eye, c.target, c.fovy, w / h, near, f);
+  }
+
+  draw(framebuffer = null, w = this.canvas.width, h = this.canvas.height, linear = false) {
     const gl = this.gl;
     gl.bindFramebuffer(gl.FRAMEBUFFER, framebuffer);
     gl.viewport(0, 0, w, h);
-    gl.clearColor(0.12, 0.12, 0.13, 1);
+    if (linear) gl.clearColor(0, 0, 0, 0); else gl.clearColor(0.12, 0.12, 0.13, 1);
     gl.clear(gl.COLOR_BUFFER_BIT | gl.DEPTH_BUFFER_BIT);
     gl.enable(gl.DEPTH_TEST);
     gl.useProgram(this.prog);
-    const c = state.camera;
     const eye = this.eye();
-    const near = Math.max(c.distance - 2 * this.size, c.distance * 1e-3, 1e-4);
-    gl.uniformMatrix4fv(this.loc.uViewProj, false, viewProj(eye, c.target, c.fovy, w / h, near,
-      c.distance + 4 * this.size));
+    gl.uniformMatrix4fv(this.loc.uViewProj, false, this.projection(w, h));
+    gl.uniform1i(this.loc.uLinear, linear ? 1 : 0);
     this.tex.forEach((t, i) => {
       gl.activeTexture(gl.TEXTURE0 + i);
       gl.bindTexture(t.target, t.texture);
@@ -277,7 +310,7 @@ class Viewer {
     gl.uniform1f(this.loc.uExposure, 2 ** state.exposure);
     gl.bindVertexArray(this.vao);
     gl.drawArrays(gl.TRIANGLES, 0, this.count);
-    if (framebuffer === null) this.markLight(viewProj(eye, c.target, c.fovy, w / h, near, 1));
+    if (framebuffer === null) this.markLight(this.projection(w, h, 1));
   }
 
   // The light's marker (an HTML dot over the canvas) where the light projects; hidden behind
@@ -296,7 +329,7 @@ class Viewer {
 
   // The displayed values (sRGB-encoded, before 8-bit quantisation) of a float render target
   // of the canvas' size, rows top to bottom (RGBA, float).
-  readFloat() {
+  readFloat(linear = false) {
     const gl = this.gl;
     if (!this.float) throw new Error("no EXT_color_buffer_float: float read-back unavailable");
     const w = this.canvas.width; const h = this.canvas.height;
@@ -310,7 +343,7 @@ class Viewer {
     gl.bindFramebuffer(gl.FRAMEBUFFER, fb);
     gl.framebufferTexture2D(gl.FRAMEBUFFER, gl.COLOR_ATTACHMENT0, gl.TEXTURE_2D, tex, 0);
     gl.framebufferRenderbuffer(gl.FRAMEBUFFER, gl.DEPTH_ATTACHMENT, gl.RENDERBUFFER, depth);
-    this.draw(fb, w, h);
+    this.draw(fb, w, h, linear);
     const px = new Float32Array(w * h * 4);
     gl.readPixels(0, 0, w, h, gl.RGBA, gl.FLOAT, px);
     gl.bindFramebuffer(gl.FRAMEBUFFER, null);
@@ -366,6 +399,7 @@ function controls(v) {
       const a = v.lightAngles();
       v.placeLight(a.azimuth - dx, Math.min(Math.max(a.elevation + dy, -1.55), 1.55), a.distance);
     } else {
+      if (state.shot) window.viewer.leaveShot?.();
       const c = state.camera;
       c.yaw -= dx;
       c.pitch = Math.min(Math.max(c.pitch + dy, -1.55), 1.55);
@@ -462,6 +496,9 @@ async function main() {
     renderOnce() { v.draw(); info(v); },
     readPixels: () => Array.from(v.readPixels()),
     readFloat: () => Array.from(v.readFloat()),
+    // linear radiance (RGB) and coverage (A: 1 on the mesh) of the current camera, rows top
+    // to bottom, at the canvas' size: what the photo comparison compares
+    readLinear: () => v.readFloat(true),
     redraw,
     choices: [],
   });
@@ -487,6 +524,10 @@ async function main() {
     const items = await modelSwitch(mat, token, pick).catch(() => []);  // then no switch
     window.viewer.choices = items.map((m) => ({ id: m.id, model: m.model }));
   }
+  await initCompare({ viewer: v, state, api: window.viewer, base: src.url, token, fetchOk,
+    canvas, redraw: () => { v.draw(); info(v); } }).catch((e) => {
+    window.viewer.compareError = String(e.message || e);  // no comparison: the viewer still draws
+  });
   v.draw();
   info(v);
   setStatus("ready", "ok");
