@@ -368,10 +368,12 @@ def _photo(request: Request, services: Services, job: Any, shot_id: int, public:
         digests.append(cmp.files.get(vig, vig))
 
     def body() -> bytes:
+        # the capture's files as suffixed links (what the decoders need), as a job sees them:
+        # CaptureFiles reads only the blob store, data_dir and job id of its context
         ctx = SimpleNamespace(blobs=services.blobs, data_dir=services.settings.data_dir,
                               job_id=job.id)
-        files = CaptureFiles(ctx, SimpleNamespace(files=[SimpleNamespace(path=p, sha256=h)
-                                                         for p, h in cmp.files.items()]))
+        files = CaptureFiles(ctx, SimpleNamespace(  # type: ignore[arg-type]
+            files=[SimpleNamespace(path=p, sha256=h) for p, h in cmp.files.items()]))
         warnings: list[str] = []
         try:
             source = ImageSource(cmp.capture, files.local, cmp.options, warnings)

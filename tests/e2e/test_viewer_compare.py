@@ -22,6 +22,7 @@ from acquisition.registration.outputs import read_ply
 from acquisition.synthetic import render_capture
 from acquisition.texels import TexelMap
 from fitting.registry import load_model
+from service.routes.viewer import photo_bytes as read_photo_bytes
 from service.routes.viewer import read_photo
 from storage import jobs as jobrepo
 from storage.package import read_package
@@ -95,6 +96,15 @@ def test_photo_comparison_rms_is_the_python_computation(embedded: Deployment, pa
         assert c.get(shot["photo_url"], headers={"If-None-Match": etag}).status_code == 304
         photo = read_photo(r.content).astype(np.float64)
         assert c.get(f"/v1/materials/{mid}/shots/99999/photo").status_code == 404
+        secret = c.post(f"/v1/materials/{mid}/shares").json()["url"].rsplit("/", 1)[-1]
+    with embedded.client(token=None) as anon:  # a share link compares without a token
+        pub = anon.get(f"/v1/shared/{secret}/shots").json()
+        assert [s["id"] for s in pub["items"]] == [s["id"] for s in shots["items"]]
+        assert pub["items"][0]["camera"] == cam
+        r = anon.get(pub["items"][0]["photo_url"])
+        assert r.status_code == 200 and r.content == read_photo_bytes(photo)
+        assert "public" in r.headers["cache-control"]
+        assert anon.get(f"/v1/materials/{mid}/shots").status_code == 401
     # the photo is the capture's EXR over its exposure time (linear radiance per second)
     im = next(i for i in fitted["manifest"]["images"]
               if i["view"] == shot["view"] and i["light"] == shot["light"]
@@ -153,6 +163,7 @@ def test_photo_comparison_rms_is_the_python_computation(embedded: Deployment, pa
     assert abs(rel - py["rel_rms"]) <= 0.03 * py["rel_rms"], (rel, py["rel_rms"])
     assert abs(shown - res) < 1e-4  # what the page prints is the value
     # the page: side by side, then the split wipe; screenshots for CI
+    assert page.is_visible("#compare-photo") and page.is_visible("#compare-error")
     page.locator("#stage").screenshot(path=str(tmp_path / "compare-side.png"))
     page.select_option("#compare-mode", "split")
     assert page.is_visible("#compare-split") and page.is_visible("#compare-photo")
