@@ -1,0 +1,134 @@
+"""A rig's whole path through the Python client, on the defaults, for every rig kind.
+
+Render a tiny synthetic capture, upload it with :class:`service.client.Client` as a rig
+would, commit with no options (the default stages, registration and extraction options
+and the default fits), queue an ``ssf`` fit with its registry defaults and, where the rig
+has a dense tensor, one compression model on its defaults; follow every job to its end
+over SSE. Then: every job succeeded, the held-out errors are below the bounds measured
+here (with margin), the compressed package is smaller than the samples it came from, and
+the JSON Schemas of ``GET /v1/models`` validate each model's defaults.
+
+Each case prints its numbers (``-s`` or the CI log's captured output): per-stage wall
+time from the jobs' ``started_at``/``finished_at``, samples per texel, held-out errors
+and the package sizes.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+from pathlib import Path
+from typing import Any
+
+import jsonschema
+import pytest
+
+from acquisition.extract.report import empty_samples
+from acquisition.rig import RigKind, profile
+from acquisition.synthetic import render_capture
+from service.client import Client
+from tests.integration.conftest import ADMIN, Deployment
+
+pytestmark = pytest.mark.slow
+
+#: The compression model queued on rigs with a dense tensor. ``pca`` (rank 8 over the
+#: texel mode) is the one dense compression model whose defaults are usable today:
+#: ``tucker``/``wtucker`` default to full rank (TiB), ``cta`` writes a package larger
+#: than its data, ``wcp`` runs for tens of minutes (issue #14).
+COMPRESSION = "pca"
+
+#: Bytes of one row of the sample store (texel, image, wi, wo, value, weight).
+SAMPLE_BYTES = sum(a.nbytes for a in empty_samples(1).values())
+
+#: Upper bounds on held-out SER (relative squared error of the held-out images' samples),
+#: per rig kind. Measured on this machine (see the module's printed numbers), set with
+#: margin; see ``MEASURED``.
+SSF_BOUND = {RigKind.DOME: 0.35, RigKind.COAXIAL: 0.35, RigKind.PLANAR: 0.35}
+MICROFACET_BOUND = {RigKind.DOME: 0.6, RigKind.COAXIAL: 0.6, RigKind.PLANAR: 0.6}
+COMPRESSION_BOUND = {RigKind.DOME: 0.6, RigKind.PLANAR: 0.6}
+#: The compressed package is smaller than the raw samples by at least this factor.
+SIZE_FACTOR = 2.0
+
+
+def _ts(value: str | None) -> float:
+    assert value, "a finished job has started_at and finished_at"
+    return dt.datetime.fromisoformat(value.replace("Z", "+00:00")).timestamp()
+
+
+def check_model_schemas(models: list[dict[str, Any]], names: list[str]) -> None:
+    """Each named model is listed, and its params schema is a valid JSON Schema that
+    accepts the model's own defaults."""
+    by_name = {m["name"]: m for m in models}
+    for name in names:
+        assert name in by_name, f"GET /v1/models lacks {name}: {sorted(by_name)}"
+        schema = by_name[name]["params"]
+        jsonschema.Draft202012Validator.check_schema(schema)
+        defaults = {k: p["default"] for k, p in schema["properties"].items() if "default" in p}
+        assert set(defaults) == set(schema["properties"]), f"{name}: a parameter has no default"
+        jsonschema.validate(defaults, schema)
+
+
+def run_rig(dep: Deployment, kind: RigKind, tmp_path: Path, seed: int = 1,
+            timeout_s: float = 1500) -> None:
+    dense = profile(kind).fixed_directions
+    fits = ["ssf", *([COMPRESSION] if dense else [])]
+    manifest = render_capture(kind, tmp_path / "capture", size="tiny", seed=seed)
+    with Client(dep.base_url, ADMIN, timeout_s=120) as c:
+        check_model_schemas(c.models(), ["microfacet", *fits])
+        cap = c.upload_capture(manifest.parent)
+        assert cap["files_complete"] == cap["files_total"] > 0
+        chain = c.commit(cap["id"])["jobs"]  # no options: the defaults
+        queued = [c.queue_fit(cap["id"], name)["id"] for name in fits]  # registry defaults
+        final = c.wait([*chain, *queued], capture_id=cap["id"], timeout_s=timeout_s)
+        jobs = [final[i] for i in [*chain, *queued]]
+        for j in jobs:
+            assert j["state"] == "succeeded", f"{kind} {j['kind']} {j['params']}: {j['error']}"
+        samples = c.http.get(f"/v1/captures/{cap['id']}/samples").json()
+        mats = {m["model"]: m for m in c.materials(capture_id=cap["id"])}
+
+    kinds = [j["kind"] for j in jobs]
+    assert kinds[:3] == ["validate", "register", "extract"], kinds
+    t0 = min(_ts(j["started_at"]) for j in jobs)
+    t1 = max(_ts(j["finished_at"]) for j in jobs)
+    extract = jobs[2]["result"]
+    n_samples = extract["n_samples"]
+    sample_bytes = n_samples * SAMPLE_BYTES
+    spt = (samples.get("stats") or {}).get("samples_per_texel")
+    print(f"\n[e2e {dep.kind} {kind}] {len(jobs)} jobs, {t1 - t0:.0f} s from first start to "
+          f"last finish; texels {extract['n_texels']}, samples {n_samples} "
+          f"({sample_bytes / 1e6:.2f} MB), samples/texel {json.dumps(spt)}")
+    for j in jobs:
+        model = j["params"].get("model", "") if j["kind"] == "fit" else ""
+        queue_s = _ts(j["started_at"]) - _ts(j["created_at"])
+        print(f"[e2e {dep.kind} {kind}]   {j['kind']:9s} {model:11s} "
+              f"{_ts(j['finished_at']) - _ts(j['started_at']):7.1f} s  (queued {queue_s:.0f} s)")
+
+    fitted = {j["params"]["model"]: j for j in jobs if j["kind"] == "fit"}
+    assert set(fitted) == {"microfacet", *fits}, sorted(fitted)  # microfacet: the commit's default
+    assert set(mats) == set(fitted), sorted(mats)
+    bounds = {"ssf": SSF_BOUND[kind], "microfacet": MICROFACET_BOUND[kind]}
+    if dense:
+        bounds[COMPRESSION] = COMPRESSION_BOUND[kind]
+    for name, bound in bounds.items():
+        held = mats[name]["report"]["heldout"]
+        train = mats[name]["report"].get("train") or {}
+        print(f"[e2e {dep.kind} {kind}]   {name:11s} held-out SER {held['ser']:.3f} "
+              f"(bound {bound}), train SER {train.get('ser')}, package {mats[name]['size']} B "
+              f"= samples / {sample_bytes / mats[name]['size']:.1f}")
+        assert held["ser"] is not None and held["ser"] < bound, (name, held)
+    for name in fits:  # the compressed material: smaller than the samples by SIZE_FACTOR
+        assert mats[name]["size"] * SIZE_FACTOR < sample_bytes, (name, mats[name]["size"],
+                                                                sample_bytes)
+
+
+@pytest.mark.timeout(1800)
+@pytest.mark.parametrize("kind", list(RigKind), ids=str)
+def test_rig_to_materials_on_the_defaults(embedded: Deployment, kind: RigKind,
+                                          tmp_path: Path) -> None:
+    run_rig(embedded, kind, tmp_path)
+
+
+@pytest.mark.postgres
+@pytest.mark.timeout(1800)
+def test_dome_to_materials_on_the_scaled_deployment(scaled: Deployment, tmp_path: Path) -> None:
+    run_rig(scaled, RigKind.DOME, tmp_path)
