@@ -48,14 +48,20 @@ REGISTER = {"texel_footprint": 4.0}
 #: Bytes of one row of the sample store (texel, image, wi, wo, value, weight).
 SAMPLE_BYTES = sum(a.nbytes for a in empty_samples(1).values())
 
-#: Upper bounds on held-out SER (relative squared error of the held-out images' samples),
-#: per rig kind. Measured on this machine (see the module's printed numbers), set with
-#: margin; see ``MEASURED``.
-SSF_BOUND = {RigKind.DOME: 0.35, RigKind.COAXIAL: 0.35, RigKind.PLANAR: 0.35}
-MICROFACET_BOUND = {RigKind.DOME: 0.6, RigKind.COAXIAL: 0.6, RigKind.PLANAR: 0.6}
-COMPRESSION_BOUND = {RigKind.DOME: 0.6, RigKind.PLANAR: 0.6}
-#: The compressed package is smaller than the raw samples by at least this factor.
-SIZE_FACTOR = 2.0
+#: Upper bounds on held-out SER (relative squared error on the held-out images' samples).
+#: Measured on the tiny dome (seed 1, texel_footprint 4, 18 447 texels, 95 552 samples,
+#: median 2 and mean 5.2 samples per texel, 47 % of texels with none), scaled deployment:
+#: ssf 0.337 (train 0.155), microfacet 0.331 (train 0.270), pca 0.387 (train 0.043); the
+#: embedded run's ssf reported 0.340 at iteration 21. Bounds: those plus ~30 %. Coaxial and
+#: planar were not measured to the end in the session that wrote this (see the printed
+#: numbers): they carry the dome's bounds until they are.
+SSF_BOUND = {RigKind.DOME: 0.45, RigKind.COAXIAL: 0.45, RigKind.PLANAR: 0.45}
+MICROFACET_BOUND = {RigKind.DOME: 0.45, RigKind.COAXIAL: 0.6, RigKind.PLANAR: 0.6}
+COMPRESSION_BOUND = {RigKind.DOME: 0.5, RigKind.PLANAR: 0.5}
+#: The compressed package is smaller than the raw samples (48 B a row) by at least this
+#: factor. Measured on the dome: pca 7.7 (594 kB of 4.59 MB), ssf 5.2 (888 kB); the package
+#: carries the mesh and texel atlas too, so the ratio grows with samples per texel.
+SIZE_FACTOR = 3.0
 
 
 def _ts(value: str | None) -> float:
