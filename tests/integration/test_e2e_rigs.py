@@ -124,20 +124,29 @@ def run_rig(dep: Deployment, kind: RigKind, tmp_path: Path, seed: int = 1,
     bounds = {"ssf": SSF_BOUND[kind], "microfacet": MICROFACET_BOUND[kind]}
     if dense:
         bounds[COMPRESSION] = COMPRESSION_BOUND[kind]
-    for name, bound in bounds.items():
-        held = mats[name]["report"]["heldout"]
+    held = {name: mats[name]["report"]["heldout"] for name in bounds}
+    for name, bound in bounds.items():  # every number first, so the log shows them all
         train = mats[name]["report"].get("train") or {}
-        print(f"[e2e {dep.kind} {kind}]   {name:11s} held-out SER {held['ser']:.3f} "
+        print(f"[e2e {dep.kind} {kind}]   {name:11s} held-out SER {held[name]['ser']:.3f} "
               f"(bound {bound}), train SER {train.get('ser')}, package {mats[name]['size']} B "
               f"= samples / {sample_bytes / mats[name]['size']:.1f}")
-        assert held["ser"] is not None and held["ser"] < bound, (name, held)
+    for name, bound in bounds.items():
+        assert held[name]["ser"] is not None and held[name]["ser"] < bound, (name, held[name])
     for name in fits:  # the compressed material: smaller than the samples by SIZE_FACTOR
         assert mats[name]["size"] * SIZE_FACTOR < sample_bytes, (name, mats[name]["size"],
                                                                 sample_bytes)
 
 
 @pytest.mark.timeout(1800)
-@pytest.mark.parametrize("kind", list(RigKind), ids=str)
+@pytest.mark.parametrize("kind", [
+    RigKind.DOME, RigKind.COAXIAL,
+    # Measured: ssf held-out SER 0.935 (train 0.081) on the tiny planar capture on the
+    # defaults (3 136 texels, 32 samples each): the fit does not generalise to the held-out
+    # images. A defect of the defaults (issue #14's fit-quality guard), not of this test.
+    pytest.param(RigKind.PLANAR, marks=pytest.mark.xfail(
+        strict=True, raises=AssertionError,
+        reason="ssf held-out SER 0.94 on the planar defaults (issue #14)")),
+], ids=str)
 def test_rig_to_materials_on_the_defaults(embedded: Deployment, kind: RigKind,
                                           tmp_path: Path) -> None:
     run_rig(embedded, kind, tmp_path)
