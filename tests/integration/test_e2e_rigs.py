@@ -52,11 +52,11 @@ SAMPLE_BYTES = sum(a.nbytes for a in empty_samples(1).values())
 #: Measured on the tiny dome (seed 1, texel_footprint 4, 18 447 texels, 95 552 samples,
 #: median 2 and mean 5.2 samples per texel, 47 % of texels with none), scaled deployment:
 #: ssf 0.337 (train 0.155), microfacet 0.331 (train 0.270), pca 0.387 (train 0.043); the
-#: embedded run's ssf reported 0.340 at iteration 21. Bounds: those plus ~30 %. Coaxial and
-#: planar were not measured to the end in the session that wrote this (see the printed
-#: numbers): they carry the dome's bounds until they are.
-SSF_BOUND = {RigKind.DOME: 0.45, RigKind.COAXIAL: 0.45, RigKind.PLANAR: 0.45}
-MICROFACET_BOUND = {RigKind.DOME: 0.45, RigKind.COAXIAL: 0.6, RigKind.PLANAR: 0.6}
+#: embedded run gave the same numbers. Coaxial (20 076 texels, 42 009 samples, 8 images,
+#: one held out): microfacet 0.293 (train 0.168), ssf 0.269 at iteration 19 of 30. Planar:
+#: ssf 0.935 (xfail below); its other numbers were not reached. Bounds: measured + ~30 %.
+SSF_BOUND = {RigKind.DOME: 0.45, RigKind.COAXIAL: 0.4, RigKind.PLANAR: 0.45}
+MICROFACET_BOUND = {RigKind.DOME: 0.45, RigKind.COAXIAL: 0.4, RigKind.PLANAR: 0.6}
 COMPRESSION_BOUND = {RigKind.DOME: 0.5, RigKind.PLANAR: 0.5}
 #: The compressed package is smaller than the raw samples (48 B a row) by at least this
 #: factor. Measured on the dome: pca 7.7 (594 kB of 4.59 MB), ssf 5.2 (888 kB); the package
