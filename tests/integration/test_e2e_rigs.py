@@ -60,8 +60,10 @@ MICROFACET_BOUND = {RigKind.DOME: 0.45, RigKind.COAXIAL: 0.4, RigKind.PLANAR: 0.
 COMPRESSION_BOUND = {RigKind.DOME: 0.5, RigKind.PLANAR: 0.5}
 #: The compressed package is smaller than the raw samples (48 B a row) by at least this
 #: factor. Measured on the dome: pca 7.7 (594 kB of 4.59 MB), ssf 5.2 (888 kB); the package
-#: carries the mesh and texel atlas too, so the ratio grows with samples per texel.
-SIZE_FACTOR = 3.0
+#: carries the mesh and texel atlas too, so the ratio grows with samples per texel: coaxial
+#: (2.1 samples a texel, no dense tensor, so ssf is its compressed material) measured 2.1,
+#: planar ssf 31.
+SIZE_FACTOR = {RigKind.DOME: 3.0, RigKind.COAXIAL: 1.5, RigKind.PLANAR: 3.0}
 
 
 def _ts(value: str | None) -> float:
@@ -133,7 +135,7 @@ def run_rig(dep: Deployment, kind: RigKind, tmp_path: Path, seed: int = 1,
     for name, bound in bounds.items():
         assert held[name]["ser"] is not None and held[name]["ser"] < bound, (name, held[name])
     for name in fits:  # the compressed material: smaller than the samples by SIZE_FACTOR
-        assert mats[name]["size"] * SIZE_FACTOR < sample_bytes, (name, mats[name]["size"],
+        assert mats[name]["size"] * SIZE_FACTOR[kind] < sample_bytes, (name, mats[name]["size"],
                                                                 sample_bytes)
 
 
