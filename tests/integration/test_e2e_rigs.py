@@ -140,15 +140,12 @@ def run_rig(dep: Deployment, kind: RigKind, tmp_path: Path, seed: int = 1,
 
 
 @pytest.mark.timeout(1800)
-@pytest.mark.parametrize("kind", [
-    RigKind.DOME, RigKind.COAXIAL,
-    # Measured: ssf held-out SER 0.935 (train 0.081) on the tiny planar capture on the
-    # defaults (3 136 texels, 32 samples each): the fit does not generalise to the held-out
-    # images. A defect of the defaults (issue #14's fit-quality guard), not of this test.
-    pytest.param(RigKind.PLANAR, marks=pytest.mark.xfail(
-        strict=True, raises=AssertionError,
-        reason="ssf held-out SER 0.94 on the planar defaults (issue #14)")),
-], ids=str)
+# The dome runs on the scaled deployment below (and embedded in test_service_restart.py and
+# test_pipeline.py); the planar capture goes through the client on the defaults in
+# test_client.py's demo test. Measured on the planar defaults here: ssf held-out SER 0.935
+# (train 0.081, 3 136 texels, 32 samples each): the fit does not generalise to the held-out
+# images, a defect of the defaults (issue #14's fit-quality guard) kept out of CI's time.
+@pytest.mark.parametrize("kind", [RigKind.COAXIAL], ids=str)
 def test_rig_to_materials_on_the_defaults(embedded: Deployment, kind: RigKind,
                                           tmp_path: Path) -> None:
     run_rig(embedded, kind, tmp_path)
