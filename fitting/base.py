@@ -11,7 +11,11 @@ The vocabulary is scikit-learn's:
   model (``params`` as ``get_params()`` gave them);
 - ``check_params()`` raises :class:`InvalidParams` (naming the parameter) for values
   ``fit`` would refuse, so a request can be refused before anything runs;
-- ``callback(iteration, info)`` runs during ``fit`` and may return True to stop.
+- ``callback(iteration, info)`` runs during ``fit`` and may return True to stop. Where
+  the fit was given held-out data (``eval_set``) ``info`` has its error (``eval_ser``,
+  ``eval_rms``); where the state is an iterate worth keeping, ``info["snapshot"]`` is a
+  zero-argument function returning it as ``to_arrays()`` does, so a caller can stop when
+  the held-out error rises and rebuild the best iterate with ``from_arrays``.
 """
 
 from __future__ import annotations

@@ -111,6 +111,7 @@ import math
 import numbers
 import time
 from collections.abc import Callable
+from functools import partial
 from typing import Any
 
 import numba
@@ -517,6 +518,10 @@ class _Prior:
         return A2, b2, c2, pen
 
 
+#: stages whose reports are not iterates (a grid value's state): no ``snapshot``
+_SEARCH_STAGES = frozenset({"grid", "grid-prior"})
+
+
 class _Stop(Exception):
     pass
 
@@ -682,7 +687,9 @@ class Microfacet:
         refinement step, the final base and every residual SSF sweep; ``info``
         has ``stage`` (``grid``, ``grid-prior``, ``refine``, ``base``,
         ``residual``), ``ser``, ``rms``, ``seconds`` (and ``eval_ser``,
-        ``eval_rms`` with ``eval_set``); return True to stop (the fit keeps
+        ``eval_rms`` with ``eval_set``) and, except during the grid search,
+        ``snapshot``: a function returning the current material as ``to_arrays`` does
+        (a caller can keep the best iterate); return True to stop (the fit keeps
         the best parameters so far and skips the remaining stages).
         ``backend`` and ``threads`` are those of the residual SSF's sample passes (the
         base fit's passes are serial numba kernels).
@@ -945,7 +952,12 @@ class Microfacet:
         info["iteration"] = self._iteration
         self.history_.append(info)
         self._t_last = time.perf_counter()
-        if self._callback is not None and self._callback(self._iteration, dict(info)) and not force:
+        if self._callback is None:
+            return
+        shown = dict(info)
+        if stage not in _SEARCH_STAGES:  # an iterate a caller can keep (not a grid value)
+            shown["snapshot"] = self.to_arrays
+        if self._callback(self._iteration, shown) and not force:
             raise _Stop
 
     def _fit_residual(self, samples: Samples, n_texels: int, prob: _Problem,
@@ -984,7 +996,10 @@ class Microfacet:
             self._iteration += 1
             entry["iteration"] = self._iteration
             self.history_.append(entry)
-            if outer is not None and outer(self._iteration, dict(entry)):
+            shown = dict(entry)
+            if "snapshot" in info:
+                shown["snapshot"] = partial(self._with_residual, info["snapshot"])
+            if outer is not None and outer(self._iteration, shown):
                 self.stopped_ = True
                 return True
             return False
@@ -992,6 +1007,15 @@ class Microfacet:
         ssf = self._residual_model()
         ssf.fit(res, n_texels, callback=relay, eval_set=ev_res, backend=backend, threads=threads)
         self.residual_ = ssf
+
+    def _with_residual(self, residual: Callable[[], dict[str, Any]]) -> dict[str, Any]:
+        """The material with the residual SSF's current sweep (``residual()``, its
+        ``to_arrays``), during the residual fit."""
+        out = self.to_arrays()
+        res = residual()
+        out["meta"]["residual"] = res.pop("meta")
+        out.update({f"residual/{key}": arr for key, arr in res.items()})
+        return out
 
     # ------------------------------------------------------------------ predict
 

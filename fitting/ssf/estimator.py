@@ -19,6 +19,7 @@ from fitting.ssf.als import (
     checkpoint_arrays,
     fit_ssf,
     sequential_map,
+    state_from_arrays,
 )
 from fitting.ssf.angles import PARAMETERISATIONS, Axis, make_axes
 from fitting.ssf.kernels import (
@@ -164,8 +165,10 @@ class SSF:
         ``callback(iteration, info)`` runs after every sweep; ``info`` has
         ``loss``, ``ser``, ``rms``, ``delta``, ``seconds``, ``converged`` (and
         ``eval_ser``/``eval_rms`` with ``eval_set``) and ``checkpoint``, a
-        zero-argument function returning the resumable state as arrays; return
-        True to stop. ``warm_start`` takes such a checkpoint and continues it.
+        zero-argument function returning the resumable state as arrays, and
+        ``snapshot``, one returning this sweep's material as :meth:`to_arrays` does
+        (so a caller can keep the best sweep); return True to stop. ``warm_start``
+        takes such a checkpoint and continues it.
         ``backend`` and ``threads`` choose how the sample passes run (None: the process
         default, see :func:`fitting.ssf.kernels.execution`); every chunk function carries
         them, so they hold on whichever worker ``map_chunks`` runs it.
@@ -181,10 +184,28 @@ class SSF:
         def mapped(fn: Callable[[Samples], R], handles: Sequence[Any], /) -> list[R]:
             return mapper(partial(run, fn), handles)
 
+        relay = None if callback is None else partial(self._relay, callback)
         with execution(backend, threads):
-            result = self._fit_chunks(chunks, n_texels, callback, mapped, warm_start, eval_set)
+            result = self._fit_chunks(chunks, n_texels, relay, mapped, warm_start, eval_set)
         self._set_result(result)
         return self
+
+    def _relay(self, callback: Callback, iteration: int, info: dict[str, Any]) -> bool | None:
+        """``callback`` with this sweep's ``snapshot`` added to ``info``."""
+        checkpoint = info.get("checkpoint")
+        if checkpoint is not None:
+            info["snapshot"] = partial(self._snapshot, checkpoint, iteration)
+        return callback(iteration, info)
+
+    def _snapshot(self, checkpoint: Callable[[], dict[str, NDArray[Any]]],
+                  iteration: int) -> dict[str, Any]:
+        """The material of a sweep (its ``checkpoint``) as :meth:`to_arrays` gives it."""
+        arrays = checkpoint()
+        model = type(self)(**self.get_params())
+        state = state_from_arrays(self._axes(), arrays)
+        model._set_result(FitResult(state, [], bool(arrays["converged"])))
+        model.n_iter_ = iteration
+        return model.to_arrays()
 
     def _fit_chunks(self, chunks: Sequence[Any], n_texels: int | None,
                     callback: Callback | None, map_chunks: ChunkMapper,

@@ -1,6 +1,7 @@
 """The ``fit`` job: a material model fitted to a capture's samples, published as a package.
 
-``params = {"model": name, "params": {...}}``, ``name`` one of :mod:`fitting.registry`.
+``params = {"model": name, "params": {...}, "early_stopping": {"patience": n}}``, ``name``
+one of :mod:`fitting.registry`.
 The registry says what the model consumes: the irregular samples (read chunk by chunk on
 the Dask cluster for a ``chunked`` model, in memory otherwise) or the capture's dense
 ``X[view, light, texel, channel]`` (with its local directions when the model needs them).
@@ -8,17 +9,29 @@ Whichever it is, the job fits it once, reports SER/RMS on training data and on t
 held-out images it never saw (per image too; relit on the registered mesh for a model of
 the samples), checkpoints where the model can resume, and publishes the package. This
 module names no model.
+
+Held-out data never enter the fit: a model of the samples is given the training images'
+samples (``holdout=False``) and sees the held-out ones only as ``eval_set``, which it
+evaluates and never fits; a dense model is given the mask of the training entries. The
+held-out error of each iterate steers one choice, early stopping (:class:`EarlyStopping`):
+the fit stops once the held-out SER has not improved for ``patience`` evaluations, and the
+published material is the iterate with the lowest one (so the held-out error it reports
+is that of a selected iterate: slightly optimistic, like any validation-selected model).
 """
 
 from __future__ import annotations
 
 import io
 import json
+import math
 import time
-from dataclasses import dataclass
-from typing import Any
+from collections.abc import Callable, Mapping, Sequence
+from contextlib import AbstractContextManager
+from dataclasses import dataclass, field
+from typing import Any, TypedDict, TypeVar
 
 import numpy as np
+from numpy.typing import NDArray
 
 from acquisition import rig as rigs
 from acquisition.jsonable import jsonable
@@ -33,7 +46,109 @@ from storage.materials import PACKAGE, REPORT
 from storage.package import split_model_arrays, write_package
 
 MAX_EVAL_SAMPLES = 500_000
+#: Held-out evaluations without a new best before a fit stops (a job's
+#: ``early_stopping.patience`` overrides it; 0 turns early stopping off and publishes the
+#: last iterate). An SSF evaluates once per sweep, a microfacet fit once per refinement
+#: step and residual sweep: 3 lets a plateau of two sweeps pass.
+DEFAULT_PATIENCE = 3
 
+#: A model's hyper-parameters, as a request gives them and the registry stores them.
+Params = dict[str, Any]
+#: A model's ``to_arrays()``: arrays and a JSON-able ``meta``.
+Arrays = Mapping[str, object]
+Callback = Callable[[int, dict[str, Any]], bool]
+R = TypeVar("R")
+
+
+# ===================================================================== the report's shape
+
+class Errors(TypedDict):
+    """SER and RMS of a set of values (None where unknown)."""
+
+    ser: float | None
+    rms: float | None
+
+
+class HeldoutErrors(Errors, total=False):
+    """The errors on the held-out images, with how much was held out."""
+
+    samples: int
+    images: list[int]
+    entries: int
+    per_image: dict[str, object]
+    relit: Mapping[str, object]
+
+
+class CurvePoint(TypedDict):
+    """One held-out evaluation during the fit."""
+
+    iteration: int
+    heldout_ser: float
+    #: False for an evaluation of a state the fit cannot keep (a grid search value)
+    iterate: bool
+
+
+class EarlyStoppingReport(TypedDict):
+    """What early stopping saw and did."""
+
+    patience: int
+    stopped_early: bool
+    #: the iteration at which the fit was stopped (None: it ran to its own end)
+    stopped_at: int | None
+    best_iteration: int | None
+    best_heldout_ser: float | None
+    #: the published material is the best iterate, not the last one
+    restored_best: bool
+    curve: list[CurvePoint]
+
+
+HistoryEntry = dict[str, int | float | bool]
+
+
+class Facts(TypedDict, total=False):
+    """What was fitted: the samples, or the dense tensor and the model's compression."""
+
+    samples: int
+    texels: int
+    spec: Params
+    em_wrapped: bool
+    shape: list[int]
+    raw_bytes: int
+    observed_fraction: float
+    ratio: float
+
+
+class FitReport(Facts):
+    """``report.json`` of a fit (the job's result keeps its summary, :func:`_summary`)."""
+
+    model: str
+    params: Params
+    iterations: int
+    seconds: float
+    nbytes: int
+    train: Errors
+    heldout: HeldoutErrors | None
+    early_stopping: EarlyStoppingReport
+    warnings: list[str]
+    history: list[HistoryEntry]
+    package_bytes: int | None
+
+
+class Summary(TypedDict):
+    """The job's result and the material record's report: the report without the history
+    and the per-image rows."""
+
+    model: str
+    train: Errors
+    heldout: HeldoutErrors | None
+    nbytes: int
+    package_bytes: int | None
+    seconds: float
+    warnings: list[str]
+    early_stopping: EarlyStoppingReport
+
+
+# ======================================================================== shared helpers
 
 @dataclass(frozen=True)
 class StoreChunks:
@@ -45,7 +160,7 @@ class StoreChunks:
         return SampleStore.open(self.path).read_chunk(i, holdout=False)[0]
 
 
-def check_spec(model: str, params: dict[str, Any]) -> None:
+def check_spec(model: str, params: Params) -> None:
     """Raise :class:`~fitting.base.InvalidParams` (a ValueError; ``param`` names the
     parameter where known) for an unknown model, a parameter it does not take, or a value
     its own validation refuses: what a fit job would fail on, found before it is queued."""
@@ -58,7 +173,11 @@ def samples_store(ctx: JobContext) -> SampleStore:
     return SampleStore.open(ctx.tree_path(arts[SAMPLES]))
 
 
-def _mapper(ctx: JobContext, loader: StoreChunks, n_chunks: int) -> tuple[Any, Any]:
+Mapper = Callable[[Callable[[Samples], R], Sequence[int]], list[R]]
+
+
+def _mapper(ctx: JobContext, loader: StoreChunks, n_chunks: int
+            ) -> tuple[Callable[..., list[Any]], AbstractContextManager[Any] | None]:
     """A Dask mapper when running on a worker with several chunks, else local."""
     if n_chunks > 1:
         cm = ctx.dask_client()  # secedes and never rejoins: the result is published at once
@@ -69,13 +188,13 @@ def _mapper(ctx: JobContext, loader: StoreChunks, n_chunks: int) -> tuple[Any, A
             return DaskChunkMapper(client, loader, ctx.attempt_dir("dask")), cm  # kernels' state
         cm.__exit__(None, None, None)
 
-    def local(fn: Any, chunks: Any) -> list[Any]:
+    def local(fn: Callable[[Samples], R], chunks: Sequence[int]) -> list[R]:
         return [fn(loader(c)) for c in chunks]
 
     return local, None
 
 
-def heldout_samples(store: SampleStore) -> tuple[Samples, np.ndarray]:
+def heldout_samples(store: SampleStore) -> tuple[Samples, NDArray[np.int32]]:
     """The held-out images' samples with weight (at most ``MAX_EVAL_SAMPLES``, seeded)."""
     held, held_image = store.read_all(holdout=True)
     keep = held.weight > 0  # masked samples (saturated, invalid) carry no truth
@@ -86,13 +205,78 @@ def heldout_samples(store: SampleStore) -> tuple[Samples, np.ndarray]:
     return held, held_image
 
 
-def _execution(ctx: JobContext) -> dict[str, Any]:
+@dataclass(frozen=True)
+class Execution:
     """The kernel backend and threads this job's fit runs with (passed to ``fit``: two
     jobs on one worker may choose differently)."""
-    backend = ctx.cfg.ssf_backend
-    if backend not in registry.available_backends():  # numba missing here: the numpy reference works
-        backend = "numpy"
-    return {"backend": backend, "threads": ctx.cfg.ssf_threads or ctx.threads}
+
+    backend: str
+    threads: int
+
+    @classmethod
+    def of(cls, ctx: JobContext) -> Execution:
+        backend = ctx.cfg.ssf_backend
+        if backend not in registry.available_backends():  # numba missing: numpy works
+            backend = "numpy"
+        return cls(backend, ctx.cfg.ssf_threads or ctx.threads)
+
+
+# ========================================================================= early stopping
+
+@dataclass
+class EarlyStopping:
+    """Watches the held-out error of each iterate; says stop after ``patience``
+    evaluations without a new best (0: never), and keeps the best iterate's arrays.
+
+    An evaluation counts only where the model offers the iterate (a ``snapshot``): the
+    state of a grid search is recorded in the curve but neither kept nor counted."""
+
+    patience: int
+    curve: list[CurvePoint] = field(default_factory=list)
+    best_ser: float = math.inf
+    best_iteration: int | None = None
+    best_arrays: Arrays | None = None
+    last_iteration: int | None = None
+    since_best: int = 0
+    stopped_at: int | None = None
+
+    def update(self, iteration: int, heldout_ser: float,
+               snapshot: Callable[[], Arrays] | None) -> bool:
+        """Record one evaluation; True when the fit should stop."""
+        self.curve.append({"iteration": iteration, "heldout_ser": heldout_ser,
+                           "iterate": snapshot is not None})
+        if snapshot is None or self.patience <= 0:
+            return False
+        self.last_iteration = iteration
+        if heldout_ser < self.best_ser:
+            self.best_ser, self.best_iteration = heldout_ser, iteration
+            self.best_arrays = snapshot()
+            self.since_best = 0
+            return False
+        self.since_best += 1
+        if self.since_best >= self.patience:
+            self.stopped_at = iteration
+            return True
+        return False
+
+    @property
+    def keeps_best(self) -> bool:
+        """The last iterate is not the best one: publish the best instead."""
+        return self.best_arrays is not None and self.best_iteration != self.last_iteration
+
+    def report(self) -> EarlyStoppingReport:
+        return {"patience": self.patience, "stopped_early": self.stopped_at is not None,
+                "stopped_at": self.stopped_at, "best_iteration": self.best_iteration,
+                "best_heldout_ser": self.best_ser if self.best_iteration is not None else None,
+                "restored_best": self.keeps_best, "curve": self.curve}
+
+
+def _patience(params: Mapping[str, object]) -> int:
+    spec = params.get("early_stopping", {})
+    value = spec.get("patience", DEFAULT_PATIENCE) if isinstance(spec, dict) else spec
+    if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+        raise JobInputError(f"early_stopping.patience must be an integer >= 0, got {value!r}")
+    return value
 
 
 # ================================================================== what the model consumes
@@ -106,56 +290,61 @@ class _SampleData:
         self.ctx, self.store, self.entry = ctx, store, entry
         self.held, self.held_image = heldout_samples(store)
 
-    def make(self, params: dict[str, Any]) -> Any:
+    def make(self, params: Params) -> Any:
         return registry.make_model(self.entry.name, params)
 
     def describe(self) -> str:
         return f"{self.store.n_texels} texels ({self.store.n_samples} samples)"
 
-    def fit(self, model: Any, callback: Any) -> None:
-        store, ctx = self.store, self.ctx
-        kw: dict[str, Any] = {"n_texels": store.n_texels, "callback": callback,
-                              "eval_set": self.held if len(self.held) else None,
-                              **_execution(ctx)}
+    def heldout_error(self, model: Any, info: Mapping[str, object]) -> float | None:
+        """The held-out SER the model reported for this iteration (its ``eval_set``)."""
+        value = info.get("eval_ser")
+        return float(value) if isinstance(value, int | float) else None
+
+    def fit(self, model: Any, callback: Callback) -> None:
+        store, ctx, run = self.store, self.ctx, Execution.of(self.ctx)
+        eval_set = self.held if len(self.held) else None  # evaluated only, never fitted
         if not self.entry.chunked:
             train, _ = store.read_all(holdout=False)
-            model.fit(train.take(train.weight > 0), **kw)
+            model.fit(train.take(train.weight > 0), n_texels=store.n_texels, callback=callback,
+                      eval_set=eval_set, backend=run.backend, threads=run.threads)
             return
         chunks = list(range(len(store.chunks())))
         mapper, cm = _mapper(ctx, StoreChunks(str(store.path)), len(chunks))
         try:
-            model.fit(chunks, map_chunks=mapper, warm_start=ctx.load_checkpoint(), **kw)
+            model.fit(chunks, n_texels=store.n_texels, callback=callback, eval_set=eval_set,
+                      backend=run.backend, threads=run.threads, map_chunks=mapper,
+                      warm_start=ctx.load_checkpoint())
         finally:
             if cm is not None:
                 cm.__exit__(None, None, None)
 
-    def report(self, model: Any) -> dict[str, Any]:
+    def report(self, model: Any, history: list[HistoryEntry], iteration: int | None
+               ) -> tuple[Errors, HeldoutErrors | None, Facts]:
+        """Training and held-out errors (of the published iterate: ``iteration`` where it
+        is not the last) and what was fitted."""
         store, held = self.store, self.held
-        history = [{k: v for k, v in h.items() if isinstance(v, int | float | bool)}
-                   for h in getattr(model, "history_", [])]
-        last = history[-1] if history else {}
-        out: dict[str, Any] = {
-            "samples": store.n_samples, "texels": store.n_texels,
-            "train": {"ser": last.get("ser"), "rms": last.get("rms")},
-            "heldout": {"ser": last.get("eval_ser"), "rms": last.get("eval_rms"),
-                        "samples": len(held), "images": store.holdout_images},
-            "history": history,
-        }
+        at = [h for h in history if iteration is not None and h.get("iteration") == iteration]
+        last = at[-1] if at else history[-1] if history else {}
+        train: Errors = {"ser": _num(last.get("ser")), "rms": _num(last.get("rms"))}
+        heldout: HeldoutErrors = {"ser": _num(last.get("eval_ser")),
+                                  "rms": _num(last.get("eval_rms")),
+                                  "samples": len(held), "images": store.holdout_images}
         if len(held):
             pred = model.predict(held.texel, held.wi, held.wo)
-            h = out["heldout"]
-            h["ser"] = ser(pred, held.value, held.weight[:, None])
-            h["rms"] = rms(pred, held.value, held.weight[:, None])
-            h["per_image"] = per_group_errors(pred, held.value, self.held_image, held.weight)
-            h["per_image"]["negative_fraction"] = float(
+            heldout["ser"] = ser(pred, held.value, held.weight[:, None])
+            heldout["rms"] = rms(pred, held.value, held.weight[:, None])
+            per = per_group_errors(pred, held.value, self.held_image, held.weight)
+            per["negative_fraction"] = float(
                 np.mean(model.predict_brdf(held.texel, held.wi, held.wo) < 0))
-        return out
+            heldout["per_image"] = per
+        return train, heldout, {"samples": store.n_samples, "texels": store.n_texels}
 
-    def relit(self, model: Any) -> tuple[dict[str, Any] | None, list[str]]:
+    def relit(self, model: Any) -> tuple[Mapping[str, object] | None, list[str]]:
         self.ctx.progress(0.99, "relighting held-out images", force=True)
         return heldout_relit(self.ctx, model, self.store)
 
-    def package(self, model: Any) -> tuple[dict[str, Any], dict[str, Any]]:
+    def package(self, model: Any) -> tuple[Params, Params]:
         return split_model_arrays(model.to_arrays())
 
 
@@ -174,10 +363,10 @@ class _DenseData:
         self.X, self.mask = dense.read()
         X, mask = self.X, self.mask
         self.hold = np.broadcast_to((dense.holdout_mask[:, :, None] & mask)[..., None], X.shape)
-        self.train = np.broadcast_to(mask[..., None], X.shape) & ~self.hold
+        self.train = np.broadcast_to(mask[..., None], X.shape) & ~self.hold  # fitted: no held-out
         self.wrapped = False
 
-    def make(self, params: dict[str, Any]) -> Any:
+    def make(self, params: Params) -> Any:
         directions = self.dense.directions() if "directions" in self.entry.needs else None
         model, self.wrapped = registry.make_dense(
             self.entry.name, params, complete=bool(self.train.all()), directions=directions)
@@ -186,48 +375,68 @@ class _DenseData:
     def describe(self) -> str:
         return f"a {'×'.join(map(str, self.X.shape))} tensor"
 
-    def fit(self, model: Any, callback: Any) -> None:
-        with registry.execution(**_execution(self.ctx)):  # for a model with kernels inside
+    def heldout_error(self, model: Any, info: Mapping[str, object]) -> float | None:
+        """The held-out SER of this iteration's state, where the model offers it (a
+        ``snapshot``): a dense model's callback reports its training error only."""
+        snapshot = info.get("snapshot")
+        if not callable(snapshot) or not self.hold.any():
+            return None
+        state = type(model).from_arrays(dict(snapshot()), model.get_params())
+        idx = np.nonzero(self.hold)
+        return ser(state.decompress_at(idx), self.X[idx])
+
+    def fit(self, model: Any, callback: Callback) -> None:
+        run = Execution.of(self.ctx)
+        with registry.execution(run.backend, run.threads):  # a model with kernels inside
             model.fit(self.X, mask=self.train, callback=callback)
 
-    def spec(self, model: Any) -> dict[str, Any]:
+    def spec(self, model: Any) -> Params:
         return {"model": model.name, **registry.stored_params(model)}
 
-    def report(self, model: Any) -> dict[str, Any]:
+    def report(self, model: Any, history: list[HistoryEntry], iteration: int | None
+               ) -> tuple[Errors, HeldoutErrors | None, Facts]:
         X, train, hold = self.X, self.train, self.hold
         Xh = model.decompress()
-        out: dict[str, Any] = {
-            "spec": self.spec(model), "em_wrapped": self.wrapped, "shape": list(X.shape),
-            "raw_bytes": int(X.size) * 4, "observed_fraction": float(self.mask.mean()),
-            "train": {"ser": ser(Xh[train], X[train]), "rms": rms(Xh[train], X[train])},
-            "heldout": ({"ser": ser(Xh[hold], X[hold]), "rms": rms(Xh[hold], X[hold]),
-                         "entries": int(hold.sum())} if hold.any() else None),
-            "ratio": float(X.size * 4 / max(int(model.nbytes), 1)),
-        }
+        heldout: HeldoutErrors | None = None
         if hold.any():
             image = np.broadcast_to(self.dense.image_ids[:, :, None, None], X.shape)
-            out["heldout"]["per_image"] = per_group_errors(Xh[hold][:, None], X[hold][:, None],
-                                                           image[hold])
-        return out
+            heldout = {"ser": ser(Xh[hold], X[hold]), "rms": rms(Xh[hold], X[hold]),
+                       "entries": int(hold.sum()),
+                       "per_image": per_group_errors(Xh[hold][:, None], X[hold][:, None],
+                                                     image[hold])}
+        data: Facts = {
+            "spec": self.spec(model), "em_wrapped": self.wrapped, "shape": list(X.shape),
+            "raw_bytes": int(X.size) * 4, "observed_fraction": float(self.mask.mean()),
+            "ratio": float(X.size * 4 / max(int(model.nbytes), 1))}
+        return {"ser": ser(Xh[train], X[train]), "rms": rms(Xh[train], X[train])}, heldout, data
 
-    def relit(self, model: Any) -> tuple[dict[str, Any] | None, list[str]]:
+    def relit(self, model: Any) -> tuple[Mapping[str, object] | None, list[str]]:
         return None, []  # a dense model is indexed by (view, light): it cannot be relit
 
-    def package(self, model: Any) -> tuple[dict[str, Any], dict[str, Any]]:
+    def package(self, model: Any) -> tuple[Params, Params]:
         arrays, meta = split_model_arrays(model.to_arrays())
         meta["spec"] = self.spec(model)
         meta["views"], meta["lights"] = self.dense.view_ids, self.dense.light_ids
         return arrays, meta
 
 
-def _callback(ctx: JobContext, model: Any) -> Any:
-    """Progress (and checkpoints, where the model offers them) after every iteration."""
+Data = _SampleData | _DenseData
+
+
+def _num(value: object) -> float | None:
+    return float(value) if isinstance(value, int | float) else None
+
+
+def _callback(ctx: JobContext, model: Any, data: Data, stopping: EarlyStopping) -> Callback:
+    """Progress, checkpoints (where the model offers them) and early stopping after every
+    iteration."""
     max_iter = int(getattr(model, "max_iter", 0) or 0)
     cap = max(max_iter, 1)
 
     def callback(it: int, info: dict[str, Any]) -> bool:
-        if "checkpoint" in info:
-            ctx.save_checkpoint(info["checkpoint"]())
+        checkpoint = info.get("checkpoint")
+        if callable(checkpoint):
+            ctx.save_checkpoint(checkpoint())
         fraction = float(info["fraction"]) if "fraction" in info else it / cap
         msg = f"{info.get('stage', 'iteration')} {it}" + (f" of at most {max_iter}"
                                                            if max_iter else "")
@@ -235,12 +444,24 @@ def _callback(ctx: JobContext, model: Any) -> Any:
             msg += f": train SER {info['ser']:.4g}"
         elif "error" in info:
             msg += f": relative error {info['error']:.4g}"
-        if "eval_ser" in info:
-            msg += f", held-out SER {info['eval_ser']:.4g}"
-        ctx.progress(min(0.05 + 0.9 * fraction, 0.99), msg)
-        return False
+        heldout = data.heldout_error(model, info)
+        stop = False
+        if heldout is not None:
+            msg += f", held-out SER {heldout:.4g}"
+            snapshot = info.get("snapshot")
+            stop = stopping.update(it, heldout, snapshot if callable(snapshot) else None)
+            if stop:
+                msg += (f"; stopping early: no better held-out SER in {stopping.patience} "
+                        f"evaluations since iteration {stopping.best_iteration}")
+        ctx.progress(min(0.05 + 0.9 * fraction, 0.99), msg, force=stop)
+        return stop
 
     return callback
+
+
+def _history(model: Any) -> list[HistoryEntry]:
+    return [{k: v for k, v in h.items() if isinstance(v, int | float | bool)}
+            for h in getattr(model, "history_", [])]
 
 
 @job_kind("fit")
@@ -253,38 +474,46 @@ def fit(ctx: JobContext) -> dict[str, Any]:
         entry = registry.entry(name)
     except InvalidParams as exc:
         raise JobInputError(str(exc)) from None
+    stopping = EarlyStopping(_patience(ctx.params))
     store = samples_store(ctx)
-    data: _SampleData | _DenseData = (_SampleData if entry.consumes == "samples"
-                                      else _DenseData)(ctx, store, entry)
+    data: Data = (_SampleData if entry.consumes == "samples" else _DenseData)(ctx, store, entry)
     try:
         model = data.make(params)
         model.check_params()
     except (TypeError, ValueError) as exc:
         raise JobInputError(str(exc)) from None
-    ctx.progress(0.02, f"fitting {name} to {data.describe()}")
+    ctx.progress(0.02, f"fitting {entry.name} to {data.describe()}")
     t0 = time.perf_counter()
     try:
-        data.fit(model, _callback(ctx, model))
+        data.fit(model, _callback(ctx, model, data, stopping))
     except ValueError as exc:
-        raise JobInputError(f"{name}: {exc}") from None
-    report: dict[str, Any] = {
-        "model": name, "params": registry.stored_params(model),
+        raise JobInputError(f"{entry.name}: {exc}") from None
+    history = _history(model)
+    if stopping.keeps_best and stopping.best_arrays is not None:  # publish the best iterate
+        model = type(model).from_arrays(dict(stopping.best_arrays), model.get_params())
+    train, heldout, described = data.report(model, history, stopping.best_iteration)
+    report: FitReport = {
+        "model": entry.name, "params": registry.stored_params(model),
         "iterations": int(getattr(model, "n_iter_", 0)),
         "seconds": time.perf_counter() - t0, "nbytes": int(model.nbytes),
-        **data.report(model),
+        "train": train, "heldout": heldout, "early_stopping": stopping.report(),
+        "warnings": [], "history": history, "package_bytes": None, **described,
     }
     report["warnings"] = quality_warnings(report, ctx.cfg.fit_warn_rel_rms)
     relit, relit_warnings = data.relit(model)
-    if relit is not None:
-        report["heldout"]["relit"] = relit
+    if relit is not None and heldout is not None:
+        heldout["relit"] = relit
     report["warnings"] += relit_warnings
     arrays, meta = data.package(model)
-    return _publish(ctx, name, arrays, meta, report)
+    _publish(ctx, entry.name, arrays, meta, report)
+    result: dict[str, Any] = jsonable(_summary(report))
+    return result
 
 
 # ============================================================================ held-out relit
 
-def _ancestor_artifacts(ctx: JobContext, names: tuple[str, ...]) -> dict[str, Any] | None:
+def _ancestor_artifacts(ctx: JobContext, names: tuple[str, ...]
+                        ) -> dict[str, dict[str, Any]] | None:
     """The artifacts of the nearest ancestor job that produced all of ``names``."""
     from storage import jobs as jobrepo
 
@@ -293,7 +522,7 @@ def _ancestor_artifacts(ctx: JobContext, names: tuple[str, ...]) -> dict[str, An
 
 
 def heldout_relit(ctx: JobContext, model: Any, store: SampleStore
-                  ) -> tuple[dict[str, Any] | None, list[str]]:
+                  ) -> tuple[Mapping[str, object] | None, list[str]]:
     """The held-out images relit on the registered mesh
     (:func:`acquisition.relight_report.relit_heldout`), the registration and the capture
     found among the fit's ancestor jobs; pictures become ``heldout/*.png`` artifacts.
@@ -311,7 +540,7 @@ def heldout_relit(ctx: JobContext, model: Any, store: SampleStore
 
 
 def _heldout_relit(ctx: JobContext, model: Any, store: SampleStore
-                   ) -> tuple[dict[str, Any] | None, list[str]]:
+                   ) -> tuple[Mapping[str, object] | None, list[str]]:
     from acquisition.extract import ExtractOptions
     from acquisition.registration import RegistrationOutputs, outputs
     from acquisition.relight_report import relit_heldout
@@ -334,7 +563,7 @@ def _heldout_relit(ctx: JobContext, model: Any, store: SampleStore
                               texels=ctx.tree_path(arts[outputs.TEXELS])).read()
     _cap, capture, files = _resolved(ctx)
 
-    def put_image(name: str, png: bytes, meta: dict[str, Any]) -> None:
+    def put_image(name: str, png: bytes, meta: Params) -> None:
         ctx.put_artifact(name, png, media_type="image/png", meta=meta)
 
     try:
@@ -348,26 +577,32 @@ def _heldout_relit(ctx: JobContext, model: Any, store: SampleStore
 
 # ================================================================================ report
 
-def quality_warnings(report: dict[str, Any], limit: float) -> list[str]:
-    """Warnings a user must see when a fit does not predict the images it did not see."""
+def quality_warnings(report: FitReport, limit: float) -> list[str]:
+    """Warnings a user must see when a fit does not predict the images it did not see:
+    its held-out relative RMS (the median over held-out images) above ``limit``
+    (``MATACQ_FIT_WARN_REL_RMS``), negative predictions, no held-out images at all."""
     out = []
-    per = (report.get("heldout") or {}).get("per_image")
+    heldout = report["heldout"]
+    per = heldout.get("per_image") if heldout is not None else None
     if per is None:
         out.append("no held-out images: the fit's error on unseen data is unknown")
         return out
-    med = per.get("rel_rms_median")
+    med, p90 = _num(per.get("rel_rms_median")), _num(per.get("rel_rms_p90"))
+    groups = per.get("groups")
+    n = len(groups) if isinstance(groups, list) else 0
     if med is not None and np.isfinite(med) and med > limit:
-        out.append(f"held-out relative RMS {med:.3g} (median over {len(per['groups'])} images, "
-                   f"p90 {per['rel_rms_p90']:.3g}) is above {limit:g}: the material does not "
-                   "predict the images it did not see")
-    neg = per.get("negative_fraction", 0.0)
+        out.append(f"held-out relative RMS {med:.3g} (median over {n} images, p90 {p90:.3g}) "
+                   f"is above the threshold {limit:g} (MATACQ_FIT_WARN_REL_RMS): the material "
+                   "does not predict the images it did not see")
+    neg = _num(per.get("negative_fraction")) or 0.0
     if neg > 0.001:
         out.append(f"{neg:.1%} of the predicted held-out reflectance values are negative")
     return out
 
 
-def _publish(ctx: JobContext, model: str, arrays: dict[str, Any], meta: dict[str, Any],
-             report: dict[str, Any]) -> dict[str, Any]:
+def _publish(ctx: JobContext, model: str, arrays: Params, meta: Params,
+             report: FitReport) -> None:
+    """Write the package and ``report.json``; the job's result is the report's summary."""
     buf = io.BytesIO()
     size = write_package(buf, model=model, arrays=arrays, meta=jsonable(meta),
                          float_dtype=str(ctx.params.get("package_dtype", "float32")))
@@ -376,9 +611,16 @@ def _publish(ctx: JobContext, model: str, arrays: dict[str, Any], meta: dict[str
     report["package_bytes"] = size
     ctx.put_artifact(REPORT, json.dumps(jsonable(report), indent=1).encode(),
                      media_type="application/json")
-    out = {k: report[k] for k in ("model", "train", "heldout", "nbytes", "package_bytes",
-                                  "seconds", "warnings") if k in report}
-    if out.get("heldout") and "per_image" in out["heldout"]:  # the record keeps the summary
-        out["heldout"] = {**out["heldout"], "per_image": {
-            k: v for k, v in out["heldout"]["per_image"].items() if k != "groups"}}
-    return jsonable(out)
+
+
+def _summary(report: FitReport) -> Summary:
+    """What the job's result (and the material record) keeps of the report: no history,
+    no per-image rows."""
+    heldout = report["heldout"]
+    if heldout is not None and "per_image" in heldout:
+        heldout = {**heldout, "per_image": {k: v for k, v in heldout["per_image"].items()
+                                            if k != "groups"}}
+    return {"model": report["model"], "train": report["train"], "heldout": heldout,
+           "nbytes": report["nbytes"], "package_bytes": report["package_bytes"],
+           "seconds": report["seconds"], "warnings": report["warnings"],
+           "early_stopping": report["early_stopping"]}
