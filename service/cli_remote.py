@@ -145,7 +145,17 @@ def _summary(job: dict[str, Any]) -> str:
         parts.append(f"held-out images relit rel. RMS median {relit['rel_rms_median']:.1%}")
     if res.get("package_bytes"):
         parts.append(f"package {res['package_bytes'] / 1e6:.2f} MB")
+    stop = res.get("early_stopping") or {}
+    if stop.get("stopped_early"):
+        parts.append(f"stopped early at iteration {stop['stopped_at']} (kept iteration "
+                     f"{stop['best_iteration']}, held-out SER {stop['best_heldout_ser']:.3g})")
     return ", ".join(parts)
+
+
+def _echo_warnings(report: dict[str, Any] | None) -> None:
+    """A fit's warnings, one line each on stderr (stdout stays the JSON or summary)."""
+    for w in (report or {}).get("warnings") or []:
+        typer.echo(f"warning: {w}", err=True)
 
 
 def _exit_on_failure(final: dict[str, dict[str, Any]]) -> None:
@@ -240,7 +250,9 @@ def jobs_list(
 def jobs_show(job_id: str, url: Url = DEFAULT_URL, token: Token = None) -> None:
     """One job as JSON."""
     with _session(url, token) as c:
-        typer.echo(json.dumps(c.job(job_id), indent=2))
+        job = c.job(job_id)
+    typer.echo(json.dumps(job, indent=2))
+    _echo_warnings(job.get("result"))
 
 
 @jobs_app.command("follow")
@@ -296,6 +308,7 @@ def fit(
             final = _follow(c, [job["id"]], capture_id=capture_id)
             _exit_on_failure(final)
             typer.echo(_summary(final[job["id"]]))
+            _echo_warnings(final[job["id"]].get("result"))
 
 
 # ---------------------------------------------------------------------- materials
@@ -314,7 +327,9 @@ def materials_list(capture: Annotated[str | None, typer.Option()] = None, limit:
 def materials_show(material_id: str, url: Url = DEFAULT_URL, token: Token = None) -> None:
     """One material (header and fit report) as JSON."""
     with _session(url, token) as c:
-        typer.echo(json.dumps(c.material(material_id), indent=2))
+        mat = c.material(material_id)
+    typer.echo(json.dumps(mat, indent=2))
+    _echo_warnings(mat.get("report"))
 
 
 @materials_app.command("export")

@@ -31,7 +31,9 @@ def test_dashboard_shows_jobs_live(embedded: Deployment, page: Any, tmp_path: An
 
 def test_dashboard_token_from_link_filters_and_fit_reports(embedded: Deployment, page: Any) -> None:
     report = {"model": "microfacet", "warnings": ["held-out relative RMS 0.41 is above 0.25"],
-              "heldout": {"per_image": {"rel_rms_median": 0.4125}, "relit": {"rel_rms_median": 0.2}}}
+              "heldout": {"per_image": {"rel_rms_median": 0.4125}, "relit": {"rel_rms_median": 0.2}},
+              "early_stopping": {"stopped_early": True, "stopped_at": 6, "best_iteration": 4,
+                                 "best_heldout_ser": 0.72603}}
     fit = embedded.submit("test.report", params={"model": "microfacet", "result": report})
     other = embedded.submit("test.sleep", params={"steps": 1, "delay": 0.0})
     embedded.wait_state(fit["id"], {"succeeded"})
@@ -46,6 +48,8 @@ def test_dashboard_token_from_link_filters_and_fit_reports(embedded: Deployment,
     assert page.text_content(f"{row} td.heldout") == "41.3 %"
     assert page.text_content(f"{row} td.relit") == "20.0 %"
     assert page.get_attribute(f"{row} td.warn", "title") == report["warnings"][0]
+    assert page.get_attribute(f"{row} td.heldout", "title") == (
+        "stopped early at iteration 6: kept iteration 4 (held-out SER 0.726)")
     page.select_option("#filter-kind", "test.report")
     page.wait_for_function("[...document.querySelectorAll('#jobs tbody tr')].every("
                            "r => r.dataset.kind === 'test.report')")

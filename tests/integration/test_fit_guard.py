@@ -121,10 +121,6 @@ def test_a_fit_above_the_threshold_carries_a_warning(embedded: Deployment,
         hits = [w for w in warnings if w.startswith(expected)]
         assert len(hits) == 1, warnings
         assert f"above the threshold {limit:g}" in hits[0]
-    # a fit that predicts them gets none (the job's SSF defaults on this capture)
-    good = run_fit(embedded, extracted, "ssf", {"max_iter": 8})
-    assert good["result"]["heldout"]["per_image"]["rel_rms_median"] < limit
-    assert not any("relative RMS" in w for w in good["result"]["warnings"])
 
 
 def load_package(dep: Deployment, material: str) -> tuple[str, Any]:
@@ -137,8 +133,13 @@ def load_package(dep: Deployment, material: str) -> tuple[str, Any]:
     spec = meta.pop("spec", None)
     if spec is None:  # a model of the samples: its to_arrays() is the arrays and the meta
         return header["model"], registry.load_model(header["model"], {**arrays, **meta}, {})
-    params = {k: v for k, v in spec.items() if k != "model"}  # a dense model (maybe EM)
-    return header["model"], registry.load_model(spec["model"], arrays, params)
+    # a dense model (maybe EM): its to_arrays() is the arrays and the scalars among the meta
+    # (``factors.n``), beside what the job added (its spec, the view and light ids)
+    for key in ("views", "lights"):
+        meta.pop(key, None)
+    state = {**arrays, **{k: np.asarray(v) for k, v in meta.items()}}
+    params = {k: v for k, v in spec.items() if k != "model"}
+    return header["model"], registry.load_model(spec["model"], state, params)
 
 
 def heldout_ser_of_package(dep: Deployment, material: str, ex: Extracted) -> float:

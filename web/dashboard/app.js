@@ -58,6 +58,19 @@ function heldout(j) {
   return { samples: per.rel_rms_median, relit: relit.rel_rms_median };
 }
 const warningsOf = (j) => (j.result && j.result.warnings) || [];
+// "stopped early …" where the fit's held-out error stopped rising and the best iterate was kept.
+function earlyStop(report) {
+  const s = (report && report.early_stopping) || {};
+  return s.stopped_early ? `stopped early at iteration ${s.stopped_at}: kept iteration `
+    + `${s.best_iteration} (held-out SER ${Number(s.best_heldout_ser).toPrecision(3)})` : "";
+}
+// The held-out cell: the median, with the early stop (if any) as its title and a marker.
+function heldoutCell(value, report) {
+  const stop = earlyStop(report);
+  const td = cell(pct(value), stop ? "heldout stopped" : "heldout");
+  if (stop) td.title = stop;
+  return td;
+}
 const modelOf = (j) => (j.params && j.params.model) || (j.result && j.result.model) || "";
 const captureName = (id) => (id ? (captures.get(id)?.name || id.slice(0, 8)) : "");
 
@@ -101,7 +114,7 @@ function renderJobs() {
     bar.innerHTML = `<div class="bar"><div style="width:${Math.round(100 * j.progress)}%"></div></div>`;
     const w = cell(warn.length ? `⚠ ${warn.length}` : "", warn.length ? "warn" : "");
     if (warn.length) w.title = warn.join("\n");
-    tr.append(bar, cell(pct(h.samples), "heldout"), cell(pct(h.relit), "relit"), w,
+    tr.append(bar, heldoutCell(h.samples, j.result), cell(pct(h.relit), "relit"), w,
       cell(j.error ? j.error.split("\n")[0] : j.message, "message"),
       cell(new Date(j.updated_at).toLocaleTimeString()));
     tr.addEventListener("click", () => showJob(j.id));
@@ -139,7 +152,7 @@ async function renderMaterials() {
     const h = heldout({ result: m.report });
     const warn = (m.report && m.report.warnings) || [];
     tr.append(cell(m.id.slice(0, 8)), cell(m.model), cell(captureName(m.capture_id)),
-      cell(`${(m.size / 2 ** 20).toFixed(2)} MiB`), cell(pct(h.samples)), cell(pct(h.relit)),
+      cell(`${(m.size / 2 ** 20).toFixed(2)} MiB`), heldoutCell(h.samples, m.report), cell(pct(h.relit)),
       cell(warn.join(" · "), "message"));
     const act = document.createElement("td");
     act.append(button("package", () => download(m.package_url, `${m.id}.mtqm`)));
