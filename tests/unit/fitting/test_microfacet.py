@@ -17,6 +17,7 @@ from numpy.typing import NDArray
 from scipy.optimize import nnls
 
 from acquisition.synthetic import MATERIALS, evaluate_brdf
+from fitting import metrics
 from fitting.microfacet import Microfacet, nnls3
 from fitting.samples import COLUMNS, Samples
 
@@ -455,3 +456,31 @@ def test_rejects_bad_input(sparse: dict[str, Any]) -> None:
         Microfacet().predict([0], [[0, 0, 1]], [[0, 0, 1]])
     with pytest.raises(ValueError, match="lengths differ"):
         sparse["base"].predict([0, 1], [[0, 0, 1]], [[0, 0, 1]])
+
+
+def test_snapshots_are_the_iterates_the_callback_judged(sparse: dict[str, Any]) -> None:
+    """``info["snapshot"]`` rebuilds (``from_arrays``) the very state whose held-out error
+    the callback was given, in the refinement and the residual sweeps; a grid value's
+    state is not an iterate and has none."""
+    train, t = sparse["train"], sparse["n_texels"]
+    held = train.take(np.arange(0, len(train), 7))
+    seen: list[tuple[str, float, dict[str, Any] | None]] = []
+
+    def callback(_: int, info: dict[str, Any]) -> bool:
+        snap = info["snapshot"]() if "snapshot" in info else None
+        seen.append((info["stage"], float(info["eval_ser"]), snap))
+        return False
+
+    Microfacet(roughness_grid=6, residual_components=1, residual_params={"max_iter": 2}
+               ).fit(train, t, callback=callback, eval_set=held)
+    assert all(snap is None for stage, _, snap in seen if stage.startswith("grid"))
+    kept = [(stage, err, snap) for stage, err, snap in seen if snap is not None]
+    assert {"refine", "base", "residual"} <= {stage for stage, _, _ in kept}
+    for stage, err, snap in kept:
+        model = Microfacet.from_arrays(snap)
+        pred = model.predict(held.texel, held.wi, held.wo)
+        got = metrics.ser(pred, held.value, held.weight[:, None])
+        if stage == "residual":  # the residual's eval_ser is rescaled from its own power
+            assert got == pytest.approx(err, rel=1e-6), stage
+        else:
+            assert got == pytest.approx(err, rel=1e-9), stage

@@ -1,0 +1,48 @@
+"""The fit job's early stopping: counts held-out evaluations of keepable iterates only,
+stops after ``patience`` without a new best, keeps the best iterate's arrays."""
+
+from __future__ import annotations
+
+import pytest
+
+from service.jobs import JobInputError
+from service.jobs.fits import DEFAULT_PATIENCE, EarlyStopping, _patience
+
+
+def feed(stop: EarlyStopping, errors: list[float], iterate: bool = True) -> list[bool]:
+    return [stop.update(i, e, (lambda i=i: {"it": i}) if iterate else None)
+            for i, e in enumerate(errors, len(stop.curve) + 1)]
+
+
+def test_stops_after_patience_and_keeps_the_best() -> None:
+    stop = EarlyStopping(patience=2)
+    assert feed(stop, [1.0, 0.5, 0.6, 0.4, 0.45, 0.5]) == [False] * 5 + [True]
+    assert stop.best_iteration == 4 and stop.best_ser == 0.4 and stop.best_arrays == {"it": 4}
+    assert stop.keeps_best and stop.stopped_at == 6
+    rep = stop.report()
+    assert rep["stopped_early"] and rep["best_heldout_ser"] == 0.4
+    assert [p["heldout_ser"] for p in rep["curve"]] == [1.0, 0.5, 0.6, 0.4, 0.45, 0.5]
+
+
+def test_grid_values_are_recorded_but_neither_kept_nor_counted() -> None:
+    stop = EarlyStopping(patience=1)
+    assert feed(stop, [0.1, 0.9, 0.9], iterate=False) == [False] * 3
+    assert stop.best_iteration is None and not stop.keeps_best
+    assert feed(stop, [0.5, 0.4]) == [False, False]
+    assert stop.best_iteration == 5 and not stop.keeps_best  # the last is the best
+    assert [p["iterate"] for p in stop.report()["curve"]] == [False] * 3 + [True] * 2
+
+
+def test_patience_zero_never_stops_nor_restores() -> None:
+    stop = EarlyStopping(patience=0)
+    assert not any(feed(stop, [0.1, 0.2, 0.3, 0.4]))
+    assert not stop.keeps_best and stop.report()["best_iteration"] is None
+    assert len(stop.report()["curve"]) == 4
+
+
+def test_patience_from_the_job_params() -> None:
+    assert _patience({}) == DEFAULT_PATIENCE
+    assert _patience({"early_stopping": {"patience": 0}}) == 0
+    for bad in (-1, 1.5, True, "3"):
+        with pytest.raises(JobInputError, match="patience"):
+            _patience({"early_stopping": {"patience": bad}})
