@@ -592,7 +592,7 @@ def quality_warnings(report: FitReport, limit: float) -> list[str]:
     n = len(groups) if isinstance(groups, list) else 0
     if med is not None and np.isfinite(med) and med > limit:
         out.append(f"held-out relative RMS {med:.3g} (median over {n} images, p90 {p90:.3g}) "
-                   f"is above the threshold {limit:g} (MATACQ_FIT_WARN_REL_RMS): the material "
+                   f"is above {limit:g}, the threshold (MATACQ_FIT_WARN_REL_RMS): the material "
                    "does not predict the images it did not see")
     neg = _num(per.get("negative_fraction")) or 0.0
     if neg > 0.001:

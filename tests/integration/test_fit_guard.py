@@ -120,7 +120,7 @@ def test_a_fit_above_the_threshold_carries_a_warning(embedded: Deployment,
     for warnings in (from_job, from_material):
         hits = [w for w in warnings if w.startswith(expected)]
         assert len(hits) == 1, warnings
-        assert f"above the threshold {limit:g}" in hits[0]
+        assert f"above {limit:g}, the threshold" in hits[0]
 
 
 def load_package(dep: Deployment, material: str) -> tuple[str, Any]:
