@@ -157,9 +157,12 @@ def heldout_ser_of_package(dep: Deployment, material: str, ex: Extracted) -> flo
     return ser(model.decompress()[hold], X[hold])
 
 
-#: Explicit small parameters where a model's defaults are not usable on a capture today.
-#: TODO(dense size budgets, issue #14): drop these once dense models default to a budget.
-SMALL: dict[str, dict[str, Any]] = {}
+#: Explicit small parameters where a model's defaults are not usable on a capture today:
+#: with its defaults (full ranks) wcp and wtucker did not finish in the 15 minutes the
+#: whole module had on this machine. TODO(dense size budgets, issue #14): drop these once
+#: dense models default to a size budget.
+SMALL: dict[str, dict[str, Any]] = {"wcp": {"rank": 8, "max_iter": 30, "n_init": 1},
+                                    "wtucker": {"ranks": [4, 4, 16, 3], "max_iter": 20}}
 
 
 @pytest.mark.parametrize("name", registry.model_names())
