@@ -19,6 +19,7 @@ from service.jobs.errors import JobCancelled, JobInputError
 from storage import jobs as jobrepo
 from storage.blobs import BlobNotFound, BlobStore, FileBlobStore
 from storage.db import Database
+from storage.jobs import ArtifactRef
 from storage.models import Job
 
 #: media type of a tree artifact (:meth:`JobContext.put_tree`): a folder in the blob store
@@ -54,12 +55,9 @@ class WorkerConfig:
         return cls(**{**d, "job_modules": tuple(d.get("job_modules", ()))})
 
 
-class ParentArtifact(TypedDict):
-    """One output of a parent job, as :meth:`JobContext.parent_outputs` lists it."""
-
-    sha256: str
-    size: int
-    meta: dict[str, object]
+#: One output of a parent job, as :meth:`JobContext.parent_outputs` lists it: where its
+#: bytes are (the storage layer's one type for that).
+ParentArtifact = ArtifactRef
 
 
 class ParentOutput(TypedDict):
