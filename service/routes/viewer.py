@@ -15,15 +15,16 @@ import struct
 from dataclasses import dataclass
 from pathlib import Path
 from types import SimpleNamespace
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
 from fastapi import APIRouter, FastAPI, HTTPException, Request, Response
+from fastapi import Path as FastApiPath
 from fastapi.responses import FileResponse
 from pydantic import BaseModel
 
 from service.auth import ReadToken
-from service.deps import ServicesDep
+from service.deps import INT32_MAX, ServicesDep
 from service.errors import ProblemError
 from service.http_cache import CACHED_RESPONSES, derived_etag, immutable_response
 from service.inputs import StrictRoute
@@ -31,6 +32,7 @@ from service.routes.common import refusal
 from service.routes.materials import _get, _shared
 from service.services import Services
 from storage import jobs as jobrepo
+from storage.errors import NotFound
 from storage.jobs import ArtifactRef
 from storage.package import write_package
 
@@ -175,6 +177,9 @@ PHOTO_MEDIA = "application/vnd.matacq.image"
 PHOTO_MAGIC = b"MTQI"
 PHOTO_HEADER = struct.Struct("<4sIIII")
 PHOTO_ETAG = "photo/1"
+#: A shot's id: its image's index in the manifest.
+ShotId = Annotated[int, FastApiPath(ge=0, le=INT32_MAX, description="the shot's image index in "
+                                    "the manifest")]
 #: Photos larger than this are served (and their cameras listed) at an integer reduction.
 PHOTO_MAX_PIXELS = 512 * 512
 _NO_CAMERAS = refusal(409, "the material's fit descends from no registration with cameras, "
@@ -321,13 +326,14 @@ def _shot_public(cmp: _Comparison, shot: Any, url: str) -> dict[str, Any] | None
             "photo_url": f"{url}/shots/{shot.id}/photo"}
 
 
-def _shots(services: Services, job: Any, url: str) -> dict[str, Any]:
+def _shots(services: Services, job: Any, url: str) -> ShotsPublic:
     cmp = _comparison(services, job)
     items = [e for s in cmp.shots.values() if (e := _shot_public(cmp, s, url)) is not None]
     items.sort(key=lambda e: (not e["heldout"], e["id"]))
-    return {"items": items, "heldout": cmp.heldout,
-            "photo_format": "MTQI: 4-byte magic, uint32 version (1), width, height, channels "
-            "(3), little-endian; then float32 LE linear radiance per second, rows top to bottom"}
+    return ShotsPublic.model_validate({
+        "items": items, "heldout": cmp.heldout,
+        "photo_format": "MTQI: 4-byte magic, uint32 version (1), width, height, channels (3), "
+        "little-endian; then float32 LE linear radiance per second, rows top to bottom"})
 
 
 def photo_bytes(image: np.ndarray) -> bytes:
@@ -355,7 +361,7 @@ def _photo(request: Request, services: Services, job: Any, shot_id: int, public:
     cmp = _comparison(services, job)
     shot = cmp.shots.get(shot_id)
     if shot is None:
-        raise HTTPException(404, f"material {job.id} has no registered shot {shot_id}")
+        raise NotFound("shot", str(shot_id), f"material {job.id} has no registered shot {shot_id}")
     sensor = cmp.capture.sensor_of(shot.view)
     factor = _reduction(sensor.width, sensor.height)
     vig = (cmp.options.vignetting or {}).get(sensor.id)
@@ -399,7 +405,7 @@ def _photo(request: Request, services: Services, job: Any, shot_id: int, public:
             "frame, RGB intensity: a photo's radiance is value · intensity / d²) and whether "
             "the fit held it out. The viewer snaps to one with a pinhole projection "
             "(distortion, listed, is not drawn).", responses=_LIST_RESPONSES)
-def material_shots(job_id: str, services: ServicesDep, _: ReadToken) -> dict[str, Any]:
+def material_shots(job_id: str, services: ServicesDep, _: ReadToken) -> ShotsPublic:
     job, _art = _get(services, job_id)
     return _shots(services, job, f"/v1/materials/{job_id}")
 
@@ -412,7 +418,7 @@ def material_shots(job_id: str, services: ServicesDep, _: ReadToken) -> dict[str
             "bottom. Same ETag/Range/304 caching as the other material downloads.",
             responses={200: {"content": {PHOTO_MEDIA: {}}}, **_SHOT_RESPONSES,
                        404: {"description": "no such material, or no such registered shot"}})
-def material_shot_photo(job_id: str, shot_id: int, request: Request, services: ServicesDep,
+def material_shot_photo(job_id: str, shot_id: ShotId, request: Request, services: ServicesDep,
                         _: ReadToken) -> Response:
     job, _art = _get(services, job_id)
     return _photo(request, services, job, shot_id, public=False)
@@ -420,7 +426,7 @@ def material_shot_photo(job_id: str, shot_id: int, request: Request, services: S
 
 @shared.get("/{secret}/shots", response_model=ShotsPublic, summary="A shared material's "
             "comparison shots", responses=_LIST_RESPONSES)
-def shared_shots(secret: str, services: ServicesDep) -> dict[str, Any]:
+def shared_shots(secret: str, services: ServicesDep) -> ShotsPublic:
     job, _art = _shared(services, secret)
     return _shots(services, job, f"/v1/shared/{secret}")
 
@@ -429,7 +435,7 @@ def shared_shots(secret: str, services: ServicesDep) -> dict[str, Any]:
             "(MTQI float32)", response_class=Response,
             responses={200: {"content": {PHOTO_MEDIA: {}}}, **_SHOT_RESPONSES,
                        404: {"description": "no such share link, or no such registered shot"}})
-def shared_shot_photo(secret: str, shot_id: int, request: Request, services: ServicesDep
+def shared_shot_photo(secret: str, shot_id: ShotId, request: Request, services: ServicesDep
                       ) -> Response:
     job, _art = _shared(services, secret)
     return _photo(request, services, job, shot_id, public=True)
