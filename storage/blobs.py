@@ -100,15 +100,21 @@ def tree_digest(root: Path) -> BlobRef:
     h = hashlib.sha256()
     total = 0
     for rel, p in files:
-        fh = hashlib.sha256()
-        size = 0
         with open(p, "rb") as f:
-            while chunk := f.read(CHUNK):
-                fh.update(chunk)
-                size += len(chunk)
+            digest, size = _sha256_of(f)
         total += size
-        h.update(f"{rel}\0{size}\0{fh.hexdigest()}\n".encode())
+        h.update(f"{rel}\0{size}\0{digest}\n".encode())
     return BlobRef(h.hexdigest(), total)
+
+
+def _sha256_of(f: BinaryIO) -> tuple[str, int]:
+    """(hex sha256, bytes) of what is left to read in ``f``, a chunk at a time."""
+    h = hashlib.sha256()
+    size = 0
+    while chunk := f.read(CHUNK):
+        h.update(chunk)
+        size += len(chunk)
+    return h.hexdigest(), size
 
 
 class BlobStore(Protocol):
@@ -301,14 +307,9 @@ class FileBlobStore:
 
     def put_file(self, path: Path, expected_sha256: str | None = None) -> BlobRef:
         """Hash ``path`` and move it into the store (it must be on the same file system)."""
-        h = hashlib.sha256()
-        size = 0
         with open(path, "rb") as f:
-            while chunk := f.read(CHUNK):
-                h.update(chunk)
-                size += len(chunk)
+            digest, size = _sha256_of(f)
             os.fsync(f.fileno())
-        digest = h.hexdigest()
         if expected_sha256 is not None and check_digest(expected_sha256) != digest:
             raise DigestMismatch(expected_sha256.lower(), digest)
         self._install(Path(path), digest)
