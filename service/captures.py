@@ -138,7 +138,7 @@ def _inspect_blob(services: Services, row: CaptureFile,
     link = d / f"inspect-{row.id}{PurePosixPath(row.path).suffix.lower()}"
     with contextlib.suppress(FileNotFoundError):
         link.unlink()
-    os.symlink(services.blobs.path(row.sha256), link)
+    os.symlink(services.blobs.local_path(row.sha256), link)
     try:
         return _inspect_path(link, check)
     finally:

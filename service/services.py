@@ -18,7 +18,7 @@ from service.runner import JobRunner
 from service.settings import Settings
 from storage import jobs as jobrepo
 from storage import migrate
-from storage.blobs import FileBlobStore
+from storage.blobs import BlobStore, FileBlobStore
 from storage.db import Database
 from storage.gc import GcReport
 from storage.models import Job
@@ -65,7 +65,7 @@ def disk_check(data_dir: Path, min_free: int) -> Check:
 class Services:
     settings: Settings
     db: Database
-    blobs: FileBlobStore
+    blobs: BlobStore
     executor: DaskExecutor | None = None
     runner: JobRunner | None = None
     events: JobEvents | None = None
@@ -130,7 +130,7 @@ class Services:
             checks["database"] = {"status": "error", "detail": str(exc)[:300]}
         try:
             self.blobs.check()
-            checks["storage"] = {"status": "ok", "detail": str(self.blobs.root)}
+            checks["storage"] = {"status": "ok", "detail": self.blobs.describe()}
         except Exception as exc:
             checks["storage"] = {"status": "error", "detail": str(exc)[:300]}
         checks["disk"] = disk_check(self.settings.data_dir, self.settings.health_min_free_bytes)

@@ -25,7 +25,7 @@ import re
 import shutil
 import tempfile
 import time
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import BinaryIO, Protocol
@@ -117,6 +117,20 @@ def _sha256_of(f: BinaryIO) -> tuple[str, int]:
     return h.hexdigest(), size
 
 
+def artifact_tree(blobs: BlobStore, data_dir: Path, sha256: str,
+                  meta: Mapping[str, object] | None) -> Path:
+    """The folder of a tree artifact: in the store, or, for one published before trees
+    moved into the store, where its ``meta["path"]`` (relative to ``data_dir``) says;
+    :class:`BlobNotFound` when neither holds it."""
+    try:
+        return blobs.tree_path(sha256)
+    except BlobNotFound:
+        legacy = (meta or {}).get("path")
+        if isinstance(legacy, str) and legacy and (data_dir / legacy).is_dir():
+            return data_dir / legacy
+        raise
+
+
 class BlobStore(Protocol):
     """What the rest of matacq needs from blob storage (blobs and trees, by digest)."""
 
@@ -142,6 +156,10 @@ class BlobStore(Protocol):
         """A local file holding the blob's bytes, for consumers that need a path."""
         ...
 
+    def adopt(self, path: Path, sha256: str) -> BlobRef:
+        """Move in a file whose digest the caller computed while writing it."""
+        ...
+
     def put_tree(self, path: Path) -> BlobRef:
         """Move the folder ``path`` into the store, named by :func:`tree_digest`."""
         ...
@@ -164,6 +182,10 @@ class BlobStore(Protocol):
     def sweep_tmp(self, older_than_s: float = 3600.0) -> int: ...
 
     def check(self) -> None: ...
+
+    def describe(self) -> str:
+        """Where the store keeps its bytes, for people (health checks, logs)."""
+        ...
 
 
 class BlobWriter:
@@ -418,6 +440,9 @@ class FileBlobStore:
             w.abort()
         if not os.access(self.objects, os.W_OK):
             raise BlobError(f"{self.objects} is not writable")
+
+    def describe(self) -> str:
+        return str(self.root)
 
 
 def _tree_size(path: Path) -> int:

@@ -17,7 +17,7 @@ import numpy as np
 
 from service.jobs.errors import JobCancelled, JobInputError
 from storage import jobs as jobrepo
-from storage.blobs import BlobNotFound, BlobStore, FileBlobStore
+from storage.blobs import BlobNotFound, BlobStore, FileBlobStore, artifact_tree
 from storage.db import Database
 from storage.jobs import ArtifactRef
 from storage.models import Job
@@ -211,11 +211,7 @@ class JobContext:
         its content hash, :func:`storage.blobs.tree_digest`) and stage it as an output.
         The folder is gone from ``path`` afterwards: read it with :meth:`tree_path`."""
         ref = self.blobs.put_tree(path)
-        # routes/viewer.py still opens a tree at data_dir / meta["path"]: keep saying where
-        # it is stored until it asks the store (tree_path) instead
-        where = self.blobs.tree_path(ref.sha256).resolve().relative_to(self.data_dir.resolve())
-        spec = jobrepo.ArtifactSpec(name, ref.sha256, ref.size, TREE,
-                                    {**(meta or {}), "path": where.as_posix()})
+        spec = jobrepo.ArtifactSpec(name, ref.sha256, ref.size, TREE, dict(meta or {}))
         self._artifacts[name] = spec
         return spec
 
@@ -223,11 +219,8 @@ class JobContext:
         """The folder of a tree artifact of a parent (see :meth:`parent_outputs`); one
         published before trees moved into the store is where its ``meta.path`` says."""
         try:
-            return self.blobs.tree_path(artifact["sha256"])
+            return artifact_tree(self.blobs, self.data_dir, artifact["sha256"], artifact["meta"])
         except BlobNotFound:
-            legacy = artifact["meta"].get("path")
-            if isinstance(legacy, str) and legacy:
-                return self.data_dir / legacy
             raise JobInputError(f"the folder of {artifact['sha256'][:12]} is gone") from None
 
     def blob_path(self, artifact: ParentArtifact) -> Path:

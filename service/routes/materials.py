@@ -13,6 +13,7 @@ from service.routes.common import Responses, refusal
 from service.schemas import JsonObject, MaterialPublic, MaterialsPublic, SharePublic
 from service.services import Services
 from storage import materials as matrepo
+from storage.blobs import artifact_tree
 from storage.errors import NotFound
 from storage.jobs import ArtifactRef
 from storage.models import Artifact, Job
@@ -66,7 +67,7 @@ PACKAGE_RESPONSES: Responses = {
 
 def _package(request: Request, services: Services, art: Artifact, name: str, *, public: bool
              ) -> Response:
-    return immutable_response(request, services.blobs.path(art.sha256), etag=art.sha256,
+    return immutable_response(request, services.blobs.local_path(art.sha256), etag=art.sha256,
                               media_type=MEDIA, public=public, filename=name)
 
 
@@ -150,7 +151,8 @@ def _texel_map(services: Services, reg: dict[str, ArtifactRef]) -> TexelMap:
     from acquisition.texels import TexelMap
     from service.routes.viewer import TEXELS
 
-    return TexelMap.load(services.settings.data_dir / reg[TEXELS]["meta"]["path"])
+    return TexelMap.load(artifact_tree(services.blobs, services.settings.data_dir,
+                                       reg[TEXELS]["sha256"], reg[TEXELS]["meta"]))
 
 
 @router.get("/{job_id}/export/npz", summary="The material as numpy .npz: its arrays, the texel "
@@ -166,7 +168,7 @@ def export_npz(job_id: str, request: Request, services: ServicesDep, _: ReadToke
 
     def body() -> bytes:
         try:
-            header, arrays = read_package(services.blobs.path(art.sha256).read_bytes())
+            header, arrays = read_package(services.blobs.local_path(art.sha256).read_bytes())
             return npz_bytes(header, arrays, None if reg is None else _texel_map(services, reg))
         except (OSError, ValueError, KeyError) as exc:
             raise ProblemError(409, f"material {job_id} cannot be exported: {exc}") from None
@@ -199,7 +201,7 @@ def export_exr(job_id: str, request: Request, services: ServicesDep, _: ReadToke
 
     def body() -> bytes:
         try:
-            header, arrays = read_package(services.blobs.path(art.sha256).read_bytes())
+            header, arrays = read_package(services.blobs.local_path(art.sha256).read_bytes())
             return exr_bytes(header, _texel_map(services, reg), arrays)
         except (OSError, ValueError, KeyError) as exc:
             raise ProblemError(409, f"material {job_id} cannot be exported: {exc}") from None

@@ -68,7 +68,7 @@ def reconstruction(capture_id: str, services: ServicesDep, _: ReadToken) -> Reco
             response_class=FileResponse)
 def reconstruction_mesh(capture_id: str, services: ServicesDep, _: ReadToken) -> FileResponse:
     _job, arts = _stage(services, capture_id, "register")
-    return FileResponse(services.blobs.path(arts["mesh.ply"].sha256), media_type="application/x-ply",
+    return FileResponse(services.blobs.local_path(arts["mesh.ply"].sha256), media_type="application/x-ply",
                         filename=f"{capture_id}.ply")
 
 
@@ -111,5 +111,5 @@ def job_artifact(job_id: str, name: str, services: ServicesDep, _: ReadToken) ->
         art = jobrepo.artifact(s, job_id, name)
     if art is None or art.media_type == "application/x-directory":
         raise NotFound("artifact", name, f"job {job_id} has no downloadable output {name!r}")
-    return FileResponse(services.blobs.path(art.sha256), media_type=art.media_type,
+    return FileResponse(services.blobs.local_path(art.sha256), media_type=art.media_type,
                         filename=name.rsplit("/", 1)[-1])

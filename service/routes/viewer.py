@@ -32,6 +32,7 @@ from service.routes.common import refusal
 from service.routes.materials import _get, _shared
 from service.services import Services
 from storage import jobs as jobrepo
+from storage.blobs import artifact_tree
 from storage.errors import NotFound
 from storage.jobs import ArtifactRef
 from storage.package import write_package
@@ -66,7 +67,7 @@ def registration_of(services: Services, job_id: str) -> dict[str, ArtifactRef]:
 def _mesh(request: Request, services: Services, job_id: str, public: bool) -> Response:
     arts = registration_of(services, job_id)
     sha = arts[MESH]["sha256"]
-    return immutable_response(request, services.blobs.path(sha), etag=sha,
+    return immutable_response(request, services.blobs.local_path(sha), etag=sha,
                               media_type="application/x-ply", public=public,
                               filename=f"{job_id}.ply")
 
@@ -87,7 +88,8 @@ def texel_map_bytes(tree: Path) -> bytes:
 
 def _texels(request: Request, services: Services, job_id: str, public: bool) -> Response:
     arts = registration_of(services, job_id)
-    tree = services.settings.data_dir / arts[TEXELS]["meta"]["path"]
+    tree = artifact_tree(services.blobs, services.settings.data_dir, arts[TEXELS]["sha256"],
+                         arts[TEXELS]["meta"])
 
     def body() -> bytes:
         try:
@@ -150,9 +152,10 @@ def export_glb(job_id: str, request: Request, services: ServicesDep, _: ReadToke
 
     def body() -> bytes:
         try:
-            mesh = read_ply(services.blobs.path(arts[MESH]["sha256"]))
-            texels = TexelMap.load(services.settings.data_dir / arts[TEXELS]["meta"]["path"])
-            _header, arrays = read_package(services.blobs.path(art.sha256).read_bytes())
+            mesh = read_ply(services.blobs.local_path(arts[MESH]["sha256"]))
+            texels = TexelMap.load(artifact_tree(services.blobs, services.settings.data_dir,
+                                                 arts[TEXELS]["sha256"], arts[TEXELS]["meta"]))
+            _header, arrays = read_package(services.blobs.local_path(art.sha256).read_bytes())
             return glb_bytes(mesh, texels, arrays)
         except (OSError, ValueError, KeyError) as exc:
             raise ProblemError(409, f"material {job_id} cannot be exported: {exc}") from None
@@ -269,20 +272,21 @@ def _comparison(services: Services, job: Any) -> _Comparison:
     if EXTRACT_REPORT in ext:
         options_sha = ext[EXTRACT_REPORT]["sha256"]
         try:
-            rep = json.loads(services.blobs.path(options_sha).read_bytes())
+            rep = json.loads(services.blobs.local_path(options_sha).read_bytes())
             opts = ExtractOptions.from_params(rep.get("options") or {})
             heldout = sorted(int(i) for i in rep.get("holdout_images") or [])
         except (OSError, ValueError, TypeError) as exc:
             raise ProblemError(409, f"the extraction report of material {job.id} cannot be "
                                f"read: {exc}") from None
     try:
-        cameras = read_cameras(services.blobs.path(reg[CAMERAS]["sha256"]))
+        cameras = read_cameras(services.blobs.local_path(reg[CAMERAS]["sha256"]))
         from acquisition.registration.outputs import Registered, read_ply
         from acquisition.texels import TexelMap
 
-        registered = Registered(cameras=cameras, mesh=read_ply(services.blobs.path(
+        registered = Registered(cameras=cameras, mesh=read_ply(services.blobs.local_path(
             reg[MESH]["sha256"])), texels=TexelMap.load(
-            services.settings.data_dir / reg[TEXELS]["meta"]["path"]))
+            artifact_tree(services.blobs, services.settings.data_dir, reg[TEXELS]["sha256"],
+                          reg[TEXELS]["meta"])))
         rig = None if calibration is None else RigCalibration.model_validate(calibration)
         capture = registered_capture(resolve(CaptureManifest.model_validate(manifest), rig),
                                      registered)
