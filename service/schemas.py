@@ -504,3 +504,39 @@ class TokenCreated(TokenPublic):
     @classmethod
     def created(cls, t: Token, secret: str) -> TokenCreated:
         return cls(**TokenPublic.of(t).model_dump(), token=secret)
+
+
+# --- photo comparison (service/routes/viewer.py) -----------------------------------------
+
+class ShotCamera(BaseModel):
+    """A registered camera, at the size its photo is served. Rig frame (metres), the mesh's
+    frame; OpenCV axes (x right, y down, z forward); ``K`` in the COLMAP convention (pixel
+    (r, c) spans [c, c+1] × [r, r+1], its centre at +0.5), so a point X projects to
+    u = (K (R X + t))₀ / (K (R X + t))₂ on [0, width]."""
+
+    width: int
+    height: int
+    K: list[list[float]]
+    cam_from_world: list[list[float]]
+    distortion: list[float]
+    eye: list[float]
+    reduction: int
+    sensor: str
+
+
+class ShotPublic(BaseModel):
+    id: int
+    view: str
+    light: str
+    file: str
+    heldout: bool
+    light_position: list[float]
+    intensity: list[float]
+    camera: ShotCamera
+    photo_url: str
+
+
+class ShotsPublic(BaseModel):
+    items: list[ShotPublic]
+    heldout: list[int]
+    photo_format: str

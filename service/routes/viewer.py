@@ -21,7 +21,6 @@ import numpy as np
 from fastapi import APIRouter, FastAPI, HTTPException, Request, Response
 from fastapi import Path as FastApiPath
 from fastapi.responses import FileResponse
-from pydantic import BaseModel
 
 from service.auth import ReadToken
 from service.deps import INT32_MAX, ServicesDep
@@ -30,6 +29,7 @@ from service.http_cache import CACHED_RESPONSES, derived_etag, immutable_respons
 from service.inputs import StrictRoute
 from service.routes.common import refusal
 from service.routes.materials import _get, _shared
+from service.schemas import ShotsPublic
 from service.services import Services
 from storage import jobs as jobrepo
 from storage.blobs import artifact_tree
@@ -189,40 +189,6 @@ _NO_CAMERAS = refusal(409, "the material's fit descends from no registration wit
                       "or its capture cannot be read back (missing files, invalid manifest)")
 _LIST_RESPONSES = {404: _RESPONSES[404], **_NO_CAMERAS}
 _SHOT_RESPONSES = {**_RESPONSES, **_NO_CAMERAS}
-
-
-class ShotCamera(BaseModel):
-    """A registered camera, at the size its photo is served. Rig frame (metres), the mesh's
-    frame; OpenCV axes (x right, y down, z forward); ``K`` in the COLMAP convention (pixel
-    (r, c) spans [c, c+1] × [r, r+1], its centre at +0.5), so a point X projects to
-    u = (K (R X + t))₀ / (K (R X + t))₂ on [0, width]."""
-
-    width: int
-    height: int
-    K: list[list[float]]
-    cam_from_world: list[list[float]]
-    distortion: list[float]
-    eye: list[float]
-    reduction: int
-    sensor: str
-
-
-class ShotPublic(BaseModel):
-    id: int
-    view: str
-    light: str
-    file: str
-    heldout: bool
-    light_position: list[float]
-    intensity: list[float]
-    camera: ShotCamera
-    photo_url: str
-
-
-class ShotsPublic(BaseModel):
-    items: list[ShotPublic]
-    heldout: list[int]
-    photo_format: str
 
 
 @dataclass

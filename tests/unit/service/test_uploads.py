@@ -7,8 +7,10 @@ import asyncio
 import base64
 import hashlib
 import json
-from collections.abc import AsyncIterator, Iterator
+from collections.abc import AsyncIterator, Coroutine, Iterator
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
+from typing import TypeVar
 
 import pytest
 
@@ -17,6 +19,15 @@ from service.services import Services
 from service.settings import Settings
 from storage import captures as caprepo
 from tests.support.captures import tiny_capture
+
+T = TypeVar("T")
+
+
+def arun(coro: Coroutine[object, object, T]) -> T:
+    """``asyncio.run`` in a thread of its own: the browser tests' sync Playwright leaves an
+    event loop running in the main thread, where ``asyncio.run`` refuses to start."""
+    with ThreadPoolExecutor(1) as pool:
+        return pool.submit(asyncio.run, coro).result()
 
 DATA = bytes(range(256)) * 40  # 10 240 bytes
 
@@ -34,12 +45,12 @@ def run(upload: uploads.PartUpload, chunks: list[bytes], *, cut: bool = False) -
         return await upload.end(cut=cut)
 
     with upload:
-        return asyncio.run(go())
+        return arun(go())
 
 
 def open_part(path: Path, offset: int, size: int = len(DATA),
               checksum: uploads.Checksum | None = None) -> uploads.PartUpload:
-    return asyncio.run(uploads.PartUpload.open(path, 7, size, offset, checksum))
+    return arun(uploads.PartUpload.open(path, 7, size, offset, checksum))
 
 
 def pieces(data: bytes, n: int = 700) -> list[bytes]:
@@ -125,7 +136,7 @@ def test_a_patch_beyond_the_declared_size_is_413_and_drops_its_bytes(
     assert up.phase is uploads.Phase.DISCARDED
     assert part.read_bytes() == DATA[:offset]
     with pytest.raises(RuntimeError):  # a refused PATCH takes no more bytes
-        asyncio.run(up.feed(b"x"))
+        arun(up.feed(b"x"))
 
 
 @pytest.mark.parametrize("header", ["sha256", "sha256 not*base64", "sha256 " + "A" * 3])
@@ -171,17 +182,17 @@ def test_patch_resumes_records_and_completes_a_declared_file(
     data = (tmp_path / "cap" / row.path).read_bytes()
     cut = len(data) // 2
 
-    first = asyncio.run(uploads.patch(service, cap.id, row.id, 0, body(pieces(data[:cut]), cut=True)))
+    first = arun(uploads.patch(service, cap.id, row.id, 0, body(pieces(data[:cut]), cut=True)))
     assert first == uploads.Patched(cut, uploads.Phase.RECEIVED)
     assert uploads.resume_offset(service, cap.id, row.id) == (cut, len(data))
     with pytest.raises(uploads.Refused) as e:  # the client's retry from 0 is told where to go on
-        asyncio.run(uploads.patch(service, cap.id, row.id, 0, body([data])))
+        arun(uploads.patch(service, cap.id, row.id, 0, body([data])))
     assert (e.value.status, e.value.offset) == (409, cut)
     with pytest.raises(uploads.Refused) as e:
-        asyncio.run(uploads.patch(service, cap.id, row.id, cut, body([]), length=len(data)))
+        arun(uploads.patch(service, cap.id, row.id, cut, body([]), length=len(data)))
     assert e.value.status == 413
 
-    done = asyncio.run(uploads.patch(service, cap.id, row.id, cut, body(pieces(data[cut:])),
+    done = arun(uploads.patch(service, cap.id, row.id, cut, body(pieces(data[cut:])),
                                      checksum=sha(data[cut:])))
     assert done == uploads.Patched(len(data), uploads.Phase.COMPLETE)
     with service.db.session() as s:
@@ -189,8 +200,8 @@ def test_patch_resumes_records_and_completes_a_declared_file(
         assert (stored.state, stored.received, stored.problems) == ("complete", len(data), [])
     assert service.blobs.size(row.sha256) == len(data)
     with pytest.raises(uploads.Refused) as e:
-        asyncio.run(uploads.patch(service, cap.id, row.id, len(data), body([b"x"])))
+        arun(uploads.patch(service, cap.id, row.id, len(data), body([b"x"])))
     assert (e.value.status, e.value.offset) == (409, len(data))
     with pytest.raises(uploads.Refused) as e:
-        asyncio.run(uploads.patch(service, cap.id, row.id + 1000, 0, body([b"x"])))
+        arun(uploads.patch(service, cap.id, row.id + 1000, 0, body([b"x"])))
     assert e.value.status == 404
