@@ -211,7 +211,11 @@ class JobContext:
         its content hash, :func:`storage.blobs.tree_digest`) and stage it as an output.
         The folder is gone from ``path`` afterwards: read it with :meth:`tree_path`."""
         ref = self.blobs.put_tree(path)
-        spec = jobrepo.ArtifactSpec(name, ref.sha256, ref.size, TREE, dict(meta or {}))
+        # meta.path: where the tree is, relative to the data folder, for tools and people
+        # (the service itself asks the store: storage.blobs.artifact_tree)
+        where = self.blobs.tree_path(ref.sha256).resolve().relative_to(self.data_dir.resolve())
+        spec = jobrepo.ArtifactSpec(name, ref.sha256, ref.size, TREE,
+                                    {**(meta or {}), "path": where.as_posix()})
         self._artifacts[name] = spec
         return spec
 

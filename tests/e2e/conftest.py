@@ -13,8 +13,10 @@ from tests.integration.conftest import embedded  # noqa: F401  (the real embedde
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="package")
 def browser() -> Iterator[Any]:
+    # Package, not session: sync Playwright runs an event loop in the main thread until it
+    # stops, and the integration tests after this package call asyncio.run there.
     from playwright.sync_api import sync_playwright
 
     if not shutil.which("chromium"):
