@@ -226,8 +226,13 @@ class Execution:
 
 @dataclass
 class EarlyStopping:
-    """Watches the held-out error of each iterate; says stop after ``patience``
-    evaluations without a new best (0: never), and keeps the best iterate's arrays.
+    """Watches the held-out error of each iterate; says stop once it has risen ``patience``
+    evaluations in a row (0: never), and keeps the best iterate's arrays.
+
+    Rising, not "no new best": an alternating fit's held-out error often climbs for a few
+    sweeps after the first and then falls below it (measured on the tiny dome: SER 0.168,
+    0.182, 0.186, 0.181, 0.175, 0.171, … 0.154 at sweep 12); stopping on "no new best"
+    published sweep 1.
 
     An evaluation counts only where the model offers the iterate (a ``snapshot``): the
     state of a grid search is recorded in the curve but neither kept nor counted."""
@@ -238,7 +243,8 @@ class EarlyStopping:
     best_iteration: int | None = None
     best_arrays: Arrays | None = None
     last_iteration: int | None = None
-    since_best: int = 0
+    last_ser: float | None = None
+    rising: int = 0
     stopped_at: int | None = None
 
     def update(self, iteration: int, heldout_ser: float,
@@ -248,17 +254,63 @@ class EarlyStopping:
                            "iterate": snapshot is not None})
         if snapshot is None or self.patience <= 0:
             return False
-        self.last_iteration = iteration
+        rose = self.last_ser is not None and heldout_ser > self.last_ser
+        self.last_iteration, self.last_ser = iteration, heldout_ser
         if heldout_ser < self.best_ser:
             self.best_ser, self.best_iteration = heldout_ser, iteration
             self.best_arrays = snapshot()
-            self.since_best = 0
-            return False
-        self.since_best += 1
-        if self.since_best >= self.patience:
+        self.rising = self.rising + 1 if rose else 0
+        if self.rising >= self.patience:
             self.stopped_at = iteration
             return True
         return False
+
+    # -- across a restart: the state rides in the fit's checkpoint -----------------------
+    PREFIX = "early_stopping."
+
+    def to_checkpoint(self) -> dict[str, NDArray[Any]]:
+        """This state as checkpoint arrays (beside the model's own), so that a fit resumed
+        after a restart judges its iterates as an uninterrupted one would."""
+        out: dict[str, NDArray[Any]] = {}
+        other: dict[str, object] = {}  # what is not a numeric array rides as JSON
+        for k, v in (self.best_arrays or {}).items():
+            a = np.asarray(v) if isinstance(v, np.ndarray | int | float | bool) else None
+            if a is not None and a.dtype.kind in "biuf":
+                out[self.PREFIX + "best." + k] = a
+            else:
+                other[k] = jsonable(v)
+        state = {"curve": self.curve, "best_ser": self.best_ser if self.best_iteration
+                 is not None else None, "best_iteration": self.best_iteration,
+                 "last_iteration": self.last_iteration, "last_ser": self.last_ser,
+                 "rising": self.rising,
+                 "best_other": other}
+        out[self.PREFIX + "state"] = np.frombuffer(json.dumps(state).encode(), np.uint8)
+        return out
+
+    def restore(self, checkpoint: Mapping[str, NDArray[Any]]) -> None:
+        """Take back the state :meth:`to_checkpoint` saved (none: a fresh start)."""
+        raw = checkpoint.get(self.PREFIX + "state")
+        if raw is None:
+            return
+        state = json.loads(bytes(np.asarray(raw, np.uint8)).decode())
+        self.curve = list(state["curve"])
+        self.best_ser = math.inf if state["best_ser"] is None else float(state["best_ser"])
+        self.best_iteration = state["best_iteration"]
+        self.last_iteration = state["last_iteration"]
+        self.last_ser = state["last_ser"]
+        self.rising = int(state["rising"])
+        best: dict[str, object] = {k[len(self.PREFIX) + 5:]: v for k, v in checkpoint.items()
+                                   if k.startswith(self.PREFIX + "best.")}
+        best.update(state.get("best_other") or {})
+        self.best_arrays = best or None
+
+    @classmethod
+    def model_part(cls, checkpoint: dict[str, NDArray[Any]] | None
+                   ) -> dict[str, NDArray[Any]] | None:
+        """The model's own arrays of a checkpoint (what its ``warm_start`` takes)."""
+        if checkpoint is None:
+            return None
+        return {k: v for k, v in checkpoint.items() if not k.startswith(cls.PREFIX)}
 
     @property
     def keeps_best(self) -> bool:
@@ -315,7 +367,7 @@ class _SampleData:
         try:
             model.fit(chunks, n_texels=store.n_texels, callback=callback, eval_set=eval_set,
                       backend=run.backend, threads=run.threads, map_chunks=mapper,
-                      warm_start=ctx.load_checkpoint())
+                      warm_start=EarlyStopping.model_part(ctx.load_checkpoint()))
         finally:
             if cm is not None:
                 cm.__exit__(None, None, None)
@@ -435,9 +487,6 @@ def _callback(ctx: JobContext, model: Any, data: Data, stopping: EarlyStopping) 
     cap = max(max_iter, 1)
 
     def callback(it: int, info: dict[str, Any]) -> bool:
-        checkpoint = info.get("checkpoint")
-        if callable(checkpoint):
-            ctx.save_checkpoint(checkpoint())
         fraction = float(info["fraction"]) if "fraction" in info else it / cap
         msg = f"{info.get('stage', 'iteration')} {it}" + (f" of at most {max_iter}"
                                                            if max_iter else "")
@@ -452,8 +501,11 @@ def _callback(ctx: JobContext, model: Any, data: Data, stopping: EarlyStopping) 
             snapshot = info.get("snapshot")
             stop = stopping.update(it, heldout, snapshot if callable(snapshot) else None)
             if stop:
-                msg += (f"; stopping early: no better held-out SER in {stopping.patience} "
-                        f"evaluations since iteration {stopping.best_iteration}")
+                msg += (f"; stopping early: the held-out SER rose {stopping.patience} "
+                        f"evaluations in a row (best at iteration {stopping.best_iteration})")
+        checkpoint = info.get("checkpoint")
+        if callable(checkpoint):  # after the early-stopping update: it saves that state too
+            ctx.save_checkpoint({**checkpoint(), **stopping.to_checkpoint()})
         ctx.progress(min(0.05 + 0.9 * fraction, 0.99), msg, force=stop)
         return stop
 
@@ -476,6 +528,9 @@ def fit(ctx: JobContext) -> dict[str, Any]:
     except InvalidParams as exc:
         raise JobInputError(str(exc)) from None
     stopping = EarlyStopping(_patience(ctx.params))
+    resumed = ctx.load_checkpoint()
+    if resumed is not None:  # a restarted attempt: what early stopping had seen so far
+        stopping.restore(resumed)
     store = samples_store(ctx)
     data: Data = (_SampleData if entry.consumes == "samples" else _DenseData)(ctx, store, entry)
     try:

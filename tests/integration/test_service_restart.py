@@ -100,6 +100,7 @@ def test_service_killed_mid_fit_ends_with_the_uninterrupted_material(tmp_path: P
 
     a, b = resumed["result"], plain["result"]
     print("resumed", a["heldout"], "uninterrupted", b["heldout"])
+    print("early stopping of the uninterrupted fit", b.get("early_stopping"))
     # The checkpoint holds the whole state after a sweep and the sweeps are deterministic
     # (threads pinned), so the resumed fit matches the uninterrupted one: measured equal to
     # the last digit (held-out SER 0.15379147461 both); the tolerance is 1e-6 relative.

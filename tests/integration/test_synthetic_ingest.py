@@ -38,7 +38,8 @@ def test_file_by_file_with_a_resumed_upload(embedded: Deployment, rendered: Path
         first = max(cap["files"], key=lambda f: f["size"])
         data = (root / first["path"]).read_bytes()
         half = len(data) // 2
-        assert tus_upload(c, first["upload_url"], data[:half]).status_code == 204
+        r = tus_upload(c, first["upload_url"], data[:half])
+        assert r.status_code == 204, r.text
         offset = int(c.head(first["upload_url"]).headers["Upload-Offset"])
         assert offset == half
         assert tus_upload(c, first["upload_url"], data, offset=offset).status_code == 204

@@ -46,3 +46,27 @@ def test_patience_from_the_job_params() -> None:
     for bad in (-1, 1.5, True, "3"):
         with pytest.raises(JobInputError, match="patience"):
             _patience({"early_stopping": {"patience": bad}})
+
+
+def test_the_state_survives_a_restart_through_the_checkpoint() -> None:
+    """A fit resumed from its checkpoint judges the next iterates as an uninterrupted one:
+    the same decisions, the same best iterate."""
+    import numpy as np
+
+    errors = [1.0, 0.5, 0.6, 0.4, 0.45, 0.5, 0.55]
+    whole = EarlyStopping(patience=3)
+    whole_stops = [whole.update(i, e, lambda i=i: {"x": np.full(3, i)})
+                   for i, e in enumerate(errors, 1)]
+    first = EarlyStopping(patience=3)
+    for i, e in enumerate(errors[:4], 1):
+        first.update(i, e, lambda i=i: {"x": np.full(3, i)})
+    saved = {"model_state": np.zeros(2), **first.to_checkpoint()}
+    again = EarlyStopping(patience=3)
+    again.restore(saved)
+    assert EarlyStopping.model_part(saved).keys() == {"model_state"}
+    rest = [again.update(i, e, lambda i=i: {"x": np.full(3, i)})
+            for i, e in enumerate(errors[4:], 5)]
+    assert rest == whole_stops[4:]
+    assert again.report() == whole.report()
+    assert again.best_arrays is not None and whole.best_arrays is not None
+    assert np.array_equal(again.best_arrays["x"], whole.best_arrays["x"])

@@ -17,7 +17,9 @@ entries missing (a compression model then runs inside EM, as ``make_dense`` buil
 
 from __future__ import annotations
 
+import multiprocessing
 import tracemalloc
+from concurrent.futures import ProcessPoolExecutor
 from typing import Any
 
 import numpy as np
@@ -58,7 +60,15 @@ def _data() -> tuple[np.ndarray, np.ndarray, tuple[np.ndarray, np.ndarray]]:
     return X, mask, (dirs(V), dirs(L))
 
 
-def _measure(name: str, complete: bool) -> tuple[Any, Any, int, int]:
+def _measure(name: str, complete: bool) -> tuple[Any, int, int]:
+    """(estimate, peak, package bytes) of one fit, measured in a process of its own:
+    tracemalloc counts every thread's allocations, and the test session runs deployments
+    (uvicorn, the job runner, Dask) in threads of this process."""
+    with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
+        return pool.submit(_measure_here, name, complete).result()
+
+
+def _measure_here(name: str, complete: bool) -> tuple[Any, int, int]:
     X, mask, directions = _data()
     params = FAST.get(name, {})
     est = registry.estimate(name, params, SHAPE, complete=complete)
@@ -75,13 +85,13 @@ def _measure(name: str, complete: bool) -> tuple[Any, Any, int, int]:
     finally:
         tracemalloc.stop()
     package = sum(a.nbytes for a in model.to_arrays().values())
-    return est, model, peak, package
+    return est, peak, package
 
 
 @pytest.mark.parametrize("complete", [True, False], ids=["complete", "gaps"])
 @pytest.mark.parametrize("name", sorted(REGISTRY))
 def test_estimate_bounds_the_fit(name: str, complete: bool) -> None:
-    est, model, peak, package = _measure(name, complete)
+    est, peak, package = _measure(name, complete)
     assert est is not None
     assert abs(package - est.package_bytes) <= 0.01 * package, (package, est)
     assert peak < est.peak_bytes <= 6 * peak, (name, peak, est)
