@@ -25,7 +25,9 @@ RIGS = {
 @pytest.fixture(scope="module", params=sorted(RIGS))
 def rendered(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> Path:
     rig = request.param
-    return render_capture(rig, tmp_path_factory.mktemp(rig), size="tiny", seed=1, **RIGS[rig])
+    # seed 7: bytes no other test of the session uploads (the embedded deployment is shared,
+    # and a file whose sha256 the store already holds is complete on arrival: no PATCH)
+    return render_capture(rig, tmp_path_factory.mktemp(rig), size="tiny", seed=7, **RIGS[rig])
 
 
 def test_file_by_file_with_a_resumed_upload(embedded: Deployment, rendered: Path) -> None:
@@ -54,7 +56,7 @@ def test_file_by_file_with_a_resumed_upload(embedded: Deployment, rendered: Path
 
 def test_as_one_archive(embedded: Deployment, rendered: Path, tmp_path: Path) -> None:
     rig = json.loads(rendered.read_text())["rig"]["kind"]
-    path = render_capture(rig, tmp_path, size="tiny", seed=2, **RIGS[rig])  # new bytes
+    path = render_capture(rig, tmp_path, size="tiny", seed=8, **RIGS[rig])  # new bytes
     root = path.parent
     manifest = json.loads(path.read_text())
     buf = io.BytesIO()
