@@ -16,7 +16,7 @@ JSONObject = dict[str, object]
 
 
 class ProblemJSON(TypedDict, total=False):
-    """One problem of a refused request (``Problem``): what, where."""
+    """``ProblemPublic``: one problem of a refused request: what, where."""
 
     file: str | None
     field: str | None
@@ -46,6 +46,7 @@ class FileJSON(TypedDict):
     path: str
     role: str
     size: int
+    sha256: str
     received: int
     state: str
     upload_url: str
