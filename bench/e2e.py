@@ -22,56 +22,17 @@ import json
 import shutil
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import psutil
 
 from acquisition.imageio import read_image
 from acquisition.synthetic import render_capture
 from service.client import Client
-from tests.support.server import ADMIN, ServeProcess
-
-
-class TreeMemory:
-    """Samples the resident memory of a process and its descendants, with timestamps."""
-
-    def __init__(self, pid: int, interval: float = 0.1) -> None:
-        self.root = psutil.Process(pid)
-        self.interval = interval
-        self.samples: list[tuple[float, int]] = []
-        self._stop = threading.Event()
-        self._t = threading.Thread(target=self._run, daemon=True)
-
-    def _rss(self) -> int:
-        total = 0
-        for p in [self.root, *self.root.children(recursive=True)]:
-            try:
-                total += p.memory_info().rss
-            except psutil.Error:
-                pass
-        return total
-
-    def _run(self) -> None:
-        while not self._stop.is_set():
-            self.samples.append((time.time(), self._rss()))
-            self._stop.wait(self.interval)
-
-    def __enter__(self) -> TreeMemory:
-        self._t.start()
-        return self
-
-    def __exit__(self, *_: object) -> None:
-        self._stop.set()
-        self._t.join()
-
-    def peak(self, t0: float, t1: float) -> int:
-        inside = [m for t, m in self.samples if t0 <= t <= t1]
-        return max(inside, default=0)
+from tests.support.server import ADMIN, PeakSampler, ServeProcess
 
 
 def _ts(value: str | None) -> float:
@@ -105,8 +66,8 @@ def main() -> None:
         data.mkdir()
         srv = ServeProcess(data)
         try:
-            with TreeMemory(srv.proc.pid) as mem, Client(srv.url, ADMIN) as c:
-                idle = mem._rss()
+            with PeakSampler(srv.tree_rss, interval=0.1) as mem, Client(srv.url, ADMIN) as c:
+                idle = srv.tree_rss()
                 t_up0 = time.time()
                 cap = c.upload_capture(work / "capture")
                 t_up1 = time.time()
@@ -121,11 +82,11 @@ def main() -> None:
         shutil.rmtree(work, ignore_errors=True)
 
     rows: list[dict[str, Any]] = [{"stage": "upload", "wall_s": t_up1 - t_up0,
-                                   "peak": mem.peak(t_up0, t_up1), "state": "succeeded"}]
+                                   "peak": mem.peak_between(t_up0, t_up1), "state": "succeeded"}]
     for j in jobs:
         name = j["kind"] if j["kind"] != "fit" else f"fit {j['params'].get('model', '')}"
         a, b = _ts(j["started_at"]), _ts(j["finished_at"])
-        rows.append({"stage": name, "wall_s": b - a, "peak": mem.peak(a, b), "state": j["state"]})
+        rows.append({"stage": name, "wall_s": b - a, "peak": mem.peak_between(a, b), "state": j["state"]})
     total = sum(r["wall_s"] for r in rows)
     spt = (samples.get("stats") or samples).get("samples_per_texel", {})
 

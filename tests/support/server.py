@@ -9,7 +9,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import httpx
@@ -56,6 +56,16 @@ class ServeProcess:
         """Resident memory of the API process itself (not the Dask worker children)."""
         return int(self.ps.memory_info().rss)
 
+    def tree_rss(self) -> int:
+        """Resident memory of the API process and all its descendants (the Dask workers)."""
+        total = 0
+        for p in [self.ps, *self.ps.children(recursive=True)]:
+            try:
+                total += p.memory_info().rss
+            except psutil.Error:  # a child that ended between listing and reading
+                pass
+        return total
+
     def stop(self) -> None:
         self.proc.terminate()
         try:
@@ -66,19 +76,26 @@ class ServeProcess:
 
 
 class PeakSampler:
-    """Samples a callable every ``interval`` seconds in a thread and keeps the maximum."""
+    """Samples a callable every ``interval`` seconds in a thread: the maximum (``peak``) and
+    the timestamped samples, for the peak within a time window (``peak_between``)."""
 
-    def __init__(self, fn: object, interval: float = 0.02) -> None:
+    def __init__(self, fn: Callable[[], int], interval: float = 0.02) -> None:
         self.fn = fn
         self.interval = interval
         self.peak = 0
+        self.samples: list[tuple[float, int]] = []
         self._stop = threading.Event()
         self._t = threading.Thread(target=self._run, daemon=True)
 
     def _run(self) -> None:
         while not self._stop.is_set():
-            self.peak = max(self.peak, self.fn())  # type: ignore[operator]
-            time.sleep(self.interval)
+            value = self.fn()
+            self.samples.append((time.time(), value))
+            self.peak = max(self.peak, value)
+            self._stop.wait(self.interval)
+
+    def peak_between(self, t0: float, t1: float) -> int:
+        return max((v for t, v in self.samples if t0 <= t <= t1), default=0)
 
     def __enter__(self) -> PeakSampler:
         self._t.start()
