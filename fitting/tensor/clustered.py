@@ -240,11 +240,38 @@ class _ClusteredBase(TensorModel):
         shape = [I_m, *(self.shape_[o] for o in other)]
         return np.moveaxis(S.reshape(shape), 0, m)
 
+    #: Largest decoded cluster bases kept for random access (bytes); above it, each access
+    #: decodes through the clusters' Tucker factors.
+    BASES_CACHE_BYTES = 64 << 20
+
+    def _loaded(self) -> None:
+        """Decode every cluster's basis once, ``(clusters, J, r_m)`` with ``J`` the other
+        modes in C order, as a renderer keeps them: random access is then a PCA-like gather
+        of ``k`` basis rows per entry instead of a Tucker contraction per cluster."""
+        dt = self.compute_dtype
+        n_c, r_m = self.cores_.shape[0], self.cores_.shape[1]
+        J = int(np.prod([self.shape_[o] for o in self._other()]))
+        self._bases: NDArray[Any] | None = None
+        if n_c * J * r_m * np.dtype(dt).itemsize > self.BASES_CACHE_BYTES:
+            return
+        bases = np.empty((n_c, J, r_m), dtype=dt)
+        for c in range(n_c):
+            Bt = multi_mode_dot(self.cores_[c].astype(dt),
+                                [None, *(F[c].astype(dt) for F in self.factors_)])
+            bases[c] = Bt.reshape(Bt.shape[0], -1).T
+        self._bases = bases
+
     def _gather(self, idx: tuple[NDArray[np.intp], ...]) -> NDArray[Any]:
         dt = self.compute_dtype
         m = self.mode % len(self.shape_)
         other = self._other()
         im = idx[m]
+        bases = getattr(self, "_bases", None)
+        if bases is not None:
+            j = np.ravel_multi_index([idx[o] for o in other], [self.shape_[o] for o in other])
+            assign = self.assign_[im].astype(np.intp)  # (n, k)
+            rows = bases[assign, j[:, None]]  # (n, k, r_m)
+            return np.einsum("nkr,nkr->n", rows, self.coef_[im].astype(dt, copy=False))
         out = np.zeros(im.shape[0], dtype=dt)
         assign = self.assign_.astype(np.intp)[im]  # (n, k)
         for c in range(self.cores_.shape[0]):

@@ -47,3 +47,19 @@ def test_kcta_uses_k_clusters_per_slice_and_sums_them() -> None:
     e1 = ser(KCTA(k=1, **kw).fit(X).decompress(), X)  # type: ignore[arg-type]
     e2 = ser(KCTA(k=2, **kw).fit(X).decompress(), X)  # type: ignore[arg-type]
     assert e2 < 0.5 * e1
+
+
+@pytest.mark.parametrize("cls", [CTA, KCTA])
+def test_random_access_from_cached_bases_equals_the_tucker_path(cls: type) -> None:
+    """The decoded-bases cache (what makes random access a PCA-like gather) and the per-entry
+    Tucker contraction it replaces give the same entries."""
+    rng = np.random.default_rng(4)
+    X = rng.random((6, 5, 40, 3))
+    model = cls(n_clusters=3, seed=0).fit(X)
+    idx = tuple(rng.integers(0, n, 500) for n in X.shape)
+    cached = model.decompress_at(idx)
+    assert model._bases is not None
+    model._bases = None  # the path taken when the bases exceed BASES_CACHE_BYTES
+    tol = 1e-5 * float(np.abs(X).max())  # float32 arithmetic, summed in another order
+    np.testing.assert_allclose(model.decompress_at(idx), cached, rtol=0, atol=tol)
+    np.testing.assert_allclose(cached, model.decompress()[idx], rtol=0, atol=tol)
