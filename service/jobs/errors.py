@@ -12,10 +12,11 @@ from collections.abc import Iterator
 from functools import cache
 from typing import Literal
 
-#: What ended an attempt: ``cancelled`` (asked to stop, or its lease was lost), ``input``
+#: What ended an attempt (the failure's stored ``storage.models.ErrorKind`` follows from it):
+#: ``cancelled`` (asked to stop, or its lease was lost), ``input``
 #: (bad input: fails at once), ``retryable`` (transient or infrastructure: runs again while
 #: attempts remain), ``error`` (a bug: fails at once, a retry would not fix it).
-ErrorKind = Literal["cancelled", "input", "retryable", "error"]
+Outcome = Literal["cancelled", "input", "retryable", "error"]
 
 
 class JobError(Exception):
@@ -75,8 +76,8 @@ def is_worker_lost(exc: BaseException) -> bool:
     return bool(lost) and any(isinstance(e, lost) for e in _chain(exc))
 
 
-def classify(exc: BaseException) -> ErrorKind:
-    """What an exception out of a job function means (see :data:`ErrorKind`).
+def classify(exc: BaseException) -> Outcome:
+    """What an exception out of a job function means (see :data:`Outcome`).
 
     The job's own errors decide first (``JobCancelled``, ``JobInputError``,
     ``RetryableError``); otherwise infrastructure is retryable wherever it surfaced — a
@@ -94,5 +95,5 @@ def classify(exc: BaseException) -> ErrorKind:
     return "error"
 
 
-__all__ = ["ErrorKind", "JobCancelled", "JobError", "JobInputError", "RetryableError",
+__all__ = ["Outcome", "JobCancelled", "JobError", "JobInputError", "RetryableError",
            "classify", "is_worker_lost", "worker_lost_types"]
