@@ -30,10 +30,20 @@ class RegistrationOptions(StageParams):
 
     atlas_resolution: int = Field(0, ge=0, le=16384, description=(
         "Texel-map (UV atlas) resolution: the atlas image is `atlas_resolution` squared "
-        "(at least 16); 0 (the default) derives it from the capture: texels as large as one "
-        "pixel's footprint on the surface, times `texel_footprint`."))
-    texel_footprint: float = Field(1.0, ge=0.25, le=16.0, description=(
-        "Automatic atlas: the texel side in pixel footprints (2 = texels of 2×2 pixels)."))
+        "(at least 16); 0 (the default) derives it from the capture: texels "
+        "`texel_footprint` pixel footprints on the surface wide."))
+    texel_footprint: float = Field(0.0, ge=0, le=16.0, description=(
+        "Automatic atlas: the texel side in pixel footprints (2 = texels of 2×2 pixels; at "
+        "least 0.25). 0 (the default) chooses it from the capture: the smallest side, at "
+        "least one footprint, that gives a texel `target_observations_per_texel` pixel "
+        "observations (samples per texel × pixels per sample)."))
+    target_observations_per_texel: float = Field(144.0, gt=0, le=1e6, description=(
+        "Automatic texel size: the pixel observations a texel should get, i.e. the images "
+        "that see a surface point lit (median over the surface, set by the rig: one sample "
+        "per image and texel, whatever its size) times the pixels each sample averages "
+        "(the texel's area in pixel footprints). Measured on the tiny synthetic dome: 144 "
+        "(texels of 4×4 footprints there) fits and generalises better than texels one "
+        "pixel wide at a sixteenth of the samples."))
     atlas_method: AtlasMethod = Field("charts", description=(
         "UV atlas: `charts` (deterministic: normal-cone charts projected onto their plane, "
         "one texel density, shelf-packed) or `uvatlas` (Open3D's UVAtlas: less stretch and "
@@ -110,6 +120,8 @@ class RegistrationOptions(StageParams):
             raise ValueError(f"seed + retries must be at most {SEED_MAX}")
         if 0 < self.atlas_resolution < 16:
             raise ValueError("atlas_resolution must be 0 (automatic) or at least 16")
+        if 0 < self.texel_footprint < 0.25:
+            raise ValueError("texel_footprint must be 0 (automatic) or at least 0.25")
         return self
 
     @classmethod

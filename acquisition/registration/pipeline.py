@@ -288,7 +288,8 @@ def _texel_budget(capture: ResolvedCapture, mesh: geo.Mesh, cams: dict[str, geo.
         if pos is not None:
             shots.append((im.view, pos))
     return texel_budget(mesh.vertices, mesh.triangles, cams, shots,
-                        texel_footprint=opts.texel_footprint, seed=opts.seed)
+                        texel_footprint=opts.texel_footprint,
+                        target_observations=opts.target_observations_per_texel, seed=opts.seed)
 
 
 def _report(capture: ResolvedCapture, model: SparseModel, cameras: dict[str, CameraResult],

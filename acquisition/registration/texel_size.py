@@ -1,20 +1,42 @@
-"""Texel size from the capture: the atlas resolution that matches the images' detail.
+"""Texel size from the capture: the atlas resolution that matches the images' detail and
+gives every texel enough data.
 
-A texel gets one sample per image that sees it lit, whatever its size, so the number of
-samples per texel is set by the rig (views × lights × visibility), not by the atlas. What
-the atlas decides is how much of the images' spatial detail survives: texels larger than
-a pixel's footprint on the surface blur the texture, texels smaller than it add unknowns
-that no pixel separates (neighbouring texels then share the same pixels and a fit has
-several times the unknowns for the same data). So the default texel side is the surface
-footprint of one pixel, seen frontally at the typical distance of the views:
+**How a pixel becomes a sample** (:mod:`acquisition.extract`): every image that sees a
+texel lit gives that texel *one* sample, whatever the texel's size: the bilinear read at
+its centre, or, where the texel covers pixels, the mean of the pixels whose rays hit the
+surface inside its cell. So the samples per texel are set by the rig (views × lights ×
+visibility) and do not change with the texel size; what the texel size changes is the
+number of texels (hence of samples: total samples ≈ texels × samples per texel) and the
+pixels averaged into each sample (≈ texel area / pixel footprint area). Measured on the
+tiny synthetic dome (32 images, 256 px, hull + MVS mesh) at texels of 1, 2 and 4 pixel
+footprints: 291 647 / 73 869 / 18 447 texels, 1.51 M / 383 k / 95.6 k samples, and the
+same samples per texel at every size (mean 5.18, median 2, 47 % of texels with none); the
+estimate below said 47 % unobserved before any texel existed.
+
+**The default texel size.** A texel's BRDF is fitted from the pixels of its samples: its
+*pixel observations* are (samples per texel) × (pixels per sample). With few images a
+texel one pixel wide rests on a handful of single pixels, each carrying the
+misregistration and aliasing of its view, and the fit does not generalise (tiny dome,
+microfacet held-out SER 0.415 at 1 footprint, 0.367 at 2, 0.331 at 4; the fit's time
+falls with the samples, 93 → 23 → 10 s). So the default texel side is chosen so that a
+texel gets ``target_observations_per_texel`` pixel observations from the median observed
+surface point, and never smaller than one pixel's footprint:
 
     footprint = median over the views' surface hits of z² / (fx · fy)     (m² per pixel)
-    texels    = surface area / (texel_footprint² · footprint)
+    n         = median, over the surface points some image sees lit, of those images
+    k         = clip(sqrt(target / n), 1, MAX_TEXEL_FOOTPRINT)   (texel side in footprints)
+    texels    = surface area / (k² · footprint)
     atlas     = sqrt(texels / fill)      (fill: the share of the atlas that charts cover)
 
-The same pass estimates the samples each texel will get (area-weighted surface points:
-in frame, unoccluded and facing the camera, facing the light and not in its cast shadow),
-which the registration report states and which decides how much a fit must regularise.
+A rig with many images per surface point (a full dome) keeps texels one pixel wide; one
+with few (coaxial, a sparse dome) gets larger texels. A given ``texel_footprint`` is ``k``
+as given (and ``atlas_resolution`` bypasses all this).
+
+The samples each texel will get come from area-weighted surface points (in frame,
+unoccluded and facing the camera, facing the light and not in its cast shadow); the
+registration report states them (``expected_samples_per_texel``: median and p10 over the
+observed points, median and mean over all, unobserved fraction), to compare with the
+extraction's ``samples_per_texel`` (whose median counts every texel, unobserved ones too).
 """
 
 from __future__ import annotations
@@ -36,6 +58,10 @@ F64 = NDArray[np.float64]
 MIN_ATLAS, MAX_ATLAS = 32, 4096
 #: Share of the atlas covered by charts, before the first atlas is measured.
 DEFAULT_FILL = 0.65
+#: Pixel observations per texel the automatic texel size aims at (see the module docstring).
+DEFAULT_TARGET_OBSERVATIONS = 144.0
+#: Largest automatic texel side, in pixel footprints.
+MAX_TEXEL_FOOTPRINT = 16.0
 
 
 def _surface_points(vertices: F64, triangles: NDArray[np.integer], n: int,
@@ -53,13 +79,25 @@ def _surface_points(vertices: F64, triangles: NDArray[np.integer], n: int,
     return pts, nrm
 
 
+def texel_footprint_for(samples_median: float, target: float) -> float:
+    """The texel side, in pixel footprints, that gives ``target`` pixel observations to a
+    texel seen by ``samples_median`` images: ``sqrt(target / samples_median)``, at least one
+    footprint (a texel is never smaller than a pixel) and at most ``MAX_TEXEL_FOOTPRINT``."""
+    if samples_median <= 0:
+        return MAX_TEXEL_FOOTPRINT
+    return float(np.clip(math.sqrt(target / samples_median), 1.0, MAX_TEXEL_FOOTPRINT))
+
+
 def texel_budget(vertices: F64, triangles: NDArray[np.integer],
                  cameras: Mapping[str, Camera], images: Sequence[tuple[str, F64]], *,
-                 texel_footprint: float = 1.0, fill: float = DEFAULT_FILL,
-                 n_points: int = 4000, seed: int = 0) -> dict[str, Any]:
+                 texel_footprint: float | None = None,
+                 target_observations: float = DEFAULT_TARGET_OBSERVATIONS,
+                 fill: float = DEFAULT_FILL, n_points: int = 4000,
+                 seed: int = 0) -> dict[str, Any]:
     """The texel count and atlas side for a mesh seen by ``cameras`` (view id →
     :class:`~acquisition.camera.Camera`), and the samples per texel expected from ``images`` (one
-    ``(view id, light position)`` per image)."""
+    ``(view id, light position)`` per image). ``texel_footprint`` (the texel side in pixel
+    footprints) is chosen from ``target_observations`` when None or 0."""
     verts = np.asarray(vertices, dtype=np.float64)
     tris = np.asarray(triangles, dtype=np.int64)
     mesh = o3d.t.geometry.TriangleMesh()
@@ -89,10 +127,44 @@ def texel_budget(vertices: F64, triangles: NDArray[np.integer],
     if not foot:
         return {"texels": None, "reason": "no view sees the mesh"}
     footprint = float(np.median(np.concatenate(foot)))
-    texels = total_area / (texel_footprint**2 * footprint)
-    side = int(np.clip(math.ceil(math.sqrt(texels / fill) / 8) * 8, MIN_ATLAS, MAX_ATLAS))
 
-    # ---- samples per texel: how many images see each surface point lit
+    # ---- samples per texel: how many images see each surface point lit (not a function
+    # of the texel size: one sample per image and texel)
+    count = _lit_views(scene, verts, tris, size, cameras, images, n_points, seed)
+    observed = count[count > 0]
+    median_obs = float(np.median(observed)) if observed.size else 0.0
+    expected = {
+        "median": median_obs,
+        "p10": float(np.percentile(observed, 10)) if observed.size else 0.0,
+        "median_all": float(np.median(count)),
+        "mean": float(count.mean()),
+        "unobserved_fraction": float(np.mean(count == 0)),
+    }
+
+    # ---- the texel side
+    automatic = not texel_footprint
+    kf = (float(texel_footprint) if texel_footprint
+          else texel_footprint_for(median_obs, target_observations))
+    texels = total_area / (kf**2 * footprint)
+    side = int(np.clip(math.ceil(math.sqrt(texels / fill) / 8) * 8, MIN_ATLAS, MAX_ATLAS))
+    return {
+        "texels": int(round(texels)), "atlas_resolution": side,
+        "pixel_footprint_m": math.sqrt(footprint), "texel_footprint": kf,
+        "texel_footprint_automatic": automatic,
+        "target_observations_per_texel": target_observations if automatic else None,
+        "expected_observations_per_texel": median_obs * kf**2,
+        "texel_side_m": kf * math.sqrt(footprint),
+        "surface_area_m2": total_area, "fill_assumed": fill,
+        "expected_samples_per_texel": expected,
+        "expected_samples": int(round(texels * expected["mean"])),
+    }
+
+
+def _lit_views(scene: o3d.t.geometry.RaycastingScene, verts: F64, tris: NDArray[np.int64],
+               size: float, cameras: Mapping[str, Camera], images: Sequence[tuple[str, F64]],
+               n_points: int, seed: int) -> NDArray[np.int64]:
+    """For ``n_points`` area-weighted surface points, the number of ``images`` that see each
+    lit: in frame, unoccluded and facing the camera, facing the light, not in its shadow."""
     rng = np.random.default_rng(seed)
     pts, nrm = _surface_points(verts, tris, n_points, rng)
     origin = pts + 1e-4 * size * nrm
@@ -121,17 +193,7 @@ def texel_budget(vertices: F64, triangles: NDArray[np.integer],
                                         tfar=1.0).numpy()
             lit_cache[key] = lit & ~occ
         count += seen[vid] & lit_cache[key]
-    observed = count[count > 0]
-    return {
-        "texels": int(round(texels)), "atlas_resolution": side,
-        "pixel_footprint_m": math.sqrt(footprint), "texel_footprint": texel_footprint,
-        "surface_area_m2": total_area, "fill_assumed": fill,
-        "expected_samples_per_texel": {
-            "median": float(np.median(observed)) if observed.size else 0.0,
-            "p10": float(np.percentile(observed, 10)) if observed.size else 0.0,
-            "unobserved_fraction": float(np.mean(count == 0)),
-        },
-    }
+    return count
 
 
 def refit_side(target_texels: int, got_texels: int, side: int) -> int:

@@ -153,8 +153,12 @@ def test_options_from_params_rejects_unknown_keys_and_bad_types() -> None:
                  {"atlas_resolution": 4},
              "'atlas_resolution': input should be greater than or equal to 0":
                  {"atlas_resolution": -1},
-             "'texel_footprint': input should be greater than or equal to 0.25":
+             "texel_footprint must be 0 \\(automatic\\) or at least 0.25":
                  {"texel_footprint": 0.1},
+             "'texel_footprint': input should be greater than or equal to 0":
+                 {"texel_footprint": -1.0},
+             "'target_observations_per_texel': input should be greater than 0":
+                 {"target_observations_per_texel": 0},
              "'mask_threshold': input should be a finite number": {"mask_threshold": float("inf")},
              "seed \\+ retries must be at most": {"seed": 2**31 - 1, "retries": 1}}
     for message, params in cases.items():

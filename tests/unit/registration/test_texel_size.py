@@ -1,4 +1,5 @@
-"""The automatic texel size: one pixel's footprint per texel, and the samples to expect."""
+"""The automatic texel size: samples per texel set by the rig, the texel side chosen for a
+target of pixel observations (never below one pixel footprint), and the samples to expect."""
 
 from __future__ import annotations
 
@@ -10,7 +11,12 @@ import pytest
 
 from acquisition.extract import ExtractOptions, extract, with_cameras
 from acquisition.registration.geometry import Camera
-from acquisition.registration.texel_size import refit_side, texel_budget
+from acquisition.registration.texel_size import (
+    MAX_TEXEL_FOOTPRINT,
+    refit_side,
+    texel_budget,
+    texel_footprint_for,
+)
 from acquisition.samples_store import SampleStore
 from acquisition.synthetic import load_ground_truth, render_capture
 from acquisition.synthetic_texels import texel_map_from_ground_truth
@@ -34,7 +40,7 @@ def dome(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def test_texel_matches_the_pixel_footprint(dome: Path) -> None:
-    b = _budget(dome)
+    b = _budget(dome, texel_footprint=1.0)
     gt = load_ground_truth(dome)
     cam = next(iter(gt.cameras.values()))
     f = cam["K"][0][0]
@@ -44,26 +50,68 @@ def test_texel_matches_the_pixel_footprint(dome: Path) -> None:
     side = math.sqrt(b["surface_area_m2"]) / b["pixel_footprint_m"]
     assert b["texels"] == pytest.approx(side**2, abs=1)
     assert b["atlas_resolution"] % 8 == 0
+    assert not b["texel_footprint_automatic"] and b["target_observations_per_texel"] is None
     # texels twice the footprint's side: a quarter of the texels, half the atlas side
     b2 = _budget(dome, texel_footprint=2.0)
     assert b2["texels"] == pytest.approx(b["texels"] / 4, rel=0.01)
     assert b2["atlas_resolution"] == pytest.approx(b["atlas_resolution"] / 2, abs=8)
+    # what to expect does not depend on the texel size
+    assert b2["expected_samples_per_texel"] == b["expected_samples_per_texel"]
+
+
+def test_automatic_texel_side_meets_the_target(dome: Path) -> None:
+    """The default side gives the median observed point ``target`` pixel observations;
+    a larger target gives larger texels, one below a single image's worth stops at one
+    pixel footprint, and a given ``texel_footprint`` wins over any target."""
+    one = _budget(dome, texel_footprint=1.0)
+    n = one["expected_samples_per_texel"]["median"]
+    assert n >= 2  # 48 images: a surface point is seen lit by several
+    for target in (4 * n, 36 * n):
+        b = _budget(dome, target_observations=target)
+        assert b["texel_footprint_automatic"]
+        assert b["texel_footprint"] == pytest.approx(math.sqrt(target / n), rel=1e-9)
+        assert b["expected_observations_per_texel"] == pytest.approx(target, rel=1e-9)
+        assert b["texels"] == pytest.approx(one["texels"] / b["texel_footprint"]**2, rel=0.01)
+    assert _budget(dome, target_observations=0.5 * n)["texel_footprint"] == 1.0
+    assert _budget(dome, target_observations=1e6)["texel_footprint"] == MAX_TEXEL_FOOTPRINT
+    given = _budget(dome, texel_footprint=3.0, target_observations=1e6)
+    assert given["texel_footprint"] == 3.0 and not given["texel_footprint_automatic"]
+
+
+def test_texel_footprint_for() -> None:
+    assert texel_footprint_for(9.0, 144.0) == pytest.approx(4.0)
+    assert texel_footprint_for(400.0, 144.0) == 1.0  # never below a pixel
+    assert texel_footprint_for(0.0, 144.0) == MAX_TEXEL_FOOTPRINT  # nothing seen: coarsest
+    assert texel_footprint_for(1e-6, 144.0) == MAX_TEXEL_FOOTPRINT
 
 
 def test_expected_samples_per_texel_agree_with_the_extraction(dome: Path, tmp_path: Path) -> None:
-    """The estimate the report states is the median number of images that see a surface
-    point lit; the extraction on the true surface gives the same within 30 %."""
+    """The estimate the report states is the number of images that see a surface point lit;
+    the extraction on the true surface gives, at two texel sizes a factor 2 apart (a
+    quarter of the texels), the same median over observed texels within 30 %, the same mean
+    within 30 % and the same unobserved fraction within 0.1: one sample per image and
+    texel, whatever the texel's size."""
     b = _budget(dome)
+    exp = b["expected_samples_per_texel"]
     gt = load_ground_truth(dome)
     cap = load(dome / "manifest.json")
-    texels = texel_map_from_ground_truth(gt, 64)
     poses = {v: np.asarray(c["cam_from_world"]) for v, c in gt.cameras.items()}
-    extract(with_cameras(cap, poses), texels, gt.vertices, gt.triangles, files_of(dome),
-            tmp_path / "s.zarr", ExtractOptions(holdout_fraction=0.0, dense=False))
-    counts = SampleStore.open(tmp_path / "s.zarr").counts(weighted=True)
-    measured = float(np.median(counts[counts > 0]))
-    expected = b["expected_samples_per_texel"]["median"]
-    assert expected == pytest.approx(measured, rel=0.3), (expected, measured)
+    measured = {}
+    for side in (32, 64):
+        texels = texel_map_from_ground_truth(gt, side)
+        out = tmp_path / f"s{side}.zarr"
+        extract(with_cameras(cap, poses), texels, gt.vertices, gt.triangles, files_of(dome),
+                out, ExtractOptions(holdout_fraction=0.0, dense=False))
+        counts = SampleStore.open(out).counts(weighted=True)
+        measured[side] = (len(texels), float(np.median(counts[counts > 0])),
+                          float(counts.mean()), float(np.mean(counts == 0)))
+    assert measured[64][0] > 3 * measured[32][0]  # the finer atlas has ~4× the texels
+    for side, (_n, median, mean, unobserved) in measured.items():
+        assert exp["median"] == pytest.approx(median, rel=0.3), (side, exp, measured)
+        assert exp["mean"] == pytest.approx(mean, rel=0.3), (side, exp, measured)
+        assert exp["unobserved_fraction"] == pytest.approx(unobserved, abs=0.1), (side, exp)
+    # expected samples: texels × mean samples per texel
+    assert b["expected_samples"] == pytest.approx(b["texels"] * exp["mean"], rel=1e-3)
 
 
 def test_refit_side() -> None:
