@@ -33,7 +33,7 @@ from acquisition.registration.outputs import CameraResult, RegistrationOutputs
 from acquisition.registration.resume import RegistrationCheckpoint
 from acquisition.registration.sfm import load_colmap_model, run_sfm, triangulate_known
 from acquisition.registration.similarity import known_centres, to_rig_frame
-from acquisition.registration.texel_size import refit_side, texel_budget
+from acquisition.registration.texel_size import MAX_ATLAS, refit_side, texel_budget
 from acquisition.registration.timing import Timer
 from acquisition.texels import TexelMap
 
@@ -237,14 +237,15 @@ def _register(capture: ResolvedCapture, files: FileMap, opts: RegistrationOption
             atlas_info: dict[str, Any] = {"method": "plane"}
         else:
             with timer.lib():
-                mesh, atlas_info = uv_atlas(mesh, side, opts.atlas_partitions,
-                                            opts.atlas_gutter, opts.threads, opts.atlas_method)
+                mesh, atlas_info, fitted = _fitting_atlas(mesh, side, opts)
+            grown = fitted != side
+            side = fitted
             res = (side, side)
     progress(0.92, "texel map")
     with timer.stage("texels"):
         with timer.lib():
             texels = texel_map(mesh, res)
-            if not opts.atlas_resolution and mode != "plane":
+            if not opts.atlas_resolution and mode != "plane" and not grown:
                 # the charts' real fill is known now: one correction to the texel target
                 again = refit_side(budget["texels"], len(texels), side)
                 if abs(again - side) > 0.1 * side:
@@ -273,6 +274,27 @@ def _register(capture: ResolvedCapture, files: FileMap, opts: RegistrationOption
     progress(1.0, "done")
     return Registration(cameras=cameras, mesh=mesh, texels=texels, points=model.points,
                         report=report)
+
+
+def _fitting_atlas(mesh: geo.Mesh, side: int, opts: RegistrationOptions
+                   ) -> tuple[geo.Mesh, dict[str, Any], int]:
+    """The UV atlas at ``side``; for the automatic chart atlas, at a doubled side until its
+    charts fit (large texels on a mesh of many charts: every chart needs a few texels and
+    its gutter), which the report states (``grown_from``). The atlas side it used is
+    returned: the texel refit does not shrink it again."""
+    start = side
+    while True:
+        try:
+            mesh_uv, info = uv_atlas(mesh, side, opts.atlas_partitions, opts.atlas_gutter,
+                                     opts.threads, opts.atlas_method)
+        except RegistrationError:
+            if opts.atlas_resolution or opts.atlas_method != "charts" or side >= MAX_ATLAS:
+                raise
+            side = min(2 * side, MAX_ATLAS)
+            continue
+        if side != start:
+            info["grown_from"] = start
+        return mesh_uv, info, side
 
 
 def _texel_budget(capture: ResolvedCapture, mesh: geo.Mesh, cams: dict[str, geo.Camera],

@@ -118,3 +118,27 @@ def test_refit_side() -> None:
     assert refit_side(10_000, 2_500, 64) == 128
     assert refit_side(10_000, 10_000, 64) == 64
     assert refit_side(10, 10**9, 64) == 32  # clamped
+
+
+def test_automatic_atlas_grows_until_its_charts_fit() -> None:
+    """Large automatic texels on a mesh of many charts: the side doubles until every chart
+    and its gutter fit; a given ``atlas_resolution`` is kept and fails as before."""
+    import open3d as o3d
+
+    from acquisition.registration.errors import RegistrationError
+    from acquisition.registration.geometry import Mesh
+    from acquisition.registration.options import RegistrationOptions
+    from acquisition.registration.pipeline import _fitting_atlas
+
+    sphere = o3d.geometry.TriangleMesh.create_sphere(0.1, resolution=20)
+    v = np.asarray(sphere.vertices)
+    v *= 1 + 0.15 * np.random.default_rng(0).random((len(v), 1))  # bumps: ~60 charts
+    sphere.vertices = o3d.utility.Vector3dVector(v)
+    mesh = Mesh.from_legacy(sphere)
+    out, info, side = _fitting_atlas(mesh, 16, RegistrationOptions())
+    assert side == 32 and info["grown_from"] == 16 and info["charts"] > 30
+    assert out.triangle_uvs is not None and 0 <= out.triangle_uvs.min() <= out.triangle_uvs.max() <= 1
+    _, info, side = _fitting_atlas(mesh, 64, RegistrationOptions())
+    assert side == 64 and "grown_from" not in info
+    with pytest.raises(RegistrationError, match="do not fit"):
+        _fitting_atlas(mesh, 16, RegistrationOptions(atlas_resolution=16))
