@@ -16,9 +16,12 @@ estimate below said 47 % unobserved before any texel existed.
 **The default texel size.** A texel's BRDF is fitted from the pixels of its samples: its
 *pixel observations* are (samples per texel) × (pixels per sample). With few images a
 texel one pixel wide rests on a handful of single pixels, each carrying the
-misregistration and aliasing of its view, and the fit does not generalise (tiny dome,
-microfacet held-out SER 0.415 at 1 footprint, 0.367 at 2, 0.331 at 4; the fit's time
-falls with the samples, 93 → 23 → 10 s). So the default texel side is chosen so that a
+misregistration and aliasing of its view, and the fit generalises worse (tiny dome, a
+median of 9 images per observed point: microfacet held-out SER 0.415 at 1 footprint, 0.367
+at 2, 0.351 at 3, 0.33–0.34 at 4, 0.31–0.34 at 6–8; its time falls with the samples, 93 →
+23 → 10 s from 1 to 4; tiny coaxial, 4 images per point: 0.335 at 1 footprint, 0.285 at ~5,
+0.254 at ~12, the fit 375 → 4 s). With many images per point the size hardly matters (tiny
+planar, 32 images: 0.467–0.470 from 2 to 13 footprints). So the default side is chosen so that a
 texel gets ``target_observations_per_texel`` pixel observations from the median observed
 surface point, and never smaller than one pixel's footprint:
 
