@@ -37,13 +37,12 @@ pytestmark = pytest.mark.slow
 #: than its data, ``wcp`` runs for tens of minutes (issue #14).
 COMPRESSION = "pca"
 
-#: The one option set by hand (issue #14 wants defaults that work without it). On the
-#: defaults the tiny dome's automatic atlas (texels one pixel footprint wide) has 291 647
-#: texels and 1.51 M samples (~5 per texel); there ``ssf`` took ~3 min per iteration (of
-#: at most 30) on this loaded 2-core machine, so the chain alone would run over an hour.
-#: Texels of 4 × 4 pixel footprints keep the samples per texel and cut texels and samples
-#: by ~16.
-REGISTER = {"texel_footprint": 4.0}
+#: No option set by hand (issue #14). The automatic texel size aims at 144 pixel
+#: observations per texel (acquisition.registration.texel_size): on the tiny dome (a median
+#: of 9 images per observed point) texels of 4 × 4 pixel footprints, 18 447 texels and
+#: 95 552 samples, exactly what the option ``texel_footprint: 4`` set here before gave (at one
+#: footprint, the old default: 291 647 texels, 1.51 M samples, ~3 min per ssf iteration).
+REGISTER: dict[str, object] = {}
 
 #: Bytes of one row of the sample store (texel, image, wi, wo, value, weight).
 SAMPLE_BYTES = sum(a.nbytes for a in empty_samples(1).values())
