@@ -48,20 +48,22 @@ REGISTER: dict[str, object] = {}
 SAMPLE_BYTES = sum(a.nbytes for a in empty_samples(1).values())
 
 #: Upper bounds on held-out SER (relative squared error on the held-out images' samples).
-#: Measured on the tiny dome (seed 1, texel_footprint 4, 18 447 texels, 95 552 samples,
-#: median 2 and mean 5.2 samples per texel, 47 % of texels with none), scaled deployment:
-#: ssf 0.337 (train 0.155), microfacet 0.331 (train 0.270), pca 0.387 (train 0.043); the
-#: embedded run gave the same numbers. Coaxial (20 076 texels, 42 009 samples, 8 images,
-#: one held out): microfacet 0.293 (train 0.168), ssf 0.269 at iteration 19 of 30. Planar:
-#: ssf 0.935 (xfail below); its other numbers were not reached. Bounds: measured + ~30 %.
-SSF_BOUND = {RigKind.DOME: 0.45, RigKind.COAXIAL: 0.4, RigKind.PLANAR: 0.45}
-MICROFACET_BOUND = {RigKind.DOME: 0.45, RigKind.COAXIAL: 0.4, RigKind.PLANAR: 0.6}
+#: Measured on the defaults (automatic texel size). Tiny dome (seed 1, 4 × 4 footprints:
+#: 18 447 texels, 95 552 samples, median 2 and mean 5.2 samples per texel, 47 % of texels
+#: with none), scaled deployment: ssf 0.342 (train 0.148), microfacet 0.324 (train 0.252),
+#: pca 0.403 (train 0.089); an earlier run with the same atlas gave 0.337 / 0.331 / 0.387.
+#: Coaxial (6 × 6 footprints: 8 967 texels, 18 756 samples, 8 images, one held out):
+#: ssf 0.252 (train 0.061), microfacet 0.279 (train 0.170); at 4 × 4 footprints (20 076
+#: texels) they were 0.269 and 0.293. Planar: ssf 0.935 (xfail below); its other numbers
+#: were not reached. Bounds: measured + ~30 %.
+SSF_BOUND = {RigKind.DOME: 0.45, RigKind.COAXIAL: 0.35, RigKind.PLANAR: 0.45}
+MICROFACET_BOUND = {RigKind.DOME: 0.45, RigKind.COAXIAL: 0.37, RigKind.PLANAR: 0.6}
 COMPRESSION_BOUND = {RigKind.DOME: 0.5, RigKind.PLANAR: 0.5}
 #: The compressed package is smaller than the raw samples (48 B a row) by at least this
 #: factor. Measured on the dome: pca 7.7 (594 kB of 4.59 MB), ssf 5.2 (888 kB); the package
 #: carries the mesh and texel atlas too, so the ratio grows with samples per texel: coaxial
-#: (2.1 samples a texel, no dense tensor, so ssf is its compressed material) measured 2.1,
-#: planar ssf 31.
+#: (2.1 samples a texel, no dense tensor, so ssf is its compressed material) measured 2.1
+#: (also on the defaults: 433 kB of 0.90 MB), planar ssf 31.
 SIZE_FACTOR = {RigKind.DOME: 3.0, RigKind.COAXIAL: 1.5, RigKind.PLANAR: 3.0}
 
 
