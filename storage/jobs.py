@@ -180,6 +180,14 @@ def nearest_ancestor_artifacts(session: Session, job_id: str,
     return None
 
 
+def children_of_kind(session: Session, parent_id: str, kind: str) -> list[Job]:
+    """The jobs of ``kind`` that have ``parent_id`` among their parents, newest first."""
+    return list(session.scalars(
+        select(Job).join(JobParent, JobParent.job_id == Job.id)
+        .where(JobParent.parent_id == parent_id, Job.kind == kind)
+        .order_by(Job.created_at.desc(), Job.id)))
+
+
 def artifacts_of(session: Session, job_id: str) -> list[Artifact]:
     return list(session.scalars(select(Artifact).where(Artifact.job_id == job_id).order_by(Artifact.name)))
 

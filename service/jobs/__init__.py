@@ -20,7 +20,8 @@ from service.jobs.errors import JobCancelled, JobError, JobInputError, Retryable
 JobFunction = Callable[[JobContext], Mapping[str, object]]
 
 _REGISTRY: dict[str, JobFunction] = {}
-BUILTIN_MODULES = ("service.jobs.builtin", "service.jobs.pipeline", "service.jobs.fits")
+BUILTIN_MODULES = ("service.jobs.builtin", "service.jobs.pipeline", "service.jobs.fits",
+                   "service.jobs.exports")
 
 
 def job_kind(name: str) -> Callable[[JobFunction], JobFunction]:

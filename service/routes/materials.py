@@ -1,22 +1,24 @@
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from enum import StrEnum
+from typing import TYPE_CHECKING, Literal, overload
 
 from fastapi import APIRouter, Request, Response, status
+from fastapi.responses import JSONResponse
 
 from service.auth import ReadToken, UploadToken
 from service.deps import Limit, Offset, ServicesDep
 from service.errors import ProblemError
-from service.http_cache import CACHED_RESPONSES, derived_etag, immutable_response
+from service.http_cache import CACHED_RESPONSES, immutable_response
 from service.inputs import StrictRoute
 from service.routes.common import Responses, refusal
-from service.schemas import JsonObject, MaterialPublic, MaterialsPublic, SharePublic
+from service.schemas import JobPublic, JsonObject, MaterialPublic, MaterialsPublic, SharePublic
 from service.services import Services
 from storage import materials as matrepo
 from storage.blobs import artifact_tree
 from storage.errors import NotFound
 from storage.jobs import ArtifactRef
-from storage.models import Artifact, Job
+from storage.models import Artifact, Job, JobState
 from storage.package import read_header
 
 if TYPE_CHECKING:
@@ -128,84 +130,150 @@ def get_shared_package(secret: str, request: Request, services: ServicesDep) -> 
     return _package(request, services, art, f"{job.id}.mtqm", public=True)
 
 
-# ----------------------------------------------------------------------------- exports
-# (docs/material-format.md, "npz export" and "EXR export"; cached as the package is)
+# --------------------------------------------------------------- registration, texel map
+# (what the viewer routes and the export checks share)
 
-NPZ_ETAG = "npz/1"
-EXR_ETAG = "exr/1"
-EXPORT_RESPONSES: Responses = {
-    **NO_MATERIAL, **CACHED_RESPONSES,
-    **refusal(409, "the material's stored data cannot be read (or, for EXR, it descends from "
-              "no registration: no atlas to bake on)")}
+MESH = "mesh.ply"
+TEXELS = "texels.zarr"
 
 
-def _registration(services: Services, job_id: str) -> dict[str, ArtifactRef] | None:
-    from service.routes.viewer import MESH, TEXELS
+@overload
+def registration_of(services: Services, job_id: str) -> dict[str, ArtifactRef]: ...
+@overload
+def registration_of(services: Services, job_id: str, *, required: Literal[False]
+                    ) -> dict[str, ArtifactRef] | None: ...
+
+
+def registration_of(services: Services, job_id: str, *, required: bool = True
+                    ) -> dict[str, ArtifactRef] | None:
+    """Artifacts (name → sha256, meta) of the nearest ancestor of ``job_id`` that produced
+    both a mesh and a texel map; where none did, 409 (``required``) or None."""
     from storage import jobs as jobrepo
 
     with services.db.session() as s:
-        return jobrepo.nearest_ancestor_artifacts(s, job_id, (MESH, TEXELS))
+        arts = jobrepo.nearest_ancestor_artifacts(s, job_id, (MESH, TEXELS))
+    if arts is None and required:
+        raise ProblemError(409, f"material {job_id} descends from no registration with a mesh "
+                           "and a texel map: there is no geometry to draw it on")
+    return arts
 
 
-def _texel_map(services: Services, reg: dict[str, ArtifactRef]) -> TexelMap:
+def texel_map_of(services: Services, arts: dict[str, ArtifactRef]) -> TexelMap:
+    """The texel map among a registration's artifacts (:func:`registration_of`)."""
     from acquisition.texels import TexelMap
-    from service.routes.viewer import TEXELS
 
     return TexelMap.load(artifact_tree(services.blobs, services.settings.data_dir,
-                                       reg[TEXELS]["sha256"], reg[TEXELS]["meta"]))
+                                       arts[TEXELS]["sha256"], arts[TEXELS]["meta"]))
 
 
-@router.get("/{job_id}/export/npz", summary="The material as numpy .npz: its arrays, the texel "
-            "map and a JSON `metadata` entry (docs/material-format.md)", response_class=Response,
-            responses={200: {"content": {"application/x-npz": {}}}, **EXPORT_RESPONSES})
-def export_npz(job_id: str, request: Request, services: ServicesDep, _: ReadToken) -> Response:
-    from service.export_npz import npz_bytes
-    from service.routes.viewer import TEXELS
-    from storage.package import read_package
+# ----------------------------------------------------------------------------- exports
+# (docs/material-format.md, "Exports"): a job per (material, format, export version), its
+# output an artifact served as the package is
 
-    _job, art = _get(services, job_id)
-    reg = _registration(services, job_id)
-
-    def body() -> bytes:
-        try:
-            header, arrays = read_package(services.blobs.local_path(art.sha256).read_bytes())
-            return npz_bytes(header, arrays, None if reg is None else _texel_map(services, reg))
-        except (OSError, ValueError, KeyError) as exc:
-            raise ProblemError(409, f"material {job_id} cannot be exported: {exc}") from None
-
-    etag = derived_etag(NPZ_ETAG, art.sha256, *([reg[TEXELS]["sha256"]] if reg else []))
-    return immutable_response(request, body, etag=etag, media_type="application/x-npz",
-                              public=False, filename=f"{job_id}.npz")
+class ExportFormat(StrEnum):
+    glb = "glb"
+    exr = "exr"
+    npz = "npz"
 
 
-@router.get("/{job_id}/export/exr", summary="A microfacet material's parameter maps baked into "
-            "its UV atlas as one multi-channel OpenEXR (docs/material-format.md)",
-            response_class=Response,
-            responses={200: {"content": {"image/x-exr": {}}}, **EXPORT_RESPONSES,
-                       **refusal(422, "the material is not a microfacet one")})
-def export_exr(job_id: str, request: Request, services: ServicesDep, _: ReadToken) -> Response:
-    from service.export_exr import exr_bytes
-    from service.routes.viewer import TEXELS
-    from storage.package import read_package
+EXPORT_MEDIA = {"glb": "model/gltf-binary", "exr": "application/zip", "npz": "application/x-npz"}
+EXPORT_SUFFIX = {"glb": "glb", "exr": "exr.zip", "npz": "npz"}
+_EXPORT_COMMON: Responses = {
+    **NO_MATERIAL,
+    202: {"model": JobPublic, "description": "The export is being made: the body is its "
+          "job (``Location``: /v1/jobs/{id}); ask again once it has succeeded"},
+    **refusal(409, "the material descends from no registration (glb, exr: no atlas to bake "
+              "on), or its export job failed (the detail gives its error; POST queues it "
+              "again)"),
+    **refusal(422, "the material cannot be relit (a dense model, indexed by the capture's "
+              "views and lights): no glb or exr")}
+EXPORT_RESPONSES: Responses = {
+    200: {"content": {m: {} for m in EXPORT_MEDIA.values()},
+          "description": "The export: glb (model/gltf-binary), exr (application/zip: one "
+          "OpenEXR per factor texture and material.json), npz; strong ETag = its sha256"},
+    **_EXPORT_COMMON, **CACHED_RESPONSES}
 
-    job, art = _get(services, job_id)
-    model = job.params.get("model", "")
-    if model != "microfacet":
-        raise ProblemError(422, f"only microfacet materials export as EXR maps; {job_id} is "
-                           f"{model!r}", [{"file": None, "field": "model",
-                                           "reason": "not microfacet"}])
-    reg = _registration(services, job_id)
-    if reg is None:
-        raise ProblemError(409, f"material {job_id} descends from no registration: there is "
-                           "no UV atlas to bake its maps on")
 
-    def body() -> bytes:
-        try:
-            header, arrays = read_package(services.blobs.local_path(art.sha256).read_bytes())
-            return exr_bytes(header, _texel_map(services, reg), arrays)
-        except (OSError, ValueError, KeyError) as exc:
-            raise ProblemError(409, f"material {job_id} cannot be exported: {exc}") from None
+def _export_job(services: Services, job: Job, fmt: str, *, again: bool) -> Job:
+    """The newest export job of (material, format, version); queued when there is none
+    (or, with ``again``, when the newest one failed or was cancelled)."""
+    from service.jobs.exports import VERSION, relightable
+    from storage import jobs as jobrepo
 
-    etag = derived_etag(EXR_ETAG, art.sha256, reg[TEXELS]["sha256"])
-    return immutable_response(request, body, etag=etag, media_type="image/x-exr",
-                              public=False, filename=f"{job_id}.exr")
+    if fmt != "npz":
+        model = str(job.params.get("model", ""))
+        if not relightable(model):
+            raise ProblemError(422, f"a {model!r} material cannot be relit (it is indexed by the "
+                               f"capture's views and lights): no {fmt} export; npz has its "
+                               "arrays", [{"file": None, "field": "format",
+                                           "reason": "not relightable"}])
+        registration_of(services, job.id)
+    with services.db.session() as s:
+        found = [j for j in jobrepo.children_of_kind(s, job.id, "export")
+                 if j.params.get("format") == fmt and j.params.get("version") == VERSION]
+    done = [j for j in found if j.state == JobState.SUCCEEDED]
+    if done:
+        return done[0]
+    live = [j for j in found if j.state in (JobState.QUEUED, JobState.RUNNING)]
+    if live:
+        return live[0]
+    if found and not again:
+        return found[0]
+    new = services.submit("export", capture_id=job.capture_id, parents=[job.id],
+                          params={"material": job.id, "format": fmt, "version": VERSION})
+    with services.db.session() as s:  # as stored
+        return jobrepo.get_job(s, new.id)
+
+
+def _export_answer(request: Request, services: Services, exp: Job, material: str, fmt: str
+                   ) -> Response:
+    from service.jobs.exports import FORMATS
+    from storage import jobs as jobrepo
+
+    if exp.state == JobState.SUCCEEDED:
+        with services.db.session() as s:
+            art = jobrepo.artifact(s, exp.id, FORMATS[fmt][0])
+        if art is not None:
+            return immutable_response(request, services.blobs.local_path(art.sha256),
+                                      etag=art.sha256, media_type=EXPORT_MEDIA[fmt],
+                                      public=False,
+                                      filename=f"{material}.{EXPORT_SUFFIX[fmt]}")
+    if exp.state in (JobState.FAILED, JobState.CANCELLED, JobState.SUCCEEDED):
+        raise ProblemError(409, f"the {fmt} export of material {material} (job {exp.id}) "
+                           f"{exp.state}: {exp.error or 'no output'}; POST to queue it again")
+    with services.db.session() as s:
+        parents = jobrepo.parents_of(s, [exp.id])[exp.id]
+    body = JobPublic.of(exp, parents).model_dump(mode="json")
+    return JSONResponse(body, status_code=202, headers={"Location": f"/v1/jobs/{exp.id}",
+                                                        "Retry-After": "1"})
+
+
+@router.get("/{job_id}/export/{format}", summary="The material exported: glb (glTF 2.0 with "
+            "a GGX lobe per texel fitted to it), exr (an OpenEXR per factor texture, zipped "
+            "with a JSON sidecar) or npz (its arrays); 202 while the export job runs",
+            response_class=Response, responses=EXPORT_RESPONSES,
+            description="The first request queues an export job (one per material, format "
+            "and export version) and answers 202 with it; later ones answer 202 until it has "
+            "succeeded, then serve its output with the package's caching (strong ETag, 304, "
+            "Range). The job's `export.json` artifact (and its result) gives the GGX "
+            "approximation's error against the held-out images (docs/material-format.md).")
+def export_material(job_id: str, format: ExportFormat, request: Request,
+                    services: ServicesDep, _: ReadToken) -> Response:
+    job, _art = _get(services, job_id)
+    exp = _export_job(services, job, format.value, again=False)
+    return _export_answer(request, services, exp, job_id, format.value)
+
+
+@router.post("/{job_id}/export/{format}", status_code=status.HTTP_202_ACCEPTED,
+             response_model=JobPublic, summary="Queue the material's export (again, where the "
+             "last one failed); the job that makes it",
+             responses={k: v for k, v in _EXPORT_COMMON.items() if k != 202})
+def queue_export(job_id: str, format: ExportFormat, services: ServicesDep, _: UploadToken
+                 ) -> JobPublic:
+    job, _art = _get(services, job_id)
+    exp = _export_job(services, job, format.value, again=True)
+    with services.db.session() as s:
+        from storage import jobs as jobrepo
+
+        parents = jobrepo.parents_of(s, [exp.id])[exp.id]
+    return JobPublic.of(exp, parents)

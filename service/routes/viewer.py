@@ -15,7 +15,7 @@ import struct
 from dataclasses import dataclass
 from pathlib import Path
 from types import SimpleNamespace
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
 import numpy as np
 from fastapi import APIRouter, FastAPI, HTTPException, Request, Response
@@ -28,20 +28,19 @@ from service.errors import ProblemError
 from service.http_cache import CACHED_RESPONSES, derived_etag, immutable_response
 from service.inputs import StrictRoute
 from service.routes.common import refusal
-from service.routes.materials import _get, _shared
+from service.routes.materials import MESH, TEXELS, _get, _shared, registration_of, texel_map_of
 from service.schemas import ShotsPublic
 from service.services import Services
 from storage import jobs as jobrepo
-from storage.blobs import artifact_tree
 from storage.errors import NotFound
-from storage.jobs import ArtifactRef
 from storage.package import write_package
+
+if TYPE_CHECKING:
+    from acquisition.texels import TexelMap
 
 router = APIRouter(prefix="/v1/materials", tags=["materials"], route_class=StrictRoute)
 shared = APIRouter(prefix="/v1/shared", tags=["materials"], route_class=StrictRoute)
 
-MESH = "mesh.ply"
-TEXELS = "texels.zarr"
 TEXEL_MAP_MEDIA = "application/vnd.matacq.material"
 _RESPONSES = {
     **refusal(404, "no such material (or share link)"),
@@ -50,18 +49,6 @@ _RESPONSES = {
 }
 #: Bumped when what a derived download holds changes (its ETag is over this and its inputs).
 TEXELS_ETAG = "texel-map/1"
-GLB_ETAG = "glb/1"
-
-
-def registration_of(services: Services, job_id: str) -> dict[str, ArtifactRef]:
-    """Artifacts (name → sha256, meta) of the nearest ancestor of ``job_id`` that produced
-    both a mesh and a texel map; 409 when none."""
-    with services.db.session() as s:
-        arts = jobrepo.nearest_ancestor_artifacts(s, job_id, (MESH, TEXELS))
-    if arts is None:
-        raise ProblemError(409, f"material {job_id} descends from no registration with a mesh "
-                           "and a texel map: the viewer has no geometry to draw it on")
-    return arts
 
 
 def _mesh(request: Request, services: Services, job_id: str, public: bool) -> Response:
@@ -72,11 +59,8 @@ def _mesh(request: Request, services: Services, job_id: str, public: bool) -> Re
                               filename=f"{job_id}.ply")
 
 
-def texel_map_bytes(tree: Path) -> bytes:
+def texel_map_bytes(tm: TexelMap) -> bytes:
     """The texel map's atlas rows/columns, normals and tangents in the package container."""
-    from acquisition.texels import TexelMap
-
-    tm = TexelMap.load(tree)
     buf = io.BytesIO()
     write_package(buf, model="texel-map", arrays={"ij": tm.ij.astype("<i4"),
                                                   "normal": tm.normal.astype("<f4"),
@@ -88,12 +72,10 @@ def texel_map_bytes(tree: Path) -> bytes:
 
 def _texels(request: Request, services: Services, job_id: str, public: bool) -> Response:
     arts = registration_of(services, job_id)
-    tree = artifact_tree(services.blobs, services.settings.data_dir, arts[TEXELS]["sha256"],
-                         arts[TEXELS]["meta"])
 
     def body() -> bytes:
         try:
-            return texel_map_bytes(tree)
+            return texel_map_bytes(texel_map_of(services, arts))
         except (OSError, ValueError, KeyError) as exc:
             raise ProblemError(409, f"the texel map of material {job_id} cannot be read: {exc}") \
                 from None
@@ -130,39 +112,6 @@ def shared_mesh(secret: str, request: Request, services: ServicesDep) -> Respons
 def shared_texels(secret: str, request: Request, services: ServicesDep) -> Response:
     job, _art = _shared(services, secret)
     return _texels(request, services, job.id, public=True)
-
-
-@router.get("/{job_id}/export/glb", summary="The material as glTF 2.0 binary: the registered "
-            "mesh with baseColor and metallicRoughness textures (microfacet materials; mapping "
-            "in docs/material-format.md)", response_class=Response,
-            responses={200: {"content": {"model/gltf-binary": {}}}, **_RESPONSES,
-                       **refusal(422, "the material is not a microfacet one")})
-def export_glb(job_id: str, request: Request, services: ServicesDep, _: ReadToken) -> Response:
-    from acquisition.registration.outputs import read_ply
-    from acquisition.texels import TexelMap
-    from service.export_glb import glb_bytes
-    from storage.package import read_package
-
-    job, art = _get(services, job_id)
-    model = job.params.get("model", "")
-    if model != "microfacet":
-        raise ProblemError(422, f"only microfacet materials export as glTF; {job_id} is {model!r}",
-                           [{"file": None, "field": "model", "reason": "not microfacet"}])
-    arts = registration_of(services, job_id)
-
-    def body() -> bytes:
-        try:
-            mesh = read_ply(services.blobs.local_path(arts[MESH]["sha256"]))
-            texels = TexelMap.load(artifact_tree(services.blobs, services.settings.data_dir,
-                                                 arts[TEXELS]["sha256"], arts[TEXELS]["meta"]))
-            _header, arrays = read_package(services.blobs.local_path(art.sha256).read_bytes())
-            return glb_bytes(mesh, texels, arrays)
-        except (OSError, ValueError, KeyError) as exc:
-            raise ProblemError(409, f"material {job_id} cannot be exported: {exc}") from None
-
-    etag = derived_etag(GLB_ETAG, art.sha256, arts[MESH]["sha256"], arts[TEXELS]["sha256"])
-    return immutable_response(request, body, etag=etag, media_type="model/gltf-binary",
-                              public=False, filename=f"{job_id}.glb")
 
 
 # ============================================================================ photo comparison
@@ -247,12 +196,9 @@ def _comparison(services: Services, job: Any) -> _Comparison:
     try:
         cameras = read_cameras(services.blobs.local_path(reg[CAMERAS]["sha256"]))
         from acquisition.registration.outputs import Registered, read_ply
-        from acquisition.texels import TexelMap
 
         registered = Registered(cameras=cameras, mesh=read_ply(services.blobs.local_path(
-            reg[MESH]["sha256"])), texels=TexelMap.load(
-            artifact_tree(services.blobs, services.settings.data_dir, reg[TEXELS]["sha256"],
-                          reg[TEXELS]["meta"])))
+            reg[MESH]["sha256"])), texels=texel_map_of(services, reg))
         rig = None if calibration is None else RigCalibration.model_validate(calibration)
         capture = registered_capture(resolve(CaptureManifest.model_validate(manifest), rig),
                                      registered)
