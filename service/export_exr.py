@@ -134,7 +134,7 @@ def exr_archive(header: dict[str, Any], texels: TexelMap, arrays: dict[str, NDAr
     files: dict[str, Any] = {}
     other: dict[str, Any] = {}
     buf = io.BytesIO()
-    with zipfile.ZipFile(buf, "w", zipfile.ZIP_STORED) as z:  # EXRs are compressed already
+    with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED, compresslevel=9) as z:
         for name, a in arrays.items():
             arr = np.asarray(a)
             if arr.ndim >= 1 and arr.shape[0] == n and arr.dtype.kind == "f":

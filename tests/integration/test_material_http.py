@@ -1,6 +1,7 @@
 """Material downloads over real HTTP (uvicorn + httpx): strong ETags from the content hashes,
 immutable caching (private with a token, public on share links), 304, single ranges (206,
-416), gzip where it helps; the npz and EXR exports round-trip to the package's values.
+416), gzip where it helps; the npz and EXR exports (made by export jobs, served from their
+artifacts) round-trip to the package's values.
 
 Materials are published as ``tests/e2e/test_viewer.py`` does (a ``register`` job's mesh and
 texel map, a ``fit`` job's package, through a real ``JobContext``), without a fit running.
@@ -26,6 +27,7 @@ from fitting.registry import load_model
 from storage.package import read_package
 from tests.e2e.test_viewer import _model, _quad, publish_material
 from tests.integration.conftest import Deployment
+from tests.integration.test_exports import wait_export
 
 YEAR = "max-age=31536000, immutable"
 
@@ -55,6 +57,8 @@ def _client(dep: Deployment, **kw: Any) -> httpx.Client:
 
 
 def _identity(c: httpx.Client, url: str) -> httpx.Response:
+    if "/export/" in url:  # made by a job: 202 until it has succeeded
+        wait_export(c, url)
     r = c.get(url, headers={"Accept-Encoding": "identity"})
     assert r.status_code == 200, r.text
     assert "content-encoding" not in r.headers
@@ -190,33 +194,44 @@ def test_npz_export_round_trips_to_the_same_predictions(embedded: Deployment,
 
 def test_exr_export_holds_the_maps_at_texel_centres(embedded: Deployment, world: dict[str, Any],
                                                     tmp_path: Path) -> None:
+    """One OpenEXR per factor texture (the package's per-texel arrays, exactly), the GGX
+    lobe's maps, the texel index, and a sidecar naming every file's channels."""
+    import zipfile
+
     import OpenEXR  # the bindings acquisition.imageio reads EXR with
 
     with _client(embedded) as c:
         pkg = _identity(c, f"/v1/materials/{world['id']}/package").content
-        exr = _identity(c, f"/v1/materials/{world['id']}/export/exr").content
-        r = c.get(f"/v1/materials/{world['other']}/export/exr")
-        assert r.status_code == 422 and r.json()["problems"][0]["field"] == "model"
+        data = _identity(c, f"/v1/materials/{world['id']}/export/exr").content
     _header, arrays = read_package(pkg)
-    (tmp_path / "m.exr").write_bytes(exr)
-    f = OpenEXR.File(str(tmp_path / "m.exr"), separate_channels=True)
-    ch = {k: np.asarray(v.pixels) for k, v in f.channels().items()}
-    info = json.loads(f.header()["matacq"])
-    layers = {k: np.asarray(v.pixels) for k, v in OpenEXR.File(str(tmp_path / "m.exr"))
-              .channels().items()}  # as the ingest opens one: layers grouped, RGB order
-    assert set(info["channels"]) == set(ch)
+    with zipfile.ZipFile(io.BytesIO(data)) as z:
+        sidecar = json.loads(z.read("material.json"))
+        assert set(z.namelist()) == {"material.json", *sidecar["files"]}
+        for name in z.namelist():
+            (tmp_path / name).write_bytes(z.read(name))
+    assert sidecar["model"] == "microfacet" and sidecar["colour_space"] == "linear-srgb"
     texels: TexelMap = world["texels"]
     rows, cols = texels.ij[:, 0], texels.ij[:, 1]
     for name, comps in (("diffuse", "RGB"), ("specular", "RGB"), ("edge", "RGB"),
                         ("roughness", "Y")):
+        f = OpenEXR.File(str(tmp_path / f"{name}.exr"), separate_channels=True)
+        ch = {k: np.asarray(v.pixels) for k, v in f.channels().items()}
+        assert set(ch) == set(sidecar["files"][f"{name}.exr"]["channels"]) == set(comps)
+        assert json.loads(f.header()["matacq"])["array"] == name
         want = arrays[name].reshape(len(texels), -1)
         for k, comp in enumerate(comps):
-            img = ch[f"{name}.{comp}"]
+            img = ch[comp]
             assert img.shape == (24, 32) and img.dtype == np.float32
             np.testing.assert_array_equal(img[rows, cols], want[:, k])
-        if comps == "RGB":
-            np.testing.assert_array_equal(layers[name][rows, cols], want)
-    index = ch["texel"]
+        if comps == "RGB":  # as the ingest opens one: layers grouped, RGB order
+            layers = {k: np.asarray(v.pixels) for k, v in OpenEXR.File(
+                str(tmp_path / f"{name}.exr")).channels().items()}
+            np.testing.assert_array_equal(layers["RGB"][rows, cols], want)
+    ggx = OpenEXR.File(str(tmp_path / "ggx.exr"), separate_channels=True).channels()
+    assert set(ggx) == set(sidecar["files"]["ggx.exr"]["channels"]) >= {"roughness.Y",
+                                                                          "diffuse.R"}
+    index = np.asarray(OpenEXR.File(str(tmp_path / "index.exr"), separate_channels=True)
+                       .channels()["texel"].pixels)
     np.testing.assert_array_equal(index[rows, cols], np.arange(1, len(texels) + 1))
     assert (index == 0).sum() == 24 * 32 - len(texels)
 
@@ -226,7 +241,7 @@ def test_every_cached_download_documents_206_304_416() -> None:
 
     paths = openapi_schema()["paths"]
     ops = [p for p in paths if p.startswith(("/v1/materials/{job_id}/", "/v1/shared/{secret}/"))
-           and p.rsplit("/", 1)[-1] in ("package", "mesh.ply", "texels", "glb", "npz", "exr")]
-    assert len(ops) == 9, ops
+           and p.rsplit("/", 1)[-1] in ("package", "mesh.ply", "texels", "{format}")]
+    assert len(ops) == 7, ops
     for p in ops:
         assert {"200", "206", "304", "404", "416"} <= set(paths[p]["get"]["responses"]), p
