@@ -67,6 +67,21 @@ else
   echo "$env_hash $extras" > "$stamp_file"
 fi
 
+# --- test tools: the Khronos glTF validator (npm, pinned by tools/gltf-validator's lock) ------
+# The GLB export tests run it with node; without node they skip (say so here).
+if (( want_test )); then
+  gv=tools/gltf-validator
+  if ! command -v node >/dev/null 2>&1 || ! command -v npm >/dev/null 2>&1; then
+    say "node/npm not found: the GLB validator tests will be skipped"
+  elif cmp -s "$gv/package-lock.json" "$gv/node_modules/.matacq-lock.json" 2>/dev/null; then
+    say "gltf-validator up to date"
+  else
+    say "installing gltf-validator into $gv (npm ci)"
+    npm ci --prefix "$gv" --no-audit --no-fund --loglevel=error >/dev/null
+    cp "$gv/package-lock.json" "$gv/node_modules/.matacq-lock.json"  # what is installed
+  fi
+fi
+
 # --- database ----------------------------------------------------------------------------
 .venv/bin/matacq db upgrade >/dev/null
 say "ready"

@@ -33,6 +33,7 @@ app.add_typer(remote.capture_app, name="capture")
 app.add_typer(remote.jobs_app, name="jobs")
 app.add_typer(remote.materials_app, name="materials")
 app.command("fit")(remote.fit)
+app.command("export")(remote.export)
 app.command("demo")(remote.demo)
 
 

@@ -339,15 +339,50 @@ def materials_show(material_id: str, url: Url = DEFAULT_URL, token: Token = None
     _echo_warnings(mat.get("report"))
 
 
+EXPORT_FORMATS = ("package", "glb", "exr", "npz")
+EXPORT_SUFFIX = {"package": "mtqm", "glb": "glb", "exr": "exr.zip", "npz": "npz"}
+
+
+def _export(material_id: str, fmt: str, out: Path | None, timeout: float | None, url: str,
+            token: str | None) -> None:
+    if fmt not in EXPORT_FORMATS:
+        raise typer.BadParameter(f"--format must be one of {', '.join(EXPORT_FORMATS)}")
+    dest = out or Path(f"{material_id}.{EXPORT_SUFFIX[fmt]}")
+    with _session(url, token) as c:
+        if fmt == "package":
+            c.download_package(material_id, dest)
+        else:
+            board = JobBoard(sys.stderr)
+            c.export(material_id, fmt, dest, timeout_s=timeout, on_change=board.update)
+    typer.echo(f"{dest} ({dest.stat().st_size} bytes)")
+
+
+ExportOut = Annotated[Path | None, typer.Option(help="File to write (default ID.mtqm, ID.glb, "
+                                                "ID.exr.zip or ID.npz)")]
+ExportTimeout = Annotated[float | None, typer.Option(help="Give up waiting for the export "
+                                                     "job after this many seconds")]
+
+
 @materials_app.command("export")
 def materials_export(material_id: str,
-                     out: Annotated[Path | None, typer.Option(help="File to write (default ID.mtqm)")] = None,
+                     format: Annotated[str, typer.Option(
+                         "--format", "-f", help="package (the .mtqm as stored), glb (glTF "
+                         "2.0 with a GGX lobe per texel), exr (a zip of OpenEXR factor "
+                         "textures and a JSON sidecar) or npz (the arrays)")] = "package",
+                     out: ExportOut = None, timeout: ExportTimeout = None,
                      url: Url = DEFAULT_URL, token: Token = None) -> None:
-    """Download the material package (JSON header + little-endian arrays)."""
-    dest = out or Path(f"{material_id}.mtqm")
-    with _session(url, token) as c:
-        c.download_package(material_id, dest)
-    typer.echo(f"{dest} ({dest.stat().st_size} bytes)")
+    """Download the material: its package, or an export the server makes in a job (the
+    job's progress is shown until it is done)."""
+    _export(material_id, format, out, timeout, url, token)
+
+
+def export(material_id: Annotated[str, typer.Argument(help="A material (a succeeded fit)")],
+           format: Annotated[str, typer.Argument(help="glb, exr, npz or package")],
+           out: ExportOut = None, timeout: ExportTimeout = None,
+           url: Url = DEFAULT_URL, token: Token = None) -> None:
+    """Export a material as glb, exr or npz (made by an export job on the server, whose
+    progress is shown), or download its package."""
+    _export(material_id, format, out, timeout, url, token)
 
 
 @materials_app.command("open")

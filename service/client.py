@@ -371,6 +371,34 @@ class Client:
         """The material package (``.mtqm``: JSON header + arrays) written to ``dest``."""
         return self._download(f"/v1/materials/{material_id}/package", Path(dest))
 
+    def export(self, material_id: str, fmt: str, dest: str | os.PathLike[str], *,
+               timeout_s: float | None = None,
+               on_change: Callable[[JobJSON], None] | None = None) -> Path:
+        """The material exported as ``fmt`` (``glb``, ``exr``: a zip of OpenEXRs, ``npz``)
+        written to ``dest``. The server makes it in an export job (queued by the first
+        request, answered 202): this waits for that job, with ``on_change`` seeing each of
+        its changes, then downloads its output. An export job that failed is queued again
+        once; ``ApiError`` (409) when that one fails too."""
+        path = f"/v1/materials/{material_id}/export/{fmt}"
+        queued_again = False
+        while True:
+            r = self.http.get(path, headers={"Accept-Encoding": "identity"})
+            if r.status_code == 200:
+                out = Path(dest)
+                out.parent.mkdir(parents=True, exist_ok=True)
+                part = out.with_name(out.name + ".part")
+                part.write_bytes(r.content)
+                part.replace(out)
+                return out
+            if r.status_code == 409 and not queued_again and "POST" in r.text:
+                job: JobJSON = self._json("POST", path)  # the last export failed: once more
+                queued_again = True
+            elif r.status_code == 202:
+                job = r.json()
+            else:
+                raise ApiError.from_response(r)
+            self.wait([job["id"]], timeout_s=timeout_s, on_change=on_change)
+
     def share(self, material_id: str) -> ShareJSON:
         link: ShareJSON = self._json("POST", f"/v1/materials/{material_id}/shares")
         return link

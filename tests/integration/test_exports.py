@@ -261,3 +261,30 @@ def test_export_refusals_and_jobs(embedded: Deployment, chain: dict[str, Any]) -
         b = c.post(f"/v1/materials/{dense}/export/npz")
         assert a.status_code == b.status_code == 202
         assert a.json()["id"] == b.json()["id"] and a.json()["state"] == "succeeded"
+
+
+def test_cli_export_waits_for_the_job_and_writes_the_file(embedded: Deployment,
+                                                          chain: dict[str, Any],
+                                                          tmp_path: Path) -> None:
+    """``matacq export ID glb`` on a material with no export yet: the job is queued, its
+    progress shown, the file written (the same bytes the route then serves)."""
+    from typer.testing import CliRunner
+
+    from service.cli import app
+    from tests.integration.conftest import ADMIN
+
+    mid = _chain(embedded.services, chain["mesh"], chain["texels"], chain["truth"],
+                 chain["truth"], tmp_path / "scratch")
+    out = tmp_path / "m.glb"
+    res = CliRunner().invoke(app, ["export", mid, "glb", "--out", str(out), "--url",
+                                   embedded.base_url, "--token", ADMIN])
+    assert res.exit_code == 0, res.output
+    assert "export" in res.output and "succeeded" in res.output  # the job board's lines
+    with embedded.client() as c:
+        served = c.get(f"/v1/materials/{mid}/export/glb",
+                       headers={"Accept-Encoding": "identity"})
+    assert served.status_code == 200 and out.read_bytes() == served.content
+    assert out.read_bytes()[:4] == b"glTF"
+    res = CliRunner().invoke(app, ["materials", "export", mid, "--format", "obj", "--url",
+                                   embedded.base_url, "--token", ADMIN])
+    assert res.exit_code != 0
