@@ -30,8 +30,9 @@ from acquisition.samples_store import SampleStore
 from fitting import registry
 from fitting.metrics import per_group_errors
 from service.jobs import JobContext, JobInputError, job_kind
-from service.jobs.fits import _ancestor_artifacts, heldout_relit, heldout_samples
+from service.jobs.fits import MAX_EVAL_SAMPLES, _ancestor_artifacts, heldout_relit, heldout_samples
 from service.jobs.pipeline import SAMPLES
+from service.jobs.resources import INTERACTIVE, JobFacts, Limits, MiB, Resources, declare
 from storage.materials import PACKAGE
 
 #: Bumped when what an export holds changes: a GET then queues a new export job.
@@ -47,6 +48,24 @@ MAX_APPROX_SAMPLES = 1_000_000
 POOLED_PAIRS = 64
 #: … fewer where the texels are many: about this many rows in all
 MAX_POOLED_SAMPLES = 2_000_000
+
+
+#: bytes per row the lobe is fitted at (directions and values as float64, the float32
+#: samples, the lobe's geometry terms and basis, the model's prediction temporaries)
+ROW_BYTES = 256
+
+
+def _estimate(_facts: JobFacts, _limits: Limits) -> Resources:
+    """A bound, not a guess from the capture: the export's parents say nothing of the
+    sample count, and its rows are capped (training directions, pooled ones, held-out)."""
+    rows = MAX_APPROX_SAMPLES + MAX_POOLED_SAMPLES + MAX_EVAL_SAMPLES
+    return Resources(256 * MiB + ROW_BYTES * rows, 1,
+                     f"256 MiB + {ROW_BYTES} B × {rows} rows at most (training, pooled and "
+                     "held-out directions)")
+
+
+#: someone waits for an export (a GET answered 202): it goes before the pipeline's jobs
+declare("export", priority=INTERACTIVE, estimate=_estimate)
 
 
 def relightable(model: str) -> bool:
