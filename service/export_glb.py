@@ -1,5 +1,7 @@
-"""A microfacet material as glTF 2.0 binary (GLB): the registered mesh with baseColor and
-metallicRoughness textures laid out on its UV atlas (docs/material-format.md, "GLB export").
+"""A glTF lobe per texel as glTF 2.0 binary (GLB): the registered mesh with baseColor and
+metallicRoughness textures laid out on its UV atlas (docs/material-format.md, "GLB"). The
+lobe is the GGX the ``export`` job fits to a relightable material's predictions
+(``fitting/ggx_approx.py``).
 
 glTF's metallic-roughness model has, per texel, a diffuse colour ``baseColor·(1 − m)`` and a
 Schlick F0 ``0.04·(1 − m) + baseColor·m`` with F90 = 1, and the same perceptual roughness
@@ -63,7 +65,7 @@ def _atlas(texels: TexelMap, values: F64) -> NDArray[np.uint8]:
 
 
 def glb_bytes(mesh: Mesh, texels: TexelMap, arrays: dict[str, Any]) -> bytes:
-    """The GLB of a microfacet material's arrays (``diffuse``, ``specular``, ``roughness``)."""
+    """The GLB of a lobe's per-texel arrays (``diffuse``, ``specular`` (F0), ``roughness``)."""
     from acquisition.relight import encode_png
 
     if mesh.triangle_uvs is None:
@@ -92,7 +94,7 @@ def glb_bytes(mesh: Mesh, texels: TexelMap, arrays: dict[str, Any]) -> bytes:
         offset += len(blob) + pad
     n = int(pos.shape[0])
     doc = {
-        "asset": {"version": "2.0", "generator": "matacq microfacet export"},
+        "asset": {"version": "2.0", "generator": "matacq export"},
         "scene": 0, "scenes": [{"nodes": [0]}], "nodes": [{"mesh": 0}],
         "buffers": [{"byteLength": len(binary)}], "bufferViews": views,
         "accessors": [
