@@ -296,7 +296,7 @@ def test_viewer_endpoints_and_links(embedded: Deployment, page: Any,
                                  quad_material["model"], name="pca")
         assert c.get(f"/v1/materials/{other}").json()["viewer_url"] is None
         r = c.get(f"/v1/materials/{other}/export/glb")
-        assert r.status_code == 422 and "only microfacet" in r.json()["detail"]
+        assert r.status_code == 422 and "cannot be relit" in r.json()["detail"]
     with embedded.client(token=None) as anon:
         pub = anon.get(f"/v1/shared/{secret}").json()
         assert pub["viewer_url"] == f"/viewer/shared/{secret}"
@@ -493,13 +493,17 @@ def test_glb_export_of_a_microfacet_material(embedded: Deployment,
                                              quad_material: dict[str, Any]) -> None:
     import cv2
 
+    from fitting.ggx_approx import fit_ggx, fixed_pairs
     from service.export_glb import metallic_roughness
+    from tests.integration.test_exports import wait_export
 
     mid = quad_material["id"]
     texels: TexelMap = quad_material["texels"]
-    m: Microfacet = quad_material["model"]
+    # what the export job bakes: the glTF lobe (F90 = 1) fitted to the material, here at
+    # the fixed directions (this fit has no sample store among its ancestors)
+    m, _err = fit_ggx(quad_material["model"].predict, len(texels), *fixed_pairs(len(texels)))
     with embedded.client() as c:
-        r = c.get(f"/v1/materials/{mid}/export/glb")
+        r = wait_export(c, f"/v1/materials/{mid}/export/glb")
     assert r.status_code == 200 and r.headers["content-type"] == "model/gltf-binary"
     doc, binary = _glb(r.content)
     assert doc["asset"]["version"] == "2.0" and len(binary) == doc["buffers"][0]["byteLength"]
