@@ -36,7 +36,7 @@ from fitting.ssf import SSF
 from service.jobs.context import JobContext
 from storage.materials import PACKAGE
 from storage.package import split_model_arrays, write_package
-from tests.e2e.test_viewer import _fit_ssf, _model, _publish, _quad
+from tests.e2e.test_viewer import _fit_ssf, _model, _publish, _quad, publish_material
 from tests.integration.conftest import Deployment
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -252,6 +252,13 @@ def test_export_refusals_and_jobs(embedded: Deployment, chain: dict[str, Any]) -
             assert r.status_code == 422 and r.json()["problems"][0]["field"] == "format"
         assert c.get(f"/v1/materials/{dense}/export/obj").status_code == 422
         assert c.get("/v1/materials/nope/export/npz").status_code == 404
+        lone = publish_material(embedded.services, chain["mesh"], chain["texels"],
+                                chain["truth"], with_registration=False)
+        r = c.get(f"/v1/materials/{lone}/export/glb")
+        assert r.status_code == 409 and "no registration" in r.json()["detail"]
+        with np.load(io.BytesIO(wait_export(c, f"/v1/materials/{lone}/export/npz").content),
+                     allow_pickle=False) as z:  # the arrays need no atlas
+            assert "diffuse" in z.files and "texel/ij" not in z.files
         assert anon.get(f"/v1/materials/{dense}/export/npz").status_code == 401
         r = wait_export(c, f"/v1/materials/{dense}/export/npz")  # the arrays: any model
         with np.load(io.BytesIO(r.content), allow_pickle=False) as z:
