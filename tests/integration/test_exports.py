@@ -295,3 +295,4 @@ def test_cli_export_waits_for_the_job_and_writes_the_file(embedded: Deployment,
     res = CliRunner().invoke(app, ["materials", "export", mid, "--format", "obj", "--url",
                                    embedded.base_url, "--token", ADMIN])
     assert res.exit_code != 0
+

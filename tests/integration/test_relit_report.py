@@ -62,6 +62,27 @@ def test_microfacet_fit_reports_relit_heldout_images(embedded: Deployment,
         assert photo.max() > 100 and pred.max() > 100  # both exposed, not black
         assert c.get(f"/v1/jobs/{fit['id']}/artifacts/heldout/nope.png").status_code == 404
 
+        # the fit's GLB export: its glTF lobe (fitted at the capture's training directions)
+        # has its held-out error beside the fit's, and is relit the same way
+        from tests.integration.test_exports import wait_export
+
+        url = f"/v1/materials/{fit['id']}/export/glb"
+        assert wait_export(c, url, timeout_s=300).content[:4] == b"glTF"
+        exp = next(j for j in c.get("/v1/jobs", params={"kind": "export"}).json()["items"]
+                   if j["params"]["material"] == fit["id"])
+        meta = c.get(f"/v1/jobs/{exp['id']}/artifacts/export.json").json()
+        approx, warnings = meta["approximation"], meta["warnings"]
+        print(json.dumps({"export": approx, "warnings": warnings}))
+        held = approx["heldout"]
+        assert "training directions" in approx["directions"] and not warnings, warnings
+        assert held["material"]["rel_rms_median"] == pytest.approx(
+            report["heldout"]["per_image"]["rel_rms_median"], rel=1e-6)
+        lobe_relit = held["relit"]
+        assert {e["image"] for e in lobe_relit["images"]} == {e["image"] for e in relit["images"]}
+        # a microfacet material is of the lobe's family but for F90 (pinned to 1)
+        assert approx["fit_rel_rms"] < 0.1
+        assert abs(lobe_relit["rel_rms_median"] - relit["rel_rms_median"]) < 0.1
+
         # the registration's mesh gone from the blob store: the fit still succeeds, and
         # its report says why nothing was relit
         reg = next(j for j in done if j["kind"] == "register")
