@@ -7,8 +7,10 @@ Layout, all little-endian::
 
 The header names the model, its JSON-able parameters, the colour space, and
 for every array its dtype (``<f2``, ``<f4``, ``<i4`` …), shape and byte
-offset from the start of the data section. Arrays are written in the order
-given (coarse first), so a viewer can start rendering before the rest arrives.
+offset from the start of the data section. Arrays are written coarse first
+(:func:`coarse_to_fine`: a model's small angular tables and the arrays it cannot draw
+without, then the per-texel detail), so a viewer can draw a first frame from a prefix of
+the download and refine it as the rest arrives (docs/material-format.md, "Prefixes").
 
 Versions (docs/material-format.md, "Format versions"): the writer writes ``VERSION``;
 readers dispatch on the u32 after the magic through ``READERS`` (version → header reader),
@@ -41,6 +43,43 @@ def _pad(n: int) -> int:
     return (-n) % ALIGN
 
 
+#: Per model, the arrays a prefix must hold before anything can be drawn, in file order
+#: (docs/material-format.md, "Prefixes"); the model's other arrays follow in the order
+#: :data:`DETAIL` gives, then any remaining ones in the model's order. A name ending in ``*``
+#: is a prefix of names (``factor_*``: every factor, in the model's order).
+REQUIRED: dict[str, tuple[str, ...]] = {
+    "microfacet": ("roughness",),
+    "ssf": ("knots_*", "factor_*"),
+}
+#: Per model, its per-texel detail arrays, coarse to fine: what a prefix adds, array by array.
+DETAIL: dict[str, tuple[str, ...]] = {
+    "microfacet": ("diffuse", "specular", "edge"),
+    "ssf": ("coefficients",),
+}
+
+
+def coarse_to_fine(model: str, names: Sequence[str]) -> list[str]:
+    """``names`` in the order a package of ``model`` writes them: the required arrays, the
+    detail arrays, then the rest (e.g. a microfacet's ``residual/…``) as given. Models
+    without an entry keep the given order."""
+    rest = list(names)
+    out: list[str] = []
+    for pat in (*REQUIRED.get(model, ()), *DETAIL.get(model, ())):
+        hit = [n for n in rest if (n.startswith(pat[:-1]) if pat.endswith("*") else n == pat)]
+        out += hit
+        rest = [n for n in rest if n not in hit]
+    return out + rest
+
+
+def required_arrays(model: str, names: Sequence[str]) -> list[str]:
+    """Of ``names``, those a prefix of a ``model`` package must hold to be drawn, in file
+    order (the header's ``required``)."""
+    pats = REQUIRED.get(model, ())
+    need = {n for n in names for p in pats
+            if (n.startswith(p[:-1]) if p.endswith("*") else n == p)}
+    return [n for n in names if n in need]
+
+
 def write_package(
     out: BinaryIO,
     *,
@@ -51,12 +90,16 @@ def write_package(
     float_dtype: str = "float32",
     colour_space: str = "linear-srgb",
 ) -> int:
-    """Write a package; returns its size in bytes. Floats are stored as ``float_dtype``."""
+    """Write a package; returns its size in bytes. Floats are stored as ``float_dtype``.
+    Arrays go in ``order`` when given (the rest after it, sorted), else coarse to fine
+    (:func:`coarse_to_fine`)."""
     if float_dtype not in FLOAT_DTYPES:
         raise PackageError(f"float_dtype must be one of {sorted(FLOAT_DTYPES)}")
-    names = list(order or arrays)
-    missing = set(arrays) - set(names)
-    names += sorted(missing)
+    if order is None:
+        names = coarse_to_fine(model, list(arrays))
+    else:
+        names = list(order)
+        names += sorted(set(arrays) - set(names))
     entries, blobs, offset = [], [], 0
     for name in names:
         a = np.asarray(arrays[name])
@@ -75,6 +118,7 @@ def write_package(
         offset += len(raw) + _pad(len(raw))
     header = json.dumps({"format": "matacq.material", "format_version": VERSION, "model": model,
                          "colour_space": colour_space, "meta": dict(meta or {}),
+                         "required": required_arrays(model, names),
                          "arrays": entries}, separators=(",", ":"), allow_nan=False).encode()
     head = MAGIC + struct.pack("<II", VERSION, len(header)) + header
     out.write(head + b"\0" * _pad(len(head)))

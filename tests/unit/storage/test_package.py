@@ -8,6 +8,7 @@ import pytest
 from storage.package import (
     PackageError,
     read_header,
+    package_bytes,
     read_package,
     split_model_arrays,
     write_package,
@@ -44,3 +45,30 @@ def test_split_model_arrays() -> None:
     arrays, meta = split_model_arrays({"a": np.ones(3), "rank": np.int64(4), "name": "pca",
                                        "scalar": np.array(2.0)})
     assert list(arrays) == ["a"] and meta == {"rank": 4, "name": "pca", "scalar": 2.0}
+
+
+def test_models_are_written_coarse_to_fine_and_name_their_required_prefix() -> None:
+    """An ssf package: knots and factors (what every texel needs) first, the per-texel
+    coefficients last; a microfacet: roughness, then diffuse, specular, edge, residual last."""
+    rng = np.random.default_rng(1)
+    ssf = {"coefficients": rng.random((5, 2, 3)), "factor_theta_h": rng.random((2, 4)),
+           "knots_theta_h": rng.random(4), "factor_theta_d": rng.random((2, 3)),
+           "knots_theta_d": rng.random(3)}
+    header, got = read_package(package_bytes(model="ssf", arrays=ssf))
+    names = [e["name"] for e in header["arrays"]]
+    assert names == ["knots_theta_h", "knots_theta_d", "factor_theta_h", "factor_theta_d",
+                     "coefficients"]
+    assert header["required"] == names[:4]
+    offsets = [e["offset"] for e in header["arrays"]]
+    assert offsets == sorted(offsets)  # file order is the listed order
+    for k, v in ssf.items():
+        np.testing.assert_allclose(got[k], v, rtol=1e-7)
+    micro = {"diffuse": rng.random((5, 3)), "specular": rng.random((5, 3)),
+             "edge": rng.random((5, 3)), "roughness": rng.random(5),
+             "residual/coefficients": rng.random((5, 1, 3))}
+    header, _ = read_package(package_bytes(model="microfacet", arrays=micro))
+    assert [e["name"] for e in header["arrays"]] == ["roughness", "diffuse", "specular", "edge",
+                                                     "residual/coefficients"]
+    assert header["required"] == ["roughness"]
+    header, _ = read_package(package_bytes(model="other", arrays={"b": np.ones(2), "a": np.ones(1)}))
+    assert [e["name"] for e in header["arrays"]] == ["b", "a"] and header["required"] == []
