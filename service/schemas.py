@@ -540,3 +540,20 @@ class ShotsPublic(BaseModel):
     items: list[ShotPublic]
     heldout: list[int]
     photo_format: str
+
+
+class TexelSamplesPublic(BaseModel):
+    """One texel's measured samples from the capture's sample store (the texel inspector):
+    directions in the texel's local frame (normal +z, tangent +x), ``value`` = cos θi · ρ,
+    linear RGB (``L · d² / I``), as the fit saw them. At most ``limit`` of the texel's
+    ``n_samples``, evenly spaced in the store's order (by image) when there are more."""
+
+    texel: int
+    n_samples: int
+    returned: int
+    wi: list[list[float]]
+    wo: list[list[float]]
+    value: list[list[float]]
+    weight: list[float]
+    holdout: list[bool]
+    image: list[int]

@@ -18,7 +18,7 @@ from types import SimpleNamespace
 from typing import Annotated, Any
 
 import numpy as np
-from fastapi import APIRouter, FastAPI, HTTPException, Request, Response
+from fastapi import APIRouter, FastAPI, HTTPException, Query, Request, Response
 from fastapi import Path as FastApiPath
 from fastapi.responses import FileResponse
 
@@ -29,7 +29,7 @@ from service.http_cache import CACHED_RESPONSES, derived_etag, immutable_respons
 from service.inputs import StrictRoute
 from service.routes.common import refusal
 from service.routes.materials import _get, _shared
-from service.schemas import ShotsPublic
+from service.schemas import ShotsPublic, TexelSamplesPublic
 from service.services import Services
 from storage import jobs as jobrepo
 from storage.blobs import artifact_tree
@@ -409,6 +409,81 @@ def shared_shot_photo(secret: str, shot_id: ShotId, request: Request, services: 
                       ) -> Response:
     job, _art = _shared(services, secret)
     return _photo(request, services, job, shot_id, public=True)
+
+
+# ============================================================================ texel inspector
+#: A texel's index in the texel map (and every per-texel array of the package).
+TexelId = Annotated[int, FastApiPath(ge=0, le=INT32_MAX, description="the texel's index")]
+#: At most this many samples per answer (``limit``, default 2 000).
+MAX_TEXEL_SAMPLES = 20_000
+SampleLimit = Annotated[int, Query(ge=1, le=MAX_TEXEL_SAMPLES, description="at most this many "
+                                   "samples, evenly spaced, when the texel has more")]
+_SAMPLE_RESPONSES = {
+    404: {"description": "no such material (or share link), or no such texel"},
+    **refusal(409, "the material's fit descends from no extraction (sample store), or the "
+              "store cannot be read"),
+}
+
+
+def texel_samples(services: Services, job_id: str, texel: int, limit: int
+                  ) -> TexelSamplesPublic:
+    """Texel ``texel``'s samples in the sample store of the nearest extraction the fit
+    descends from (``samples.zarr``), at most ``limit`` of them."""
+    from acquisition.samples_store import SampleStore
+
+    with services.db.session() as s:
+        arts = jobrepo.nearest_ancestor_artifacts(s, job_id, (SAMPLES,))
+    if arts is None:
+        raise ProblemError(409, f"material {job_id} descends from no extraction: there are no "
+                           "samples to inspect")
+    try:
+        store = SampleStore.open(artifact_tree(services.blobs, services.settings.data_dir,
+                                               arts[SAMPLES]["sha256"], arts[SAMPLES]["meta"]))
+        n_texels = store.n_texels
+    except (OSError, ValueError, KeyError) as exc:
+        raise ProblemError(409, f"the sample store of material {job_id} cannot be read: "
+                           f"{exc}") from None
+    if texel >= n_texels:
+        raise NotFound("texel", str(texel), f"material {job_id} has {n_texels} texels; there "
+                       f"is no texel {texel}")
+    try:
+        off = store.texel_offsets
+        lo, hi = int(off[texel]), int(off[texel + 1])
+        keep = np.arange(lo, hi)
+        if hi - lo > limit:  # evenly spaced, both ends kept
+            keep = lo + np.round(np.linspace(0, hi - lo - 1, limit)).astype(np.int64)
+        root = store.root
+        cols = {k: np.asarray(root[k][lo:hi])[keep - lo] for k in
+                ("wi", "wo", "value", "weight", "holdout", "image")}
+    except (OSError, ValueError, KeyError) as exc:
+        raise ProblemError(409, f"the sample store of material {job_id} cannot be read: "
+                           f"{exc}") from None
+    return TexelSamplesPublic(
+        texel=texel, n_samples=hi - lo, returned=len(keep),
+        wi=cols["wi"].astype(float).tolist(), wo=cols["wo"].astype(float).tolist(),
+        value=cols["value"].astype(float).tolist(), weight=cols["weight"].astype(float).tolist(),
+        holdout=cols["holdout"].astype(bool).tolist(), image=cols["image"].astype(int).tolist())
+
+
+@router.get("/{job_id}/texels/{texel}/samples", response_model=TexelSamplesPublic,
+            summary="One texel's measured samples (the texel inspector)",
+            description="From the sample store of the extraction the fit descends from: "
+            "directions in the texel's local frame, cos θi · ρ per sample, weight, held-out "
+            "flag and image id. The viewer plots them against the model at the same directions.",
+            responses=_SAMPLE_RESPONSES)
+def material_texel_samples(job_id: str, texel: TexelId, services: ServicesDep, _: ReadToken,
+                           limit: SampleLimit = 2000) -> TexelSamplesPublic:
+    _get(services, job_id)
+    return texel_samples(services, job_id, texel, limit)
+
+
+@shared.get("/{secret}/texels/{texel}/samples", response_model=TexelSamplesPublic,
+            summary="A shared material's texel samples (the texel inspector)",
+            responses=_SAMPLE_RESPONSES)
+def shared_texel_samples(secret: str, texel: TexelId, services: ServicesDep,
+                         limit: SampleLimit = 2000) -> TexelSamplesPublic:
+    job, _art = _shared(services, secret)
+    return texel_samples(services, job.id, texel, limit)
 
 
 def mount_pages(app: FastAPI, web_root: Path) -> None:

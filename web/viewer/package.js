@@ -28,21 +28,104 @@ function typed(buffer, offset, nbytes, dtype) {
   }
 }
 
-// {header, arrays: {name: {data: TypedArray, shape: [..], dtype}}} of a package's bytes.
-export function readPackage(buffer) {
-  const bytes = new Uint8Array(buffer);
+// The header and the data section's start of a package's first bytes (a Uint8Array), or
+// null when they do not hold the whole header yet.
+export function readLayout(bytes) {
+  if (bytes.length < 12) return null;
   const magic = String.fromCharCode(...bytes.subarray(0, 4));
   if (magic !== "MTQM") throw new Error("not a matacq package (bad magic)");
-  const view = new DataView(buffer);
+  const view = new DataView(bytes.buffer, bytes.byteOffset, 12);
   const version = view.getUint32(4, true);
   if (version !== 1) throw new Error(`package format version ${version} is not supported`);
   const n = view.getUint32(8, true);
+  if (bytes.length < 12 + n) return null;
   const header = JSON.parse(new TextDecoder().decode(bytes.subarray(12, 12 + n)));
   const base = 12 + n + pad(12 + n);
+  const end = Math.max(base, ...header.arrays.map((e) => base + e.offset + e.nbytes + pad(e.nbytes)));
+  return { header, base, total: end };
+}
+
+// {header, arrays: {name: {data: TypedArray, shape: [..], dtype}}} of a package's bytes.
+export function readPackage(buffer) {
+  const layout = readLayout(new Uint8Array(buffer));
+  if (!layout) throw new Error("package truncated inside its header");
+  const { header, base } = layout;
   const arrays = {};
   for (const e of header.arrays) {
     arrays[e.name] = { data: typed(buffer, base + e.offset, e.nbytes, e.dtype), shape: e.shape,
       dtype: e.dtype };
   }
   return { header, arrays };
+}
+
+// What a prefix of `received` bytes of a package holds (docs/material-format.md, "Prefixes"):
+// the same object as readPackage, each array at full size with the rows (entries along its
+// first axis: texels) that arrived whole and zeros after them, plus `rows` (name → rows
+// arrived), `complete` (every array whole) and `drawable` (the header's `required` arrays
+// whole: a renderer can draw the prefix, the missing detail as 0).
+export function readPrefix(buffer, layout, received) {
+  const { header, base } = layout;
+  const arrays = {};
+  const rows = {};
+  let complete = true;
+  for (const e of header.arrays) {
+    const n = e.shape.length ? e.shape[0] : 1;
+    const rowBytes = n ? e.nbytes / n : 0;
+    const got = Math.min(Math.max(received - base - e.offset, 0), e.nbytes);
+    const whole = rowBytes ? Math.floor(got / rowBytes) : n;
+    rows[e.name] = whole;
+    if (whole === n) {
+      arrays[e.name] = { data: typed(buffer, base + e.offset, e.nbytes, e.dtype), shape: e.shape, dtype: e.dtype };
+    } else {
+      complete = false;
+      const full = typed(new ArrayBuffer(e.nbytes), 0, e.nbytes, e.dtype);
+      full.set(typed(buffer, base + e.offset, whole * rowBytes, e.dtype));
+      arrays[e.name] = { data: full, shape: e.shape, dtype: e.dtype };
+    }
+  }
+  const byName = Object.fromEntries(header.arrays.map((e) => [e.name, e]));
+  const drawable = (header.required || []).every((k) => byName[k] && rows[k] === (byName[k].shape[0] ?? 1));
+  return { header, arrays, rows, complete, drawable };
+}
+
+// Reads a fetch Response's body as a package, calling onPrefix(prefix, received, total)
+// (readPrefix's object) after each chunk once the header is in; resolves to the whole
+// package (readPackage's object). The body is copied once into a buffer of the size the
+// header gives (so a gzip-coded response's progress is in identity bytes).
+export async function streamPackage(response, onPrefix) {
+  if (!response.body || !response.body.getReader) {
+    return readPackage(await response.arrayBuffer());
+  }
+  const reader = response.body.getReader();
+  let head = new Uint8Array(0);
+  let layout = null;
+  let buffer = null;
+  let bytes = null;
+  let received = 0;
+  for (;;) {
+    const { done, value } = await reader.read();
+    if (done) break;
+    if (!layout) {
+      const joined = new Uint8Array(head.length + value.length);
+      joined.set(head); joined.set(value, head.length);
+      head = joined;
+      layout = readLayout(head);
+      if (!layout) continue;
+      buffer = new ArrayBuffer(layout.total);
+      bytes = new Uint8Array(buffer);
+      if (head.length > layout.total) throw new Error("package longer than its header says");
+      bytes.set(head);
+      received = head.length;
+      head = null;
+    } else {
+      if (received + value.length > layout.total) throw new Error("package longer than its header says");
+      bytes.set(value, received);
+      received += value.length;
+    }
+    if (onPrefix) await onPrefix(readPrefix(buffer, layout, received), received, layout.total);
+  }
+  if (!layout || received !== layout.total) {
+    throw new Error(`package truncated: ${received} of ${layout ? layout.total : "?"} bytes`);
+  }
+  return readPackage(buffer);
 }

@@ -9,10 +9,18 @@
 // shift+drag or right drag: move the light; wheel: zoom; the slider: exposure (EV).
 // A registered shot (compare.js: photo comparison) replaces the orbit camera by its own
 // (state.shot: K, cam_from_world, width, height) until the camera is dragged.
-// window.viewer drives it from tests: set({camera, light, exposure}), resize(w, h), renderOnce(), readPixels(), readFloat(), readLinear().
+// Progressive: the package is streamed (package.js streamPackage) and drawn as soon as the
+// arrays its header calls required are in (the per-texel detail that has not arrived drawn
+// as 0), redrawn as the rest arrives (#progress), and last from the whole package; "?progressive=0"
+// fetches it whole first. window.viewer.frames lists the frames drawn while loading
+// ({received, total, at}); window.viewer.streamEnd the stream's end ({received, at}).
+// Click (no drag) on the mesh: the texel inspector (inspector.js) plots that texel's samples
+// against the model.
+// window.viewer drives it from tests: set({camera, light, exposure}), resize(w, h), renderOnce(), readPixels(), readFloat(), readLinear(), pick(x, y).
 
 import * as BRDF from "./brdf.js";
-import { readPackage } from "./package.js";
+import { readPackage, streamPackage } from "./package.js";
+import { initInspector } from "./inspector.js";
 import { parsePly } from "./ply.js";
 import { initCompare } from "./compare.js";
 
@@ -24,7 +32,7 @@ const state = {
   fixedSize: false,
   shot: null,  // a registered camera the view is snapped to (compare.js), or null: the orbit
 };
-window.viewer = { ready: false, error: null, brdf: BRDF, state };
+window.viewer = { ready: false, error: null, brdf: BRDF, state, frames: [], streamEnd: null };
 
 function setStatus(text, cls = "") {
   const el = $("#status");
@@ -59,6 +67,7 @@ async function fetchOk(url, token, as = "json") {
     try { detail = (await r.json()).detail || detail; } catch { /* not JSON */ }
     throw new Error(`${r.status} ${detail} (${url})`);
   }
+  if (as === "response") return r;
   return as === "json" ? r.json() : r.arrayBuffer();
 }
 
@@ -239,6 +248,7 @@ class Viewer {
     attr("aPos", mesh.position, 3);
     attr("aUV", mesh.uv, 2);
     this.count = mesh.triangles * 3;
+    this.mesh = mesh;
     this.material = material;
     this.tex = material.textures.map((d) => uploadTexture(gl, d));
     // bounds: where the camera and light start
@@ -250,6 +260,79 @@ class Viewer {
     }
     this.size = Math.max(hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]) || 1;
     this.centre = [0, 1, 2].map((k) => (lo[k] + hi[k]) / 2);
+  }
+
+  // Another material of the same shader (a longer prefix of the package): new textures, the
+  // program, mesh and camera kept; otherwise load() it.
+  update(mesh, material) {
+    if (!this.material || material.glsl !== this.material.glsl || mesh !== this.mesh) {
+      this.load(mesh, material);
+      this.mesh = mesh;
+      return;
+    }
+    const gl = this.gl;
+    this.tex.forEach((t) => gl.deleteTexture(t.texture));
+    this.material = material;
+    this.tex = material.textures.map((d) => uploadTexture(gl, d));
+  }
+
+  // Column-major inverse of a 4×4 (the view-projection, to cast rays through pixels).
+  static invert(m) {
+    const a = (r, c) => m[c * 4 + r];
+    const inv = new Array(16);
+    const det3 = (r0, r1, r2, c0, c1, c2) => a(r0, c0) * (a(r1, c1) * a(r2, c2) - a(r1, c2) * a(r2, c1))
+      - a(r0, c1) * (a(r1, c0) * a(r2, c2) - a(r1, c2) * a(r2, c0)) + a(r0, c2) * (a(r1, c0) * a(r2, c1) - a(r1, c1) * a(r2, c0));
+    const others = (k) => [0, 1, 2, 3].filter((x) => x !== k);
+    let det = 0;
+    for (let r = 0; r < 4; r++) {
+      for (let c = 0; c < 4; c++) {
+        const [r0, r1, r2] = others(r); const [c0, c1, c2] = others(c);
+        const cof = ((r + c) % 2 ? -1 : 1) * det3(r0, r1, r2, c0, c1, c2);
+        inv[r * 4 + c] = cof;  // adjugate: transpose of the cofactors, column-major (c, r)
+        if (r === 0) det += a(0, c) * cof;
+      }
+    }
+    return inv.map((x) => x / det);
+  }
+
+  // The atlas pixel (row, col) of the texel under canvas pixel (x, y) (CSS pixels from the
+  // canvas' top left), the nearest texel of the hit's four atlas neighbours; null off the mesh.
+  pickTexel(x, y) {
+    const rect = this.canvas.getBoundingClientRect();
+    const w = this.canvas.width; const h = this.canvas.height;
+    const nx = (2 * x) / rect.width - 1; const ny = 1 - (2 * y) / rect.height;
+    const inv = Viewer.invert(this.projection(w, h));
+    const un = (z) => {
+      const v = [0, 1, 2, 3].map((r) => inv[r] * nx + inv[4 + r] * ny + inv[8 + r] * z + inv[12 + r]);
+      return [v[0] / v[3], v[1] / v[3], v[2] / v[3]];
+    };
+    const o = un(-1); const d = BRDF.normalize(sub(un(1), o));
+    const P = this.mesh.position; const UV = this.mesh.uv;
+    let best = Infinity; let hit = null;
+    for (let f = 0; f < this.count / 3; f++) {  // Möller–Trumbore
+      const p0 = [P[9 * f], P[9 * f + 1], P[9 * f + 2]];
+      const e1 = sub([P[9 * f + 3], P[9 * f + 4], P[9 * f + 5]], p0);
+      const e2 = sub([P[9 * f + 6], P[9 * f + 7], P[9 * f + 8]], p0);
+      const q = cross(d, e2); const det = dot3(e1, q);
+      if (Math.abs(det) < 1e-18) continue;
+      const s = sub(o, p0); const u = dot3(s, q) / det;
+      if (u < 0 || u > 1) continue;
+      const r = cross(s, e1); const v = dot3(d, r) / det;
+      if (v < 0 || u + v > 1) continue;
+      const t = dot3(e2, r) / det;
+      if (t > 0 && t < best) {
+        best = t;
+        hit = [0, 1].map((k) => (1 - u - v) * UV[6 * f + k] + u * UV[6 * f + 2 + k] + v * UV[6 * f + 4 + k]);
+      }
+    }
+    if (!hit) return null;
+    const m = this.material;
+    const ax = hit[0] * m.W - 0.5; const ay = (1 - hit[1]) * m.H - 0.5;  // the shader's atlas position
+    const cands = [[Math.floor(ay), Math.floor(ax)], [Math.floor(ay), Math.floor(ax) + 1],
+      [Math.floor(ay) + 1, Math.floor(ax)], [Math.floor(ay) + 1, Math.floor(ax) + 1]]
+      .map(([row, col]) => ({ row, col, d: Math.hypot(row - ay, col - ax), t: m.texelIndex(row, col) }))
+      .filter((c) => c.t >= 0).sort((p, q) => p.d - q.d);
+    return cands.length ? { row: cands[0].row, col: cands[0].col, texel: cands[0].t, uv: hit } : null;
   }
 
   release() {
@@ -387,10 +470,18 @@ function controls(v) {
   let drag = null;
   canvas.addEventListener("contextmenu", (e) => e.preventDefault());
   canvas.addEventListener("pointerdown", (e) => {
-    drag = { x: e.clientX, y: e.clientY, light: e.shiftKey || e.button === 2 };
+    drag = { x: e.clientX, y: e.clientY, x0: e.clientX, y0: e.clientY, light: e.shiftKey || e.button === 2 };
     canvas.setPointerCapture(e.pointerId);
   });
-  canvas.addEventListener("pointerup", () => { drag = null; });
+  canvas.addEventListener("pointerup", (e) => {
+    const click = drag && !drag.light && e.button === 0
+      && Math.hypot(e.clientX - drag.x0, e.clientY - drag.y0) < 3;
+    drag = null;
+    if (click && window.viewer.inspect) {
+      const rect = canvas.getBoundingClientRect();
+      window.viewer.inspect(e.clientX - rect.left, e.clientY - rect.top);
+    }
+  });
   canvas.addEventListener("pointermove", (e) => {
     if (!drag) return;
     const dx = (e.clientX - drag.x) * 0.01; const dy = (e.clientY - drag.y) * 0.01;
@@ -422,8 +513,42 @@ function info(v) {
   $("#light").textContent = `light at (${l})`;
 }
 
-// Package, texel map and mesh of a material record: {pkg, material, mesh}.
-async function loadMaterial(mat, token) {
+// Package, texel map and mesh of a material record: {pkg, material, mesh}. With onPrefix
+// (prefix, material|null, received, total), the package is streamed: called after every chunk,
+// with the material of the prefix once it is drawable and texel map and mesh are in.
+async function loadMaterial(mat, token, onPrefix = null) {
+  if (onPrefix) {
+    const geometry = Promise.all([fetchOk(mat.texels_url, token, "bytes"), fetchOk(mat.mesh_url, token, "bytes")])
+      .then(([texBuf, plyBuf]) => {
+        const mesh = parsePly(plyBuf);
+        if (!mesh.hasUV) throw new Error("the registered mesh has no UVs: nothing maps it to texels");
+        return { texels: readPackage(texBuf), mesh };
+      });
+    geometry.catch(() => {});  // awaited below; a failure there is the load's error
+    // the latest prefix is handed on after each chunk, and again when the geometry arrives
+    // (it may come after the last chunk before a stall); one call at a time
+    let geo = null; let latest = null; let chain = Promise.resolve();
+    const step = () => {
+      chain = chain.then(async () => {
+        if (!latest) return;
+        const { prefix, received, total } = latest;
+        const material = prefix.drawable && geo && !prefix.complete ? await buildMaterial(prefix, geo.texels) : null;
+        await onPrefix(prefix, material, geo && geo.mesh, received, total);
+      });
+      return chain;
+    };
+    geometry.then((g) => { geo = g; step(); }, () => {});
+    const response = await fetchOk(mat.package_url, token, "response");
+    const pkg = await streamPackage(response, (prefix, received, total) => {
+      latest = { prefix, received, total };
+      return step();
+    });
+    latest = null;
+    await chain;
+    window.viewer.streamEnd = { at: performance.now() };
+    const { texels, mesh } = await geometry;
+    return { pkg, material: await buildMaterial(pkg, texels), mesh };
+  }
   const [pkgBuf, texBuf, plyBuf] = await Promise.all([fetchOk(mat.package_url, token, "bytes"),
     fetchOk(mat.texels_url, token, "bytes"), fetchOk(mat.mesh_url, token, "bytes")]);
   const pkg = readPackage(pkgBuf);
@@ -431,6 +556,21 @@ async function loadMaterial(mat, token) {
   const mesh = parsePly(plyBuf);
   if (!mesh.hasUV) throw new Error("the registered mesh has no UVs: nothing maps it to texels");
   return { pkg, material, mesh };
+}
+
+// The package's download progress: the bar and its title (bytes of the package's identity
+// body, whatever the transfer's coding).
+function showProgress(bar, received, total) {
+  if (!bar) return;
+  bar.hidden = received >= total;
+  bar.max = total; bar.value = received;
+  const kb = (x) => (x / 1024).toFixed(x < 10240 ? 1 : 0);
+  bar.title = `package ${kb(received)} / ${kb(total)} KiB`;
+  const label = $("#progress-text");
+  if (label) {
+    label.hidden = bar.hidden;
+    label.textContent = `${Math.round((100 * received) / total)} % of ${kb(total)} KiB`;
+  }
 }
 
 function showTitle(pkg, material, mesh) {
@@ -466,10 +606,33 @@ async function main() {
   const token = src.shared ? "" : tokenFromFragment();
   setStatus("loading…");
   const mat = await fetchOk(src.url, token);
-  const { pkg, material, mesh } = await loadMaterial(mat, token);
   const canvas = $("#view");
-  fitCanvas(canvas);
-  const v = new Viewer(canvas, mesh, material);
+  const progressive = new URLSearchParams(location.search).get("progressive") !== "0";
+  let v = null;
+  let last = -Infinity;
+  const bar = $("#progress");
+  // a frame of a prefix: the first once drawable, then at most every 100 ms (each rebuilds
+  // the textures; the stream waits meanwhile)
+  const onPrefix = async (prefix, material, mesh, received, total) => {
+    showProgress(bar, received, total);
+    if (!material) return;
+    const now = performance.now();
+    if (v && now - last < 100) return;
+    if (!v) {
+      fitCanvas(canvas);
+      v = new Viewer(canvas, mesh, material);
+    } else v.update(mesh, material);
+    v.draw();
+    last = performance.now();
+    window.viewer.frames.push({ received, total, at: last });
+    setStatus(`loading… ${Math.round((100 * received) / total)} %`);
+  };
+  const { pkg, material, mesh } = await loadMaterial(mat, token, progressive ? onPrefix : null);
+  showProgress(bar, 1, 1);
+  if (!v) {
+    fitCanvas(canvas);
+    v = new Viewer(canvas, mesh, material);
+  } else v.update(mesh, material);
   const redraw = controls(v);
   showTitle(pkg, material, mesh);
   Object.assign(window.viewer, {
@@ -499,6 +662,8 @@ async function main() {
     // linear radiance (RGB) and coverage (A: 1 on the mesh) of the current camera, rows top
     // to bottom, at the canvas' size: what the photo comparison compares
     readLinear: () => v.readFloat(true),
+    // the texel under canvas pixel (x, y) (CSS pixels): {row, col, texel, uv} or null
+    pick: (x, y) => v.pickTexel(x, y),
     redraw,
     choices: [],
   });
@@ -524,6 +689,7 @@ async function main() {
     const items = await modelSwitch(mat, token, pick).catch(() => []);  // then no switch
     window.viewer.choices = items.map((m) => ({ id: m.id, model: m.model }));
   }
+  initInspector({ viewer: v, api: window.viewer, base: src.url, token, fetchOk });
   await initCompare({ viewer: v, state, api: window.viewer, base: src.url, token, fetchOk,
     canvas, redraw: () => { v.draw(); info(v); } }).catch((e) => {
     window.viewer.compareError = String(e.message || e);  // no comparison: the viewer still draws
