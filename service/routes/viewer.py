@@ -447,19 +447,20 @@ def texel_samples(services: Services, job_id: str, texel: int, limit: int
         raise NotFound("texel", str(texel), f"material {job_id} has {n_texels} texels; there "
                        f"is no texel {texel}")
     try:
-        off = store.texel_offsets
-        lo, hi = int(off[texel]), int(off[texel + 1])
-        keep = np.arange(lo, hi)
-        if hi - lo > limit:  # evenly spaced, both ends kept
-            keep = lo + np.round(np.linspace(0, hi - lo - 1, limit)).astype(np.int64)
-        root = store.root
-        cols = {k: np.asarray(root[k][lo:hi])[keep - lo] for k in
-                ("wi", "wo", "value", "weight", "holdout", "image")}
+        samples, image = store.read_texels(texel, texel + 1)
+        holdout = np.isin(image, store.holdout_images)
     except (OSError, ValueError, KeyError) as exc:
         raise ProblemError(409, f"the sample store of material {job_id} cannot be read: "
                            f"{exc}") from None
+    n = len(image)
+    keep = np.arange(n)
+    if n > limit:  # evenly spaced, both ends kept
+        keep = np.round(np.linspace(0, n - 1, limit)).astype(np.int64)
+    cols = {"wi": samples.wi, "wo": samples.wo, "value": samples.value,
+            "weight": samples.weight, "holdout": holdout, "image": image}
+    cols = {k: np.asarray(v)[keep] for k, v in cols.items()}
     return TexelSamplesPublic(
-        texel=texel, n_samples=hi - lo, returned=len(keep),
+        texel=texel, n_samples=n, returned=len(keep),
         wi=cols["wi"].astype(float).tolist(), wo=cols["wo"].astype(float).tolist(),
         value=cols["value"].astype(float).tolist(), weight=cols["weight"].astype(float).tolist(),
         holdout=cols["holdout"].astype(bool).tolist(), image=cols["image"].astype(int).tolist())

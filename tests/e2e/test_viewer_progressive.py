@@ -129,12 +129,12 @@ class _Throttled:
                 self.send_header("Access-Control-Allow-Origin", "*")
                 self.send_header("Access-Control-Allow-Headers", "Authorization")
 
-            def do_OPTIONS(self) -> None:  # noqa: N802 (http.server's naming)
+            def do_OPTIONS(self) -> None:
                 self.send_response(204)
                 self._cors()
                 self.end_headers()
 
-            def do_GET(self) -> None:  # noqa: N802
+            def do_GET(self) -> None:
                 import time
 
                 self.send_response(200)
@@ -195,7 +195,16 @@ def _final_frame(page: Any) -> np.ndarray:
 READ_CANVAS = """() => { const c = document.querySelector('#view');
   const gl = c.getContext('webgl2'); const px = new Uint8Array(c.width * c.height * 4);
   gl.bindFramebuffer(gl.FRAMEBUFFER, null);
-  gl.readPixels(0, 0, c.width, c.height, gl.RGBA, gl.UNSIGNED_BYTE, px); return Array.from(px); }"""
+  gl.readPixels(0, 0, c.width, c.height, gl.RGBA, gl.UNSIGNED_BYTE, px);
+  let s = ''; for (let i = 0; i < px.length; i += 8192) s += String.fromCharCode(...px.subarray(i, i + 8192));
+  return btoa(s); }"""
+
+
+def _canvas(page: Any) -> np.ndarray:
+    """The canvas' 8-bit pixels as drawn (base64 across: a long array is slow to pass)."""
+    import base64
+
+    return np.frombuffer(base64.b64decode(page.evaluate(READ_CANVAS)), np.uint8).astype(float)
 
 
 def test_first_frame_before_the_last_byte_and_final_frame_is_the_full_render(
@@ -214,6 +223,7 @@ def test_first_frame_before_the_last_byte_and_final_frame_is_the_full_render(
         route.fulfill(response=r, json={**r.json(), "package_url": throttled.url})
 
     page.route(f"**/v1/materials/{mid}", rewrite)
+    page.set_viewport_size({"width": 640, "height": 400})  # frames cost per pixel
     page.goto(embedded.base_url + f"/viewer/{mid}#token={ADMIN}", wait_until="domcontentloaded")
     page.wait_for_function("window.viewer.frames.length > 0 || window.viewer.error",
                            timeout=60_000)
@@ -224,7 +234,7 @@ def test_first_frame_before_the_last_byte_and_final_frame_is_the_full_render(
     assert page.is_visible("#progress")
     assert "%" in page.inner_text("#progress-text")
     assert page.evaluate("window.viewer.ready") is False
-    partial = np.asarray(page.evaluate(READ_CANVAS), float)
+    partial = _canvas(page)
     throttled.release.set()
     page.wait_for_function("window.viewer.ready || window.viewer.error", timeout=60_000)
     assert page.evaluate("window.viewer.error") is None
@@ -234,7 +244,7 @@ def test_first_frame_before_the_last_byte_and_final_frame_is_the_full_render(
     assert frames[0]["at"] < end["at"]  # drawn before the stream ended
     assert all(f["received"] < total for f in frames)
     assert page.is_hidden("#progress")
-    full_drawn = np.asarray(page.evaluate(READ_CANVAS), float)
+    full_drawn = _canvas(page)
     # the prefix lacked coefficients: the first frame is not the final one
     assert np.abs(partial - full_drawn).max() > 20
     progressive = _final_frame(page)

@@ -13,7 +13,8 @@
 // arrays its header calls required are in (the per-texel detail that has not arrived drawn
 // as 0), redrawn as the rest arrives (#progress), and last from the whole package; "?progressive=0"
 // fetches it whole first. window.viewer.frames lists the frames drawn while loading
-// ({received, total, at}); window.viewer.streamEnd the stream's end ({received, at}).
+// ({received, total, at}: performance.now()), streamEnd the stream's end ({at}), readyAt
+// when the full-detail frame was drawn.
 // Click (no drag) on the mesh: the texel inspector (inspector.js) plots that texel's samples
 // against the model.
 // window.viewer drives it from tests: set({camera, light, exposure}), resize(w, h), renderOnce(), readPixels(), readFloat(), readLinear(), pick(x, y).
@@ -697,6 +698,7 @@ async function main() {
   v.draw();
   info(v);
   setStatus("ready", "ok");
+  window.viewer.readyAt = performance.now();  // the full-detail frame is drawn
   window.viewer.ready = true;
 }
 

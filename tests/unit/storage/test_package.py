@@ -7,8 +7,8 @@ import pytest
 
 from storage.package import (
     PackageError,
-    read_header,
     package_bytes,
+    read_header,
     read_package,
     split_model_arrays,
     write_package,
