@@ -58,39 +58,51 @@ export function readPackage(buffer) {
   return { header, arrays };
 }
 
-// What a prefix of `received` bytes of a package holds (docs/material-format.md, "Prefixes"):
-// the same object as readPackage, each array at full size with the rows (entries along its
-// first axis: texels) that arrived whole and zeros after them, plus `rows` (name → rows
-// arrived), `complete` (every array whole) and `drawable` (the header's `required` arrays
-// whole: a renderer can draw the prefix, the missing detail as 0).
-export function readPrefix(buffer, layout, received) {
+// How much of each array a prefix of `received` bytes holds (docs/material-format.md,
+// "Prefixes"): `rows` (name → whole rows arrived: entries along its first axis, texels),
+// `complete` (every array whole) and `drawable` (the header's `required` arrays whole: a
+// renderer can draw the prefix, the missing detail as 0).
+export function prefixStatus(layout, received) {
   const { header, base } = layout;
-  const arrays = {};
   const rows = {};
   let complete = true;
+  const count = (e) => (e.shape.length ? e.shape[0] : 1);
   for (const e of header.arrays) {
-    const n = e.shape.length ? e.shape[0] : 1;
+    const n = count(e);
     const rowBytes = n ? e.nbytes / n : 0;
     const got = Math.min(Math.max(received - base - e.offset, 0), e.nbytes);
-    const whole = rowBytes ? Math.floor(got / rowBytes) : n;
-    rows[e.name] = whole;
+    rows[e.name] = rowBytes ? Math.floor(got / rowBytes) : n;
+    if (rows[e.name] !== n) complete = false;
+  }
+  const byName = Object.fromEntries(header.arrays.map((e) => [e.name, e]));
+  const drawable = (header.required || []).every((k) => byName[k] && rows[k] === count(byName[k]));
+  return { rows, complete, drawable };
+}
+
+// The arrays of a prefix: readPackage's object, each array at full size with the rows that
+// arrived whole and zeros after them, plus prefixStatus's fields.
+export function readPrefix(buffer, layout, received) {
+  const { header, base } = layout;
+  const status = prefixStatus(layout, received);
+  const arrays = {};
+  for (const e of header.arrays) {
+    const n = e.shape.length ? e.shape[0] : 1;
+    const whole = status.rows[e.name];
     if (whole === n) {
       arrays[e.name] = { data: typed(buffer, base + e.offset, e.nbytes, e.dtype), shape: e.shape, dtype: e.dtype };
     } else {
-      complete = false;
       const full = typed(new ArrayBuffer(e.nbytes), 0, e.nbytes, e.dtype);
-      full.set(typed(buffer, base + e.offset, whole * rowBytes, e.dtype));
+      full.set(typed(buffer, base + e.offset, whole * (e.nbytes / n), e.dtype));
       arrays[e.name] = { data: full, shape: e.shape, dtype: e.dtype };
     }
   }
-  const byName = Object.fromEntries(header.arrays.map((e) => [e.name, e]));
-  const drawable = (header.required || []).every((k) => byName[k] && rows[k] === (byName[k].shape[0] ?? 1));
-  return { header, arrays, rows, complete, drawable };
+  return { header, arrays, ...status };
 }
 
-// Reads a fetch Response's body as a package, calling onPrefix(prefix, received, total)
-// (readPrefix's object) after each chunk once the header is in; resolves to the whole
-// package (readPackage's object). The body is copied once into a buffer of the size the
+// Reads a fetch Response's body as a package, calling onPrefix({received, total, status,
+// read}) after each chunk once the header is in (status: prefixStatus's object; read():
+// readPrefix's, built on demand: it copies the arrays that are not whole); resolves to the
+// whole package (readPackage's object). The body is copied once into a buffer of the size the
 // header gives (so a gzip-coded response's progress is in identity bytes).
 export async function streamPackage(response, onPrefix) {
   if (!response.body || !response.body.getReader) {
@@ -122,7 +134,11 @@ export async function streamPackage(response, onPrefix) {
       bytes.set(value, received);
       received += value.length;
     }
-    if (onPrefix) await onPrefix(readPrefix(buffer, layout, received), received, layout.total);
+    if (onPrefix) {
+      const r = received;
+      await onPrefix({ received: r, total: layout.total, status: prefixStatus(layout, r),
+        read: () => readPrefix(buffer, layout, r) });
+    }
   }
   if (!layout || received !== layout.total) {
     throw new Error(`package truncated: ${received} of ${layout ? layout.total : "?"} bytes`);

@@ -514,40 +514,26 @@ function info(v) {
   $("#light").textContent = `light at (${l})`;
 }
 
-// Package, texel map and mesh of a material record: {pkg, material, mesh}. With onPrefix
-// (prefix, material|null, received, total), the package is streamed: called after every chunk,
-// with the material of the prefix once it is drawable and texel map and mesh are in.
-async function loadMaterial(mat, token, onPrefix = null) {
-  if (onPrefix) {
-    const geometry = Promise.all([fetchOk(mat.texels_url, token, "bytes"), fetchOk(mat.mesh_url, token, "bytes")])
-      .then(([texBuf, plyBuf]) => {
-        const mesh = parsePly(plyBuf);
-        if (!mesh.hasUV) throw new Error("the registered mesh has no UVs: nothing maps it to texels");
-        return { texels: readPackage(texBuf), mesh };
-      });
-    geometry.catch(() => {});  // awaited below; a failure there is the load's error
-    // the latest prefix is handed on after each chunk, and again when the geometry arrives
-    // (it may come after the last chunk before a stall); one call at a time
-    let geo = null; let latest = null; let chain = Promise.resolve();
-    const step = () => {
-      chain = chain.then(async () => {
-        if (!latest) return;
-        const { prefix, received, total } = latest;
-        const material = prefix.drawable && geo && !prefix.complete ? await buildMaterial(prefix, geo.texels) : null;
-        await onPrefix(prefix, material, geo && geo.mesh, received, total);
-      });
-      return chain;
-    };
-    geometry.then((g) => { geo = g; step(); }, () => {});
+// Package, texel map and mesh of a material record: {pkg, material, mesh}. With `progress`
+// ({show(received, total), wants(), frame(material, mesh, received, total)}) the package is
+// streamed after the texel map and mesh (a prefix is drawn on them: fetched alongside, they
+// would share the link and hold the first frame back): show after every chunk; once the
+// prefix is drawable and wants() says a frame is due, frame with the prefix's material.
+async function loadMaterial(mat, token, progress = null) {
+  if (progress) {
+    const [texBuf, plyBuf] = await Promise.all([fetchOk(mat.texels_url, token, "bytes"),
+      fetchOk(mat.mesh_url, token, "bytes")]);
+    const texels = readPackage(texBuf);
+    const mesh = parsePly(plyBuf);
+    if (!mesh.hasUV) throw new Error("the registered mesh has no UVs: nothing maps it to texels");
     const response = await fetchOk(mat.package_url, token, "response");
-    const pkg = await streamPackage(response, (prefix, received, total) => {
-      latest = { prefix, received, total };
-      return step();
+    const pkg = await streamPackage(response, async ({ received, total, status, read }) => {
+      progress.show(received, total);
+      if (status.drawable && !status.complete && progress.wants()) {
+        progress.frame(await buildMaterial(read(), texels), mesh, received, total);
+      }
     });
-    latest = null;
-    await chain;
     window.viewer.streamEnd = { at: performance.now() };
-    const { texels, mesh } = await geometry;
     return { pkg, material: await buildMaterial(pkg, texels), mesh };
   }
   const [pkgBuf, texBuf, plyBuf] = await Promise.all([fetchOk(mat.package_url, token, "bytes"),
@@ -614,21 +600,21 @@ async function main() {
   const bar = $("#progress");
   // a frame of a prefix: the first once drawable, then at most every 100 ms (each rebuilds
   // the textures; the stream waits meanwhile)
-  const onPrefix = async (prefix, material, mesh, received, total) => {
-    showProgress(bar, received, total);
-    if (!material) return;
-    const now = performance.now();
-    if (v && now - last < 100) return;
-    if (!v) {
-      fitCanvas(canvas);
-      v = new Viewer(canvas, mesh, material);
-    } else v.update(mesh, material);
-    v.draw();
-    last = performance.now();
-    window.viewer.frames.push({ received, total, at: last });
-    setStatus(`loading… ${Math.round((100 * received) / total)} %`);
+  const progress = {
+    show: (received, total) => showProgress(bar, received, total),
+    wants: () => !v || performance.now() - last >= 100,
+    frame(material, mesh, received, total) {
+      if (!v) {
+        fitCanvas(canvas);
+        v = new Viewer(canvas, mesh, material);
+      } else v.update(mesh, material);
+      v.draw();
+      last = performance.now();
+      window.viewer.frames.push({ received, total, at: last });
+      setStatus(`loading… ${Math.round((100 * received) / total)} %`);
+    },
   };
-  const { pkg, material, mesh } = await loadMaterial(mat, token, progressive ? onPrefix : null);
+  const { pkg, material, mesh } = await loadMaterial(mat, token, progressive ? progress : null);
   showProgress(bar, 1, 1);
   if (!v) {
     fitCanvas(canvas);
