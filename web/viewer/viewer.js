@@ -598,11 +598,16 @@ async function main() {
   let v = null;
   let last = -Infinity;
   const bar = $("#progress");
-  // a frame of a prefix: the first once drawable, then at most every 100 ms (each rebuilds
-  // the textures; the stream waits meanwhile)
+  // a frame of a prefix: the first once drawable and the package has been arriving for
+  // 50 ms (on a fast link it is whole by then, and an early frame would only delay the full
+  // one), then at most every 100 ms (each rebuilds the textures; the stream waits meanwhile)
+  let started = null;
   const progress = {
-    show: (received, total) => showProgress(bar, received, total),
-    wants: () => !v || performance.now() - last >= 100,
+    show: (received, total) => {
+      started ??= performance.now();
+      showProgress(bar, received, total);
+    },
+    wants: () => performance.now() - (v ? last : started) >= (v ? 100 : 50),
     frame(material, mesh, received, total) {
       if (!v) {
         fitCanvas(canvas);
