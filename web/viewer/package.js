@@ -75,7 +75,9 @@ export function prefixStatus(layout, received) {
     if (rows[e.name] !== n) complete = false;
   }
   const byName = Object.fromEntries(header.arrays.map((e) => [e.name, e]));
-  const drawable = (header.required || []).every((k) => byName[k] && rows[k] === count(byName[k]));
+  // a package from before the header named its required arrays: drawable when whole
+  const drawable = header.required ? header.required.every((k) => byName[k] && rows[k] === count(byName[k]))
+    : complete;
   return { rows, complete, drawable };
 }
 
