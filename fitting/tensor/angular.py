@@ -221,7 +221,7 @@ class HalfDiffCompletion(TensorModel):
             if not row_const:
                 Xf = np.where(M, Xm, Xh)
             errors.append(observed_error(Xm, Xh, M))
-            if notify(callback, it, error=errors[-1]):
+            if notify(callback, it, error=errors[-1], state={"phi": Phi, "spatial": S}):
                 break
             if len(errors) > 1 and abs(errors[-2] - errors[-1]) < self.tol * max(errors[-2], 1e-300):
                 break

@@ -17,7 +17,13 @@ and afterwards offers:
   plus the JSON-able ``get_params()``;
 - ``fit(X, mask=None, callback=None)`` where ``callback(iteration, info)`` may
   return True to stop (a cancelled job); ``info`` holds at least ``"error"``,
-  the relative residual ``‖M⊙(X − X̃)‖ / ‖M⊙X‖`` the model tracks.
+  the relative residual ``‖M⊙(X − X̃)‖ / ‖M⊙X‖`` the model tracks, and, where the
+  iteration's state is a model worth keeping, ``"snapshot"``: a zero-argument
+  function returning that state as ``to_arrays()`` will (so a caller can evaluate
+  held-out entries, stop early and keep the best iterate; :mod:`fitting.base`).
+  An algorithm reports its state as ``state=`` (a dict of the learnt attributes
+  without their underscore, or a function returning one); :meth:`TensorModel.fit`
+  turns it into the snapshot.
 
 Fitting computes in float64; the learnt arrays are cast to ``dtype`` once at the
 end, so the reported size and the decompressed values agree.
@@ -25,7 +31,9 @@ end, so the reported size and the decompressed values agree.
 
 from __future__ import annotations
 
+import copy
 import math
+from collections.abc import Callable, Mapping
 from typing import Any, ClassVar, Self
 
 import numpy as np
@@ -139,7 +147,7 @@ class TensorModel:
         self.check_params()
         self.__dict__.pop("n_iter_", None)
         self.shape_ = T.shape
-        self._fit(T, M, callback)
+        self._fit(T, M, self.relay(callback, T.shape))
         self._cast()
         self._loaded()
         if not hasattr(self, "n_iter_"):  # models that track their error per iteration
@@ -148,6 +156,35 @@ class TensorModel:
 
     def _fit(self, X: NDArray[np.float64], mask: NDArray[np.bool_] | None, callback: Callback | None) -> None:
         raise NotImplementedError
+
+    # ------------------------------------------------------------ snapshots
+    def relay(self, callback: Callback | None, shape: tuple[int, ...]) -> Callback | None:
+        """``callback`` with an iteration's ``state`` (see the module docstring) replaced
+        by its ``snapshot``: the state as this model's :meth:`to_arrays` will store it."""
+        if callback is None:
+            return None
+        outer = callback
+
+        def relayed(iteration: int, info: dict[str, Any]) -> bool | None:
+            state = info.pop("state", None)
+            if state is not None and "snapshot" not in info:
+                info["snapshot"] = lambda: self.snapshot(shape, state() if callable(state) else state)
+            return outer(iteration, info)
+
+        return relayed
+
+    def snapshot(self, shape: tuple[int, ...], state: Mapping[str, Any]) -> dict[str, NDArray[Any]]:
+        """:meth:`to_arrays` of a model in this one's place whose learnt attributes are
+        ``state`` (mid-fit iterates, named without the trailing underscore): cast to the
+        storage dtype as ``fit`` casts them at its end, and copied (the fit goes on
+        updating its arrays)."""
+        clone = copy.copy(self)
+        clone.shape_ = tuple(shape)
+        for key, value in state.items():
+            setattr(clone, key + "_", list(value) if isinstance(value, list) else value)
+        clone._cast()
+        clone._loaded()
+        return {k: np.array(v, copy=True) for k, v in clone.to_arrays().items()}
 
     def _cast(self) -> None:
         """Cast the learnt float arrays to the storage dtype."""

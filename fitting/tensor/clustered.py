@@ -27,7 +27,9 @@ one entry costs ``k · prod(cluster ranks)`` multiply-adds.
 
 from __future__ import annotations
 
+import copy
 import math
+from functools import partial
 from typing import Any
 
 import numpy as np
@@ -218,6 +220,19 @@ class _ClusteredBase(TensorModel):
         self.assign_ = assign.astype(index_dtype(len(clusters)))
         self.coef_ = coef
 
+    def _stored_coef(self, clusters: list[_Cluster], assign: NDArray[np.int64], coef: Array,
+                     r_m: int) -> dict[str, Any]:
+        """The learnt attributes :meth:`_store` would set (an iteration's snapshot state)."""
+        clone = copy.copy(self)
+        clone._store(clusters, assign, coef.copy(), r_m)
+        return {k: getattr(clone, k + "_") for k in self._state}
+
+    def _stored(self, S: Array, clusters: list[_Cluster], labels: NDArray[np.int64],
+                r_m: int) -> dict[str, Any]:
+        """:meth:`_stored_coef` of one cluster per slice, its coefficients projected."""
+        coef = np.einsum("ij,ijr->ir", S, _stack_bases(clusters, r_m)[labels], optimize=True)
+        return self._stored_coef(clusters, labels[:, None], coef[:, None, :], r_m)
+
     def _other(self) -> list[int]:
         m = self.mode % len(self.shape_)
         return [o for o in range(len(self.shape_)) if o != m]
@@ -305,7 +320,8 @@ class CTA(_ClusteredBase):
         for it in range(self.max_iter):
             self.n_iter_ = it + 1
             new, best = _reassign(S, sq, _stack_bases(clusters, r_m))
-            if notify(callback, it, error=float(np.sqrt(max(best.sum(), 0.0) / sq.sum()))):
+            if notify(callback, it, error=float(np.sqrt(max(best.sum(), 0.0) / sq.sum())),
+                      state=partial(self._stored, S, clusters, new, r_m)):
                 break
             if np.array_equal(new, labels):
                 break
@@ -368,7 +384,8 @@ class KCTA(_ClusteredBase):
             changed = not np.array_equal(new, assign)
             assign = new
             coef = self._coefficients(S, Bs, assign)
-            if notify(callback, it, error=float(np.sqrt(max(res_sq.sum(), 0.0) / sq.sum()))):
+            if notify(callback, it, error=float(np.sqrt(max(res_sq.sum(), 0.0) / sq.sum())),
+                      state=partial(self._stored_coef, clusters, assign, coef, r)):
                 break
             if not changed:
                 break

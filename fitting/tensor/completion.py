@@ -36,6 +36,7 @@ the callback.
 
 from __future__ import annotations
 
+import copy
 import inspect
 import math
 from collections.abc import Callable
@@ -165,7 +166,8 @@ def weighted_cp_als(
                 A, b = _row_normal_equations(unfold(Xw, n), unfold(W, n), _other_rows(factors, n), rank)
                 factors[n] = _solve_rows(A, b, ridge)
             errors.append(observed_error(X, cp_to_tensor(np.ones(rank), factors), mask))
-            if notify(callback, offset + it, error=errors[-1], start=start):
+            if notify(callback, offset + it, error=errors[-1], start=start,
+                      state={"weights": np.ones(rank), "factors": list(factors)}):
                 stop = True
                 break
             if len(errors) > 1 and errors[-2] - errors[-1] < tol * max(errors[-2], 1e-300):
@@ -210,7 +212,7 @@ def weighted_tucker_als(
             core = np.moveaxis(np.tensordot(Rm, core, axes=(1, n)), 0, n)
         core = _core_cg(Xw, W, core, factors, n_cg)
         errors.append(observed_error(X, tucker_to_tensor(core, factors), mask))
-        if notify(callback, it, error=errors[-1]):
+        if notify(callback, it, error=errors[-1], state={"core": core, "factors": list(factors)}):
             break
         if len(errors) > 1 and errors[-2] - errors[-1] < tol * max(errors[-2], 1e-300):
             break
@@ -271,7 +273,7 @@ def halrtc(
             Ms[i] = Ms[i] + b * (Ys[i] - X)
         b *= rho
         change = float(np.linalg.norm(X - X_prev)) / max(tnorm, 1e-300)
-        if notify(callback, it - 1, error=0.0, change=change):
+        if notify(callback, it - 1, error=0.0, change=change, state={"tensor": X}):
             break
         if change < tol:
             break
@@ -491,7 +493,7 @@ class EM(TensorModel):
         model = self._make_inner()
         model.shape_ = X.shape
         if mask is None:
-            model._fit(X, None, callback)
+            model._fit(X, None, model.relay(callback, X.shape))  # the inner model's snapshots
             self.model_ = model
             self.n_iter_ = 0
             return
@@ -507,7 +509,8 @@ class EM(TensorModel):
             Xf[missing] = Xh[missing]
             model.refit(Xf, self.inner_iter)
             err = observed_error(X, Xh, mask)
-            if notify(callback, it, error=err, change=change) or change < self.tol:
+            if (notify(callback, it, error=err, change=change, state={"model": copy.copy(model)})
+                    or change < self.tol):
                 break
         self.model_ = model
         self.n_iter_ = it + 1

@@ -175,7 +175,7 @@ def cp_als(
             if cerr < err:
                 factors, weights, err = cand, cw, cerr
         errors.append(err)
-        if notify(callback, it, error=err):
+        if notify(callback, it, error=err, state={"weights": weights, "factors": list(factors)}):
             break
         if len(errors) > 1 and abs(errors[-2] - errors[-1]) < tol:
             break

@@ -155,9 +155,28 @@ def ksvd(
         idx, val = batch_omp(D, Y, k)
         err = float(np.sqrt(max(float(np.sum((Y - _apply(D, idx, val)) ** 2)), 0.0) / ynorm2))
         errors.append(err)
-        if notify(callback, it, error=err):
+        if notify(callback, it, error=err, state={"dictionary": D, "idx": idx, "val": val}):
             break
     return D, idx, val, errors
+
+
+def _one_level_states(callback: Callback | None, split: bool) -> Callback | None:
+    """``callback`` for the level-1 K-SVD of :class:`STD`: its ``state`` completed with an
+    empty second level (a one-level STD), or dropped where a second level follows the
+    loop (its iterates are no STD yet)."""
+    if callback is None:
+        return None
+    outer = callback
+
+    def relayed(iteration: int, info: dict[str, Any]) -> bool | None:
+        state = info.pop("state", None)
+        if state is not None and not split:
+            n1 = state["dictionary"].shape[1]
+            info["state"] = {**state, "idx": state["idx"].astype(index_dtype(n1)),
+                             "idx2": np.zeros((0, 0), index_dtype(max(n1, 1))), "val2": np.zeros((0, 0))}
+        return outer(iteration, info)
+
+    return relayed
 
 
 def _init_dictionary(Y: Array, n_atoms: int, init: str, rng: np.random.Generator) -> Array:
@@ -289,7 +308,8 @@ class STD(TensorModel):
         a = int(np.prod([X.shape[m] for m in atoms]))
         b = int(np.prod([X.shape[m] for m in split]))
         Y = X.transpose(atoms + split + sig).reshape(a * b, -1)
-        D1, idx, val, errs = ksvd(Y, n_atoms, k, self.max_iter, self.init, rng, callback)
+        D1, idx, val, errs = ksvd(Y, n_atoms, k, self.max_iter, self.init, rng,
+                                  _one_level_states(callback, bool(split)))
         n1 = D1.shape[1]
         if not split:
             self.dictionary_, self.idx_, self.val_ = D1, idx, val

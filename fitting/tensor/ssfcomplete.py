@@ -36,6 +36,8 @@ one texel lies, in (θh, θd, φd), inside the domain that other configurations
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from functools import partial
 from typing import Any, Self
 
 import numpy as np
@@ -51,6 +53,13 @@ Array = NDArray[np.float64]
 F32 = NDArray[np.float32]
 
 _DIRS = ("wo", "wi")
+
+
+def _ssf_state(sweep: Callable[[], dict[str, Any]]) -> dict[str, Any]:
+    """The learnt attributes of an :class:`SSFCompletion` whose SSF is ``sweep()``."""
+    ssf = SSF.from_arrays(sweep())
+    return {"coefficients": np.asarray(ssf.coefficients_, dtype=np.float64),
+            "factors": [np.asarray(f, dtype=np.float64) for f in ssf.factors_]}
 
 
 def _per_texel(w: Any, n: int, T: int, name: str) -> F32:
@@ -176,7 +185,10 @@ class SSFCompletion(TensorModel):
 
         def cb(it: int, info: dict[str, Any]) -> bool:
             # SSF's ser is mean squared error / mean power on the samples: error = sqrt
-            return notify(callback, it, error=float(np.sqrt(max(float(info["ser"]), 0.0))), loss=info["loss"])
+            sweep = info.get("snapshot")  # the SSF of this sweep, as SSF.to_arrays gives it
+            state = None if sweep is None else partial(_ssf_state, sweep)
+            return notify(callback, it, error=float(np.sqrt(max(float(info["ser"]), 0.0))), loss=info["loss"],
+                          state=state)
 
         ssf = self._ssf(X.shape).fit(samples, n_texels=T, callback=cb)
         self.coefficients_ = np.asarray(ssf.coefficients_, dtype=np.float64)

@@ -113,7 +113,7 @@ def hooi(
     N = X.ndim
     active = [n for n in range(N) if ranks[n] < X.shape[n]]  # full-rank modes stay put
     if not active or (len(active) == 1 and init is None):  # HOSVD is then already optimal
-        notify(callback, 0, error=errors[-1])
+        notify(callback, 0, error=errors[-1], state={"core": core, "factors": list(factors)})
         return core, factors, errors
     for it in range(n_iter):
         Y = X
@@ -124,7 +124,7 @@ def hooi(
         last = active[-1]
         core = multi_mode_dot(Y, [factors[last] if m == last else None for m in range(N)], transpose=True)
         errors.append(_rel_error(norm2, core))
-        if notify(callback, it, error=errors[-1]):
+        if notify(callback, it, error=errors[-1], state={"core": core, "factors": list(factors)}):
             break
         if errors[-2] - errors[-1] < tol:
             break
