@@ -204,24 +204,26 @@ def commit(services: Services, capture_id: str, options: CommitOptions | None = 
     database transaction: whatever happens to the process, the capture is either still
     ``uploading`` with none of the chain's jobs (commit it again) or ``committed`` with all
     of them. ``options`` were checked when they were parsed (stages, every register and
-    extract option); the fits' models and params are checked here."""
+    extract option); the fits' models and params are checked here. Without ``fits`` the
+    fits are the defaults of the capture's rig (``CommitOptions.fit_requests``)."""
     opts = options if options is not None else CommitOptions.model_validate({})
-    for i, f in enumerate(opts.fit_requests()):
-        f.check(f"fits[{i}]")
     with services.db.session() as s:
         cap = caprepo.get_capture(s, capture_id)
         if cap.state != CaptureState.UPLOADING:
             raise ProblemError(409, f"capture is already {cap.state}")
         manifest = manifest_of(cap)
         problems = commit_problems(cap, manifest, load_rig(services, manifest))
+    fits = opts.fit_requests(profile(manifest.rig.kind))
+    for i, f in enumerate(fits):
+        f.check(f"fits[{i}]")
     refused = [{"file": None, "field": f"fits[{i}]", "reason": why}
-               for i, f in enumerate(opts.fit_requests())
+               for i, f in enumerate(fits)
                if (why := fit_rig_problem(f.model, manifest.rig.kind)) is not None]
     if refused:
         raise ProblemError(422, "invalid fit request", refused)
     from service.fit_budget import check_commit_fits  # memory and package limits
 
-    check_commit_fits(services, capture_id, opts.params_of("register"), opts.fit_requests())
+    check_commit_fits(services, capture_id, opts.params_of("register"), fits)
     if problems:
         raise ProblemError(422, f"capture has {len(problems)} problem(s); nothing was committed",
                            problems)
@@ -230,7 +232,7 @@ def commit(services: Services, capture_id: str, options: CommitOptions | None = 
             caprepo.set_state(s, capture_id, CaptureState.COMMITTED, expect=CaptureState.UPLOADING)
         except caprepo.Conflict:
             raise ProblemError(409, "capture was committed concurrently") from None
-        jobs = _create_chain(s, services, capture_id, opts)
+        jobs = _create_chain(s, services, capture_id, opts, fits)
     if services.runner is not None:
         services.runner.wake()
     shutil.rmtree(services.settings.upload_dir / capture_id, ignore_errors=True)
@@ -240,15 +242,17 @@ def commit(services: Services, capture_id: str, options: CommitOptions | None = 
         return cap, jobs
 
 
-def _create_chain(s: Session, services: Services, capture_id: str, opts: CommitOptions) -> list[str]:
-    """The job rows of a commit, each stage the child of the one before, in session ``s``."""
+def _create_chain(s: Session, services: Services, capture_id: str, opts: CommitOptions,
+                  fits: list[FitRequest]) -> list[str]:
+    """The job rows of a commit, each stage the child of the one before, and ``fits``
+    after the extraction, in session ``s``."""
     attempts = services.settings.job_max_attempts
     jobs: list[str] = []
     for stage in opts.stages:
         jobs.append(jobrepo.create_job(s, stage, capture_id=capture_id, parents=jobs[-1:],
                                        params=opts.params_of(stage), max_attempts=attempts).id)
     extract_id = jobs[-1]
-    for f in opts.fit_requests():  # only with the extract stage (checked by CommitOptions)
+    for f in fits:  # only with the extract stage (checked by CommitOptions)
         jobs.append(jobrepo.create_job(s, "fit", capture_id=capture_id, parents=[extract_id],
                                        params=fit_params(f.model, f.params),
                                        max_attempts=attempts).id)

@@ -27,6 +27,7 @@ from service.errors import ProblemError, ProblemPublic
 from storage.models import CaptureState, ErrorKind, FileState, JobState
 
 if TYPE_CHECKING:
+    from acquisition.rig import RigProfile
     from storage.models import Artifact, Capture, CaptureFile, Job, RigVersion, Share, Token
 
 #: a JSON object whose members are the caller's (params, results, reports, manifests)
@@ -174,8 +175,21 @@ class HealthPublic(BaseModel):
     checks: dict[str, CheckPublic]
 
 
-#: What a commit without ``fits`` queues (see ``bench/fidelity.py`` for why).
-DEFAULT_FITS: tuple[tuple[str, JsonObject], ...] = (("microfacet", {}),)
+#: What a commit without ``fits`` queues on every rig: a ``microfacet`` material (the
+#: lowest held-out error on the physically based Mitsuba captures, ``bench/fidelity.py``)
+#: and an ``ssf`` one (the model of the irregular samples that also compresses them).
+DEFAULT_FITS: tuple[tuple[str, JsonObject], ...] = (("microfacet", {}), ("ssf", {}))
+#: What it adds where the rig's samples form a dense (view × light × texel) tensor
+#: (``RigProfile.fixed_directions``): one compression model of the tensor, ``pca`` on its
+#: budget default (the dense model that fitted the tiny dome fastest with a held-out
+#: error as good as the others', measured in ``docs/pipeline.md``, *Default fits*).
+DEFAULT_DENSE_FITS: tuple[tuple[str, JsonObject], ...] = (("pca", {}),)
+
+
+def default_fits(rig: RigProfile) -> list[FitRequest]:
+    """The fits a commit without ``fits`` queues on a capture of rig ``rig``."""
+    fits = DEFAULT_FITS + (DEFAULT_DENSE_FITS if rig.fixed_directions else ())
+    return [FitRequest(model=m, params=dict(p)) for m, p in fits]
 
 
 class FitRequest(BaseModel):
@@ -224,8 +238,10 @@ class CommitOptions(BaseModel):
                                     description="Options of the extract job")
     fits: list[FitRequest] | None = Field(None, description=(
         "Fits to queue after extraction (need the extract stage). Omitted: the default fits "
-        "(a `microfacet` material, the model with the lowest error on the physically based "
-        "test captures); `[]`: none"))
+        "of the capture's rig: `microfacet` (the model with the lowest error on the "
+        "physically based test captures) and `ssf` on every rig, and `pca` (a compression "
+        "model of the dense tensor) where the rig has fixed cameras and lights (dome, "
+        "planar), each on its defaults; `[]`: none"))
 
     @field_validator("stages")
     @classmethod
@@ -243,14 +259,15 @@ class CommitOptions(BaseModel):
             raise ValueError("fits need the extract stage")
         return fits
 
-    def fit_requests(self) -> list[FitRequest]:
-        """The fits to queue: the given ones, or the defaults when the field was omitted and
-        the extract stage runs."""
+    def fit_requests(self, rig: RigProfile) -> list[FitRequest]:
+        """The fits to queue on a capture of rig ``rig``: the given ones, or the rig's
+        defaults (:func:`default_fits`) when the field was omitted and the extract stage
+        runs."""
         if self.fits is not None:
             return self.fits
         if self.stages[-1] != "extract":
             return []
-        return [FitRequest(model=m, params=dict(p)) for m, p in DEFAULT_FITS]
+        return default_fits(rig)
 
     def params_of(self, stage: Stage) -> JsonObject:
         """The job params of ``stage``: only the options the client gave (the job fills in

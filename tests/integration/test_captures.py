@@ -522,25 +522,37 @@ def test_archive_skips_a_file_that_a_patch_is_uploading(embedded: Deployment,
 
 def test_commit_without_fits_queues_the_default_fits(embedded: Deployment,
                                                      tiny: tuple[Path, dict]) -> None:
-    """No ``fits``: the default material (microfacet) is fitted after extraction;
-    ``"fits": []`` queues none; a validate-only commit queues no fit either."""
+    """No ``fits``: the rig's default fits after extraction: ``microfacet`` and ``ssf`` on
+    every rig, and the compression model ``pca`` where the rig has a dense tensor (a dome,
+    not a coaxial scanner); ``"fits": []`` queues none; a validate-only commit queues no
+    fit either. (The jobs are cancelled: only the queueing is tested here.)"""
     root, manifest = tiny
+    coax = copy.deepcopy(manifest)
+    coax["rig"]["kind"] = "coaxial"
+    for light in coax["lights"]:
+        light["offset"] = [0.0, -0.03, 0.0]
+        del light["position"]
+    fitted: dict[str, list[str]] = {}
     kinds: dict[str, list[str]] = {}
     with embedded.client() as c:
-        for name, body in (("default", {}), ("none", {"fits": []}),
-                           ("validate", VALIDATE_ONLY)):
-            cap = create(c, manifest).json()
+        for name, m, body in (("dome", manifest, {}), ("coaxial", coax, {}),
+                              ("none", manifest, {"fits": []}),
+                              ("validate", manifest, VALIDATE_ONLY)):
+            cap = create(c, m).json()
             upload_all(c, cap, root)
             r = c.post(f"/v1/captures/{cap['id']}/commit", json=body)
             assert r.status_code == 202, r.text
             jobs = [embedded.job(j) for j in r.json()["jobs"]]
-            kinds[name] = [j["kind"] for j in jobs]
-            if name == "default":
-                assert jobs[-1]["params"]["model"] == "microfacet"
             for j in r.json()["jobs"]:
                 c.post(f"/v1/jobs/{j}/cancel")
-    assert kinds == {"default": ["validate", "register", "extract", "fit"],
-                     "none": ["validate", "register", "extract"], "validate": ["validate"]}
+            kinds[name] = [j["kind"] for j in jobs]
+            fitted[name] = [j["params"]["model"] for j in jobs if j["kind"] == "fit"]
+            assert all(j["params"]["params"] == {} for j in jobs if j["kind"] == "fit")
+    chain = ["validate", "register", "extract"]
+    assert kinds == {"dome": chain + ["fit"] * 3, "coaxial": chain + ["fit"] * 2,
+                     "none": chain, "validate": ["validate"]}
+    assert fitted["dome"] == ["microfacet", "ssf", "pca"]
+    assert fitted["coaxial"] == ["microfacet", "ssf"]
 
 
 def test_a_dense_model_on_a_rig_without_fixed_directions_is_refused(
