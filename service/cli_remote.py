@@ -388,7 +388,7 @@ def demo(
     url: Url = DEFAULT_URL, token: Token = None,
 ) -> None:
     """Render a synthetic capture, upload it as a rig would, run the pipeline and the
-    default fit on the server, and print the held-out errors and where to look."""
+    default fits of the rig on the server, and print the held-out errors and where to look."""
     from acquisition.synthetic import SIZES, render_capture
 
     if rig not in set(rigs.RigKind):

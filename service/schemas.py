@@ -21,13 +21,13 @@ from pydantic import (
     field_validator,
 )
 
+from acquisition import rig as rigs
 from acquisition.extract_options import ExtractOptions
 from acquisition.registration.options import RegistrationOptions
 from service.errors import ProblemError, ProblemPublic
 from storage.models import CaptureState, ErrorKind, FileState, JobState
 
 if TYPE_CHECKING:
-    from acquisition.rig import RigProfile
     from storage.models import Artifact, Capture, CaptureFile, Job, RigVersion, Share, Token
 
 #: a JSON object whose members are the caller's (params, results, reports, manifests)
@@ -186,7 +186,11 @@ DEFAULT_FITS: tuple[tuple[str, JsonObject], ...] = (("microfacet", {}), ("ssf", 
 DEFAULT_DENSE_FITS: tuple[tuple[str, JsonObject], ...] = (("pca", {}),)
 
 
-def default_fits(rig: RigProfile) -> list[FitRequest]:
+def _listed(fits: tuple[tuple[str, JsonObject], ...]) -> str:
+    return " and ".join(f"`{m}`" for m, _ in fits)
+
+
+def default_fits(rig: rigs.RigProfile) -> list[FitRequest]:
     """The fits a commit without ``fits`` queues on a capture of rig ``rig``."""
     fits = DEFAULT_FITS + (DEFAULT_DENSE_FITS if rig.fixed_directions else ())
     return [FitRequest(model=m, params=dict(p)) for m, p in fits]
@@ -238,10 +242,11 @@ class CommitOptions(BaseModel):
                                     description="Options of the extract job")
     fits: list[FitRequest] | None = Field(None, description=(
         "Fits to queue after extraction (need the extract stage). Omitted: the default fits "
-        "of the capture's rig: `microfacet` (the model with the lowest error on the "
-        "physically based test captures) and `ssf` on every rig, and `pca` (a compression "
-        "model of the dense tensor) where the rig has fixed cameras and lights (dome, "
-        "planar), each on its defaults; `[]`: none"))
+        f"of the capture's rig, each on its defaults: {_listed(DEFAULT_FITS)} on every rig "
+        "(`microfacet`: the model with the lowest error on the physically based test "
+        f"captures), and {_listed(DEFAULT_DENSE_FITS)} (compression of the dense tensor) "
+        "where the rig has fixed cameras and lights "
+        f"({rigs.names(rigs.kinds_where(lambda p: p.fixed_directions))}); `[]`: none"))
 
     @field_validator("stages")
     @classmethod
@@ -259,7 +264,7 @@ class CommitOptions(BaseModel):
             raise ValueError("fits need the extract stage")
         return fits
 
-    def fit_requests(self, rig: RigProfile) -> list[FitRequest]:
+    def fit_requests(self, rig: rigs.RigProfile) -> list[FitRequest]:
         """The fits to queue on a capture of rig ``rig``: the given ones, or the rig's
         defaults (:func:`default_fits`) when the field was omitted and the extract stage
         runs."""

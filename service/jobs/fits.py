@@ -430,7 +430,7 @@ class _DenseData:
 
     def heldout_error(self, model: Any, info: Mapping[str, object]) -> float | None:
         """The held-out SER of this iteration's state, where the model offers it (a
-        ``snapshot``): a dense model's callback reports its training error only."""
+        ``snapshot``; the callback's ``error`` is the training error)."""
         snapshot = info.get("snapshot")
         if not callable(snapshot) or not self.hold.any():
             return None

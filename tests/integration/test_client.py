@@ -137,13 +137,16 @@ def test_cli_uploads_commits_and_follows(embedded: Deployment, tmp_path: Path) -
 @pytest.mark.slow
 def test_demo_runs_a_planar_capture_to_a_material(embedded: Deployment, tmp_path: Path) -> None:
     """``matacq demo``: the whole path a rig takes, on the defaults (render, upload, commit
-    with no options, follow), then the material through the client."""
+    with no options, follow), then the material through the client. A planar rig has a
+    dense tensor: the commit's default fits are microfacet, ssf and pca."""
     env = {"MATACQ_URL": embedded.base_url, "MATACQ_TOKEN": ADMIN}
     p = matacq("demo", "--rig", "planar", "--size", "tiny", "--timeout", "900", timeout=1000, **env)
     assert p.returncode == 0, p.stdout + p.stderr
     found = re.search(r"^material ([0-9a-f]{32}): model microfacet, held-out samples", p.stdout,
                       re.MULTILINE)
     assert found, p.stdout
+    models = re.findall(r"^material [0-9a-f]{32}: model ([\w-]+)", p.stdout, re.MULTILINE)
+    assert sorted(models) == ["microfacet", "pca", "ssf"], p.stdout
     assert "dashboard: " + embedded.base_url in p.stdout
     with Client(embedded.base_url, ADMIN) as c:
         mat = c.material(found.group(1))

@@ -2,8 +2,8 @@
 
 Render a tiny synthetic capture, upload it with :class:`service.client.Client` as a rig
 would, commit with no options (the default stages, registration and extraction options
-and the default fits), queue an ``ssf`` fit with its registry defaults and, where the rig
-has a dense tensor, one compression model on its defaults; follow every job to its end
+and the rig's default fits: ``microfacet`` and ``ssf``, and where the rig has a dense
+tensor one compression model, each on its registry defaults); follow every job to its end
 over SSE. Then: every job succeeded, the held-out errors are below the bounds measured
 here (with margin), the compressed package is smaller than the samples it came from, and
 the JSON Schemas of ``GET /v1/models`` validate each model's defaults.
@@ -31,10 +31,8 @@ from tests.integration.conftest import ADMIN, Deployment
 
 pytestmark = pytest.mark.slow
 
-#: The compression model queued on rigs with a dense tensor. ``pca`` (rank 8 over the
-#: texel mode) is the one dense compression model whose defaults are usable today:
-#: ``tucker``/``wtucker`` default to full rank (TiB), ``cta`` writes a package larger
-#: than its data, ``wcp`` runs for tens of minutes (issue #14).
+#: The compression model a commit queues by default on rigs with a dense tensor
+#: (``service.schemas.DEFAULT_DENSE_FITS``; why ``pca``: docs/pipeline.md, *Default fits*).
 COMPRESSION = "pca"
 
 #: The one option set by hand (issue #14 wants defaults that work without it). On the
@@ -87,17 +85,16 @@ def check_model_schemas(models: list[dict[str, Any]], names: list[str]) -> None:
 def run_rig(dep: Deployment, kind: RigKind, tmp_path: Path, seed: int = 1,
             timeout_s: float = 1500) -> None:
     dense = profile(kind).fixed_directions
-    fits = ["ssf", *([COMPRESSION] if dense else [])]
+    fits = ["microfacet", "ssf", *([COMPRESSION] if dense else [])]  # the rig's defaults
     manifest = render_capture(kind, tmp_path / "capture", size="tiny", seed=seed)
     with Client(dep.base_url, ADMIN, timeout_s=120) as c:
-        check_model_schemas(c.models(), ["microfacet", *fits])
+        check_model_schemas(c.models(), fits)
         cap = c.upload_capture(manifest.parent)
         assert cap["files_complete"] == cap["files_total"] > 0
         # no ``fits``: the commit's default fits; no extract options
         chain = c.commit(cap["id"], {"register": REGISTER})["jobs"]
-        queued = [c.queue_fit(cap["id"], name)["id"] for name in fits]  # registry defaults
-        final = c.wait([*chain, *queued], capture_id=cap["id"], timeout_s=timeout_s)
-        jobs = [final[i] for i in [*chain, *queued]]
+        final = c.wait(chain, capture_id=cap["id"], timeout_s=timeout_s)
+        jobs = [final[i] for i in chain]
         for j in jobs:
             assert j["state"] == "succeeded", f"{kind} {j['kind']} {j['params']}: {j['error']}"
         samples = c.http.get(f"/v1/captures/{cap['id']}/samples").json()
@@ -121,7 +118,7 @@ def run_rig(dep: Deployment, kind: RigKind, tmp_path: Path, seed: int = 1,
               f"{_ts(j['finished_at']) - _ts(j['started_at']):7.1f} s  (queued {queue_s:.0f} s)")
 
     fitted = {j["params"]["model"]: j for j in jobs if j["kind"] == "fit"}
-    assert set(fitted) == {"microfacet", *fits}, sorted(fitted)  # microfacet: the commit's default
+    assert [j["params"]["model"] for j in jobs if j["kind"] == "fit"] == fits  # the defaults
     assert set(mats) == set(fitted), sorted(mats)
     bounds = {"ssf": SSF_BOUND[kind], "microfacet": MICROFACET_BOUND[kind]}
     if dense:
@@ -134,7 +131,7 @@ def run_rig(dep: Deployment, kind: RigKind, tmp_path: Path, seed: int = 1,
               f"= samples / {sample_bytes / mats[name]['size']:.1f}")
     for name, bound in bounds.items():
         assert held[name]["ser"] is not None and held[name]["ser"] < bound, (name, held[name])
-    for name in fits:  # the compressed material: smaller than the samples by SIZE_FACTOR
+    for name in fits[1:]:  # the compressed materials: smaller than the samples by SIZE_FACTOR
         assert mats[name]["size"] * SIZE_FACTOR[kind] < sample_bytes, (name, mats[name]["size"],
                                                                 sample_bytes)
 

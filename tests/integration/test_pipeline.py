@@ -79,6 +79,13 @@ def test_planar_capture_to_shared_materials(dep: Deployment, planar: Path) -> No
             header, arrays = read_package(pkg.content)
             assert header["model"] == m["model"] and arrays
             assert all(np.isfinite(a).all() for a in arrays.values())
+            # every iterative model offers its iterates: early stopping watches their
+            # held-out error, and the published material is the best of them
+            stopping = m["report"]["early_stopping"]
+            assert stopping["curve"] and all(p["iterate"] for p in stopping["curve"]), m
+            if m["model"] != "ssf":  # a dense model's report: the published iterate's error
+                assert m["report"]["heldout"]["ser"] == pytest.approx(
+                    stopping["best_heldout_ser"], rel=1e-4), stopping
         tucker = next(m for m in mats["items"] if m["model"] == "tucker")
         assert tucker["report"]["train"]["ser"] < 0.05
         halrtc = next(m for m in mats["items"] if m["model"] == "halrtc")

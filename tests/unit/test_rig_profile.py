@@ -162,6 +162,24 @@ def test_dense_models_need_fixed_directions(swap: Any) -> None:
     assert fit_rig_problem("pca", "dome") is not None
 
 
+def test_default_fits_follow_the_profile(swap: Any) -> None:
+    """A commit without ``fits`` queues a compression model of the dense tensor exactly
+    where the rig's profile says it has one; the models of the samples everywhere."""
+    from service.schemas import CommitOptions
+
+    def models(kind: RigKind, body: dict[str, Any] | None = None) -> list[str]:
+        opts = CommitOptions.model_validate(body or {})
+        return [f.model for f in opts.fit_requests(profile(kind))]
+
+    assert models(RigKind.DOME) == models(RigKind.PLANAR) == ["microfacet", "ssf", "pca"]
+    assert models(RigKind.COAXIAL) == ["microfacet", "ssf"]
+    swap(RigKind.DOME, fixed_directions=False)
+    assert models(RigKind.DOME) == ["microfacet", "ssf"]
+    assert models(RigKind.PLANAR, {"fits": []}) == []
+    assert models(RigKind.PLANAR, {"stages": ["validate"]}) == []
+    assert models(RigKind.COAXIAL, {"fits": [{"model": "ssf"}]}) == ["ssf"]
+
+
 def test_a_flat_synthetic_object_is_where_registration_meshes_a_plane() -> None:
     for kind, scene in SCENES.items():
         assert (scene.object == "swatch") == (profile(kind).default_geometry == "plane")

@@ -70,3 +70,55 @@ def test_the_state_survives_a_restart_through_the_checkpoint() -> None:
     assert again.report() == whole.report()
     assert again.best_arrays is not None and whole.best_arrays is not None
     assert np.array_equal(again.best_arrays["x"], whole.best_arrays["x"])
+
+
+def test_an_overfitting_dense_fit_stops_early_and_keeps_its_best_iterate() -> None:
+    """Weighted CP at rank 8 on a noisy rank-2 tensor, half observed: the held-out error
+    of its iterates (from the ``snapshot`` every iteration passes) bottoms out after a
+    couple of sweeps and then rises as the extra components fit the noise. Early
+    stopping ends the fit and the best iterate, rebuilt from its snapshot, has the
+    curve's best held-out SER and is closer to the noiseless truth on the entries the fit
+    never saw than the last iterate of the same fit run to its end (measured: held-out
+    SER 0.019 at sweep 1, stop at 4; run on, 0.032 after 60 sweeps)."""
+    import numpy as np
+
+    from fitting.metrics import ser
+    from fitting.tensor import WeightedCP
+    from tests.unit.fitting.tensor._synth import low_rank_cp
+
+    shape = (8, 8, 24, 3)
+    truth = low_rank_cp(shape, 2, 0)
+    rng = np.random.default_rng(1)
+    X = truth + 0.1 * float(np.std(truth)) * rng.standard_normal(shape)
+    observed = rng.random(shape) < 0.5
+    held = observed & (rng.random(shape) < 0.25)
+    idx = np.nonzero(held)
+
+    def run(patience: int) -> tuple[WeightedCP, EarlyStopping]:
+        model = WeightedCP(rank=8, max_iter=60, tol=0.0, n_init=1, seed=0)
+        stop = EarlyStopping(patience)
+
+        def callback(it: int, info: dict[str, object]) -> bool:
+            snapshot = info["snapshot"]
+            assert callable(snapshot)
+            state = WeightedCP.from_arrays(snapshot(), model.get_params())
+            return stop.update(it, ser(state.decompress_at(idx), X[idx]), snapshot)
+
+        model.fit(X, observed & ~held, callback=callback)
+        return model, stop
+
+    _, stopped = run(3)
+    rep = stopped.report()
+    assert rep["stopped_early"] and rep["stopped_at"] is not None and rep["stopped_at"] < 59
+    assert rep["restored_best"] and stopped.best_arrays is not None
+    best = WeightedCP.from_arrays(dict(stopped.best_arrays), WeightedCP(rank=8).get_params())
+    best_ser = ser(best.decompress_at(idx), X[idx])
+    curve = [p["heldout_ser"] for p in rep["curve"]]
+    assert best_ser == pytest.approx(min(curve), rel=1e-9) and rep["best_heldout_ser"] == min(curve)
+    whole, ran_on = run(0)
+    assert best.nbytes == whole.nbytes  # cast to float32 as a finished fit stores its state
+    assert not ran_on.report()["stopped_early"] and len(ran_on.curve) == 60
+    last_ser = ser(whole.decompress_at(idx), X[idx])
+    assert best_ser < 0.8 * last_ser, (best_ser, last_ser)
+    # against the noiseless truth on the unseen entries: the kept iterate is the better one
+    assert ser(best.decompress_at(idx), truth[idx]) < 0.8 * ser(whole.decompress_at(idx), truth[idx])
