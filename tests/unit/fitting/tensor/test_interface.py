@@ -132,3 +132,40 @@ def test_bad_input_is_refused() -> None:
     model = make_model({"model": "tucker", "ranks": 2}).fit(X)
     with pytest.raises(IndexError):
         model.decompress_at((np.array([6]), np.array([0]), np.array([0]), np.array([0])))
+
+
+#: models whose fit ends on the state of its last callback (wcp keeps the best of its
+#: starts, which need not be the last; pca fits in one step and a two-level std's
+#: iterates are no STD yet: neither passes a snapshot)
+ENDS_ON_LAST_ITERATE = ["cp", "cta", "em", "em-cp", "em-tucker", "halfdiff", "halrtc", "kcta",
+                        "ssf-complete", "tucker", "wtucker"]
+
+
+@pytest.mark.parametrize("name", [*ENDS_ON_LAST_ITERATE, "wcp", "pca", "std"])
+def test_every_iterate_offers_a_snapshot(name: str) -> None:
+    """``info["snapshot"]`` of each iteration rebuilds (``from_arrays``) a model of the
+    same class in the storage dtype; the last one is the fitted model where the fit ends
+    on its last iterate (the published best iterate of early stopping is such a
+    snapshot)."""
+    snaps: list[dict[str, np.ndarray]] = []
+
+    def cb(it: int, info: dict[str, Any]) -> bool:
+        if "snapshot" in info:
+            snaps.append(info["snapshot"]())
+        return False
+
+    X = _data()
+    model = make_model({"model": name, **SMALL[name]})
+    mask = np.random.default_rng(2).random(X.shape) > 0.3 if model.handles_missing else None
+    model.fit(X, mask, callback=cb)
+    if name in ("pca", "std"):
+        assert snaps == []
+        return
+    assert snaps
+    for arrays in snaps:
+        state = type(model).from_arrays(arrays, model.get_params())
+        assert state.nbytes == model.nbytes
+        assert all(a.dtype != np.float64 for a in arrays.values())  # float32 as stored
+    if name in ENDS_ON_LAST_ITERATE:
+        last = type(model).from_arrays(snaps[-1], model.get_params())
+        np.testing.assert_array_equal(last.decompress(), model.decompress())
