@@ -21,6 +21,7 @@ from pydantic import (
     field_validator,
 )
 
+from acquisition import rig as rigs
 from acquisition.extract_options import ExtractOptions
 from acquisition.registration.options import RegistrationOptions
 from service.errors import ProblemError, ProblemPublic
@@ -174,8 +175,25 @@ class HealthPublic(BaseModel):
     checks: dict[str, CheckPublic]
 
 
-#: What a commit without ``fits`` queues (see ``bench/fidelity.py`` for why).
-DEFAULT_FITS: tuple[tuple[str, JsonObject], ...] = (("microfacet", {}),)
+#: What a commit without ``fits`` queues on every rig: a ``microfacet`` material (the
+#: lowest held-out error on the physically based Mitsuba captures, ``bench/fidelity.py``)
+#: and an ``ssf`` one (the model of the irregular samples that also compresses them).
+DEFAULT_FITS: tuple[tuple[str, JsonObject], ...] = (("microfacet", {}), ("ssf", {}))
+#: What it adds where the rig's samples form a dense (view × light × texel) tensor
+#: (``RigProfile.fixed_directions``): one compression model of the tensor, ``pca`` on its
+#: budget default (the dense model that fitted the tiny dome fastest with a held-out
+#: error as good as the others', measured in ``docs/pipeline.md``, *Default fits*).
+DEFAULT_DENSE_FITS: tuple[tuple[str, JsonObject], ...] = (("pca", {}),)
+
+
+def _listed(fits: tuple[tuple[str, JsonObject], ...]) -> str:
+    return " and ".join(f"`{m}`" for m, _ in fits)
+
+
+def default_fits(rig: rigs.RigProfile) -> list[FitRequest]:
+    """The fits a commit without ``fits`` queues on a capture of rig ``rig``."""
+    fits = DEFAULT_FITS + (DEFAULT_DENSE_FITS if rig.fixed_directions else ())
+    return [FitRequest(model=m, params=dict(p)) for m, p in fits]
 
 
 class FitRequest(BaseModel):
@@ -224,8 +242,11 @@ class CommitOptions(BaseModel):
                                     description="Options of the extract job")
     fits: list[FitRequest] | None = Field(None, description=(
         "Fits to queue after extraction (need the extract stage). Omitted: the default fits "
-        "(a `microfacet` material, the model with the lowest error on the physically based "
-        "test captures); `[]`: none"))
+        f"of the capture's rig, each on its defaults: {_listed(DEFAULT_FITS)} on every rig "
+        "(`microfacet`: the model with the lowest error on the physically based test "
+        f"captures), and {_listed(DEFAULT_DENSE_FITS)} (compression of the dense tensor) "
+        "where the rig has fixed cameras and lights "
+        f"({rigs.names(rigs.kinds_where(lambda p: p.fixed_directions))}); `[]`: none"))
 
     @field_validator("stages")
     @classmethod
@@ -243,14 +264,15 @@ class CommitOptions(BaseModel):
             raise ValueError("fits need the extract stage")
         return fits
 
-    def fit_requests(self) -> list[FitRequest]:
-        """The fits to queue: the given ones, or the defaults when the field was omitted and
-        the extract stage runs."""
+    def fit_requests(self, rig: rigs.RigProfile) -> list[FitRequest]:
+        """The fits to queue on a capture of rig ``rig``: the given ones, or the rig's
+        defaults (:func:`default_fits`) when the field was omitted and the extract stage
+        runs."""
         if self.fits is not None:
             return self.fits
         if self.stages[-1] != "extract":
             return []
-        return [FitRequest(model=m, params=dict(p)) for m, p in DEFAULT_FITS]
+        return default_fits(rig)
 
     def params_of(self, stage: Stage) -> JsonObject:
         """The job params of ``stage``: only the options the client gave (the job fills in
