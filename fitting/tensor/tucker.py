@@ -24,7 +24,7 @@ from numpy.typing import NDArray
 
 from .base import Callback, TensorModel, notify
 from .budget import DEFAULT_RATIO, Estimate, budget_floats, gib, grow_ranks
-from .ops import leading_left_singular_vectors, multi_mode_dot, unfold
+from .ops import unfold
 
 Array = NDArray[np.float64]
 
@@ -78,16 +78,30 @@ def tucker_peak(shape: Sequence[int], ranks: Sequence[int]) -> tuple[int, str]:
 
 
 def hosvd(X: Array, ranks: Sequence[int]) -> tuple[Array, list[Array]]:
-    """Truncated higher-order SVD: factors from each unfolding, then the core.
+    """Truncated higher-order SVD: factors from each unfolding of ``X``, then the core.
 
-    A mode kept at full rank gets the identity (any orthonormal basis is optimal).
+    A mode kept at full rank gets the identity (any orthonormal basis is optimal) and is
+    never multiplied. Float64 throughout (EM-Tucker's start; :func:`hooi` starts from
+    :func:`st_hosvd`).
     """
-    factors = [
-        np.eye(X.shape[n]) if r >= X.shape[n] else leading_left_singular_vectors(unfold(X, n), r)
-        for n, r in enumerate(ranks)
-    ]
-    core = multi_mode_dot(X, factors, transpose=True)
-    return core, factors
+    X = np.asarray(X, dtype=np.float64)
+    perm, Xp = _layout(X, np.float64)
+    rp = [ranks[n] for n in perm]
+    fp: list[NDArray[Any] | None] = [
+        None if r >= Xp.shape[n] else _leading(Xp, n, r) for n, r in enumerate(rp)]
+    core = _contract(Xp, fp)
+    return _unpermute(core, fp, perm, X.shape)
+
+
+def st_hosvd(X: Array, ranks: Sequence[int]) -> tuple[Array, list[Array]]:
+    """Sequentially truncated HOSVD: each factor from the unfolding of the tensor already
+    truncated in the modes before it (largest reduction ``I_n / r_n`` first), so every
+    later Gram matrix is smaller. Same guarantees as :func:`hosvd` (error within √N of
+    the best), usually lower error, much less work. Float64 results."""
+    X = np.asarray(X, dtype=np.float64)
+    perm, Xp = _layout(X, _work_dtype(X))
+    core, fp = _st_hosvd(Xp, [ranks[n] for n in perm])
+    return _unpermute(core, fp, perm, X.shape)
 
 
 def hooi(
@@ -98,41 +112,207 @@ def hooi(
     init: list[Array] | None = None,
     callback: Callback | None = None,
 ) -> tuple[Array, list[Array], list[float]]:
-    """Higher-order orthogonal iteration from HOSVD (or the given factors).
+    """Higher-order orthogonal iteration from ST-HOSVD (or the given factors).
 
     Stops when the relative error improves by less than ``tol`` or the callback
-    returns True. Returns ``(core, factors, errors)``.
+    returns True. Returns ``(core, factors, errors)`` in float64.
+
+    How (see the module's notes): the tensor is copied once, modes ordered by size
+    (largest last, so every mode product is a plain or batched GEMM on the tensor in
+    place, no unfolding copies), in float32 when every entry is a float32 (measured
+    data: the float32 rounding of the products, ~1e-6 relative, is far below any
+    compression error; float64 otherwise and for small tensors). A sweep contracts
+    the full tensor twice whatever the number of truncated modes: the mode with the
+    largest reduction is updated first, and the others share its product.
     """
-    norm2 = float(np.sum(X * X))
-    if init is None:
-        core, factors = hosvd(X, ranks)
-    else:
-        factors = [np.asarray(U, dtype=np.float64) for U in init]
-        core = multi_mode_dot(X, factors, transpose=True)
-    errors = [_rel_error(norm2, core)]
+    X = np.asarray(X, dtype=np.float64)
+    norm2 = float(np.dot(X.reshape(-1), X.reshape(-1)))
+    perm, Xp = _layout(X, _work_dtype(X))
+    rp = [ranks[n] for n in perm]
     N = X.ndim
-    active = [n for n in range(N) if ranks[n] < X.shape[n]]  # full-rank modes stay put
-    if not active or (len(active) == 1 and init is None):  # HOSVD is then already optimal
+    active = [n for n in range(N) if rp[n] < Xp.shape[n]]  # full-rank modes stay put
+    fp: list[NDArray[Any] | None]
+    if init is None:
+        core, fp = _st_hosvd(Xp, rp)
+    else:
+        fp = [None if n not in active else np.asarray(init[perm[n]], dtype=Xp.dtype)
+              for n in range(N)]
+        core = _contract(Xp, fp)
+    errors = [_rel_error(norm2, core)]
+    if not active or (len(active) == 1 and init is None):  # ST-HOSVD is then already optimal
         notify(callback, 0, error=errors[-1])
-        return core, factors, errors
+        return (*_unpermute(core, fp, perm, X.shape), errors)
     for it in range(n_iter):
-        Y = X
-        for n in active:
-            mats: list[Array | None] = [None if m == n else factors[m] for m in range(N)]
-            Y = multi_mode_dot(X, mats, transpose=True)
-            factors[n] = leading_left_singular_vectors(unfold(Y, n), ranks[n])
-        last = active[-1]
-        core = multi_mode_dot(Y, [factors[last] if m == last else None for m in range(N)], transpose=True)
+        core = _sweep(Xp, active, fp, rp)
         errors.append(_rel_error(norm2, core))
         if notify(callback, it, error=errors[-1]):
             break
         if errors[-2] - errors[-1] < tol:
             break
-    return core, factors, errors
+    return (*_unpermute(core, fp, perm, X.shape), errors)
 
 
-def _rel_error(norm2: float, core: Array) -> float:
-    return float(np.sqrt(max(norm2 - float(np.sum(core * core)), 0.0) / norm2)) if norm2 > 0 else 0.0
+#: tensors with fewer entries compute in float64 whatever their values (no time to win)
+FLOAT32_MIN_ENTRIES = 1 << 18
+
+
+def _work_dtype(X: NDArray[Any]) -> type[np.floating[Any]]:
+    """float32 where every entry of a large tensor is a float32 value, else float64."""
+    if X.size < FLOAT32_MIN_ENTRIES:
+        return np.float64
+    if X.dtype == np.float32:
+        return np.float32
+    flat = X.reshape(-1)
+    step = 1 << 20
+    for s in range(0, flat.size, step):
+        c = flat[s:s + step]
+        if not np.array_equal(c.astype(np.float32), c):
+            return np.float64
+    return np.float32
+
+
+def _layout(X: NDArray[Any], dt: type[np.floating[Any]]) -> tuple[list[int], NDArray[Any]]:
+    """One C-contiguous copy of ``X`` in ``dt`` with the modes sorted by size (largest
+    last, ties in order): ``perm[k]`` is the original mode at position ``k``."""
+    perm = sorted(range(X.ndim), key=lambda n: (X.shape[n], n))
+    Xp = np.empty([X.shape[n] for n in perm], dtype=dt)
+    Xp[...] = X.transpose(perm)
+    return perm, Xp
+
+
+def _unpermute(core: NDArray[Any], fp: Sequence[NDArray[Any] | None], perm: Sequence[int],
+               shape: Sequence[int]) -> tuple[Array, list[Array]]:
+    inv = [perm.index(n) for n in range(len(perm))]
+    G = np.ascontiguousarray(core.transpose(inv), dtype=np.float64)
+    factors = [np.eye(shape[n]) if fp[inv[n]] is None else
+               np.asarray(fp[inv[n]], dtype=np.float64) for n in range(len(perm))]
+    return G, factors
+
+
+def _split(shape: Sequence[int], n: int) -> tuple[int, int, int]:
+    return math.prod(shape[:n]), shape[n], math.prod(shape[n + 1:])
+
+
+def _mode_t(Y: NDArray[Any], U: NDArray[Any], n: int) -> NDArray[Any]:
+    """``Y ×_n Uᵀ`` (``U``: I_n × J) on the tensor in place: one GEMM (first or last
+    mode) or a batch of them over the leading modes; the result keeps the mode order."""
+    A, In, B = _split(Y.shape, n)
+    shape = (*Y.shape[:n], U.shape[1], *Y.shape[n + 1:])
+    if B == 1:
+        out = Y.reshape(A, In) @ U
+    elif A == 1:
+        out = U.T @ Y.reshape(In, B)
+    else:
+        out = np.matmul(np.ascontiguousarray(U.T), Y.reshape(A, In, B))
+    return out.reshape(shape)
+
+
+def _contract(Y: NDArray[Any], mats: Sequence[NDArray[Any] | None]) -> NDArray[Any]:
+    """``Y ×_n U_nᵀ`` for every mode with a matrix, largest reduction first."""
+    order = sorted((n for n, U in enumerate(mats) if U is not None),
+                   key=lambda n: mats[n].shape[1] / mats[n].shape[0])  # type: ignore[union-attr]
+    for n in order:
+        U = mats[n]
+        assert U is not None
+        Y = _mode_t(Y, U, n)
+    return Y
+
+
+def _leading(Y: NDArray[Any], n: int, r: int) -> NDArray[Any]:
+    """The ``r`` leading left singular vectors of the mode-``n`` unfolding of ``Y``, from
+    the smaller Gram matrix, in ``Y``'s dtype (signs fixed: largest entry positive).
+
+    The ``I_n × I_n`` Gram is formed without an unfolding copy where the modes after
+    ``n`` are many (a sum of per-slice SYRKs); the other side (``K × K``, then
+    ``U = orth(Y_(n) V)``) needs the unfolding."""
+    A, In, B = _split(Y.shape, n)
+    K = A * B
+    if K >= In:
+        if A == 1:
+            Y2 = Y.reshape(In, B)
+            G = Y2 @ Y2.T
+        elif B == 1:
+            Y2 = Y.reshape(A, In)
+            G = Y2.T @ Y2
+        elif B >= 256:
+            Y3 = Y.reshape(A, In, B)
+            G = Y3[0] @ Y3[0].T
+            for a in range(1, A):
+                G += Y3[a] @ Y3[a].T
+        else:
+            M = unfold(Y, n)
+            G = M @ M.T
+        return _fix_signs(_top_eigvecs(G, r))
+    M = unfold(Y, n) if A > 1 else Y.reshape(In, B)
+    V = _top_eigvecs(M.T @ M, r)
+    U, _ = np.linalg.qr(M @ V)
+    return _fix_signs(U)
+
+
+def _top_eigvecs(G: NDArray[Any], r: int) -> NDArray[Any]:
+    """Eigenvectors of the ``r`` largest eigenvalues of the symmetric ``G``, largest first:
+    Lanczos (ARPACK, fixed start vector) for a few of a large matrix, LAPACK otherwise."""
+    k = G.shape[0]
+    r = min(r, k)
+    if k >= 1024 and r <= k // 16:
+        import scipy.sparse.linalg as sla
+
+        v0 = np.asarray(np.random.default_rng(0).standard_normal(k), dtype=G.dtype)
+        try:
+            w, V = sla.eigsh(G, r, which="LA", v0=v0)
+            return np.ascontiguousarray(V[:, np.argsort(w)[::-1]])
+        except sla.ArpackNoConvergence:
+            pass
+    return _eigvecs_lapack(G, r)
+
+
+def _eigvecs_lapack(G: NDArray[Any], r: int) -> NDArray[Any]:
+    import scipy.linalg
+
+    k = G.shape[0]
+    if r >= k // 2:
+        return np.ascontiguousarray(np.linalg.eigh(G)[1][:, ::-1][:, :r])
+    _, V = scipy.linalg.eigh(G, subset_by_index=[k - r, k - 1], driver="evr")
+    return np.ascontiguousarray(V[:, ::-1])
+
+
+def _fix_signs(U: NDArray[Any]) -> NDArray[Any]:
+    idx = np.abs(U).argmax(axis=0)
+    signs = np.sign(U[idx, np.arange(U.shape[1])])
+    signs[signs == 0] = 1
+    return np.ascontiguousarray(U * signs.astype(U.dtype))
+
+
+def _st_hosvd(Xp: NDArray[Any], ranks: Sequence[int]
+              ) -> tuple[NDArray[Any], list[NDArray[Any] | None]]:
+    fp: list[NDArray[Any] | None] = [None] * Xp.ndim
+    Y = Xp
+    for n in sorted((n for n in range(Xp.ndim) if ranks[n] < Xp.shape[n]),
+                    key=lambda n: ranks[n] / Xp.shape[n]):
+        fp[n] = U = _leading(Y, n, ranks[n])
+        Y = _mode_t(Y, U, n)
+    return Y, fp
+
+
+def _sweep(T: NDArray[Any], modes: Sequence[int], fp: list[NDArray[Any] | None],
+           ranks: Sequence[int]) -> NDArray[Any]:
+    """One HOOI sweep over ``modes`` (Gauss-Seidel: each update sees the newest factors).
+    ``T`` is the tensor with every other truncated mode already contracted. The mode of
+    largest reduction goes first (its product with the others' factors), then the others
+    recurse on ``T ×_m U_mᵀ``. Returns the core."""
+    shape = T.shape
+    m = min(modes, key=lambda n: ranks[n] / shape[n])
+    rest = [n for n in modes if n != m]
+    Y = _contract(T, [fp[n] if n in rest else None for n in range(T.ndim)])
+    fp[m] = U = _leading(Y, m, ranks[m])
+    if not rest:
+        return _mode_t(Y, U, m)
+    return _sweep(_mode_t(T, U, m), rest, fp, ranks)
+
+
+def _rel_error(norm2: float, core: NDArray[Any]) -> float:
+    c = core.reshape(-1).astype(np.float64)
+    return float(np.sqrt(max(norm2 - float(np.dot(c, c)), 0.0) / norm2)) if norm2 > 0 else 0.0
 
 
 def tucker_to_tensor(core: NDArray[Any], factors: Sequence[NDArray[Any]]) -> NDArray[Any]:
