@@ -180,6 +180,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--anchors", default="pyttb,pyttb-random,tensorly,numpy")
     ap.add_argument("--sets", default="greedy,budget")
+    ap.add_argument("--greedy-ranks", default="",
+                    help="the greedy ranks, e.g. 64,64,19,3 (skips their HOSVD spectra: minutes on 201 MB)")
     ap.add_argument("--scaling", action="store_true")
     ap.add_argument("--access", action="store_true")
     ap.add_argument("--before", default="", help="tucker.py of another checkout, timed as 'before'")
@@ -194,7 +196,8 @@ def main(argv: list[str] | None = None) -> None:
               f"{args.iters} sweeps max, tol {args.tol:g}\n")
         sets = {}
         if "greedy" in args.sets:
-            sets["greedy"] = tucker_ranks(X.astype(np.float64), int(X.size / args.ratio))
+            sets["greedy"] = ([int(r) for r in args.greedy_ranks.split(",")] if args.greedy_ranks
+                              else tucker_ranks(X.astype(np.float64), int(X.size / args.ratio)))
         if "budget" in args.sets:
             sets["budget"] = budget_ranks(X.shape, None, 1 / args.ratio)
         print("| ranks | method | sweeps | fit s | SER | anchor ÷ matacq |")

@@ -95,8 +95,8 @@ def hosvd(X: Array, ranks: Sequence[int]) -> tuple[Array, list[Array]]:
 
 def st_hosvd(X: Array, ranks: Sequence[int]) -> tuple[Array, list[Array]]:
     """Sequentially truncated HOSVD: each factor from the unfolding of the tensor already
-    truncated in the modes before it (largest reduction ``I_n / r_n`` first), so every
-    later Gram matrix is smaller. Same guarantees as :func:`hosvd` (error within √N of
+    truncated in the modes before it (the cheapest mode next, :func:`_truncation_cost`),
+    so every later Gram matrix is smaller. Same guarantees as :func:`hosvd` (error within √N of
     the best), usually lower error, much less work. Float64 results."""
     X = np.asarray(X, dtype=np.float64)
     perm, Xp = _layout(X, _work_dtype(X))
@@ -287,11 +287,22 @@ def _st_hosvd(Xp: NDArray[Any], ranks: Sequence[int]
               ) -> tuple[NDArray[Any], list[NDArray[Any] | None]]:
     fp: list[NDArray[Any] | None] = [None] * Xp.ndim
     Y = Xp
-    for n in sorted((n for n in range(Xp.ndim) if ranks[n] < Xp.shape[n]),
-                    key=lambda n: ranks[n] / Xp.shape[n]):
+    todo = [n for n in range(Xp.ndim) if ranks[n] < Xp.shape[n]]
+    while todo:  # cheapest mode first: its Gram and product on the tensor as it is now
+        n = min(todo, key=lambda n: _truncation_cost(Y.shape, n, ranks[n]))
+        todo.remove(n)
         fp[n] = U = _leading(Y, n, ranks[n])
         Y = _mode_t(Y, U, n)
     return Y, fp
+
+
+def _truncation_cost(shape: Sequence[int], n: int, r: int) -> float:
+    """Multiply-adds of :func:`_leading` and the product on a tensor of ``shape``: the
+    smaller Gram ``E · min(I_n, E / I_n)`` plus ``E · r``. A large mode whose Gram would
+    be ``I_n²`` waits until the others have shrunk its unfolding (the 4096-texel mode of a
+    64 × 64 × 4096 × 3 BTF: 10⁴ times less work after the angular modes)."""
+    E = math.prod(shape)
+    return E * (min(shape[n], E / shape[n]) + r)
 
 
 def _sweep(T: NDArray[Any], modes: Sequence[int], fp: list[NDArray[Any] | None],
