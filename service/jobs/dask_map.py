@@ -113,6 +113,10 @@ class SpilledCall:
 
 
 def _apply(call: SpilledCall, loader: Callable[[Any], Samples], handle: Any) -> Any:
+    from service.jobs.context import worker_threads
+    from service.jobs.worker import pin_threads
+
+    pin_threads(worker_threads())  # a worker that never ran a job attempt pins here
     return call.load()(_cached(loader, handle))
 
 

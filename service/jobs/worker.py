@@ -30,19 +30,30 @@ THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "BLI
               "VECLIB_MAXIMUM_THREADS", "NUMEXPR_NUM_THREADS")
 
 
+#: the threads of the last :func:`pin_threads` in this process
+_pinned: int | None = None
+
+
 def pin_threads(n: int) -> None:
     """Pin BLAS and OpenMP of this worker process to ``n`` threads.
 
     A worker given ``n`` threads must not let OpenBLAS or OpenMP start one thread per core:
-    on a loaded machine a 2-thread ``eigh`` ran 16× slower than a 1-thread one. The
-    libraries already loaded are limited through threadpoolctl; the environment variables
-    cover those a job loads later (Open3D's OpenMP). Process-wide and idempotent: every
-    job of a worker pins the same number, so concurrent jobs cannot race on it."""
+    on a loaded machine a 2-thread ``eigh`` ran 16× slower than a 1-thread one
+    (``bench/blas.py``). The libraries already loaded are limited through threadpoolctl;
+    the environment variables cover those a job loads later (Open3D's OpenMP, scipy's own
+    OpenBLAS). Process-wide and idempotent: every job attempt and every chunk task a worker
+    runs (``service.jobs.dask_map``) pins the same number, so concurrent jobs cannot race on
+    it. A repeat of the same number returns at once (threadpoolctl takes ~5–8 ms to walk
+    the loaded libraries; a library loaded since reads the environment set here)."""
+    global _pinned
+    if _pinned == n:
+        return
     from threadpoolctl import threadpool_limits
 
     for var in THREAD_ENV:
         os.environ[var] = str(n)
     threadpool_limits(limits=n)
+    _pinned = n
 
 
 def error_summary(exc: BaseException, limit: int = 8) -> str:
