@@ -22,8 +22,9 @@ ST-HOSVD (unfolding copies, Gram ``eigh``, ``tensordot``), one pass, no iteratio
 
 ``--scaling`` adds matacq's fit at 2× and 4× the texels (tensors of other generator seeds
 appended along the texel mode; the budget ranks of each size): time should grow
-linearly. ``--access`` times random access of 10,000 entries (PCA per texel at the
-same ratio against Tucker).
+linearly. ``--access`` times random access of 10,000 random entries, PCA per texel at
+the same ratio against Tucker at each rank set (after a first query, which builds
+Tucker's access cache: the core decoded in every mode but the texels).
 """
 
 from __future__ import annotations
@@ -143,7 +144,7 @@ def run(X: np.ndarray, ranks: list[int], label: str, iters: int, tol: float,
     return rows
 
 
-def access(X: np.ndarray, ratio: float, ranks: list[int], n: int = 10_000) -> list[str]:
+def access(X: np.ndarray, ratio: float, sets: dict[str, list[int]], n: int = 10_000) -> list[str]:
     V, L, T, C = X.shape
     F = X.size // ratio
     cols = V * L * C
@@ -152,20 +153,21 @@ def access(X: np.ndarray, ratio: float, ranks: list[int], n: int = 10_000) -> li
     idx = tuple(rng.integers(0, s, n) for s in X.shape)
     out = []
     times = {}
-    specs: list[tuple[str, dict[str, Any]]] = [
-        ("pca", {"model": "pca", "rank": r_pca, "row_modes": [2]}),
-        ("tucker", {"model": "tucker", "ranks": ranks, "max_iter": 2})]
+    specs: list[tuple[str, dict[str, Any]]] = [("pca", {"model": "pca", "rank": r_pca, "row_modes": [2]})]
+    specs += [(f"tucker {label} {ranks}", {"model": "tucker", "ranks": ranks, "max_iter": 2})
+              for label, ranks in sets.items()]
     for name, spec in specs:
         m = make_model(spec).fit(X)
-        m.decompress_at(idx)
+        m.decompress_at(idx)  # builds the access cache, as a renderer's first query would
 
         def once(m: Any = m) -> Any:
             return m.decompress_at(idx)
 
         best = min(timed(once)[1] for _ in range(5))
         times[name] = best
-        out.append(f"| {name} {r_pca if name == 'pca' else ranks} | {best * 1e3:.2f} | {best / n * 1e6:.3f} |")
-    out.append(f"| Tucker ÷ PCA | {times['tucker'] / times['pca']:.1f}× | |")
+        ratio_pca = "" if name == "pca" else f"{best / times['pca']:.1f}×"
+        label = f"pca r={r_pca}" if name == "pca" else name
+        out.append(f"| {label} | {best * 1e3:.2f} | {best / n * 1e6:.3f} | {ratio_pca} |")
     return out
 
 
@@ -227,10 +229,9 @@ def main(argv: list[str] | None = None) -> None:
                 print(f"| {Xk.shape[2]} | {ranks} | {t:.2f} | {t / base:.2f} |", flush=True)
                 del Xk
         if args.access:
-            ranks = sets.get("budget") or budget_ranks(X.shape, None, 1 / args.ratio)
-            print("\n| random access, 10,000 entries | ms | µs/entry |")
-            print("|---|---:|---:|")
-            print("\n".join(access(X, args.ratio, ranks)))
+            print("\n| random access, 10,000 entries (best of 5) | ms | µs/entry | ÷ PCA |")
+            print("|---|---:|---:|---:|")
+            print("\n".join(access(X, args.ratio, sets)))
         print(f"\nuptime after: {uptime()}")
 
 

@@ -369,6 +369,27 @@ def tucker_gather_rows(
     return out
 
 
+#: the most floats :func:`access_cache` keeps (64 MB in float32)
+ACCESS_CACHE_FLOATS = 1 << 24
+
+
+def access_cache(core: NDArray[Any], factors: Sequence[NDArray[Any]], dtype: type[np.floating[Any]]
+                 ) -> tuple[int, NDArray[Any]] | None:
+    """Random-access cache: the core decoded in every mode but the largest (``big``),
+    ``H = G ×_{m≠big} U_m`` as rows ``(Π_{m≠big} I_m) × r_big``, so one entry is the dot
+    product of a row of ``H`` with row ``i_big`` of ``U_big``: ``r_big`` multiply-adds
+    instead of ``Π r_n``. None where ``H`` would exceed :data:`ACCESS_CACHE_FLOATS`."""
+    big = max(range(core.ndim), key=lambda n: factors[n].shape[0])
+    floats = math.prod(U.shape[0] for n, U in enumerate(factors) if n != big) * core.shape[big]
+    if floats > ACCESS_CACHE_FLOATS:
+        return None
+    H = np.asarray(core, dtype=dtype)
+    for n in sorted((n for n in range(core.ndim) if n != big),
+                    key=lambda m: factors[m].shape[0] / max(factors[m].shape[1], 1)):
+        H = np.moveaxis(np.tensordot(np.asarray(factors[n], dtype=dtype), H, axes=(1, n)), 0, n)
+    return big, np.ascontiguousarray(np.moveaxis(H, big, -1)).reshape(-1, core.shape[big])
+
+
 class Tucker(TensorModel):
     """Tucker compression by HOSVD + HOOI.
 
@@ -422,10 +443,25 @@ class Tucker(TensorModel):
         """Warm-started HOOI (used by EM)."""
         init = [np.asarray(U, dtype=np.float64) for U in self.factors_]
         self.core_, self.factors_, _ = hooi(X, [U.shape[1] for U in init], n_iter, 0.0, init=init)
+        self._loaded()
+
+    def _loaded(self) -> None:
+        self._access: tuple[int, NDArray[Any]] | None = None  # built by the first _gather
 
     def _decompress(self) -> NDArray[Any]:
         dt = self.compute_dtype
         return tucker_to_tensor(self.core_.astype(dt), [U.astype(dt) for U in self.factors_])
 
     def _gather(self, idx: tuple[NDArray[np.intp], ...]) -> NDArray[Any]:
-        return tucker_gather(self.core_, self.factors_, idx)
+        if getattr(self, "_access", None) is None:  # (-1, empty): no cache, too large
+            self._access = (access_cache(self.core_, self.factors_, self.compute_dtype)
+                            or (-1, np.empty((0, 0), dtype=self.compute_dtype)))
+        assert self._access is not None
+        big, H = self._access
+        if big < 0:
+            return tucker_gather(self.core_, self.factors_, idx)
+        U = np.asarray(self.factors_[big], dtype=H.dtype)
+        others = [n for n in range(len(idx)) if n != big]
+        lin = np.ravel_multi_index(tuple(idx[n] for n in others),
+                                   tuple(self.factors_[n].shape[0] for n in others))
+        return np.einsum("ij,ij->i", H[lin], U[idx[big]])

@@ -16,6 +16,7 @@ from fitting.tensor.tucker import (
     _top_eigvecs,
     hooi,
     st_hosvd,
+    tucker_gather,
     tucker_to_tensor,
 )
 
@@ -138,3 +139,17 @@ def test_st_hosvd_is_within_sqrt_n_of_the_optimum() -> None:
     e = float(np.linalg.norm(tucker_to_tensor(core, factors) - X) / np.linalg.norm(X))
     best = reference_hooi(X, ranks, 8)
     assert best <= e <= 2.0 * best  # √4 = 2 bounds ST-HOSVD against the best rank-r Tucker
+
+
+def test_random_access_cache_equals_the_decoded_tensor() -> None:
+    X = noisy(BIG, (5, 6, 9, 2), 10, 0.05).astype(np.float32)
+    m = Tucker(ranks=[4, 5, 8, 2], max_iter=3).fit(X)
+    rng = np.random.default_rng(2)
+    idx = tuple(rng.integers(0, s, 2000) for s in BIG)
+    full = m.decompress()
+    got = m.decompress_at(idx)
+    assert m._access is not None and m._access[0] == 2  # the texel-like mode is the largest
+    assert np.allclose(got, full[idx], rtol=1e-5, atol=1e-6 * float(np.abs(full).max()))
+    # the core-per-entry formula (the fallback where the cache would be too large) agrees
+    assert np.allclose(tucker_gather(m.core_, m.factors_, idx), got, rtol=1e-5,
+                       atol=1e-6 * float(np.abs(full).max()))
