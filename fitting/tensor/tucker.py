@@ -1,16 +1,25 @@
-"""Tucker decomposition: HOSVD initialisation and HOOI refinement.
+"""Tucker decomposition: ST-HOSVD initialisation and HOOI refinement.
 
 ``X ≈ G ×_1 U_1 ×_2 U_2 … ×_N U_N`` with core ``G`` of shape ``ranks`` and
-column-orthonormal factors ``U_n`` (``I_n × r_n``). HOSVD takes ``U_n`` as the
-``r_n`` leading left singular vectors of ``X_(n)``; HOOI then alternates, for
-each mode, ``U_n ← leading left singular vectors of (X ×_{m≠n} U_mᵀ)_(n)``.
-With orthonormal factors ``G = X ×_n U_nᵀ`` and the residual is
-``‖X‖² − ‖G‖²``, so no reconstruction is needed to track the error. Modes kept
-at full rank are not iterated (their factor is the identity); with a single
-truncated mode HOSVD is already the optimum and HOOI is skipped.
+column-orthonormal factors ``U_n`` (``I_n × r_n``). ST-HOSVD takes ``U_n`` as the
+``r_n`` leading left singular vectors of the unfolding of the tensor already truncated
+in the modes before it (cheapest mode next); HOOI then alternates, for each mode,
+``U_n ← leading left singular vectors of (X ×_{m≠n} U_mᵀ)_(n)``. With orthonormal
+factors ``G = X ×_n U_nᵀ`` and the residual is ``‖X‖² − ‖G‖²``, so no reconstruction
+is needed to track the error. Modes kept at full rank are not iterated nor multiplied
+(their factor is the identity); with a single truncated mode ST-HOSVD is already the
+optimum and HOOI is skipped.
 
-Random access: one entry is ``Σ G[a…] Π_n U_n[i_n, a_n]``; vectorised over
-entries it costs ``prod(ranks)`` multiply-adds per entry.
+How it is fast (issue 16): one copy of the tensor with the modes ordered by size (largest
+last), so every mode product is a GEMM or a batch of GEMMs on the tensor in place;
+leading vectors from the smaller Gram matrix of the unfolding, by ARPACK where a few are
+wanted of a large one (LAPACK's ``evr`` on a 4096² Gram took longer than all the rest);
+float32 arithmetic when every entry is a float32 (measured data) and the tensor is large;
+a HOOI sweep multiplies the full tensor twice, the other products act on shrunk tensors.
+
+Random access: one entry is ``Σ G[a…] Π_n U_n[i_n, a_n]``. The model decodes the core in
+every mode but the largest once (:func:`access_cache`), after which an entry costs
+``r_largest`` multiply-adds.
 """
 
 from __future__ import annotations
