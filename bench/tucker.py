@@ -46,7 +46,7 @@ from bench.compression import tucker_ranks
 from fitting.metrics import ser
 from fitting.tensor import make_model
 from fitting.tensor.ops import unfold
-from fitting.tensor.tucker import budget_ranks, tucker_floats, tucker_to_tensor
+from fitting.tensor.tucker import budget_ranks, tucker_floats, tucker_gather, tucker_to_tensor
 
 Row = dict[str, Any]
 
@@ -168,6 +168,14 @@ def access(X: np.ndarray, ratio: float, sets: dict[str, list[int]], n: int = 10_
         ratio_pca = "" if name == "pca" else f"{best / times['pca']:.1f}×"
         label = f"pca r={r_pca}" if name == "pca" else name
         out.append(f"| {label} | {best * 1e3:.2f} | {best / n * 1e6:.3f} | {ratio_pca} |")
+        if name != "pca":  # the per-entry core formula Tucker used before its cache
+
+            def formula(m: Any = m) -> Any:
+                return tucker_gather(m.core_, m.factors_, idx)
+
+            old = min(timed(formula)[1] for _ in range(5))
+            out.append(f"| {label}, per-entry core formula (before) | {old * 1e3:.2f} | "
+                       f"{old / n * 1e6:.3f} | {old / times['pca']:.1f}× |")
     return out
 
 
