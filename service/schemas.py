@@ -374,7 +374,7 @@ class SamplesPublic(BaseModel):
 # --- materials ------------------------------------------------------------------------
 
 #: Models the web viewer draws (docs/material-format.md); the others get no viewer_url.
-VIEWER_MODELS = ("microfacet", "ssf")  # the modules under web/viewer/models/
+VIEWER_MODELS = ("microfacet", "ssf", "pca", "tucker", "cp")  # web/viewer/models/ (dense.js)
 
 
 class MaterialPublic(BaseModel):

@@ -73,6 +73,10 @@ class Errors(TypedDict):
 class HeldoutErrors(Errors, total=False):
     """The errors on the held-out images, with how much was held out."""
 
+    #: a dense model: the errors of the material a viewer draws (interpolated between the
+    #: captured directions, :mod:`fitting.tensor.directional`) at the held-out entries'
+    #: own directions; ``ser``/``rms`` are the model's at its (view, light) indices
+    interpolated: Errors
     samples: int
     images: list[int]
     entries: int
@@ -117,6 +121,8 @@ class Facts(TypedDict, total=False):
     raw_bytes: int
     observed_fraction: float
     ratio: float
+    #: a dense model's directional material: terms, truncation error, its training errors
+    directional: Params
 
 
 class FitReport(Facts):
@@ -418,6 +424,7 @@ class _DenseData:
         self.hold = np.broadcast_to((dense.holdout_mask[:, :, None] & mask)[..., None], X.shape)
         self.train = np.broadcast_to(mask[..., None], X.shape) & ~self.hold  # fitted: no held-out
         self.wrapped = False
+        self.material: Any = None  # the directional material of the reported model
 
     def make(self, params: Params) -> Any:
         directions = self.dense.directions() if "directions" in self.entry.needs else None
@@ -461,7 +468,34 @@ class _DenseData:
             "spec": self.spec(model), "em_wrapped": self.wrapped, "shape": list(X.shape),
             "raw_bytes": int(X.size) * 4, "observed_fraction": float(self.mask.mean()),
             "ratio": float(X.size * 4 / max(int(model.nbytes), 1))}
+        data["directional"] = self._directional(model, heldout)
         return {"ser": ser(Xh[train], X[train]), "rms": rms(Xh[train], X[train])}, heldout, data
+
+    def _directional(self, model: Any, heldout: HeldoutErrors | None) -> Params:
+        """The material a viewer draws (:func:`fitting.tensor.directional.interpolate`,
+        refitted on the training entries only) and its errors; kept for the package."""
+        from fitting.tensor import directional
+
+        self.ctx.progress(0.97, "refitting the angular terms as functions of direction",
+                          force=True)
+        wo, wi = self.dense.directions()
+        try:
+            self.material = directional.interpolate(model, wo, wi, self.train[..., 0])
+        except ValueError as exc:
+            self.material = None
+            return {"error": str(exc)}
+        out: Params = {k: self.material.info[k] for k in ("source_terms", "truncation_error")}
+        out["terms"] = self.material.K
+        for name, sel in (("train", self.train), ("heldout", self.hold)):
+            if not sel.any():
+                continue
+            idx = np.nonzero(sel[..., 0])
+            pred, want = self.material.at_entries(idx, wo, wi), self.X[idx]
+            errs: Errors = {"ser": ser(pred, want), "rms": rms(pred, want)}
+            out[name] = errs
+            if name == "heldout" and heldout is not None:
+                heldout["interpolated"] = errs
+        return out
 
     def relit(self, model: Any) -> tuple[Mapping[str, object] | None, list[str]]:
         return None, []  # a dense model is indexed by (view, light): it cannot be relit
@@ -470,6 +504,9 @@ class _DenseData:
         arrays, meta = split_model_arrays(model.to_arrays())
         meta["spec"] = self.spec(model)
         meta["views"], meta["lights"] = self.dense.view_ids, self.dense.light_ids
+        if self.material is not None:  # what the viewer draws (docs/material-format.md)
+            arrays.update(self.material.to_arrays())
+            meta["directional"] = self.material.meta()
         return arrays, meta
 
 

@@ -293,7 +293,7 @@ def test_viewer_endpoints_and_links(embedded: Deployment, page: Any,
         np.testing.assert_allclose(arrays["tangent"], texels.tangent)
         # a model the viewer cannot draw: no viewer link, no glTF
         other = publish_material(embedded.services, quad_material["mesh"], texels,
-                                 quad_material["model"], name="pca")
+                                 quad_material["model"], name="kcta")
         assert c.get(f"/v1/materials/{other}").json()["viewer_url"] is None
         r = c.get(f"/v1/materials/{other}/export/glb")
         assert r.status_code == 422 and "only microfacet" in r.json()["detail"]

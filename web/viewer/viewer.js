@@ -67,6 +67,9 @@ async function fetchOk(url, token, as = "json") {
 export const MODELS = {
   microfacet: () => import("./models/microfacet.js"),
   ssf: () => import("./models/ssf.js"),
+  pca: () => import("./models/dense.js"),
+  tucker: () => import("./models/dense.js"),
+  cp: () => import("./models/dense.js"),
 };
 
 // The material (models/common.js) of a package and texel map, by the package's model.
