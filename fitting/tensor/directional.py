@@ -48,7 +48,9 @@ FORMAT = "matacq.directional"
 VERSION = 1
 #: (θh, θd, φd) knots: the SSF's layout, coarser (a dense capture has few (v, l) pairs)
 DEFAULT_KNOTS = (12, 8, 6)
-MAX_TERMS = 16
+#: terms kept: more overfit a texel's few observed pairs (tiny dome: held-out SER 0.95 with
+#: 16, 0.75 with 4; planar: 2.1 with 16, 0.37 with 4)
+MAX_TERMS = 4
 PREFIX = "directional/"
 
 Array = NDArray[np.float64]
@@ -66,7 +68,7 @@ PACKAGE_SCHEMA: dict[str, ArraySpec] = {
 
 #: Keys of its metadata (``header.meta.directional``).
 META_KEYS = ("format", "version", "parameterisation", "axes", "n_texels", "terms", "value",
-             "source_terms", "truncation_error", "smoothness", "ridge", "sweeps")
+             "source_terms", "truncation_error", "smoothness", "flat_phi_d", "ridge", "sweeps")
 
 
 # =============================================================================== terms
@@ -206,24 +208,32 @@ def trilinear(axes: tuple[Axis, ...], angles: tuple[NDArray[Any], ...]
     return np.stack(idx, 1), np.stack(wts, 1)
 
 
-def second_differences(axes: tuple[Axis, ...]) -> sp.csr_matrix:
-    """Second differences of a table along each axis (wrapping on a periodic one)."""
+def differences(axes: tuple[Axis, ...], order: int = 2,
+                weights: tuple[float, ...] | None = None) -> sp.csr_matrix:
+    """First (``order`` 1) or second differences of a table along each axis (wrapping on a
+    periodic one), axis ``d``'s rows scaled by ``weights[d]``."""
     sizes = [ax.knots for ax in axes]
     G = int(np.prod(sizes))
     grid = np.arange(G).reshape(sizes)
+    stencil = (-1.0, 1.0) if order == 1 else (1.0, -2.0, 1.0)
     blocks = []
     for d, ax in enumerate(axes):
         k = sizes[d]
-        centres = range(k) if ax.periodic else range(1, k - 1)
-        for j in centres:
-            a, b, c = ((j - 1) % k, j, (j + 1) % k)
-            rows = [np.take(grid, i, axis=d).ravel() for i in (a, b, c)]
-            n = rows[0].size
+        starts = range(k) if ax.periodic else range(k - len(stencil) + 1)
+        for j in starts:
+            cols = [np.take(grid, (j + i) % k, axis=d).ravel() for i in range(len(stencil))]
+            n = cols[0].size
             r = np.arange(n)
+            wd = 1.0 if weights is None else float(weights[d])
             blocks.append(sp.csr_matrix(
-                (np.concatenate([np.ones(n), -2 * np.ones(n), np.ones(n)]),
-                 (np.concatenate([r, r, r]), np.concatenate(rows))), shape=(n, G)))
+                (np.concatenate([np.full(n, wd * c) for c in stencil]),
+                 (np.tile(r, len(stencil)), np.concatenate(cols))), shape=(n, G)))
     return sp.vstack(blocks).tocsr()
+
+
+def second_differences(axes: tuple[Axis, ...]) -> sp.csr_matrix:
+    """Second differences of a table along each axis (wrapping on a periodic one)."""
+    return differences(axes, 2)
 
 
 @dataclass
@@ -247,7 +257,7 @@ class DirectionalMaterial:
                                             np.asarray(wo, np.float64), False)
         idx, w = trilinear(self.axes, (th, td, pd))
         F = self.table.reshape(self.K, -1).astype(np.float64)
-        return np.einsum("nj,knj->nk", w, F[:, idx]), cos_i
+        return np.einsum("nj,knj->nk", w, F[:, idx]), np.asarray(cos_i, np.float64)
 
     def predict_brdf(self, texel: NDArray[Any], wi: NDArray[Any], wo: NDArray[Any]) -> Array:
         """``Σ_k f_k S[t, k, :]`` at ``(texel, ωi, ωo)`` (local frame), ``(N, 3)``."""
@@ -296,17 +306,21 @@ def _entry_angles(axes: tuple[Axis, ...], wo: Array, wi: Array, index: tuple[Any
     v, li, t = index
     th, td, pd, cos_i = half_difference(wi[li, t], wo[v, t], False)
     idx, w = trilinear(axes, (th, td, pd))
-    return idx, w, cos_i
+    return idx, w, np.asarray(cos_i, np.float64)
 
 
 def refit(terms: Terms, wo: NDArray[Any], wi: NDArray[Any], weight: NDArray[Any],
-          knots: tuple[int, int, int] = DEFAULT_KNOTS, smoothness: float = 1e-2,
-          ridge: float = 1e-3, sweeps: int = 4) -> DirectionalMaterial:
+          knots: tuple[int, int, int] = DEFAULT_KNOTS, smoothness: float = 1e-1,
+          ridge: float = 1e-3, sweeps: int = 4, flat_phi_d: float = 1e4
+          ) -> DirectionalMaterial:
     """The angular refit of ``terms`` (module docstring): ``wo`` (V, T, 3), ``wi``
     (L, T, 3) local unit directions, ``weight`` (V, L, T) ≥ 0 (the training mask; entries
     with a direction below the texel's horizon count 0). ``sweeps`` block-coordinate
     passes (each ``f_k`` against the others' residual, then every texel's coefficients) of
-    ``Σ w (cos θi Σ_k f_k S[t,k,:] − X̂)² + Σ_k λ_k ‖Δ² f_k‖²`` follow the start from ``B``."""
+    ``Σ w (cos θi Σ_k f_k S[t,k,:] − X̂)² + Σ_k λ_k (‖Δ² f_k‖² + flat_phi_d ‖∂_φd f_k‖²)``
+    follow the start from ``B``. ``flat_phi_d`` (first differences along φd) keeps f_k flat
+    in φd unless the data insist: a capture's few (view, light) pairs leave most φd cells
+    empty (planar tiny capture: held-out SER 1.2 with it 0, 0.37 with 1e4)."""
     from scipy.sparse.linalg import cg
 
     V, L, T, nc = terms.shape
@@ -329,8 +343,9 @@ def refit(terms: Terms, wo: NDArray[Any], wi: NDArray[Any], weight: NDArray[Any]
     wn = W[index]
     Y = terms.B[v * L + li]  # (N, K)
     Xh = np.einsum("nk,knc->nc", Y, terms.C[:, t, :])  # the model's reconstruction
-    D2 = second_differences(axes)
-    P = (D2.T @ D2).tocsr()
+    D2 = differences(axes, 2)
+    D1 = differences(axes, 1, (0.0, 0.0, 1.0))  # φd: flat unless the data say otherwise
+    P = (D2.T @ D2 + flat_phi_d * (D1.T @ D1)).tocsr()
     eye = sp.identity(G, format="csr")
 
     def solve(r: Array, rhs: Array, x0: Array) -> Array:
@@ -379,17 +394,18 @@ def refit(terms: Terms, wo: NDArray[Any], wi: NDArray[Any], weight: NDArray[Any]
         S = coefficients(S)
     sizes = tuple(ax.knots for ax in axes)
     return DirectionalMaterial(axes, table.reshape((K, *sizes)), S,
-                               {"smoothness": smoothness, "ridge": ridge, "sweeps": sweeps})
+                               {"smoothness": smoothness, "flat_phi_d": flat_phi_d, "ridge": ridge,
+                                "sweeps": sweeps})
 
 
 def interpolate(model: Any, wo: NDArray[Any], wi: NDArray[Any], weight: NDArray[Any],
                 max_terms: int = MAX_TERMS, knots: tuple[int, int, int] = DEFAULT_KNOTS,
-                smoothness: float = 1e-2, ridge: float = 1e-3, sweeps: int = 4
-                ) -> DirectionalMaterial:
+                smoothness: float = 1e-1, ridge: float = 1e-3, sweeps: int = 4,
+                flat_phi_d: float = 1e4) -> DirectionalMaterial:
     """A fitted dense model of ``X[view, light, texel, channel]`` as a material at any
     direction pair: :func:`model_terms`, :func:`compress`, :func:`refit`."""
     terms = model_terms(model)
     small, err = compress(terms, max_terms)
-    out = refit(small, wo, wi, weight, knots, smoothness, ridge, sweeps)
+    out = refit(small, wo, wi, weight, knots, smoothness, ridge, sweeps, flat_phi_d)
     out.info.update(source_terms=terms.K, truncation_error=err)
     return out

@@ -20,13 +20,24 @@ import pytest
 from acquisition.jsonable import jsonable
 from acquisition.relight import Surface
 from acquisition.texels import TexelMap
-from fitting.tensor import CP, PCA, Tucker
-from fitting.tensor import directional
+from fitting.tensor import CP, PCA, Tucker, directional
 from service.jobs.context import JobContext
 from storage.materials import PACKAGE
 from storage.package import split_model_arrays, write_package
-from tests.e2e.test_viewer import (EV, EYE, FOVY, LIGHTS, SIZE, SUB, TARGET, _open,
-                                   _publish, _render, expected, quad_material)
+from tests.e2e.test_viewer import (
+    EV,
+    EYE,
+    FOVY,
+    LIGHTS,
+    SIZE,
+    SUB,
+    TARGET,
+    _open,
+    _publish,
+    _render,
+    expected,
+    quad_material,
+)
 from tests.integration.conftest import ADMIN, Deployment
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow]

@@ -128,3 +128,5 @@ def test_dome_with_known_poses_and_ssf(embedded: Deployment, tmp_path: Path) -> 
         job = embedded.wait_state(r.json()["id"], {"succeeded", "failed"}, timeout=200)
     assert job["state"] == "succeeded", job["error"]
     assert job["result"]["heldout"]["ser"] is not None
+    # and of the material a viewer draws between the captured directions (directional.py)
+    assert job["result"]["heldout"]["interpolated"]["ser"] is not None

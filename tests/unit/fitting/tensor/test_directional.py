@@ -10,7 +10,7 @@ import pytest
 
 from acquisition.jsonable import jsonable
 from fitting.ssf.angles import half_difference
-from fitting.tensor import CP, EM, PCA, KCTA, Tucker, WeightedCP, WeightedTucker
+from fitting.tensor import CP, EM, KCTA, PCA, Tucker, WeightedCP, WeightedTucker
 from fitting.tensor import directional as d
 from storage.package import package_bytes, read_package, split_model_arrays
 
@@ -57,7 +57,8 @@ def test_refit_recovers_a_smooth_angular_function_between_captured_views() -> No
     X = _truth(wi[li, t], wo[v, t], t, S).reshape(V, L, T, 3)
     # view 0 is never seen: the material must interpolate it from the other 8 views
     terms, err = d.compress(d.tensor_terms(X[1:]), 16)
-    m = d.refit(terms, wo[1:], wi, np.ones((V - 1, L, T)))
+    # the recovery capability: 16 terms, mild smoothing, φd free (the truth depends on it)
+    m = d.refit(terms, wo[1:], wi, np.ones((V - 1, L, T)), smoothness=1e-2, flat_phi_d=0.0)
     lv, tv = np.nonzero((wo[0][None, :, 2] > 0) & (wi[:, :, 2] > 0))
     pred, want = m.predict(tv, wi[lv, tv], wo[0, tv]), X[0][lv, tv]
     rel = np.sqrt(((pred - want) ** 2).sum() / (want**2).sum())
@@ -150,3 +151,15 @@ def test_package_arrays_and_round_trip() -> None:
     np.testing.assert_allclose(ci[:, None] * np.einsum("nk,nkc->nc", F, m.coefficients[tex]),
                                m.predict(tex, wa, wb), rtol=1e-9, atol=1e-12)
     assert split_model_arrays(arrays)[0].keys() == arrays.keys()
+
+
+def test_documented_schema_is_the_declared_one() -> None:
+    """docs/material-format.md's directional tables list what the code declares."""
+    from tests.unit.test_material_format import _table
+
+    doc = {r[0].strip("`"): (r[1], r[2]) for r in _table("schema:directional")}
+    assert set(doc) == set(d.PACKAGE_SCHEMA)
+    for name, spec in d.PACKAGE_SCHEMA.items():
+        assert doc[name][0] == "(" + ", ".join(map(str, spec.shape)) + ")", name
+        assert doc[name][1] == spec.dtype, name
+    assert [r[0].strip("`") for r in _table("meta:directional")] == list(d.META_KEYS)
