@@ -50,11 +50,15 @@ def _pad(n: int) -> int:
 REQUIRED: dict[str, tuple[str, ...]] = {
     "microfacet": ("roughness",),
     "ssf": ("knots_*", "factor_*"),
+    # the dense models the viewer draws, through their directional refit (the model's own
+    # indexed factors follow: a reader of those waits for the whole package)
+    **{m: ("directional/table",) for m in ("pca", "tucker", "cp")},
 }
 #: Per model, its per-texel detail arrays, coarse to fine: what a prefix adds, array by array.
 DETAIL: dict[str, tuple[str, ...]] = {
     "microfacet": ("diffuse", "specular", "edge"),
     "ssf": ("coefficients",),
+    **{m: ("directional/coefficients",) for m in ("pca", "tucker", "cp")},
 }
 
 
