@@ -88,8 +88,21 @@ class ModelEntry:
 #: texel from few directions, so the non-local spatial term and angular smoothness matter:
 #: on the tiny synthetic dome (7 samples/texel) they took the held-out SER from 0.38 to
 #: 0.15, on the planar one (22 samples/texel) from 0.24 to 0.17.
+#:
+#: ``anisotropic``: a capture's texels carry a tangent (the atlas's ∂p/∂u, the frame the
+#: samples' directions are in and the viewer shades with), and real materials are often
+#: anisotropic (brushed metal). An isotropic SSF cannot represent a lobe that depends on
+#: φh, and where a capture has few distinct direction pairs (the planar rig: every texel
+#: sees the same ~29 (ωi, ωo), one per image) it fits that dependence into its
+#: (θh, θd, φd) coordinates instead: on the tiny planar capture (seed 1, 3 136 texels,
+#: 28.5 samples each) train SER 0.075, below the 0.33 of the true BRDF averaged over φh,
+#: and held-out SER 0.69 (the held-out image that looks along the brushed metal's wide
+#: α_y lobe: 0.72), worse than that isotropic average (0.48). With φh: held-out 0.058 on
+#: the planar capture; dome 0.342 → 0.345, coaxial 0.269 → 0.270 (their registered atlases'
+#: tangents vary by chart, so φh adds little there, and costs nothing measurable).
+#: ``knots`` then takes four counts (θh, θd, φd, φh).
 SSF_DEFAULTS: Mapping[str, Any] = {"components": 4, "lambda_spatial": 1.0,
-                                   "lambda_angular": 0.1, "seed": 0}
+                                   "lambda_angular": 0.1, "anisotropic": True, "seed": 0}
 
 MODELS: dict[str, ModelEntry] = {
     "microfacet": ModelEntry("microfacet", Microfacet, "samples"),

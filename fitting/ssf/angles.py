@@ -104,7 +104,11 @@ def make_axes(knots: int | tuple[int, ...] | list[int] | None, anisotropic: bool
     else:
         counts = tuple(int(k) for k in knots)
     if len(counts) != d:
-        raise ValueError(f"knots must give {d} counts for this parameterisation, got {counts}")
+        names = "(theta_h, theta_d, phi_d, phi_h)" if anisotropic else "(theta_h, theta_d, phi_d)"
+        other = "anisotropic=false takes 3" if anisotropic else "anisotropic=true takes 4"
+        raise ValueError(f"knots must give {d} counts {names} for the "
+                         f"{PARAMETERISATIONS[int(anisotropic)]} parameterisation ({other}), "
+                         f"got {counts}")
     if min(counts) < 3:
         raise ValueError(f"every axis needs at least 3 knots, got {counts}")
     axes = [

@@ -23,7 +23,7 @@ from tests.unit.fitting.tensor.test_interface import _data
 
 #: small, fast parameters for every model of the samples
 SMALL_SAMPLES: dict[str, dict[str, Any]] = {
-    "ssf": {"components": 2, "knots": [8, 5, 5], "max_iter": 3, "landmarks": 8},
+    "ssf": {"components": 2, "knots": [8, 5, 5, 6], "max_iter": 3, "landmarks": 8},
     "microfacet": {"roughness_grid": 6, "max_iter": 3},
 }
 #: models without an iterative fit (one SVD)
@@ -129,6 +129,12 @@ def test_the_job_defaults_are_the_registrys() -> None:
     ssf = registry.make_model("ssf", {"components": 3})
     assert ssf.components == 3 and ssf.lambda_spatial == registry.SSF_DEFAULTS["lambda_spatial"]
     assert registry.entry("ssf").param_defaults()["lambda_angular"] == 0.1
+    # a capture's texels have tangents: the φh axis is on unless the request turns it off
+    assert ssf.anisotropic and len(ssf._axes()) == 4
+    iso = registry.make_model("ssf", {"anisotropic": False, "knots": [8, 5, 5]})
+    assert len(iso._axes()) == 3
+    with pytest.raises(InvalidParams, match="anisotropic=false takes 3"):
+        registry.check_params("ssf", {"knots": [8, 5, 5]})
 
 
 def test_a_compression_model_with_gaps_is_wrapped_in_em_and_fits() -> None:
