@@ -3,6 +3,7 @@
     .venv/bin/python bench/fidelity.py                       # all three rigs, CI size
     .venv/bin/python bench/fidelity.py --size medium --rigs dome
     .venv/bin/python bench/fidelity.py --fits ssf microfacet --json bench/out/fidelity.json
+    .venv/bin/python bench/fidelity.py --fits ssf ssf-isotropic --no-sfm   # the φh axis' effect
 
 Captures come from Mitsuba 3 (``tests.support.pbr``: principled BSDF with textured base
 colour, roughness and metallic; GGX highlights, a gold-like metal, one indirect bounce,
@@ -44,6 +45,8 @@ REGIONS = ("matte", "glossy", "metal")
 def fit_fn(name: str) -> F.FitFn:
     if name == "ssf":
         return F.default_fit()
+    if name == "ssf-isotropic":  # the registry's defaults before the φh axis (issue #14)
+        return F.default_fit({"anisotropic": False})
     if name == "microfacet":
         from fitting.microfacet import Microfacet
 
