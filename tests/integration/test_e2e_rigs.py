@@ -52,8 +52,9 @@ SAMPLE_BYTES = sum(a.nbytes for a in empty_samples(1).values())
 #: pca 0.403 (train 0.089); an earlier run with the same atlas gave 0.337 / 0.331 / 0.387.
 #: Coaxial (6 × 6 footprints: 8 967 texels, 18 756 samples, 8 images, one held out):
 #: ssf 0.252 (train 0.061), microfacet 0.279 (train 0.170); at 4 × 4 footprints (20 076
-#: texels) they were 0.269 and 0.293. Planar: ssf 0.935 (xfail below); its other numbers
-#: were not reached. Bounds: measured + ~30 %.
+#: texels) they were 0.269 and 0.293. Planar: the demo test (test_client.py) runs it; its
+#: isotropic ssf gave 0.935 before the φh axis became the default (0.06 since, measured in
+#: tests/unit/fitting/ssf/test_planar_capture.py). Bounds: measured + ~30 %.
 SSF_BOUND = {RigKind.DOME: 0.45, RigKind.COAXIAL: 0.35, RigKind.PLANAR: 0.45}
 MICROFACET_BOUND = {RigKind.DOME: 0.45, RigKind.COAXIAL: 0.37, RigKind.PLANAR: 0.6}
 COMPRESSION_BOUND = {RigKind.DOME: 0.5, RigKind.PLANAR: 0.5}
@@ -140,9 +141,7 @@ def run_rig(dep: Deployment, kind: RigKind, tmp_path: Path, seed: int = 1,
 @pytest.mark.timeout(1800)
 # The dome runs on the scaled deployment below (and embedded in test_service_restart.py and
 # test_pipeline.py); the planar capture goes through the client on the defaults in
-# test_client.py's demo test. Measured on the planar defaults here: ssf held-out SER 0.935
-# (train 0.081, 3 136 texels, 32 samples each): the fit does not generalise to the held-out
-# images, a defect of the defaults (issue #14's fit-quality guard) kept out of CI's time.
+# test_client.py's demo test (kept out of this file for CI's time).
 @pytest.mark.parametrize("kind", [RigKind.COAXIAL], ids=str)
 def test_rig_to_materials_on_the_defaults(embedded: Deployment, kind: RigKind,
                                           tmp_path: Path) -> None:
