@@ -29,7 +29,6 @@ import pytest
 from acquisition.jsonable import jsonable
 from acquisition.registration.atlas import texel_map
 from acquisition.registration.geometry import Mesh
-from acquisition.registration.outputs import write_ply
 from acquisition.relight import Surface, relight_rays
 from acquisition.rig import RigKind
 from acquisition.texels import TexelMap
@@ -42,6 +41,7 @@ from storage.materials import PACKAGE
 from storage.models import Capture, Job, JobParent, utcnow
 from storage.package import read_package, split_model_arrays, write_package
 from tests.integration.conftest import ADMIN, Deployment
+from tests.support.registration import register_outputs
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow]
 
@@ -106,13 +106,7 @@ def publish_material(services: Any, mesh: Mesh, texels: TexelMap, model: Microfa
     name = name or kind  # the fit job's model parameter
     parents = []
     if with_registration:
-        def register(ctx: JobContext) -> dict[str, Any]:
-            d = ctx.attempt_dir("out")
-            write_ply(d / "mesh.ply", mesh)
-            ctx.put_artifact("mesh.ply", d / "mesh.ply", media_type="application/x-ply")
-            texels.save(ctx.attempt_dir("texels.zarr"))
-            ctx.put_tree("texels.zarr", ctx.attempt_dir("texels.zarr"))
-            return {"texels": len(texels)}
+        register = register_outputs(mesh, texels)
 
         parents.append(_publish(services, "register", {}, [], register, capture_id))
 
@@ -376,14 +370,8 @@ def test_ssf_viewer_pixels_are_the_python_model(embedded: Deployment, page: Any,
 
     # models/ssf.js on the CPU is SSF.predict at 1000 random (texel, ωi, ωo), local frame;
     # θh = 0 (ωi = ωo) and grazing pairs included
-    rng = np.random.default_rng(8)
     n = 1000
-    wi, wo = rng.normal(size=(n, 3)), rng.normal(size=(n, 3))
-    wi[:, 2], wo[:, 2] = np.abs(wi[:, 2]), np.abs(wo[:, 2])
-    wo[:50] = wi[:50]
-    wi[50:100, 2] *= 1e-3
-    wi /= np.linalg.norm(wi, axis=1, keepdims=True)
-    wo /= np.linalg.norm(wo, axis=1, keepdims=True)
+    rng, wi, wo = local_pairs(n)
     tex = rng.integers(0, len(ssf_material["texels"]), n)
     js = np.asarray(page.evaluate(
         "([t, wi, wo]) => t.map((x, k) => window.viewer.atlas.localValue(x, wi[k], wo[k]))",
@@ -541,3 +529,16 @@ def test_glb_export_of_a_microfacet_material(embedded: Deployment,
     b2, m2, _ = metallic_roughness(np.array([[0.5, 0.4, 0.3]]), np.full((1, 3), 0.03),
                                    np.array([0.5]))
     assert m2[0] == 0 and np.allclose(b2, [[0.49, 0.39, 0.29]])
+
+
+def local_pairs(n: int = 1000, seed: int = 8) -> tuple[np.random.Generator, np.ndarray, np.ndarray]:
+    """``n`` random unit (ωi, ωo) in the upper hemisphere of a local frame, the first 50 with
+    θh = 0 (ωi = ωo) and the next 50 grazing; and the generator, for drawing texels after."""
+    rng = np.random.default_rng(seed)
+    wi, wo = rng.normal(size=(n, 3)), rng.normal(size=(n, 3))
+    wi[:, 2], wo[:, 2] = np.abs(wi[:, 2]), np.abs(wo[:, 2])
+    wo[:50] = wi[:50]
+    wi[50:100, 2] *= 1e-3
+    wi /= np.linalg.norm(wi, axis=1, keepdims=True)
+    wo /= np.linalg.norm(wo, axis=1, keepdims=True)
+    return rng, wi, wo

@@ -36,6 +36,7 @@ from tests.e2e.test_viewer import (
     _publish,
     _render,
     expected,
+    local_pairs,
     quad_material,
 )
 from tests.integration.conftest import ADMIN, Deployment
@@ -105,14 +106,8 @@ def test_dense_viewer_pixels_are_the_python_material(embedded: Deployment, page:
 
     # models/dense.js on the CPU is DirectionalMaterial.predict at 1000 random
     # (texel, ωi, ωo), local frame; θh = 0 and grazing pairs included
-    rng = np.random.default_rng(8)
     n = 1000
-    wi, wo = rng.normal(size=(n, 3)), rng.normal(size=(n, 3))
-    wi[:, 2], wo[:, 2] = np.abs(wi[:, 2]), np.abs(wo[:, 2])
-    wo[:50] = wi[:50]
-    wi[50:100, 2] *= 1e-3
-    wi /= np.linalg.norm(wi, axis=1, keepdims=True)
-    wo /= np.linalg.norm(wo, axis=1, keepdims=True)
+    rng, wi, wo = local_pairs(n)
     tex = rng.integers(0, len(texels), n)
     js = np.asarray(page.evaluate(
         "([t, wi, wo]) => t.map((x, k) => window.viewer.atlas.localValue(x, wi[k], wo[k]))",

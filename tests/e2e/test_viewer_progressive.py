@@ -24,7 +24,6 @@ import pytest
 
 from acquisition.jsonable import jsonable
 from acquisition.registration.atlas import texel_map
-from acquisition.registration.outputs import write_ply
 from acquisition.samples_store import SampleStore, SampleStoreWriter
 from acquisition.texels import TexelMap
 from fitting.ssf import SSF
@@ -33,6 +32,7 @@ from storage.materials import PACKAGE
 from storage.package import read_package, split_model_arrays, write_package
 from tests.e2e.test_viewer import _fit_ssf, _model, _publish, _quad
 from tests.integration.conftest import ADMIN, Deployment
+from tests.support.registration import register_outputs
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow]
 
@@ -86,13 +86,7 @@ def progressive_material(embedded: Deployment, tmp_path_factory: pytest.TempPath
     store = _samples(texels, tmp_path_factory.mktemp("samples"))
     services = embedded.services
 
-    def register(ctx: JobContext) -> dict[str, Any]:
-        d = ctx.attempt_dir("out")
-        write_ply(d / "mesh.ply", mesh)
-        ctx.put_artifact("mesh.ply", d / "mesh.ply", media_type="application/x-ply")
-        texels.save(ctx.attempt_dir("texels.zarr"))
-        ctx.put_tree("texels.zarr", ctx.attempt_dir("texels.zarr"))
-        return {"texels": len(texels)}
+    register = register_outputs(mesh, texels)
 
     def extract(ctx: JobContext) -> dict[str, Any]:
         import shutil

@@ -27,7 +27,6 @@ import pytest
 
 from acquisition.jsonable import jsonable
 from acquisition.registration.atlas import texel_map
-from acquisition.registration.outputs import write_ply
 from acquisition.samples_store import SampleStoreWriter
 from acquisition.texels import TexelMap
 from fitting.metrics import per_group_errors
@@ -38,6 +37,7 @@ from storage.materials import PACKAGE
 from storage.package import split_model_arrays, write_package
 from tests.e2e.test_viewer import _fit_ssf, _model, _publish, _quad, publish_material
 from tests.integration.conftest import Deployment
+from tests.support.registration import register_outputs
 
 ROOT = Path(__file__).resolve().parents[2]
 VALIDATOR = ROOT / "tools" / "gltf-validator"
@@ -54,13 +54,7 @@ def _chain(services: Any, mesh: Any, texels: TexelMap, truth: Microfacet,
            model: Microfacet | SSF, scratch: Path, name: str | None = None) -> str:
     """register → extract (the truth's samples) → fit (``model``'s package)."""
 
-    def register(ctx: JobContext) -> dict[str, Any]:
-        d = ctx.attempt_dir("out")
-        write_ply(d / "mesh.ply", mesh)
-        ctx.put_artifact("mesh.ply", d / "mesh.ply", media_type="application/x-ply")
-        texels.save(ctx.attempt_dir("texels.zarr"))
-        ctx.put_tree("texels.zarr", ctx.attempt_dir("texels.zarr"))
-        return {}
+    register = register_outputs(mesh, texels, {})
 
     # the store is written before its job row exists: a row left "running" for long is
     # failed as an orphan by the service's runner (its worker "test" is no live worker)
