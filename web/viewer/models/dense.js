@@ -11,7 +11,7 @@
 // On the CPU: the same in float64 (`localValue`, `value`).
 
 import { atlasImage, atlasIndex, texelFrames, toLocal } from "./common.js";
-import { halfDifference, knotCoordinate } from "./ssf.js";
+import { ANGLES_GLSL, halfDifference, knotCoordinate } from "./ssf.js";
 
 export const name = "dense";
 
@@ -66,21 +66,12 @@ precision highp sampler2DArray;
 uniform sampler2DArray uS;
 uniform sampler2D uFrameN, uFrameT, uTable;
 bool isTexel(ivec2 p) { return texelFetch(uFrameN, p, 0).a >= 0.5; }
-// (θh, θd, φd) of local unit directions (fitting/ssf/angles.py; as ssf.js)
-vec3 denseAngles(vec3 wi, vec3 wo) {
-  vec3 h = normalize(wi + wo);
-  float st = length(h.xy);
-  bool flat_ = st < 1e-6;
-  float cp = flat_ ? 1.0 : h.x / st, sp = flat_ ? 0.0 : h.y / st;
-  float dx = h.z * (cp * wi.x + sp * wi.y) - st * wi.z, dy = cp * wi.y - sp * wi.x;
-  return vec3(atan(st, h.z), atan(length(cross(wi, h)), dot(wi, h)), mod(atan(dy, dx), PI));
-}
-vec3 texelValue(ivec2 p, vec3 wiW, vec3 woW) {
+${ANGLES_GLSL}vec3 texelValue(ivec2 p, vec3 wiW, vec3 woW) {
   vec3 n = texelFetch(uFrameN, p, 0).xyz, t = texelFetch(uFrameT, p, 0).xyz, b = cross(n, t);
   vec3 wi = vec3(dot(t, wiW), dot(b, wiW), dot(n, wiW));
   vec3 wo = vec3(dot(t, woW), dot(b, woW), dot(n, woW));
   if (wi.z <= 0.0 || wo.z <= 0.0) return vec3(0.0);
-  vec3 ang = denseAngles(wi, wo);
+  vec3 ang = ssfAngles(wi, wo).xyz;
   float s = (${coord(h, "ang.x")} + 0.5) / ${lit(h.knots + 1)};
   float yd = ${coord(d, "ang.y")} + 0.5;
   float xp = ang.z * (${lit(p.knots)} / ${lit(p.range[1])});

@@ -10,6 +10,22 @@
 import { atlasImage, atlasIndex, texelFrames, toLocal } from "./common.js";
 
 export const name = "ssf";
+
+// GLSL: `vec4 ssfAngles(vec3 wi, vec3 wo)`, (θh, θd, φd, φh) of local unit directions (also
+// used by models/dense.js).
+export const ANGLES_GLSL = /* glsl */ `
+// (θh, θd, φd, φh) of local unit directions, as fitting/ssf/angles.py; θ from atan2 of
+// (sin, cos), which keeps float32 accurate near θh = 0 where the sqrt warp is steep.
+vec4 ssfAngles(vec3 wi, vec3 wo) {
+  vec3 h = normalize(wi + wo);
+  float st = length(h.xy);
+  bool flat_ = st < 1e-6;
+  float cp = flat_ ? 1.0 : h.x / st, sp = flat_ ? 0.0 : h.y / st;
+  float dx = h.z * (cp * wi.x + sp * wi.y) - st * wi.z, dy = cp * wi.y - sp * wi.x;
+  return vec4(atan(st, h.z), atan(length(cross(wi, h)), dot(wi, h)), mod(atan(dy, dx), PI),
+              mod(atan(sp, cp), 2.0 * PI));
+}
+`;
 const HALF_PI = Math.PI / 2;
 
 // Rusinkiewicz angles of local unit directions (fitting/ssf/angles.py half_difference):
@@ -79,18 +95,7 @@ precision highp sampler2DArray;
 uniform sampler2DArray uS;
 uniform sampler2D uFrameN, uFrameT, ${samplers};
 bool isTexel(ivec2 p) { return texelFetch(uFrameN, p, 0).a >= 0.5; }
-// (θh, θd, φd, φh) of local unit directions, as fitting/ssf/angles.py; θ from atan2 of
-// (sin, cos), which keeps float32 accurate near θh = 0 where the sqrt warp is steep.
-vec4 ssfAngles(vec3 wi, vec3 wo) {
-  vec3 h = normalize(wi + wo);
-  float st = length(h.xy);
-  bool flat_ = st < 1e-6;
-  float cp = flat_ ? 1.0 : h.x / st, sp = flat_ ? 0.0 : h.y / st;
-  float dx = h.z * (cp * wi.x + sp * wi.y) - st * wi.z, dy = cp * wi.y - sp * wi.x;
-  return vec4(atan(st, h.z), atan(length(cross(wi, h)), dot(wi, h)), mod(atan(dy, dx), PI),
-              mod(atan(sp, cp), 2.0 * PI));
-}
-vec3 texelValue(ivec2 p, vec3 wiW, vec3 woW) {
+${ANGLES_GLSL}vec3 texelValue(ivec2 p, vec3 wiW, vec3 woW) {
   vec3 n = texelFetch(uFrameN, p, 0).xyz, t = texelFetch(uFrameT, p, 0).xyz, b = cross(n, t);
   vec3 wi = vec3(dot(t, wiW), dot(b, wiW), dot(n, wiW));
   vec3 wo = vec3(dot(t, woW), dot(b, woW), dot(n, woW));
