@@ -69,8 +69,10 @@ def report_of(dep: Deployment, job_id: str) -> dict[str, Any]:
 #: An SSF that overfits: many components, no spatial or angular regularisation, on ~4
 #: training samples per texel. Its training error falls every sweep; the held-out one
 #: bottoms out after a few sweeps and rises.
+#: Isotropic (the registry's default adds φh since the planar fix): with φh this capture's
+#: held-out error falls for all 12 sweeps (5.0 → 2.8), so nothing would rise to stop on.
 OVERFIT = {"components": 8, "lambda_spatial": 0.0, "lambda_angular": 0.0, "ridge": 1e-9,
-           "max_iter": 12, "tol": 0.0}
+           "max_iter": 12, "tol": 0.0, "anisotropic": False}
 
 
 def test_early_stopping_publishes_the_best_iterate(embedded: Deployment,
