@@ -51,6 +51,18 @@ export function toLocal(frames, t, w) {
   return [0, 1, 2].map((r) => f[3 * r] * w[0] + f[3 * r + 1] * w[1] + f[3 * r + 2] * w[2]);
 }
 
+// value(row, col, wiW, woW) of a model evaluated in each texel's local frame by
+// localValue(t, wi, wo): null off the texels, 0 below either direction's horizon.
+export function worldValue(texelIndex, frames, localValue) {
+  return (row, col, wiW, woW) => {
+    const t = texelIndex(row, col);
+    if (t < 0) return null;
+    const wi = toLocal(frames, t, wiW); const wo = toLocal(frames, t, woW);
+    if (wi[2] <= 0 || wo[2] <= 0) return [0, 0, 0];
+    return localValue(t, wi, wo);
+  };
+}
+
 // An H × W RGBA32F atlas image: each texel's 4 values from fill(t) (4 numbers), 0 elsewhere.
 export function atlasImage(H, W, T, ij, fill) {
   const img = new Float32Array(H * W * 4);

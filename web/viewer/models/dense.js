@@ -10,7 +10,7 @@
 // array on the atlas, layer k = S[·, k, :]; the texel frame two atlas textures, as ssf.js.
 // On the CPU: the same in float64 (`localValue`, `value`).
 
-import { atlasImage, atlasIndex, texelFrames, toLocal } from "./common.js";
+import { atlasImage, atlasIndex, texelFrames, worldValue } from "./common.js";
 import { ANGLES_GLSL, halfDifference, knotCoordinate } from "./ssf.js";
 
 export const name = "dense";
@@ -141,13 +141,7 @@ export function build(pkg, texels) {
   ];
   const model = { K, T, axes, table, S };
   const localValue = (t, wi, wo) => denseValue(model, t, wi, wo);
-  const value = (row, col, wiW, woW) => {
-    const t = texelIndex(row, col);
-    if (t < 0) return null;
-    const wi = toLocal(frames, t, wiW); const wo = toLocal(frames, t, woW);
-    if (wi[2] <= 0 || wo[2] <= 0) return [0, 0, 0];
-    return localValue(t, wi, wo);
-  };
+  const value = worldValue(texelIndex, frames, localValue);
   return { model: pkg.header.model, H, W, T, K, axes, textures, glsl: glsl(axes, K), texelIndex, value,
     localValue, info: `${pkg.header.model}: ${K} terms over (θh, θd, φd) knots ${axes.map((x) => x.knots).join("×")}` };
 }

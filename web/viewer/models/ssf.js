@@ -7,7 +7,7 @@
 // texels); the texel frame is two atlas textures (normal, tangent). On the CPU: the same
 // formula in float64, with the two-tap interpolation of fitting/ssf/angles.py.
 
-import { atlasImage, atlasIndex, texelFrames, toLocal } from "./common.js";
+import { atlasImage, atlasIndex, texelFrames, worldValue } from "./common.js";
 
 export const name = "ssf";
 
@@ -161,13 +161,7 @@ export function build(pkg, texels) {
   ];
   const model = { C, T, axes, factors, S };
   const localValue = (t, wi, wo) => ssfValue(model, t, wi, wo);
-  const value = (row, col, wiW, woW) => {
-    const t = texelIndex(row, col);
-    if (t < 0) return null;
-    const wi = toLocal(frames, t, wiW); const wo = toLocal(frames, t, woW);
-    if (wi[2] <= 0 || wo[2] <= 0) return [0, 0, 0];
-    return localValue(t, wi, wo);
-  };
+  const value = worldValue(texelIndex, frames, localValue);
   return { model: name, H, W, T, C, axes, textures, glsl: glsl(axes, C), texelIndex, value,
     localValue, info: `${C} components, knots ${axes.map((x) => x.knots).join("×")}` };
 }
