@@ -241,7 +241,8 @@ class JobRunner:
                 self._note_waiting(job_id, res, adm)
                 break
             adm.reserve(worker, res)
-            fut = self.executor.submit(execute_job, job_id, attempts, self.cfg,
+            fut = self.executor.submit(execute_job, job_id, attempts,
+                                       {**self.cfg, "fit_memory_bytes": self._fit_memory(adm)},
                                        key_prefix=f"job-{job_id}-a{attempts}", worker=worker)
             self._inflight[job_id] = _InFlight(attempts, fut, time.monotonic(), worker, res)
             self._waiting.pop(job_id, None)
@@ -250,6 +251,14 @@ class JobRunner:
         self._estimates = {j: r for j, r in self._estimates.items() if j in keep}
         self._waiting = {j: m for j, m in self._waiting.items() if j in keep}
         return submitted
+
+    def _fit_memory(self, adm: Admission) -> int:
+        """The memory a fit may use (0: no limit), as ``service/fit_budget.py`` reckons it:
+        ``MATACQ_FIT_MAX_MEMORY_BYTES``, else what admission allows on the largest worker."""
+        if self.settings.fit_max_memory_bytes:
+            return int(self.settings.fit_max_memory_bytes)
+        budget = max((adm.budget(s) for s in adm.slots.values()), default=float("inf"))
+        return 0 if budget == float("inf") else int(budget)
 
     def _estimate(self, job_ids: list[str]) -> None:
         todo = [j for j in dict.fromkeys(job_ids) if j not in self._estimates]

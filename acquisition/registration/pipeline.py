@@ -33,7 +33,13 @@ from acquisition.registration.outputs import CameraResult, RegistrationOutputs
 from acquisition.registration.resume import RegistrationCheckpoint
 from acquisition.registration.sfm import load_colmap_model, run_sfm, triangulate_known
 from acquisition.registration.similarity import known_centres, to_rig_frame
-from acquisition.registration.texel_size import MAX_ATLAS, refit_side, texel_budget
+from acquisition.registration.texel_size import (
+    CAP_MARGIN,
+    MAX_ATLAS,
+    TexelCapFn,
+    refit_side,
+    texel_budget,
+)
 from acquisition.registration.timing import Timer
 from acquisition.texels import TexelMap
 
@@ -60,7 +66,8 @@ def _noop(_f: float, _s: str) -> None:
 def register(capture: ResolvedCapture, files: FileMap,
              options: RegistrationOptions | None = None,
              progress: Progress | None = None, *, workdir: str | Path | None = None,
-             checkpoint: RegistrationCheckpoint | None = None) -> Registration:
+             checkpoint: RegistrationCheckpoint | None = None,
+             texel_cap: TexelCapFn | None = None) -> Registration:
     """Register ``capture``: cameras, mesh, UV atlas and texel map in the rig frame.
 
     ``files`` maps a capture-relative path to a readable local file (suffix preserved);
@@ -68,16 +75,17 @@ def register(capture: ResolvedCapture, files: FileMap,
     :class:`RegistrationError`; ``workdir`` keeps pycolmap's database and models (default: a
     temporary folder removed afterwards). With ``checkpoint``, the poses are saved once
     known and the mesh once built, and what it holds already is not computed again
-    (:mod:`acquisition.registration.resume`).
+    (:mod:`acquisition.registration.resume`). ``texel_cap`` bounds an automatic texel count
+    by what the fits to come can hold (:mod:`acquisition.registration.texel_size`).
     """
     opts = options or RegistrationOptions()
     opts.check()
     prog = progress or _noop
     if workdir is not None:
         Path(workdir).mkdir(parents=True, exist_ok=True)
-        return _register(capture, files, opts, prog, Path(workdir), checkpoint)
+        return _register(capture, files, opts, prog, Path(workdir), checkpoint, texel_cap)
     with tempfile.TemporaryDirectory(prefix="matacq-register-") as tmp:
-        return _register(capture, files, opts, prog, Path(tmp), checkpoint)
+        return _register(capture, files, opts, prog, Path(tmp), checkpoint, texel_cap)
 
 
 def _pose_strategy(capture: ResolvedCapture) -> str:
@@ -91,7 +99,8 @@ def _pose_strategy(capture: ResolvedCapture) -> str:
 
 def _register(capture: ResolvedCapture, files: FileMap, opts: RegistrationOptions,
               progress: Progress, work: Path,
-              checkpoint: RegistrationCheckpoint | None = None) -> Registration:
+              checkpoint: RegistrationCheckpoint | None = None,
+              texel_cap: TexelCapFn | None = None) -> Registration:
     timer = Timer()
     warnings: list[str] = []
     views = sorted(capture.views)
@@ -222,7 +231,7 @@ def _register(capture: ResolvedCapture, files: FileMap, opts: RegistrationOption
 
     # ---- atlas and texels
     with timer.stage("atlas"):
-        budget = _texel_budget(capture, mesh, cams, opts)
+        budget = _texel_budget(capture, mesh, cams, opts, texel_cap)
         side = opts.atlas_resolution or int(budget["atlas_resolution"])
         if mode == "plane":
             assert mesh.triangle_uvs is not None
@@ -251,6 +260,24 @@ def _register(capture: ResolvedCapture, files: FileMap, opts: RegistrationOption
                 if abs(again - side) > 0.1 * side:
                     res = (again, again)
                     texels = texel_map(mesh, res)
+            cap = _applied_cap(budget)
+            for _ in range(3):  # a memory cap is a bound, not a target: shrink until under it
+                if (cap is None or len(texels) <= cap or opts.atlas_resolution
+                        or mode == "plane" or grown):
+                    break
+                smaller = min(refit_side(int(CAP_MARGIN * cap), len(texels), res[0]),
+                              res[0] - 8)
+                res = (smaller, smaller)
+                texels = texel_map(mesh, res)
+    cap = _applied_cap(budget)
+    if cap is not None and len(texels) > cap:
+        warnings.append(f"{len(texels)} texels, more than the {cap} the queued fits can hold "
+                        f"({budget['texel_cap']['reason']}): those fits will be refused")
+    elif budget.get("texel_cap") and not budget["texel_cap"]["applied"]:
+        warnings.append(f"the queued fits can hold only {budget['texel_cap']['texels']} "
+                        f"texels ({budget['texel_cap']['reason']}), too few for a useful "
+                        "material: the texel size was not capped and those fits will be "
+                        "refused; ask for smaller fits")
     atlas_info.update({"resolution": list(res), "automatic": not opts.atlas_resolution,
                        "texels": len(texels),
                        "fill": len(texels) / float(res[0] * res[1]), **budget})
@@ -297,8 +324,15 @@ def _fitting_atlas(mesh: geo.Mesh, side: int, opts: RegistrationOptions
         return mesh_uv, info, side
 
 
+def _applied_cap(budget: dict[str, Any]) -> int | None:
+    """The texel count a memory cap bounds this registration to (None: no cap applied)."""
+    cap = budget.get("texel_cap")
+    return int(cap["texels"]) if cap and cap["applied"] else None
+
+
 def _texel_budget(capture: ResolvedCapture, mesh: geo.Mesh, cams: dict[str, geo.Camera],
-                  opts: RegistrationOptions) -> dict[str, Any]:
+                  opts: RegistrationOptions, texel_cap: TexelCapFn | None = None
+                  ) -> dict[str, Any]:
     """The automatic atlas side and the samples per texel to expect (``texel_size``)."""
     shots = []
     for im in capture.images:
@@ -311,7 +345,8 @@ def _texel_budget(capture: ResolvedCapture, mesh: geo.Mesh, cams: dict[str, geo.
             shots.append((im.view, pos))
     return texel_budget(mesh.vertices, mesh.triangles, cams, shots,
                         texel_footprint=opts.texel_footprint,
-                        target_observations=opts.target_observations_per_texel, seed=opts.seed)
+                        target_observations=opts.target_observations_per_texel,
+                        texel_cap=texel_cap, seed=opts.seed)
 
 
 def _report(capture: ResolvedCapture, model: SparseModel, cameras: dict[str, CameraResult],

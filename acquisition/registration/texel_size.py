@@ -35,6 +35,18 @@ A rig with many images per surface point (a full dome) keeps texels one pixel wi
 with few (coaxial, a sparse dome) gets larger texels. A given ``texel_footprint`` is ``k``
 as given (and ``atlas_resolution`` bypasses all this).
 
+**Memory cap.** Texels one pixel wide on a large capture can make more data than the fits
+queued on it can hold: a medium dome (576 images of 0.26 MP) gave 573 725 texels and 71.1 M
+samples, for which the default ``microfacet`` fit needed an estimated 19.6 GiB and ``pca``
+107.9 GiB against a worker admitting 9.4 GiB. The caller may pass ``texel_cap``: given the
+mean samples per texel expected, the most texels its fits can hold (:class:`TexelCap`,
+computed by the service from each queued fit's own memory estimate and the workers'
+memory). An automatic texel size larger than that grows its texels to
+``k = sqrt(area / (cap · footprint))`` footprints (beyond ``MAX_TEXEL_FOOTPRINT`` if need
+be) and the report says so (``texel_cap``). A cap below :data:`MIN_CAPPED_TEXELS` is not
+applied (a material that coarse helps nobody): the fit that set it is refused at admission
+with its estimate, and the report warns.
+
 The samples each texel will get come from area-weighted surface points (in frame,
 unoccluded and facing the camera, facing the light and not in its cast shadow); the
 registration report states them (``expected_samples_per_texel``: median and p10 over the
@@ -45,7 +57,8 @@ extraction's ``samples_per_texel`` (whose median counts every texel, unobserved 
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -63,8 +76,25 @@ MIN_ATLAS, MAX_ATLAS = 32, 4096
 DEFAULT_FILL = 0.65
 #: Pixel observations per texel the automatic texel size aims at (see the module docstring).
 DEFAULT_TARGET_OBSERVATIONS = 144.0
-#: Largest automatic texel side, in pixel footprints.
+#: Largest automatic texel side, in pixel footprints (a memory cap may exceed it).
 MAX_TEXEL_FOOTPRINT = 16.0
+#: A memory cap below this many texels is not applied (see the module docstring).
+MIN_CAPPED_TEXELS = 4096
+#: The share of a cap the automatic texel count aims at: the atlas's real fill is known
+#: only once its charts are packed, and the count it gives may overshoot by a few percent.
+CAP_MARGIN = 0.9
+
+
+@dataclass(frozen=True)
+class TexelCap:
+    """The most texels the fits queued on a capture can hold, and why (shown in the report)."""
+
+    texels: int
+    reason: str
+
+
+#: Given the mean samples per texel the capture will give, its :class:`TexelCap` (None: no cap).
+TexelCapFn = Callable[[float], TexelCap | None]
 
 
 def _surface_points(vertices: F64, triangles: NDArray[np.integer], n: int,
@@ -96,11 +126,12 @@ def texel_budget(vertices: F64, triangles: NDArray[np.integer],
                  texel_footprint: float | None = None,
                  target_observations: float = DEFAULT_TARGET_OBSERVATIONS,
                  fill: float = DEFAULT_FILL, n_points: int = 4000,
-                 seed: int = 0) -> dict[str, Any]:
+                 texel_cap: TexelCapFn | None = None, seed: int = 0) -> dict[str, Any]:
     """The texel count and atlas side for a mesh seen by ``cameras`` (view id →
     :class:`~acquisition.camera.Camera`), and the samples per texel expected from ``images`` (one
     ``(view id, light position)`` per image). ``texel_footprint`` (the texel side in pixel
-    footprints) is chosen from ``target_observations`` when None or 0."""
+    footprints) is chosen from ``target_observations`` when None or 0, then grown to what
+    ``texel_cap`` allows (see the module docstring)."""
     verts = np.asarray(vertices, dtype=np.float64)
     tris = np.asarray(triangles, dtype=np.int64)
     mesh = o3d.t.geometry.TriangleMesh()
@@ -149,6 +180,15 @@ def texel_budget(vertices: F64, triangles: NDArray[np.integer],
     kf = (float(texel_footprint) if texel_footprint
           else texel_footprint_for(median_obs, target_observations))
     texels = total_area / (kf**2 * footprint)
+    capped: dict[str, Any] | None = None
+    cap = texel_cap(expected["mean"]) if automatic and texel_cap is not None else None
+    if cap is not None and texels > CAP_MARGIN * cap.texels:
+        capped = {"texels": cap.texels, "reason": cap.reason, "uncapped_texels": int(texels),
+                  "uncapped_texel_footprint": kf,
+                  "applied": cap.texels >= MIN_CAPPED_TEXELS}
+        if capped["applied"]:
+            texels = CAP_MARGIN * cap.texels
+            kf = math.sqrt(total_area / (texels * footprint))
     side = int(np.clip(math.ceil(math.sqrt(texels / fill) / 8) * 8, MIN_ATLAS, MAX_ATLAS))
     return {
         "texels": int(round(texels)), "atlas_resolution": side,
@@ -160,6 +200,7 @@ def texel_budget(vertices: F64, triangles: NDArray[np.integer],
         "surface_area_m2": total_area, "fill_assumed": fill,
         "expected_samples_per_texel": expected,
         "expected_samples": int(round(texels * expected["mean"])),
+        "texel_cap": capped,
     }
 
 

@@ -45,6 +45,9 @@ class WorkerConfig:
     ssf_backend: str = "numba"
     ssf_threads: int = 0
     fit_warn_rel_rms: float = 0.25
+    #: The memory a fit may use (0: no limit): the register job caps an automatic texel
+    #: count by what the queued fits can hold in it (``service/jobs/texel_cap.py``).
+    fit_memory_bytes: int = 0
 
     def to_dict(self) -> dict[str, object]:
         """Plain values (a list for the modules), for a Dask task's arguments."""

@@ -60,12 +60,18 @@ def register_job(ctx: JobContext) -> dict[str, object]:
         outputs,
         register,
     )
+    from service.jobs.resources import Limits
+    from service.jobs.texel_cap import texel_cap
 
     _cap, capture, files = _resolved(ctx)
     try:
         opts = RegistrationOptions.from_params({"threads": ctx.cfg.colmap_threads, **ctx.params})
+        cap = texel_cap(ctx.db, ctx.job_id,
+                        Limits(colmap_threads=ctx.cfg.colmap_threads,
+                               ssf_threads=ctx.cfg.ssf_threads), ctx.cfg.fit_memory_bytes)
         reg = register(capture, files.local, opts, _progress(ctx, 0.0, 0.95),
-                       workdir=ctx.attempt_dir("colmap"), checkpoint=JobCheckpoint(ctx, "register"))
+                       workdir=ctx.attempt_dir("colmap"), checkpoint=JobCheckpoint(ctx, "register"),
+                       texel_cap=cap)
     except RegistrationError as exc:
         raise JobInputError(str(exc)) from None
     finally:

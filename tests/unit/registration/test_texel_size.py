@@ -12,7 +12,10 @@ import pytest
 from acquisition.extract import ExtractOptions, extract, with_cameras
 from acquisition.registration.geometry import Camera
 from acquisition.registration.texel_size import (
+    CAP_MARGIN,
     MAX_TEXEL_FOOTPRINT,
+    MIN_CAPPED_TEXELS,
+    TexelCap,
     refit_side,
     texel_budget,
     texel_footprint_for,
@@ -142,3 +145,59 @@ def test_automatic_atlas_grows_until_its_charts_fit() -> None:
     assert side == 64 and "grown_from" not in info
     with pytest.raises(RegistrationError, match="do not fit"):
         _fitting_atlas(mesh, 16, RegistrationOptions(atlas_resolution=16))
+
+
+def test_a_memory_cap_grows_the_automatic_texels(dome: Path) -> None:
+    """The cap function gets the mean samples per texel the capture will give; an automatic
+    count over it becomes CAP_MARGIN × the cap with larger texels (past the automatic
+    maximum if need be); a given texel size, a count under the cap, or a cap below the
+    floor leave the texels as they were, the last with the cap in the report."""
+    free = _budget(dome, target_observations=1.0)  # one footprint: the most texels
+    assert free["texel_cap"] is None and free["texels"] > 2 * MIN_CAPPED_TEXELS
+    seen: list[float] = []
+
+    def cap(texels: int):  # type: ignore[no-untyped-def]
+        def fn(spt: float) -> TexelCap:
+            seen.append(spt)
+            return TexelCap(texels, "a test's fits")
+        return fn
+
+    want = max(MIN_CAPPED_TEXELS, free["texels"] // 3)
+    b = _budget(dome, target_observations=1.0, texel_cap=cap(want))
+    assert seen == [pytest.approx(free["expected_samples_per_texel"]["mean"])]
+    assert b["texels"] == pytest.approx(CAP_MARGIN * want, abs=1)
+    assert b["texel_footprint"] == pytest.approx(
+        math.sqrt(free["texels"] / (CAP_MARGIN * want)), rel=1e-3)
+    assert b["texel_cap"] == {"texels": want, "reason": "a test's fits", "applied": True,
+                              "uncapped_texels": free["texels"],
+                              "uncapped_texel_footprint": 1.0}
+    assert b["expected_samples"] == pytest.approx(
+        b["texels"] * free["expected_samples_per_texel"]["mean"], rel=1e-3)
+    assert b["atlas_resolution"] < free["atlas_resolution"]
+    # under the cap, or a given size: untouched
+    assert _budget(dome, target_observations=1.0,
+                   texel_cap=cap(10 * free["texels"]))["texels"] == free["texels"]
+    given = _budget(dome, texel_footprint=1.0, texel_cap=cap(want))
+    assert given["texels"] == free["texels"] and given["texel_cap"] is None
+    # below the floor: reported, not applied
+    low = _budget(dome, target_observations=1.0, texel_cap=cap(100))
+    assert low["texels"] == free["texels"] and low["texel_cap"]["applied"] is False
+
+
+def test_the_registration_keeps_its_texels_under_a_cap(dome: Path) -> None:
+    """A whole registration (known poses, chart atlas) with a cap: the texel map has at most
+    the cap's texels, and the report carries the cap."""
+    from acquisition.registration import RegistrationOptions, register
+
+    cap, files = load(dome / "manifest.json"), files_of(dome)
+    opts = RegistrationOptions(target_triangles=2000, mvs=False, hull_resolution=48,
+                               target_observations_per_texel=1.0)
+    free = register(cap, files, opts)
+    limit = max(MIN_CAPPED_TEXELS, len(free.texels) // 3)
+    capped = register(cap, files, opts,
+                      texel_cap=lambda spt: TexelCap(limit, "a test's fits"))
+    assert len(free.texels) > limit >= len(capped.texels) > 0.6 * limit
+    atlas = capped.report["atlas"]
+    assert atlas["texel_cap"]["applied"] and atlas["texel_cap"]["texels"] == limit
+    assert atlas["texels"] == len(capped.texels)
+    assert not any("will be refused" in w for w in capped.report["warnings"])
