@@ -220,6 +220,29 @@ class Camera:
         und = self.cam_from_index(border)
         return float(np.max(np.sum(und**2, axis=1))) * 1.2
 
+    def undistort_image(self, image: NDArray[np.floating]) -> NDArray[np.float32]:
+        """``image`` (H, W[, C]) as this camera's distortion-free twin sees it: the same
+        ``K`` and size, each pixel centre's pinhole ray read from the distorted image by
+        bilinear interpolation (OpenCV ``remap``, index coordinates); pixels whose ray falls
+        outside the image, or past :attr:`max_radius2`, are 0. The image itself when the
+        lens has no distortion."""
+        img = np.asarray(image, dtype=np.float32)
+        if not self.distorted:
+            return img
+        import cv2
+
+        h, w = img.shape[:2]
+        k = self.K_cv
+        cols, rows = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+        x = np.stack([(cols.ravel() - k[0, 2]) / k[0, 0], (rows.ravel() - k[1, 2]) / k[1, 1],
+                      np.ones(h * w)], axis=1)
+        src = self.index_from_cam(x)
+        src[np.sum(x[:, :2] ** 2, axis=1) > self.max_radius2] = -1e6  # folds back: none
+        maps = src.astype(np.float32).reshape(h, w, 2)
+        out = cv2.remap(img, maps[..., 0], maps[..., 1], cv2.INTER_LINEAR,
+                        borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        return np.asarray(out, dtype=np.float32).reshape(img.shape)
+
     # ---- pose
     @property
     def centre(self) -> F64:

@@ -12,7 +12,7 @@ from __future__ import annotations
 import io
 import math
 import struct
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from types import SimpleNamespace
 from typing import TYPE_CHECKING, Annotated, Any
@@ -129,7 +129,7 @@ PHOTO_MEDIA = "application/vnd.matacq.image"
 #: (rows top to bottom, channels interleaved): linear radiance of the reduced photo.
 PHOTO_MAGIC = b"MTQI"
 PHOTO_HEADER = struct.Struct("<4sIIII")
-PHOTO_ETAG = "photo/1"
+PHOTO_ETAG = "photo/2"  # 2: undistorted to the pinhole camera
 #: A shot's id: its image's index in the manifest.
 ShotId = Annotated[int, FastApiPath(ge=0, le=INT32_MAX, description="the shot's image index in "
                                     "the manifest")]
@@ -271,8 +271,9 @@ def read_photo(data: bytes) -> np.ndarray:
 
 def _photo(request: Request, services: Services, job: Any, shot_id: int, public: bool
            ) -> Response:
+    from acquisition.camera import Camera
     from acquisition.extract import ImageSource
-    from acquisition.relight import reduce_image
+    from acquisition.relight import reduce_camera, reduce_image
     from service.jobs.files import CaptureFiles
 
     cmp = _comparison(services, job)
@@ -281,6 +282,7 @@ def _photo(request: Request, services: Services, job: Any, shot_id: int, public:
         raise NotFound("shot", str(shot_id), f"material {job.id} has no registered shot {shot_id}")
     sensor = cmp.capture.sensor_of(shot.view)
     factor = _reduction(sensor.width, sensor.height)
+    cam = Camera.from_sensor(sensor.model, sensor.params, sensor.width, sensor.height)
     vig = (cmp.options.vignetting or {}).get(sensor.id)
     digests = [cmp.files.get(im.file, im.file) for im in shot.images]
     if vig:
@@ -304,7 +306,12 @@ def _photo(request: Request, services: Services, job: Any, shot_id: int, public:
                                                      height=sensor.height), sensor.id)
             if gain is not None:
                 photo = np.nan_to_num(photo / gain, nan=0.0, posinf=0.0)
-            return photo_bytes(reduce_image(photo, factor)[..., :3])
+            small = reduce_image(photo, factor)[..., :3]
+            # the viewer draws a pinhole camera: the photo as that camera would see it
+            red = reduce_camera({"K": cam.K, "width": cam.width, "height": cam.height}, factor)
+            pinhole = replace(cam, K=np.asarray(red["K"], dtype=np.float64),
+                              width=int(red["width"]), height=int(red["height"]))
+            return photo_bytes(pinhole.undistort_image(small))
         except Exception as exc:  # a file gone or unreadable: the capture's problem, say so
             raise ProblemError(409, f"the photo of shot {shot_id} of material {job.id} cannot "
                                f"be read: {type(exc).__name__}: {exc}") from None
@@ -320,15 +327,17 @@ def _photo(request: Request, services: Services, job: Any, shot_id: int, public:
             description="Each shot's camera at the size its photo is served (``camera``: rig "
             "frame, OpenCV axes, COLMAP ``K``; see ShotCamera), its light (position in the rig "
             "frame, RGB intensity: a photo's radiance is value · intensity / d²) and whether "
-            "the fit held it out. The viewer snaps to one with a pinhole projection "
-            "(distortion, listed, is not drawn).", responses=_LIST_RESPONSES)
+            "the fit held it out. The viewer snaps to one with a pinhole projection; the "
+            "photo is served undistorted to that pinhole camera (``distortion`` lists the "
+            "lens's).", responses=_LIST_RESPONSES)
 def material_shots(job_id: str, services: ServicesDep, _: ReadToken) -> ShotsPublic:
     job, _art = _get(services, job_id)
     return _shots(services, job, f"/v1/materials/{job_id}")
 
 
 @router.get("/{job_id}/shots/{shot_id}/photo", summary="A shot's photo as linear radiance "
-            "(MTQI float32 container), reduced by block means when over 512² pixels",
+            "(MTQI float32 container), reduced by block means when over 512² pixels and "
+            "undistorted to the pinhole camera of its listing",
             response_class=Response, description="Header: `MTQI`, then version (1), width, "
             "height, channels (3) as little-endian uint32; then float32 little-endian RGB "
             "radiance per second (the extraction's HDR merge, vignetting removed), rows top to "

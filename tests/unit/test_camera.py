@@ -156,3 +156,36 @@ def test_half_pixel_convention_lives_in_the_camera_module() -> None:
                     p.search(line) for p in NOT_PIXEL_CENTRE):
                 found.append(f"{rel}:{i}: {line.strip()}")
     assert not found, "\n".join(found)
+
+
+@pytest.mark.parametrize("k1", [-0.25, 0.15])
+def test_undistorted_image_is_what_the_pinhole_twin_sees(k1: float) -> None:
+    """A scene painted on the normalised image plane, photographed through a distorted lens,
+    undistorted: each pixel holds the scene at its pinhole ray (bilinear: 2 % of the
+    pattern's range inside the frame); a lens without distortion is returned as it is."""
+    w, h = 160, 120
+    cam = C.Camera.from_sensor("OPENCV", [150, 150, 80, 60, k1, 0.02, 0.001, -0.002], w, h)
+    assert cam.distorted
+
+    def scene(xy: np.ndarray) -> np.ndarray:
+        return 2 + np.sin(7 * xy[:, 0]) * np.cos(5 * xy[:, 1])
+
+    idx = C.index_from_pixel(cam.pixel_grid())
+    photo = scene(cam.cam_from_index(idx)).reshape(h, w)  # what the distorted lens records
+    out = cam.undistort_image(np.stack([photo] * 3, axis=-1))
+    assert out.shape == (h, w, 3) and out.dtype == np.float32
+    k = cam.K_cv
+    want = scene(np.stack([(idx[:, 0] - k[0, 2]) / k[0, 0], (idx[:, 1] - k[1, 2]) / k[1, 1]],
+                          1)).reshape(h, w)
+    rays = np.stack([(idx[:, 0] - k[0, 2]) / k[0, 0], (idx[:, 1] - k[1, 2]) / k[1, 1],
+                     np.ones(len(idx))], 1)
+    src = cam.index_from_cam(rays)
+    inside = ((src[:, 0] >= 0) & (src[:, 0] <= w - 1) & (src[:, 1] >= 0)
+              & (src[:, 1] <= h - 1)).reshape(h, w)
+    assert inside.mean() > 0.8
+    err = np.abs(out[..., 0] - want)[inside]
+    assert np.percentile(err, 99) < 0.04, np.percentile(err, 99)
+    # the distorted photo itself is far from the pinhole view (the test can fail)
+    assert np.abs(photo - want)[inside].mean() > 5 * err.mean()
+    pinhole = C.Camera.from_sensor("PINHOLE", [150, 150, 80, 60], w, h)
+    np.testing.assert_array_equal(pinhole.undistort_image(photo), photo.astype(np.float32))

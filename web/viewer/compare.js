@@ -153,7 +153,7 @@ export async function initCompare({ viewer, state, api, base, token, fetchOk, ca
     $("#compare-rms").textContent = r.rms.toFixed(4);
     $("#compare-relrms").textContent = r.relRms.toFixed(4);
     $("#compare-pixels").textContent = `${r.pixels} object pixels · ε ${r.eps.toExponential(3)}`
-      + (s.camera.distortion.some((d) => d !== 0) ? " · lens distortion not drawn" : "");
+      + (s.camera.distortion.some((d) => d !== 0) ? " · photo undistorted to the pinhole view" : "");
     return r;
   };
 
