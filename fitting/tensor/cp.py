@@ -2,9 +2,23 @@
 
 ``X ≈ Σ_r λ_r u_{1,r} ∘ u_{2,r} ∘ … ∘ u_{N,r}``. With the package's C-order
 unfolding, ``X_(n) ≈ U_n diag(λ) K_nᵀ`` where ``K_n = khatri_rao([U_m, m≠n])``;
-the ALS update is ``U_n ← X_(n) K_n (⊛_{m≠n} U_mᵀU_m)⁻¹`` (the MTTKRP
-``X_(n) K_n`` is computed by successive contractions, never forming ``K_n``),
-followed by column normalisation into ``λ``. The error uses
+the ALS update is ``U_n ← X_(n) K_n (⊛_{m≠n} U_mᵀU_m)⁻¹``, followed by
+column normalisation into ``λ``.
+
+The MTTKRPs ``X_(n) K_n`` of a sweep share their work (a two-level dimension tree,
+Phan, Tichavský & Cichocki 2013; Kaya & Uçar 2016): the modes are split into a left
+group ``[0, k)`` and a right group ``[k, N)``, ``k`` chosen to make
+``P_L + P_R`` (the products of the groups' sizes) smallest, and with ``X`` seen as the
+``P_L × P_R`` matrix ``X₂`` a sweep does two GEMMs over the tensor instead of one
+tensor pass per mode: ``L = X₂ · KR(U_k … U_{N−1})`` (``P_L × R``) serves every left
+mode and, after the left modes are updated, ``Q = X₂ᵀ · KR(U_0 … U_{k−1})`` (``P_R ×
+R``) every right mode; each mode's MTTKRP is then the small partial tensor contracted
+with the group's other factors. Every update sees the same factors as the one-mode-at-
+a-time order (left modes use the right factors of the previous sweep; right modes the
+left factors just updated), so the iterates are those of plain ALS. Cost per sweep:
+``4·E·R`` flops in two BLAS-3 calls (plain ALS: ``2·E·R`` per mode, ``N`` passes mostly
+of batched matrix-vector products), plus the group Khatri-Rao products
+``(P_L + P_R)·R`` floats. The error uses
 ``‖X − X̃‖² = ‖X‖² − 2⟨X, X̃⟩ + ‖X̃‖²`` from quantities ALS already has.
 
 Optional line search (Bro's extrapolation, as TensorLy does): after sweep
@@ -77,17 +91,40 @@ def cp_rank(shape: Sequence[int], rank: int | None, ratio: float | None) -> int:
     return clip(budget_floats(shape, ratio) / (sum(shape) + 1), 1, 1 << 20)
 
 
+def split_modes(shape: Sequence[int]) -> int:
+    """The dimension tree's split ``k`` (modes ``[0, k)`` | ``[k, N)``): the smallest
+    ``P_L + P_R``, so the group Khatri-Rao products and partial tensors stay small."""
+    return min(range(1, len(shape)),
+               key=lambda k: (math.prod(shape[:k]) + math.prod(shape[k:]), k))
+
+
 def cp_peak(shape: Sequence[int], rank: int) -> tuple[int, str]:
-    """Float64 bytes CP-ALS holds at its peak: the squared tensor and the reconstruction's
-    Khatri-Rao products (≈ 3 tensor copies), the MTTKRP's first contraction (``R`` by the
-    tensor without its largest mode) twice, the SVD start's Gram matrices and the factors
-    (current, previous and extrapolated)."""
+    """Float64 bytes CP-ALS holds at its peak: the reconstruction's Khatri-Rao products
+    (≈ 3 tensor copies; the error of a line search's candidate) and the tensor pass of
+    :func:`cp_error` (one copy more), the dimension tree's group Khatri-Rao products and
+    partial tensors (``2 · (P_L + P_R) · R``), the SVD start's Gram matrices and the
+    factors (current, previous and extrapolated)."""
     E = math.prod(shape)
-    part = rank * E // max(shape)
+    k = split_modes(shape) if len(shape) > 1 else 1
+    part = rank * (math.prod(shape[:k]) + math.prod(shape[k:]))
     gram = max(min(s, E // max(s, 1)) ** 2 for s in shape)
     peak = 8 * (4 * E + 2 * part + 2 * gram + 4 * rank * (sum(shape) + rank))
-    return peak, (f"4 float64 copies of the {E}-entry tensor, 2 × {part} MTTKRP floats, "
-                  f"a {math.isqrt(gram)}² Gram matrix")
+    return peak, (f"4 float64 copies of the {E}-entry tensor, 2 × {part} dimension-tree "
+                  f"floats, a {math.isqrt(gram)}² Gram matrix")
+
+
+def _group_mttkrp(P: Array, shape: Sequence[int], factors: Sequence[Array], n: int) -> Array:
+    """The MTTKRP of mode ``n`` of a group from its partial tensor ``P`` (``Π shape × R``,
+    the tensor already contracted with the other group's factors): ``P`` contracted with
+    the group's factors of every mode but ``n``, shape ``(shape[n], R)``."""
+    R = P.shape[1]
+    T = P.reshape(*shape, R)
+    for m in range(len(shape) - 1, -1, -1):  # from the last: each step shrinks T
+        if m == n:
+            continue
+        U = factors[m].reshape((1,) * m + (shape[m],) + (1,) * (T.ndim - m - 2) + (R,))
+        T = (T * U).sum(axis=m)
+    return np.ascontiguousarray(T.reshape(shape[n], R))
 
 
 def _grams(factors: Sequence[Array]) -> list[Array]:
@@ -145,8 +182,12 @@ def cp_als(
     factors = [np.array(U, dtype=np.float64) for U in init] if isinstance(init, list) else cp_init(X, rank, init, rng)
     weights = np.ones(rank)
     factors, weights = _normalise(factors, weights)
-    norm2 = float(np.sum(X * X))
+    flat = X.reshape(-1)
+    norm2 = float(np.dot(flat, flat))
     N = X.ndim
+    k = split_modes(X.shape) if N > 1 else 1
+    left, right = X.shape[:k], X.shape[k:]
+    X2 = X.reshape(math.prod(left), math.prod(right))  # a view: X is C-contiguous
     errors: list[float] = []
     for it in range(n_iter):
         old = ([U.copy() for U in factors], weights.copy())
@@ -154,13 +195,19 @@ def cp_als(
         weights = np.ones(rank)
         grams = _grams(factors)
         for n in range(N):
+            if n == 0:  # the left group's partial tensor, from the right factors
+                P = X2 @ khatri_rao(factors[k:])
+            elif n == k:  # the right group's, from the left factors just updated
+                P = X2.T @ khatri_rao(factors[:k])
             H = np.ones((rank, rank))
             for m in range(N):
                 if m != n:
                     H = H * grams[m]
-            M = mttkrp(X, factors, n)
+            M = (_group_mttkrp(P, left, factors[:k], n) if n < k
+                 else _group_mttkrp(P, right, factors[k:], n - k))
             factors[n] = np.asarray(np.linalg.lstsq(H, M.T, rcond=None)[0].T, dtype=np.float64)
             grams[n] = factors[n].T @ factors[n]
+        del P
         # error from the last MTTKRP: <X, X~> = sum(M * U_N)
         inner = float(np.sum(M * factors[-1]))
         res = max(norm2 - 2 * inner + float((H * grams[-1]).sum()), 0.0)
