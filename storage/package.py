@@ -46,30 +46,49 @@ def _pad(n: int) -> int:
 #: Per model, the arrays a prefix must hold before anything can be drawn, in file order
 #: (docs/material-format.md, "Prefixes"); the model's other arrays follow in the order
 #: :data:`DETAIL` gives, then any remaining ones in the model's order. A name ending in ``*``
-#: is a prefix of names (``factor_*``: every factor, in the model's order).
+#: is a prefix of names (``factor_*``: every factor, in the model's order). A model without
+#: an entry here whose package carries a directional part (every dense model's:
+#: :data:`DIRECTIONAL_REQUIRED`) is ordered by that part.
 REQUIRED: dict[str, tuple[str, ...]] = {
     "microfacet": ("roughness",),
     "ssf": ("knots_*", "factor_*"),
-    # the dense models the viewer draws, through their directional refit (the model's own
-    # indexed factors follow: a reader of those waits for the whole package)
-    **{m: ("directional/table",) for m in ("pca", "tucker", "cp")},
 }
 #: Per model, its per-texel detail arrays, coarse to fine: what a prefix adds, array by array.
 DETAIL: dict[str, tuple[str, ...]] = {
     "microfacet": ("diffuse", "specular", "edge"),
     "ssf": ("coefficients",),
-    **{m: ("directional/coefficients",) for m in ("pca", "tucker", "cp")},
 }
+#: The directional part (``fitting/tensor/directional.py``, what the viewer draws of any dense
+#: model, whatever its name): its angular table is required, its per-texel coefficients the
+#: detail; the model's own indexed arrays follow (a reader of those waits for the whole
+#: package). One rule for every dense model, so this module keeps no list of their names.
+DIRECTIONAL_REQUIRED: tuple[str, ...] = ("directional/table",)
+DIRECTIONAL_DETAIL: tuple[str, ...] = ("directional/coefficients",)
+
+
+def _patterns(model: str, names: Sequence[str]) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """(required, detail) name patterns of a ``model`` package holding ``names``."""
+    if model in REQUIRED:
+        return REQUIRED[model], DETAIL.get(model, ())
+    if all(n in names for n in DIRECTIONAL_REQUIRED):
+        return DIRECTIONAL_REQUIRED, DIRECTIONAL_DETAIL
+    return (), ()
+
+
+def _matches(name: str, pat: str) -> bool:
+    return name.startswith(pat[:-1]) if pat.endswith("*") else name == pat
 
 
 def coarse_to_fine(model: str, names: Sequence[str]) -> list[str]:
     """``names`` in the order a package of ``model`` writes them: the required arrays, the
-    detail arrays, then the rest (e.g. a microfacet's ``residual/…``) as given. Models
-    without an entry keep the given order."""
+    detail arrays, then the rest (e.g. a microfacet's ``residual/…``, a dense model's own
+    arrays) as given. Models without an entry and without a directional part keep the
+    given order."""
     rest = list(names)
     out: list[str] = []
-    for pat in (*REQUIRED.get(model, ()), *DETAIL.get(model, ())):
-        hit = [n for n in rest if (n.startswith(pat[:-1]) if pat.endswith("*") else n == pat)]
+    required, detail = _patterns(model, names)
+    for pat in (*required, *detail):
+        hit = [n for n in rest if _matches(n, pat)]
         out += hit
         rest = [n for n in rest if n not in hit]
     return out + rest
@@ -78,10 +97,8 @@ def coarse_to_fine(model: str, names: Sequence[str]) -> list[str]:
 def required_arrays(model: str, names: Sequence[str]) -> list[str]:
     """Of ``names``, those a prefix of a ``model`` package must hold to be drawn, in file
     order (the header's ``required``)."""
-    pats = REQUIRED.get(model, ())
-    need = {n for n in names for p in pats
-            if (n.startswith(p[:-1]) if p.endswith("*") else n == p)}
-    return [n for n in names if n in need]
+    pats = _patterns(model, names)[0]
+    return [n for n in names if any(_matches(n, p) for p in pats)]
 
 
 def write_package(

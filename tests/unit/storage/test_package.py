@@ -72,3 +72,22 @@ def test_models_are_written_coarse_to_fine_and_name_their_required_prefix() -> N
     assert header["required"] == ["roughness"]
     header, _ = read_package(package_bytes(model="other", arrays={"b": np.ones(2), "a": np.ones(1)}))
     assert [e["name"] for e in header["arrays"]] == ["b", "a"] and header["required"] == []
+
+
+@pytest.mark.parametrize("model", ["pca", "kcta", "em-cp"])
+def test_a_dense_package_writes_its_directional_part_first(model: str) -> None:
+    """Any dense model (no per-model entry): the directional table (required), then its
+    coefficients, then the model's own arrays in the model's order; without a directional
+    part (the refit failed) nothing is required and the model's order stays."""
+    rng = np.random.default_rng(2)
+    own = {"scores": rng.random((5, 3)), "core": rng.random((2, 2))}
+    part = {"directional/coefficients": rng.random((5, 2, 3)),
+            "directional/table": rng.random((2, 4, 3, 2))}
+    header, got = read_package(package_bytes(model=model, arrays={**own, **part}))
+    names = [e["name"] for e in header["arrays"]]
+    assert names == ["directional/table", "directional/coefficients", "scores", "core"]
+    assert header["required"] == ["directional/table"]
+    np.testing.assert_allclose(got["directional/table"], part["directional/table"], rtol=1e-7)
+    header, _ = read_package(package_bytes(model=model, arrays=own))
+    assert [e["name"] for e in header["arrays"]] == ["scores", "core"]
+    assert header["required"] == []
