@@ -69,3 +69,44 @@ export function atlasImage(H, W, T, ij, fill) {
   for (let t = 0; t < T; t++) img.set(fill(t), (ij[2 * t] * W + ij[2 * t + 1]) * 4);
   return img;
 }
+
+// GLSL shared by the models drawn in each texel's local frame (ssf.js, dense.js): declares
+// the per-texel coefficient layers `uS` (an RGBA32F atlas array, `coefficientLayers`) and the
+// texel frame `uFrameN`, `uFrameT` (`frameTextures`), defines `isTexel` and
+// `bool texelLocal(p, wiW, woW, out wi, out wo)`: the world directions in texel p's frame
+// (tangent, normal × tangent, normal), false below either direction's horizon (the value
+// is then 0, as worldValue's).
+export const TEXEL_FRAME_GLSL = /* glsl */ `
+precision highp sampler2DArray;
+uniform sampler2DArray uS;
+uniform sampler2D uFrameN, uFrameT;
+bool isTexel(ivec2 p) { return texelFetch(uFrameN, p, 0).a >= 0.5; }
+bool texelLocal(ivec2 p, vec3 wiW, vec3 woW, out vec3 wi, out vec3 wo) {
+  vec3 n = texelFetch(uFrameN, p, 0).xyz, t = texelFetch(uFrameT, p, 0).xyz, b = cross(n, t);
+  wi = vec3(dot(t, wiW), dot(b, wiW), dot(n, wiW));
+  wo = vec3(dot(t, woW), dot(b, woW), dot(n, woW));
+  return wi.z > 0.0 && wo.z > 0.0;
+}
+`;
+
+// The `uS` texture of TEXEL_FRAME_GLSL: layer k of the atlas array holds S[t, k, :] (S a
+// (T, K, 3) C-order array), alpha 1 on texels.
+export function coefficientLayers(H, W, T, ij, S, K) {
+  const layers = new Float32Array(K * H * W * 4);
+  for (let k = 0; k < K; k++) {
+    layers.set(atlasImage(H, W, T, ij, (t) => [S[(t * K + k) * 3], S[(t * K + k) * 3 + 1],
+      S[(t * K + k) * 3 + 2], 1]), k * H * W * 4);
+  }
+  return { name: "uS", kind: "array", width: W, height: H, layers: K, format: "rgba32f", linear: false,
+    data: layers };
+}
+
+// The `uFrameN`, `uFrameT` textures of TEXEL_FRAME_GLSL from texelFrames' frames (alpha 1 on
+// texels: isTexel).
+export function frameTextures(H, W, T, ij, frames) {
+  const img = (row) => atlasImage(H, W, T, ij, (t) => [...frames.subarray(9 * t + 3 * row, 9 * t + 3 * row + 3), 1]);
+  return [
+    { name: "uFrameN", kind: "2d", width: W, height: H, format: "rgba32f", linear: false, data: img(2) },
+    { name: "uFrameT", kind: "2d", width: W, height: H, format: "rgba32f", linear: false, data: img(0) },
+  ];
+}

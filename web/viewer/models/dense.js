@@ -1,4 +1,5 @@
-// Dense-tensor models (pca, tucker, cp; docs/material-format.md "Dense models between
+// Every dense-tensor model (pca, tucker, cp, cta, kcta, std, the completion models …; any
+// package with header.meta.directional; docs/material-format.md "Dense models between
 // captured directions", fitting/tensor/directional.py): the package's directional part,
 //   value_c = cos θi · Σ_k f_k(θh, θd, φd) · S[t, k, c]
 // with f_k trilinear on a knot grid in the SSF's warped coordinates (θh sqrt, θd linear,
@@ -7,10 +8,12 @@
 // (θh knots; the last repeats knot K_θh − 1) and K · K_φd blocks of (K_θd + 1) rows (block
 // k·K_φd + j = term k at φd knot j; its last row repeats knot K_θd − 1), so a bilinear
 // lookup gives (θh, θd) and two of them, mixed, φd; the coefficients are an RGBA32F texture
-// array on the atlas, layer k = S[·, k, :]; the texel frame two atlas textures, as ssf.js.
+// array on the atlas, layer k = S[·, k, :]; the texel frame two atlas textures, as ssf.js
+// (common.js TEXEL_FRAME_GLSL, coefficientLayers, frameTextures).
 // On the CPU: the same in float64 (`localValue`, `value`).
 
-import { atlasImage, atlasIndex, texelFrames, worldValue } from "./common.js";
+import { TEXEL_FRAME_GLSL, atlasIndex, coefficientLayers, frameTextures, texelFrames, worldValue }
+  from "./common.js";
 import { ANGLES_GLSL, halfDifference, knotCoordinate } from "./ssf.js";
 
 export const name = "dense";
@@ -62,15 +65,10 @@ function glsl(axes, K) {
   };
   const rows = K * p.knots * (d.knots + 1);
   return /* glsl */ `
-precision highp sampler2DArray;
-uniform sampler2DArray uS;
-uniform sampler2D uFrameN, uFrameT, uTable;
-bool isTexel(ivec2 p) { return texelFetch(uFrameN, p, 0).a >= 0.5; }
+${TEXEL_FRAME_GLSL}uniform sampler2D uTable;
 ${ANGLES_GLSL}vec3 texelValue(ivec2 p, vec3 wiW, vec3 woW) {
-  vec3 n = texelFetch(uFrameN, p, 0).xyz, t = texelFetch(uFrameT, p, 0).xyz, b = cross(n, t);
-  vec3 wi = vec3(dot(t, wiW), dot(b, wiW), dot(n, wiW));
-  vec3 wo = vec3(dot(t, woW), dot(b, woW), dot(n, woW));
-  if (wi.z <= 0.0 || wo.z <= 0.0) return vec3(0.0);
+  vec3 wi, wo;
+  if (!texelLocal(p, wiW, woW, wi, wo)) return vec3(0.0);
   vec3 ang = ssfAngles(wi, wo).xyz;
   float s = (${coord(h, "ang.x")} + 0.5) / ${lit(h.knots + 1)};
   float yd = ${coord(d, "ang.y")} + 0.5;
@@ -112,11 +110,6 @@ export function build(pkg, texels) {
   const { frames } = texelFrames(texels, T);
   const ij = texels.arrays.ij.data;
   const S = coef.data; const table = tab.data;
-  const layers = new Float32Array(K * H * W * 4);
-  for (let k = 0; k < K; k++) {
-    layers.set(atlasImage(H, W, T, ij, (t) => [S[(t * K + k) * 3], S[(t * K + k) * 3 + 1],
-      S[(t * K + k) * 3 + 2], 1]), k * H * W * 4);
-  }
   // the table texture: column ih, row (k·Kφ + j)·(Kd + 1) + id; last column/row repeated
   const tw = kh + 1; const th = K * kp * (kd + 1);
   const img = new Float32Array(tw * th);
@@ -132,11 +125,9 @@ export function build(pkg, texels) {
       }
     }
   }
-  const frameImg = (row) => atlasImage(H, W, T, ij, (t) => [...frames.subarray(9 * t + 3 * row, 9 * t + 3 * row + 3), 1]);
   const textures = [
-    { name: "uS", kind: "array", width: W, height: H, layers: K, format: "rgba32f", linear: false, data: layers },
-    { name: "uFrameN", kind: "2d", width: W, height: H, format: "rgba32f", linear: false, data: frameImg(2) },
-    { name: "uFrameT", kind: "2d", width: W, height: H, format: "rgba32f", linear: false, data: frameImg(0) },
+    coefficientLayers(H, W, T, ij, S, K),  // layer k = S[·, k, :]
+    ...frameTextures(H, W, T, ij, frames),
     { name: "uTable", kind: "2d", width: tw, height: th, format: "r32f", linear: true, data: img },
   ];
   const model = { K, T, axes, table, S };

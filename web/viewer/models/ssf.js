@@ -4,10 +4,12 @@
 // On the GPU: the factors are 1D lookups with linear filtering, one R32F texture per axis of
 // (K + 1) × C texels (row c = component c; a periodic axis repeats knot 0 in column K), and
 // the coefficients an RGBA32F texture array on the atlas, layer c = S[·, c, :] (alpha 1 on
-// texels); the texel frame is two atlas textures (normal, tangent). On the CPU: the same
+// texels); the texel frame is two atlas textures (normal, tangent; common.js
+// TEXEL_FRAME_GLSL, coefficientLayers, frameTextures). On the CPU: the same
 // formula in float64, with the two-tap interpolation of fitting/ssf/angles.py.
 
-import { atlasImage, atlasIndex, texelFrames, worldValue } from "./common.js";
+import { TEXEL_FRAME_GLSL, atlasIndex, coefficientLayers, frameTextures, texelFrames, worldValue }
+  from "./common.js";
 
 export const name = "ssf";
 
@@ -91,15 +93,10 @@ function glsl(axes, C) {
   const lookups = axes.map((ax, d) => `  float s${d} = (${coord(ax)} + 0.5) / ${lit(ax.knots + 1)};`).join("\n");
   const product = axes.map((_, d) => `texture(uF${d}, vec2(s${d}, tc)).r`).join(" * ");
   return /* glsl */ `
-precision highp sampler2DArray;
-uniform sampler2DArray uS;
-uniform sampler2D uFrameN, uFrameT, ${samplers};
-bool isTexel(ivec2 p) { return texelFetch(uFrameN, p, 0).a >= 0.5; }
+${TEXEL_FRAME_GLSL}uniform sampler2D ${samplers};
 ${ANGLES_GLSL}vec3 texelValue(ivec2 p, vec3 wiW, vec3 woW) {
-  vec3 n = texelFetch(uFrameN, p, 0).xyz, t = texelFetch(uFrameT, p, 0).xyz, b = cross(n, t);
-  vec3 wi = vec3(dot(t, wiW), dot(b, wiW), dot(n, wiW));
-  vec3 wo = vec3(dot(t, woW), dot(b, woW), dot(n, woW));
-  if (wi.z <= 0.0 || wo.z <= 0.0) return vec3(0.0);
+  vec3 wi, wo;
+  if (!texelLocal(p, wiW, woW, wi, wo)) return vec3(0.0);
   vec4 ang = ssfAngles(wi, wo);
 ${lookups}
   vec3 sum = vec3(0.0);
@@ -139,17 +136,9 @@ export function build(pkg, texels) {
   if (axes.length === 4 && !hasTangent) throw new Error("an anisotropic ssf needs the texel tangents");
   const ij = texels.arrays.ij.data;
   const S = a.coefficients.data;
-  // coefficient layers: layer c of the atlas array holds S[t, c, :], alpha 1
-  const layers = new Float32Array(C * H * W * 4);
-  for (let c = 0; c < C; c++) {
-    layers.set(atlasImage(H, W, T, ij, (t) => [S[(t * C + c) * 3], S[(t * C + c) * 3 + 1],
-      S[(t * C + c) * 3 + 2], 1]), c * H * W * 4);
-  }
-  const frameImg = (row) => atlasImage(H, W, T, ij, (t) => [...frames.subarray(9 * t + 3 * row, 9 * t + 3 * row + 3), 1]);
   const textures = [
-    { name: "uS", kind: "array", width: W, height: H, layers: C, format: "rgba32f", linear: false, data: layers },
-    { name: "uFrameN", kind: "2d", width: W, height: H, format: "rgba32f", linear: false, data: frameImg(2) },
-    { name: "uFrameT", kind: "2d", width: W, height: H, format: "rgba32f", linear: false, data: frameImg(0) },
+    coefficientLayers(H, W, T, ij, S, C),  // layer c = S[·, c, :]
+    ...frameTextures(H, W, T, ij, frames),
     ...axes.map((ax, d) => {
       const K = ax.knots; const img = new Float32Array((K + 1) * C);
       for (let c = 0; c < C; c++) {
