@@ -9,6 +9,7 @@ manifest, a fit report); everything else has a field of its own.
 from __future__ import annotations
 
 import datetime as dt
+import functools
 from collections.abc import Sequence
 from typing import TYPE_CHECKING, Literal
 
@@ -395,8 +396,21 @@ class SamplesPublic(BaseModel):
 
 # --- materials ------------------------------------------------------------------------
 
-#: Models the web viewer draws (docs/material-format.md); the others get no viewer_url.
-VIEWER_MODELS = ("microfacet", "ssf", "pca", "tucker", "cp")  # web/viewer/models/ (dense.js)
+#: The models of the samples the web viewer has a module of its own for
+#: (web/viewer/models/<name>.js, picked by the package's model name).
+SAMPLE_VIEWERS = ("microfacet", "ssf")
+
+
+@functools.cache
+def viewer_models() -> frozenset[str]:
+    """Models the web viewer draws (docs/material-format.md), from the registry: the sample
+    models with a module of their own and every dense model (``consumes == "dense"``: drawn
+    from its package's directional part by web/viewer/models/dense.js). The others, and
+    names the registry no longer knows, get no ``viewer_url``."""
+    from fitting.registry import MODELS  # numba, scipy: loaded when first asked
+
+    return frozenset(name for name, e in MODELS.items()
+                     if e.consumes == "dense" or name in SAMPLE_VIEWERS)
 
 
 class MaterialPublic(BaseModel):
@@ -420,7 +434,7 @@ class MaterialPublic(BaseModel):
         """``secret``: the answer of a share link (its URLs go through the link)."""
         base = f"/v1/shared/{secret}" if secret else f"/v1/materials/{job.id}"
         model = str(job.params.get("model", ""))
-        viewer = (None if model not in VIEWER_MODELS
+        viewer = (None if model not in viewer_models()
                   else f"/viewer/shared/{secret}" if secret else f"/viewer/{job.id}")
         return cls(id=job.id, capture_id=job.capture_id, model=model,
                    params=job.params.get("params", {}), size=art.size,

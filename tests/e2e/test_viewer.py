@@ -12,14 +12,14 @@ display transform: ``sRGB(clamp(2^EV · L, 0, 1))``. The SSF is fitted (small: 3
 knots 12×6×6) to samples of the quad's microfacet material at random direction pairs; what is
 under test is that the viewer draws the fitted SSF as ``SSF.predict`` evaluates it, not the
 fit's fidelity. An anisotropic SSF (with φh) is drawn on the same quad with tangents turned
-about the normal across the atlas, so that the texel frame the viewer reads matters.
+about the normal across the atlas, so that the texel frame the viewer reads matters. The
+scene, the reference and the comparisons are tests/support/viewer.py's.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import io
-import math
 from pathlib import Path
 from typing import Any
 
@@ -29,7 +29,7 @@ import pytest
 from acquisition.jsonable import jsonable
 from acquisition.registration.atlas import texel_map
 from acquisition.registration.geometry import Mesh
-from acquisition.relight import Surface, relight_rays
+from acquisition.relight import Surface
 from acquisition.rig import RigKind
 from acquisition.texels import TexelMap
 from fitting.microfacet import Microfacet
@@ -42,19 +42,24 @@ from storage.models import Capture, Job, JobParent, utcnow
 from storage.package import read_package, split_model_arrays, write_package
 from tests.integration.conftest import ADMIN, Deployment
 from tests.support.registration import register_outputs
+from tests.support.viewer import (
+    EYE,
+    HALF,
+    LIGHTS,
+    SUB,
+    TARGET,
+    check_local_values,
+    check_pixels,
+    expected,
+    open_viewer,
+    render,
+    set_camera,
+    srgb,
+)
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow]
 
-HALF = 0.05  # the quad is 10 cm square, in z = 0, normal +z
 ATLAS = (6, 8)  # H, W: not square, so a swapped axis shows
-SIZE = (40, 30)  # render target W, H
-EYE = np.array([0.02, -0.06, 0.08])
-TARGET = np.zeros(3)
-FOVY = 50.0
-EV = -1.0
-LIGHTS = [np.array([-0.02, 0.05, 0.08]), np.array([0.08, 0.05, 0.04])]
-INTENSITY = np.array([0.01, 0.009, 0.008])
-SUB = 1 / 32  # pixels: the sub-pixel displacement the SSF comparison allows (see there)
 
 
 def _quad() -> Mesh:
@@ -121,46 +126,6 @@ def publish_material(services: Any, mesh: Mesh, texels: TexelMap, model: Microfa
     return _publish(services, "fit", {"model": name, "params": {}}, parents, fit, capture_id)
 
 
-def pixel_rays(eye: np.ndarray, target: np.ndarray, fovy: float, w: int, h: int,
-               shift: tuple[float, float] = (0.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:
-    """Rays through the pixel centres (rows top to bottom), moved by ``shift`` pixels
-    (right, down), of the viewer's perspective camera (z up, vertical field of view
-    ``fovy``)."""
-    f = (target - eye) / np.linalg.norm(target - eye)
-    r = np.cross(f, [0.0, 0.0, 1.0])
-    r /= np.linalg.norm(r)
-    u = np.cross(r, f)
-    th = math.tan(math.radians(fovy) / 2)
-    px, py = np.meshgrid(np.arange(w) + 0.5 + shift[0], np.arange(h) + 0.5 + shift[1])
-    x = (2 * px / w - 1) * th * w / h
-    y = (1 - 2 * py / h) * th
-    d = f[None, :] + x.reshape(-1, 1) * r[None, :] + y.reshape(-1, 1) * u[None, :]
-    d /= np.linalg.norm(d, axis=1, keepdims=True)
-    return np.broadcast_to(eye, d.shape).copy(), d
-
-
-def srgb(x: np.ndarray) -> np.ndarray:
-    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(np.maximum(x, 0), 1 / 2.4) - 0.055)
-
-
-def expected(surface: Surface, model: Microfacet | SSF, light: np.ndarray,
-             shift: tuple[float, float] = (0.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:
-    """Displayed values (H, W, 3) and the interior-hit mask (centre and 4 neighbours hit)."""
-    w, h = SIZE
-    o, d = pixel_rays(EYE, TARGET, FOVY, w, h, shift)
-    radiance = relight_rays(surface, o, d, light, INTENSITY, model.predict).reshape(h, w, 3)
-    # hit: the ray meets the quad's plane inside it
-    t = -o[:, 2] / d[:, 2]
-    p = o + t[:, None] * d
-    hit = ((np.abs(p[:, 0]) < HALF) & (np.abs(p[:, 1]) < HALF)).reshape(h, w)
-    inner = hit.copy()
-    inner[1:] &= hit[:-1]
-    inner[:-1] &= hit[1:]
-    inner[:, 1:] &= hit[:, :-1]
-    inner[:, :-1] &= hit[:, 1:]
-    return srgb(np.clip(radiance * 2.0**EV, 0.0, 1.0)), inner
-
-
 @pytest.fixture(scope="module")
 def quad_material(embedded: Deployment) -> dict[str, Any]:
     mesh = _quad()
@@ -172,31 +137,12 @@ def quad_material(embedded: Deployment) -> dict[str, Any]:
             "surface": Surface(mesh.vertices, mesh.triangles, mesh.triangle_uvs, texels)}
 
 
-def _open(page: Any, url: str) -> None:
-    page.goto(url, wait_until="domcontentloaded")
-    page.wait_for_function("window.viewer && (window.viewer.ready || window.viewer.error)",
-                           timeout=60_000)
-    assert page.evaluate("window.viewer.error") is None
-
-
-def _render(page: Any, light: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    w, h = SIZE
-    page.evaluate("([l, i]) => { window.viewer.set({light: {position: l, intensity: i}});"
-                  " window.viewer.renderOnce(); }", [light.tolist(), INTENSITY.tolist()])
-    flt = np.asarray(page.evaluate("window.viewer.readFloat()"), dtype=np.float64)
-    u8 = np.asarray(page.evaluate("window.viewer.readPixels()"), dtype=np.float64)
-    return flt.reshape(h, w, 4)[..., :3], u8.reshape(h, w, 4)[..., :3]
-
-
 def test_viewer_pixels_are_the_python_model(embedded: Deployment, page: Any,
                                             quad_material: dict[str, Any], tmp_path: Path) -> None:
     mid = quad_material["id"]
-    _open(page, embedded.base_url + f"/viewer/{mid}#token={ADMIN}")
+    open_viewer(page, embedded.base_url + f"/viewer/{mid}#token={ADMIN}")
     assert ADMIN not in page.url  # the token leaves the address bar
-    w, h = SIZE
-    page.evaluate("([w, h, e, t, f, ev]) => { window.viewer.resize(w, h);"
-                  " window.viewer.set({camera: {eye: e, target: t, fovy: f}, exposure: ev}); }",
-                  [w, h, EYE.tolist(), TARGET.tolist(), FOVY, EV])
+    set_camera(page)
     eye = np.asarray(page.evaluate("window.viewer.eye()"))
     np.testing.assert_allclose(eye, EYE, atol=1e-12)  # the orbit puts the camera there
 
@@ -218,9 +164,9 @@ def test_viewer_pixels_are_the_python_model(embedded: Deployment, page: Any,
     shown = []
     for light in LIGHTS:
         want, inner = expected(quad_material["surface"], m, light)
-        assert inner.sum() > 0.4 * w * h  # most of the target is the quad's interior
+        assert inner.sum() > 0.4 * inner.size  # most of the target is the quad's interior
         assert (want[inner] < 0.98).mean() > 0.95  # and not clipped: values are compared
-        flt, u8 = _render(page, light)
+        flt, u8 = render(page, light)
         # float32 shading differs from the float64 reference by ~1e-6; what remains is the
         # rasteriser's sub-pixel vertex snapping (a 1/256-pixel shift of this camera alone
         # moves these displayed values by 3e-4; measured here: ≤ 1.2e-3)
@@ -285,12 +231,16 @@ def test_viewer_endpoints_and_links(embedded: Deployment, page: Any,
         assert r.status_code == 409 and "no registration" in r.json()["detail"]
         assert c.get("/v1/materials/nope/texels").status_code == 404
         np.testing.assert_allclose(arrays["tangent"], texels.tangent)
-        # a model the viewer cannot draw: no viewer link, no glTF
+        # a dense model: a viewer link (drawn from its directional part), no glTF
         other = publish_material(embedded.services, quad_material["mesh"], texels,
                                  quad_material["model"], name="kcta")
-        assert c.get(f"/v1/materials/{other}").json()["viewer_url"] is None
+        assert c.get(f"/v1/materials/{other}").json()["viewer_url"] == f"/viewer/{other}"
         r = c.get(f"/v1/materials/{other}/export/glb")
         assert r.status_code == 422 and "cannot be relit" in r.json()["detail"]
+        # a model the registry does not know (a retired one's record): no viewer link
+        retired = publish_material(embedded.services, quad_material["mesh"], texels,
+                                   quad_material["model"], name="retired-model")
+        assert c.get(f"/v1/materials/{retired}").json()["viewer_url"] is None
     with embedded.client(token=None) as anon:
         pub = anon.get(f"/v1/shared/{secret}").json()
         assert pub["viewer_url"] == f"/viewer/shared/{secret}"
@@ -300,7 +250,7 @@ def test_viewer_endpoints_and_links(embedded: Deployment, page: Any,
     # the shared page loads with no token at all
     page.goto(embedded.base_url + "/dashboard/", wait_until="domcontentloaded")
     page.evaluate("localStorage.clear()")
-    _open(page, embedded.base_url + f"/viewer/shared/{secret}")
+    open_viewer(page, embedded.base_url + f"/viewer/shared/{secret}")
     assert page.evaluate("window.viewer.atlas.T") == len(texels)
     # the dashboard's materials table links each row to its viewer
     page.goto(embedded.base_url + f"/dashboard/#token={ADMIN}", wait_until="domcontentloaded")
@@ -361,58 +311,23 @@ def test_ssf_viewer_pixels_are_the_python_model(embedded: Deployment, page: Any,
                                                 request: pytest.FixtureRequest) -> None:
     ssf_material: dict[str, Any] = request.getfixturevalue(which)
     m: SSF = ssf_material["model"]
-    _open(page, embedded.base_url + f"/viewer/{ssf_material['id']}#token={ADMIN}")
+    open_viewer(page, embedded.base_url + f"/viewer/{ssf_material['id']}#token={ADMIN}")
     assert page.evaluate("window.viewer.atlas.model") == "ssf"
-    w, h = SIZE
-    page.evaluate("([w, h, e, t, f, ev]) => { window.viewer.resize(w, h);"
-                  " window.viewer.set({camera: {eye: e, target: t, fovy: f}, exposure: ev}); }",
-                  [w, h, EYE.tolist(), TARGET.tolist(), FOVY, EV])
+    set_camera(page)
 
-    # models/ssf.js on the CPU is SSF.predict at 1000 random (texel, ωi, ωo), local frame;
-    # θh = 0 (ωi = ωo) and grazing pairs included
-    n = 1000
-    rng, wi, wo = local_pairs(n)
-    tex = rng.integers(0, len(ssf_material["texels"]), n)
-    js = np.asarray(page.evaluate(
-        "([t, wi, wo]) => t.map((x, k) => window.viewer.atlas.localValue(x, wi[k], wo[k]))",
-        [tex.tolist(), wi.tolist(), wo.tolist()]))
-    want = m.predict(tex, wi, wo)
-    # the package is float32: ~1e-7 relative; 1e-4 of the largest value is the bound
-    rel = np.abs(js - want).max() / np.abs(want).max()
-    assert rel < 1e-4, f"JS CPU evaluation off by {rel:.2g} (relative to the largest value)"
-
-    shown = []
-    for light in LIGHTS:
-        want_px, inner = expected(ssf_material["surface"], m, light)
-        assert inner.sum() > 0.4 * w * h and (want_px[inner] < 0.98).mean() > 0.95
-        flt, u8 = _render(page, light)
-        # The fitted θh factor has a kink at every knot and, through the sqrt warp, a cusp at
-        # the mirror direction (value ~ √θh): there the displayed value changes by up to 0.3
-        # per pixel, and the rasteriser's sub-pixel vertex snapping alone moves it by ~5e-3
-        # (measured: the GPU pixel is the reference shifted by ~1/64 px). So each pixel is
-        # held to 5e-4 plus how far the reference moves within ±1/32 px (``spread``), and
-        # the pixels where the reference is smooth (spread < 5e-4) to 1e-3 flat.
-        # Measured (isotropic; anisotropic alike): max 5.0e-3 (3.3e-3) at the cusp, median
-        # 7e-5, smooth pixels max 3.4e-4 (3.0e-4); nowhere beyond the spread. Ignoring the
-        # tangent frame in the shader gives 2e-2 on the smooth pixels of the anisotropic one.
-        spread = np.zeros_like(want_px)
-        for shift in ((SUB, 0.0), (-SUB, 0.0), (0.0, SUB), (0.0, -SUB)):
-            spread = np.maximum(spread, np.abs(expected(ssf_material["surface"], m, light,
-                                                        shift)[0] - want_px))
-        err = np.abs(flt - want_px)
-        smooth = inner & (spread.max(axis=2) < 5e-4)
-        print(f"{which} light {light}: float max |err| {err[inner].max():.2g}, median "
-              f"{np.median(err[inner]):.2g} over {inner.sum()} pixels; smooth pixels "
-              f"({smooth.sum()}) max {err[smooth].max():.2g}; JS CPU max rel {rel:.2g}")
-        assert smooth.sum() > 0.5 * inner.sum()
-        assert err[smooth].max() < 1e-3, f"float target off by {err[smooth].max():.2g}"
-        excess = (err - spread)[inner]
-        print(f"  beyond the sub-pixel spread: max {excess.max():.2g}")
-        assert excess.max() < 5e-4, f"float target off by {excess.max():.2g} beyond the " \
-            f"sub-pixel spread (light {light})"
-        err8 = np.abs(u8 - np.round(255 * want_px))[smooth]
-        assert err8.max() <= 1, f"8-bit canvas off by {err8.max()} levels (light {light})"
-        shown.append(flt)
+    # models/ssf.js on the CPU is SSF.predict (local frame; θh = 0 and grazing included)
+    rel = check_local_values(page, m, len(ssf_material["texels"]))
+    # The fitted θh factor has a kink at every knot and, through the sqrt warp, a cusp at
+    # the mirror direction (value ~ √θh): there the displayed value changes by up to 0.3
+    # per pixel, and the rasteriser's sub-pixel vertex snapping alone moves it by ~5e-3
+    # (measured: the GPU pixel is the reference shifted by ~1/64 px): check_pixels holds
+    # each pixel to 5e-4 beyond how far the reference moves within ±1/32 px and the smooth
+    # pixels to 1e-3 flat. Measured (isotropic; anisotropic alike): max 5.0e-3 (3.3e-3) at
+    # the cusp, median 7e-5, smooth pixels max 3.4e-4 (3.0e-4); nowhere beyond the spread.
+    # Ignoring the tangent frame in the shader gives 2e-2 on the smooth pixels of the
+    # anisotropic one.
+    shown, inner = check_pixels(page, ssf_material["surface"], m, f"{which} (JS CPU max rel "
+                                f"{rel:.2g})")
     assert np.abs(shown[0] - shown[1])[inner].max() > 0.1  # the light moved the pixels
 
 
@@ -431,15 +346,12 @@ def test_model_switch_between_the_fits_of_a_capture(embedded: Deployment, page: 
     with embedded.client() as c:  # what the switch lists
         assert {m["id"] for m in c.get(f"/v1/materials?capture_id={cid}").json()["items"]} \
             == {micro, ssf}
-    _open(page, embedded.base_url + f"/viewer/{micro}#token={ADMIN}")
+    open_viewer(page, embedded.base_url + f"/viewer/{micro}#token={ADMIN}")
     sel = page.wait_for_selector("#model-switch", state="visible", timeout=30_000)
     options = sel.eval_on_selector_all("option", "os => os.map(o => [o.value, o.textContent])")
     assert {v for v, _ in options} == {micro, ssf}
     assert dict(options)[ssf].startswith("ssf")
-    w, h = SIZE
-    page.evaluate("([w, h, e, t, f, ev]) => { window.viewer.resize(w, h);"
-                  " window.viewer.set({camera: {eye: e, target: t, fovy: f}, exposure: ev}); }",
-                  [w, h, EYE.tolist(), TARGET.tolist(), FOVY, EV])
+    set_camera(page)
     page.select_option("#model-switch", ssf)
     page.wait_for_function(f"window.viewer.ready && window.viewer.material.id === '{ssf}'",
                            timeout=60_000)
@@ -450,7 +362,7 @@ def test_model_switch_between_the_fits_of_a_capture(embedded: Deployment, page: 
     # the switched-in material draws as the SSF (away from the highlight's cusp)
     light = LIGHTS[1]
     want, inner = expected(ssf_material["surface"], ssf_material["model"], light)
-    flt, _ = _render(page, light)
+    flt, _ = render(page, light)
     spread = np.abs(expected(ssf_material["surface"], ssf_material["model"], light,
                              (SUB, SUB))[0] - want).max(axis=2)
     smooth = inner & (spread < 5e-4)
@@ -529,16 +441,3 @@ def test_glb_export_of_a_microfacet_material(embedded: Deployment,
     b2, m2, _ = metallic_roughness(np.array([[0.5, 0.4, 0.3]]), np.full((1, 3), 0.03),
                                    np.array([0.5]))
     assert m2[0] == 0 and np.allclose(b2, [[0.49, 0.39, 0.29]])
-
-
-def local_pairs(n: int = 1000, seed: int = 8) -> tuple[np.random.Generator, np.ndarray, np.ndarray]:
-    """``n`` random unit (ωi, ωo) in the upper hemisphere of a local frame, the first 50 with
-    θh = 0 (ωi = ωo) and the next 50 grazing; and the generator, for drawing texels after."""
-    rng = np.random.default_rng(seed)
-    wi, wo = rng.normal(size=(n, 3)), rng.normal(size=(n, 3))
-    wi[:, 2], wo[:, 2] = np.abs(wi[:, 2]), np.abs(wo[:, 2])
-    wo[:50] = wi[:50]
-    wi[50:100, 2] *= 1e-3
-    wi /= np.linalg.norm(wi, axis=1, keepdims=True)
-    wo /= np.linalg.norm(wo, axis=1, keepdims=True)
-    return rng, wi, wo

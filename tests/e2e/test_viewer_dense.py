@@ -1,4 +1,4 @@
-"""The viewer draws the dense models (pca, tucker, cp) between the captured directions as
+"""The viewer draws every dense model between the captured directions as
 ``fitting.tensor.directional`` evaluates them (web/viewer/models/dense.js, CPU and GLSL).
 
 On the quad of ``test_viewer`` (its microfacet material as the truth), a dense capture of
@@ -6,7 +6,10 @@ On the quad of ``test_viewer`` (its microfacet material as the truth), a dense c
 it, rewritten as a directional material (``interpolate``) and published as the fit job
 packages it (the model's arrays, ``directional/*`` and ``header.meta.directional``). What
 is under test is that the viewer draws that material as ``DirectionalMaterial.predict``
-evaluates it, not the fit's fidelity.
+evaluates it, not the fit's fidelity: pca, tucker and cp through their own terms, the
+others (cta, kcta, std, whose terms come from the SVD of their reconstruction) drawn by
+the same module because their package carries the directional part, whatever the model's
+name.
 """
 
 from __future__ import annotations
@@ -20,32 +23,23 @@ import pytest
 from acquisition.jsonable import jsonable
 from acquisition.relight import Surface
 from acquisition.texels import TexelMap
-from fitting.tensor import CP, PCA, Tucker, directional
+from fitting.tensor import CP, CTA, KCTA, PCA, STD, Tucker, directional
 from service.jobs.context import JobContext
 from storage.materials import PACKAGE
-from storage.package import split_model_arrays, write_package
-from tests.e2e.test_viewer import (
-    EV,
-    EYE,
-    FOVY,
-    LIGHTS,
-    SIZE,
-    SUB,
-    TARGET,
-    _open,
-    _publish,
-    _render,
-    expected,
-    local_pairs,
-    quad_material,
-)
+from storage.package import read_package, split_model_arrays, write_package
+from tests.e2e.test_viewer import _publish, quad_material
 from tests.integration.conftest import ADMIN, Deployment
+from tests.support.viewer import check_local_values, check_pixels, open_viewer, set_camera
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow]
 __all__ = ["quad_material"]  # the fixture, shared with test_viewer
 
+#: small and quick: the fit's fidelity is not under test (cta, kcta: clustered along texels)
 MODELS = {"pca": lambda: PCA(rank=3), "tucker": lambda: Tucker(ranks=[4, 4, 8, 3]),
-          "cp": lambda: CP(rank=6, max_iter=30)}
+          "cp": lambda: CP(rank=6, max_iter=30),
+          "cta": lambda: CTA(n_clusters=2, mode=2, max_iter=3),
+          "kcta": lambda: KCTA(n_clusters=3, k=2, mode=2, max_iter=3),
+          "std": lambda: STD(max_iter=3)}
 
 
 def _world_dirs(n: int, seed: int) -> np.ndarray:
@@ -96,50 +90,42 @@ def test_dense_viewer_pixels_are_the_python_material(embedded: Deployment, page:
     mid = _publish_dense(embedded.services, register, name, model, m)
     with embedded.client() as c:
         assert c.get(f"/v1/materials/{mid}").json()["viewer_url"] == f"/viewer/{mid}"
-    _open(page, embedded.base_url + f"/viewer/{mid}#token={ADMIN}")
+        header, _ = read_package(c.get(f"/v1/materials/{mid}/package").content)
+    # the directional part first, whatever the model (storage/package.py)
+    assert [e["name"] for e in header["arrays"]][:2] == ["directional/table",
+                                                         "directional/coefficients"]
+    assert header["required"] == ["directional/table"]
+    open_viewer(page, embedded.base_url + f"/viewer/{mid}#token={ADMIN}")
     assert page.evaluate("window.viewer.atlas.model") == name
     assert page.evaluate("window.viewer.atlas.K") == m.K
-    w, h = SIZE
-    page.evaluate("([w, h, e, t, f, ev]) => { window.viewer.resize(w, h);"
-                  " window.viewer.set({camera: {eye: e, target: t, fovy: f}, exposure: ev}); }",
-                  [w, h, EYE.tolist(), TARGET.tolist(), FOVY, EV])
-
-    # models/dense.js on the CPU is DirectionalMaterial.predict at 1000 random
-    # (texel, ωi, ωo), local frame; θh = 0 and grazing pairs included
-    n = 1000
-    rng, wi, wo = local_pairs(n)
-    tex = rng.integers(0, len(texels), n)
-    js = np.asarray(page.evaluate(
-        "([t, wi, wo]) => t.map((x, k) => window.viewer.atlas.localValue(x, wi[k], wo[k]))",
-        [tex.tolist(), wi.tolist(), wo.tolist()]))
-    want = m.predict(tex, wi, wo)
-    # the package is float32: ~1e-7 relative; 1e-4 of the largest value is the bound
-    rel = np.abs(js - want).max() / np.abs(want).max()
-    assert rel < 1e-4, f"JS CPU evaluation off by {rel:.2g} (relative to the largest value)"
-
+    set_camera(page)
+    # models/dense.js on the CPU is DirectionalMaterial.predict (local frame; θh = 0 and
+    # grazing included)
+    rel = check_local_values(page, m, len(texels))
+    # as the SSF's (test_viewer): the table is piecewise linear in sqrt(θh), with a cusp at
+    # the mirror direction (check_pixels' sub-pixel spread)
     surface: Surface = quad_material["surface"]
-    shown = []
-    for light in LIGHTS:
-        want_px, inner = expected(surface, m, light)
-        assert inner.sum() > 0.4 * w * h and (want_px[inner] < 0.98).mean() > 0.95
-        flt, u8 = _render(page, light)
-        # as the SSF's (test_viewer): the table is piecewise linear in sqrt(θh), with a
-        # cusp at the mirror direction, so each pixel is held to 5e-4 beyond how far the
-        # reference moves within ±1/32 px, and the smooth pixels to 1e-3 flat
-        spread = np.zeros_like(want_px)
-        for shift in ((SUB, 0.0), (-SUB, 0.0), (0.0, SUB), (0.0, -SUB)):
-            spread = np.maximum(spread, np.abs(expected(surface, m, light, shift)[0] - want_px))
-        err = np.abs(flt - want_px)
-        smooth = inner & (spread.max(axis=2) < 5e-4)
-        excess = (err - spread)[inner]
-        print(f"{name} light {light}: float max |err| {err[inner].max():.2g}, median "
-              f"{np.median(err[inner]):.2g} over {inner.sum()} pixels; smooth ({smooth.sum()}) "
-              f"max {err[smooth].max():.2g}; beyond the spread {excess.max():.2g}; "
-              f"JS CPU max rel {rel:.2g}")
-        assert smooth.sum() > 0.5 * inner.sum()
-        assert err[smooth].max() < 1e-3, f"float target off by {err[smooth].max():.2g}"
-        assert excess.max() < 5e-4, f"float target off by {excess.max():.2g} beyond the spread"
-        err8 = np.abs(u8 - np.round(255 * want_px))[smooth]
-        assert err8.max() <= 1, f"8-bit canvas off by {err8.max()} levels (light {light})"
-        shown.append(flt)
+    shown, inner = check_pixels(page, surface, m, f"{name} (JS CPU max rel {rel:.2g})")
     assert np.abs(shown[0] - shown[1])[inner].max() > 0.05  # the light moved the pixels
+
+
+def test_the_viewer_models_are_the_registry_s() -> None:
+    """``viewer_models()`` (the materials' ``viewer_url``) is every dense model of the
+    registry and the sample models whose modules viewer.js picks by name, nothing else; each
+    such module exists."""
+    import re
+    from pathlib import Path
+
+    from fitting.registry import MODELS as REGISTRY
+    from service.schemas import SAMPLE_VIEWERS, viewer_models
+
+    dense = {n for n, e in REGISTRY.items() if e.consumes == "dense"}
+    assert {"cta", "kcta", "std", "wtucker", "halrtc", "em-cp"} <= dense
+    assert viewer_models() == dense | set(SAMPLE_VIEWERS)
+    web = Path(__file__).resolve().parents[2] / "web" / "viewer"
+    block = re.search(r"export const MODELS = \{(.*?)\};", (web / "viewer.js").read_text(), re.S)
+    assert block is not None
+    picked = dict(re.findall(r'(\w+): \(\) => import\("\./models/(\w+)\.js"\)', block.group(1)))
+    assert set(picked) == set(SAMPLE_VIEWERS)
+    for module in (*picked.values(), "dense"):
+        assert (web / "models" / f"{module}.js").is_file()

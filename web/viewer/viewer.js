@@ -73,22 +73,24 @@ async function fetchOk(url, token, as = "json") {
 }
 
 // ------------------------------------------------------------------ models
-// The model modules by package model name (docs/material-format.md); each exports build().
+// The modules of the sample models by package model name (service/schemas.py SAMPLE_VIEWERS);
+// each exports build(). Every dense model (pca, tucker, cp, cta, kcta, std, the completion
+// models …) is drawn from its package's directional part by models/dense.js, whatever its
+// name (docs/material-format.md, "Dense models between captured directions").
 export const MODELS = {
   microfacet: () => import("./models/microfacet.js"),
   ssf: () => import("./models/ssf.js"),
-  pca: () => import("./models/dense.js"),
-  tucker: () => import("./models/dense.js"),
-  cp: () => import("./models/dense.js"),
 };
+const DENSE = () => import("./models/dense.js");
 
-// The material (models/common.js) of a package and texel map, by the package's model.
+// The material (models/common.js) of a package and texel map: by the package's model name,
+// or, for a dense model, by its directional part (header.meta.directional).
 export async function buildMaterial(pkg, texels) {
   const model = pkg.header.model;
-  if (!MODELS[model]) {
-    throw new Error(`the viewer draws ${Object.keys(MODELS).join(", ")} materials; this one is ${model}`);
-  }
-  return (await MODELS[model]()).build(pkg, texels);
+  if (MODELS[model]) return (await MODELS[model]()).build(pkg, texels);
+  if (pkg.header.meta && pkg.header.meta.directional) return (await DENSE()).build(pkg, texels);
+  throw new Error(`the viewer draws ${Object.keys(MODELS).join(", ")} materials and dense models `
+    + `with a directional part (header.meta.directional); this ${model} package has none`);
 }
 
 // ------------------------------------------------------------------ GL
@@ -576,7 +578,7 @@ async function modelSwitch(mat, token, onPick) {
   if (!mat.capture_id || !sel) return [];
   const list = await fetchOk(`/v1/materials?capture_id=${encodeURIComponent(mat.capture_id)}&limit=100`,
     token);
-  const items = list.items.filter((m) => MODELS[m.model]);
+  const items = list.items.filter((m) => m.viewer_url);  // what the service says it draws
   if (!items.some((m) => m.id === mat.id)) items.unshift(mat);
   if (items.length < 2) return items;
   sel.replaceChildren(...items.map((m) => {
