@@ -17,7 +17,7 @@ requested never goes back to ``queued``: whatever ends its attempt ends it.
 from __future__ import annotations
 
 import datetime as dt
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Collection, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, TypedDict
 
@@ -104,6 +104,53 @@ def submit_job(db: Database, kind: str, *, capture_id: str | None = None,
                 if s.get(Job, pid) is None:
                     raise NotFound("job", pid) from None
         raise
+
+
+#: attempts of :func:`submit_unique` to either create the key's job or read its holder
+_UNIQUE_TRIES = 8
+
+
+def submit_unique(db: Database, key: str, kind: str, *,
+                  replace: Collection[JobState] = (), capture_id: str | None = None,
+                  parents: Sequence[str] = (), **kw: Any) -> tuple[Job, bool]:
+    """The job that holds ``key`` (``jobs.unique_key``, a unique index), created as
+    :func:`create_job` creates one where no job holds it; ``(job, created)``.
+
+    The database makes it one job however many callers ask at once, in this process or
+    others, on SQLite and PostgreSQL: the new row carries the key, so of two concurrent
+    inserts one commits and the other fails on the index and then reads the winner. A
+    holder in one of the ``replace`` states (say failed, cancelled) gives its key up to a
+    new job in the new job's transaction, by compare-and-set on (id, key, state): two
+    callers replacing at once also make one job, and a holder retried meanwhile keeps it.
+    A capture or parent that is gone is :class:`NotFound`, as in :func:`submit_job`."""
+    states = [JobState(st) for st in replace]
+    for _ in range(_UNIQUE_TRIES):
+        with db.session() as s:
+            held = s.scalar(select(Job).where(Job.unique_key == key))
+        if held is not None and held.state not in states:
+            return held, False
+        try:
+            with db.session() as s:
+                if held is not None:
+                    res = s.execute(update(Job).where(Job.id == held.id, Job.unique_key == key,
+                                                      Job.state.in_(states))
+                                    .values(unique_key=None, **_bump()))
+                    if res.rowcount != 1:  # type: ignore[attr-defined]
+                        continue  # retried or replaced by someone else: read it again
+                job = create_job(s, kind, capture_id=capture_id, parents=parents, **kw)
+                job.unique_key = key
+                s.flush()
+            with db.session() as s:  # as stored
+                return get_job(s, job.id), True
+        except IntegrityError:
+            with db.session() as s:  # the key's holder, or a capture or parent deleted
+                if capture_id is not None and s.get(Capture, capture_id) is None:
+                    raise NotFound("capture", capture_id) from None
+                for pid in parents:
+                    if s.get(Job, pid) is None:
+                        raise NotFound("job", pid) from None
+    raise RuntimeError(f"no job holds key {key!r} and none could be created in "
+                       f"{_UNIQUE_TRIES} tries")
 
 
 def get_job(session: Session, job_id: str) -> Job:

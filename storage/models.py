@@ -192,6 +192,7 @@ class Job(Base):
         Index("ix_jobs_state_kind", "state", "kind"),
         Index("ix_jobs_updated_at", "updated_at"),
         Index("ix_jobs_capture_id", "capture_id"),
+        Index("uq_jobs_unique_key", "unique_key", unique=True),
     )
 
     id: Mapped[str] = mapped_column(String(32), primary_key=True, default=new_id)
@@ -219,6 +220,10 @@ class Job(Base):
     started_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime, default=None)
     heartbeat_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime, default=None)
     finished_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime, default=None)
+    #: at most one job holds a key (a unique index; NULL for most jobs): what makes "one
+    #: export job per (material, format, version)" hold under concurrent requests
+    #: (``storage.jobs.submit_unique``)
+    unique_key: Mapped[str | None] = mapped_column(String(200), default=None)
 
 
 class JobParent(Base):

@@ -37,6 +37,15 @@ from storage.materials import PACKAGE
 
 #: Bumped when what an export holds changes: a GET then queues a new export job.
 VERSION = 2
+
+
+def export_key(material: str, fmt: str, version: int = VERSION) -> str:
+    """The export job's ``unique_key``: one job per (material, format, version) is the
+    database's guarantee (``storage.jobs.submit_unique``; migration 0005 gave the export
+    jobs made before it this key)."""
+    return f"export/{material}/{fmt}/v{version}"
+
+
 FORMATS = {"glb": ("export.glb", "model/gltf-binary"),
            "exr": ("export.zip", "application/zip"),
            "npz": ("export.npz", "application/x-npz")}
