@@ -195,9 +195,11 @@ EXPORT_RESPONSES: Responses = {
 
 
 def _export_job(services: Services, job: Job, fmt: str, *, again: bool) -> Job:
-    """The newest export job of (material, format, version); queued when there is none
-    (or, with ``again``, when the newest one failed or was cancelled)."""
-    from service.jobs.exports import VERSION, relightable
+    """The export job of (material, format, version): the one job that holds its key,
+    queued when none does (or, with ``again``, when it failed or was cancelled). One job
+    however many requests ask at once: the database's unique key decides
+    (``storage.jobs.submit_unique``), not a lock of this process."""
+    from service.jobs.exports import VERSION, export_key, relightable
     from storage import jobs as jobrepo
 
     if fmt != "npz":
@@ -208,25 +210,22 @@ def _export_job(services: Services, job: Job, fmt: str, *, again: bool) -> Job:
                                "arrays", [{"file": None, "field": "format",
                                            "reason": "not relightable"}])
         registration_of(services, job.id)
-    with services.db.session() as s:
-        found = [j for j in jobrepo.children_of_kind(s, job.id, "export")
-                 if j.params.get("format") == fmt and j.params.get("version") == VERSION]
-    done = [j for j in found if j.state == JobState.SUCCEEDED]
-    if done:
-        return done[0]
-    live = [j for j in found if j.state in (JobState.QUEUED, JobState.RUNNING)]
-    if live:
-        return live[0]
-    if found and not again:
-        return found[0]
-    new = services.submit("export", capture_id=job.capture_id, parents=[job.id],
-                          params={"material": job.id, "format": fmt, "version": VERSION})
-    with services.db.session() as s:  # as stored
-        return jobrepo.get_job(s, new.id)
+    exp, created = jobrepo.submit_unique(
+        services.db, export_key(job.id, fmt), "export",
+        replace=(JobState.FAILED, JobState.CANCELLED) if again else (),
+        capture_id=job.capture_id, parents=[job.id],
+        params={"material": job.id, "format": fmt, "version": VERSION},
+        max_attempts=services.settings.job_max_attempts)
+    if created and services.runner is not None:
+        services.runner.wake()
+    return exp
 
 
-def _export_answer(request: Request, services: Services, exp: Job, material: str, fmt: str
-                   ) -> Response:
+def _export_answer(request: Request, services: Services, exp: Job, material: str, fmt: str,
+                   *, secret: str | None = None) -> Response:
+    """200/206/304 with the export, 409 where its job ended without one, else 202 with the
+    job. ``secret``: the answer of a share link (cached publicly; the holder polls the link,
+    it cannot read /v1/jobs nor queue a failed export again)."""
     from service.jobs.exports import FORMATS
     from storage import jobs as jobrepo
 
@@ -236,15 +235,21 @@ def _export_answer(request: Request, services: Services, exp: Job, material: str
         if art is not None:
             return immutable_response(request, services.blobs.local_path(art.sha256),
                                       etag=art.sha256, media_type=EXPORT_MEDIA[fmt],
-                                      public=False,
+                                      public=secret is not None,
                                       filename=f"{material}.{EXPORT_SUFFIX[fmt]}")
     if exp.state in (JobState.FAILED, JobState.CANCELLED, JobState.SUCCEEDED):
+        again = ("the material's owner can queue it again" if secret is not None
+                 else "POST to queue it again")
         raise ProblemError(409, f"the {fmt} export of material {material} (job {exp.id}) "
-                           f"{exp.state}: {exp.error or 'no output'}; POST to queue it again")
+                           f"{exp.state}: {exp.error or 'no output'}; {again}")
     with services.db.session() as s:
         parents = jobrepo.parents_of(s, [exp.id])[exp.id]
     body = JobPublic.of(exp, parents).model_dump(mode="json")
-    return JSONResponse(body, status_code=202, headers={"Location": f"/v1/jobs/{exp.id}",
+    location = f"/v1/jobs/{exp.id}"
+    if secret is not None:  # no worker address through a public link
+        body["worker"] = None
+        location = f"/v1/shared/{secret}/export/{fmt}"
+    return JSONResponse(body, status_code=202, headers={"Location": location,
                                                         "Retry-After": "1"})
 
 
@@ -277,3 +282,28 @@ def queue_export(job_id: str, format: ExportFormat, services: ServicesDep, _: Up
 
         parents = jobrepo.parents_of(s, [exp.id])[exp.id]
     return JobPublic.of(exp, parents)
+
+
+@shared.get("/{secret}/export/{format}", summary="A shared material exported (glb, exr or "
+            "npz; cached publicly: the link is the credential); 202 while the export job runs",
+            response_class=Response, responses={
+                **{k: v for k, v in EXPORT_RESPONSES.items() if k not in (404, 202, 409)},
+                **NO_SHARE,
+                202: {"model": JobPublic, "description": "The export is being made: the body "
+                      "is its job (no worker address); ask again (``Location``: this URL) "
+                      "once it has succeeded"},
+                **refusal(409, "the material descends from no registration (glb, exr: no "
+                          "atlas to bake on), or its export job failed (the detail gives its "
+                          "error; only the material's owner can queue it again)")},
+            description="What `GET /v1/materials/{id}/export/{format}` answers, through the "
+            "link: the first request queues the material's export job (the same one job per "
+            "material, format and export version) and answers 202 with it; later ones answer "
+            "202 until it has succeeded, then serve its output with the shared package's "
+            "caching (strong ETag, `public, immutable`, 304, Range). A share holder triggers "
+            "only that export of the material it can see: a failed one answers 409 until the "
+            "owner POSTs `/v1/materials/{id}/export/{format}`.")
+def export_shared(secret: str, format: ExportFormat, request: Request,
+                  services: ServicesDep) -> Response:
+    job, _art = _shared(services, secret)
+    exp = _export_job(services, job, format.value, again=False)
+    return _export_answer(request, services, exp, job.id, format.value, secret=secret)

@@ -118,7 +118,8 @@ def test_openapi_documents_every_route_with_examples(embedded: Deployment) -> No
 
 
 PUBLIC = {"/healthz", "/v1/schemas/capture", "/v1/schemas/rig", "/v1/shared/{secret}",
-          "/v1/shared/{secret}/package", "/v1/shared/{secret}/mesh.ply",
+          "/v1/shared/{secret}/package", "/v1/shared/{secret}/export/{format}",
+          "/v1/shared/{secret}/mesh.ply",
           "/v1/shared/{secret}/texels", "/v1/shared/{secret}/shots",
           "/v1/shared/{secret}/shots/{shot_id}/photo", "/v1/shared/{secret}/texels/{texel}/samples",
           "/v1/captures/{capture_id}/files/{file_id}:OPTIONS"}

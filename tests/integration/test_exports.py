@@ -36,7 +36,7 @@ from service.jobs.context import JobContext
 from storage.materials import PACKAGE
 from storage.package import split_model_arrays, write_package
 from tests.e2e.test_viewer import _fit_ssf, _model, _publish, _quad, publish_material
-from tests.integration.conftest import Deployment
+from tests.integration.conftest import ADMIN, Deployment
 from tests.support.registration import register_outputs
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -272,7 +272,6 @@ def test_cli_export_waits_for_the_job_and_writes_the_file(embedded: Deployment,
     from typer.testing import CliRunner
 
     from service.cli import app
-    from tests.integration.conftest import ADMIN
 
     mid = _chain(embedded.services, chain["mesh"], chain["texels"], chain["truth"],
                  chain["truth"], tmp_path / "scratch")
@@ -290,3 +289,120 @@ def test_cli_export_waits_for_the_job_and_writes_the_file(embedded: Deployment,
                                    embedded.base_url, "--token", ADMIN])
     assert res.exit_code != 0
 
+
+
+def _wait_shared(anon: httpx.Client, url: str, done: set[int], timeout_s: float = 120.0
+                 ) -> httpx.Response:
+    """GET a share link's export until it answers one of ``done``; every 202 on the way is
+    the export job, polled at the link (the holder cannot read /v1/jobs)."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        r = anon.get(url, headers={"Accept-Encoding": "identity"})
+        if r.status_code in done:
+            return r
+        assert r.status_code == 202, r.text
+        job = r.json()
+        assert job["kind"] == "export" and job["worker"] is None
+        assert r.headers["location"] == url
+        assert time.monotonic() < deadline, f"export still {job['state']}: {job['message']}"
+        time.sleep(0.3)
+
+
+def _export_jobs(services: Any, material: str) -> list[Any]:
+    from storage import jobs as jobrepo
+
+    with services.db.session() as s:
+        return jobrepo.children_of_kind(s, material, "export")
+
+
+def test_a_share_link_exports_with_the_shared_package_caching(embedded: Deployment,
+                                                              chain: dict[str, Any]) -> None:
+    """``GET /v1/shared/{secret}/export/npz`` with no token: the first request queues the
+    material's export job (202, polled at the link), then the same bytes and ETag as the
+    token route, cached publicly, 304 and Range; POST is not the holder's; a revoked link
+    is 404."""
+    mid = publish_material(embedded.services, chain["mesh"], chain["texels"], chain["truth"])
+    with embedded.client() as c, embedded.client(token=None) as anon:
+        share = c.post(f"/v1/materials/{mid}/shares").json()
+        url = f"{share['url']}/export/npz"
+        first = anon.get(url)
+        assert first.status_code == 202 and first.json()["params"]["material"] == mid
+        r = _wait_shared(anon, url, {200})
+        assert r.headers["cache-control"].startswith("public") and "immutable" in \
+            r.headers["cache-control"]
+        owner = c.get(f"/v1/materials/{mid}/export/npz", headers={"Accept-Encoding": "identity"})
+        assert owner.status_code == 200 and owner.headers["cache-control"].startswith("private")
+        assert r.content == owner.content and r.headers["etag"] == owner.headers["etag"]
+        assert r.headers["etag"].startswith('"') and not r.headers["etag"].startswith('W/')
+        with np.load(io.BytesIO(r.content), allow_pickle=False) as z:
+            assert "metadata" in z.files and "texel/ij" in z.files
+        assert anon.get(url, headers={"If-None-Match": r.headers["etag"]}).status_code == 304
+        part = anon.get(url, headers={"Range": "bytes=0-9", "Accept-Encoding": "identity"})
+        assert part.status_code == 206 and part.content == r.content[:10]
+        assert [j.id for j in _export_jobs(embedded.services, mid)] == [first.json()["id"]]
+        assert anon.post(url).status_code == 405  # queueing again is the owner's
+        assert c.delete(f"/v1/materials/{mid}/shares/{share['id']}").status_code == 204
+        gone = anon.get(url)
+        assert gone.status_code == 404 and "no such shared material" in gone.json()["detail"]
+
+
+def test_a_share_link_export_refusals(embedded: Deployment, chain: dict[str, Any],
+                                      tmp_path: Path) -> None:
+    """Through a link: a dense material's glb is 422, one with no registration 409; a failed
+    export answers 409 naming the owner, and only the owner's POST queues it again."""
+    from tests.e2e.test_viewer import _publish
+
+    with embedded.client() as c, embedded.client(token=None) as anon:
+        def link(material: str) -> str:
+            return str(c.post(f"/v1/materials/{material}/shares").json()["url"])
+
+        r = anon.get(f"{link(chain['dense_id'])}/export/glb")
+        assert r.status_code == 422 and r.json()["problems"][0]["field"] == "format"
+        lone = publish_material(embedded.services, chain["mesh"], chain["texels"],
+                                chain["truth"], with_registration=False)
+        r = anon.get(f"{link(lone)}/export/glb")
+        assert r.status_code == 409 and "no registration" in r.json()["detail"]
+        assert anon.get(f"{link(lone)}/export/obj").status_code == 422
+
+        def broken(ctx: JobContext) -> dict[str, Any]:  # a package that cannot be read
+            ctx.put_artifact(PACKAGE, b"not a package", meta={"model": "microfacet"})
+            return {"model": "microfacet"}
+
+        bad = _publish(embedded.services, "fit", {"model": "microfacet", "params": {}}, [],
+                       broken)
+        url = f"{link(bad)}/export/npz"
+        r = _wait_shared(anon, url, {409})
+        assert "cannot be read" in r.json()["detail"] and "owner" in r.json()["detail"]
+        old = [j.id for j in _export_jobs(embedded.services, bad)]
+        assert len(old) == 1 and anon.get(url).status_code == 409  # not queued again
+        again = c.post(f"/v1/materials/{bad}/export/npz")
+        assert again.status_code == 202 and again.json()["id"] != old[0]
+        assert len(_export_jobs(embedded.services, bad)) == 2
+
+
+def test_concurrent_first_gets_queue_one_export_job(embedded: Deployment,
+                                                    chain: dict[str, Any]) -> None:
+    """Many first GETs at once, through the token route and a share link, each on its own
+    connection: one export job, the one every 202 names (the database's unique key)."""
+    import threading
+    from concurrent.futures import ThreadPoolExecutor
+
+    n = 12
+    mid = publish_material(embedded.services, chain["mesh"], chain["texels"], chain["truth"])
+    with embedded.client() as c:
+        share = c.post(f"/v1/materials/{mid}/shares").json()["url"]
+    gate = threading.Barrier(n)
+
+    def ask(i: int) -> httpx.Response:
+        shared = i % 2 == 1
+        with embedded.client(token=None if shared else ADMIN) as cl:
+            gate.wait(30)
+            return cl.get(f"{share}/export/npz" if shared
+                          else f"/v1/materials/{mid}/export/npz")
+
+    with ThreadPoolExecutor(n) as pool:
+        answers = list(pool.map(ask, range(n)))
+    assert all(r.status_code in (200, 202) for r in answers), [r.text for r in answers]
+    jobs = _export_jobs(embedded.services, mid)
+    assert len(jobs) == 1
+    assert {r.json()["id"] for r in answers if r.status_code == 202} == {jobs[0].id}
