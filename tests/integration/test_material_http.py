@@ -167,6 +167,25 @@ def test_every_immutable_download_is_cached_and_ranged(embedded: Deployment,
             assert other.headers["etag"] == a.headers["etag"]
 
 
+@pytest.mark.parametrize("tail", ["mesh.ply", "texels", "export/glb", "export/npz",
+                                  "export/exr"])
+def test_a_share_link_serves_the_same_downloads_publicly(embedded: Deployment,
+                                                         world: dict[str, Any], tail: str) -> None:
+    """Through the share link, with no token: the bytes and strong ETag of the token route
+    (an export: the same job's output), cached publicly, 304, Range, 416."""
+    with _client(embedded) as c, _client(embedded, token=None) as anon:
+        a = _identity(c, f"/v1/materials/{world['id']}/{tail}")
+        url = f"{world['share']}/{tail}"
+        s = anon.get(url, headers={"Accept-Encoding": "identity"})
+        assert s.status_code == 200 and s.content == a.content
+        assert s.headers["etag"] == a.headers["etag"]
+        assert s.headers["cache-control"] == "public, " + YEAR
+        assert anon.get(url, headers={"If-None-Match": s.headers["etag"]}).status_code == 304
+        r = anon.get(url, headers={"Range": "bytes=3-40"})
+        assert r.status_code == 206 and r.content == a.content[3:41]
+        assert anon.get(url, headers={"Range": f"bytes={len(a.content)}-"}).status_code == 416
+
+
 def test_npz_export_round_trips_to_the_same_predictions(embedded: Deployment,
                                                         world: dict[str, Any]) -> None:
     with _client(embedded) as c:
@@ -242,6 +261,6 @@ def test_every_cached_download_documents_206_304_416() -> None:
     paths = openapi_schema()["paths"]
     ops = [p for p in paths if p.startswith(("/v1/materials/{job_id}/", "/v1/shared/{secret}/"))
            and p.rsplit("/", 1)[-1] in ("package", "mesh.ply", "texels", "{format}")]
-    assert len(ops) == 7, ops
+    assert len(ops) == 8, ops  # the shared export too
     for p in ops:
         assert {"200", "206", "304", "404", "416"} <= set(paths[p]["get"]["responses"]), p
