@@ -54,6 +54,7 @@ from fitting.ssf.kernels import (
     solve_texels,
     spatial_normal_equations,
     spatial_update_chunk,
+    tap_cache,
 )
 
 F64 = NDArray[np.float64]
@@ -301,43 +302,44 @@ def fit_ssf(
     result.landmarks = None if affinity is None else affinity.landmarks
     n_values = 3.0 * totals.weight_sum
     prev = result.history[-1]["loss"] if result.history else np.inf
-    while not result.converged and result.n_iter < max_iter:
-        t0 = time.perf_counter()
-        state = result.state
-        state = SSFState(
-            axes,
-            state.factors,
-            spatial_step(
-                state, chunks, map_chunks, totals, lambda_spatial, affinity, ridge, block_size
-            ),
-        )
-        fit_part = 0.0
-        for d in range(len(axes)):
-            state, fit_part = angular_step(state, d, chunks, map_chunks, lambda_angular, block_size)
-        loss = max(totals.value_power + fit_part, 0.0)
-        result.state = state
-        delta = (prev - loss) / max(loss, 1e-300) if np.isfinite(prev) else np.inf
-        prev = loss
-        iteration = result.n_iter + 1
-        entry = {
-            "iteration": float(iteration),
-            "loss": loss,
-            "ser": loss / totals.value_power if totals.value_power > 0 else 0.0,
-            "rms": float(np.sqrt(loss / n_values)),
-            "delta": float(delta),
-            "seconds": time.perf_counter() - t0,
-        }
-        if eval_set is not None:
-            entry.update(evaluate(state, eval_set, block_size))
-        result.history.append(entry)
-        result.converged = bool(abs(delta) < tol)
-        if callback is not None:
-            info: dict[str, Any] = dict(entry)
-            info["converged"] = result.converged
-            info["checkpoint"] = partial(checkpoint_arrays, result)
-            if callback(iteration, info):
-                result.stopped = True
-                break
+    with tap_cache():  # the chunks' knot taps: computed by the first pass, kept for the fit
+        while not result.converged and result.n_iter < max_iter:
+            t0 = time.perf_counter()
+            state = result.state
+            state = SSFState(
+                axes,
+                state.factors,
+                spatial_step(
+                    state, chunks, map_chunks, totals, lambda_spatial, affinity, ridge, block_size
+                ),
+            )
+            fit_part = 0.0
+            for d in range(len(axes)):
+                state, fit_part = angular_step(state, d, chunks, map_chunks, lambda_angular, block_size)
+            loss = max(totals.value_power + fit_part, 0.0)
+            result.state = state
+            delta = (prev - loss) / max(loss, 1e-300) if np.isfinite(prev) else np.inf
+            prev = loss
+            iteration = result.n_iter + 1
+            entry = {
+                "iteration": float(iteration),
+                "loss": loss,
+                "ser": loss / totals.value_power if totals.value_power > 0 else 0.0,
+                "rms": float(np.sqrt(loss / n_values)),
+                "delta": float(delta),
+                "seconds": time.perf_counter() - t0,
+            }
+            if eval_set is not None:
+                entry.update(evaluate(state, eval_set, block_size))
+            result.history.append(entry)
+            result.converged = bool(abs(delta) < tol)
+            if callback is not None:
+                info: dict[str, Any] = dict(entry)
+                info["converged"] = result.converged
+                info["checkpoint"] = partial(checkpoint_arrays, result)
+                if callback(iteration, info):
+                    result.stopped = True
+                    break
     return result
 
 

@@ -95,11 +95,21 @@ def scalars(dtype: np.dtype[np.floating]) -> FArr:
 
 
 def pack_factors(factors: tuple[F64, ...]) -> F64:
-    """Factors as one (D, K_max, C) array: the C values of a knot are contiguous."""
+    """Factors as one (D, K_max, 2, C) array of the knot intervals: ``[d, j, 0]`` the C
+    values at knot ``j``, ``[d, j, 1]`` the C differences to the next knot (``j + 1``,
+    or knot 0 after the last one: the wrap of a periodic axis; unused on the others).
+
+    The value at a tap ``(lo, α)`` is ``[d, lo, 0] + α [d, lo, 1]``: the ``f_lo + α
+    (f_hi − f_lo)`` of the numpy reference (same floats: the difference is the same
+    subtraction), from 2C contiguous values instead of two rows.
+    """
     c = factors[0].shape[0]
-    out = np.zeros((len(factors), max(f.shape[1] for f in factors), c))
+    out = np.zeros((len(factors), max(f.shape[1] for f in factors), 2, c))
     for d, f in enumerate(factors):
-        out[d, : f.shape[1], :] = f.T
+        k = f.shape[1]
+        ft = f.T
+        out[d, :k, 0, :] = ft
+        out[d, :k, 1, :] = ft[np.r_[1:k, 0]] - ft
     return out
 
 
@@ -213,29 +223,43 @@ def _tap(
     return i, ih, al
 
 
+#: dtype of the stored knot interval index ``lo`` (``hi`` is ``lo + 1``, or 0 past the
+#: last knot of a periodic axis, so it is not stored)
+TAP_INDEX = np.uint16
+#: the largest knot count a ``TAP_INDEX`` holds
+MAX_KNOTS = int(np.iinfo(TAP_INDEX).max)
+
+
 @numba.njit(cache=True, fastmath=False, nogil=True)
-def block_taps(
+def sample_taps(
     ang: FArr,
-    s0: int,
     nb: int,
     cst: FArr,
     kinds: I64,
     consts: FArr,
     knots: I64,
-    lo: I64,
-    hi: I64,
-    alpha: F64,
+    lo: NDArray[np.uint16],
+    alpha: FArr,
+    cos_i: FArr,
+    o0: int,
 ) -> None:
-    """``Axis.taps`` of block samples ``s0 .. s0 + nb − 1`` on every axis into ``lo``/``hi``/``alpha`` (D, ≥ nb).
+    """``Axis.taps`` of the ``nb`` samples of ``ang`` (``angles``) into ``lo[d, o0 + j]``,
+    ``alpha[d, o0 + j]`` (every axis ``d``) and ``cos θi`` into ``cos_i[o0 + j]``.
 
-    Strict IEEE arithmetic (no fast-math), the same float operations as
-    ``Axis.taps`` (and the fold of ``np.mod``), so the knot indices and weights
-    are those of the numpy reference. One branch-free loop per axis, which
-    LLVM vectorises; a periodic index outside ``0 .. K−1`` after one
+    Structure of arrays: per axis a ``TAP_INDEX`` row of interval indices and a row of
+    weights in the angles' dtype (so, as in ``Axis.taps``, the float32 weight of float32
+    directions: the same floats the numpy reference uses). Strict IEEE arithmetic (no
+    fast-math), the same float operations as ``Axis.taps`` (and the fold of ``np.mod``),
+    so the knot indices and weights are those of the numpy reference. One branch-free
+    loop per axis, which LLVM vectorises; a periodic index outside ``0 .. K−1`` after one
     subtraction (non-finite angles only) is clamped instead of taken mod K.
     """
     zero, pi, two_pi = cst[3], cst[5], cst[6]
-    one = np.float64(1.0)
+    one = 1.0
+    c6 = ang[6, :nb]
+    cd = cos_i[o0 : o0 + nb]
+    for j in range(nb):
+        cd[j] = c6[j]
     for d in range(kinds.shape[0]):
         kind = kinds[d]
         k = knots[d]
@@ -243,33 +267,30 @@ def block_taps(
         c0 = consts[d, 0]
         c1 = consts[d, 1]
         c2 = consts[d, 2]
-        lo_d = lo[d]
-        hi_d = hi[d]
-        al_d = alpha[d]
+        lo_d = lo[d, o0 : o0 + nb]
+        al_d = alpha[d, o0 : o0 + nb]
         if kind == 0:
-            a_d = ang[d, s0 : s0 + nb]
+            a_d = ang[d, :nb]
             for j in range(nb):
                 u = np.sqrt(min(max(a_d[j], zero), c0) * c1) * c2
                 fl = np.floor(u)
                 i = int(fl)
-                al = np.float64(u - fl)
+                al = u - fl
                 over = i > top
                 lo_d[j] = top if over else i
-                hi_d[j] = top + 1 if over else i + 1
                 al_d[j] = one if over else al
         elif kind == 1:
-            a_d = ang[d, s0 : s0 + nb]
+            a_d = ang[d, :nb]
             for j in range(nb):
                 u = min(max(a_d[j], zero), c0) * c1
                 fl = np.floor(u)
                 i = int(fl)
-                al = np.float64(u - fl)
+                al = u - fl
                 over = i > top
                 lo_d[j] = top if over else i
-                hi_d[j] = top + 1 if over else i + 1
                 al_d[j] = one if over else al
         else:
-            a_d = ang[2 if d == 2 else 4, s0 : s0 + nb]
+            a_d = ang[2 if d == 2 else 4, :nb]
             half = d == 2  # φd: np.mod(atan2, π); φh: np.mod(atan2, 2π)
             for j in range(nb):
                 a = a_d[j]
@@ -280,11 +301,10 @@ def block_taps(
                 u = a * c1
                 fl = np.floor(u)
                 i = int(fl)
-                al = np.float64(u - fl)
+                al = u - fl
                 i = i - k if i >= k else i  # 0 <= u <= K: one subtraction is ``i % K``
                 i = min(max(i, 0), k - 1)
                 lo_d[j] = i
-                hi_d[j] = 0 if i + 1 == k else i + 1
                 al_d[j] = al
 
 
@@ -300,20 +320,24 @@ ROW = SUB + 40
 _FAST = {"reassoc", "contract"}
 
 
-Scratch = tuple[I64, I64, F64, F64, I64, I64, I64]
+Scratch = tuple[FArr, I64, I64, I64]
+#: dtype of the angular pass's rows (the per-sample products ``P_k = q ∘ S_t[:, k]`` and
+#: interval weights; ``_interval_sums`` sums them in float64). float32 rows were measured
+#: (bench/README-ssf.md): ≈ 4–5 ns/sample/pass faster, held-out SER within 3e-7, but the
+#: rounding lifts the systems' near-null directions (≈ 1e−8 relative) above the angular
+#: solve's 1e−10 ridge, so a fit then depends on the sample order at ≈ 1e−6
+#: (``test_invariant_to_sample_order``): the rows stay float64. The kernels are generic in it.
+ANGULAR_ROWS = np.float64
 
 
-def scratch(c: int, nd: int, n_intervals: int) -> Scratch:
-    """Scratch of one call of an accumulate kernel: O(``SUB`` · (D + C)), C-contiguous.
+def scratch(c: int, n_intervals: int, dtype: type = np.float64) -> Scratch:
+    """Scratch of one call of an accumulate kernel: O(``SUB`` · C), C-contiguous.
 
-    ``lo``, ``hi`` (D, ROW) int64, ``alpha`` (D, ROW), ``rows`` (3C + 8, ROW),
-    ``pos`` (SUB,), ``offs``, ``nxt`` (intervals + 2,) int64.
+    ``rows`` (3C + 8, ROW) of ``dtype``, ``pos`` (SUB,), ``offs``, ``nxt``
+    (intervals + 2,) int64.
     """
     return (
-        np.empty((nd, ROW), dtype=np.int64),
-        np.empty((nd, ROW), dtype=np.int64),
-        np.empty((nd, ROW)),
-        np.empty((3 * c + 8, ROW)),
+        np.empty((3 * c + 8, ROW), dtype=dtype),
         np.empty(SUB, dtype=np.int64),
         np.empty(n_intervals + 2, dtype=np.int64),
         np.empty(n_intervals + 2, dtype=np.int64),
@@ -322,30 +346,33 @@ def scratch(c: int, nd: int, n_intervals: int) -> Scratch:
 
 @numba.njit(cache=True, fastmath=_FAST, nogil=True)
 def angular_accumulate(
-    ang: FArr,
+    lo: NDArray[np.uint16],
+    alpha: FArr,
+    cos_i: FArr,
+    tap0: int,
     start: int,
+    nb: int,
     texel: I64,
     value: FArr,
     weight: FArr,
     coefficients: F64,
     factors: F64,
-    cst: FArr,
-    kinds: I64,
-    consts: FArr,
-    knots: I64,
     d: int,
     acc_a: F64,
     acc_b: F64,
     scratch: Scratch,
 ) -> None:
-    """Add samples ``start .. start + ang.shape[1]`` to the interval blocks of dimension ``d``.
+    """Add samples ``start .. start + nb − 1`` to the interval blocks of dimension ``d``.
 
-    ``acc_a`` (intervals, 2C, 2C), ``acc_b`` (intervals, 2C): the upper-left,
+    The taps of sample ``s`` are ``lo[:, s − tap0]``, ``alpha[:, s − tap0]`` and
+    ``cos_i[s − tap0]`` (``sample_taps``; ``hi`` is ``lo + 1``, 0 past the last
+    knot of a periodic axis). ``acc_a`` (intervals, 2C, 2C), ``acc_b``
+    (intervals, 2C): the upper-left,
     upper-right and lower-right C × C blocks ``Σ (1−α)² M``, ``Σ α(1−α) M``,
     ``Σ α² M`` with ``M = q qᵀ ∘ S_t S_tᵀ``, ``q = √w cos θi Π_{d'≠d} F_{d'}``
     (all three symmetric, filled in full); the lower-left block is left alone.
 
-    Per sub-block of ``SUB`` samples: the taps (``block_taps``); a stable
+    Per sub-block of ``SUB`` samples: a stable
     counting sort of the samples by interval; per sample, its ``acc_b`` terms
     and the rows ``P_k = q ∘ S_t[:, k]`` (k = 0..2, so ``M = Σ_k P_k P_kᵀ``)
     and weights, written at its sorted position; then per interval and entry
@@ -354,31 +381,32 @@ def angular_accumulate(
     LLVM vectorises over the samples (loops from 0 over contiguous views, so
     no negative-index wraparound gets in the way). ``scratch``: see ``scratch``.
     """
-    nb = ang.shape[1]
     c = coefficients.shape[1]
-    nd = kinds.shape[0]
+    nd = factors.shape[0]
     ni = acc_a.shape[0]
-    lo, hi, alpha, rows, pos, offs, nxt = scratch
+    rows, pos, offs, nxt = scratch
     q = np.empty(c)
     st = np.empty((c, 3))
     for s0 in range(0, nb, SUB):
         m = min(nb, s0 + SUB) - s0
-        block_taps(ang, s0, m, cst, kinds, consts, knots, lo, hi, alpha)
+        t0 = start + s0 - tap0
+        lo_d = lo[d, t0 : t0 + m]
         for g in range(ni + 1):
             offs[g] = 0
         for j in range(m):
-            offs[lo[d, j] + 1] += 1
+            offs[int(lo_d[j]) + 1] += 1
         for g in range(ni):
             offs[g + 1] += offs[g]
         for g in range(ni):
             nxt[g] = offs[g]
         for j in range(m):  # pos[j]: sample j's row among the rows sorted by interval
-            g = lo[d, j]
+            g = int(lo_d[j])
             pos[j] = nxt[g]
             nxt[g] += 1
         last = -1
         for j in range(m):
             s = start + s0 + j
+            ts = t0 + j
             t = texel[s]
             if t != last:
                 for i in range(c):
@@ -386,24 +414,22 @@ def angular_accumulate(
                         st[i, k] = coefficients[t, i, k]
                 last = t
             sw = np.sqrt(np.float64(weight[s]))
-            scale = sw * np.float64(ang[6, s0 + j])
+            scale = sw * np.float64(cos_i[ts])
             for i in range(c):
                 q[i] = scale
             for dd in range(nd):
                 if dd != d:
-                    jl = lo[dd, j]
-                    jh = hi[dd, j]
-                    ad = alpha[dd, j]
+                    jl = np.int64(lo[dd, ts])
+                    ad = np.float64(alpha[dd, ts])
                     for i in range(c):
-                        f_lo = factors[dd, jl, i]
-                        q[i] *= f_lo + ad * (factors[dd, jh, i] - f_lo)
+                        q[i] *= factors[dd, jl, 0, i] + ad * factors[dd, jl, 1, i]
             v0 = np.float64(value[s, 0]) * sw
             v1 = np.float64(value[s, 1]) * sw
             v2 = np.float64(value[s, 2]) * sw
-            al = alpha[d, j]
+            al = np.float64(alpha[d, ts])
             be = 1.0 - al
             p = pos[j]
-            j0 = lo[d, j]
+            j0 = np.int64(lo_d[j])
             rows[0, p] = be * be
             rows[1, p] = al * be
             rows[2, p] = al * al
@@ -423,8 +449,10 @@ def angular_accumulate(
 
 
 @numba.njit(cache=True, fastmath=_FAST, nogil=True)
-def _interval_sums(rows: F64, b0: int, b1: int, c: int, acc_a: F64) -> None:
+def _interval_sums(rows: FArr, b0: int, b1: int, c: int, acc_a: F64) -> None:
     """Samples ``b0 .. b1−1`` of ``rows`` (one interval) into its block ``acc_a`` (2C, 2C).
+
+    The products are in the rows' dtype (``ANGULAR_ROWS``), the sums in float64.
 
     Row slices ``rows[r, b0:b1]`` indexed from 0: unit-stride loads that LLVM
     vectorises (a 2-D slice, or indices from ``b0``, give gathers). Entries
@@ -447,7 +475,7 @@ def _interval_sums(rows: F64, b0: int, b1: int, c: int, acc_a: F64) -> None:
             z0 = rows[3 + k2, b0:b1]
             z1 = rows[3 + c + k2, b0:b1]
             z2 = rows[3 + 2 * c + k2, b0:b1]
-            a0 = 0.0
+            a0 = 0.0  # float64 sums, whatever the rows' dtype
             a1 = 0.0
             a2 = 0.0
             e0 = 0.0
@@ -474,7 +502,7 @@ def _interval_sums(rows: F64, b0: int, b1: int, c: int, acc_a: F64) -> None:
 
 
 @numba.njit(cache=True, fastmath=_FAST, nogil=True)
-def _segment_sums(rows: F64, b0: int, b1: int, c: int, gram: F64, rhs: F64) -> None:
+def _segment_sums(rows: FArr, b0: int, b1: int, c: int, gram: F64, rhs: F64) -> None:
     """Samples ``b0 .. b1−1`` of ``rows`` (w, v, ·, ``Z = cos θi Φ``; one texel) into ``gram`` (C, C), ``rhs`` (C, 3).
 
     Entries ``(i, k .. k + 3)`` of the upper triangle share a loop (then two,
@@ -551,8 +579,13 @@ def _gram_add(gram: F64, i: int, k: int, h: float) -> None:
 
 @numba.njit(cache=True, fastmath=_FAST, nogil=True)
 def spatial_accumulate(
-    ang: FArr,
+    lo: NDArray[np.uint16],
+    alpha: FArr,
+    cos_i: FArr,
+    tap_order: I64,
+    tap0: int,
     start: int,
+    nb: int,
     value: FArr,
     weight: FArr,
     order: I64,
@@ -560,48 +593,46 @@ def spatial_accumulate(
     g0: int,
     g1: int,
     factors: F64,
-    cst: FArr,
-    kinds: I64,
-    consts: FArr,
-    knots: I64,
     gram: F64,
     rhs: F64,
     scratch: Scratch,
 ) -> None:
-    """Add the block's samples to ``H_t`` (``gram``) and ``r_t`` (``rhs``) of segments ``g0 .. g1−1``.
+    """Add the samples at sorted positions ``start .. start + nb − 1`` to ``H_t``
+    (``gram``) and ``r_t`` (``rhs``) of segments ``g0 .. g1−1``.
 
     Segment ``g`` holds the samples at sorted positions ``bounds[g] ..
     bounds[g+1]−1`` (sample ``order[pos]``, or ``pos`` when ``order`` is
-    empty); the block covers positions ``start .. start + ang.shape[1] − 1``.
-    Segments are independent, so any split over threads gives the same sums.
+    empty). The taps of position ``pos`` are at ``tap_order[pos]`` (the sample's
+    own index: taps stored per sample), or ``pos − tap0`` when ``tap_order`` is
+    empty (taps computed for these positions). Segments are independent, so any
+    split over threads gives the same sums.
 
-    Per sub-block of ``SUB`` samples: the taps (``block_taps``), the rows
+    Per sub-block of ``SUB`` samples: the rows
     ``w``, ``v`` and ``Z = cos θi Φ`` per sample, then per segment and entry
     ``(i, k ≥ i)`` the sum ``Σ w Z_i Z_k`` (and ``Σ w Z_i v``), vectorised
     over the samples. ``scratch``: see ``scratch``.
     """
-    nb = ang.shape[1]
-    c = factors.shape[2]
-    nd = kinds.shape[0]
+    c = factors.shape[3]
+    nd = factors.shape[0]
     indirect = order.shape[0] > 0
-    lo, hi, alpha, rows = scratch[0], scratch[1], scratch[2], scratch[3]
+    by_sample = tap_order.shape[0] > 0
+    rows = scratch[0]
     phi = np.empty(c)
     g = g0
     for s0 in range(0, nb, SUB):
         m = min(nb, s0 + SUB) - s0
-        block_taps(ang, s0, m, cst, kinds, consts, knots, lo, hi, alpha)
         for j in range(m):
-            s = order[start + s0 + j] if indirect else start + s0 + j
-            cos_i = np.float64(ang[6, s0 + j])
+            p = start + s0 + j
+            s = order[p] if indirect else p
+            ts = tap_order[p] if by_sample else p - tap0
+            cos_v = np.float64(cos_i[ts])
             for i in range(c):
-                phi[i] = cos_i
+                phi[i] = cos_v
             for dd in range(nd):
-                jl = lo[dd, j]
-                jh = hi[dd, j]
-                ad = alpha[dd, j]
+                jl = np.int64(lo[dd, ts])
+                ad = np.float64(alpha[dd, ts])
                 for i in range(c):
-                    f_lo = factors[dd, jl, i]
-                    phi[i] *= f_lo + ad * (factors[dd, jh, i] - f_lo)
+                    phi[i] *= factors[dd, jl, 0, i] + ad * factors[dd, jl, 1, i]
             rows[0, j] = np.float64(weight[s])
             rows[1, j] = np.float64(value[s, 0])
             rows[2, j] = np.float64(value[s, 1])

@@ -43,11 +43,13 @@ from __future__ import annotations
 
 import os
 import threading
+import weakref
 from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from contextvars import ContextVar
 from dataclasses import dataclass, field
+from functools import partial
 from typing import TypeVar
 
 import numpy as np
@@ -385,10 +387,10 @@ class _FusedChunk:
         assert _fused is not None
         return np.empty(_fused.TERMS * min(self.n, self.block_size), dtype=self.dtype)
 
-    def scratch(self, c: int, n_intervals: int) -> _fused.Scratch:
+    def scratch(self, c: int, n_intervals: int, dtype: type) -> _fused.Scratch:
         """Scratch of the accumulate kernels (one per worker): O(``fused.SUB`` · C)."""
         assert _fused is not None
-        return _fused.scratch(c, int(self.kinds.shape[0]), n_intervals)
+        return _fused.scratch(c, n_intervals, dtype)
 
     def angles(
         self, buf: NDArray[np.floating], order: NDArray[np.int64], start: int, stop: int
@@ -405,8 +407,169 @@ class _FusedChunk:
             np.arctan2(out[4], out[5], out=out[4])
         return out
 
+    def empty_taps(self, n: int) -> ChunkTaps:
+        nd = int(self.kinds.shape[0])
+        return ChunkTaps(np.empty((nd, n), dtype=np.uint16), np.empty((nd, n), dtype=self.dtype),
+                         np.empty(n, dtype=self.dtype))
+
+    def block_taps(self, buf: NDArray[np.floating], taps: ChunkTaps, order: NDArray[np.int64],
+                   start: int, stop: int, o0: int = 0) -> ChunkTaps:
+        """Taps of the samples at positions ``start .. stop − 1`` (through ``order``) into
+        ``taps`` at ``o0 ..``."""
+        assert _fused is not None
+        ang = self.angles(buf, order, start, stop)
+        _fused.sample_taps(ang, stop - start, self.cst, self.kinds, self.consts, self.knots,
+                           taps.lo, taps.alpha, taps.cos_i, o0)
+        return taps
+
+    def all_taps(self) -> ChunkTaps:
+        """Taps of every sample of the chunk, in sample order (``ChunkTaps``): one pass
+        over ``wi``/``wo``, in parts on the worker threads."""
+        taps = self.empty_taps(self.n)
+        parts = max(1, min(_fused.PARTS if _fused is not None else 1, -(-self.n // self.block_size)))
+
+        def part(p: int) -> None:
+            buf = self.buffer()
+            lo, hi = p * self.n // parts, (p + 1) * self.n // parts
+            for start in range(lo, hi, self.block_size):
+                stop = min(hi, start + self.block_size)
+                self.block_taps(buf, taps, _NO_ORDER, start, stop, start)
+
+        if self.n:
+            _map_parts(part, parts)
+        return taps
+
 
 _NO_ORDER = np.zeros(0, dtype=np.int64)
+
+
+@dataclass(frozen=True)
+class ChunkTaps:
+    """The knot taps of samples, structure of arrays (``fused.sample_taps``).
+
+    ``lo`` (D, n) uint16 interval index per axis (``hi`` = ``lo + 1``, or 0 past the
+    last knot of a periodic axis), ``alpha`` (D, n) interpolation weight and ``cos_i``
+    (n,) ``max(cos θi, 0)``, both in the dtype the angles are computed in (float32 for
+    float32 directions): exactly the taps of ``Axis.taps``. 2 + 4 B per axis and 4 B
+    (float32 directions): 22 B per sample for D = 3, 28 B for D = 4 (float64
+    directions: 34 / 44 B).
+    """
+
+    lo: NDArray[np.uint16]
+    alpha: NDArray[np.floating]
+    cos_i: NDArray[np.floating]
+
+    @property
+    def nbytes(self) -> int:
+        return int(self.lo.nbytes + self.alpha.nbytes + self.cos_i.nbytes)
+
+
+def tap_bytes(n: int, nd: int, itemsize: int = 4) -> int:
+    """Bytes of the ``ChunkTaps`` of ``n`` samples on ``nd`` axes (``itemsize``: the angles')."""
+    return n * (nd * (2 + itemsize) + itemsize)
+
+
+#: default byte budget of one fit's tap cache (``tap_cache``): 1 GiB, i.e. the taps of
+#: ≈ 48 M samples at D = 3 (float32 directions); chunks beyond it compute taps per pass
+DEFAULT_TAP_CACHE_BYTES = 1 << 30
+
+
+class TapCache:
+    """The taps of a fit's chunks, computed once per fit instead of once per pass.
+
+    Keyed by the chunk object (``Samples``; its identity, held by a weak reference,
+    so an entry goes when its chunk does) and the axes. Bounded: a chunk whose taps
+    would take the cache past ``limit`` bytes is not cached (its passes compute the
+    taps block by block, as without a cache). Results are the same either way
+    (bit for bit: same taps, same summation order).
+    """
+
+    def __init__(self, limit: int) -> None:
+        self.limit = int(limit)
+        self.used = 0
+        self.hits = 0
+        self._entries: dict[int, tuple[weakref.ref[Samples], tuple[Axis, ...], ChunkTaps]] = {}
+        self._lock = threading.Lock()
+
+    def get(self, chunk: Samples, fc: _FusedChunk, axes: tuple[Axis, ...]) -> ChunkTaps | None:
+        key = id(chunk)
+        with self._lock:
+            entry = self._entries.get(key)
+            if entry is not None and entry[0]() is chunk and entry[1] == axes:
+                self.hits += 1
+                return entry[2]
+            need = tap_bytes(fc.n, len(axes), fc.dtype.itemsize)
+            if self.used + need > self.limit:
+                return None
+            self.used += need  # reserved before building (another thread may ask)
+        try:
+            taps = fc.all_taps()
+        except BaseException:
+            with self._lock:
+                self.used -= need
+            raise
+        with self._lock:
+            old = self._entries.pop(key, None)
+            if old is not None:
+                self.used -= old[2].nbytes
+            ref = weakref.ref(chunk, partial(self._drop, key))
+            self._entries[key] = (ref, axes, taps)
+        return taps
+
+    def _drop(self, key: int, ref: weakref.ref[Samples]) -> None:
+        with self._lock:
+            entry = self._entries.get(key)
+            if entry is not None and entry[0] is ref:
+                del self._entries[key]
+                self.used -= entry[2].nbytes
+
+    def clear(self) -> None:
+        with self._lock:
+            self._entries.clear()
+            self.used = 0
+
+
+_tap_cache: ContextVar[TapCache | None] = ContextVar("ssf_tap_cache", default=None)
+_default_tap_cache_bytes = DEFAULT_TAP_CACHE_BYTES
+
+
+def set_tap_cache_bytes(n: int) -> int:
+    """Default byte budget of a fit's tap cache (0: no cache); returns the previous one."""
+    global _default_tap_cache_bytes
+    previous, _default_tap_cache_bytes = _default_tap_cache_bytes, max(0, int(n))
+    return previous
+
+
+@contextmanager
+def tap_cache(limit: int | None = None) -> Iterator[TapCache]:
+    """``with tap_cache(): ...``: the numba passes of this context (this thread or task)
+    take the taps of a chunk they saw before from the cache (see ``TapCache``); on exit
+    the cache is dropped. ``fit_ssf`` opens one per fit. Chunks mapped elsewhere (e.g. a
+    Dask worker loading each chunk per task) are not cached: they compute the taps per
+    pass, as without a cache."""
+    cache = TapCache(_default_tap_cache_bytes if limit is None else limit)
+    token = _tap_cache.set(cache)
+    try:
+        yield cache
+    finally:
+        _tap_cache.reset(token)
+        cache.clear()
+
+
+def _cached_taps(chunk: Samples, fc: _FusedChunk, axes: tuple[Axis, ...]) -> ChunkTaps | None:
+    cache = _tap_cache.get()
+    if cache is None or cache.limit <= 0 or fc.n == 0:
+        return None
+    return cache.get(chunk, fc, axes)
+
+
+def cached_taps(chunk: Samples, axes: tuple[Axis, ...], block_size: int = DEFAULT_BLOCK
+                ) -> ChunkTaps | None:
+    """The chunk's taps from this context's ``tap_cache`` (computed now if not there yet);
+    None without a cache, or where its budget is spent."""
+    if _fused is None:
+        return None
+    return _cached_taps(chunk, _FusedChunk(chunk, axes, block_size), axes)
 
 
 def _angular_numba(state: SSFState, chunk: Samples, d: int, block_size: int) -> tuple[F64, F64]:
@@ -421,20 +584,27 @@ def _angular_numba(state: SSFState, chunk: Samples, d: int, block_size: int) -> 
     blk_b = np.zeros((parts, ni, 2 * c))
     if n:
         fc = _FusedChunk(chunk, state.axes, block_size)
+        cached = _cached_taps(chunk, fc, state.axes)
         coefficients = np.ascontiguousarray(state.coefficients, dtype=np.float64)
         factors = _fused.pack_factors(state.factors)
 
         def part(p: int) -> None:
             assert _fused is not None
-            buf = fc.buffer()
-            scratch = fc.scratch(c, ni)
+            if cached is None:
+                buf = fc.buffer()
+                block = fc.empty_taps(min(n, fc.block_size))
+            scratch = fc.scratch(c, ni, _fused.ANGULAR_ROWS)
             lo, hi = p * n // parts, (p + 1) * n // parts
             for start in range(lo, hi, fc.block_size):
                 stop = min(hi, start + fc.block_size)
-                ang = fc.angles(buf, _NO_ORDER, start, stop)
+                if cached is None:
+                    taps, tap0 = fc.block_taps(buf, block, _NO_ORDER, start, stop), start
+                else:
+                    taps, tap0 = cached, 0
                 _fused.angular_accumulate(
-                    ang, start, fc.texel, fc.value, fc.weight, coefficients, factors,
-                    fc.cst, fc.kinds, fc.consts, fc.knots, d, blk_a[p], blk_b[p], scratch,
+                    taps.lo, taps.alpha, taps.cos_i, tap0, start, stop - start, fc.texel,
+                    fc.value, fc.weight, coefficients, factors, d, blk_a[p],
+                    blk_b[p], scratch,
                 )  # fmt: skip
 
         _map_parts(part, parts)
@@ -515,6 +685,7 @@ def _spatial_numba(state: SSFState, chunk: Samples, block_size: int) -> SpatialS
     if n == 0:
         return SpatialSystem(np.zeros(0, np.int64), np.zeros((0, c, c)), np.zeros((0, c, 3)))
     fc = _FusedChunk(chunk, state.axes, block_size)
+    cached = _cached_taps(chunk, fc, state.axes)
     perm = _sorted_by_texel(fc.texel)
     order = _NO_ORDER if perm is None else perm.astype(np.int64)
     uniq, starts = _segments(fc.texel if perm is None else fc.texel[perm])
@@ -527,17 +698,23 @@ def _spatial_numba(state: SSFState, chunk: Samples, block_size: int) -> SpatialS
 
     def part(p: int) -> None:  # whole texels: parts write disjoint rows
         assert _fused is not None
-        buf = fc.buffer()
-        scratch = fc.scratch(c, 0)
+        if cached is None:
+            buf = fc.buffer()
+            block = fc.empty_taps(min(n, fc.block_size))
+        scratch = fc.scratch(c, 0, np.float64)
         g_lo, g_hi = p * u // parts, (p + 1) * u // parts
         for start in range(int(bounds[g_lo]), int(bounds[g_hi]), fc.block_size):
             stop = min(int(bounds[g_hi]), start + fc.block_size)
-            ang = fc.angles(buf, order, start, stop)
+            if cached is None:  # taps of these positions
+                taps, tap_order, tap0 = fc.block_taps(buf, block, order, start, stop), _NO_ORDER, start
+            else:  # taps of every sample, in sample order
+                taps, tap_order, tap0 = cached, order, 0
             g0 = int(np.searchsorted(bounds, start, side="right")) - 1
             g1 = int(np.searchsorted(bounds, stop - 1, side="right"))
             _fused.spatial_accumulate(
-                ang, start, fc.value, fc.weight, order, bounds, g0, g1, factors,
-                fc.cst, fc.kinds, fc.consts, fc.knots, gram, rhs, scratch,
+                taps.lo, taps.alpha, taps.cos_i, tap_order, tap0, start, stop - start,
+                fc.value, fc.weight, order, bounds, g0, g1, factors, gram, rhs,
+                scratch,
             )  # fmt: skip
 
     _map_parts(part, parts)
