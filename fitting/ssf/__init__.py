@@ -38,7 +38,10 @@ driver, so the same code runs in one process or on Dask:
   the same factors as a sequential one.
 - A sweep reads every chunk D + 1 times (one spatial pass, one per angular
   dimension) plus one summary pass per fit; the state shipped per pass is
-  O(T·C + C·ΣK_d).
+  O(T·C + C·ΣK_d). With the numba backend a fit computes the knot taps of
+  the chunks it holds in its own process once (``kernels.tap_cache``, 22 B per
+  sample at D = 3, bounded); chunks loaded per task elsewhere compute them in
+  every pass.
 """
 
 from fitting.ssf.als import ChunkMapper, FitResult, fit_ssf, sequential_map

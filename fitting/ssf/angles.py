@@ -30,6 +30,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 HALF_PI = float(np.pi / 2)
+#: knots per axis at most: a fit stores the knot interval index of a sample as uint16
+MAX_KNOTS = 65535
 
 Warp = Literal["sqrt", "linear", "periodic"]
 PARAMETERISATIONS = ("isotropic", "anisotropic")
@@ -111,6 +113,8 @@ def make_axes(knots: int | tuple[int, ...] | list[int] | None, anisotropic: bool
                          f"got {counts}")
     if min(counts) < 3:
         raise ValueError(f"every axis needs at least 3 knots, got {counts}")
+    if max(counts) > MAX_KNOTS:
+        raise ValueError(f"every axis takes at most {MAX_KNOTS} knots, got {counts}")
     axes = [
         Axis("theta_h", HALF_PI, "sqrt", counts[0]),
         Axis("theta_d", HALF_PI, "linear", counts[1]),

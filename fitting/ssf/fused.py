@@ -1,6 +1,8 @@
 """Fused numba kernels of the SSF passes (the ``"numba"`` backend of ``kernels``).
 
-A pass runs block by block (``block_size`` samples) in three steps:
+The knot taps of a sample (per axis the interval index ``lo`` and weight
+``α``, and ``cos θi``) do not change during a fit. They are computed block by
+block (``block_size`` samples) in three steps:
 
 1. ``direction_terms`` (numba): the arguments of the inverse trigonometric
    functions of ``angles.half_difference`` (and ``cos θi``), in the dtype of
@@ -10,20 +12,24 @@ A pass runs block by block (``block_size`` samples) in three steps:
    implementations are 10–30× faster than the scalar libm calls numba makes,
    and they are the ones the numpy reference uses, so the angles are
    bit-identical across backends;
-3. ``angular_accumulate`` / ``spatial_accumulate`` (numba), per sub-block of
-   ``SUB`` samples: the 2-tap knot indices and weights of every axis
-   (``block_taps``: ``Axis.taps``, same dtype and operations, strict IEEE,
-   one vectorised loop per axis); per sample the factor values, written as
-   float64 rows (sample index contiguous; for the angular pass in the order of
-   a counting sort by interval); then, per interval (angular) or texel
-   (spatial) and per matrix entry, sums over its samples, which LLVM
-   vectorises (``_interval_sums``, ``_segment_sums``). Scratch is
-   O(SUB · (C + D)) per part (``scratch``, ≈ 1.4 MB at C = 8, D = 3),
-   allocated by numpy; nothing of size n × C is materialised.
+3. ``sample_taps`` (numba): ``Axis.taps``, same dtype and operations, strict
+   IEEE, one vectorised loop per axis, into a structure of arrays
+   (``TAP_INDEX`` = uint16 ``lo``, ``α`` and ``cos θi`` in the angles' dtype;
+   ``hi`` is implied) — for the whole chunk once per fit when the fit's tap
+   cache holds it (``kernels.tap_cache``), else per block in every pass.
+
+A pass then runs ``angular_accumulate`` / ``spatial_accumulate`` (numba) on
+the taps, per sub-block of ``SUB`` samples: per sample the factor values (from
+``pack_factors``' per-interval value and difference), written as rows (sample
+index contiguous; for the angular pass in the order of a counting sort by
+interval); then, per interval (angular) or texel (spatial) and per matrix
+entry, sums over its samples, which LLVM vectorises (``_interval_sums``,
+``_segment_sums``). Scratch is O(SUB · C) per part (``scratch``, ≈ 1.1 MB at
+C = 8), allocated by numpy; nothing of size n × C is materialised.
 
 Performance notes (measured, see ``bench/README-ssf.md``): numba bumps
 reference counts when a kernel passes a local array to a helper inside the
-hot loop (``_tap`` returns scalars for that reason); a loop over indices that
+hot loop (helpers there return scalars, e.g. ``_terms``); a loop over indices that
 may be negative, or over a row of a 2-D slice, compiles to gathers (loops run
 from 0 over 1-D row slices); rows a multiple of 4 KiB apart share L1 sets
 (``ROW`` pads them); numba's default (Python) error model puts a
@@ -45,7 +51,7 @@ not depend on the number of threads.
 
 Axes are passed as arrays: ``kinds`` (0 sqrt, 1 linear, 2 periodic), ``consts``
 (clip bound, multiplier, post-factor, in the dtype of the angles) and
-``knots``; factors as one (D, K_max, C) array.
+``knots``; factors as one (D, K_max, 2, C) array (``pack_factors``).
 """
 
 from __future__ import annotations
@@ -54,7 +60,7 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
-from fitting.ssf.angles import Axis
+from fitting.ssf.angles import MAX_KNOTS, Axis
 
 F64 = NDArray[np.float64]
 I64 = NDArray[np.int64]
@@ -175,59 +181,10 @@ def direction_terms(
             o0[j], o1[j], o2[j], o3[j], o4[j], o5[j], o6[j] = t
 
 
-@numba.njit(cache=True, fastmath=False, nogil=True, inline="always")
-def _tap(
-    ang: FArr, j: int, d: int, cst: FArr, kinds: I64, consts: FArr, knots: I64
-) -> tuple[int, int, float]:
-    """``Axis.taps`` of block sample ``j`` on axis ``d``: ``(lo, hi, alpha)``.
-
-    ``ang`` rows 0, 1 are θh, θd; rows 2, 4 are the ``arctan2`` of φd, φh,
-    folded here as ``np.mod`` folds them. Scalars only: a helper that fills
-    arrays costs a reference-count round trip per call inside the hot loop.
-    """
-    zero, pi, two_pi = cst[3], cst[5], cst[6]
-    if d < 2:
-        a = ang[d, j]
-    elif d == 2:  # np.mod(atan2, π), atan2 in [−π, π]
-        a = ang[2, j]
-        if a >= pi or a <= -pi:
-            a = zero
-        elif a < zero:
-            a = a + pi
-    else:  # np.mod(atan2, 2π)
-        a = ang[4, j]
-        if a < zero:
-            a = a + two_pi
-    kind = kinds[d]
-    k = knots[d]
-    if kind == 0:
-        u = np.sqrt(min(max(a, zero), consts[d, 0]) * consts[d, 1]) * consts[d, 2]
-    elif kind == 1:
-        u = min(max(a, zero), consts[d, 0]) * consts[d, 1]
-    else:
-        u = a * consts[d, 1]
-    fl = np.floor(u)
-    al = np.float64(u - fl)
-    i = int(fl)
-    if kind == 2:
-        if i >= k:  # 0 <= u <= K: one subtraction is ``i % K``
-            i -= k
-        if i < 0 or i >= k:  # not reached for finite angles
-            i = i % k
-        ih = 0 if i + 1 == k else i + 1
-    else:
-        if i > k - 2:
-            i = k - 2
-            al = np.float64(1.0)
-        ih = i + 1
-    return i, ih, al
-
-
 #: dtype of the stored knot interval index ``lo`` (``hi`` is ``lo + 1``, or 0 past the
 #: last knot of a periodic axis, so it is not stored)
 TAP_INDEX = np.uint16
-#: the largest knot count a ``TAP_INDEX`` holds
-MAX_KNOTS = int(np.iinfo(TAP_INDEX).max)
+assert int(np.iinfo(TAP_INDEX).max) >= MAX_KNOTS  # make_axes refuses more knots
 
 
 @numba.njit(cache=True, fastmath=False, nogil=True)

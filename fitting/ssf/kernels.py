@@ -26,8 +26,12 @@ matrix product.
 
 Backends. The description above is the numpy reference implementation
 (``"numpy"``). The default, ``"numba"`` when numba imports, runs the same
-passes through the fused kernels of ``fused``: per sub-block of
-``fused.SUB`` samples, the taps, factor values and rows ``q ∘ S_t[:, k]``
+passes through the fused kernels of ``fused``: the knot taps of every sample
+(``ChunkTaps``: uint16 interval index and weight per axis, and ``cos θi``),
+computed once per fit where the fit's ``tap_cache`` holds them (22 B per
+sample at D = 3, float32 directions; bounded by ``set_tap_cache_bytes``),
+else block by block in each pass; then per sub-block of
+``fused.SUB`` samples the factor values and rows ``q ∘ S_t[:, k]``
 (``cos θi Φ`` for the spatial pass) in float64 scratch of O(SUB · C), then
 per interval (per texel) the Gram block ``Σ (1−α, α)⊗(1−α, α) ⊗ (q qᵀ ∘
 S_t S_tᵀ)`` (``H_t``, ``r_t``) as vectorised sums over its samples; nothing

@@ -56,3 +56,6 @@ def test_knot_counts_validated() -> None:
         make_axes((8, 8, 8), True)
     with pytest.raises(ValueError, match="at least 3"):
         make_axes(2, False)
+    with pytest.raises(ValueError, match="at most 65535"):  # a fit stores lo as uint16
+        make_axes((24, 12, 65536), False)
+    assert make_axes((24, 12, 65535), False)[2].knots == 65535
