@@ -493,7 +493,9 @@ class TapCache:
         self.used = 0
         self.hits = 0
         self._entries: dict[int, tuple[weakref.ref[Samples], tuple[Axis, ...], ChunkTaps]] = {}
-        self._lock = threading.Lock()
+        # re-entrant: a weak-reference callback (``_drop``) may run inside a locked
+        # section of this thread when the garbage collector frees a chunk there
+        self._lock = threading.RLock()
 
     def get(self, chunk: Samples, fc: _FusedChunk, axes: tuple[Axis, ...]) -> ChunkTaps | None:
         key = id(chunk)

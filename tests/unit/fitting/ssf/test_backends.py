@@ -39,9 +39,11 @@ HELDOUT_RTOL = 1e-6
 
 
 def both(fn: Callable[[], Any]) -> tuple[Any, Any]:
+    """``fn`` on the reference, then on the numba backend with a tap cache (as in a fit;
+    ``test_cached_taps_give_the_same_sums``: the same sums as without)."""
     with K.use_backend("numpy"):
         ref = fn()
-    with K.use_backend("numba"):
+    with K.use_backend("numba"), K.tap_cache():
         out = fn()
     return ref, out
 
