@@ -417,8 +417,36 @@ class SampleStore:
         off = self.texel_offsets
         return self._read(int(off[texel_lo]), int(off[texel_hi]), holdout)
 
-    def read_all(self, holdout: bool | None = None) -> tuple[Samples, NDArray[np.int32]]:
-        return self._read(0, self.n_samples, holdout)
+    def read_all(self, holdout: bool | None = None, *, weighted: bool = False
+                 ) -> tuple[Samples, NDArray[np.int32]]:
+        """Every sample (``holdout`` as in :meth:`read_chunk`; ``weighted``: only those of
+        weight > 0), read chunk by chunk into arrays of the final size: the peak is the
+        result and one chunk, not the whole store read and then filtered (a fit that holds
+        every sample, ``microfacet``, reads 48 B a sample instead of ~140)."""
+        bounds = [(c.sample_lo, c.sample_hi) for c in self.chunks()] or [(0, self.n_samples)]
+        keeps = []
+        for lo, hi in bounds:
+            keep = np.ones(hi - lo, dtype=bool)
+            if holdout is not None:
+                keep &= np.asarray(self.root["holdout"][lo:hi]) == holdout
+            if weighted:
+                keep &= np.asarray(self.root["weight"][lo:hi]) > 0
+            keeps.append(keep)
+        n = int(sum(int(k.sum()) for k in keeps))
+        out = Samples(texel=np.empty(n, np.int64), wi=np.empty((n, 3), np.float32),
+                      wo=np.empty((n, 3), np.float32), value=np.empty((n, 3), np.float32),
+                      weight=np.empty(n, np.float32))
+        image = np.empty(n, np.int32)
+        at = 0
+        for (lo, hi), keep in zip(bounds, keeps, strict=True):
+            m = int(keep.sum())
+            if not m:
+                continue
+            for name in ("texel", "wi", "wo", "value", "weight"):
+                getattr(out, name)[at:at + m] = np.asarray(self.root[name][lo:hi])[keep]
+            image[at:at + m] = np.asarray(self.root["image"][lo:hi])[keep]
+            at += m
+        return out, image
 
     def iter_chunks(self, holdout: bool | None = None
                     ) -> Iterator[tuple[ChunkBounds, Samples, NDArray[np.int32]]]:

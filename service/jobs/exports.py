@@ -114,8 +114,7 @@ def approximate(ctx: JobContext, model: Any, n_texels: int) -> tuple[Any, dict[s
                             "a fixed direction set and its held-out error is unknown")
             store = None
     if store is not None:
-        train, _ = store.read_all(holdout=False)
-        train = train.take(train.weight > 0)
+        train, _ = store.read_all(holdout=False, weighted=True)
         if len(train) > MAX_APPROX_SAMPLES:
             keep = np.sort(np.random.default_rng(0).choice(len(train), MAX_APPROX_SAMPLES,
                                                            replace=False))

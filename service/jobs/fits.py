@@ -364,8 +364,8 @@ class _SampleData:
         store, ctx, run = self.store, self.ctx, Execution.of(self.ctx)
         eval_set = self.held if len(self.held) else None  # evaluated only, never fitted
         if not self.entry.chunked:
-            train, _ = store.read_all(holdout=False)
-            model.fit(train.take(train.weight > 0), n_texels=store.n_texels, callback=callback,
+            train, _ = store.read_all(holdout=False, weighted=True)
+            model.fit(train, n_texels=store.n_texels, callback=callback,
                       eval_set=eval_set, backend=run.backend, threads=run.threads)
             return
         chunks = list(range(len(store.chunks())))

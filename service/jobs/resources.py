@@ -234,8 +234,11 @@ def _fit(f: JobFacts, lim: Limits) -> Resources:
     """By model. ``ssf``: the chunks it fits itself (one at a time on its worker; the Dask
     map spreads the rest) and the held-out set, and per texel its normal equations (a
     components² Gram matrix and components × RGB right-hand side, float64, four copies);
-    ``microfacet``: every training sample in memory, twice (read, then the weighted subset),
-    plus its per-sample working arrays (≈ 3× the samples); a dense model: what the job holds
+    ``microfacet``: every weighted training sample in memory once (read chunk by chunk into
+    arrays of the final size, ``SampleStore.read_all(weighted=True)``) plus its per-sample
+    working arrays in float64 (≈ 2× the samples; 2 M samples of 20 000 texels peaked at
+    141 B a sample by tracemalloc, against 197 B when the store was read whole and then
+    filtered twice); a dense model: what the job holds
     beside it (:data:`DENSE_JOB_BYTES` an entry) and the model's own estimate of its peak
     from the tensor's shape (:func:`dense_fit`; a rank-[4, 4, 16, 3] Tucker fit of a
     37 MiB 8 × 8 × 50 000 × 3 tensor peaked 545 MiB above its imports)."""
@@ -261,9 +264,9 @@ def _fit(f: JobFacts, lim: Limits) -> Resources:
                          f"{SAMPLE_BYTES} B + {per_texel} B × {texels} texels "
                          f"({comps} components)")
     if entry is not None and entry.consumes == "samples":  # a per-texel lobe (microfacet)
-        mem = base + 6 * SAMPLE_BYTES * n + 512 * texels
+        mem = base + 4 * SAMPLE_BYTES * n + 512 * texels
         return Resources(mem, None,
-                         f"256 MiB + 6 × {n} samples × {SAMPLE_BYTES} B + 512 B × {texels} texels")
+                         f"256 MiB + 4 × {n} samples × {SAMPLE_BYTES} B + 512 B × {texels} texels")
     c = f.capture or CaptureFacts()
     return dense_fit(model, params, (c.views, c.lights, texels, 3))[0]
 

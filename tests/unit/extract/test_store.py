@@ -60,6 +60,17 @@ def test_round_trip_chunks_and_holdout(tmp_path: Path) -> None:
     tr, timg = store.read_all(holdout=False)
     assert set(np.unique(vimg)) == {2, 5} and not np.isin(timg, [2, 5]).any()
     assert len(val) + len(tr) == len(s)
+    # read chunk by chunk and filtered as it goes: the same rows as filtering the whole
+    for holdout in (None, True, False):
+        got, gimg = store.read_all(holdout=holdout, weighted=True)
+        keep = s.weight > 0
+        if holdout is not None:
+            keep &= np.isin(img, [2, 5]) == holdout
+        want = s.take(keep)
+        for k in ("texel", "wi", "wo", "value", "weight"):
+            np.testing.assert_array_equal(getattr(got, k), getattr(want, k))
+        np.testing.assert_array_equal(gimg, img[keep])
+        assert got.texel.dtype == np.int64 and (got.weight > 0).all()
     assert store.holdout_images == [2, 5] and store.attrs["note"] == "x"
     st = store.stats
     assert st["n_samples"] == len(s) and st["n_holdout"] == len(val)

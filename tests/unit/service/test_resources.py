@@ -66,8 +66,8 @@ def test_estimates_come_from_the_manifest_the_rig_and_the_parents_results(db: Da
     assert est["register"].threads == 2  # its params, not the default
     assert est["extract"].memory == (384 * MiB + 64 * 8 * W * H + 256 * 1_000_000
                                      + 2 * 48 * (1 << 21))
-    # microfacet holds every sample: 50 M × 48 B × 6 ≈ 13.4 GiB; ssf only chunks
-    assert est["microfacet"].memory == 256 * MiB + 6 * 48 * 50_000_000 + 512 * 1_000_000
+    # microfacet holds every sample: 50 M × 48 B × 4 ≈ 8.9 GiB; ssf only chunks
+    assert est["microfacet"].memory == 256 * MiB + 4 * 48 * 50_000_000 + 512 * 1_000_000
     assert est["microfacet"].threads is None
     assert est["ssf"].memory < 2 * GiB < est["microfacet"].memory
     # a dense model: the job's 32 B an entry of the views × lights × texels × RGB tensor,
