@@ -76,6 +76,10 @@ class TensorModel:
     _state: ClassVar[tuple[str, ...]] = ()
     #: True for models that accept a mask with missing entries
     handles_missing: ClassVar[bool] = False
+    #: True for models that read a float32 (or float64) tensor and a boolean mask as they
+    #: are given (broadcast views included) instead of the float64 and mask copies ``fit``
+    #: makes for the others (:meth:`_input_bytes`)
+    lean_input: bool = False
 
     dtype: str
 
@@ -137,8 +141,8 @@ class TensorModel:
         self, X: ArrayLike, mask: ArrayLike | None = None, callback: Callback | None = None
     ) -> Self:
         """Fit the model to ``X`` (entries where ``mask`` is 0 are unknown)."""
-        T = as_tensor(X)
-        M = as_mask(mask, T.shape)
+        T = as_tensor(X, lean=self.lean_input)
+        M = as_mask(mask, T.shape, lean=self.lean_input)
         if M is not None and not self.handles_missing:
             raise ValueError(
                 f"model {self.name!r} fits complete tensors; use a completion model "

@@ -72,6 +72,30 @@ def slice_mean_fill(X: Array, mask: Mask, modes: list[int] | None) -> Array:
     return np.where(mask, X, mean)
 
 
+def slice_mean_sums(X: NDArray[Any], mask: NDArray[Any], modes: list[int] | None,
+                    block_entries: int = 1 << 20) -> Array:
+    """The fill values of :func:`slice_mean_fill` (``keepdims`` shape: the sizes of
+    ``modes``, 1 elsewhere) without a float64 copy of ``X`` or of the mask: summed over
+    slabs of the largest mode, ``block_entries`` at a time."""
+    if modes is None:
+        modes = [int(np.argmax(X.shape))]
+    other = tuple(m for m in range(X.ndim) if m not in modes)
+    ax = int(np.argmax(X.shape))
+    keep = [1 if m in other else s for m, s in enumerate(X.shape)]
+    cnt, tot = np.zeros(keep), np.zeros(keep)
+    step = max(1, block_entries * X.shape[ax] // max(X.size, 1))
+    for a in range(0, X.shape[ax], step):
+        sl = [slice(None)] * X.ndim
+        sl[ax] = slice(a, min(a + step, X.shape[ax]))
+        W = np.asarray(mask[tuple(sl)], dtype=np.float64)
+        WX = W * np.asarray(X[tuple(sl)], dtype=np.float64)
+        out = list(sl) if ax not in other else [slice(None)] * X.ndim
+        cnt[tuple(out)] += W.sum(axis=other, keepdims=True)
+        tot[tuple(out)] += WX.sum(axis=other, keepdims=True)
+    glob = float(tot.sum() / cnt.sum())
+    return np.where(cnt > 0, tot / np.where(cnt > 0, cnt, 1.0), glob)
+
+
 def _row_normal_equations(
     Xn: Array, Wn: NDArray[np.float64], design: Callable[[int, int], Array], R: int, chunk_floats: int = 1 << 23
 ) -> tuple[Array, Array]:
@@ -479,10 +503,22 @@ class EM(TensorModel):
         super().check_params()
         self._make_inner().check_params()
 
+    @property
+    def lean_input(self) -> bool:  # type: ignore[override]
+        """An inner model with its own bounded-memory EM (``em_fit``) reads the input as
+        given, as it does outside EM."""
+        return hasattr(TensorModel.model_class(self.inner), "em_fit")
+
     def estimate(self, shape: tuple[int, ...]) -> Estimate:
         """The inner model's, plus EM's filled tensor, reconstruction and their difference
-        (three float64 copies) and the missing-entry mask."""
-        inner = self._make_inner().estimate(shape)
+        (three float64 copies) and the missing-entry mask; an inner model with its own
+        ``em_fit`` (PCA) says its own (``em_estimate``)."""
+        model = self._make_inner()
+        if hasattr(model, "em_fit"):
+            own = model.em_estimate(shape)  # type: ignore[attr-defined]
+            return Estimate(own.peak_bytes, own.package_bytes,
+                            f"EM around {self.inner}, blocked: {own.basis}")
+        inner = model.estimate(shape)
         E = entries(shape)
         peak = inner.peak_bytes + 8 * 4 * E + 2 * E
         return Estimate(peak, inner.package_bytes,
@@ -496,6 +532,10 @@ class EM(TensorModel):
             model._fit(X, None, model.relay(callback, X.shape))  # the inner model's snapshots
             self.model_ = model
             self.n_iter_ = 0
+            return
+        if hasattr(model, "em_fit"):  # the same iteration in blocks (fitting/tensor/pca.py)
+            self.n_iter_ = model.em_fit(self, X, mask, callback)
+            self.model_ = model
             return
         missing = ~mask
         Xf = slice_mean_fill(X, mask, self.fill_modes)

@@ -26,9 +26,13 @@ from numpy.typing import ArrayLike, NDArray
 Array = NDArray[np.float64]
 
 
-def as_tensor(X: ArrayLike, min_ndim: int = 2) -> Array:
-    """Validate a dense tensor: finite, at least ``min_ndim`` modes, C-contiguous float64."""
-    A = np.ascontiguousarray(X, dtype=np.float64)
+def as_tensor(X: ArrayLike, min_ndim: int = 2, lean: bool = False) -> Array:
+    """Validate a dense tensor: finite, at least ``min_ndim`` modes, C-contiguous float64
+    (``lean``: a float32 or float64 array is returned as it is, any layout)."""
+    if lean and isinstance(X, np.ndarray) and X.dtype in (np.float32, np.float64):
+        A = X
+    else:
+        A = np.ascontiguousarray(X, dtype=np.float64)
     if A.ndim < min_ndim:
         raise ValueError(f"expected a tensor with at least {min_ndim} modes, got shape {A.shape}")
     if A.size == 0:
@@ -36,12 +40,14 @@ def as_tensor(X: ArrayLike, min_ndim: int = 2) -> Array:
     return A
 
 
-def as_mask(mask: ArrayLike | None, shape: tuple[int, ...]) -> NDArray[np.bool_] | None:
-    """A boolean observation mask (True = observed) broadcast to ``shape``; None if all observed."""
+def as_mask(mask: ArrayLike | None, shape: tuple[int, ...], lean: bool = False
+            ) -> NDArray[np.bool_] | None:
+    """A boolean observation mask (True = observed) broadcast to ``shape``; None if all
+    observed (``lean``: a boolean mask stays a broadcast view, not copied)."""
     if mask is None:
         return None
     M = np.broadcast_to(np.asarray(mask), shape)
-    M = np.ascontiguousarray(M != 0)
+    M = M if lean and M.dtype == np.bool_ else np.ascontiguousarray(M != 0)
     if not M.any():
         raise ValueError("mask observes no entry")
     return None if M.all() else M
