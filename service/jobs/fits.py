@@ -25,7 +25,7 @@ import io
 import json
 import math
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import AbstractContextManager
 from dataclasses import dataclass, field
 from typing import Any, TypedDict, TypeVar
@@ -37,7 +37,7 @@ from acquisition import rig as rigs
 from acquisition.jsonable import jsonable
 from acquisition.samples_store import SampleStore
 from fitting import registry
-from fitting.metrics import per_group_errors, rms, ser
+from fitting.metrics import GroupErrors, Sums, per_group_errors, rms, ser
 from fitting.registry import InvalidParams, ModelEntry
 from fitting.samples import Samples
 from service.jobs import JobContext, JobInputError, job_kind
@@ -47,6 +47,10 @@ from storage.materials import PACKAGE, REPORT
 from storage.package import split_model_arrays, write_package
 
 MAX_EVAL_SAMPLES = 500_000
+#: Tensor entries a dense fit's errors are evaluated on at a time (:meth:`_DenseData._entries`):
+#: ``decompress_at`` holds a few index arrays and, for a factor model, a gathered factor row
+#: per entry (a rank-100 PCA: ≈ 900 B an entry, ≈ 60 MiB a slab, inside the job's 256 MiB)
+DENSE_EVAL_ENTRIES = 1 << 16
 #: Held-out evaluations without a new best before a fit stops (a job's
 #: ``early_stopping.patience`` overrides it; 0 turns early stopping off and publishes the
 #: last iterate). An SSF evaluates once per sweep, a microfacet fit once per refinement
@@ -419,10 +423,15 @@ class _DenseData:
                 "give; fit a model of the irregular samples instead "
                 f"({', '.join(n for n, e in registry.MODELS.items() if e.consumes == 'samples')})")
         self.ctx, self.entry, self.dense = ctx, entry, dense
-        self.X, self.mask = dense.read()
-        X, mask = self.X, self.mask
-        self.hold = np.broadcast_to((dense.holdout_mask[:, :, None] & mask)[..., None], X.shape)
-        self.train = np.broadcast_to(mask[..., None], X.shape) & ~self.hold  # fitted: no held-out
+        self.X, mask = dense.read()
+        X = self.X
+        self.observed_fraction = float(mask.mean())
+        # the masks per (view, light, texel), 1 B each; the tensor's are broadcast views
+        self.hold3 = dense.holdout_mask[:, :, None] & mask
+        mask &= ~self.hold3  # fitted: no held-out
+        self.train3 = mask
+        self.hold = np.broadcast_to(self.hold3[..., None], X.shape)
+        self.train = np.broadcast_to(self.train3[..., None], X.shape)
         self.wrapped = False
         self.material: Any = None  # the directional material of the reported model
 
@@ -442,8 +451,27 @@ class _DenseData:
         if not callable(snapshot) or not self.hold.any():
             return None
         state = type(model).from_arrays(dict(snapshot()), model.get_params())
-        idx = np.nonzero(self.hold)
-        return ser(state.decompress_at(idx), self.X[idx])
+        sums = Sums()
+        for idx in self._entries(self.hold3):
+            sums.add(self._predict(state, idx), self.X[idx])
+        return sums.ser()
+
+    def _entries(self, sel: NDArray[np.bool_]) -> Iterator[tuple[NDArray[np.intp], ...]]:
+        """The ``(view, light, texel)`` indices where ``sel`` is True, a slab of texels at a
+        time (about :data:`DENSE_EVAL_ENTRIES` tensor entries): the errors are summed
+        slab by slab, never over a reconstruction or a masked copy of the whole tensor."""
+        V, L, T = sel.shape
+        step = max(1, DENSE_EVAL_ENTRIES // max(V * L * self.X.shape[3], 1))
+        for t0 in range(0, T, step):
+            v, li, t = np.nonzero(sel[:, :, t0:t0 + step])
+            if v.size:
+                yield v, li, t + t0
+
+    @staticmethod
+    def _predict(model: Any, idx: tuple[NDArray[np.intp], ...]) -> NDArray[Any]:
+        """The model at entries ``idx`` (view, light, texel), every channel: ``(n, c)``."""
+        v, li, t = (i[:, None] for i in idx)
+        return np.asarray(model.decompress_at((v, li, t, np.arange(model.shape_[3])[None, :])))
 
     def fit(self, model: Any, callback: Callback) -> None:
         run = Execution.of(self.ctx)
@@ -455,21 +483,33 @@ class _DenseData:
 
     def report(self, model: Any, history: list[HistoryEntry], iteration: int | None
                ) -> tuple[Errors, HeldoutErrors | None, Facts]:
-        X, train, hold = self.X, self.train, self.hold
-        Xh = model.decompress()
-        heldout: HeldoutErrors | None = None
-        if hold.any():
-            image = np.broadcast_to(self.dense.image_ids[:, :, None, None], X.shape)
-            heldout = {"ser": ser(Xh[hold], X[hold]), "rms": rms(Xh[hold], X[hold]),
-                       "entries": int(hold.sum()),
-                       "per_image": per_group_errors(Xh[hold][:, None], X[hold][:, None],
-                                                     image[hold])}
+        train, heldout = self.errors(model)
         data: Facts = {
-            "spec": self.spec(model), "em_wrapped": self.wrapped, "shape": list(X.shape),
-            "raw_bytes": int(X.size) * 4, "observed_fraction": float(self.mask.mean()),
-            "ratio": float(X.size * 4 / max(int(model.nbytes), 1))}
+            "spec": self.spec(model), "em_wrapped": self.wrapped, "shape": list(self.X.shape),
+            "raw_bytes": int(self.X.size) * 4, "observed_fraction": self.observed_fraction,
+            "ratio": float(self.X.size * 4 / max(int(model.nbytes), 1))}
         data["directional"] = self._directional(model, heldout)
-        return {"ser": ser(Xh[train], X[train]), "rms": rms(Xh[train], X[train])}, heldout, data
+        return train, heldout, data
+
+    def errors(self, model: Any) -> tuple[Errors, HeldoutErrors | None]:
+        """The model's errors on the training and the held-out entries (per image too),
+        summed slab by slab (:meth:`_entries`)."""
+        X = self.X
+        heldout: HeldoutErrors | None = None
+        if self.hold3.any():
+            image = self.dense.image_ids
+            sums, groups = Sums(), GroupErrors()
+            for idx in self._entries(self.hold3):
+                pred, want = self._predict(model, idx), X[idx]
+                sums.add(pred, want)
+                groups.add(pred.reshape(-1, 1), want.reshape(-1, 1),
+                           np.repeat(image[idx[0], idx[1]], X.shape[3]))
+            heldout = {"ser": sums.ser(), "rms": sums.rms(), "entries": sums.n,
+                       "per_image": groups.result()}
+        train = Sums()
+        for idx in self._entries(self.train3):
+            train.add(self._predict(model, idx), X[idx])
+        return {"ser": train.ser(), "rms": train.rms()}, heldout
 
     def _directional(self, model: Any, heldout: HeldoutErrors | None) -> Params:
         """The material a viewer draws (:func:`fitting.tensor.directional.interpolate`,
@@ -480,18 +520,19 @@ class _DenseData:
                           force=True)
         wo, wi = self.dense.directions()
         try:
-            self.material = directional.interpolate(model, wo, wi, self.train[..., 0])
+            self.material = directional.interpolate(model, wo, wi, self.train3)
         except ValueError as exc:
             self.material = None
             return {"error": str(exc)}
         out: Params = {k: self.material.info[k] for k in ("source_terms", "truncation_error")}
         out["terms"] = self.material.K
-        for name, sel in (("train", self.train), ("heldout", self.hold)):
+        for name, sel in (("train", self.train3), ("heldout", self.hold3)):
             if not sel.any():
                 continue
-            idx = np.nonzero(sel[..., 0])
-            pred, want = self.material.at_entries(idx, wo, wi), self.X[idx]
-            errs: Errors = {"ser": ser(pred, want), "rms": rms(pred, want)}
+            sums = Sums()
+            for idx in self._entries(sel):
+                sums.add(self.material.at_entries(idx, wo, wi), self.X[idx])
+            errs: Errors = {"ser": sums.ser(), "rms": sums.rms()}
             out[name] = errs
             if name == "heldout" and heldout is not None:
                 heldout["interpolated"] = errs

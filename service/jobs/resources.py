@@ -269,9 +269,12 @@ def _fit(f: JobFacts, lim: Limits) -> Resources:
 
 
 #: What the fit job itself holds per tensor entry besides the model's own work: the float32
-#: tensor (4 B), its training and held-out masks (2 B), and the float32 reconstruction with
-#: the float64 residuals it scores (4 + 2 × 8 B), rounded up.
-DENSE_JOB_BYTES = 32
+#: tensor (4 B) and its training and held-out masks, one bool per (view, light, texel) each
+#: (2 × 1/3 B), rounded up. Its errors are summed over slabs of texels
+#: (``fits._DenseData._entries``, a bounded amount the fixed 256 MiB covers), never over a
+#: reconstruction of the whole tensor. Beside it: two copies of the model's package (the
+#: best iterate early stopping keeps and the snapshot being scored), :func:`dense_fit`.
+DENSE_JOB_BYTES = 5
 
 
 def dense_fit(model: str, params: Mapping[str, Any], shape: tuple[int, ...]
@@ -287,7 +290,7 @@ def dense_fit(model: str, params: Mapping[str, Any], shape: tuple[int, ...]
     entries = math.prod(shape)
     mem = 256 * MiB + DENSE_JOB_BYTES * entries
     basis = (f"256 MiB + {DENSE_JOB_BYTES} B × {'×'.join(map(str, shape))} entries "
-             "(the job's tensor, masks and reconstruction)")
+             "(the job's tensor and masks)")
     est = None
     if entries:
         try:
@@ -295,8 +298,9 @@ def dense_fit(model: str, params: Mapping[str, Any], shape: tuple[int, ...]
         except InvalidParams:
             est = None
     if est is not None:
-        mem += est.peak_bytes
-        basis += f" + {gib(est.peak_bytes)} of the model's fit ({est.basis})"
+        mem += est.peak_bytes + 2 * est.package_bytes
+        basis += (f" + {gib(est.peak_bytes)} of the model's fit ({est.basis}) + 2 × "
+                  f"{gib(est.package_bytes)} of packages (the best iterate and a snapshot)")
     return Resources(mem, None, basis), est
 
 

@@ -70,11 +70,12 @@ def test_estimates_come_from_the_manifest_the_rig_and_the_parents_results(db: Da
     assert est["microfacet"].memory == 256 * MiB + 6 * 48 * 50_000_000 + 512 * 1_000_000
     assert est["microfacet"].threads is None
     assert est["ssf"].memory < 2 * GiB < est["microfacet"].memory
-    # a dense model: the job's 32 B an entry of the views × lights × texels × RGB tensor,
-    # and the model's own estimate (fitting.registry.estimate): inside EM (the tensor has
-    # gaps), Tucker's input and five float64 copies, EM's four, and the factors of its ranks
+    # a dense model: the job's 5 B an entry of the views × lights × texels × RGB tensor
+    # (float32 and two masks per (view, light, texel)), the model's own estimate
+    # (fitting.registry.estimate): inside EM (the tensor has gaps), Tucker's input and five
+    # float64 copies, EM's four, and the factors of its ranks; and two of its packages
     E = 3 * 4 * 1_000_000 * 3
-    dense = 256 * MiB + 32 * E
+    dense = 256 * MiB + jobres.DENSE_JOB_BYTES * E
     assert dense + (9 + 40 + 34) * E < est["tucker"].memory < dense + 100 * E + 64 * MiB
     assert "3×4×1000000×3 entries" in est["tucker"].basis and "ranks [3, 4, 16, 3]" in \
         est["tucker"].basis
