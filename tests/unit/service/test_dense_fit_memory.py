@@ -12,8 +12,8 @@ sums the training and held-out errors. Its peak of traced allocations (numpy rep
 buffers) must be at most what admission counts for it beside the fixed 256 MiB
 (``dense_fit``: ``DENSE_JOB_BYTES`` an entry, the model's estimated peak, two packages),
 and that count at most 3× the measurement (an upper bound, not a wild one). Measured:
-≈ 1.1 × below the estimate at this size (the fixed block work dominates; at 20 000 texels
-see bench/README.md, *dense fit memory*).
+19.1 B an entry against 45.2 admitted (the fixed allowance for the blocks dominates at
+this size; at 20 000 texels 11.3 against 12.6: bench/README.md, *dense fit memory*).
 
 Not covered: the directional refit that ``report`` runs afterwards
 (``fitting.tensor.directional.refit``, ≈ 220 B per entry; not in the admission estimate).
@@ -28,16 +28,17 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pytest
 
 SHAPE = (36, 16, 2500, 3)
 
 
-def _write_dense(root: Path) -> Any:
+def _write_dense(root: Path, shape: tuple[int, int, int, int] = SHAPE) -> Any:
     import zarr
 
     from acquisition.samples_store import DENSE_FORMAT, DenseTensor
 
-    V, L, T, c = SHAPE
+    V, L, T, c = shape
     rng = np.random.default_rng(0)
     g = zarr.open_group(str(root), mode="w").create_group("dense")
     x = (rng.random((V * L * c, 5)) @ rng.random((5, T))).reshape(V, L, c, T).transpose(0, 1, 3, 2)
@@ -68,13 +69,10 @@ class _Store:
         return self._dense
 
 
-def _measure(tmp: str) -> tuple[int, int, int, float]:
-    """(peak traced bytes, admission bytes beside the base, entries, held-out SER)."""
-    from fitting import registry
+def _context(tmp: str) -> Any:
+    """A running fit job's context on a fresh SQLite database."""
     from service.jobs import JobContext
     from service.jobs.context import WorkerConfig
-    from service.jobs.fits import EarlyStopping, _callback, _DenseData
-    from service.jobs.resources import MiB, dense_fit
     from storage import jobs as jobrepo
     from storage import migrate
     from storage.db import Database
@@ -90,7 +88,16 @@ def _measure(tmp: str) -> tuple[int, int, int, float]:
         job = jobrepo.get_job(s, job_id)
     cfg = WorkerConfig(database_url=url, data_dir=tmp, heartbeat_s=5.0, progress_interval_s=0.0,
                        retry_backoff_s=0.0)
-    ctx = JobContext(job, att, cfg, db, "tcp://w:1", threads=1)
+    return JobContext(job, att, cfg, db, "tcp://w:1", threads=1)
+
+
+def _measure(tmp: str) -> tuple[int, int, int, float]:
+    """(peak traced bytes, admission bytes beside the base, entries, held-out SER)."""
+    from fitting import registry
+    from service.jobs.fits import EarlyStopping, _callback, _DenseData
+    from service.jobs.resources import MiB, dense_fit
+
+    ctx = _context(tmp)
     store = _Store(_write_dense(Path(tmp) / "samples.zarr"))
     admitted = dense_fit("pca", {}, SHAPE)[0].memory - 256 * MiB
 
@@ -113,3 +120,46 @@ def test_admission_bounds_a_dense_pca_fit(tmp_path: Path) -> None:
     print(f"peak {peak / entries:.2f} B/entry, admitted {admitted / entries:.2f} B/entry")
     assert heldout_ser < 0.2  # a real fit (measured 0.09 after three EM iterations)
     assert peak <= admitted <= 3 * peak, (peak, admitted)
+
+
+def _report(tmp: str) -> tuple[Any, Any]:
+    """The job's report of a small pca fit, and the same errors from the whole
+    reconstruction and boolean-mask copies (how the job computed them before)."""
+    from fitting import registry
+    from fitting.metrics import per_group_errors, rms, ser
+    from service.jobs.fits import EarlyStopping, _callback, _DenseData
+
+    ctx = _context(tmp)
+    store = _Store(_write_dense(Path(tmp) / "small.zarr", (6, 5, 300, 3)))
+    data = _DenseData(ctx, store, registry.entry("pca"))  # type: ignore[arg-type]
+    model = data.make({})
+    model.max_iter = 3
+    data.fit(model, _callback(ctx, model, data, EarlyStopping(3)))
+    train, heldout, facts = data.report(model, [], None)
+    X, Xh = data.X, model.decompress()
+    hold, fitted = np.array(data.hold), np.array(data.train)
+    image = np.broadcast_to(data.dense.image_ids[:, :, None, None], X.shape)
+    whole = {"train": {"ser": ser(Xh[fitted], X[fitted]), "rms": rms(Xh[fitted], X[fitted])},
+             "heldout": {"ser": ser(Xh[hold], X[hold]), "rms": rms(Xh[hold], X[hold]),
+                         "entries": int(hold.sum()),
+                         "per_image": per_group_errors(Xh[hold][:, None], X[hold][:, None],
+                                                       image[hold])}}
+    assert "error" not in facts["directional"], facts["directional"]
+    return {"train": train, "heldout": heldout}, whole
+
+
+def test_the_report_sums_the_same_errors_slab_by_slab(tmp_path: Path) -> None:
+    """The job's errors, summed over slabs of texels, equal those of the whole
+    reconstruction to 1e-6 relative (float64 sums in another order, over float32 values
+    that decompress_at and decompress round differently: measured 9e-9)."""
+    with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
+        got, want = pool.submit(_report, str(tmp_path)).result()
+    assert got["train"] == pytest.approx(want["train"], rel=1e-6)
+    per, per_want = got["heldout"].pop("per_image"), want["heldout"].pop("per_image")
+    assert got["heldout"].pop("interpolated")["ser"] > 0  # the directional material's
+    assert got["heldout"] == pytest.approx(want["heldout"], rel=1e-6)
+    groups, groups_want = per.pop("groups"), per_want.pop("groups")
+    assert per == pytest.approx(per_want, rel=1e-6)
+    assert [g["group"] for g in groups] == [g["group"] for g in groups_want]
+    for g, w in zip(groups, groups_want, strict=True):
+        assert g == pytest.approx(w, rel=1e-6)
