@@ -309,10 +309,58 @@ def _entry_angles(axes: tuple[Axis, ...], wo: Array, wi: Array, index: tuple[Any
     return idx, w, np.asarray(cos_i, np.float64)
 
 
+#: Entries ((view, light, texel) triples) the angular tables are fitted on at most: beyond
+#: it, on a seeded subset of whole texels (the tables are shared by every texel; 576 knots per
+#: term need far fewer), and every texel's coefficients are then solved in texel chunks of
+#: at most this many entries. Bounds the refit's memory: ≈ :data:`REFIT_BYTES` an entry.
+MAX_REFIT_ENTRIES = 1 << 20
+#: Peak bytes of the refit per entry it works on (its sparse trilinear design, 8 knots an
+#: entry, the entry's angles, the model's reconstruction and the sweep's residuals; 36 × 16 ×
+#: 500 × 3 measured ≈ 660 B a (view, light, texel) entry by tracemalloc), rounded up.
+REFIT_BYTES = 1024
+
+
+def refit_peak_bytes(shape: tuple[int, ...], terms: int = MAX_TERMS) -> int:
+    """An upper bound of what :func:`refit` holds on a ``(V, L, T, 3)`` tensor: its working
+    set on at most :data:`MAX_REFIT_ENTRIES` entries, the boolean visibility of every
+    entry, and per texel the coefficients (three float64 copies)."""
+    V, L, T, nc = _shape4(shape)
+    return int(REFIT_BYTES * min(V * L * T, MAX_REFIT_ENTRIES) + 2 * V * L * T
+               + 3 * 8 * T * terms * nc)
+
+
+def _visible(weight: NDArray[Any], wo: Array, wi: Array) -> NDArray[np.bool_]:
+    """(V, L, T): entries with weight and both directions above the texel's horizon."""
+    return ((np.asarray(weight) > 0) & (wo[:, None, :, 2] > 0)
+            & (wi[None, :, :, 2] > 0))
+
+
+def _texel_subset(counts: NDArray[np.int64], max_entries: int) -> NDArray[np.intp] | None:
+    """Whole texels, seeded, whose entries stay within ``max_entries`` (None: all fit)."""
+    if int(counts.sum()) <= max_entries:
+        return None
+    order = np.random.default_rng(0).permutation(counts.size)
+    keep = order[np.cumsum(counts[order]) <= max_entries]
+    return np.sort(keep if keep.size else order[:1])
+
+
+def _texel_chunks(counts: NDArray[np.int64], max_entries: int) -> list[tuple[int, int]]:
+    """Consecutive texel ranges of at most ``max_entries`` entries (a texel alone may
+    exceed it)."""
+    out, lo, acc = [], 0, 0
+    for t, c in enumerate(counts.tolist()):
+        if acc and acc + c > max_entries:
+            out.append((lo, t))
+            lo, acc = t, 0
+        acc += c
+    out.append((lo, counts.size))
+    return out
+
+
 def refit(terms: Terms, wo: NDArray[Any], wi: NDArray[Any], weight: NDArray[Any],
           knots: tuple[int, int, int] = DEFAULT_KNOTS, smoothness: float = 1e-1,
-          ridge: float = 1e-3, sweeps: int = 4, flat_phi_d: float = 1e4
-          ) -> DirectionalMaterial:
+          ridge: float = 1e-3, sweeps: int = 4, flat_phi_d: float = 1e4,
+          max_entries: int = MAX_REFIT_ENTRIES) -> DirectionalMaterial:
     """The angular refit of ``terms`` (module docstring): ``wo`` (V, T, 3), ``wi``
     (L, T, 3) local unit directions, ``weight`` (V, L, T) ≥ 0 (the training mask; entries
     with a direction below the texel's horizon count 0). ``sweeps`` block-coordinate
@@ -320,29 +368,89 @@ def refit(terms: Terms, wo: NDArray[Any], wi: NDArray[Any], weight: NDArray[Any]
     ``Σ w (cos θi Σ_k f_k S[t,k,:] − X̂)² + Σ_k λ_k (‖Δ² f_k‖² + flat_phi_d ‖∂_φd f_k‖²)``
     follow the start from ``B``. ``flat_phi_d`` (first differences along φd) keeps f_k flat
     in φd unless the data insist: a capture's few (view, light) pairs leave most φd cells
-    empty (planar tiny capture: held-out SER 1.2 with it 0, 0.37 with 1e4)."""
-    from scipy.sparse.linalg import cg
+    empty (planar tiny capture: held-out SER 1.2 with it 0, 0.37 with 1e4).
 
+    More than ``max_entries`` entries: the tables are fitted on a seeded subset of whole
+    texels holding at most that many, then every other texel's coefficients are solved
+    against them in texel chunks of at most that many (ridge towards the model's own
+    ``C``), so memory stays bounded (:func:`refit_peak_bytes`)."""
     V, L, T, nc = terms.shape
     wo = np.asarray(wo, np.float64)
     wi = np.asarray(wi, np.float64)
     if wo.shape != (V, T, 3) or wi.shape != (L, T, 3):
         raise ValueError(f"wo must be ({V}, {T}, 3) and wi ({L}, {T}, 3), got {wo.shape}, "
                          f"{wi.shape}")
-    W = np.asarray(weight, np.float64) * (wo[:, None, :, 2] > 0) * (wi[None, :, :, 2] > 0)
-    if not W.any():
+    weight = np.asarray(weight)
+    vis = _visible(weight, wo, wi)
+    counts = vis.sum(axis=(0, 1), dtype=np.int64)
+    if not counts.any():
         raise ValueError("no entry to refit: every weight is 0")
+    del vis
     axes = make_axes(list(knots), False)
-    G = int(np.prod([ax.knots for ax in axes]))
-    index = np.nonzero(W)
-    v, li, t = index
-    idx, w8, cos_i = _entry_angles(axes, wo, wi, index)
-    N, K = len(v), terms.K
-    A = sp.csr_matrix(((w8 * cos_i[:, None]).ravel(), (np.repeat(np.arange(N), 8), idx.ravel())),
-                      shape=(N, G))
-    wn = W[index]
-    Y = terms.B[v * L + li]  # (N, K)
-    Xh = np.einsum("nk,knc->nc", Y, terms.C[:, t, :])  # the model's reconstruction
+    sub = _texel_subset(counts, max_entries)
+    if sub is None:
+        table, S = _refit_texels(axes, terms, wo, wi, weight, smoothness, ridge, sweeps,
+                                 flat_phi_d)
+    else:
+        part = Terms(terms.B, terms.C[:, sub, :], (V, L, int(sub.size), nc))
+        table, S_sub = _refit_texels(axes, part, wo[:, sub], wi[:, sub], weight[:, :, sub],
+                                     smoothness, ridge, sweeps, flat_phi_d)
+        S = terms.C.transpose(1, 0, 2).copy()  # (T, K, 3)
+        for lo, hi in _texel_chunks(counts, max_entries):
+            chunk = Terms(terms.B, terms.C[:, lo:hi, :], (V, L, hi - lo, nc))
+            d = _Design(axes, chunk, wo[:, lo:hi], wi[:, lo:hi], weight[:, :, lo:hi])
+            if d.n:
+                S[lo:hi] = d.coefficients(table, S[lo:hi], ridge)
+        S[sub] = S_sub
+    sizes = tuple(ax.knots for ax in axes)
+    return DirectionalMaterial(axes, table.reshape((table.shape[0], *sizes)), S,
+                               {"smoothness": smoothness, "flat_phi_d": flat_phi_d,
+                                "ridge": ridge, "sweeps": sweeps})
+
+
+class _Design:
+    """The entries of ``terms``' texels with weight: their trilinear design ``A`` (cos θi
+    times the 8 knot weights), weights, texels, the model's values ``Xh`` and ``B`` rows."""
+
+    def __init__(self, axes: tuple[Axis, ...], terms: Terms, wo: Array, wi: Array,
+                 weight: NDArray[Any]) -> None:
+        V, L, T, nc = terms.shape
+        G = int(np.prod([ax.knots for ax in axes]))
+        W = np.where(_visible(weight, wo, wi), np.asarray(weight, np.float64), 0.0)
+        index = np.nonzero(W)
+        v, li, t = index
+        self.n, self.T, self.nc, self.G = len(v), T, nc, G
+        idx, w8, cos_i = _entry_angles(axes, wo, wi, index)
+        self.A = sp.csr_matrix(((w8 * cos_i[:, None]).ravel(),
+                                (np.repeat(np.arange(self.n), 8), idx.ravel())),
+                               shape=(self.n, G))
+        self.wn = W[index]
+        self.t = t
+        self.Y = terms.B[v * L + li]  # (N, K)
+        self.Xh = np.einsum("nk,knc->nc", self.Y, terms.C[:, t, :])  # the model's values
+
+    def coefficients(self, table: Array, S: Array, ridge: float) -> Array:
+        """Every texel's (K, 3) coefficients against ``table``, ridge towards ``S``."""
+        K = table.shape[0]
+        Dk = self.A @ table.T  # (N, K): cos θi f_k at each entry
+        DtD = np.zeros((self.T, K, K))
+        DtX = np.zeros((self.T, K, self.nc))
+        wn, t = self.wn, self.t
+        np.add.at(DtD, t, wn[:, None, None] * Dk[:, :, None] * Dk[:, None, :])
+        np.add.at(DtX, t, wn[:, None, None] * Dk[:, :, None] * self.Xh[:, None, :])
+        mu = ridge * np.trace(DtD, axis1=1, axis2=2) / K + 1e-12
+        return np.asarray(np.linalg.solve(DtD + mu[:, None, None] * np.eye(K),
+                                          DtX + mu[:, None, None] * S))
+
+
+def _refit_texels(axes: tuple[Axis, ...], terms: Terms, wo: Array, wi: Array,
+                  weight: NDArray[Any], smoothness: float, ridge: float, sweeps: int,
+                  flat_phi_d: float) -> tuple[Array, Array]:
+    """:func:`refit`'s alternation on all of ``terms``' texels: (tables (K, G), S (T, K, 3))."""
+    from scipy.sparse.linalg import cg
+
+    d = _Design(axes, terms, wo, wi, weight)
+    A, wn, t, Y, Xh, G, K = d.A, d.wn, d.t, d.Y, d.Xh, d.G, terms.K
     D2 = differences(axes, 2)
     D1 = differences(axes, 1, (0.0, 0.0, 1.0))  # φd: flat unless the data say otherwise
     P = (D2.T @ D2 + flat_phi_d * (D1.T @ D1)).tocsr()
@@ -354,8 +462,8 @@ def refit(terms: Terms, wo: NDArray[Any], wi: NDArray[Any], weight: NDArray[Any]
         N_k = (A.T @ sp.diags(r) @ A).tocsr()
         scale = max(float(N_k.diagonal().sum()) / G, 1e-300)
         lhs = (N_k + smoothness * scale * P + 1e-10 * scale * eye).tocsr()
-        d = lhs.diagonal()
-        pre = sp.diags(1.0 / np.where(d > 0, d, 1.0))
+        diag = lhs.diagonal()
+        pre = sp.diags(1.0 / np.where(diag > 0, diag, 1.0))
         x, _ = cg(lhs, rhs, x0=x0, rtol=1e-10, maxiter=4 * G, M=pre)
         return np.asarray(x)
 
@@ -366,18 +474,7 @@ def refit(terms: Terms, wo: NDArray[Any], wi: NDArray[Any], weight: NDArray[Any]
         r = wn * energy[k, t]
         table[k] = solve(r, A.T @ (r * Y[:, k]), table[k])
     S = terms.C.transpose(1, 0, 2).copy()  # (T, K, 3)
-
-    def coefficients(S: Array) -> Array:
-        Dk = A @ table.T  # (N, K): cos θi f_k at each entry
-        DtD = np.zeros((T, K, K))
-        DtX = np.zeros((T, K, nc))
-        np.add.at(DtD, t, wn[:, None, None] * Dk[:, :, None] * Dk[:, None, :])
-        np.add.at(DtX, t, wn[:, None, None] * Dk[:, :, None] * Xh[:, None, :])
-        mu = ridge * np.trace(DtD, axis1=1, axis2=2) / K + 1e-12
-        return np.asarray(np.linalg.solve(DtD + mu[:, None, None] * np.eye(K),
-                                          DtX + mu[:, None, None] * S))
-
-    S = coefficients(S)
+    S = d.coefficients(table, S, ridge)
     for _ in range(sweeps):
         Dk = A @ table.T
         Sn = S[t]  # (N, K, 3)
@@ -391,11 +488,8 @@ def refit(terms: Terms, wo: NDArray[Any], wi: NDArray[Any], weight: NDArray[Any]
             table[k] = solve(r, A.T @ (wn * num), table[k])
             Dk[:, k] = A @ table[k]
             resid = target - Dk[:, k:k + 1] * Sn[:, k, :]
-        S = coefficients(S)
-    sizes = tuple(ax.knots for ax in axes)
-    return DirectionalMaterial(axes, table.reshape((K, *sizes)), S,
-                               {"smoothness": smoothness, "flat_phi_d": flat_phi_d, "ridge": ridge,
-                                "sweeps": sweeps})
+        S = d.coefficients(table, S, ridge)
+    return table, S
 
 
 def interpolate(model: Any, wo: NDArray[Any], wi: NDArray[Any], weight: NDArray[Any],

@@ -289,6 +289,7 @@ def dense_fit(model: str, params: Mapping[str, Any], shape: tuple[int, ...]
     reports them) or the shape is empty; the memory is then the tensor's alone."""
     from fitting.base import InvalidParams
     from fitting.registry import estimate as model_estimate
+    from fitting.tensor.directional import refit_peak_bytes
 
     entries = math.prod(shape)
     mem = 256 * MiB + DENSE_JOB_BYTES * entries
@@ -301,9 +302,14 @@ def dense_fit(model: str, params: Mapping[str, Any], shape: tuple[int, ...]
         except InvalidParams:
             est = None
     if est is not None:
-        mem += est.peak_bytes + 2 * est.package_bytes
-        basis += (f" + {gib(est.peak_bytes)} of the model's fit ({est.basis}) + 2 × "
-                  f"{gib(est.package_bytes)} of packages (the best iterate and a snapshot)")
+        # after the fit, the directional refit (what the viewer draws) works beside the
+        # model: the larger of the two working sets, not their sum
+        refit = refit_peak_bytes(shape) if len(shape) == 4 else 0
+        mem += max(est.peak_bytes, refit) + 2 * est.package_bytes
+        basis += (f" + {gib(max(est.peak_bytes, refit))}, the larger of the model's fit "
+                  f"({gib(est.peak_bytes)}: {est.basis}) and the directional refit "
+                  f"({gib(refit)}) + 2 × {gib(est.package_bytes)} of packages (the best "
+                  "iterate and a snapshot)")
     return Resources(mem, None, basis), est
 
 

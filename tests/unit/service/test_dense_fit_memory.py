@@ -12,11 +12,13 @@ sums the training and held-out errors. Its peak of traced allocations (numpy rep
 buffers) must be at most what admission counts for it beside the fixed 256 MiB
 (``dense_fit``: ``DENSE_JOB_BYTES`` an entry, the model's estimated peak, two packages),
 and that count at most 3× the measurement (an upper bound, not a wild one). Measured:
-19.1 B an entry against 45.2 admitted (the fixed allowance for the blocks dominates at
-this size; at 20 000 texels 11.3 against 12.6: bench/README.md, *dense fit memory*).
+158 B an entry against 255 admitted, the directional refit's capped working set
+dominating at this size (the fit alone: 19.1 against 45.2; at 20 000 texels 11.3
+against 12.6: bench/README.md, *dense fit memory*).
 
-Not covered: the directional refit that ``report`` runs afterwards
-(``fitting.tensor.directional.refit``, ≈ 220 B per entry; not in the admission estimate).
+Then the directional refit ``report`` runs afterwards (``fitting.tensor.directional.refit``:
+its tables on at most ``MAX_REFIT_ENTRIES`` entries, every texel's coefficients in chunks),
+which admission counts as the larger of it and the model's fit (``refit_peak_bytes``).
 """
 
 from __future__ import annotations
@@ -108,6 +110,8 @@ def _measure(tmp: str) -> tuple[int, int, int, float]:
     model.max_iter = 3
     data.fit(model, _callback(ctx, model, data, EarlyStopping(3)))
     _train, heldout = data.errors(model)
+    directional = data._directional(model, heldout)  # what the viewer draws, as report() runs it
+    assert "error" not in directional, directional
     peak = tracemalloc.get_traced_memory()[1]
     tracemalloc.stop()
     assert heldout is not None and heldout["ser"] is not None

@@ -77,6 +77,38 @@ def test_refit_recovers_a_smooth_angular_function_between_captured_views() -> No
     assert np.sqrt(((p - w) ** 2).sum() / (w**2).sum()) < 0.08
 
 
+def test_bounded_refit_fits_its_tables_on_a_texel_subset_and_solves_every_texel() -> None:
+    """Past ``max_entries``, the tables come from a seeded subset of whole texels and every
+    other texel's coefficients are solved against them chunk by chunk: the held-out view
+    is predicted almost as well as by the whole refit (measured 0.026 vs 0.025 with a
+    third of the texels), and the memory bound counts the capped working set."""
+    T, V, L = 120, 9, 9
+    wo, wi = curved_capture(T, V, L)
+    S = np.random.default_rng(1).uniform(0.2, 1, (T, 3, 3)) * np.array([[1], [0.5], [0.8]])
+    v, li, t = (i.ravel() for i in np.meshgrid(np.arange(V), np.arange(L), np.arange(T),
+                                                 indexing="ij"))
+    X = _truth(wi[li, t], wo[v, t], t, S).reshape(V, L, T, 3)
+    terms, _ = d.compress(d.tensor_terms(X[1:]), 16)
+    w = np.ones((V - 1, L, T))
+    entries = int(((wo[1:, None, :, 2] > 0) & (wi[None, :, :, 2] > 0)).sum())
+    lv, tv = np.nonzero((wo[0][None, :, 2] > 0) & (wi[:, :, 2] > 0))
+    want = X[0][lv, tv]
+
+    def rel(m: d.DirectionalMaterial) -> float:
+        pred = m.predict(tv, wi[lv, tv], wo[0, tv])
+        return float(np.sqrt(((pred - want) ** 2).sum() / (want**2).sum()))
+
+    whole = d.refit(terms, wo[1:], wi, w, smoothness=1e-2, flat_phi_d=0.0)
+    same = d.refit(terms, wo[1:], wi, w, smoothness=1e-2, flat_phi_d=0.0, max_entries=entries)
+    np.testing.assert_array_equal(same.table, whole.table)  # under the bound: the same fit
+    part = d.refit(terms, wo[1:], wi, w, smoothness=1e-2, flat_phi_d=0.0,
+                   max_entries=entries // 3)
+    assert part.coefficients.shape == whole.coefficients.shape
+    assert not np.array_equal(part.table, whole.table)
+    assert rel(part) < max(1.5 * rel(whole), 0.05), (rel(part), rel(whole))
+    assert d.refit_peak_bytes((8, 8, 10**6, 3)) < 2 * d.REFIT_BYTES * d.MAX_REFIT_ENTRIES + 3e8
+
+
 SHAPE = (5, 6, 40, 3)
 
 
