@@ -74,13 +74,20 @@ class Errors(TypedDict):
     rms: float | None
 
 
+class InterpolatedErrors(Errors, total=False):
+    """A dense model's material as the viewer draws it, on the held-out images."""
+
+    per_image: dict[str, object]
+
+
 class HeldoutErrors(Errors, total=False):
     """The errors on the held-out images, with how much was held out."""
 
     #: a dense model: the errors of the material a viewer draws (interpolated between the
     #: captured directions, :mod:`fitting.tensor.directional`) at the held-out entries'
-    #: own directions; ``ser``/``rms`` are the model's at its (view, light) indices
-    interpolated: Errors
+    #: own directions, per held-out image too; ``ser``/``rms`` are the model's at its
+    #: (view, light) indices
+    interpolated: InterpolatedErrors
     samples: int
     images: list[int]
     entries: int
@@ -526,16 +533,22 @@ class _DenseData:
             return {"error": str(exc)}
         out: Params = {k: self.material.info[k] for k in ("source_terms", "truncation_error")}
         out["terms"] = self.material.K
+        image = self.dense.image_ids
         for name, sel in (("train", self.train3), ("heldout", self.hold3)):
             if not sel.any():
                 continue
-            sums = Sums()
+            sums, groups = Sums(), GroupErrors()
             for idx in self._entries(sel):
-                sums.add(self.material.at_entries(idx, wo, wi), self.X[idx])
+                pred, want = self.material.at_entries(idx, wo, wi), self.X[idx]
+                sums.add(pred, want)
+                if name == "heldout":
+                    groups.add(pred.reshape(-1, 1), want.reshape(-1, 1),
+                               np.repeat(image[idx[0], idx[1]], self.X.shape[3]))
             errs: Errors = {"ser": sums.ser(), "rms": sums.rms()}
             out[name] = errs
             if name == "heldout" and heldout is not None:
-                heldout["interpolated"] = errs
+                heldout["interpolated"] = {"ser": errs["ser"], "rms": errs["rms"],
+                                           "per_image": groups.result()}
         return out
 
     def relit(self, model: Any) -> tuple[Mapping[str, object] | None, list[str]]:
@@ -721,13 +734,23 @@ def quality_warnings(report: FitReport, limit: float) -> list[str]:
     if per is None:
         out.append("no held-out images: the fit's error on unseen data is unknown")
         return out
-    med, p90 = _num(per.get("rel_rms_median")), _num(per.get("rel_rms_p90"))
-    groups = per.get("groups")
-    n = len(groups) if isinstance(groups, list) else 0
-    if med is not None and np.isfinite(med) and med > limit:
-        out.append(f"held-out relative RMS {med:.3g} (median over {n} images, p90 {p90:.3g}) "
-                   f"is above {limit:g}, the threshold (MATACQ_FIT_WARN_REL_RMS): the material "
-                   "does not predict the images it did not see")
+    # a dense model: its own values at the captured (view, light) pairs, and the material
+    # the viewer draws between them (fitting/tensor/directional.py), each judged
+    interp = heldout.get("interpolated") if heldout is not None else None
+    judged = [("the material", per)]
+    if isinstance(interp, dict) and isinstance(interp.get("per_image"), dict):
+        judged = [("the model at the captured directions", per),
+                  ("the material the viewer draws (interpolated between the captured "
+                   "directions)", interp["per_image"])]
+    for what, p in judged:
+        med, p90 = _num(p.get("rel_rms_median")), _num(p.get("rel_rms_p90"))
+        groups = p.get("groups")
+        n = len(groups) if isinstance(groups, list) else 0
+        if med is not None and np.isfinite(med) and med > limit:
+            out.append(f"held-out relative RMS {med:.3g} (median over {n} images, p90 "
+                       f"{p90:.3g}) is above {limit:g}, the threshold "
+                       f"(MATACQ_FIT_WARN_REL_RMS): {what} does not predict the images it "
+                       "did not see")
     neg = _num(per.get("negative_fraction")) or 0.0
     if neg > 0.001:
         out.append(f"{neg:.1%} of the predicted held-out reflectance values are negative")

@@ -50,3 +50,21 @@ def test_quality_warnings() -> None:
     assert len(w) == 1 and "held-out relative RMS 0.5" in w[0] and "above 0.25" in w[0]
     assert quality_warnings({"heldout": {"per_image": per}}, 0.6) == []
     assert "unknown" in quality_warnings({"heldout": None}, 0.25)[0]
+
+
+def test_quality_warnings_judge_a_dense_models_viewer_material_too() -> None:
+    """A dense model: its values at the captured pairs and the interpolated material the
+    viewer draws are judged apart, each warning saying which."""
+    bad = per_group_errors(np.ones((4, 3)) * 1.5, np.ones((4, 3)), [0, 0, 1, 1])
+    good = per_group_errors(np.ones((4, 3)) * 1.1, np.ones((4, 3)), [0, 0, 1, 1])
+    w = quality_warnings({"heldout": {"per_image": good,
+                                      "interpolated": {"ser": 0.2, "rms": 0.5,
+                                                       "per_image": bad}}}, 0.25)
+    assert len(w) == 1 and "the material the viewer draws" in w[0] and "0.5" in w[0]
+    w = quality_warnings({"heldout": {"per_image": bad,
+                                      "interpolated": {"ser": 0.0, "rms": 0.1,
+                                                       "per_image": good}}}, 0.25)
+    assert len(w) == 1 and "the model at the captured directions" in w[0]
+    assert quality_warnings({"heldout": {"per_image": good,
+                                         "interpolated": {"ser": 0.0, "rms": 0.1,
+                                                          "per_image": good}}}, 0.25) == []
