@@ -10,8 +10,12 @@ fronto-parallel patch of the reference image is compared with its projection int
 nearest neighbouring views by normalised cross-correlation (NCC, blind to gain and offset,
 so the dome's view-dependent shading and a coaxial light that moves with the camera do
 not matter); with ``slanted`` the patch is also tried on the plane of the hull's normal
-where the ray enters (the hull is right near the rims, where surfaces are oblique). A coarse sweep (two pixel footprints a step) is followed by a fine one around
-its best depth (a quarter of a step, parabolic peak).
+where the ray enters (the hull is right near the rims, where surfaces are oblique). A coarse sweep (three pixel footprints a step, 16 of the patch's
+pixels, branch and bound over the neighbours: a depth stops being scored as soon as its
+mean NCC cannot beat the best so far) is followed by a fine one around its best depth
+(the whole patch; a hill climb over quarter steps within ±1 step, parabolic peak). The
+projection of a patch pixel into a neighbour is linear in the depth up to the division
+(the ray and the reference centre are rotated into each neighbour's frame once per ray).
 
 A depth is kept when its mean NCC is at least ``min_ncc`` and at least one neighbour's
 depth map agrees with it (within ``consistency`` footprints), which drops specular
@@ -94,14 +98,8 @@ class DepthMap:
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
-def _project(x: float, y: float, z: float, r: F64, t: F64, k: F64, d: F64
-             ) -> tuple[float, float, bool]:
-    """World point → pixel (COLMAP convention), OpenCV model (k1, k2, p1, p2, k3..k6;
-    ``d[8]`` = 0 marks a camera without distortion): the numba twin of
-    :meth:`acquisition.camera.Camera.project`, ``k, d`` from its ``kernel_intrinsics``."""
-    xc = r[0, 0] * x + r[0, 1] * y + r[0, 2] * z + t[0]
-    yc = r[1, 0] * x + r[1, 1] * y + r[1, 2] * z + t[1]
-    zc = r[2, 0] * x + r[2, 1] * y + r[2, 2] * z + t[2]
+def _pixel(xc: float, yc: float, zc: float, k: F64, d: F64) -> tuple[float, float, bool]:
+    """Camera-frame point → COLMAP pixel coordinates, OpenCV model (see :func:`_project`)."""
     if zc <= 1e-9:
         return 0.0, 0.0, False
     iz = 1.0 / zc
@@ -118,63 +116,73 @@ def _project(x: float, y: float, z: float, r: F64, t: F64, k: F64, d: F64
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
-def _bilinear(img: NDArray[np.float32], h: int, w: int, u: float, v: float) -> float:
-    """``img`` at COLMAP pixel coordinates (u, v), bilinear; NaN outside."""
-    fx = u - PIXEL_CENTRE  # index coordinates (acquisition.camera)
-    fy = v - PIXEL_CENTRE
-    if fx < 0.0 or fy < 0.0 or fx > w - 1.001 or fy > h - 1.001:
-        return np.nan
-    ix = int(fx)
-    iy = int(fy)
-    ax = fx - ix
-    ay = fy - iy
-    top = img[iy, ix] * (1.0 - ax) + img[iy, ix + 1] * ax
-    bot = img[iy + 1, ix] * (1.0 - ax) + img[iy + 1, ix + 1] * ax
-    return top * (1.0 - ay) + bot * ay
+def _project(x: float, y: float, z: float, r: F64, t: F64, k: F64, d: F64
+             ) -> tuple[float, float, bool]:
+    """World point → pixel (COLMAP convention), OpenCV model (k1, k2, p1, p2, k3..k6;
+    ``d[8]`` = 0 marks a camera without distortion): the numba twin of
+    :meth:`acquisition.camera.Camera.project`, ``k, d`` from its ``kernel_intrinsics``."""
+    return _pixel(r[0, 0] * x + r[0, 1] * y + r[0, 2] * z + t[0],
+                  r[1, 0] * x + r[1, 1] * y + r[1, 2] * z + t[1],
+                  r[2, 0] * x + r[2, 1] * y + r[2, 2] * z + t[2], k, d)
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
-def _score(z: float, centre: F64, dirs: F64, fac: F64, qs: NDArray[np.int64], ref: F64,
-           ref_norm: float, nbrs: NDArray[np.int64], rot: F64, trans: F64, kmat: F64,
-           dist: F64, images: NDArray[np.float32], sizes: NDArray[np.int64], buf: F64) -> float:
-    """Mean NCC over neighbours of the patch pixels ``qs`` at camera depth ``z`` of the
-    patch centre; pixel ``q`` lies at depth ``z · fac[q]`` (its plane's slant). ``ref``:
-    the reference values of ``qs``, mean-free. NaN: no valid neighbour."""
+def _score(z: float, a: F64, b: F64, qs: NDArray[np.int64], ref: F64, ref_norm: float,
+           nb: NDArray[np.int64], kmat: F64, dist: F64, images: NDArray[np.float32],
+           sizes: NDArray[np.int64], beat: float) -> float:
+    """Mean NCC over the neighbours ``nb`` of the patch pixels ``qs`` at camera depth ``z``
+    of the patch centre. In neighbour ``k``'s camera frame patch pixel ``q`` lies at
+    ``a[k] + z · b[k, q]`` (``a``: the reference centre, ``b``: the pixel's ray scaled by its
+    plane's slant, both rotated into that frame: the projection is linear in ``z`` up to the
+    division). ``ref``: the reference values of ``qs``, mean-free. One pass per neighbour
+    (sums of values, squares and products with ``ref``). NaN: no valid neighbour.
+    −inf as soon as the mean cannot exceed ``beat`` any more (each NCC is at most 1):
+    branch and bound for the coarse sweep, exact."""
     npatch = qs.shape[0]
     total = 0.0
     count = 0
-    for kk in range(nbrs.shape[0]):
-        c = nbrs[kk]
-        if c < 0:
-            continue
+    for kk in range(nb.shape[0]):
+        c = nb[kk]
         hc, wc = sizes[c, 0], sizes[c, 1]
+        xmax = wc - 1.001
+        ymax = hc - 1.001
+        ax, ay, az = a[kk, 0], a[kk, 1], a[kk, 2]
+        kc = kmat[c]
+        dc = dist[c]
         ok = True
-        m = 0.0
+        s1 = 0.0
+        s2 = 0.0
+        sr = 0.0
         for j in range(npatch):
             q = qs[j]
-            zq = z * fac[q]
-            u, v, good = _project(centre[0] + zq * dirs[q, 0], centre[1] + zq * dirs[q, 1],
-                                  centre[2] + zq * dirs[q, 2], rot[c], trans[c], kmat[c],
-                                  dist[c])
-            val = _bilinear(images[c], hc, wc, u, v) if good else np.nan
-            if np.isnan(val):
+            u, v, good = _pixel(ax + z * b[kk, q, 0], ay + z * b[kk, q, 1],
+                                az + z * b[kk, q, 2], kc, dc)
+            fx = u - PIXEL_CENTRE  # index coordinates (acquisition.camera)
+            fy = v - PIXEL_CENTRE
+            # (written so that a NaN coordinate fails too)
+            if not (good and fx >= 0.0 and fy >= 0.0 and fx <= xmax and fy <= ymax):
                 ok = False
                 break
-            buf[j] = val
-            m += val
+            ix = int(fx)
+            iy = int(fy)
+            wx = fx - ix
+            wy = fy - iy
+            top = images[c, iy, ix] * (1.0 - wx) + images[c, iy, ix + 1] * wx
+            bot = images[c, iy + 1, ix] * (1.0 - wx) + images[c, iy + 1, ix + 1] * wx
+            val = top * (1.0 - wy) + bot * wy
+            s1 += val
+            s2 += val * val
+            sr += val * ref[j]
         if not ok:
             continue
-        m /= npatch
-        var = 0.0
-        cov = 0.0
-        for j in range(npatch):
-            e = buf[j] - m
-            var += e * e
-            cov += e * ref[j]
+        var = s2 - s1 * s1 / npatch
         if var <= 1e-8 * npatch:
             continue
-        total += cov / (ref_norm * np.sqrt(var))
+        total += sr / (ref_norm * np.sqrt(var))
         count += 1
+        left = nb.shape[0] - 1 - kk  # the best the rest can do: all valid, NCC 1
+        if (total + left) / (count + left) < beat - 1e-12:
+            return -np.inf
     return total / count if count > 0 else np.nan
 
 
@@ -187,6 +195,15 @@ def _centred(ref: F64, qs: NDArray[np.int64]) -> tuple[F64, float]:
     return r, float(np.sqrt(np.sum(r * r)))
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _fine(z: float, a: F64, b: F64, qs: NDArray[np.int64], ref: F64, ref_norm: float,
+          nb: NDArray[np.int64], kmat: F64, dist: F64, images: NDArray[np.float32],
+          sizes: NDArray[np.int64]) -> float:
+    """:func:`_score` without the bound, −inf for NaN (no valid neighbour)."""
+    s = _score(z, a, b, qs, ref, ref_norm, nb, kmat, dist, images, sizes, -np.inf)
+    return s if not np.isnan(s) else -np.inf
+
+
 @numba.njit(cache=True, nogil=True)
 def sweep(centre: F64, dirs: F64, fac: F64, ref: F64, z_lo: F64, z_hi: F64, dz: F64,
           coarse: NDArray[np.int64], nbrs: NDArray[np.int64], rot: F64, trans: F64, kmat: F64,
@@ -196,26 +213,57 @@ def sweep(centre: F64, dirs: F64, fac: F64, ref: F64, z_lo: F64, z_hi: F64, dz: 
     of the patch's pixels scaled to unit camera z; ``fac`` (N,H,P): per slant hypothesis the
     depth of each patch pixel relative to the centre's; ``ref`` (N,P): reference values.
     The coarse sweep (steps ``dz``) scores the patch pixels ``coarse`` only; the fine one
-    (quarter steps around the coarse best, parabolic peak) the whole patch."""
+    (a hill climb over quarter steps within ±1 step of the coarse best: half steps −½, 0,
+    ½ first, then the quarter steps beside the best; parabolic peak) the whole patch. A slant
+    hypothesis equal to the fronto-parallel one (``fac`` all 1: the plane fell back) is
+    not swept twice."""
     n, npatch = ref.shape
     nh = fac.shape[1]
     full = np.arange(npatch)
     best_z = np.full(n, np.nan)
     best_s = np.full(n, np.nan)
+    nb = nbrs[nbrs >= 0]
+    m = nb.shape[0]
+    a = np.empty((m, 3))  # the reference centre in each neighbour's camera frame
+    for kk in range(m):
+        c = nb[kk]
+        for r in range(3):
+            a[kk, r] = (rot[c, r, 0] * centre[0] + rot[c, r, 1] * centre[1]
+                        + rot[c, r, 2] * centre[2] + trans[c, r])
+    rd = np.empty((m, npatch, 3))  # the ray's patch directions in the neighbours' frames
+    b = np.empty((nh, m, npatch, 3))  # … times each hypothesis' slant
+    sc = np.empty(9)
     for i in range(n):
         rc, rcn = _centred(ref[i], coarse)
         rf, rfn = _centred(ref[i], full)
         if rfn <= 1e-4 * np.sqrt(npatch) or rcn <= 1e-6 or not (z_hi[i] > z_lo[i]):
             continue
-        buf = np.empty(npatch)
+        for kk in range(m):
+            c = nb[kk]
+            for q in range(npatch):
+                for r in range(3):
+                    rd[kk, q, r] = (rot[c, r, 0] * dirs[i, q, 0] + rot[c, r, 1] * dirs[i, q, 1]
+                                    + rot[c, r, 2] * dirs[i, q, 2])
+        nhi = 1
+        for hh in range(nh):
+            same = True
+            for q in range(npatch):
+                f = fac[i, hh, q]
+                if f != 1.0:
+                    same = False
+                for kk in range(m):
+                    for r in range(3):
+                        b[hh, kk, q, r] = f * rd[kk, q, r]
+            if hh > 0 and not same:
+                nhi = hh + 1
         nsteps = int((z_hi[i] - z_lo[i]) / dz[i]) + 1
         bs = -np.inf
         bk = -1
         bh = 0
         for k in range(nsteps):
-            for hh in range(nh):
-                s = _score(z_lo[i] + k * dz[i], centre, dirs[i], fac[i, hh], coarse, rc, rcn,
-                           nbrs, rot, trans, kmat, dist, images, sizes, buf)
+            z = z_lo[i] + k * dz[i]
+            for hh in range(nhi):
+                s = _score(z, a, b[hh], coarse, rc, rcn, nb, kmat, dist, images, sizes, bs)
                 if s > bs:
                     bs = s
                     bk = k
@@ -224,12 +272,28 @@ def sweep(centre: F64, dirs: F64, fac: F64, ref: F64, z_lo: F64, z_hi: F64, dz: 
             continue
         z0 = z_lo[i] + bk * dz[i]
         fine = dz[i] / 4.0
-        sc = np.empty(9)
-        for k in range(9):
-            s = _score(z0 + (k - 4) * fine, centre, dirs[i], fac[i, bh], full, rf, rfn, nbrs,
-                       rot, trans, kmat, dist, images, sizes, buf)
-            sc[k] = s if not np.isnan(s) else -np.inf
-        kb = int(np.argmax(sc))
+        # hill climb on the quarter steps −4…4 around z0: half steps −2, 0, 2 first, then
+        # the quarter steps beside the best, then the one beyond (for the parabola)
+        sc[:] = np.nan
+        for k in (2, 4, 6):
+            sc[k] = _fine(z0 + (k - 4) * fine, a, b[bh], full, rf, rfn, nb, kmat, dist,
+                          images, sizes)
+        kb = 2
+        for k in (4, 6):
+            if sc[k] > sc[kb]:
+                kb = k
+        for k in (kb - 1, kb + 1):
+            sc[k] = _fine(z0 + (k - 4) * fine, a, b[bh], full, rf, rfn, nb, kmat, dist,
+                          images, sizes)
+        j = kb
+        for k in (kb - 1, kb + 1):
+            if sc[k] > sc[j]:
+                j = k
+        kb = j
+        for k in (kb - 1, kb + 1):
+            if 0 <= k < 9 and np.isnan(sc[k]):
+                sc[k] = _fine(z0 + (k - 4) * fine, a, b[bh], full, rf, rfn, nb, kmat, dist,
+                              images, sizes)
         zb = z0 + (kb - 4) * fine
         if 0 < kb < 8 and np.isfinite(sc[kb - 1]) and np.isfinite(sc[kb + 1]):
             den = sc[kb - 1] - 2.0 * sc[kb] + sc[kb + 1]
