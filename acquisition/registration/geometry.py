@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any, TypedDict
 
 import cv2
+import numba
 import numpy as np
 import open3d as o3d
 from numpy.typing import NDArray
@@ -26,7 +27,7 @@ from scipy import ndimage
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from acquisition.camera import Camera, index_from_pixel
+from acquisition.camera import PIXEL_CENTRE, Camera, index_from_pixel
 from acquisition.manifest import ResolvedCapture
 from acquisition.o3dtensor import tensor
 from acquisition.registration.errors import RegistrationError
@@ -35,6 +36,39 @@ from acquisition.registration.model import SparseModel
 from acquisition.registration.timing import Timer
 
 F64 = NDArray[np.float64]
+
+
+# ============================================================================ kernels
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _pixel(xc: float, yc: float, zc: float, k: F64, d: F64) -> tuple[float, float, bool]:
+    """Camera-frame point → COLMAP pixel coordinates, OpenCV model (see :func:`_project`)."""
+    if zc <= 1e-9:
+        return 0.0, 0.0, False
+    iz = 1.0 / zc
+    a = xc * iz
+    b = yc * iz
+    if d[8] == 0.0:
+        return k[0] * a + k[2], k[1] * b + k[3], True
+    r2 = a * a + b * b
+    radial = (1.0 + r2 * (d[0] + r2 * (d[1] + r2 * d[4]))) / (
+        1.0 + r2 * (d[5] + r2 * (d[6] + r2 * d[7])))
+    ad = a * radial + 2.0 * d[2] * a * b + d[3] * (r2 + 2.0 * a * a)
+    bd = b * radial + d[2] * (r2 + 2.0 * b * b) + 2.0 * d[3] * a * b
+    return k[0] * ad + k[2], k[1] * bd + k[3], True
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _project(x: float, y: float, z: float, r: F64, t: F64, k: F64, d: F64
+             ) -> tuple[float, float, bool]:
+    """World point → pixel (COLMAP convention), OpenCV model (k1, k2, p1, p2, k3..k6;
+    ``d[8]`` = 0 marks a camera without distortion): the numba twin of
+    :meth:`acquisition.camera.Camera.project`, ``k, d`` from its ``kernel_intrinsics``."""
+    return _pixel(r[0, 0] * x + r[0, 1] * y + r[0, 2] * z + t[0],
+                  r[1, 0] * x + r[1, 1] * y + r[1, 2] * z + t[1],
+                  r[2, 0] * x + r[2, 1] * y + r[2, 2] * z + t[2], k, d)
+
 
 
 @dataclass
@@ -93,33 +127,69 @@ def _signed_pixel_distance(mask: NDArray[np.bool_]) -> NDArray[np.float32]:
     return np.where(mask, -(inside - 0.5), outside - 0.5).astype(np.float32)
 
 
+@numba.njit(cache=True, nogil=True)
+def _hull_votes(points: F64, rot: F64, trans: F64, kmat: F64, dist: F64,
+                sdfs: NDArray[np.float32], sizes: NDArray[np.int64], outvoted: int
+                ) -> tuple[F64, NDArray[np.int64]]:
+    """Per point the ``outvoted`` + 1 largest silhouette distances over the views (metres,
+    −inf where fewer views frame it; sorted, largest first) and how many views frame it.
+    A view's distance: its signed pixel distance at the point's projection (bilinear, edge
+    values beyond the outermost pixel centres: ``map_coordinates(order=1, mode="nearest")``)
+    times depth / fx. One pass over points per view, no temporaries."""
+    n = points.shape[0]
+    top = np.full((outvoted + 1, n), -np.inf)
+    count = np.zeros(n, dtype=np.int64)
+    for c in range(rot.shape[0]):
+        h, w, sh, sw = sizes[c, 0], sizes[c, 1], sizes[c, 2], sizes[c, 3]
+        r, t, k, d = rot[c], trans[c], kmat[c], dist[c]
+        for i in range(n):
+            x, y, z = points[i, 0], points[i, 1], points[i, 2]
+            zc = r[2, 0] * x + r[2, 1] * y + r[2, 2] * z + t[2]
+            if not zc > 1e-6:
+                continue
+            u, v, good = _pixel(r[0, 0] * x + r[0, 1] * y + r[0, 2] * z + t[0],
+                                r[1, 0] * x + r[1, 1] * y + r[1, 2] * z + t[1], zc, k, d)
+            if not (good and u >= 0.0 and u < w and v >= 0.0 and v < h):
+                continue
+            fx = min(max(u - PIXEL_CENTRE, 0.0), sw - 1.0)
+            fy = min(max(v - PIXEL_CENTRE, 0.0), sh - 1.0)
+            ix = min(int(fx), sw - 2)
+            iy = min(int(fy), sh - 2)
+            ax = fx - ix
+            ay = fy - iy
+            top_ = sdfs[c, iy, ix] * (1.0 - ax) + sdfs[c, iy, ix + 1] * ax
+            bot = sdfs[c, iy + 1, ix] * (1.0 - ax) + sdfs[c, iy + 1, ix + 1] * ax
+            val = (top_ * (1.0 - ay) + bot * ay) * zc / k[0]
+            count[i] += 1
+            for j in range(outvoted + 1):  # insert into the sorted list
+                if val > top[j, i]:
+                    val, top[j, i] = top[j, i], val
+    return top, count
+
+
 def _hull_field(points: F64, cams: Sequence[Camera], sdfs: Sequence[NDArray[np.float32]],
                 outvoted: int = 1) -> F64:
     """Signed distance-like hull field (negative inside): per point the (``outvoted`` + 1)-th
     largest of the views' silhouette distances, so that up to ``outvoted`` views whose mask
     misses part of the object (a dark or shadowed region under the threshold) cannot carve
     it away on their own. ``outvoted = 0`` is the classic intersection of all views."""
-    top = np.full((outvoted + 1, points.shape[0]), -np.inf)
-    seen = np.zeros(points.shape[0], dtype=bool)
-    count = np.zeros(points.shape[0], dtype=np.int64)
-    for cam, sd in zip(cams, sdfs, strict=True):
-        uv, z = cam.project(points)
-        inside = (z > 1e-6) & (uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0) & (
-            uv[:, 1] < cam.height)
-        d = np.full(points.shape[0], -np.inf)
-        if inside.any():
-            px = ndimage.map_coordinates(sd, index_from_pixel(uv[inside]).T[::-1],
-                                         order=1, mode="nearest")
-            d[inside] = px * z[inside] / cam.K[0, 0]
-        for k in range(outvoted + 1):  # insert d into the sorted top list
-            hi = np.maximum(top[k], d)
-            d = np.minimum(top[k], d)
-            top[k] = hi
-        seen |= inside
-        count += inside
+    hmax = max(s.shape[0] for s in sdfs)
+    wmax = max(s.shape[1] for s in sdfs)
+    stack = np.zeros((len(sdfs), hmax, wmax), dtype=np.float32)
+    sizes = np.zeros((len(sdfs), 4), dtype=np.int64)  # frame and distance map (h, w)
+    for i, (cam, sd) in enumerate(zip(cams, sdfs, strict=True)):
+        stack[i, :sd.shape[0], :sd.shape[1]] = sd
+        sizes[i] = (cam.height, cam.width, *sd.shape)
+    kernel = [c.kernel_intrinsics() for c in cams]
+    top, count = _hull_votes(
+        np.ascontiguousarray(points, dtype=np.float64),
+        np.ascontiguousarray(np.stack([c.cam_from_world[:, :3] for c in cams]), np.float64),
+        np.ascontiguousarray(np.stack([c.cam_from_world[:, 3] for c in cams]), np.float64),
+        np.array([k for k, _ in kernel]), np.array([d for _, d in kernel]), stack, sizes,
+        outvoted)
     # a point in few views' frames keeps the strict test (else the box's corners leak in)
     field = np.where(count > 2 * outvoted + 1, top[-1], top[0])
-    field[~seen] = np.inf
+    field[count == 0] = np.inf
     return field
 
 

@@ -46,6 +46,8 @@ from acquisition.camera import PIXEL_CENTRE, Camera, pixel_centres
 from acquisition.o3dtensor import tensor
 from acquisition.registration.geometry import (
     Mesh,
+    _pixel,
+    _project,  # noqa: F401  (the sweep's projection, tested here as mvs._project)
     box_object_size,
     hull_samples,
     poisson,
@@ -95,35 +97,6 @@ class DepthMap:
 
 
 # ============================================================================ kernel
-
-
-@numba.njit(cache=True, nogil=True, inline="always")
-def _pixel(xc: float, yc: float, zc: float, k: F64, d: F64) -> tuple[float, float, bool]:
-    """Camera-frame point → COLMAP pixel coordinates, OpenCV model (see :func:`_project`)."""
-    if zc <= 1e-9:
-        return 0.0, 0.0, False
-    iz = 1.0 / zc
-    a = xc * iz
-    b = yc * iz
-    if d[8] == 0.0:
-        return k[0] * a + k[2], k[1] * b + k[3], True
-    r2 = a * a + b * b
-    radial = (1.0 + r2 * (d[0] + r2 * (d[1] + r2 * d[4]))) / (
-        1.0 + r2 * (d[5] + r2 * (d[6] + r2 * d[7])))
-    ad = a * radial + 2.0 * d[2] * a * b + d[3] * (r2 + 2.0 * a * a)
-    bd = b * radial + d[2] * (r2 + 2.0 * b * b) + 2.0 * d[3] * a * b
-    return k[0] * ad + k[2], k[1] * bd + k[3], True
-
-
-@numba.njit(cache=True, nogil=True, inline="always")
-def _project(x: float, y: float, z: float, r: F64, t: F64, k: F64, d: F64
-             ) -> tuple[float, float, bool]:
-    """World point → pixel (COLMAP convention), OpenCV model (k1, k2, p1, p2, k3..k6;
-    ``d[8]`` = 0 marks a camera without distortion): the numba twin of
-    :meth:`acquisition.camera.Camera.project`, ``k, d`` from its ``kernel_intrinsics``."""
-    return _pixel(r[0, 0] * x + r[0, 1] * y + r[0, 2] * z + t[0],
-                  r[1, 0] * x + r[1, 1] * y + r[1, 2] * z + t[1],
-                  r[2, 0] * x + r[2, 1] * y + r[2, 2] * z + t[2], k, d)
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
