@@ -364,9 +364,10 @@ def depth_maps(hull: Mesh, cams: dict[str, Camera], images: dict[str, ViewImage]
             continue
         uv = pixel_centres(rr, cc)
         xy = cam.cam_from_img((uv[:, None, :] + patch[None, :, :]).reshape(-1, 2))
-        r_wc = cam.cam_from_world[:, :3].T  # world from camera rotation
-        dirs = (np.concatenate([xy, np.ones((xy.shape[0], 1))], axis=1) @ r_wc.T).reshape(
-            len(rr), -1, 3)
+        # world directions R_wc · (x, y, 1): broadcast, not ``@`` (numpy's matmul takes a
+        # slow generic loop for the non-contiguous slice of cam_from_world: 30× longer)
+        r_cw = cam.cam_from_world[:, :3]  # rows: the camera axes in the world frame
+        dirs = (xy[:, :1] * r_cw[0] + xy[:, 1:] * r_cw[1] + r_cw[2]).reshape(len(rr), -1, 3)
         centre_dir = dirs[:, PATCH_HALF * (2 * PATCH_HALF + 1) + PATCH_HALF]
         unit = centre_dir / np.linalg.norm(centre_dir, axis=1, keepdims=True)
         o = np.broadcast_to(cam.centre, unit.shape)
