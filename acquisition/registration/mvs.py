@@ -364,8 +364,9 @@ def depth_maps(hull: Mesh, cams: dict[str, Camera], images: dict[str, ViewImage]
             continue
         uv = pixel_centres(rr, cc)
         xy = cam.cam_from_img((uv[:, None, :] + patch[None, :, :]).reshape(-1, 2))
-        # world directions R_wc · (x, y, 1): broadcast, not ``@`` (numpy's matmul takes a
-        # slow generic loop for the non-contiguous slice of cam_from_world: 30× longer)
+        # world directions R_wc · (x, y, 1), broadcast: no BLAS call (the ``@`` it replaces
+        # measured 0.8 s CPU at 24 views inside the register job on the loaded bench
+        # machine, this 0.06 s)
         r_cw = cam.cam_from_world[:, :3]  # rows: the camera axes in the world frame
         dirs = (xy[:, :1] * r_cw[0] + xy[:, 1:] * r_cw[1] + r_cw[2]).reshape(len(rr), -1, 3)
         centre_dir = dirs[:, PATCH_HALF * (2 * PATCH_HALF + 1) + PATCH_HALF]
