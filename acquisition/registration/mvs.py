@@ -99,43 +99,61 @@ class DepthMap:
 # ============================================================================ kernel
 
 
-@numba.njit(cache=True, nogil=True, inline="always")
-def _score(z: float, a: F64, b: F64, qs: NDArray[np.int64], ref: F64, ref_norm: float,
-           nb: NDArray[np.int64], kmat: F64, dist: F64, images: NDArray[np.float32],
-           sizes: NDArray[np.int64], beat: float) -> float:
-    """Mean NCC over the neighbours ``nb`` of the patch pixels ``qs`` at camera depth ``z``
-    of the patch centre. In neighbour ``k``'s camera frame patch pixel ``q`` lies at
-    ``a[k] + z · b[k, q]`` (``a``: the reference centre, ``b``: the pixel's ray scaled by its
-    plane's slant, both rotated into that frame: the projection is linear in ``z`` up to the
-    division). ``ref``: the reference values of ``qs``, mean-free. One pass per neighbour
-    (sums of values, squares and products with ``ref``). NaN: no valid neighbour.
-    −inf as soon as the mean cannot exceed ``beat`` any more (each NCC is at most 1):
-    branch and bound for the coarse sweep, exact."""
-    npatch = qs.shape[0]
+@numba.njit(cache=True, nogil=True, inline="always", error_model="numpy")
+def _score(z: float, a: F64, b: F64, ref: F64, ref_norm: float, nb: NDArray[np.int64],
+           kmat: F64, dist: F64, images: NDArray[np.float32], sizes: NDArray[np.int64],
+           beat: float, us: F64, vs: F64) -> float:
+    """Mean NCC over the neighbours ``nb`` of the patch pixels at camera depth ``z`` of the
+    patch centre. In neighbour ``k``'s camera frame patch pixel ``j`` lies at
+    ``a[k] + z · b[k, :, j]`` (``a``: the reference centre, ``b``: the pixel's ray scaled by
+    its plane's slant, both rotated into that frame: the projection is linear in ``z`` up
+    to the division). ``ref``: the pixels' reference values, mean-free. Per neighbour two
+    passes: the projections of all pixels (branch-free, so the compiler vectorises it over
+    the pixels; a neighbour where any pixel falls off the image or behind the camera is
+    skipped), then the bilinear lookups with the sums of values, squares and products with
+    ``ref``. NaN: no valid neighbour. −inf as soon as the mean cannot exceed ``beat`` any
+    more (each NCC is at most 1): branch and bound for the coarse sweep, exact. ``us, vs``:
+    work space."""
+    npatch = ref.shape[0]
     total = 0.0
     count = 0
     for kk in range(nb.shape[0]):
         c = nb[kk]
-        hc, wc = sizes[c, 0], sizes[c, 1]
-        xmax = wc - 1.001
-        ymax = hc - 1.001
+        xmax = sizes[c, 1] - 1.001
+        ymax = sizes[c, 0] - 1.001
         ax, ay, az = a[kk, 0], a[kk, 1], a[kk, 2]
-        kc = kmat[c]
-        dc = dist[c]
+        f0, f1 = kmat[c, 0], kmat[c, 1]
+        c0, c1 = kmat[c, 2] - PIXEL_CENTRE, kmat[c, 3] - PIXEL_CENTRE  # index coordinates
+        bx, by, bz = b[kk, 0], b[kk, 1], b[kk, 2]
         ok = True
+        if dist[c, 8] == 0.0:
+            for j in range(npatch):
+                zc = az + z * bz[j]
+                iz = 1.0 / zc
+                u = f0 * (ax + z * bx[j]) * iz + c0
+                v = f1 * (ay + z * by[j]) * iz + c1
+                us[j] = u
+                vs[j] = v
+                # (written so that a NaN coordinate fails too)
+                ok &= (zc > 1e-9) & (u >= 0.0) & (v >= 0.0) & (u <= xmax) & (v <= ymax)
+        else:
+            dc = dist[c]
+            kc = kmat[c]
+            for j in range(npatch):
+                u, v, good = _pixel(ax + z * bx[j], ay + z * by[j], az + z * bz[j], kc, dc)
+                u -= PIXEL_CENTRE
+                v -= PIXEL_CENTRE
+                us[j] = u
+                vs[j] = v
+                ok &= good & (u >= 0.0) & (v >= 0.0) & (u <= xmax) & (v <= ymax)
+        if not ok:
+            continue
         s1 = 0.0
         s2 = 0.0
         sr = 0.0
         for j in range(npatch):
-            q = qs[j]
-            u, v, good = _pixel(ax + z * b[kk, q, 0], ay + z * b[kk, q, 1],
-                                az + z * b[kk, q, 2], kc, dc)
-            fx = u - PIXEL_CENTRE  # index coordinates (acquisition.camera)
-            fy = v - PIXEL_CENTRE
-            # (written so that a NaN coordinate fails too)
-            if not (good and fx >= 0.0 and fy >= 0.0 and fx <= xmax and fy <= ymax):
-                ok = False
-                break
+            fx = us[j]
+            fy = vs[j]
             ix = int(fx)
             iy = int(fy)
             wx = fx - ix
@@ -146,8 +164,6 @@ def _score(z: float, a: F64, b: F64, qs: NDArray[np.int64], ref: F64, ref_norm: 
             s1 += val
             s2 += val * val
             sr += val * ref[j]
-        if not ok:
-            continue
         var = s2 - s1 * s1 / npatch
         if var <= 1e-8 * npatch:
             continue
@@ -168,16 +184,16 @@ def _centred(ref: F64, qs: NDArray[np.int64]) -> tuple[F64, float]:
     return r, float(np.sqrt(np.sum(r * r)))
 
 
-@numba.njit(cache=True, nogil=True, inline="always")
-def _fine(z: float, a: F64, b: F64, qs: NDArray[np.int64], ref: F64, ref_norm: float,
-          nb: NDArray[np.int64], kmat: F64, dist: F64, images: NDArray[np.float32],
-          sizes: NDArray[np.int64]) -> float:
+@numba.njit(cache=True, nogil=True, inline="always", error_model="numpy")
+def _fine(z: float, a: F64, b: F64, ref: F64, ref_norm: float, nb: NDArray[np.int64],
+          kmat: F64, dist: F64, images: NDArray[np.float32], sizes: NDArray[np.int64],
+          us: F64, vs: F64) -> float:
     """:func:`_score` without the bound, −inf for NaN (no valid neighbour)."""
-    s = _score(z, a, b, qs, ref, ref_norm, nb, kmat, dist, images, sizes, -np.inf)
+    s = _score(z, a, b, ref, ref_norm, nb, kmat, dist, images, sizes, -np.inf, us, vs)
     return s if not np.isnan(s) else -np.inf
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, error_model="numpy")  # 1/0 = inf, no check: vectorises
 def sweep(centre: F64, dirs: F64, fac: F64, ref: F64, z_lo: F64, z_hi: F64, dz: F64,
           coarse: NDArray[np.int64], nbrs: NDArray[np.int64], rot: F64, trans: F64, kmat: F64,
           dist: F64, images: NDArray[np.float32], sizes: NDArray[np.int64]
@@ -203,8 +219,12 @@ def sweep(centre: F64, dirs: F64, fac: F64, ref: F64, z_lo: F64, z_hi: F64, dz: 
         for r in range(3):
             a[kk, r] = (rot[c, r, 0] * centre[0] + rot[c, r, 1] * centre[1]
                         + rot[c, r, 2] * centre[2] + trans[c, r])
+    ncoarse = coarse.shape[0]
     rd = np.empty((m, npatch, 3))  # the ray's patch directions in the neighbours' frames
-    b = np.empty((nh, m, npatch, 3))  # … times each hypothesis' slant
+    b = np.empty((nh, m, 3, npatch))  # … times each hypothesis' slant, x/y/z rows
+    bc = np.empty((nh, m, 3, ncoarse))  # … of the coarse pixels
+    us = np.empty(npatch)
+    vs = np.empty(npatch)
     sc = np.empty(9)
     for i in range(n):
         rc, rcn = _centred(ref[i], coarse)
@@ -226,7 +246,11 @@ def sweep(centre: F64, dirs: F64, fac: F64, ref: F64, z_lo: F64, z_hi: F64, dz: 
                     same = False
                 for kk in range(m):
                     for r in range(3):
-                        b[hh, kk, q, r] = f * rd[kk, q, r]
+                        b[hh, kk, r, q] = f * rd[kk, q, r]
+            for j in range(ncoarse):
+                for kk in range(m):
+                    for r in range(3):
+                        bc[hh, kk, r, j] = b[hh, kk, r, coarse[j]]
             if hh > 0 and not same:
                 nhi = hh + 1
         nsteps = int((z_hi[i] - z_lo[i]) / dz[i]) + 1
@@ -236,7 +260,7 @@ def sweep(centre: F64, dirs: F64, fac: F64, ref: F64, z_lo: F64, z_hi: F64, dz: 
         for k in range(nsteps):
             z = z_lo[i] + k * dz[i]
             for hh in range(nhi):
-                s = _score(z, a, b[hh], coarse, rc, rcn, nb, kmat, dist, images, sizes, bs)
+                s = _score(z, a, bc[hh], rc, rcn, nb, kmat, dist, images, sizes, bs, us, vs)
                 if s > bs:
                     bs = s
                     bk = k
@@ -249,15 +273,15 @@ def sweep(centre: F64, dirs: F64, fac: F64, ref: F64, z_lo: F64, z_hi: F64, dz: 
         # the quarter steps beside the best, then the one beyond (for the parabola)
         sc[:] = np.nan
         for k in (2, 4, 6):
-            sc[k] = _fine(z0 + (k - 4) * fine, a, b[bh], full, rf, rfn, nb, kmat, dist,
-                          images, sizes)
+            sc[k] = _fine(z0 + (k - 4) * fine, a, b[bh], rf, rfn, nb, kmat, dist, images,
+                          sizes, us, vs)
         kb = 2
         for k in (4, 6):
             if sc[k] > sc[kb]:
                 kb = k
         for k in (kb - 1, kb + 1):
-            sc[k] = _fine(z0 + (k - 4) * fine, a, b[bh], full, rf, rfn, nb, kmat, dist,
-                          images, sizes)
+            sc[k] = _fine(z0 + (k - 4) * fine, a, b[bh], rf, rfn, nb, kmat, dist, images,
+                          sizes, us, vs)
         j = kb
         for k in (kb - 1, kb + 1):
             if sc[k] > sc[j]:
@@ -265,8 +289,8 @@ def sweep(centre: F64, dirs: F64, fac: F64, ref: F64, z_lo: F64, z_hi: F64, dz: 
         kb = j
         for k in (kb - 1, kb + 1):
             if 0 <= k < 9 and np.isnan(sc[k]):
-                sc[k] = _fine(z0 + (k - 4) * fine, a, b[bh], full, rf, rfn, nb, kmat, dist,
-                              images, sizes)
+                sc[k] = _fine(z0 + (k - 4) * fine, a, b[bh], rf, rfn, nb, kmat, dist,
+                              images, sizes, us, vs)
         zb = z0 + (kb - 4) * fine
         if 0 < kb < 8 and np.isfinite(sc[kb - 1]) and np.isfinite(sc[kb + 1]):
             den = sc[kb - 1] - 2.0 * sc[kb] + sc[kb + 1]
