@@ -468,9 +468,13 @@ def fuse(maps: list[DepthMap], cams: dict[str, Camera], opts: MvsOptions
         for other in maps:
             if other.view == m.view:
                 continue
-            zz = _lookup(other, cams[other.view], m.points)
-            tol = opts.consistency * m.footprint * zz[:, 1] / np.maximum(m.depth, 1e-12)
-            agree |= np.abs(zz[:, 0] - zz[:, 1]) <= tol
+            todo = np.flatnonzero(~agree)  # points no view has confirmed yet
+            if todo.size == 0:
+                break
+            zz = _lookup(other, cams[other.view], m.points[todo])
+            tol = opts.consistency * m.footprint[todo] * zz[:, 1] / np.maximum(m.depth[todo],
+                                                                              1e-12)
+            agree[todo] = np.abs(zz[:, 0] - zz[:, 1]) <= tol
         pts.append(m.points[agree])
         scores.append(m.score[agree])
     if not pts:
@@ -483,9 +487,12 @@ def carve(samples: F64, maps: list[DepthMap], cams: dict[str, Camera], margin: F
     """True for hull samples in observed free space: some depth map sees a surface behind
     them (deeper by more than ``margin`` metres)."""
     carved = np.zeros(samples.shape[0], dtype=bool)
+    per_sample = np.ndim(margin) > 0
     for m in maps:
-        zz = _lookup(m, cams[m.view], samples)
-        carved |= np.isfinite(zz[:, 0]) & (zz[:, 1] < zz[:, 0] - margin)
+        todo = np.flatnonzero(~carved)  # samples no depth map has carved yet
+        zz = _lookup(m, cams[m.view], samples[todo])
+        mg = np.asarray(margin)[todo] if per_sample else margin
+        carved[todo] = np.isfinite(zz[:, 0]) & (zz[:, 1] < zz[:, 0] - mg)
     return carved
 
 
