@@ -415,9 +415,12 @@ def depth_maps(hull: Mesh, cams: dict[str, Camera], images: dict[str, ViewImage]
         foot = z_in / fx
         z_lo = z_in - 2.0 * foot
         z_hi = np.minimum(exit_t / scale, z_in + opts.max_depth_range * size / scale)
-        ref = ndimage.map_coordinates(
-            grey[i], [rr[:, None] + patch[None, :, 1], cc[:, None] + patch[None, :, 0]],
-            order=1, mode="nearest").reshape(len(rr), -1).astype(np.float64)
+        # the patches' reference values: whole-pixel offsets, so plain indexing (edge
+        # pixels repeated beyond the border, as map_coordinates' "nearest" would)
+        gh, gw = grey[i].shape
+        ref = grey[i][np.clip(rr[:, None] + patch[None, :, 1].astype(np.int64), 0, gh - 1),
+                      np.clip(cc[:, None] + patch[None, :, 0].astype(np.int64), 0, gw - 1)
+                      ].astype(np.float64)
         # slant hypotheses: fronto-parallel, and (``slanted``) the plane of the hull's
         # normal where the ray enters: right near the rims, where surfaces are oblique
         if opts.slanted:
