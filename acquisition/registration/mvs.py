@@ -10,8 +10,12 @@ fronto-parallel patch of the reference image is compared with its projection int
 nearest neighbouring views by normalised cross-correlation (NCC, blind to gain and offset,
 so the dome's view-dependent shading and a coaxial light that moves with the camera do
 not matter); with ``slanted`` the patch is also tried on the plane of the hull's normal
-where the ray enters (the hull is right near the rims, where surfaces are oblique). A coarse sweep (two pixel footprints a step) is followed by a fine one around
-its best depth (a quarter of a step, parabolic peak).
+where the ray enters (the hull is right near the rims, where surfaces are oblique). A coarse sweep (three pixel footprints a step, 16 of the patch's
+pixels, branch and bound over the neighbours: a depth stops being scored as soon as its
+mean NCC cannot beat the best so far) is followed by a fine one around its best depth
+(the whole patch; a hill climb over quarter steps within ±1 step, parabolic peak). The
+projection of a patch pixel into a neighbour is linear in the depth up to the division
+(the ray and the reference centre are rotated into each neighbour's frame once per ray).
 
 A depth is kept when its mean NCC is at least ``min_ncc`` and at least one neighbour's
 depth map agrees with it (within ``consistency`` footprints), which drops specular
@@ -42,6 +46,8 @@ from acquisition.camera import PIXEL_CENTRE, Camera, pixel_centres
 from acquisition.o3dtensor import tensor
 from acquisition.registration.geometry import (
     Mesh,
+    _pixel,
+    _project,  # noqa: F401  (the sweep's projection, tested here as mvs._project)
     box_object_size,
     hull_samples,
     poisson,
@@ -93,88 +99,79 @@ class DepthMap:
 # ============================================================================ kernel
 
 
-@numba.njit(cache=True, nogil=True, inline="always")
-def _project(x: float, y: float, z: float, r: F64, t: F64, k: F64, d: F64
-             ) -> tuple[float, float, bool]:
-    """World point → pixel (COLMAP convention), OpenCV model (k1, k2, p1, p2, k3..k6;
-    ``d[8]`` = 0 marks a camera without distortion): the numba twin of
-    :meth:`acquisition.camera.Camera.project`, ``k, d`` from its ``kernel_intrinsics``."""
-    xc = r[0, 0] * x + r[0, 1] * y + r[0, 2] * z + t[0]
-    yc = r[1, 0] * x + r[1, 1] * y + r[1, 2] * z + t[1]
-    zc = r[2, 0] * x + r[2, 1] * y + r[2, 2] * z + t[2]
-    if zc <= 1e-9:
-        return 0.0, 0.0, False
-    iz = 1.0 / zc
-    a = xc * iz
-    b = yc * iz
-    if d[8] == 0.0:
-        return k[0] * a + k[2], k[1] * b + k[3], True
-    r2 = a * a + b * b
-    radial = (1.0 + r2 * (d[0] + r2 * (d[1] + r2 * d[4]))) / (
-        1.0 + r2 * (d[5] + r2 * (d[6] + r2 * d[7])))
-    ad = a * radial + 2.0 * d[2] * a * b + d[3] * (r2 + 2.0 * a * a)
-    bd = b * radial + d[2] * (r2 + 2.0 * b * b) + 2.0 * d[3] * a * b
-    return k[0] * ad + k[2], k[1] * bd + k[3], True
-
-
-@numba.njit(cache=True, nogil=True, inline="always")
-def _bilinear(img: NDArray[np.float32], h: int, w: int, u: float, v: float) -> float:
-    """``img`` at COLMAP pixel coordinates (u, v), bilinear; NaN outside."""
-    fx = u - PIXEL_CENTRE  # index coordinates (acquisition.camera)
-    fy = v - PIXEL_CENTRE
-    if fx < 0.0 or fy < 0.0 or fx > w - 1.001 or fy > h - 1.001:
-        return np.nan
-    ix = int(fx)
-    iy = int(fy)
-    ax = fx - ix
-    ay = fy - iy
-    top = img[iy, ix] * (1.0 - ax) + img[iy, ix + 1] * ax
-    bot = img[iy + 1, ix] * (1.0 - ax) + img[iy + 1, ix + 1] * ax
-    return top * (1.0 - ay) + bot * ay
-
-
-@numba.njit(cache=True, nogil=True, inline="always")
-def _score(z: float, centre: F64, dirs: F64, fac: F64, qs: NDArray[np.int64], ref: F64,
-           ref_norm: float, nbrs: NDArray[np.int64], rot: F64, trans: F64, kmat: F64,
-           dist: F64, images: NDArray[np.float32], sizes: NDArray[np.int64], buf: F64) -> float:
-    """Mean NCC over neighbours of the patch pixels ``qs`` at camera depth ``z`` of the
-    patch centre; pixel ``q`` lies at depth ``z · fac[q]`` (its plane's slant). ``ref``:
-    the reference values of ``qs``, mean-free. NaN: no valid neighbour."""
-    npatch = qs.shape[0]
+@numba.njit(cache=True, nogil=True, inline="always", error_model="numpy")
+def _score(z: float, a: F64, b: F64, ref: F64, ref_norm: float, nb: NDArray[np.int64],
+           kmat: F64, dist: F64, images: NDArray[np.float32], sizes: NDArray[np.int64],
+           beat: float, us: F64, vs: F64) -> float:
+    """Mean NCC over the neighbours ``nb`` of the patch pixels at camera depth ``z`` of the
+    patch centre. In neighbour ``k``'s camera frame patch pixel ``j`` lies at
+    ``a[k] + z · b[k, :, j]`` (``a``: the reference centre, ``b``: the pixel's ray scaled by
+    its plane's slant, both rotated into that frame: the projection is linear in ``z`` up
+    to the division). ``ref``: the pixels' reference values, mean-free. Per neighbour two
+    passes: the projections of all pixels (branch-free, so the compiler vectorises it over
+    the pixels; a neighbour where any pixel falls off the image or behind the camera is
+    skipped), then the bilinear lookups with the sums of values, squares and products with
+    ``ref``. NaN: no valid neighbour. −inf as soon as the mean cannot exceed ``beat`` any
+    more (each NCC is at most 1): branch and bound for the coarse sweep, exact. ``us, vs``:
+    work space."""
+    npatch = ref.shape[0]
     total = 0.0
     count = 0
-    for kk in range(nbrs.shape[0]):
-        c = nbrs[kk]
-        if c < 0:
-            continue
-        hc, wc = sizes[c, 0], sizes[c, 1]
+    for kk in range(nb.shape[0]):
+        c = nb[kk]
+        xmax = sizes[c, 1] - 1.001
+        ymax = sizes[c, 0] - 1.001
+        ax, ay, az = a[kk, 0], a[kk, 1], a[kk, 2]
+        f0, f1 = kmat[c, 0], kmat[c, 1]
+        c0, c1 = kmat[c, 2] - PIXEL_CENTRE, kmat[c, 3] - PIXEL_CENTRE  # index coordinates
+        bx, by, bz = b[kk, 0], b[kk, 1], b[kk, 2]
         ok = True
-        m = 0.0
-        for j in range(npatch):
-            q = qs[j]
-            zq = z * fac[q]
-            u, v, good = _project(centre[0] + zq * dirs[q, 0], centre[1] + zq * dirs[q, 1],
-                                  centre[2] + zq * dirs[q, 2], rot[c], trans[c], kmat[c],
-                                  dist[c])
-            val = _bilinear(images[c], hc, wc, u, v) if good else np.nan
-            if np.isnan(val):
-                ok = False
-                break
-            buf[j] = val
-            m += val
+        if dist[c, 8] == 0.0:
+            for j in range(npatch):
+                zc = az + z * bz[j]
+                iz = 1.0 / zc
+                u = f0 * (ax + z * bx[j]) * iz + c0
+                v = f1 * (ay + z * by[j]) * iz + c1
+                us[j] = u
+                vs[j] = v
+                # (written so that a NaN coordinate fails too)
+                ok &= (zc > 1e-9) & (u >= 0.0) & (v >= 0.0) & (u <= xmax) & (v <= ymax)
+        else:
+            dc = dist[c]
+            kc = kmat[c]
+            for j in range(npatch):
+                u, v, good = _pixel(ax + z * bx[j], ay + z * by[j], az + z * bz[j], kc, dc)
+                u -= PIXEL_CENTRE
+                v -= PIXEL_CENTRE
+                us[j] = u
+                vs[j] = v
+                ok &= good & (u >= 0.0) & (v >= 0.0) & (u <= xmax) & (v <= ymax)
         if not ok:
             continue
-        m /= npatch
-        var = 0.0
-        cov = 0.0
+        s1 = 0.0
+        s2 = 0.0
+        sr = 0.0
         for j in range(npatch):
-            e = buf[j] - m
-            var += e * e
-            cov += e * ref[j]
+            fx = us[j]
+            fy = vs[j]
+            ix = int(fx)
+            iy = int(fy)
+            wx = fx - ix
+            wy = fy - iy
+            top = images[c, iy, ix] * (1.0 - wx) + images[c, iy, ix + 1] * wx
+            bot = images[c, iy + 1, ix] * (1.0 - wx) + images[c, iy + 1, ix + 1] * wx
+            val = top * (1.0 - wy) + bot * wy
+            s1 += val
+            s2 += val * val
+            sr += val * ref[j]
+        var = s2 - s1 * s1 / npatch
         if var <= 1e-8 * npatch:
             continue
-        total += cov / (ref_norm * np.sqrt(var))
+        total += sr / (ref_norm * np.sqrt(var))
         count += 1
+        left = nb.shape[0] - 1 - kk  # the best the rest can do: all valid, NCC 1
+        if (total + left) / (count + left) < beat - 1e-12:
+            return -np.inf
     return total / count if count > 0 else np.nan
 
 
@@ -187,7 +184,16 @@ def _centred(ref: F64, qs: NDArray[np.int64]) -> tuple[F64, float]:
     return r, float(np.sqrt(np.sum(r * r)))
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, inline="always", error_model="numpy")
+def _fine(z: float, a: F64, b: F64, ref: F64, ref_norm: float, nb: NDArray[np.int64],
+          kmat: F64, dist: F64, images: NDArray[np.float32], sizes: NDArray[np.int64],
+          us: F64, vs: F64) -> float:
+    """:func:`_score` without the bound, −inf for NaN (no valid neighbour)."""
+    s = _score(z, a, b, ref, ref_norm, nb, kmat, dist, images, sizes, -np.inf, us, vs)
+    return s if not np.isnan(s) else -np.inf
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")  # 1/0 = inf, no check: vectorises
 def sweep(centre: F64, dirs: F64, fac: F64, ref: F64, z_lo: F64, z_hi: F64, dz: F64,
           coarse: NDArray[np.int64], nbrs: NDArray[np.int64], rot: F64, trans: F64, kmat: F64,
           dist: F64, images: NDArray[np.float32], sizes: NDArray[np.int64]
@@ -196,26 +202,65 @@ def sweep(centre: F64, dirs: F64, fac: F64, ref: F64, z_lo: F64, z_hi: F64, dz: 
     of the patch's pixels scaled to unit camera z; ``fac`` (N,H,P): per slant hypothesis the
     depth of each patch pixel relative to the centre's; ``ref`` (N,P): reference values.
     The coarse sweep (steps ``dz``) scores the patch pixels ``coarse`` only; the fine one
-    (quarter steps around the coarse best, parabolic peak) the whole patch."""
+    (a hill climb over quarter steps within ±1 step of the coarse best: half steps −½, 0,
+    ½ first, then the quarter steps beside the best; parabolic peak) the whole patch. A slant
+    hypothesis equal to the fronto-parallel one (``fac`` all 1: the plane fell back) is
+    not swept twice."""
     n, npatch = ref.shape
     nh = fac.shape[1]
     full = np.arange(npatch)
     best_z = np.full(n, np.nan)
     best_s = np.full(n, np.nan)
+    nb = nbrs[nbrs >= 0]
+    m = nb.shape[0]
+    a = np.empty((m, 3))  # the reference centre in each neighbour's camera frame
+    for kk in range(m):
+        c = nb[kk]
+        for r in range(3):
+            a[kk, r] = (rot[c, r, 0] * centre[0] + rot[c, r, 1] * centre[1]
+                        + rot[c, r, 2] * centre[2] + trans[c, r])
+    ncoarse = coarse.shape[0]
+    rd = np.empty((m, npatch, 3))  # the ray's patch directions in the neighbours' frames
+    b = np.empty((nh, m, 3, npatch))  # … times each hypothesis' slant, x/y/z rows
+    bc = np.empty((nh, m, 3, ncoarse))  # … of the coarse pixels
+    us = np.empty(npatch)
+    vs = np.empty(npatch)
+    sc = np.empty(9)
     for i in range(n):
         rc, rcn = _centred(ref[i], coarse)
         rf, rfn = _centred(ref[i], full)
         if rfn <= 1e-4 * np.sqrt(npatch) or rcn <= 1e-6 or not (z_hi[i] > z_lo[i]):
             continue
-        buf = np.empty(npatch)
+        for kk in range(m):
+            c = nb[kk]
+            for q in range(npatch):
+                for r in range(3):
+                    rd[kk, q, r] = (rot[c, r, 0] * dirs[i, q, 0] + rot[c, r, 1] * dirs[i, q, 1]
+                                    + rot[c, r, 2] * dirs[i, q, 2])
+        nhi = 1
+        for hh in range(nh):
+            same = True
+            for q in range(npatch):
+                f = fac[i, hh, q]
+                if f != 1.0:
+                    same = False
+                for kk in range(m):
+                    for r in range(3):
+                        b[hh, kk, r, q] = f * rd[kk, q, r]
+            for j in range(ncoarse):
+                for kk in range(m):
+                    for r in range(3):
+                        bc[hh, kk, r, j] = b[hh, kk, r, coarse[j]]
+            if hh > 0 and not same:
+                nhi = hh + 1
         nsteps = int((z_hi[i] - z_lo[i]) / dz[i]) + 1
         bs = -np.inf
         bk = -1
         bh = 0
         for k in range(nsteps):
-            for hh in range(nh):
-                s = _score(z_lo[i] + k * dz[i], centre, dirs[i], fac[i, hh], coarse, rc, rcn,
-                           nbrs, rot, trans, kmat, dist, images, sizes, buf)
+            z = z_lo[i] + k * dz[i]
+            for hh in range(nhi):
+                s = _score(z, a, bc[hh], rc, rcn, nb, kmat, dist, images, sizes, bs, us, vs)
                 if s > bs:
                     bs = s
                     bk = k
@@ -224,12 +269,28 @@ def sweep(centre: F64, dirs: F64, fac: F64, ref: F64, z_lo: F64, z_hi: F64, dz: 
             continue
         z0 = z_lo[i] + bk * dz[i]
         fine = dz[i] / 4.0
-        sc = np.empty(9)
-        for k in range(9):
-            s = _score(z0 + (k - 4) * fine, centre, dirs[i], fac[i, bh], full, rf, rfn, nbrs,
-                       rot, trans, kmat, dist, images, sizes, buf)
-            sc[k] = s if not np.isnan(s) else -np.inf
-        kb = int(np.argmax(sc))
+        # hill climb on the quarter steps −4…4 around z0: half steps −2, 0, 2 first, then
+        # the quarter steps beside the best, then the one beyond (for the parabola)
+        sc[:] = np.nan
+        for k in (2, 4, 6):
+            sc[k] = _fine(z0 + (k - 4) * fine, a, b[bh], rf, rfn, nb, kmat, dist, images,
+                          sizes, us, vs)
+        kb = 2
+        for k in (4, 6):
+            if sc[k] > sc[kb]:
+                kb = k
+        for k in (kb - 1, kb + 1):
+            sc[k] = _fine(z0 + (k - 4) * fine, a, b[bh], rf, rfn, nb, kmat, dist, images,
+                          sizes, us, vs)
+        j = kb
+        for k in (kb - 1, kb + 1):
+            if sc[k] > sc[j]:
+                j = k
+        kb = j
+        for k in (kb - 1, kb + 1):
+            if 0 <= k < 9 and np.isnan(sc[k]):
+                sc[k] = _fine(z0 + (k - 4) * fine, a, b[bh], rf, rfn, nb, kmat, dist,
+                              images, sizes, us, vs)
         zb = z0 + (kb - 4) * fine
         if 0 < kb < 8 and np.isfinite(sc[kb - 1]) and np.isfinite(sc[kb + 1]):
             den = sc[kb - 1] - 2.0 * sc[kb] + sc[kb + 1]
@@ -327,9 +388,11 @@ def depth_maps(hull: Mesh, cams: dict[str, Camera], images: dict[str, ViewImage]
             continue
         uv = pixel_centres(rr, cc)
         xy = cam.cam_from_img((uv[:, None, :] + patch[None, :, :]).reshape(-1, 2))
-        r_wc = cam.cam_from_world[:, :3].T  # world from camera rotation
-        dirs = (np.concatenate([xy, np.ones((xy.shape[0], 1))], axis=1) @ r_wc.T).reshape(
-            len(rr), -1, 3)
+        # world directions R_wc · (x, y, 1), broadcast: no BLAS call (the ``@`` it replaces
+        # measured 0.8 s CPU at 24 views inside the register job on the loaded bench
+        # machine, this 0.06 s)
+        r_cw = cam.cam_from_world[:, :3]  # rows: the camera axes in the world frame
+        dirs = (xy[:, :1] * r_cw[0] + xy[:, 1:] * r_cw[1] + r_cw[2]).reshape(len(rr), -1, 3)
         centre_dir = dirs[:, PATCH_HALF * (2 * PATCH_HALF + 1) + PATCH_HALF]
         unit = centre_dir / np.linalg.norm(centre_dir, axis=1, keepdims=True)
         o = np.broadcast_to(cam.centre, unit.shape)
@@ -352,9 +415,12 @@ def depth_maps(hull: Mesh, cams: dict[str, Camera], images: dict[str, ViewImage]
         foot = z_in / fx
         z_lo = z_in - 2.0 * foot
         z_hi = np.minimum(exit_t / scale, z_in + opts.max_depth_range * size / scale)
-        ref = ndimage.map_coordinates(
-            grey[i], [rr[:, None] + patch[None, :, 1], cc[:, None] + patch[None, :, 0]],
-            order=1, mode="nearest").reshape(len(rr), -1).astype(np.float64)
+        # the patches' reference values: whole-pixel offsets, so plain indexing (edge
+        # pixels repeated beyond the border, as map_coordinates' "nearest" would)
+        gh, gw = grey[i].shape
+        ref = grey[i][np.clip(rr[:, None] + patch[None, :, 1].astype(np.int64), 0, gh - 1),
+                      np.clip(cc[:, None] + patch[None, :, 0].astype(np.int64), 0, gw - 1)
+                      ].astype(np.float64)
         # slant hypotheses: fronto-parallel, and (``slanted``) the plane of the hull's
         # normal where the ray enters: right near the rims, where surfaces are oblique
         if opts.slanted:
@@ -405,9 +471,13 @@ def fuse(maps: list[DepthMap], cams: dict[str, Camera], opts: MvsOptions
         for other in maps:
             if other.view == m.view:
                 continue
-            zz = _lookup(other, cams[other.view], m.points)
-            tol = opts.consistency * m.footprint * zz[:, 1] / np.maximum(m.depth, 1e-12)
-            agree |= np.abs(zz[:, 0] - zz[:, 1]) <= tol
+            todo = np.flatnonzero(~agree)  # points no view has confirmed yet
+            if todo.size == 0:
+                break
+            zz = _lookup(other, cams[other.view], m.points[todo])
+            tol = opts.consistency * m.footprint[todo] * zz[:, 1] / np.maximum(m.depth[todo],
+                                                                              1e-12)
+            agree[todo] = np.abs(zz[:, 0] - zz[:, 1]) <= tol
         pts.append(m.points[agree])
         scores.append(m.score[agree])
     if not pts:
@@ -420,9 +490,12 @@ def carve(samples: F64, maps: list[DepthMap], cams: dict[str, Camera], margin: F
     """True for hull samples in observed free space: some depth map sees a surface behind
     them (deeper by more than ``margin`` metres)."""
     carved = np.zeros(samples.shape[0], dtype=bool)
+    per_sample = np.ndim(margin) > 0
     for m in maps:
-        zz = _lookup(m, cams[m.view], samples)
-        carved |= np.isfinite(zz[:, 0]) & (zz[:, 1] < zz[:, 0] - margin)
+        todo = np.flatnonzero(~carved)  # samples no depth map has carved yet
+        zz = _lookup(m, cams[m.view], samples[todo])
+        mg = np.asarray(margin)[todo] if per_sample else margin
+        carved[todo] = np.isfinite(zz[:, 0]) & (zz[:, 1] < zz[:, 0] - mg)
     return carved
 
 
