@@ -8,11 +8,16 @@ used; ``G_II⁻¹`` grows by a rank-one block update (Schur complement). All
 signals of a chunk advance together, so each step is a handful of batched
 array operations.
 
-**K-SVD** (Aharon, Elad & Bruckstein 2006; the approximate atom update of
-Rubinstein et al.): alternate batch OMP with, per atom ``j`` and its users
-``ω``, ``E = R_ω + d_j x_{j,ω}``, ``d_j ← E x / ‖E x‖``, ``x_{j,ω} ← Eᵀ d_j``
-(one power iteration of the rank-one SVD of ``E``). Unused atoms are replaced
-by the worst-represented signal.
+**K-SVD** (Aharon, Elad & Bruckstein 2006), with the approximate atom update of
+Rubinstein et al. applied to every atom at once: alternate batch OMP with, for all
+atoms ``j`` (users ``ω``) from the same residual ``R``, ``E_j = R_ω + d_j x_{j,ω}``,
+``d_j ← E_j x_j / ‖E_j x_j‖`` — together ``D ← normalise(R Xᵀ + D diag ‖x_j‖²)``, one
+sparse × dense product per sweep instead of a loop over atoms (the codes are
+recomputed by the OMP that follows). Unused atoms are replaced by the
+worst-represented signals, a different one each. The signals are rows in the
+working dtype (float32 for a float32 model; the Gram quantities stay float64), and
+the "svd" start takes the leading left singular vectors by a randomised range
+finder where a full SVD would be large.
 
 **STD** (Ruiters & Klein 2009). The tensor is permuted to
 ``(atom modes A, split mode B, signal modes C)`` and unfolded to
@@ -55,43 +60,62 @@ Array = NDArray[np.float64]
 
 def batch_omp(D: Array, Y: Array, k: int, chunk: int = 1024) -> tuple[NDArray[np.int64], Array]:
     """Sparse codes of the columns of ``Y`` over unit-norm atoms ``D``: ``(indices, values)`` (S × k)."""
-    d, n = D.shape
-    k = min(k, n, d)
-    G = D.T @ D
-    A0 = D.T @ Y  # (n, S)
-    S = Y.shape[1]
+    D = np.asarray(D, np.float64)
+    return _omp_gram(D.T @ D, np.asarray(Y, np.float64).T @ D, k, chunk)
+
+
+def _omp_rows(D: Array, Yt: NDArray[Any], k: int, chunk: int = 1024) -> tuple[NDArray[np.int64], Array]:
+    """:func:`batch_omp` of the *rows* of ``Yt`` (S × d, the working dtype): ``DᵀY`` is one
+    GEMM in that dtype (float32 halves its time and traffic); the Gram quantities, which
+    the greedy selection and the small solves need exact, stay float64."""
+    D = np.asarray(D, np.float64)
+    A0t = np.asarray(Yt @ D.astype(Yt.dtype, copy=False), np.float64)
+    return _omp_gram(D.T @ D, A0t, k, chunk)
+
+
+def _omp_gram(G: Array, A0t: Array, k: int, chunk: int) -> tuple[NDArray[np.int64], Array]:
+    """Batch OMP from ``G = DᵀD`` (n × n) and the correlations ``A0t = (DᵀY)ᵀ`` (S × n)."""
+    n = G.shape[0]
+    S = A0t.shape[0]
+    k = min(k, n)
     idx_out = np.zeros((S, k), dtype=np.int64)
     val_out = np.zeros((S, k))
     for c0 in range(0, S, chunk):
-        a0 = np.ascontiguousarray(A0[:, c0 : c0 + chunk].T)  # (b, n)
+        a0 = np.ascontiguousarray(A0t[c0 : c0 + chunk])  # (b, n)
         b = a0.shape[0]
         rows = np.arange(b)
         a = a0.copy()
         sel = np.zeros((b, k), dtype=np.int64)
+        Gsel = np.zeros((b, k, n))  # the chosen atoms' Gram rows, gathered once each
+        a0sel = np.zeros((b, k, 1))  # their initial correlations
         Ginv = np.zeros((b, k, k))
-        gamma = np.zeros((b, 0))
+        gamma = np.zeros((b, 0, 1))
         for s in range(k):
             score = np.abs(a)
-            score[rows[:, None], sel[:, :s]] = -1.0
+            if s:
+                score[rows[:, None], sel[:, :s]] = -1.0
             j = score.argmax(axis=1)
             sel[:, s] = j
+            Gsel[:, s] = G[j]
+            a0sel[:, s, 0] = a0[rows, j]
             gjj = G[j, j]
             if s == 0:
                 Ginv[:, 0, 0] = 1.0 / gjj
             else:
-                g = G[sel[:, :s], j[:, None]]  # (b, s)
-                w = np.einsum("bij,bj->bi", Ginv[:, :s, :s], g)
-                delta = gjj - np.einsum("bi,bi->b", g, w)
+                g = Gsel[rows, :s, j][:, :, None]  # (b, s, 1): G[chosen, j]
+                w = np.matmul(Ginv[:, :s, :s], g)  # (b, s, 1)
+                delta = gjj - np.matmul(g.transpose(0, 2, 1), w)[:, 0, 0]
                 # an atom in the span of the chosen ones (residual already zero) stays inert
                 inv = np.where(delta > 1e-10 * gjj, 1.0 / np.maximum(delta, 1e-300), 0.0)
-                Ginv[:, :s, :s] += w[:, :, None] * w[:, None, :] * inv[:, None, None]
-                Ginv[:, :s, s] = -w * inv[:, None]
-                Ginv[:, s, :s] = -w * inv[:, None]
+                Ginv[:, :s, :s] += np.matmul(w, w.transpose(0, 2, 1)) * inv[:, None, None]
+                Ginv[:, :s, s] = -w[:, :, 0] * inv[:, None]
+                Ginv[:, s, :s] = Ginv[:, :s, s]
                 Ginv[:, s, s] = inv
-            gamma = np.einsum("bij,bj->bi", Ginv[:, : s + 1, : s + 1], a0[rows[:, None], sel[:, : s + 1]])
-            a = a0 - np.einsum("bsn,bs->bn", G[sel[:, : s + 1]], gamma)
+            gamma = np.matmul(Ginv[:, : s + 1, : s + 1], a0sel[:, : s + 1])  # (b, s+1, 1)
+            if s + 1 < k:  # the correlations of the residual, for the next pick
+                a = a0 - np.matmul(gamma.transpose(0, 2, 1), Gsel[:, : s + 1])[:, 0]
         idx_out[c0 : c0 + b] = sel
-        val_out[c0 : c0 + b] = gamma
+        val_out[c0 : c0 + b] = gamma[:, :, 0]
     return idx_out, val_out
 
 
@@ -109,8 +133,14 @@ def _apply(D: NDArray[Any], idx: NDArray[Any], val: NDArray[Any]) -> NDArray[Any
     return np.asarray((X.T @ D.T).T)
 
 
+def _apply_rows(Dt: NDArray[Any], idx: NDArray[Any], val: NDArray[Any]) -> NDArray[Any]:
+    """``(D X)ᵀ`` (S × d) for sparse codes X and ``Dt = Dᵀ`` (n × d), in ``Dt``'s dtype."""
+    Xt = codes_matrix(idx, val.astype(Dt.dtype, copy=False), Dt.shape[0]).T.tocsr()
+    return np.asarray(Xt @ Dt)
+
+
 def ksvd(
-    Y: Array,
+    Yt: NDArray[Any],
     n_atoms: int,
     k: int,
     n_iter: int = 10,
@@ -118,46 +148,47 @@ def ksvd(
     rng: np.random.Generator | None = None,
     callback: Callback | None = None,
 ) -> tuple[Array, NDArray[np.int64], Array, list[float]]:
-    """K-SVD; returns ``(D, indices, values, errors)`` with unit-norm atoms."""
+    """K-SVD of the signals in the *rows* of ``Yt`` (S × d); returns ``(D, indices, values,
+    errors)`` with unit-norm atoms ``D`` (d × n, float64).
+
+    The big arrays (``Yt``, its residual) stay in ``Yt``'s dtype (float32 where the model
+    stores float32) with a signal's samples contiguous. A sweep: the atom update of the
+    module doc (all atoms from one residual), batch OMP against the new atoms, the
+    residual of that coding (the sweep's error and the next sweep's start)."""
     rng = rng if rng is not None else np.random.default_rng(0)
-    d, S = Y.shape
-    D = _init_dictionary(Y, n_atoms, init, rng)
+    S, d = Yt.shape
+    wdt = Yt.dtype
+    D = _init_dictionary(Yt, n_atoms, init, rng)
     n_atoms = D.shape[1]
-    ynorm2 = float(np.sum(Y * Y))
+    ynorm2 = float(np.einsum("ij,ij->", Yt, Yt, dtype=np.float64))
     errors: list[float] = []
-    idx, val = batch_omp(D, Y, k)
+    idx, val = _omp_rows(D, Yt, k)
+    Dt = np.ascontiguousarray(D.T)  # (n, d) float64: an atom contiguous
+    R = Yt - _apply_rows(Dt.astype(wdt), idx, val)
     for it in range(n_iter):
-        R = Y - _apply(D, idx, val)
-        flat = idx.ravel()
-        order = np.argsort(flat, kind="stable")
-        bounds = np.searchsorted(flat[order], np.arange(n_atoms + 1))
-        vflat = val.ravel()
-        for j in rng.permutation(n_atoms):
-            pos = order[bounds[j] : bounds[j + 1]]
-            if pos.size == 0:
-                worst = int(np.argmax(np.einsum("ij,ij->j", R, R)))
-                nrm = np.linalg.norm(R[:, worst])
-                D[:, j] = R[:, worst] / nrm if nrm > 0 else rng.standard_normal(d) / np.sqrt(d)
-                continue
-            sig = pos // idx.shape[1]
-            x = vflat[pos]
-            E = R[:, sig] + np.outer(D[:, j], x)
-            dj = E @ x
-            nrm = np.linalg.norm(dj)
-            if nrm == 0:
-                continue
-            dj /= nrm
-            x = E.T @ dj
-            R[:, sig] = E - np.outer(dj, x)
-            D[:, j] = dj
-            vflat[pos] = x
-        val = vflat.reshape(val.shape)
-        idx, val = batch_omp(D, Y, k)
-        err = float(np.sqrt(max(float(np.sum((Y - _apply(D, idx, val)) ** 2)), 0.0) / ynorm2))
+        # every atom at once from the same residual: d_j ∝ E_j x_j = R_ωᵀ x_j + d_j ‖x_j‖²,
+        # i.e. D ← normalise(Rᵀ Xᵀ + D diag ‖x_j‖²), one sparse × dense product
+        Xc = codes_matrix(idx, val.astype(wdt), n_atoms).tocsr()  # (n, S)
+        sq = np.asarray(Xc.multiply(Xc).sum(axis=1), np.float64).ravel()
+        Dn = np.asarray(Xc @ R, np.float64) + Dt * sq[:, None]
+        nrm = np.linalg.norm(Dn, axis=1)
+        used = (sq > 0) & (nrm > 0)
+        Dt[used] = Dn[used] / nrm[used, None]
+        unused = np.nonzero(~used)[0]
+        if unused.size:  # each unused atom becomes another of the worst-represented signals
+            rn = np.einsum("ij,ij->i", R, R, dtype=np.float64)
+            for j, worst in zip(unused, np.argsort(-rn)[: unused.size], strict=False):
+                r = R[worst].astype(np.float64)
+                nr = float(np.linalg.norm(r))
+                Dt[j] = r / nr if nr > 0 else rng.standard_normal(d) / np.sqrt(d)
+        D = np.ascontiguousarray(Dt.T)
+        idx, val = _omp_rows(D, Yt, k)
+        R = Yt - _apply_rows(Dt.astype(wdt), idx, val)
+        err = float(np.sqrt(max(float(np.einsum("ij,ij->", R, R, dtype=np.float64)), 0.0) / ynorm2))
         errors.append(err)
         if notify(callback, it, error=err, state={"dictionary": D, "idx": idx, "val": val}):
             break
-    return D, idx, val, errors
+    return np.ascontiguousarray(Dt.T), idx, val, errors
 
 
 def _one_level_states(callback: Callback | None, split: bool) -> Callback | None:
@@ -179,16 +210,43 @@ def _one_level_states(callback: Callback | None, split: bool) -> Callback | None
     return relayed
 
 
-def _init_dictionary(Y: Array, n_atoms: int, init: str, rng: np.random.Generator) -> Array:
-    d, S = Y.shape
+#: above this many multiply-adds (``d·S·min(d, S)``) the "svd" start is the randomised
+#: range finder instead of a full SVD
+_EXACT_SVD_FLOPS = 2e9
+
+
+def _leading_left(Yt: NDArray[Any], r: int, power: int = 4) -> Array:
+    """The ``r`` leading left singular vectors of ``Y = Ytᵀ`` (d × r, float64).
+
+    Small problems: the exact SVD. Large ones: the randomised subspace iteration of
+    Halko, Martinsson & Tropp (2011, alg. 4.4; ``r + 10`` probes, ``power`` re-orthonormalised
+    passes, then the SVD of the small projection): two GEMMs of ``d·S·(r + 10)`` per pass
+    where a full SVD costs ``d·S·min(d, S)``, and the sweeps that follow refine the atoms."""
+    S, d = Yt.shape
+    if float(d) * S * min(d, S) <= _EXACT_SVD_FLOPS:
+        U = np.linalg.svd(np.asarray(Yt, np.float64).T, full_matrices=False)[0]
+        return np.asarray(U[:, :r])
+    p = min(2 * r + 10, d, S)
+    probes = np.random.default_rng(0).standard_normal((S, p)).astype(Yt.dtype)  # not the fit's stream
+    Q = np.linalg.qr(Yt.T @ probes)[0]  # (d, p)
+    for _ in range(power):
+        W = np.linalg.qr(Yt @ Q)[0]  # (S, p)
+        Q = np.linalg.qr(Yt.T @ W)[0]
+    B = np.asarray(Q.T @ Yt.T, np.float64)  # (p, S)
+    Ub = np.linalg.svd(B, full_matrices=False)[0]
+    return np.asarray(np.asarray(Q, np.float64) @ Ub[:, :r])
+
+
+def _init_dictionary(Yt: NDArray[Any], n_atoms: int, init: str, rng: np.random.Generator) -> Array:
+    """The starting atoms (d × n_atoms, unit norm, float64) from the signals in the rows of ``Yt``."""
+    S, d = Yt.shape
     if init == "svd":
-        U, s, Vt = np.linalg.svd(Y, full_matrices=False)
-        r = min(n_atoms, U.shape[1])
-        D = U[:, :r]
+        r = min(n_atoms, d, S)
+        D = _leading_left(Yt, r)
         if r < n_atoms:
             D = np.hstack([D, rng.standard_normal((d, n_atoms - r))])
     elif init == "data":
-        D = Y[:, rng.choice(S, min(n_atoms, S), replace=False)]
+        D = np.asarray(Yt[rng.choice(S, min(n_atoms, S), replace=False)], np.float64).T
         if S < n_atoms:
             D = np.hstack([D, rng.standard_normal((d, n_atoms - S))])
     else:
@@ -307,21 +365,22 @@ class STD(TensorModel):
         rng = np.random.default_rng(self.seed)
         a = int(np.prod([X.shape[m] for m in atoms]))
         b = int(np.prod([X.shape[m] for m in split]))
-        Y = X.transpose(atoms + split + sig).reshape(a * b, -1)
-        D1, idx, val, errs = ksvd(Y, n_atoms, k, self.max_iter, self.init, rng,
+        # signals as rows (a signal's a·b samples contiguous), in the working dtype: one copy
+        Yt = np.ascontiguousarray(X.transpose(sig + atoms + split).reshape(-1, a * b), dtype=self.compute_dtype)
+        D1, idx, val, errs = ksvd(Yt, n_atoms, k, self.max_iter, self.init, rng,
                                   _one_level_states(callback, bool(split)))
         n1 = D1.shape[1]
         if not split:
             self.dictionary_, self.idx_, self.val_ = D1, idx, val
             self.idx2_, self.val2_ = np.zeros((0, 0), np.int64), np.zeros((0, 0))
         else:
-            Y2 = D1.reshape(a, b * n1)
-            D0, idx2, val2, _ = ksvd(Y2, self.n_atoms_2, self.k_2, self.max_iter, self.init, rng)
+            Y2t = np.ascontiguousarray(D1.reshape(a, b * n1).T)  # the (b, j₁) columns as rows
+            D0, idx2, val2, _ = ksvd(Y2t, self.n_atoms_2, self.k_2, self.max_iter, self.init, rng)
             D1h = _apply(D0, idx2, val2).reshape(a * b, n1)
             nrm = np.linalg.norm(D1h, axis=0)
             nrm[nrm == 0] = 1.0
             val2 = val2 / np.tile(nrm, b)[:, None]  # column (b, j1) of χ₂ scaled by 1/ν_{j1}
-            idx, val = batch_omp(D1h / nrm, Y, k)
+            idx, val = _omp_rows(D1h / nrm, Yt, k)
             self.dictionary_, self.idx_, self.val_, self.idx2_, self.val2_ = D0, idx, val, idx2, val2
         self.idx_ = self.idx_.astype(index_dtype(n1))
         self.idx2_ = self.idx2_.astype(index_dtype(max(self.dictionary_.shape[1], 1)))
