@@ -7,6 +7,7 @@ import pytest
 
 from fitting.metrics import ser
 from fitting.tensor import STD
+from fitting.tensor import sparse
 from fitting.tensor.sparse import batch_omp
 
 
@@ -78,3 +79,60 @@ def test_two_level_std_is_better_than_its_budget_in_pca() -> None:
     X = (atoms @ codes).reshape(5, 6, 200)
     model = STD(n_atoms=12, k=2, signal_modes=[2], split_mode=1, n_atoms_2=10, k_2=4, max_iter=20).fit(X)
     assert ser(model.decompress(), X) < 0.05
+
+
+def test_randomised_svd_start_spans_the_leading_singular_subspace(monkeypatch: pytest.MonkeyPatch) -> None:
+    # the range finder used for large unfoldings, forced on a small one: its r vectors
+    # span the exact SVD's leading r (a decaying spectrum, as a BTF's): the cosines of the
+    # principal angles ≥ 1 − 1e-6
+    rng = np.random.default_rng(3)
+    U, _ = np.linalg.qr(rng.standard_normal((60, 60)))
+    V, _ = np.linalg.qr(rng.standard_normal((400, 60)))
+    Y = (U * 0.7 ** np.arange(60)) @ V.T  # d × S
+    exact = np.linalg.svd(Y, full_matrices=False)[0][:, :8]
+    monkeypatch.setattr(sparse, "_EXACT_SVD_FLOPS", 0.0)
+    got = sparse._leading_left(np.ascontiguousarray(Y.T), 8)
+    cos = np.linalg.svd(exact.T @ got, compute_uv=False)
+    assert cos.min() >= 1 - 1e-6
+
+
+@pytest.mark.parametrize(("seed", "floor"), [(4, 0.8), (5, 0.8), (6, 0.95)])
+def test_ksvd_recovers_a_planted_dictionary_in_float32(seed: int, floor: float) -> None:
+    # Aharon et al.'s synthetic test: signals of k = 3 random atoms of a random unit-norm
+    # dictionary (d = 20, n = 30) plus noise at SER 1e-4, in float32 as the model stores it.
+    # K-SVD from data columns finds most atoms (|cos| > 0.99); a few stay in a local
+    # minimum on some draws. Measured (40 sweeps): 25/30, 25/30, 30/30 atoms, SER to the
+    # clean signals 0.024 / 0.019 / 0.0026; the one-atom-at-a-time update this replaced:
+    # 24, 22, 30 atoms, 0.025 / 0.035 / 0.0026
+    rng = np.random.default_rng(seed)
+    d, n, k, S = 20, 30, 3, 3000
+    D = rng.standard_normal((d, n))
+    D /= np.linalg.norm(D, axis=0)
+    X = np.zeros((n, S))
+    for j in range(S):
+        X[rng.choice(n, k, replace=False), j] = rng.standard_normal(k) + np.sign(rng.standard_normal(k))
+    clean = D @ X
+    noise = rng.standard_normal(clean.shape) * np.sqrt(1e-4 * np.mean(clean**2))
+    Y = (clean + noise).astype(np.float32)
+    Dh, idx, val, errors = sparse.ksvd(np.ascontiguousarray(Y.T), n, k, n_iter=40, rng=np.random.default_rng(0))
+    assert Dh.shape == (d, n) and idx.shape == (S, k)
+    np.testing.assert_allclose(np.linalg.norm(Dh, axis=0), 1.0, rtol=1e-6)
+    best = np.abs(D.T @ Dh).max(axis=1)
+    assert np.mean(best > 0.99) >= floor
+    assert ser(sparse._apply(Dh, idx, val), clean) <= 0.03
+    assert errors[-1] < errors[0]
+
+
+def test_float32_std_matches_float64() -> None:
+    # the float32 working copy is no worse than float64 beyond round-off: on an exactly
+    # sparse tensor both reach the same SER (to 1e-3 relative or 1e-6 absolute)
+    rng = np.random.default_rng(5)
+    atoms = rng.standard_normal((36, 16))
+    codes = np.zeros((16, 500))
+    for j in range(500):
+        codes[rng.choice(16, 3, replace=False), j] = rng.standard_normal(3)
+    X = (atoms @ codes).reshape(6, 6, 500)
+    got = {dt: ser(STD(n_atoms=16, k=3, signal_modes=[2], max_iter=15, dtype=dt).fit(X).decompress(), X)
+           for dt in ("float32", "float64")}
+    assert got["float32"] <= got["float64"] * (1 + 1e-3) + 1e-6
+    assert got["float64"] < 0.05
