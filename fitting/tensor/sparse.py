@@ -349,14 +349,17 @@ class STD(TensorModel):
             package = self._package(a * n2, shape, codes + b * n * k2 * (q + index_bytes(n2)))
         E = entries(shape)
         chunk = min(S, 1024)
-        # Y, its residual R, the products of the codes (twice) and their squares; DᵀY and the
-        # batch OMP's per-chunk score, Gram rows and inverse
-        work = (7 * E + 3 * n * S + n * n + chunk * n * (k1 + 4) + chunk * k1 * k1
-                + 2 * S * k1)
-        peak = self._input_bytes(shape) + 8 * work
+        # the signals' float64 transpose while it is cast, then (working dtype) the signals,
+        # two residuals and the codes' product while one replaces the other; float64: DᵀY,
+        # its working-dtype twin, the atoms' update and the batch OMP's per-chunk Gram rows,
+        # scores and inverses
+        wq = 8 if self.dtype == "float64" else 4
+        big = max((8 + wq) * E, 4 * wq * E)
+        small = 8 * (3 * n * S + n * n + 2 * n * d + chunk * n * (k1 + 4) + chunk * k1 * k1 + 2 * S * k1)
+        peak = self._input_bytes(shape) + big + small
         return Estimate(peak, package,
                         f"{n} atoms of {d} rows, {k1} per signal, {S} signals; peak "
-                        f"{gib(peak)}: 8 float64 copies of the {E}-entry tensor and "
+                        f"{gib(peak)}: the float64 input, 4 working copies of the {E}-entry tensor and "
                         f"3 × {n} × {S} atom correlations")
 
     def _fit(self, X: Array, mask: NDArray[np.bool_] | None, callback: Callback | None) -> None:

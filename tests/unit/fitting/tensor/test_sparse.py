@@ -6,8 +6,7 @@ import numpy as np
 import pytest
 
 from fitting.metrics import ser
-from fitting.tensor import STD
-from fitting.tensor import sparse
+from fitting.tensor import STD, sparse
 from fitting.tensor.sparse import batch_omp
 
 
