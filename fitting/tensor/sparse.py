@@ -12,7 +12,7 @@ array operations.
 Rubinstein et al. applied to every atom at once: alternate batch OMP with, for all
 atoms ``j`` (users ``ω``) from the same residual ``R``, ``E_j = R_ω + d_j x_{j,ω}``,
 ``d_j ← E_j x_j / ‖E_j x_j‖`` — together ``D ← normalise(R Xᵀ + D diag ‖x_j‖²)``, one
-sparse × dense product per sweep instead of a loop over atoms (the codes are
+product per sweep instead of a loop over atoms (the codes are
 recomputed by the OMP that follows). Unused atoms are replaced by the
 worst-represented signals, a different one each. The signals are rows in the
 working dtype (float32 for a float32 model; the Gram quantities stay float64), and
@@ -133,10 +133,17 @@ def _apply(D: NDArray[Any], idx: NDArray[Any], val: NDArray[Any]) -> NDArray[Any
     return np.asarray((X.T @ D.T).T)
 
 
+def _dense_codes(idx: NDArray[Any], val: NDArray[Any], n_atoms: int, dtype: Any) -> NDArray[Any]:
+    """The codes as a dense ``S × n_atoms`` array: with ``k/n ≳ 1/100`` the BLAS products
+    with it beat scipy's single-threaded sparse × dense ones here (1.3 of 3.8 s of a fit)."""
+    Xt = np.zeros((idx.shape[0], n_atoms), dtype)
+    np.put_along_axis(Xt, idx.astype(np.intp), val.astype(dtype, copy=False), axis=1)
+    return Xt
+
+
 def _apply_rows(Dt: NDArray[Any], idx: NDArray[Any], val: NDArray[Any]) -> NDArray[Any]:
     """``(D X)ᵀ`` (S × d) for sparse codes X and ``Dt = Dᵀ`` (n × d), in ``Dt``'s dtype."""
-    Xt = codes_matrix(idx, val.astype(Dt.dtype, copy=False), Dt.shape[0]).T.tocsr()
-    return np.asarray(Xt @ Dt)
+    return np.asarray(_dense_codes(idx, val, Dt.shape[0], Dt.dtype) @ Dt)
 
 
 def ksvd(
@@ -167,10 +174,10 @@ def ksvd(
     R = Yt - _apply_rows(Dt.astype(wdt), idx, val)
     for it in range(n_iter):
         # every atom at once from the same residual: d_j ∝ E_j x_j = R_ωᵀ x_j + d_j ‖x_j‖²,
-        # i.e. D ← normalise(Rᵀ Xᵀ + D diag ‖x_j‖²), one sparse × dense product
-        Xc = codes_matrix(idx, val.astype(wdt), n_atoms).tocsr()  # (n, S)
-        sq = np.asarray(Xc.multiply(Xc).sum(axis=1), np.float64).ravel()
-        Dn = np.asarray(Xc @ R, np.float64) + Dt * sq[:, None]
+        # i.e. D ← normalise(Rᵀ Xᵀ + D diag ‖x_j‖²), one product (codes dense: see _dense_codes)
+        Xt = _dense_codes(idx, val, n_atoms, wdt)  # (S, n)
+        sq = np.einsum("sn,sn->n", Xt, Xt, dtype=np.float64)
+        Dn = np.asarray(Xt.T @ R, np.float64) + Dt * sq[:, None]
         nrm = np.linalg.norm(Dn, axis=1)
         used = (sq > 0) & (nrm > 0)
         Dt[used] = Dn[used] / nrm[used, None]
