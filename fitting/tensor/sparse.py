@@ -58,13 +58,13 @@ from .budget import (
 Array = NDArray[np.float64]
 
 
-def batch_omp(D: Array, Y: Array, k: int, chunk: int = 1024) -> tuple[NDArray[np.int64], Array]:
+def batch_omp(D: Array, Y: Array, k: int, chunk: int = 256) -> tuple[NDArray[np.int64], Array]:
     """Sparse codes of the columns of ``Y`` over unit-norm atoms ``D``: ``(indices, values)`` (S × k)."""
     D = np.asarray(D, np.float64)
     return _omp_gram(D.T @ D, np.asarray(Y, np.float64).T @ D, k, chunk)
 
 
-def _omp_rows(D: Array, Yt: NDArray[Any], k: int, chunk: int = 1024) -> tuple[NDArray[np.int64], Array]:
+def _omp_rows(D: Array, Yt: NDArray[Any], k: int, chunk: int = 256) -> tuple[NDArray[np.int64], Array]:
     """:func:`batch_omp` of the *rows* of ``Yt`` (S × d, the working dtype): ``DᵀY`` is one
     GEMM in that dtype (float32 halves its time and traffic); the Gram quantities, which
     the greedy selection and the small solves need exact, stay float64."""
@@ -355,7 +355,7 @@ class STD(TensorModel):
             n2, k2 = self.n_atoms_2, min(self.k_2, self.n_atoms_2, a)
             package = self._package(a * n2, shape, codes + b * n * k2 * (q + index_bytes(n2)))
         E = entries(shape)
-        chunk = min(S, 1024)
+        chunk = min(S, 256)  # batch OMP's chunk: 256 signals stay in cache (2.6× faster than 1024 at n = 256)
         # the signals' float64 transpose while it is cast, then (working dtype) the signals,
         # two residuals and the codes' product while one replaces the other; float64: DᵀY,
         # its working-dtype twin, the atoms' update and the batch OMP's per-chunk Gram rows,
