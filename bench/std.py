@@ -32,10 +32,11 @@ PCA counts its scores, components and mean row.
 The ratio columns are each method's SER ÷ the sklearn row's and fit time ÷ the sklearn
 row's (the goal: STD ≤ ⅓ the SER in ≤ 1× the time). ``--before PATH`` also fits the
 STD rows with another checkout's ``fitting/tensor/sparse.py`` (e.g. ``git show
-main:fitting/tensor/sparse.py > /tmp/sparse_before.py``). The scaling rows refit at 2×
+f872e5c:fitting/tensor/sparse.py > /tmp/sparse_before.py``, main before the
+batch-OMP/K-SVD rewrite). The scaling rows refit at 2×
 the texels (``mixed``: a draw of twice the texels, same materials; ``btf``: the tensors
 of seeds 0 and 1 side by side) with the 1× configurations (so only the codes grow:
-ratio below 1:50), and ``fit ÷ 1× texels`` (2: linear).
+the ratio passes 1:50, e.g. 1:87), and ``fit ÷ 1× texels`` (2: linear).
 
 **Tensors.** ``mixed`` (default): the analytic generator below, built so that sparse
 coding has something to win — ``n_materials`` GGX materials (roughness 0.03–0.25: sharp
