@@ -359,9 +359,9 @@ class STD(TensorModel):
         # the signals' float64 transpose while it is cast, then (working dtype) the signals,
         # two residuals and the codes' product while one replaces the other; float64: DᵀY,
         # its working-dtype twin, the atoms' update and the batch OMP's per-chunk Gram rows,
-        # scores and inverses
+        # scores and inverses; the codes as a dense S × n array
         wq = 8 if self.dtype == "float64" else 4
-        big = max((8 + wq) * E, 4 * wq * E)
+        big = max((8 + wq) * E, 4 * wq * E) + 2 * wq * S * n  # and the dense codes (twice: cast)
         small = 8 * (3 * n * S + n * n + 2 * n * d + chunk * n * (k1 + 4) + chunk * k1 * k1 + 2 * S * k1)
         peak = self._input_bytes(shape) + big + small
         return Estimate(peak, package,
