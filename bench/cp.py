@@ -30,7 +30,7 @@ import argparse
 import importlib.util
 import time
 import tracemalloc
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from typing import Any
 
 import numpy as np
@@ -73,18 +73,21 @@ def before_als(path: str) -> Callable[..., Any]:
     return fn
 
 
-def run(X: np.ndarray, rank: int, iters: int, anchors: list[str], before: str) -> list[Row]:
-    rows: list[Row] = []
+def run(X: np.ndarray, rank: int, iters: int, anchors: list[str], before: str
+        ) -> Iterator[Row]:
+    """Each method's row as soon as it is measured, matacq's first (``speedup``: the
+    method's fit time over matacq's)."""
     spec = {"model": "cp", "rank": rank, "max_iter": iters, "tol": 0.0, "init": "svd"}
-    model, t, peak = traced(lambda: make_model(spec).fit(X))
-    rows.append({"method": "matacq CP (dimension tree)", "sweeps": len(model.errors_), "fit": t,
-                 "peak": peak, "ser": ser(model.decompress(), X)})
+    model, base, peak = traced(lambda: make_model(spec).fit(X))
+    yield {"method": "matacq CP (dimension tree)", "sweeps": len(model.errors_), "fit": base,
+           "peak": peak, "ser": ser(model.decompress(), X), "speedup": 1.0}
+    del model
     if before:
         als = before_als(before)
         (w, f, errs), t, peak = traced(lambda: als(X.astype(np.float64), rank, iters, 0.0, "svd",
                                                    np.random.default_rng(0)))
-        rows.append({"method": "matacq CP before (one MTTKRP per mode)", "sweeps": len(errs),
-                     "fit": t, "peak": peak, "ser": score(X, w, f)})
+        yield {"method": "matacq CP before (one MTTKRP per mode)", "sweeps": len(errs),
+               "fit": t, "peak": peak, "ser": score(X, w, f), "speedup": t / base}
     if "pyttb" in anchors:
         import pyttb as ttb
 
@@ -93,8 +96,9 @@ def run(X: np.ndarray, rank: int, iters: int, anchors: list[str], before: str) -
         res, t, peak = traced(lambda: ttb.cp_als(T, rank, maxiters=iters, stoptol=0.0,
                                                  printitn=0))
         M = res[0]
-        rows.append({"method": "pyttb cp_als (random start)", "sweeps": res[2].get("iters", iters),
-                     "fit": t, "peak": peak, "ser": score(X, M.weights, M.factor_matrices)})
+        yield {"method": "pyttb cp_als (random start)", "sweeps": res[2].get("iters", iters),
+               "fit": t, "peak": peak, "ser": score(X, M.weights, M.factor_matrices),
+               "speedup": t / base}
         del T
     if "tensorly" in anchors:
         import tensorly as tl
@@ -103,12 +107,8 @@ def run(X: np.ndarray, rank: int, iters: int, anchors: list[str], before: str) -
         tl.set_backend("numpy")
         (w, f), t, peak = traced(lambda: parafac(tl.tensor(X.astype(np.float64)), rank=rank,
                                                  n_iter_max=iters, tol=0.0, init="svd"))
-        rows.append({"method": "tensorly parafac (svd)", "sweeps": iters, "fit": t, "peak": peak,
-                     "ser": score(X, w, f)})
-    base = rows[0]["fit"]
-    for r in rows:
-        r["speedup"] = r["fit"] / base
-    return rows
+        yield {"method": "tensorly parafac (svd)", "sweeps": iters, "fit": t, "peak": peak,
+               "ser": score(X, w, f), "speedup": t / base}
 
 
 def main(argv: list[str] | None = None) -> None:

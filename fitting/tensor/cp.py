@@ -39,7 +39,13 @@ from numpy.typing import NDArray
 
 from .base import Callback, TensorModel, notify
 from .budget import DEFAULT_RATIO, Estimate, budget_floats, clip, gib
-from .ops import khatri_rao, leading_left_singular_vectors, unfold
+from .ops import (
+    EXACT_SVD_FLOPS,
+    khatri_rao,
+    leading_left_singular_vectors,
+    randomized_left_singular_vectors,
+    unfold,
+)
 
 Array = NDArray[np.float64]
 
@@ -152,11 +158,20 @@ def cp_error(norm2: float, X: Array, weights: Array, factors: Sequence[Array]) -
 
 
 def cp_init(X: Array, rank: int, init: str, rng: np.random.Generator) -> list[Array]:
-    """``"svd"``: leading left singular vectors per mode, padded with random columns."""
+    """``"svd"``: leading left singular vectors per mode, padded with random columns; of an
+    unfolding whose Gram would cost more than ``EXACT_SVD_FLOPS`` multiply-adds (the texel
+    mode of a 64 × 64 × 4096 × 3 tensor: 4096² × 12288, 20–30 s, more than 15 ALS sweeps),
+    the randomised subspace iteration's (two power passes): a start, which ALS refines."""
     factors = []
     for n, s in enumerate(X.shape):
         if init == "svd":
-            U = leading_left_singular_vectors(unfold(X, n), rank)
+            A = unfold(X, n)
+            m, k = A.shape
+            if float(m) * k * min(m, k) > EXACT_SVD_FLOPS:  # the Gram alone: far more than ALS
+                U = randomized_left_singular_vectors(A, min(rank, m, k), power=2)
+            else:
+                U = leading_left_singular_vectors(A, rank)
+            del A
             if U.shape[1] < rank:
                 U = np.hstack([U, rng.standard_normal((s, rank - U.shape[1]))])
         elif init == "random":

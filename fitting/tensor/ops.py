@@ -117,6 +117,30 @@ def leading_left_singular_vectors(A: NDArray[np.floating], rank: int) -> Array:
     return _fix_signs(np.asarray(U, dtype=np.float64))
 
 
+#: above this many multiply-adds (``m·n·min(m, n)``, what the exact Gram or SVD costs) a
+#: start's leading singular vectors come from :func:`randomized_left_singular_vectors`
+EXACT_SVD_FLOPS = 2e9
+
+
+def randomized_left_singular_vectors(A: NDArray[np.floating], rank: int, power: int = 4
+                                     ) -> Array:
+    """The ``rank`` leading left singular vectors of ``A`` (m × n), approximately: the
+    randomised subspace iteration of Halko, Martinsson & Tropp (2011, alg. 4.4; ``2·rank +
+    10`` probes from a fixed seed, ``power`` re-orthonormalised passes, then the SVD of the
+    small projection). Two GEMMs of ``m·n·p`` per pass where the exact Gram costs
+    ``m·n·min(m, n)``: for a start that the iterations after it refine."""
+    m, n = A.shape
+    p = min(2 * rank + 10, m, n)
+    probes = np.random.default_rng(0).standard_normal((n, p)).astype(A.dtype)
+    Q = np.linalg.qr(A @ probes)[0]  # (m, p)
+    for _ in range(power):
+        W = np.linalg.qr(A.T @ Q)[0]  # (n, p)
+        Q = np.linalg.qr(A @ W)[0]
+    B = np.asarray(Q.T @ A, np.float64)  # (p, n)
+    Ub = np.linalg.svd(B, full_matrices=False)[0]
+    return np.asarray(np.asarray(Q, np.float64) @ Ub[:, :rank])
+
+
 def _top_eigvecs(G: NDArray[np.floating], rank: int) -> Array:
     k = G.shape[0]
     if rank >= k // 2:

@@ -54,6 +54,7 @@ from .budget import (
     index_bytes,
     itemsize,
 )
+from .ops import EXACT_SVD_FLOPS, randomized_left_singular_vectors
 
 Array = NDArray[np.float64]
 
@@ -217,31 +218,17 @@ def _one_level_states(callback: Callback | None, split: bool) -> Callback | None
     return relayed
 
 
-#: above this many multiply-adds (``d·S·min(d, S)``) the "svd" start is the randomised
-#: range finder instead of a full SVD
-_EXACT_SVD_FLOPS = 2e9
-
-
 def _leading_left(Yt: NDArray[Any], r: int, power: int = 4) -> Array:
     """The ``r`` leading left singular vectors of ``Y = Ytᵀ`` (d × r, float64).
 
-    Small problems: the exact SVD. Large ones: the randomised subspace iteration of
-    Halko, Martinsson & Tropp (2011, alg. 4.4; ``r + 10`` probes, ``power`` re-orthonormalised
-    passes, then the SVD of the small projection): two GEMMs of ``d·S·(r + 10)`` per pass
-    where a full SVD costs ``d·S·min(d, S)``, and the sweeps that follow refine the atoms."""
+    Small problems (``d·S·min(d, S)`` multiply-adds up to ``EXACT_SVD_FLOPS``): the exact
+    SVD. Large ones: :func:`~fitting.tensor.ops.randomized_left_singular_vectors`, and the
+    sweeps that follow refine the atoms."""
     S, d = Yt.shape
-    if float(d) * S * min(d, S) <= _EXACT_SVD_FLOPS:
+    if float(d) * S * min(d, S) <= EXACT_SVD_FLOPS:
         U = np.linalg.svd(np.asarray(Yt, np.float64).T, full_matrices=False)[0]
         return np.asarray(U[:, :r])
-    p = min(2 * r + 10, d, S)
-    probes = np.random.default_rng(0).standard_normal((S, p)).astype(Yt.dtype)  # not the fit's stream
-    Q = np.linalg.qr(Yt.T @ probes)[0]  # (d, p)
-    for _ in range(power):
-        W = np.linalg.qr(Yt @ Q)[0]  # (S, p)
-        Q = np.linalg.qr(Yt.T @ W)[0]
-    B = np.asarray(Q.T @ Yt.T, np.float64)  # (p, S)
-    Ub = np.linalg.svd(B, full_matrices=False)[0]
-    return np.asarray(np.asarray(Q, np.float64) @ Ub[:, :r])
+    return randomized_left_singular_vectors(Yt.T, r, power)
 
 
 def _init_dictionary(Yt: NDArray[Any], n_atoms: int, init: str, rng: np.random.Generator) -> Array:

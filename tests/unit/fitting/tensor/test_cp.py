@@ -46,3 +46,19 @@ def test_split_balances_the_groups() -> None:
     assert C.split_modes((36, 16, 573_725, 3)) == 2
     assert C.split_modes((1000, 2, 2)) == 1
     assert C.split_modes((5, 6)) == 1
+
+
+def test_randomized_start_spans_the_leading_subspace() -> None:
+    """The start CP takes on large unfoldings: two power passes find the exact leading
+    singular subspace of a low-rank matrix with noise (all principal cosines > 0.999)."""
+    from fitting.tensor.ops import leading_left_singular_vectors, randomized_left_singular_vectors
+
+    rng = np.random.default_rng(0)
+    A = rng.standard_normal((300, 6)) * [50, 40, 30, 20, 10, 5] @ rng.standard_normal((6, 2000))
+    A += 0.1 * rng.standard_normal(A.shape)
+    U = randomized_left_singular_vectors(A, 6, power=2)
+    exact = leading_left_singular_vectors(A, 6)
+    assert U.shape == (300, 6)
+    np.testing.assert_allclose(U.T @ U, np.eye(6), atol=1e-10)
+    cosines = np.linalg.svd(exact.T @ U, compute_uv=False)
+    assert cosines.min() > 0.999, cosines

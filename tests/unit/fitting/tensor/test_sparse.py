@@ -89,7 +89,7 @@ def test_randomised_svd_start_spans_the_leading_singular_subspace(monkeypatch: p
     V, _ = np.linalg.qr(rng.standard_normal((400, 60)))
     Y = (U * 0.7 ** np.arange(60)) @ V.T  # d × S
     exact = np.linalg.svd(Y, full_matrices=False)[0][:, :8]
-    monkeypatch.setattr(sparse, "_EXACT_SVD_FLOPS", 0.0)
+    monkeypatch.setattr(sparse, "EXACT_SVD_FLOPS", 0.0)
     got = sparse._leading_left(np.ascontiguousarray(Y.T), 8)
     cos = np.linalg.svd(exact.T @ got, compute_uv=False)
     assert cos.min() >= 1 - 1e-6
