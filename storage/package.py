@@ -56,7 +56,9 @@ REQUIRED: dict[str, tuple[str, ...]] = {
 #: Per model, its per-texel detail arrays, coarse to fine: what a prefix adds, array by array.
 DETAIL: dict[str, tuple[str, ...]] = {
     "microfacet": ("diffuse", "specular", "edge"),
-    "ssf": ("coefficients",),
+    # component by component (ssf arrays v2: a prefix holds the first components of every
+    # texel), or v1's one texel-major array when rewriting an old model's arrays
+    "ssf": ("coefficients/*", "coefficients"),
 }
 #: The directional part (``fitting/tensor/directional.py``, what the viewer draws of any dense
 #: model, whatever its name): its angular table is required, its per-texel coefficients the

@@ -30,10 +30,20 @@ from fitting.ssf.kernels import (
     execution,
     predict_values,
 )
+from fitting.ssf.schema import COEFFICIENTS, COEFFICIENTS_V1, coefficient_name, coefficients
 
 R = TypeVar("R")
 FORMAT = "matacq.ssf"
-FORMAT_VERSION = 1
+#: 2: the coefficients component by component (``coefficients/<c>``, fitting/ssf/schema.py);
+#: 1: texel-major ``coefficients`` (T, C, 3), still read.
+FORMAT_VERSION = 2
+
+
+def _components(arrays: dict[str, Any]) -> int:
+    """C of arrays whose metadata does not say it (a hand-built dict): from the layout."""
+    if COEFFICIENTS_V1 in arrays:
+        return int(np.shape(arrays[COEFFICIENTS_V1])[1])
+    return sum(1 for k in arrays if k.startswith(COEFFICIENTS))
 
 
 def split_samples(samples: Samples, chunk_size: int) -> list[Samples]:
@@ -286,7 +296,8 @@ class SSF:
     def to_arrays(self) -> dict[str, Any]:
         """The material: arrays plus a JSON-able ``meta`` entry.
 
-        ``coefficients`` (T, C, 3); per axis ``factor_<name>`` (C, K) knot
+        ``coefficients/<c>`` (T, 3) per component ``c`` (in component order, so a
+        prefix of a package holds the first components whole); per axis ``factor_<name>`` (C, K) knot
         values and ``knots_<name>`` (K,) knot positions in radians. ``meta``
         has the parameterisation, the axes (name, warp, range, knots) and the
         hyper-parameters. Value = ``cos θi · Σ_c S[t,c,:] Π_d f_{c,d}(a_d)``
@@ -310,8 +321,9 @@ class SSF:
                 "n_iter": self.n_iter_,
                 "converged": self.converged_,
             },
-            "coefficients": state.coefficients.copy(),
         }
+        for c in range(state.components):
+            out[coefficient_name(c)] = np.ascontiguousarray(state.coefficients[:, c, :])
         for ax, f in zip(state.axes, state.factors, strict=True):
             out[f"factor_{ax.name}"] = f.copy()
             out[f"knots_{ax.name}"] = ax.positions()
@@ -319,8 +331,9 @@ class SSF:
 
     @classmethod
     def from_arrays(cls, arrays: dict[str, Any], params: dict[str, Any] | None = None) -> SSF:
-        """Rebuild from :meth:`to_arrays`; ``params`` (hyper-parameters) override the
-        stored ones."""
+        """Rebuild from :meth:`to_arrays` (or an ssf array version 1's, texel-major
+        ``coefficients``: :func:`fitting.ssf.schema.coefficients`); ``params``
+        (hyper-parameters) override the stored ones."""
         meta = arrays["meta"]
         if meta.get("format") != FORMAT or int(meta.get("version", -1)) > FORMAT_VERSION:
             raise ValueError(f"not a {FORMAT} v{FORMAT_VERSION} material: {meta.get('format')!r}")
@@ -334,7 +347,7 @@ class SSF:
         state = SSFState(
             axes,
             tuple(np.array(arrays[f"factor_{ax.name}"], dtype=np.float64) for ax in axes),
-            np.array(arrays["coefficients"], dtype=np.float64),
+            coefficients(arrays, int(meta.get("components") or _components(arrays))),
         )
         result = FitResult(state, [], bool(meta.get("converged", False)))
         model._set_result(result)

@@ -177,7 +177,7 @@ def test_exr_archive_round_trips_and_reports_the_ggx_heldout_error(
     source = chain["ssf"] if which == "ssf" else chain["truth"]
     with zipfile.ZipFile(io.BytesIO(data)) as z:  # the factor textures are the package's
         names = set(z.namelist())
-        first = "coefficients.exr" if which == "ssf" else "diffuse.exr"
+        first = "coefficients_0.exr" if which == "ssf" else "diffuse.exr"
         assert first in names and first in sidecar["files"], names
         if which == "ssf":
             assert "factor_theta_h" in sidecar["arrays"] or any(

@@ -126,8 +126,10 @@ def test_ssf_arrays_match_the_declared_and_documented_schema(anisotropic: bool) 
         doc = {k: v for k, v in doc.items() if not k.endswith("phi_h")}
     # the page and the declaration agree: names, shapes, dtypes
     assert {k: (s.shape, s.dtype) for k, s in schema.items()} == doc
+    schema = package_schema(anisotropic, c)  # coefficients/<c> for c = 0 … C−1
     arrays, meta = split_model_arrays(model.to_arrays())
     assert list(arrays) == list(schema)  # the declared order is the written order
+    assert list(schema)[:c] == [f"coefficients/{k}" for k in range(c)]
     sizes: dict[str | int, int] = {"T": t, "C": c}
     sizes.update({f"K_{a.name}": a.knots for a in model.axes_})
     for name, a in arrays.items():
@@ -182,7 +184,9 @@ def _documented_ssf_value(header: dict[str, Any], arrays: dict[str, Any], tex: A
             hi_i = lo + 1
         f = np.asarray(arrays[f"factor_{ax['name']}"], dtype=np.float64)
         prod *= (1 - al)[:, None] * f[:, lo].T + al[:, None] * f[:, hi_i].T
-    rho = np.einsum("nc,nck->nk", prod, np.asarray(arrays["coefficients"], np.float64)[tex])
+    s = np.stack([np.asarray(arrays[f"coefficients/{c}"], np.float64)
+                  for c in range(meta["components"])], 1)  # (T, C, 3)
+    rho = np.einsum("nc,nck->nk", prod, s[tex])
     return np.maximum(wi[:, 2], 0)[:, None] * rho
 
 
@@ -202,3 +206,8 @@ def test_documented_ssf_value_is_predict(anisotropic: bool) -> None:
     got = _documented_ssf_value(header, back, tex, wi, wo)
     # float32 package arrays against the float64 model
     np.testing.assert_allclose(got, model.predict(tex, wi, wo), rtol=1e-5, atol=1e-7)
+    # the package read back is the model (float32 coefficients and factors)
+    back_model = SSF.from_arrays({**back, **header["meta"]})
+    np.testing.assert_allclose(back_model.predict(tex, wi, wo), model.predict(tex, wi, wo),
+                               rtol=1e-5, atol=1e-7)
+    assert [e["name"] for e in header["arrays"]][-3:] == [f"coefficients/{c}" for c in range(3)]

@@ -49,20 +49,23 @@ def test_split_model_arrays() -> None:
 
 def test_models_are_written_coarse_to_fine_and_name_their_required_prefix() -> None:
     """An ssf package: knots and factors (what every texel needs) first, the per-texel
-    coefficients last; a microfacet: roughness, then diffuse, specular, edge, residual last."""
+    coefficients last, component by component (ssf arrays v2; v1's texel-major array last
+    too); a microfacet: roughness, then diffuse, specular, edge, residual last."""
     rng = np.random.default_rng(1)
-    ssf = {"coefficients": rng.random((5, 2, 3)), "factor_theta_h": rng.random((2, 4)),
-           "knots_theta_h": rng.random(4), "factor_theta_d": rng.random((2, 3)),
-           "knots_theta_d": rng.random(3)}
-    header, got = read_package(package_bytes(model="ssf", arrays=ssf))
-    names = [e["name"] for e in header["arrays"]]
-    assert names == ["knots_theta_h", "knots_theta_d", "factor_theta_h", "factor_theta_d",
-                     "coefficients"]
-    assert header["required"] == names[:4]
-    offsets = [e["offset"] for e in header["arrays"]]
-    assert offsets == sorted(offsets)  # file order is the listed order
-    for k, v in ssf.items():
-        np.testing.assert_allclose(got[k], v, rtol=1e-7)
+    tables = {"factor_theta_h": rng.random((2, 4)), "knots_theta_h": rng.random(4),
+              "factor_theta_d": rng.random((2, 3)), "knots_theta_d": rng.random(3)}
+    coarse = ["knots_theta_h", "knots_theta_d", "factor_theta_h", "factor_theta_d"]
+    for coeffs in ({"coefficients/0": rng.random((5, 3)), "coefficients/1": rng.random((5, 3))},
+                   {"coefficients": rng.random((5, 2, 3))}):
+        ssf = {**coeffs, **tables}
+        header, got = read_package(package_bytes(model="ssf", arrays=ssf))
+        names = [e["name"] for e in header["arrays"]]
+        assert names == coarse + list(coeffs)
+        assert header["required"] == coarse
+        offsets = [e["offset"] for e in header["arrays"]]
+        assert offsets == sorted(offsets)  # file order is the listed order
+        for k, v in ssf.items():
+            np.testing.assert_allclose(got[k], v, rtol=1e-7)
     micro = {"diffuse": rng.random((5, 3)), "specular": rng.random((5, 3)),
              "edge": rng.random((5, 3)), "roughness": rng.random(5),
              "residual/coefficients": rng.random((5, 1, 3))}

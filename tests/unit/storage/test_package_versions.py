@@ -11,9 +11,17 @@ from typing import Any
 import numpy as np
 import pytest
 
+from acquisition.jsonable import jsonable
 from fitting.registry import load_model
 from storage import package as pkg
-from storage.package import PackageError, format_version, read_header, read_package
+from storage.package import (
+    PackageError,
+    format_version,
+    package_bytes,
+    read_header,
+    read_package,
+    split_model_arrays,
+)
 
 FIXTURES = Path(__file__).parents[2] / "fixtures" / "packages"
 
@@ -29,6 +37,32 @@ def test_stored_v1_package_reads_and_predicts_as_when_written() -> None:
     model = load_model("microfacet", {**arrays, **header["meta"]}, {})
     got = model.predict(np.array(want["texel"]), np.array(want["wi"]), np.array(want["wo"]))
     np.testing.assert_allclose(got, np.array(want["value"]), rtol=1e-12, atol=0)
+
+
+def test_stored_ssf_v1_package_reads_and_predicts_as_when_written() -> None:
+    """ssf arrays version 1 (texel-major ``coefficients`` (T, C, 3), before the
+    component-by-component layout): still read, the same predictions to the last bit."""
+    data = (FIXTURES / "ssf-v1.mtqm").read_bytes()
+    want = json.loads((FIXTURES / "ssf-v1.expected.json").read_text())
+    header, arrays = read_package(data)
+    assert header["model"] == "ssf" and header["meta"]["meta"]["version"] == 1
+    assert arrays["coefficients"].shape == (24, 3, 3)
+    assert not any(k.startswith("coefficients/") for k in arrays)
+    model = load_model("ssf", {**arrays, **header["meta"]}, {})
+    got = model.predict(np.array(want["texel"]), np.array(want["wi"]), np.array(want["wo"]))
+    np.testing.assert_allclose(got, np.array(want["value"]), rtol=1e-12, atol=0)
+    assert np.abs(got).max() > 1e-2  # not a material of zeros
+    # written again by today's writer: component by component, the same material
+    again, meta = split_model_arrays(model.to_arrays())
+    header2, back = read_package(package_bytes(model="ssf", arrays=again, meta=jsonable(meta)))
+    names = [e["name"] for e in header2["arrays"]]
+    assert names[-3:] == ["coefficients/0", "coefficients/1", "coefficients/2"]
+    assert header2["meta"]["meta"]["version"] == 2
+    for c in range(3):
+        np.testing.assert_array_equal(back[f"coefficients/{c}"], arrays["coefficients"][:, c])
+    model2 = load_model("ssf", {**back, **header2["meta"]}, {})
+    got2 = model2.predict(np.array(want["texel"]), np.array(want["wi"]), np.array(want["wo"]))
+    np.testing.assert_allclose(got2, got, rtol=1e-12, atol=0)
 
 
 def _v0_package(model: str, arrays: dict[str, np.ndarray]) -> bytes:

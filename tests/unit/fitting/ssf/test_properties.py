@@ -108,7 +108,10 @@ def test_round_trip_arrays(small: Split) -> None:
     m = fit(small.train.samples)
     arrays = m.to_arrays()
     json.dumps(arrays["meta"])
-    assert {"coefficients", "factor_theta_h", "knots_theta_h", "knots_phi_d"} <= set(arrays)
+    c = m.get_params()["components"]
+    assert {"factor_theta_h", "knots_theta_h", "knots_phi_d"} <= set(arrays)
+    assert [k for k in arrays if k.startswith("coefficients")] == [
+        f"coefficients/{k}" for k in range(c)]  # component by component (ssf arrays v2)
     assert arrays["meta"]["parameterisation"] == "isotropic"
     back = SSF.from_arrays(arrays)
     t = small.test.samples
