@@ -1,4 +1,5 @@
-"""Read a matacq material package and evaluate a ``microfacet`` material, with numpy only.
+"""Read a matacq material package and evaluate a ``microfacet`` or ``ssf`` material, with
+numpy only.
 
 No matacq code is imported: this is docs/material-format.md turned into code, for anyone
 taking a package into another tool. Usage::
@@ -8,8 +9,10 @@ taking a package into another tool. Usage::
 prints the value ``cos θi · ρ`` (RGB, linear sRGB primaries) at that texel for the local
 directions ``ωi`` (towards the light) and ``ωo`` (towards the camera), normal +z.
 
-Scope: package format version 1; the ``microfacet`` model's lobe. A package with a residual
-SSF (arrays ``residual/…``) is refused rather than evaluated without it.
+Scope: package format version 1; the ``microfacet`` model's lobe (a package with a residual
+SSF, arrays ``residual/…``, is refused rather than evaluated without it); the ``ssf`` model,
+its coefficients in either layout (ssf arrays version 2: ``coefficients/<c>`` per component;
+version 1: one texel-major ``coefficients`` (T, C, 3)).
 """
 
 from __future__ import annotations
@@ -72,18 +75,75 @@ def microfacet_value(arrays: dict[str, np.ndarray], texel: np.ndarray, wi: np.nd
     return np.where(up[:, None], ci_s[:, None] * rho, 0.0)
 
 
+def ssf_coefficients(header: dict[str, Any], arrays: dict[str, np.ndarray]) -> np.ndarray:
+    """``S`` (T, C, 3) of an ``ssf`` package, by the arrays present: version 1's
+    ``coefficients`` (T, C, 3), else version 2's ``coefficients/0`` … (T, 3) each."""
+    c = int(header["meta"]["meta"]["components"])
+    if "coefficients" in arrays:
+        return arrays["coefficients"].astype(np.float64)
+    return np.stack([arrays[f"coefficients/{k}"].astype(np.float64) for k in range(c)], axis=1)
+
+
+def ssf_value(header: dict[str, Any], arrays: dict[str, np.ndarray], texel: np.ndarray,
+              wi: np.ndarray, wo: np.ndarray) -> np.ndarray:
+    """``cos θi · Σ_c S[t, c, :] Π_d f_c,d(a_d)`` (N, 3) at texels (N,) and local directions
+    (N, 3) (docs/material-format.md, ``ssf``: angles, knots and the factor lookup)."""
+    t = np.asarray(texel, dtype=np.int64)
+    i = np.asarray(wi, dtype=np.float64)
+    o = np.asarray(wo, dtype=np.float64)
+    i = i / np.linalg.norm(i, axis=1, keepdims=True)
+    o = o / np.linalg.norm(o, axis=1, keepdims=True)
+    h = i + o
+    h = h / np.linalg.norm(h, axis=1, keepdims=True)
+    st = np.hypot(h[:, 0], h[:, 1])
+    flat = st < 1e-6
+    cp = np.where(flat, 1.0, h[:, 0] / np.where(flat, 1.0, st))
+    sp = np.where(flat, 0.0, h[:, 1] / np.where(flat, 1.0, st))
+    dx = h[:, 2] * (cp * i[:, 0] + sp * i[:, 1]) - st * i[:, 2]
+    dy = cp * i[:, 1] - sp * i[:, 0]
+    angle = {"theta_h": np.arccos(np.clip(h[:, 2], -1.0, 1.0)),
+             "theta_d": np.arccos(np.clip(np.sum(i * h, axis=1), -1.0, 1.0)),
+             "phi_d": np.mod(np.arctan2(dy, dx), np.pi),
+             "phi_h": np.mod(np.arctan2(sp, cp), 2 * np.pi)}
+    meta = header["meta"]["meta"]
+    prod = np.ones((len(t), int(meta["components"])))
+    for ax in meta["axes"]:
+        k, hi, a = int(ax["knots"]), float(ax["range"][1]), angle[ax["name"]]
+        if ax["warp"] == "periodic":
+            x = k * a / hi
+        else:
+            u = np.clip(a, 0.0, hi) / hi
+            x = (k - 1) * (np.sqrt(u) if ax["warp"] == "sqrt" else u)
+        lo = np.floor(x).astype(np.int64)
+        al = x - lo
+        if ax["warp"] == "periodic":
+            lo, up = lo % k, (lo + 1) % k
+        else:
+            top = lo > k - 2
+            lo[top], al[top] = k - 2, 1.0
+            up = lo + 1
+        f = arrays[f"factor_{ax['name']}"].astype(np.float64)  # (C, K)
+        prod *= (1.0 - al)[:, None] * f[:, lo].T + al[:, None] * f[:, up].T
+    rho = np.einsum("nc,nck->nk", prod, ssf_coefficients(header, arrays)[t])
+    return np.maximum(i[:, 2], 0.0)[:, None] * rho
+
+
 def main(argv: list[str]) -> int:
     if len(argv) != 9:
         print(__doc__, file=sys.stderr)
         return 2
     with open(argv[1], "rb") as f:
         header, arrays = read_package(f.read())
-    if header["model"] != "microfacet":
-        print(f"this example evaluates microfacet materials, not {header['model']!r}",
+    if header["model"] not in ("microfacet", "ssf"):
+        print(f"this example evaluates microfacet and ssf materials, not {header['model']!r}",
               file=sys.stderr)
         return 1
     v = [float(x) for x in argv[3:]]
-    out = microfacet_value(arrays, np.array([int(argv[2])]), np.array([v[:3]]), np.array([v[3:]]))
+    t, i, o = np.array([int(argv[2])]), np.array([v[:3]]), np.array([v[3:]])
+    if header["model"] == "ssf":
+        out = ssf_value(header, arrays, t, i, o)
+    else:
+        out = microfacet_value(arrays, t, i, o)
     print(" ".join(f"{x:.9g}" for x in out[0]))
     return 0
 

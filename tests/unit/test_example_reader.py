@@ -62,11 +62,47 @@ def test_numpy_reader_matches_the_model_at_random_points() -> None:
     np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-12)
 
 
+def test_numpy_reader_evaluates_an_ssf_of_either_layout() -> None:
+    """ssf arrays v2 (``coefficients/<c>``, today's writer) and v1 (the stored fixture's
+    texel-major ``coefficients``) against ``SSF.predict`` of the package read back."""
+    ex = _example()
+    rng = np.random.default_rng(8)
+    n = 1000
+    wi, wo = rng.normal(size=(n, 3)), rng.normal(size=(n, 3))
+    wi[:, 2], wo[:, 2] = np.abs(wi[:, 2]) + 0.02, np.abs(wo[:, 2]) + 0.02
+    wi[:10] = wo[:10] = [0.0, 0.0, 1.0]  # θh = 0
+    wi /= np.linalg.norm(wi, axis=1, keepdims=True)  # SSF.predict takes unit directions
+    wo /= np.linalg.norm(wo, axis=1, keepdims=True)
+    fixture = (ROOT / "tests" / "fixtures" / "packages" / "ssf-v1.mtqm").read_bytes()
+    header, arrays = read_package(fixture)
+    old = load_model("ssf", {**arrays, **header["meta"]}, {})
+    new, meta = split_model_arrays(old.to_arrays())
+    for data, version in ((fixture, 1), (package_bytes(model="ssf", arrays=new,
+                                                       meta=jsonable(meta)), 2)):
+        hdr, arr = ex.read_package(data)
+        assert hdr["meta"]["meta"]["version"] == version
+        assert ("coefficients" in arr) == (version == 1)
+        ours = load_model("ssf", {**read_package(data)[1], **hdr["meta"]}, {})
+        texel = rng.integers(0, hdr["meta"]["meta"]["n_texels"], n)
+        want = ours.predict(texel, wi, wo)
+        assert np.abs(want).max() > 1e-2
+        got = ex.ssf_value(hdr, arr, texel, wi, wo)
+        np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-9)
+
+
 def test_command_line_on_the_stored_fixture() -> None:
     fixture = ROOT / "tests" / "fixtures" / "packages" / "microfacet-v1.mtqm"
     header, arrays = read_package(fixture.read_bytes())
     want = load_model("microfacet", {**arrays, **header["meta"]}, {}).predict(
         [5], [[0.2, 0.1, 0.9]], [[-0.3, 0.2, 0.8]])[0]
+    out = subprocess.run([sys.executable, str(EXAMPLE), str(fixture), "5", "0.2", "0.1", "0.9",
+                          "-0.3", "0.2", "0.8"], capture_output=True, text=True, check=True)
+    np.testing.assert_allclose([float(x) for x in out.stdout.split()], want, rtol=1e-6)
+    fixture = ROOT / "tests" / "fixtures" / "packages" / "ssf-v1.mtqm"  # ssf arrays v1
+    header, arrays = read_package(fixture.read_bytes())
+    wi, wo = np.array([[0.2, 0.1, 0.9]]), np.array([[-0.3, 0.2, 0.8]])
+    want = load_model("ssf", {**arrays, **header["meta"]}, {}).predict(  # unit directions
+        [5], wi / np.linalg.norm(wi), wo / np.linalg.norm(wo))[0]
     out = subprocess.run([sys.executable, str(EXAMPLE), str(fixture), "5", "0.2", "0.1", "0.9",
                           "-0.3", "0.2", "0.8"], capture_output=True, text=True, check=True)
     np.testing.assert_allclose([float(x) for x in out.stdout.split()], want, rtol=1e-6)
