@@ -39,19 +39,21 @@ pytestmark = [pytest.mark.browser, pytest.mark.slow]
 ATLAS = (24, 32)
 SAMPLES_PER_TEXEL = 40
 CHUNK = 2048
-HOLD = 4096  # the bytes held back (the last ~110 texels' coefficients)
+HOLD = 4096  # the bytes held back (the last ~340 texels' coefficients of the last component)
 
 
 def _big_ssf(texels: TexelMap) -> SSF:
     """A small fitted SSF's angular tables with coefficients for every texel of ``texels``
     that vary smoothly over the atlas (the fit itself is test_viewer's business)."""
     small_texels = texel_map(_quad(), (6, 8))
-    small = _fit_ssf(small_texels, _model(small_texels)).to_arrays()
+    fitted = _fit_ssf(small_texels, _model(small_texels))
+    small = fitted.to_arrays()
     u, v = texels.uv[:, 0].astype(float), texels.uv[:, 1].astype(float)
-    base = small["coefficients"].mean(axis=0)  # (C, 3)
+    base = fitted.coefficients_.mean(axis=0)  # (C, 3)
     scale = np.stack([0.4 + u, 0.5 + 0.8 * v, 1.2 - 0.6 * u * v], 1)  # (T, 3)
-    arrays = {**small, "coefficients": base[None] * scale[:, None, :],
-              "meta": {**small["meta"], "n_texels": len(texels)}}
+    arrays = {k: a for k, a in small.items() if not k.startswith("coefficients")}
+    arrays |= {f"coefficients/{c}": base[c][None] * scale for c in range(len(base))}
+    arrays["meta"] = {**small["meta"], "n_texels": len(texels)}
     return SSF.from_arrays(arrays)
 
 
@@ -208,9 +210,11 @@ def test_first_frame_before_the_last_byte_and_final_frame_is_the_full_render(
     total = len(throttled.body)
     header, _ = read_package(throttled.body)
     names = [e["name"] for e in header["arrays"]]
-    assert names[-1] == "coefficients" and header["required"] == names[:-1]
+    c = header["meta"]["meta"]["components"]
+    assert c >= 2 and names[-c:] == [f"coefficients/{k}" for k in range(c)]
+    assert header["required"] == names[:-c]  # the coefficients, component by component, last
     coeff = header["arrays"][-1]
-    assert coeff["nbytes"] > 6 * HOLD  # most of the package is per-texel detail
+    assert coeff["nbytes"] > 2 * HOLD  # the held-back bytes are within the last component
 
     def rewrite(route: Any) -> None:  # the material record points the viewer at the throttle
         r = route.fetch()
@@ -227,6 +231,10 @@ def test_first_frame_before_the_last_byte_and_final_frame_is_the_full_render(
     assert first["total"] == total and first["received"] < total
     assert page.is_visible("#progress")
     assert "%" in page.inner_text("#progress-text")
+    # the stream stalls inside the last component (HOLD < its bytes): the line says so
+    page.wait_for_function(f"document.querySelector('#progress-text').textContent"
+                           f".includes('component {c} of {c}')", timeout=30_000)
+    assert not throttled.sent_all.is_set()
     assert page.evaluate("window.viewer.ready") is False
     partial = _canvas(page)
     throttled.release.set()

@@ -101,8 +101,8 @@ export function readPrefix(buffer, layout, received) {
   return { header, arrays, ...status };
 }
 
-// Reads a fetch Response's body as a package, calling onPrefix({received, total, status,
-// read}) after each chunk once the header is in (status: prefixStatus's object; read():
+// Reads a fetch Response's body as a package, calling onPrefix({received, total, header,
+// status, read}) after each chunk once the header is in (status: prefixStatus's object; read():
 // readPrefix's, built on demand: it copies the arrays that are not whole); resolves to the
 // whole package (readPackage's object). The body is copied once into a buffer of the size the
 // header gives (so a gzip-coded response's progress is in identity bytes).
@@ -138,7 +138,8 @@ export async function streamPackage(response, onPrefix) {
     }
     if (onPrefix) {
       const r = received;
-      await onPrefix({ received: r, total: layout.total, status: prefixStatus(layout, r),
+      await onPrefix({ received: r, total: layout.total, header: layout.header,
+        status: prefixStatus(layout, r),
         read: () => readPrefix(buffer, layout, r) });
     }
   }

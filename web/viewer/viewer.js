@@ -11,7 +11,9 @@
 // (state.shot: K, cam_from_world, width, height) until the camera is dragged.
 // Progressive: the package is streamed (package.js streamPackage) and drawn as soon as the
 // arrays its header calls required are in (the per-texel detail that has not arrived drawn
-// as 0), redrawn as the rest arrives (#progress), and last from the whole package; "?progressive=0"
+// as 0), redrawn as the rest arrives (#progress, with the model's word on what is arriving:
+// its module's prefixInfo(header, rows), e.g. an ssf's "component k of C"), and last from
+// the whole package; "?progressive=0"
 // fetches it whole first. window.viewer.frames lists the frames drawn while loading
 // ({received, total, at}: performance.now()), streamEnd the stream's end ({at}), readyAt
 // when the full-detail frame was drawn.
@@ -519,8 +521,16 @@ function info(v) {
   $("#light").textContent = `light at (${l})`;
 }
 
+// What the model's module says a prefix holds (its prefixInfo(header, rows), "" without one).
+async function prefixInfo(header, status) {
+  const load = MODELS[header.model];
+  if (!load) return "";
+  const mod = await load();
+  return mod.prefixInfo ? mod.prefixInfo(header, status.rows) : "";
+}
+
 // Package, texel map and mesh of a material record: {pkg, material, mesh}. With `progress`
-// ({show(received, total), wants(), frame(material, mesh, received, total)}) the package is
+// ({show(received, total, info), wants(), frame(material, mesh, received, total)}) the package is
 // streamed after the texel map and mesh (a prefix is drawn on them: fetched alongside, they
 // would share the link and hold the first frame back): show after every chunk; once the
 // prefix is drawable and wants() says a frame is due, frame with the prefix's material.
@@ -532,8 +542,8 @@ async function loadMaterial(mat, token, progress = null) {
     const mesh = parsePly(plyBuf);
     if (!mesh.hasUV) throw new Error("the registered mesh has no UVs: nothing maps it to texels");
     const response = await fetchOk(mat.package_url, token, "response");
-    const pkg = await streamPackage(response, async ({ received, total, status, read }) => {
-      progress.show(received, total);
+    const pkg = await streamPackage(response, async ({ received, total, header, status, read }) => {
+      progress.show(received, total, await prefixInfo(header, status));
       if (status.drawable && !status.complete && progress.wants()) {
         progress.frame(await buildMaterial(read(), texels), mesh, received, total);
       }
@@ -552,7 +562,7 @@ async function loadMaterial(mat, token, progress = null) {
 
 // The package's download progress: the bar and its title (bytes of the package's identity
 // body, whatever the transfer's coding).
-function showProgress(bar, received, total) {
+function showProgress(bar, received, total, info = "") {
   if (!bar) return;
   bar.hidden = received >= total;
   bar.max = total; bar.value = received;
@@ -561,7 +571,8 @@ function showProgress(bar, received, total) {
   const label = $("#progress-text");
   if (label) {
     label.hidden = bar.hidden;
-    label.textContent = `${Math.round((100 * received) / total)} % of ${kb(total)} KiB`;
+    label.textContent = `${Math.round((100 * received) / total)} % of ${kb(total)} KiB`
+      + (info ? ` · ${info}` : "");
   }
 }
 
@@ -608,9 +619,9 @@ async function main() {
   // one), then at most every 100 ms (each rebuilds the textures; the stream waits meanwhile)
   let started = null;
   const progress = {
-    show: (received, total) => {
+    show: (received, total, info) => {
       started ??= performance.now();
-      showProgress(bar, received, total);
+      showProgress(bar, received, total, info);
     },
     wants: () => performance.now() - (v ? last : started) >= (v ? 100 : 50),
     frame(material, mesh, received, total) {

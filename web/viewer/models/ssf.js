@@ -7,6 +7,10 @@
 // texels); the texel frame is two atlas textures (normal, tangent; common.js
 // TEXEL_FRAME_GLSL, coefficientLayers, frameTextures). On the CPU: the same
 // formula in float64, with the two-tap interpolation of fitting/ssf/angles.py.
+// Coefficients, by the arrays present (docs/material-format.md, "ssf"): ssf arrays version 2
+// stores one (T, 3) array `coefficients/<c>` per component, written in component order (a
+// prefix of the package holds the first components of every texel: drawn with the rest 0,
+// the truncation of the sum); version 1 one texel-major `coefficients` (T, C, 3).
 
 import { TEXEL_FRAME_GLSL, atlasIndex, coefficientLayers, frameTextures, texelFrames, worldValue }
   from "./common.js";
@@ -80,6 +84,53 @@ export function ssfValue(m, t, wi, wo) {
   return out.map((x) => x * ang.cos_i);
 }
 
+// S (T, C, 3) texel-major, float32, of a package's arrays in either layout (version 1's
+// `coefficients` as it is; version 2's `coefficients/<c>` interleaved).
+export function coefficients(a, C) {
+  if (a.coefficients) {
+    const [T, C1, three] = a.coefficients.shape;
+    if (three !== 3 || C1 !== C) {
+      throw new Error(`coefficients must be (T, ${C}, 3), got (${a.coefficients.shape})`);
+    }
+    return { T, S: a.coefficients.data };
+  }
+  const parts = [];
+  for (let c = 0; c < C; c++) {
+    const p = a[`coefficients/${c}`];
+    if (!p) throw new Error(`the package has no array coefficients/${c} (nor coefficients)`);
+    if (p.shape.length !== 2 || p.shape[1] !== 3 || (c && p.shape[0] !== parts[0].shape[0])) {
+      throw new Error(`coefficients/${c} must be (T, 3), got (${p.shape})`);
+    }
+    parts.push(p);
+  }
+  const T = parts[0].shape[0];
+  const S = new Float32Array(T * C * 3);
+  parts.forEach((p, c) => {
+    const d = p.data;
+    for (let t = 0; t < T; t++) {
+      const o = (t * C + c) * 3;
+      S[o] = d[3 * t]; S[o + 1] = d[3 * t + 1]; S[o + 2] = d[3 * t + 2];
+    }
+  });
+  return { T, S };
+}
+
+// What a prefix of an ssf package holds, for the progress line: "component k of C" while
+// component k (1-based) of the version-2 layout is arriving; "" for version 1 (texel by
+// texel) or once every coefficient is in. `rows`: package.js prefixStatus's.
+export function prefixInfo(header, rows) {
+  const meta = header.meta && header.meta.meta;
+  const C = meta && meta.components;
+  if (!C || !rows) return "";
+  const byName = Object.fromEntries(header.arrays.map((e) => [e.name, e]));
+  for (let c = 0; c < C; c++) {
+    const e = byName[`coefficients/${c}`];
+    if (!e) return "";
+    if (rows[e.name] < e.shape[0]) return `component ${c + 1} of ${C}`;
+  }
+  return "";
+}
+
 function glsl(axes, C) {
   const samplers = axes.map((_, d) => `uF${d}`).join(", ");
   const lit = (x) => (Number.isInteger(x) ? x.toFixed(1) : String(x));  // a GLSL float literal
@@ -111,11 +162,11 @@ ${lookups}
 export function build(pkg, texels) {
   const meta = pkg.header.meta && pkg.header.meta.meta;
   if (!meta || meta.format !== "matacq.ssf") throw new Error("not an ssf package (header.meta.meta.format)");
-  if (meta.version > 1) throw new Error(`ssf package version ${meta.version} is newer than this viewer`);
+  if (meta.version > 2) throw new Error(`ssf package version ${meta.version} is newer than this viewer`);
   const a = pkg.arrays;
-  if (!a.coefficients) throw new Error("the package has no array coefficients");
-  const [T, C, three] = a.coefficients.shape;
-  if (three !== 3) throw new Error(`coefficients must be (T, C, 3), got (${a.coefficients.shape})`);
+  const C = meta.components ?? (a.coefficients ? a.coefficients.shape[1] : undefined);
+  if (!Number.isInteger(C) || C < 1) throw new Error("the ssf package does not say its components (header.meta.meta.components)");
+  const { T, S } = coefficients(a, C);
   const axes = meta.axes;
   const known = { theta_h: ["sqrt"], theta_d: ["linear"], phi_d: ["periodic"], phi_h: ["periodic"] };
   for (const ax of axes) {
@@ -135,7 +186,6 @@ export function build(pkg, texels) {
   const { frames, hasTangent } = texelFrames(texels, T);
   if (axes.length === 4 && !hasTangent) throw new Error("an anisotropic ssf needs the texel tangents");
   const ij = texels.arrays.ij.data;
-  const S = a.coefficients.data;
   const textures = [
     coefficientLayers(H, W, T, ij, S, C),  // layer c = S[·, c, :]
     ...frameTextures(H, W, T, ij, frames),
