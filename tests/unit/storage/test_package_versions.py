@@ -65,6 +65,20 @@ def test_stored_ssf_v1_package_reads_and_predicts_as_when_written() -> None:
     np.testing.assert_allclose(got2, got, rtol=1e-12, atol=0)
 
 
+def test_stored_ssf_v2_package_reads_and_predicts_as_when_written() -> None:
+    """ssf arrays version 2 (``coefficients/<c>``), as its writer stored it."""
+    data = (FIXTURES / "ssf-v2.mtqm").read_bytes()
+    want = json.loads((FIXTURES / "ssf-v2.expected.json").read_text())
+    header, arrays = read_package(data)
+    assert header["meta"]["meta"]["version"] == 2 and "coefficients" not in arrays
+    assert [e["name"] for e in header["arrays"]][-3:] == [f"coefficients/{c}" for c in range(3)]
+    model = load_model("ssf", {**arrays, **header["meta"]}, {})
+    got = model.predict(np.array(want["texel"]), np.array(want["wi"]), np.array(want["wo"]))
+    np.testing.assert_allclose(got, np.array(want["value"]), rtol=1e-12, atol=0)
+    v1 = json.loads((FIXTURES / "ssf-v1.expected.json").read_text())  # the same material
+    np.testing.assert_allclose(got, np.array(v1["value"]), rtol=1e-12, atol=0)
+
+
 def _v0_package(model: str, arrays: dict[str, np.ndarray]) -> bytes:
     """A made-up older layout: u16 header length, no padding, header keys of another name
     (``kind`` for ``model``, array ``start`` for ``offset``)."""
