@@ -1,7 +1,9 @@
 // What every model module shares: the texel map's atlas layout (docs/material-format.md,
 // "Texel ↔ UV") and texture descriptions the viewer uploads as they are.
 //
-// A model module exports `name` and `build(pkg, texels)`, which returns a material:
+// A model module exports `name`, `build(pkg, texels)` and, optionally,
+// `prefixInfo(header, rows)` (what a prefix of its package holds, for the progress line:
+// ssf.js's "component k of C"), and `build` returns a material:
 //   {H, W, T, model, textures, glsl, texelIndex(row, col), value(row, col, wi, wo), info}
 // - textures: [{name, kind: "2d" | "array", width, height, layers, format: "rgba32f" | "r32f",
 //   data: Float32Array, linear}] bound to the sampler uniforms of the same name;
