@@ -81,6 +81,7 @@ def exr_archive(header: dict[str, Any], texels: TexelMap, arrays: dict[str, NDAr
 
     Factor textures: every package array whose first axis is the texel axis (``T``), baked
     on the atlas as :func:`factor_channels` says (``diffuse.exr`` with R, G, B; an SSF's
+    ``coefficients_0.exr`` … one per component, a package of the old texel-major layout's
     ``coefficients.exr`` with ``c0.R`` …), plus ``index.exr`` (``texel``: texel index + 1,
     0 on no texel) and, per entry of ``extra`` (e.g. ``ggx``: the glTF lobe fitted to the
     model), one EXR with a channel group per array. ``material.json`` names every file's
