@@ -159,15 +159,20 @@ def cp_error(norm2: float, X: Array, weights: Array, factors: Sequence[Array]) -
 
 def cp_init(X: Array, rank: int, init: str, rng: np.random.Generator) -> list[Array]:
     """``"svd"``: leading left singular vectors per mode, padded with random columns; of an
-    unfolding whose Gram would cost more than ``EXACT_SVD_FLOPS`` multiply-adds (the texel
-    mode of a 64 × 64 × 4096 × 3 tensor: 4096² × 12288, 20–30 s, more than 15 ALS sweeps),
-    the randomised subspace iteration's (two power passes): a start, which ALS refines."""
+    unfolding whose Gram would cost more than ``EXACT_SVD_FLOPS`` multiply-adds and whose
+    shorter side is at least twice the iteration's ``2·rank + 10`` probes (the texel mode of
+    a 64 × 64 × 4096 × 3 tensor at rank 79: the exact Gram 8.7 s at one thread, more than
+    15 ALS sweeps, the iteration 2.5 s), the randomised subspace iteration's (two power
+    passes): a start, which ALS refines."""
     factors = []
     for n, s in enumerate(X.shape):
         if init == "svd":
             A = unfold(X, n)
             m, k = A.shape
-            if float(m) * k * min(m, k) > EXACT_SVD_FLOPS:  # the Gram alone: far more than ALS
+            # the randomised iteration pays where its probes are far fewer than the Gram's
+            # side (64 × 786 432 at rank 79: the exact Gram takes 0.1 s, the iteration 20)
+            if (float(m) * k * min(m, k) > EXACT_SVD_FLOPS
+                    and 2 * (2 * rank + 10) <= min(m, k)):
                 U = randomized_left_singular_vectors(A, min(rank, m, k), power=2)
             else:
                 U = leading_left_singular_vectors(A, rank)
