@@ -48,13 +48,20 @@ def _truth(wi: np.ndarray, wo: np.ndarray, tex: np.ndarray, S: np.ndarray) -> np
     return ci[:, None] * np.einsum("nk,nkc->nc", _g(th, td, pd), S[tex])
 
 
-def test_refit_recovers_a_smooth_angular_function_between_captured_views() -> None:
-    T, V, L = 120, 9, 9
+def _smooth_capture(T: int = 120, V: int = 9, L: int = 9
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(wo, wi, S, X): the curved capture of :func:`_truth`'s three angular functions
+    with seeded per-texel weights ``S`` (T, 3, 3), the tensor X (V, L, T, 3)."""
     wo, wi = curved_capture(T, V, L)
     S = np.random.default_rng(1).uniform(0.2, 1, (T, 3, 3)) * np.array([[1], [0.5], [0.8]])
     v, li, t = (i.ravel() for i in np.meshgrid(np.arange(V), np.arange(L), np.arange(T),
                                                  indexing="ij"))
-    X = _truth(wi[li, t], wo[v, t], t, S).reshape(V, L, T, 3)
+    return wo, wi, S, _truth(wi[li, t], wo[v, t], t, S).reshape(V, L, T, 3)
+
+
+def test_refit_recovers_a_smooth_angular_function_between_captured_views() -> None:
+    T, V, L = 120, 9, 9
+    wo, wi, S, X = _smooth_capture(T, V, L)
     # view 0 is never seen: the material must interpolate it from the other 8 views
     terms, err = d.compress(d.tensor_terms(X[1:]), 16)
     # the recovery capability: 16 terms, mild smoothing, φd free (the truth depends on it)
@@ -83,11 +90,7 @@ def test_bounded_refit_fits_its_tables_on_a_texel_subset_and_solves_every_texel(
     is predicted almost as well as by the whole refit (measured 0.026 vs 0.025 with a
     third of the texels), and the memory bound counts the capped working set."""
     T, V, L = 120, 9, 9
-    wo, wi = curved_capture(T, V, L)
-    S = np.random.default_rng(1).uniform(0.2, 1, (T, 3, 3)) * np.array([[1], [0.5], [0.8]])
-    v, li, t = (i.ravel() for i in np.meshgrid(np.arange(V), np.arange(L), np.arange(T),
-                                                 indexing="ij"))
-    X = _truth(wi[li, t], wo[v, t], t, S).reshape(V, L, T, 3)
+    wo, wi, S, X = _smooth_capture(T, V, L)
     terms, _ = d.compress(d.tensor_terms(X[1:]), 16)
     w = np.ones((V - 1, L, T))
     entries = int(((wo[1:, None, :, 2] > 0) & (wi[None, :, :, 2] > 0)).sum())
