@@ -121,19 +121,11 @@ def cameras_for(capture: ResolvedCapture, model: SparseModel) -> dict[str, Camer
 # ============================================================================ visual hull
 
 
-def _edt(mask: NDArray[np.bool_]) -> NDArray[np.floating]:
-    """Euclidean distance of each True pixel to the nearest False one: OpenCV's exact
-    transform (``DIST_MASK_PRECISE``, 3–4× faster than scipy's, the same to 1e-5 px);
-    scipy's where there is no False pixel (OpenCV answers 1.8e19 there)."""
-    if mask.all():
-        return np.asarray(ndimage.distance_transform_edt(mask))
-    return np.asarray(cv2.distanceTransform(mask.astype(np.uint8), cv2.DIST_L2,
-                                            cv2.DIST_MASK_PRECISE))
-
-
 def _signed_pixel_distance(mask: NDArray[np.bool_]) -> NDArray[np.float32]:
-    outside = _edt(~mask)
-    inside = _edt(mask)
+    # scipy's exact EDT, not OpenCV's (3–4× faster, but it made two runs of one capture in
+    # two processes give different meshes: tests/integration/test_determinism.py)
+    outside = ndimage.distance_transform_edt(~mask)
+    inside = ndimage.distance_transform_edt(mask)
     return np.where(mask, -(inside - 0.5), outside - 0.5).astype(np.float32)
 
 
