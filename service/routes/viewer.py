@@ -12,7 +12,7 @@ from __future__ import annotations
 import io
 import math
 import struct
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 from types import SimpleNamespace
 from typing import TYPE_CHECKING, Annotated, Any
@@ -214,29 +214,37 @@ def _reduction(w: int, h: int) -> int:
     return max(1, math.ceil(math.sqrt(w * h / PHOTO_MAX_PIXELS)))
 
 
-def _shot_public(cmp: _Comparison, shot: Any, url: str) -> dict[str, Any] | None:
-    """A shot's listing entry (None when its light has no position: not relightable)."""
+def _served_camera(sensor: Any, cam_from_world: Any = None) -> tuple[Any, int]:
+    """The pinhole camera a shot's photo is served at (the sensor's ``K`` reduced by the
+    photo's block-mean factor, the lens's distortion kept for listing) and that factor."""
+    from dataclasses import replace
+
+    from acquisition.camera import Camera
     from acquisition.relight import reduce_camera
 
+    cam = Camera.from_sensor(sensor.model, sensor.params, sensor.width, sensor.height,
+                             cam_from_world)
+    factor = _reduction(cam.width, cam.height)
+    red = reduce_camera({"K": cam.K, "width": cam.width, "height": cam.height}, factor)
+    return replace(cam, K=np.asarray(red["K"], dtype=np.float64), width=int(red["width"]),
+                   height=int(red["height"])), factor
+
+
+def _shot_public(cmp: _Comparison, shot: Any, url: str) -> dict[str, Any] | None:
+    """A shot's listing entry (None when its light has no position: not relightable)."""
     im = shot.images[0]
     lpos = cmp.capture.light_position(im)
     if lpos is None:
         return None
     view = cmp.capture.views[shot.view]
-    sensor = cmp.capture.sensor_of(shot.view)
-    from acquisition.camera import Camera
-
-    cam = Camera.from_sensor(sensor.model, sensor.params, sensor.width, sensor.height,
-                             view.cam_from_world)
-    factor = _reduction(cam.width, cam.height)
-    red = reduce_camera({"K": cam.K, "width": cam.width, "height": cam.height}, factor)
+    cam, factor = _served_camera(cmp.capture.sensor_of(shot.view), view.cam_from_world)
     return {"id": shot.id, "view": shot.view, "light": shot.light, "file": im.file,
             "heldout": shot.id in cmp.heldout,
             "light_position": np.asarray(lpos, dtype=float).tolist(),
             "intensity": np.asarray(cmp.capture.lights[shot.light].intensity,
                                     dtype=float).tolist(),
-            "camera": {"width": red["width"], "height": red["height"],
-                       "K": np.asarray(red["K"], dtype=float).tolist(),
+            "camera": {"width": cam.width, "height": cam.height,
+                       "K": np.asarray(cam.K, dtype=float).tolist(),
                        "cam_from_world": cam.cam_from_world.tolist(),
                        "distortion": cam.dist.tolist(), "eye": cam.centre.tolist(),
                        "reduction": factor, "sensor": view.sensor},
@@ -271,9 +279,8 @@ def read_photo(data: bytes) -> np.ndarray:
 
 def _photo(request: Request, services: Services, job: Any, shot_id: int, public: bool
            ) -> Response:
-    from acquisition.camera import Camera
     from acquisition.extract import ImageSource
-    from acquisition.relight import reduce_camera, reduce_image
+    from acquisition.relight import reduce_image
     from service.jobs.files import CaptureFiles
 
     cmp = _comparison(services, job)
@@ -281,8 +288,7 @@ def _photo(request: Request, services: Services, job: Any, shot_id: int, public:
     if shot is None:
         raise NotFound("shot", str(shot_id), f"material {job.id} has no registered shot {shot_id}")
     sensor = cmp.capture.sensor_of(shot.view)
-    factor = _reduction(sensor.width, sensor.height)
-    cam = Camera.from_sensor(sensor.model, sensor.params, sensor.width, sensor.height)
+    pinhole, factor = _served_camera(sensor)
     vig = (cmp.options.vignetting or {}).get(sensor.id)
     digests = [cmp.files.get(im.file, im.file) for im in shot.images]
     if vig:
@@ -308,9 +314,6 @@ def _photo(request: Request, services: Services, job: Any, shot_id: int, public:
                 photo = np.nan_to_num(photo / gain, nan=0.0, posinf=0.0)
             small = reduce_image(photo, factor)[..., :3]
             # the viewer draws a pinhole camera: the photo as that camera would see it
-            red = reduce_camera({"K": cam.K, "width": cam.width, "height": cam.height}, factor)
-            pinhole = replace(cam, K=np.asarray(red["K"], dtype=np.float64),
-                              width=int(red["width"]), height=int(red["height"]))
             return photo_bytes(pinhole.undistort_image(small))
         except Exception as exc:  # a file gone or unreadable: the capture's problem, say so
             raise ProblemError(409, f"the photo of shot {shot_id} of material {job.id} cannot "
