@@ -251,6 +251,7 @@ def _register(capture: ResolvedCapture, files: FileMap, opts: RegistrationOption
             side = fitted
             res = (side, side)
     progress(0.92, "texel map")
+    cap = _applied_cap(budget)
     with timer.stage("texels"):
         with timer.lib():
             texels = texel_map(mesh, res)
@@ -260,7 +261,6 @@ def _register(capture: ResolvedCapture, files: FileMap, opts: RegistrationOption
                 if abs(again - side) > 0.1 * side:
                     res = (again, again)
                     texels = texel_map(mesh, res)
-            cap = _applied_cap(budget)
             for _ in range(3):  # a memory cap is a bound, not a target: shrink until under it
                 if (cap is None or len(texels) <= cap or opts.atlas_resolution
                         or mode == "plane" or grown):
@@ -269,7 +269,6 @@ def _register(capture: ResolvedCapture, files: FileMap, opts: RegistrationOption
                               res[0] - 8)
                 res = (smaller, smaller)
                 texels = texel_map(mesh, res)
-    cap = _applied_cap(budget)
     if cap is not None and len(texels) > cap:
         warnings.append(f"{len(texels)} texels, more than the {cap} the queued fits can hold "
                         f"({budget['texel_cap']['reason']}): those fits will be refused")
