@@ -44,18 +44,23 @@ def read_package(data: bytes) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
     return header, arrays
 
 
+def _directions(wi: np.ndarray, wo: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Unit ``wi``, ``wo`` and their half vector (N, 3), float64."""
+    i = np.asarray(wi, dtype=np.float64)
+    o = np.asarray(wo, dtype=np.float64)
+    i = i / np.linalg.norm(i, axis=1, keepdims=True)
+    o = o / np.linalg.norm(o, axis=1, keepdims=True)
+    h = i + o
+    return i, o, h / np.maximum(np.linalg.norm(h, axis=1, keepdims=True), 1e-30)
+
+
 def microfacet_value(arrays: dict[str, np.ndarray], texel: np.ndarray, wi: np.ndarray,
                      wo: np.ndarray) -> np.ndarray:
     """``cos θi · ρ`` (N, 3) at texels (N,) and local unit-or-not directions (N, 3)."""
     if any(k.startswith("residual/") for k in arrays):
         raise ValueError("the package has a residual SSF; this reader evaluates the lobe only")
     t = np.asarray(texel, dtype=np.int64)
-    i = np.asarray(wi, dtype=np.float64)
-    o = np.asarray(wo, dtype=np.float64)
-    i = i / np.linalg.norm(i, axis=1, keepdims=True)
-    o = o / np.linalg.norm(o, axis=1, keepdims=True)
-    h = i + o
-    h = h / np.maximum(np.linalg.norm(h, axis=1, keepdims=True), 1e-30)
+    i, o, h = _directions(wi, wo)
     ci, co = i[:, 2], o[:, 2]
     up = (ci > 0) & (co > 0)
     ci_s, co_s = np.where(up, ci, 1.0), np.where(up, co, 1.0)
@@ -89,12 +94,7 @@ def ssf_value(header: dict[str, Any], arrays: dict[str, np.ndarray], texel: np.n
     """``cos θi · Σ_c S[t, c, :] Π_d f_c,d(a_d)`` (N, 3) at texels (N,) and local directions
     (N, 3) (docs/material-format.md, ``ssf``: angles, knots and the factor lookup)."""
     t = np.asarray(texel, dtype=np.int64)
-    i = np.asarray(wi, dtype=np.float64)
-    o = np.asarray(wo, dtype=np.float64)
-    i = i / np.linalg.norm(i, axis=1, keepdims=True)
-    o = o / np.linalg.norm(o, axis=1, keepdims=True)
-    h = i + o
-    h = h / np.linalg.norm(h, axis=1, keepdims=True)
+    i, o, h = _directions(wi, wo)
     st = np.hypot(h[:, 0], h[:, 1])
     flat = st < 1e-6
     cp = np.where(flat, 1.0, h[:, 0] / np.where(flat, 1.0, st))
