@@ -90,6 +90,25 @@ def _visibility(h: Array, dirs: Array, steps: int = 6) -> Array:
     return 1.0 / (1.0 + np.exp(-(tan_el[None, :] - horizon) * 6.0))
 
 
+def ggx_lobe(nt: np.ndarray, wi: np.ndarray, wo: np.ndarray, hv: np.ndarray,
+             cos_d: np.ndarray, kd: np.ndarray, rough: float, f0: float, ks: float,
+             tint: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """One material's BRDF (V, L, t, 3) at texels of normals ``nt`` (t, 3), for views
+    ``wo`` (V, 3) and lights ``wi`` (L, 3) with half vectors ``hv`` (V, L, 3) and
+    ``cos_d`` (V, L): Lambert ``kd`` plus a GGX lobe (Schlick–Smith G, Schlick F) of
+    weight ``ks`` and colour ``tint``; and cos θi per texel and light (t, L)."""
+    ni = np.clip(nt @ wi.T, 0, None)  # (t, L)
+    no = np.clip(nt @ wo.T, 1e-3, None)  # (t, V)
+    nh = np.clip(np.einsum("tk,vlk->vlt", nt, hv), 0, 1)
+    a2 = rough ** 2
+    D = a2 / (np.pi * (nh**2 * (a2 - 1) + 1) ** 2)
+    k = rough / 2
+    G = (ni / (ni * (1 - k) + k)).T[None, :, :] * (no / (no * (1 - k) + k)).T[:, None, :]
+    F = f0 + (1 - f0) * (1 - cos_d) ** 5
+    spec = ks * D * G * F[..., None] / (4 * ni.T[None] * no.T[:, None, :] + 1e-6)
+    return kd[None, None, None, :] / np.pi + spec[..., None] * tint, ni
+
+
 def make_btf(
     views: int = 16, lights: int = 16, size: int = 32, n_materials: int = 12, seed: int = 0,
     theta_max: float = 75.0,
@@ -123,17 +142,7 @@ def make_btf(
     cos_d = np.clip(np.einsum("vlk,lk->vl", hv, wi), 0, 1)
     for m in range(n_materials):
         sel = np.nonzero(material == m)[0]
-        nt = n[sel]  # (t, 3)
-        ni = np.clip(nt @ wi.T, 0, None)  # (t, L)
-        no = np.clip(nt @ wo.T, 1e-3, None)  # (t, V)
-        nh = np.clip(np.einsum("tk,vlk->vlt", nt, hv), 0, 1)
-        a2 = rough[m] ** 2
-        D = a2 / (np.pi * (nh**2 * (a2 - 1) + 1) ** 2)
-        k = rough[m] / 2
-        G = (ni / (ni * (1 - k) + k)).T[None, :, :] * (no / (no * (1 - k) + k)).T[:, None, :]
-        F = f0[m] + (1 - f0[m]) * (1 - cos_d) ** 5
-        spec = ks[m] * D * G * F[..., None] / (4 * ni.T[None] * no.T[:, None, :] + 1e-6)
-        brdf = kd[m][None, None, None, :] / np.pi + spec[..., None] * tint[m]
+        brdf, ni = ggx_lobe(n[sel], wi, wo, hv, cos_d, kd[m], rough[m], f0[m], ks[m], tint[m])
         shade = (ni * vis_i[sel]).T[None, :, :] * vis_o[sel].T[:, None, :]
         X[:, :, sel, :] = brdf * shade[..., None]
     return BTF(X=X, wo=wo, wi=wi, material=material, normal=n)

@@ -62,7 +62,7 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from bench.blas import machine, uptime
-from bench.btf import hemisphere, make_btf
+from bench.btf import ggx_lobe, hemisphere, make_btf
 from fitting.metrics import ser
 from fitting.tensor import make_model
 from fitting.tensor.base import TensorModel
@@ -100,17 +100,7 @@ def mixed_btf(views: int, lights: int, texels: int, n_materials: int = 32, per_t
         t, slot = np.nonzero(chosen == m)
         if t.size == 0:
             continue
-        nt = n[t]
-        ni = np.clip(nt @ wi.T, 0, None)  # (t, L)
-        no = np.clip(nt @ wo.T, 1e-3, None)  # (t, V)
-        nh = np.clip(np.einsum("tk,vlk->vlt", nt, hv), 0, 1)
-        a2 = rough[m] ** 2
-        D = a2 / (np.pi * (nh**2 * (a2 - 1) + 1) ** 2)
-        k = rough[m] / 2
-        G = (ni / (ni * (1 - k) + k)).T[None, :, :] * (no / (no * (1 - k) + k)).T[:, None, :]
-        F = f0[m] + (1 - f0[m]) * (1 - cos_d) ** 5
-        spec = ks[m] * D * G * F[..., None] / (4 * ni.T[None] * no.T[:, None, :] + 1e-6)  # (V, L, t)
-        val = (kd[m] / np.pi)[None, None, None, :] + spec[..., None] * tint[m]
+        val, ni = ggx_lobe(n[t], wi, wo, hv, cos_d, kd[m], rough[m], f0[m], ks[m], tint[m])
         X[:, :, t, :] += (val * (ni.T[None, :, :, None] * weights[t, slot][None, None, :, None])).astype(np.float32)
     return X
 
