@@ -43,7 +43,7 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import NDArray
 
-from .base import Callback, TensorModel, index_dtype, notify
+from .base import Callback, InvalidParams, TensorModel, index_dtype, notify
 from .budget import (
     DEFAULT_RATIO,
     Estimate,
@@ -58,29 +58,38 @@ from .ops import EXACT_SVD_FLOPS, randomized_left_singular_vectors
 
 Array = NDArray[np.float64]
 
+#: what numpy's casting and fancy-indexing iterators allocate beside the arrays (estimate)
+NUMPY_BUFFERS = 256 << 10
+
 
 def batch_omp(D: Array, Y: Array, k: int, chunk: int = 256) -> tuple[NDArray[np.int64], Array]:
     """Sparse codes of the columns of ``Y`` over unit-norm atoms ``D``: ``(indices, values)`` (S × k)."""
     D = np.asarray(D, np.float64)
-    return _omp_gram(D.T @ D, np.asarray(Y, np.float64).T @ D, k, chunk)
+    idx, val, _ = _omp_gram(D.T @ D, np.asarray(Y, np.float64).T @ D, k, chunk)
+    return idx, val
 
 
-def _omp_rows(D: Array, Yt: NDArray[Any], k: int, chunk: int = 256) -> tuple[NDArray[np.int64], Array]:
+def _omp_rows(D: Array, Yt: NDArray[Any], k: int, chunk: int = 256) -> tuple[NDArray[np.int64], Array, Array]:
     """:func:`batch_omp` of the *rows* of ``Yt`` (S × d, the working dtype): ``DᵀY`` is one
     GEMM in that dtype (float32 halves its time and traffic); the Gram quantities, which
-    the greedy selection and the small solves need exact, stay float64."""
+    the greedy selection and the small solves need exact, stay float64. Also returns what
+    each code explains (:func:`_omp_gram`)."""
     D = np.asarray(D, np.float64)
     A0t = np.asarray(Yt @ D.astype(Yt.dtype, copy=False), np.float64)
     return _omp_gram(D.T @ D, A0t, k, chunk)
 
 
-def _omp_gram(G: Array, A0t: Array, k: int, chunk: int) -> tuple[NDArray[np.int64], Array]:
-    """Batch OMP from ``G = DᵀD`` (n × n) and the correlations ``A0t = (DᵀY)ᵀ`` (S × n)."""
+def _omp_gram(G: Array, A0t: Array, k: int, chunk: int) -> tuple[NDArray[np.int64], Array, Array]:
+    """Batch OMP from ``G = DᵀD`` (n × n) and the correlations ``A0t = (DᵀY)ᵀ`` (S × n):
+    ``(indices, values, explained)``, ``explained_s = ‖y_s‖² − ‖y_s − D x_s‖² = 2 x_sᵀ(Dᵀy_s)
+    − x_sᵀ G x_s`` from the Gram quantities alone (no residual is formed): ``x·(a⁰_I + a_I)``
+    with ``a`` the residual's correlations at the chosen atoms ``I``."""
     n = G.shape[0]
     S = A0t.shape[0]
     k = min(k, n)
     idx_out = np.zeros((S, k), dtype=np.int64)
     val_out = np.zeros((S, k))
+    expl_out = np.zeros(S)
     for c0 in range(0, S, chunk):
         a0 = np.ascontiguousarray(A0t[c0 : c0 + chunk])  # (b, n)
         b = a0.shape[0]
@@ -117,7 +126,10 @@ def _omp_gram(G: Array, A0t: Array, k: int, chunk: int) -> tuple[NDArray[np.int6
                 a = a0 - np.matmul(gamma.transpose(0, 2, 1), Gsel[:, : s + 1])[:, 0]
         idx_out[c0 : c0 + b] = sel
         val_out[c0 : c0 + b] = gamma[:, :, 0]
-    return idx_out, val_out
+        # 2 xᵀa0_I − xᵀG_II x = x·(a0_I + a_I), a_I the residual's correlations with the chosen atoms
+        a_sel = (a0 - np.matmul(gamma.transpose(0, 2, 1), Gsel)[:, 0])[rows[:, None], sel]
+        expl_out[c0 : c0 + b] = np.einsum("bk,bk->b", gamma[:, :, 0], a0sel[:, :, 0] + a_sel)
+    return idx_out, val_out, expl_out
 
 
 def codes_matrix(idx: NDArray[np.integer[Any]], val: NDArray[np.floating[Any]], n_atoms: int) -> sp.csc_matrix:
@@ -147,6 +159,18 @@ def _apply_rows(Dt: NDArray[Any], idx: NDArray[Any], val: NDArray[Any]) -> NDArr
     return np.asarray(_dense_codes(idx, val, Dt.shape[0], Dt.dtype) @ Dt)
 
 
+def _codes_times(idx: NDArray[Any], val: NDArray[Any], n_atoms: int, Yt: NDArray[Any]) -> NDArray[Any]:
+    """``X Y`` (n × d, in ``Yt``'s dtype) for sparse codes ``X`` (n × S, ``k`` per signal) and
+    the signals in the rows of ``Yt`` (S × d). Where the codes are sparse enough (``k/n ≤
+    1/32``) scipy's sparse × dense product, which adds ``k`` rows of ``Yt`` per signal:
+    1.4–2.2× faster than the dense product at n = 256, k = 8 on 4096 × 12288 and 8192 ×
+    1728 signals; else the dense codes and BLAS, faster at n = 70, k = 4 (1.1×) and n = 64,
+    k = 16 (1.5×)."""
+    if 32 * idx.shape[1] <= n_atoms:
+        return np.asarray(codes_matrix(idx, val.astype(Yt.dtype), n_atoms).tocsr() @ Yt)
+    return np.asarray(_dense_codes(idx, val, n_atoms, Yt.dtype).T @ Yt)
+
+
 def ksvd(
     Yt: NDArray[Any],
     n_atoms: int,
@@ -155,61 +179,77 @@ def ksvd(
     init: str = "data",
     rng: np.random.Generator | None = None,
     callback: Callback | None = None,
+    tol: float = 0.0,
 ) -> tuple[Array, NDArray[np.int64], Array, list[float]]:
     """K-SVD of the signals in the *rows* of ``Yt`` (S × d); returns ``(D, indices, values,
-    errors)`` with unit-norm atoms ``D`` (d × n, float64).
+    errors)`` with unit-norm atoms ``D`` (d × n, float64) and ``errors`` the relative
+    residual ``‖Y − D X‖ / ‖Y‖`` after each sweep.
 
-    The big arrays (``Yt``, its residual) stay in ``Yt``'s dtype (float32 where the model
-    stores float32) with a signal's samples contiguous. A sweep: the atom update of the
-    module doc (all atoms from one residual), batch OMP against the new atoms, the
-    residual of that coding (the sweep's error and the next sweep's start)."""
+    ``Yt`` stays in its dtype (float32 where the model stores float32) with a signal's
+    samples contiguous, and no residual is formed: a sweep is the atom update of the module
+    doc written without it, ``Dᵀ ← normalise(X Y − (X Xᵀ − diag‖x_j‖²) Dᵀ)`` (``X Y`` sparse
+    × dense, :func:`_codes_times`), then batch OMP against the new atoms, whose Gram
+    quantities give each signal's residual norm (:func:`_omp_gram`): two passes over ``Yt``
+    a sweep (``X Y`` and ``Yᵀ D``) where forming ``R = Y − D X`` took a third product and
+    four elementwise passes. An unused atom becomes the residual of a worst-represented
+    signal, that row alone decoded.
+
+    ``tol``: stop after the sweep whose relative change ``|e_prev − e| / e_prev`` of that
+    error is below it (``e_prev`` the previous sweep's, the first sweep's against the
+    initial coding); a larger rise goes on (the approximate update may climb before it
+    descends); 0 runs all ``n_iter``."""
     rng = rng if rng is not None else np.random.default_rng(0)
     S, d = Yt.shape
-    wdt = Yt.dtype
     D = _init_dictionary(Yt, n_atoms, init, rng)
     n_atoms = D.shape[1]
-    ynorm2 = float(np.einsum("ij,ij->", Yt, Yt, dtype=np.float64))
+    y2 = np.einsum("ij,ij->i", Yt, Yt, dtype=np.float64)  # each signal's ‖y‖²
+    ynorm2 = float(y2.sum())
     errors: list[float] = []
-    idx, val = _omp_rows(D, Yt, k)
+    idx, val, expl = _omp_rows(D, Yt, k)
+    prev = float(np.sqrt(max(ynorm2 - float(expl.sum()), 0.0) / ynorm2)) if ynorm2 > 0 else 0.0
     Dt = np.ascontiguousarray(D.T)  # (n, d) float64: an atom contiguous
-    R = Yt - _apply_rows(Dt.astype(wdt), idx, val)
     for it in range(n_iter):
         # every atom at once from the same residual: d_j ∝ E_j x_j = R_ωᵀ x_j + d_j ‖x_j‖²,
-        # i.e. D ← normalise(Rᵀ Xᵀ + D diag ‖x_j‖²), one product (codes dense: see _dense_codes)
-        Xt = _dense_codes(idx, val, n_atoms, wdt)  # (S, n)
-        sq = np.einsum("sn,sn->n", Xt, Xt, dtype=np.float64)
-        Dn = np.asarray(Xt.T @ R, np.float64) + Dt * sq[:, None]
+        # i.e. Dᵀ ← normalise(X Rᵀ + diag ‖x_j‖² Dᵀ) with X Rᵀ = X Y − (X Xᵀ) Dᵀ
+        C = codes_matrix(idx, val, n_atoms)
+        XX = np.asarray((C @ C.T).toarray())  # the codes' n × n Gram, sparse × sparse
+        sq = np.diag(XX).copy()
+        Dn = np.asarray(_codes_times(idx, val, n_atoms, Yt), np.float64) - (XX - np.diag(sq)) @ Dt
         nrm = np.linalg.norm(Dn, axis=1)
         used = (sq > 0) & (nrm > 0)
-        Dt[used] = Dn[used] / nrm[used, None]
         unused = np.nonzero(~used)[0]
-        if unused.size:  # each unused atom becomes another of the worst-represented signals
-            rn = np.einsum("ij,ij->i", R, R, dtype=np.float64)
-            for j, worst in zip(unused, np.argsort(-rn)[: unused.size], strict=False):
-                r = R[worst].astype(np.float64)
-                nr = float(np.linalg.norm(r))
-                Dt[j] = r / nr if nr > 0 else rng.standard_normal(d) / np.sqrt(d)
+        # each unused atom becomes the residual (before this update) of another of the
+        # worst-represented signals; atoms beyond the signals' count stay as they are
+        worst = np.argsort(-(y2 - expl))[: unused.size] if unused.size else np.zeros(0, np.intp)
+        R = Yt[worst].astype(np.float64) - np.einsum("wk,wkd->wd", val[worst], Dt[idx[worst]])
+        Dt[used] = Dn[used] / nrm[used, None]
+        for j, r in zip(unused, R, strict=False):
+            nr = float(np.linalg.norm(r))
+            Dt[j] = r / nr if nr > 0 else rng.standard_normal(d) / np.sqrt(d)
         D = np.ascontiguousarray(Dt.T)
-        idx, val = _omp_rows(D, Yt, k)
-        R = Yt - _apply_rows(Dt.astype(wdt), idx, val)
-        err = float(np.sqrt(max(float(np.einsum("ij,ij->", R, R, dtype=np.float64)), 0.0) / ynorm2))
+        idx, val, expl = _omp_rows(D, Yt, k)
+        err = float(np.sqrt(max(ynorm2 - float(expl.sum()), 0.0) / ynorm2)) if ynorm2 > 0 else 0.0
         errors.append(err)
         if notify(callback, it, error=err, state={"dictionary": D, "idx": idx, "val": val}):
             break
+        if abs(prev - err) < tol * prev:  # converged (a larger rise, as early sweeps may show, goes on)
+            break
+        prev = err
     return np.ascontiguousarray(Dt.T), idx, val, errors
 
 
-def _one_level_states(callback: Callback | None, split: bool) -> Callback | None:
+def _one_level_states(callback: Callback | None, drop: bool) -> Callback | None:
     """``callback`` for the level-1 K-SVD of :class:`STD`: its ``state`` completed with an
-    empty second level (a one-level STD), or dropped where a second level follows the
-    loop (its iterates are no STD yet)."""
+    empty second level (a one-level STD), or dropped (``drop``) where a second level
+    follows the loop or the sweeps code a subsample of the signals (their iterates are no
+    STD of the tensor yet)."""
     if callback is None:
         return None
     outer = callback
 
     def relayed(iteration: int, info: dict[str, Any]) -> bool | None:
         state = info.pop("state", None)
-        if state is not None and not split:
+        if state is not None and not drop:
             n1 = state["dictionary"].shape[1]
             info["state"] = {**state, "idx": state["idx"].astype(index_dtype(n1)),
                              "idx2": np.zeros((0, 0), index_dtype(max(n1, 1))), "val2": np.zeros((0, 0))}
@@ -258,8 +298,15 @@ class STD(TensorModel):
     mode), ``n_atoms`` and ``k`` (level-1 dictionary size and atoms per signal),
     ``split_mode`` (mode of the dictionary split off at level 2; None = one level),
     ``n_atoms_2`` and ``k_2`` (level-2 size and atoms per column), ``max_iter``
-    (K-SVD iterations per level), ``init`` ("data" or "svd"), ``seed``, ``dtype``;
-    ``ratio``: package size ÷ the tensor's, used where ``n_atoms`` or ``k`` is None.
+    (K-SVD sweeps per level, at most), ``tol`` (a level stops after the sweep that changed
+    its relative training error ``‖Y − D X‖ / ‖Y‖`` by less than ``tol`` of it; 0: every
+    sweep; the default 1e-3 stopped a 100-sweep fit at 25 for 0.2 % more SER, and left the
+    10 sweeps of ``bench/std.py`` alone: they still gain ≥ 1 % each), ``max_signals``
+    (None: each level's K-SVD sweeps all its signals; else at most that many, a draw fixed
+    by ``seed``, and one batch OMP then codes them all, so the sweeps' cost stops growing
+    with the signal count; ``errors_`` are then the subsample's), ``init`` ("data" or
+    "svd"), ``seed``, ``dtype``; ``ratio``: package size ÷ the tensor's, used where
+    ``n_atoms`` or ``k`` is None.
 
     Budget (one level; ``d`` rows per atom, ``S`` signals, ``q`` bytes a float, ``i`` an
     index): the package is ``d·n_atoms·q + S·k·(q + i)`` bytes of the ``ratio·d·S·q``
@@ -270,12 +317,16 @@ class STD(TensorModel):
 
     name = "std"
     _state = ("dictionary", "idx", "val", "idx2", "val2")
+    #: reads a float32 or float64 tensor as it is given: its one copy is the working-dtype
+    #: signal matrix (the float64 copy ``fit`` made first took 0.55 s and 400 MB of a 201 MB
+    #: float32 tensor, and casting it again 1 s more)
+    lean_input = True
 
     def __init__(
         self, n_atoms: int | None = None, k: int | None = None, ratio: float | None = DEFAULT_RATIO,
         signal_modes: list[int] | None = None, split_mode: int | None = None, n_atoms_2: int = 32,
-        k_2: int = 4, max_iter: int = 10, init: str = "data", seed: int = 0,
-        dtype: str = "float32",
+        k_2: int = 4, max_iter: int = 10, tol: float = 1e-3, max_signals: int | None = None,
+        init: str = "data", seed: int = 0, dtype: str = "float32",
     ) -> None:
         self.n_atoms = n_atoms
         self.k = k
@@ -285,6 +336,8 @@ class STD(TensorModel):
         self.n_atoms_2 = n_atoms_2
         self.k_2 = k_2
         self.max_iter = max_iter
+        self.tol = tol
+        self.max_signals = max_signals
         self.init = init
         self.seed = seed
         self.dtype = dtype
@@ -294,6 +347,13 @@ class STD(TensorModel):
     val_: NDArray[Any]
     idx2_: NDArray[Any]  # dictionary codes (two levels; empty otherwise)
     val2_: NDArray[Any]
+
+    def check_params(self) -> None:
+        super().check_params()
+        if not self.tol >= 0:
+            raise InvalidParams(f"tol must be >= 0, got {self.tol!r}", "tol")
+        if self.max_signals is not None and self.max_signals < 1:
+            raise InvalidParams(f"max_signals must be None or >= 1, got {self.max_signals!r}", "max_signals")
 
     def _layout(self, shape: tuple[int, ...]) -> tuple[list[int], list[int], list[int]]:
         nd = len(shape)
@@ -342,19 +402,40 @@ class STD(TensorModel):
             n2, k2 = self.n_atoms_2, min(self.k_2, self.n_atoms_2, a)
             package = self._package(a * n2, shape, codes + b * n * k2 * (q + index_bytes(n2)))
         E = entries(shape)
-        chunk = min(S, 256)  # batch OMP's chunk: 256 signals stay in cache (2.6× faster than 1024 at n = 256)
-        # the signals' float64 transpose while it is cast, then (working dtype) the signals,
-        # two residuals and the codes' product while one replaces the other; float64: DᵀY,
-        # its working-dtype twin, the atoms' update and the batch OMP's per-chunk Gram rows,
-        # scores and inverses; the codes as a dense S × n array
         wq = 8 if self.dtype == "float64" else 4
-        big = max((8 + wq) * E, 4 * wq * E) + 2 * wq * S * n  # and the dense codes (twice: cast)
-        small = 8 * (3 * n * S + n * n + 2 * n * d + chunk * n * (k1 + 4) + chunk * k1 * k1 + 2 * S * k1)
-        peak = self._input_bytes(shape) + big + small
+        m = S if self.max_signals is None else min(S, int(self.max_signals))
+
+        def level(S_: int, d_: int, n_: int, k_: int) -> int:
+            """A K-SVD's or a coding's arrays beside the signals: ``DᵀY`` in the working dtype
+            and float64, the dense codes, the codes (indices, values, explained norms); the
+            atoms (float64 and working-dtype copies, ``X Y`` twice, its update); batch OMP's
+            per-chunk Gram rows, scores and inverses (chunks of 256 signals: they stay in
+            cache, 2.6× faster than 1024 at n = 256); the codes' Gram."""
+            kk, c = min(k_, n_, d_), min(S_, 256)
+            return ((2 * wq + 8) * S_ * n_ + 24 * S_ * kk + (48 + wq) * n_ * d_
+                    + 8 * (c * n_ * (kk + 4) + c * kk * kk + 2 * n_ * n_))
+
+        one = level(S, d, n, k1)  # the sweeps, or (subsampled) the coding of all signals
+        if self.init == "svd" and float(d) * m * min(d, m) <= EXACT_SVD_FLOPS:
+            one += 16 * m * d + 8 * min(d, m) * (d + m)  # the exact SVD: a float64 copy, LAPACK's, U and Vt
+        elif self.init == "svd":  # the range finder's probes, bases, QR copies and projection
+            one += 8 * min(2 * n + 10, d, m) * (5 * m + 3 * d)
+        two = 0 if self.split_mode is None else 24 * d * n + level(b * n, a, self.n_atoms_2, self.k_2)
+        # the signals in the working dtype (the tensor is read as given: lean_input), the
+        # subsample the sweeps run on, the larger of the two levels' arrays, and numpy's
+        # iteration buffers (measured: 134 KB for the cast einsum of ‖y‖², 119 KB for batch
+        # OMP on 240 signals; what a small tensor's peak is made of)
+        peak = (self._input_bytes(shape) + wq * E + (wq * m * d if m < S else 0) + max(one, two)
+                + NUMPY_BUFFERS)
         return Estimate(peak, package,
-                        f"{n} atoms of {d} rows, {k1} per signal, {S} signals; peak "
-                        f"{gib(peak)}: the float64 input, 4 working copies of the {E}-entry tensor and "
-                        f"3 × {n} × {S} atom correlations")
+                        f"{n} atoms of {d} rows, {k1} per signal, {S} signals"
+                        f"{f' ({m} learnt on)' if m < S else ''}; peak {gib(peak)}: one working copy "
+                        f"of the {E}-entry tensor and 3 × {n} × {S} atom correlations")
+
+    def _input_bytes(self, shape: tuple[int, ...]) -> int:
+        """Nothing: a float32 or float64 tensor is read as given (``lean_input``; a tensor of
+        another dtype is copied to float64 first, 8 B an entry, not counted)."""
+        return 0
 
     def _fit(self, X: Array, mask: NDArray[np.bool_] | None, callback: Callback | None) -> None:
         atoms, split, sig = self._layout(X.shape)
@@ -362,26 +443,45 @@ class STD(TensorModel):
         rng = np.random.default_rng(self.seed)
         a = int(np.prod([X.shape[m] for m in atoms]))
         b = int(np.prod([X.shape[m] for m in split]))
-        # signals as rows (a signal's a·b samples contiguous), in the working dtype: one copy
-        Yt = np.ascontiguousarray(X.transpose(sig + atoms + split).reshape(-1, a * b), dtype=self.compute_dtype)
-        D1, idx, val, errs = ksvd(Yt, n_atoms, k, self.max_iter, self.init, rng,
-                                  _one_level_states(callback, bool(split)))
+        # signals as rows (a signal's a·b samples contiguous), in the working dtype: one
+        # copy, from the tensor as given (lean_input), permuted and cast in one pass
+        Yt = np.ascontiguousarray(X.transpose(sig + atoms + split), dtype=self.compute_dtype).reshape(-1, a * b)
+        D1, idx, val, errs = self._learn(Yt, n_atoms, k, rng, callback, code_all=not split)
         n1 = D1.shape[1]
         if not split:
             self.dictionary_, self.idx_, self.val_ = D1, idx, val
             self.idx2_, self.val2_ = np.zeros((0, 0), np.int64), np.zeros((0, 0))
         else:
             Y2t = np.ascontiguousarray(D1.reshape(a, b * n1).T)  # the (b, j₁) columns as rows
-            D0, idx2, val2, _ = ksvd(Y2t, self.n_atoms_2, self.k_2, self.max_iter, self.init, rng)
+            D0, idx2, val2, _ = self._learn(Y2t, self.n_atoms_2, self.k_2, rng, None, code_all=True)
             D1h = _apply(D0, idx2, val2).reshape(a * b, n1)
             nrm = np.linalg.norm(D1h, axis=0)
             nrm[nrm == 0] = 1.0
             val2 = val2 / np.tile(nrm, b)[:, None]  # column (b, j1) of χ₂ scaled by 1/ν_{j1}
-            idx, val = _omp_rows(D1h / nrm, Yt, k)
+            idx, val, _ = _omp_rows(D1h / nrm, Yt, k)
             self.dictionary_, self.idx_, self.val_, self.idx2_, self.val2_ = D0, idx, val, idx2, val2
         self.idx_ = self.idx_.astype(index_dtype(n1))
         self.idx2_ = self.idx2_.astype(index_dtype(max(self.dictionary_.shape[1], 1)))
         self.errors_ = errs
+
+    def _learn(self, Yt: NDArray[Any], n_atoms: int, k: int, rng: np.random.Generator,
+               callback: Callback | None, code_all: bool) -> tuple[Array, NDArray[np.int64], Array, list[float]]:
+        """One level's K-SVD of the signals in the rows of ``Yt``: on all of them, or, where
+        there are more than ``max_signals``, on that many drawn without replacement (from
+        ``rng``: the seed fixes them), and then (``code_all``) one batch OMP of every signal
+        against the learnt atoms. ``callback`` sees the sweeps' errors, and their states
+        only where they are a one-level STD of the whole tensor."""
+        S = Yt.shape[0]
+        m = self.max_signals
+        if m is None or S <= m:
+            return ksvd(Yt, n_atoms, k, self.max_iter, self.init, rng,
+                        _one_level_states(callback, not code_all), self.tol)
+        train = np.sort(rng.choice(S, int(m), replace=False))
+        D, idx, val, errs = ksvd(np.ascontiguousarray(Yt[train]), n_atoms, k, self.max_iter, self.init, rng,
+                                 _one_level_states(callback, True), self.tol)
+        if code_all:
+            idx, val, _ = _omp_rows(D, Yt, k)
+        return D, idx, val, errs
 
     def _loaded(self) -> None:
         dt = self.compute_dtype
