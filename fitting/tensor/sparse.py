@@ -194,10 +194,12 @@ def ksvd(
     four elementwise passes. An unused atom becomes the residual of a worst-represented
     signal, that row alone decoded.
 
-    ``tol``: stop after the sweep whose relative change ``|e_prev − e| / e_prev`` of that
-    error is below it (``e_prev`` the previous sweep's, the first sweep's against the
-    initial coding); a larger rise goes on (the approximate update may climb before it
-    descends); 0 runs all ``n_iter``."""
+    ``tol``: stop after the second sweep in a row whose relative change ``|e_prev − e| /
+    e_prev`` of that error is below it (``e_prev`` the previous sweep's, the first sweep's
+    against the initial coding). One calm sweep is not enough: on a planted dictionary
+    (``test_sparse.py``) the error paused for one sweep (−0.09 %) before the sweeps found
+    the last atoms and fell from 0.092 to 0.051. A larger change either way goes on (the
+    approximate update may climb before it descends); 0 runs all ``n_iter``."""
     rng = rng if rng is not None else np.random.default_rng(0)
     S, d = Yt.shape
     D = _init_dictionary(Yt, n_atoms, init, rng)
@@ -208,6 +210,7 @@ def ksvd(
     idx, val, expl = _omp_rows(D, Yt, k)
     prev = float(np.sqrt(max(ynorm2 - float(expl.sum()), 0.0) / ynorm2)) if ynorm2 > 0 else 0.0
     Dt = np.ascontiguousarray(D.T)  # (n, d) float64: an atom contiguous
+    calm = 0  # sweeps in a row that changed the error by less than tol
     for it in range(n_iter):
         # every atom at once from the same residual: d_j ∝ E_j x_j = R_ωᵀ x_j + d_j ‖x_j‖²,
         # i.e. Dᵀ ← normalise(X Rᵀ + diag ‖x_j‖² Dᵀ) with X Rᵀ = X Y − (X Xᵀ) Dᵀ
@@ -232,7 +235,10 @@ def ksvd(
         errors.append(err)
         if notify(callback, it, error=err, state={"dictionary": D, "idx": idx, "val": val}):
             break
-        if abs(prev - err) < tol * prev:  # converged (a larger rise, as early sweeps may show, goes on)
+        # converged: two sweeps in a row each changed the error by less than tol of it (one
+        # alone may be a pause before the sweeps find better atoms; a rise goes on too)
+        calm = calm + 1 if abs(prev - err) < tol * prev else 0
+        if calm >= 2:
             break
         prev = err
     return np.ascontiguousarray(Dt.T), idx, val, errors
@@ -298,10 +304,11 @@ class STD(TensorModel):
     mode), ``n_atoms`` and ``k`` (level-1 dictionary size and atoms per signal),
     ``split_mode`` (mode of the dictionary split off at level 2; None = one level),
     ``n_atoms_2`` and ``k_2`` (level-2 size and atoms per column), ``max_iter``
-    (K-SVD sweeps per level, at most), ``tol`` (a level stops after the sweep that changed
-    its relative training error ``‖Y − D X‖ / ‖Y‖`` by less than ``tol`` of it; 0: every
-    sweep; the default 1e-3 stopped a 100-sweep fit at 25 for 0.2 % more SER, and left the
-    10 sweeps of ``bench/std.py`` alone: they still gain ≥ 1 % each), ``max_signals``
+    (K-SVD sweeps per level, at most), ``tol`` (a level stops after two sweeps in a row
+    that each changed its relative training error ``‖Y − D X‖ / ‖Y‖`` by less than ``tol``
+    of it, :func:`ksvd`; 0: every sweep; the default 1e-3 stopped a 100-sweep fit at 26
+    for 0.1 % more SER, and leaves the 10 sweeps of ``bench/std.py`` alone: they still
+    gain ≥ 1 % each), ``max_signals``
     (None: each level's K-SVD sweeps all its signals; else at most that many, a draw fixed
     by ``seed``, and one batch OMP then codes them all, so the sweeps' cost stops growing
     with the signal count; ``errors_`` are then the subsample's), ``init`` ("data" or

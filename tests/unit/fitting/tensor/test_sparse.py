@@ -7,6 +7,7 @@ import pytest
 
 from fitting.metrics import ser
 from fitting.tensor import STD, sparse
+from fitting.tensor.base import InvalidParams
 from fitting.tensor.sparse import batch_omp
 
 
@@ -135,3 +136,68 @@ def test_float32_std_matches_float64() -> None:
            for dt in ("float32", "float64")}
     assert got["float32"] <= got["float64"] * (1 + 1e-3) + 1e-6
     assert got["float64"] < 0.05
+
+
+def _planted(seed: int, S: int, d: int = 20, n: int = 30, k: int = 3) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Aharon et al.'s synthetic signals (as above): ``(D, clean, noisy float32)``, d × S."""
+    rng = np.random.default_rng(seed)
+    D = rng.standard_normal((d, n))
+    D /= np.linalg.norm(D, axis=0)
+    X = np.zeros((n, S))
+    for j in range(S):
+        X[rng.choice(n, k, replace=False), j] = rng.standard_normal(k) + np.sign(rng.standard_normal(k))
+    clean = D @ X
+    noise = rng.standard_normal(clean.shape) * np.sqrt(1e-4 * np.mean(clean**2))
+    return D, clean, (clean + noise).astype(np.float32)
+
+
+@pytest.mark.parametrize("seed", [4, 5, 6])
+def test_ksvd_tolerance_stops_early_for_at_most_5_percent_more_error(seed: int) -> None:
+    # the planted dictionaries above, 40 sweeps with and without the stopping rule (tol
+    # 1e-3: two calm sweeps in a row). Measured: 22 / 20 / 28 sweeps, SER to the clean
+    # signals 0.0245 / 0.0189 / 0.0026 against 0.0239 / 0.0189 / 0.0026 (seed 6 pauses
+    # for one sweep at 0.092 before it finds its last atoms: one calm sweep stopped there,
+    # at 3.2x the SER). The errors are the residual's, from the Gram quantities alone:
+    # they match the residual formed explicitly.
+    _, clean, Y = _planted(seed, 3000)
+    Yt = np.ascontiguousarray(Y.T)
+    full = sparse.ksvd(Yt, 30, 3, n_iter=40, rng=np.random.default_rng(0))
+    tol = sparse.ksvd(Yt, 30, 3, n_iter=40, rng=np.random.default_rng(0), tol=1e-3)
+    assert len(full[3]) == 40 and len(tol[3]) <= 30
+    ser_full, ser_tol = (ser(sparse._apply(D, idx, val), clean) for D, idx, val, _ in (full, tol))
+    assert ser_tol <= 1.05 * ser_full
+    for D, idx, val, errors in (full, tol):
+        R = Yt.astype(np.float64) - sparse._apply(D, idx, val).T
+        direct = np.sqrt(np.sum(R**2) / np.sum(Yt.astype(np.float64) ** 2))
+        assert errors[-1] == pytest.approx(direct, rel=1e-5)
+
+
+@pytest.mark.parametrize(("seed", "floor"), [(4, 0.8), (5, 0.8), (6, 0.85)])
+def test_std_on_a_subsample_recovers_a_planted_dictionary_and_codes_every_signal(seed: int, floor: float) -> None:
+    # 12 000 planted signals, the K-SVD sweeps on a draw of 3 000 (max_signals), then one
+    # batch OMP of all: the same bounds as K-SVD on 3 000 signals above (|cos| > 0.99 for
+    # most atoms, SER to the clean signals ≤ 0.03). Measured (40 sweeps): 25 / 25 / 27 of
+    # 30 atoms, SER 0.029 / 0.028 / 0.016 (all 12 000 signals: 27 / 28 / 27, 0.019 /
+    # 0.008 / 0.015). The draw is the seed's: two fits are identical, and a bound at
+    # or above the signal count draws nothing (the fit without one).
+    D, clean, Y = _planted(seed, 12000)
+    X = Y.reshape(4, 5, 12000)
+    params = {"n_atoms": 30, "k": 3, "signal_modes": [2], "max_iter": 40, "tol": 0.0}
+    model = STD(**params, max_signals=3000).fit(X)
+    assert model.idx_.shape == (12000, 3)
+    Dh = model.dictionary_.astype(np.float64)
+    Dh /= np.linalg.norm(Dh, axis=0)
+    assert np.mean(np.abs(D.T @ Dh).max(axis=1) > 0.99) >= floor
+    assert ser(model.decompress().reshape(20, 12000), clean) <= 0.03
+    again = STD(**params, max_signals=3000).fit(X)
+    for key, value in model.to_arrays().items():
+        np.testing.assert_array_equal(again.to_arrays()[key], value)
+    small = X[:, :, :2000]
+    np.testing.assert_array_equal(STD(**params, max_signals=2000).fit(small).decompress(),
+                                  STD(**params).fit(small).decompress())
+
+
+@pytest.mark.parametrize(("param", "value"), [("tol", -1e-3), ("tol", float("nan")), ("max_signals", 0)])
+def test_bad_stopping_parameters_are_refused(param: str, value: float) -> None:
+    with pytest.raises(InvalidParams, match=param):
+        STD(n_atoms=4, k=2, **{param: value}).fit(np.ones((4, 5, 6)))
