@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import pytest
 
@@ -182,7 +184,7 @@ def test_std_on_a_subsample_recovers_a_planted_dictionary_and_codes_every_signal
     # or above the signal count draws nothing (the fit without one).
     D, clean, Y = _planted(seed, 12000)
     X = Y.reshape(4, 5, 12000)
-    params = {"n_atoms": 30, "k": 3, "signal_modes": [2], "max_iter": 40, "tol": 0.0}
+    params: dict[str, Any] = {"n_atoms": 30, "k": 3, "signal_modes": [2], "max_iter": 40, "tol": 0.0}
     model = STD(**params, max_signals=3000).fit(X)
     assert model.idx_.shape == (12000, 3)
     Dh = model.dictionary_.astype(np.float64)
@@ -199,5 +201,6 @@ def test_std_on_a_subsample_recovers_a_planted_dictionary_and_codes_every_signal
 
 @pytest.mark.parametrize(("param", "value"), [("tol", -1e-3), ("tol", float("nan")), ("max_signals", 0)])
 def test_bad_stopping_parameters_are_refused(param: str, value: float) -> None:
+    params: dict[str, Any] = {"n_atoms": 4, "k": 2, param: value}
     with pytest.raises(InvalidParams, match=param):
-        STD(n_atoms=4, k=2, **{param: value}).fit(np.ones((4, 5, 6)))
+        STD(**params).fit(np.ones((4, 5, 6)))
