@@ -2,7 +2,7 @@
 
     .venv/bin/pip install -r bench/requirements-compression.txt
     .venv/bin/python -m bench.std [--size default|issue] [--tensor mixed|btf] [--ratio 50]
-        [--iters 10] [--sk-alpha 1] [--threads 1] [--no-scaling] [--before PATH]
+        [--iters 10] [--sk-alpha 1] [--threads 1] [--no-scaling] [--before PATH] [--max-signals N]
 
 One float32 tensor, views × lights × texels × RGB, compressed to ``1:ratio`` of its float32
 bytes by every method, in one process, every BLAS pool pinned to ``--threads``
@@ -18,7 +18,9 @@ PCA counts its scores, components and mean row.
 - ``std n=… k=…``: one-level STD, K-SVD with ``n`` atoms, ``k`` per texel, ``--iters``
   sweeps, data start — the same ``(n, k)`` as scikit-learn's: the algorithm comparison.
   ``(n, k)``: the most atoms per texel of (4, 2, 1) whose dictionary still has ``k``
-  atoms, then the most atoms that fit.
+  atoms, then the most atoms that fit. ``--max-signals N`` fits this checkout's STD rows
+  with ``max_signals=N`` (each level's sweeps on at most ``N`` of its signals, then one
+  coding of all), the model's default (None: all) otherwise.
 - ``std2 n=n1,n2 k=k,k2``: two-level STD (level-1 atoms split along the views and coded
   over a level-2 dictionary of ``lights × RGB`` atoms), by the rule of :func:`two_level`
   (``n1 = 256``, ``n2 = 64``, the most texel atoms ``k`` of 8, 4, 2, 1 that leaves
@@ -185,7 +187,7 @@ def fit_row(label: str, model: TensorModel, X: np.ndarray) -> Row:
 
 
 def run(X: np.ndarray, ratio: float, iters: int, alpha: float, before: type[TensorModel] | None,
-        config_texels: int | None = None) -> list[Row]:
+        config_texels: int | None = None, max_signals: int | None = None) -> list[Row]:
     """The rows on ``X``, every method configured for ``1:ratio`` of a tensor of
     ``config_texels`` texels (default ``X``'s: the scaling rows keep the 1× configuration)."""
     V, L, T, C = X.shape
@@ -207,7 +209,8 @@ def run(X: np.ndarray, ratio: float, iters: int, alpha: float, before: type[Tens
         specs.append((f"std2 n={n1},{n2} k={kb},{k2}", {"n_atoms": n1, "k": kb, "signal_modes": [2], "split_mode": 0,
                                                        "n_atoms_2": n2, "k_2": k2, "max_iter": iters, "init": "data"}))
     for label, params in specs:
-        rows.append(fit_row(label, make_model({"model": "std", **params}), X))
+        mine = params if max_signals is None else {**params, "max_signals": max_signals}
+        rows.append(fit_row(label, make_model({"model": "std", **mine}), X))
         if before is not None:
             rows.append(fit_row(label + " (before)", before(**params), X))
     r = max(1, (budget // 4 - d) // (Tc + d))
@@ -238,6 +241,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--no-scaling", action="store_true")
     ap.add_argument("--before", default="", help="sparse.py of another checkout, timed as 'before'")
+    ap.add_argument("--max-signals", type=int, default=None,
+                    help="STD's max_signals for this checkout's STD rows (K-SVD on at most that many texels)")
     args = ap.parse_args(argv)
     before = load_before(args.before) if args.before else None
     import sklearn.decomposition  # noqa: F401 (loaded before the pools are pinned and listed: its OpenMP too)
@@ -250,13 +255,14 @@ def main(argv: list[str] | None = None) -> None:
               f"{args.iters} sweeps / epochs\n")
         print("| texels | method | bytes | ratio | SER | fit s | SER ÷ sklearn | time ÷ sklearn | fit ÷ 1× texels |")
         print("|---:|---|---:|---:|---:|---:|---:|---:|---:|")
-        first = run(X, args.ratio, args.iters, args.sk_alpha, before)
+        first = run(X, args.ratio, args.iters, args.sk_alpha, before, max_signals=args.max_signals)
         print_rows(first, X.nbytes, T)
         if not args.no_scaling:
             del X
             X2 = (tensor("mixed", V, L, 2 * T, seed=1) if args.tensor == "mixed" else  # btf: two draws side by side
                   np.concatenate([tensor("btf", V, L, T), tensor("btf", V, L, T, seed=1)], axis=2))
-            print_rows(run(X2, args.ratio, args.iters, args.sk_alpha, None, config_texels=T), X2.nbytes, 2 * T, first)
+            print_rows(run(X2, args.ratio, args.iters, args.sk_alpha, None, config_texels=T,
+                           max_signals=args.max_signals), X2.nbytes, 2 * T, first)
         print(f"\nuptime after: {uptime()}")
 
 
