@@ -13,8 +13,11 @@ Rubinstein et al. applied to every atom at once: alternate batch OMP with, for a
 atoms ``j`` (users ``ω``) from the same residual ``R``, ``E_j = R_ω + d_j x_{j,ω}``,
 ``d_j ← E_j x_j / ‖E_j x_j‖`` — together ``D ← normalise(R Xᵀ + D diag ‖x_j‖²)``, one
 product per sweep instead of a loop over atoms (the codes are
-recomputed by the OMP that follows). Unused atoms are replaced by the
-worst-represented signals, a different one each. The signals are rows in the
+recomputed by the OMP that follows), and with ``R Xᵀ = Y Xᵀ − D (X Xᵀ)`` not even the
+residual is formed: its norms come from the OMP's Gram quantities. Unused atoms are
+replaced by the worst-represented signals, a different one each. Optionally the sweeps
+stop at a tolerance on the training error, and run on a bounded subsample of the
+signals, all of which one OMP then codes. The signals are rows in the
 working dtype (float32 for a float32 model; the Gram quantities stay float64), and
 the "svd" start takes the leading left singular vectors by a randomised range
 finder where a full SVD would be large.
@@ -152,11 +155,6 @@ def _dense_codes(idx: NDArray[Any], val: NDArray[Any], n_atoms: int, dtype: Any)
     Xt = np.zeros((idx.shape[0], n_atoms), dtype)
     np.put_along_axis(Xt, idx.astype(np.intp), val.astype(dtype, copy=False), axis=1)
     return Xt
-
-
-def _apply_rows(Dt: NDArray[Any], idx: NDArray[Any], val: NDArray[Any]) -> NDArray[Any]:
-    """``(D X)ᵀ`` (S × d) for sparse codes X and ``Dt = Dᵀ`` (n × d), in ``Dt``'s dtype."""
-    return np.asarray(_dense_codes(idx, val, Dt.shape[0], Dt.dtype) @ Dt)
 
 
 def _codes_times(idx: NDArray[Any], val: NDArray[Any], n_atoms: int, Yt: NDArray[Any]) -> NDArray[Any]:
@@ -324,6 +322,7 @@ class STD(TensorModel):
 
     name = "std"
     _state = ("dictionary", "idx", "val", "idx2", "val2")
+    param_bounds = {**TensorModel.param_bounds, "tol": {"minimum": 0}}
     #: reads a float32 or float64 tensor as it is given: its one copy is the working-dtype
     #: signal matrix (the float64 copy ``fit`` made first took 0.55 s and 400 MB of a 201 MB
     #: float32 tensor, and casting it again 1 s more)
