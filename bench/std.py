@@ -3,6 +3,7 @@
     .venv/bin/pip install -r bench/requirements-compression.txt
     .venv/bin/python -m bench.std [--size default|issue] [--tensor mixed|btf] [--ratio 50]
         [--iters 10] [--sk-alpha 1] [--threads 1] [--no-scaling] [--before PATH] [--max-signals N]
+        [--seed 0] [--configs]
 
 One float32 tensor, views × lights × texels × RGB, compressed to ``1:ratio`` of its float32
 bytes by every method, in one process, every BLAS pool pinned to ``--threads``
@@ -24,7 +25,8 @@ PCA counts its scores, components and mean row.
 - ``std2 n=n1,n2 k=k,k2``: two-level STD (level-1 atoms split along the views and coded
   over a level-2 dictionary of ``lights × RGB`` atoms), by the rule of :func:`two_level`
   (``n1 = 256``, ``n2 = 64``, the most texel atoms ``k`` of 8, 4, 2, 1 that leaves
-  ``k2 ≥ 4``, ``k2 ≤ 16``; picked from a few configurations on the default tensor, seed 0).
+  ``k2 ≥ 4``, ``k2 ≤ 16``; picked from a few configurations on the default tensor, seed 0;
+  ``--configs`` compares eight around it, :func:`configurations`, on ``--seed``'s tensor).
   Where the cap leaves bytes unused, its package is the smaller (its ratio column says so).
 - ``sklearn dict+omp``: ``MiniBatchDictionaryLearning`` (``n`` atoms, ``--iters`` epochs,
   batch 256, ``fit_algorithm="cd"``, ``alpha=--sk-alpha``) then ``sparse_encode`` with OMP
@@ -152,6 +154,43 @@ def two_level(budget: int, V: int, LC: int, S: int) -> tuple[int, int, int, int,
     return None
 
 
+def configurations(budget: int, V: int, LC: int, S: int) -> list[tuple[int, int, int, int, int]]:
+    """The two-level configurations ``--configs`` compares with :func:`two_level`'s choice:
+    ``n1`` of (256, 128), ``n2`` of (64, 32), ``k`` of (8, 4), ``k2`` filling the budget
+    up to 16 (at least 4), as ``(bytes, k, n1, n2, k2)``."""
+    out = []
+    for n1 in (256, 128):
+        for n2 in (64, 32):
+            for kb in (8, 4):
+                rest = budget - 4 * LC * n2 - S * kb * (4 + index_bytes(n1))
+                k2 = min(rest // (V * n1 * (4 + index_bytes(n2))), 16, n2, LC) if rest > 0 else 0
+                if k2 >= 4:
+                    size = 4 * LC * n2 + V * n1 * k2 * (4 + index_bytes(n2)) + S * kb * (4 + index_bytes(n1))
+                    out.append((size, kb, n1, n2, int(k2)))
+    return out
+
+
+def compare_configurations(X: np.ndarray, ratio: float, iters: int) -> None:
+    """``--configs``: SER and fit time of each of :func:`configurations` on ``X`` (the rule's
+    choice starred), SER ÷ the rule's."""
+    V, L, T, C = X.shape
+    budget = int(X.nbytes / ratio)
+    rule = two_level(budget, V, L * C, T)
+    rows = []
+    for size, kb, n1, n2, k2 in configurations(budget, V, L * C, T):
+        params = {"n_atoms": n1, "k": kb, "signal_modes": [2], "split_mode": 0, "n_atoms_2": n2, "k_2": k2,
+                  "max_iter": iters, "init": "data"}
+        row = fit_row(f"std2 n={n1},{n2} k={kb},{k2}" + (" *" if rule == (size, kb, n1, n2, k2) else ""),
+                      make_model({"model": "std", **params}), X)
+        rows.append(row)
+    best = next((r for r in rows if r["method"].endswith("*")), rows[0])
+    print("| configuration | bytes | ratio | SER | fit s | SER ÷ rule's |")
+    print("|---|---:|---:|---:|---:|---:|")
+    for r in rows:
+        print(f"| {r['method']} | {r['bytes']} | 1:{X.nbytes / r['bytes']:.0f} | {r['ser']:.4e} | {r['fit']:.2f} | "
+              f"{r['ser'] / best['ser']:.3f} |", flush=True)
+
+
 def sklearn_row(Xt: np.ndarray, n: int, k: int, iters: int, alpha: float) -> tuple[np.ndarray, int, float]:
     """scikit-learn's reconstruction (S × d), bytes and time: dictionary learning, then OMP."""
     from sklearn.decomposition import MiniBatchDictionaryLearning, sparse_encode
@@ -241,6 +280,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--no-scaling", action="store_true")
     ap.add_argument("--before", default="", help="sparse.py of another checkout, timed as 'before'")
+    ap.add_argument("--seed", type=int, default=0, help="the tensor's draw (mixed: the texels' mixes and normals)")
+    ap.add_argument("--configs", action="store_true",
+                    help="compare two-level configurations around two_level's choice instead of the methods")
     ap.add_argument("--max-signals", type=int, default=None,
                     help="STD's max_signals for this checkout's STD rows (K-SVD on at most that many texels)")
     args = ap.parse_args(argv)
@@ -250,9 +292,13 @@ def main(argv: list[str] | None = None) -> None:
     with threadpool_limits(limits=args.threads):
         print(machine())
         print(f"BLAS threads pinned to {args.threads} for every method")
-        X = tensor(args.tensor, V, L, T)
-        print(f"tensor {args.tensor} {list(X.shape)} float32, {X.nbytes / 1e6:.0f} MB, ratio 1:{args.ratio:g}, "
-              f"{args.iters} sweeps / epochs\n")
+        X = tensor(args.tensor, V, L, T, seed=args.seed)
+        print(f"tensor {args.tensor} seed {args.seed} {list(X.shape)} float32, {X.nbytes / 1e6:.0f} MB, "
+              f"ratio 1:{args.ratio:g}, {args.iters} sweeps / epochs\n")
+        if args.configs:
+            compare_configurations(X, args.ratio, args.iters)
+            print(f"\nuptime after: {uptime()}")
+            return
         print("| texels | method | bytes | ratio | SER | fit s | SER ÷ sklearn | time ÷ sklearn | fit ÷ 1× texels |")
         print("|---:|---|---:|---:|---:|---:|---:|---:|---:|")
         first = run(X, args.ratio, args.iters, args.sk_alpha, before, max_signals=args.max_signals)
