@@ -305,8 +305,8 @@ class STD(TensorModel):
     (K-SVD sweeps per level, at most), ``tol`` (a level stops after two sweeps in a row
     that each changed its relative training error ``‖Y − D X‖ / ‖Y‖`` by less than ``tol``
     of it, :func:`ksvd`; 0: every sweep; the default 1e-3 stopped a 100-sweep fit at 26
-    for 0.1 % more SER, and leaves the 10 sweeps of ``bench/std.py`` alone: they still
-    gain ≥ 1 % each), ``max_signals``
+    for 0.1 % more SER, and leaves the 10 sweeps of ``bench/std.py`` alone: the last
+    of them still change the error by 0.5–4.5 %), ``max_signals``
     (None: each level's K-SVD sweeps all its signals; else at most that many, a draw fixed
     by ``seed``, and one batch OMP then codes them all, so the sweeps' cost stops growing
     with the signal count; ``errors_`` are then the subsample's), ``init`` ("data" or
