@@ -4,6 +4,8 @@
     .venv/bin/python bench/fidelity.py --size medium --rigs dome
     .venv/bin/python bench/fidelity.py --fits ssf microfacet --json bench/out/fidelity.json
     .venv/bin/python bench/fidelity.py --fits ssf ssf-isotropic --no-sfm   # the φh axis' effect
+    .venv/bin/python bench/fidelity.py --fits microfacet microfacet-normals microfacet-normals-8 \
+        --no-sfm                        # refine_normals (at its default penalty, and at 8)
 
 Captures come from Mitsuba 3 (``tests.support.pbr``: principled BSDF with textured base
 colour, roughness and metallic; GGX highlights, a gold-like metal, one indirect bounce,
@@ -51,6 +53,11 @@ def fit_fn(name: str) -> F.FitFn:
         from fitting.microfacet import Microfacet
 
         return lambda train, n: Microfacet().fit(train, n_texels=n)
+    if name.startswith("microfacet-normals"):  # "microfacet-normals[-PENALTY]"
+        from fitting.microfacet import Microfacet
+
+        extra = {"normal_penalty": float(name.split("-")[2])} if name.count("-") == 2 else {}
+        return lambda train, n: Microfacet(refine_normals=True, **extra).fit(train, n_texels=n)
     if name == "microfacet+ssf":
         from fitting.microfacet import Microfacet
 

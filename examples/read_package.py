@@ -9,7 +9,8 @@ taking a package into another tool. Usage::
 prints the value ``cos θi · ρ`` (RGB, linear sRGB primaries) at that texel for the local
 directions ``ωi`` (towards the light) and ``ωo`` (towards the camera), normal +z.
 
-Scope: package format version 1; the ``microfacet`` model's lobe (a package with a residual
+Scope: package format version 1; the ``microfacet`` model's lobe, with its refined normals
+where the package has them (microfacet version 2, array ``normal``; a package with a residual
 SSF, arrays ``residual/…``, is refused rather than evaluated without it); the ``ssf`` model,
 its coefficients in either layout (ssf arrays version 2: ``coefficients/<c>`` per component;
 version 1: one texel-major ``coefficients`` (T, C, 3)).
@@ -54,12 +55,27 @@ def _directions(wi: np.ndarray, wo: np.ndarray) -> tuple[np.ndarray, np.ndarray,
     return i, o, h / np.maximum(np.linalg.norm(h, axis=1, keepdims=True), 1e-30)
 
 
+def refined_frame(normal: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Directions ``w`` (N, 3) in the frame of refined normals ``normal`` (N, 3): x the
+    local x axis made orthogonal to n' (y where |n'_x| > 0.9), y = n' × x, z = n'."""
+    n = normal / np.linalg.norm(normal, axis=1, keepdims=True)
+    axis = np.where((np.abs(n[:, 0]) > 0.9)[:, None], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0])
+    x = axis - np.sum(axis * n, axis=1, keepdims=True) * n
+    x /= np.linalg.norm(x, axis=1, keepdims=True)
+    y = np.cross(n, x)
+    return np.stack([np.sum(x * w, axis=1), np.sum(y * w, axis=1), np.sum(n * w, axis=1)], 1)
+
+
 def microfacet_value(arrays: dict[str, np.ndarray], texel: np.ndarray, wi: np.ndarray,
                      wo: np.ndarray) -> np.ndarray:
     """``cos θi · ρ`` (N, 3) at texels (N,) and local unit-or-not directions (N, 3)."""
     if any(k.startswith("residual/") for k in arrays):
         raise ValueError("the package has a residual SSF; this reader evaluates the lobe only")
     t = np.asarray(texel, dtype=np.int64)
+    if "normal" in arrays:  # version 2: the lobe is about each texel's refined normal
+        n = arrays["normal"][t].astype(np.float64)
+        wi = refined_frame(n, np.asarray(wi, dtype=np.float64))
+        wo = refined_frame(n, np.asarray(wo, dtype=np.float64))
     i, o, h = _directions(wi, wo)
     ci, co = i[:, 2], o[:, 2]
     up = (ci > 0) & (co > 0)

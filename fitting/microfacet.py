@@ -95,6 +95,32 @@ penalty: ``gain > lobe_penalty · 7 ln(3 n_t) σ̂²`` (7 more unknowns: α and
 diffuse-only fit, roughness the top of the range); ``lobeless_`` marks them.
 Borrowing texels are not tested (their prior decides).
 
+Normals
+-------
+The registered mesh's normals can be far off (Mitsuba dome, hull + MVS: 18.7° median on
+the metal, 4–5° elsewhere), and a sharp lobe in a wrong frame is wrong everywhere. With
+``refine_normals`` each texel that is well determined (not borrowing, ``n_eff ≥
+min_samples``) gets its own normal ``n'`` (``normal_``, in its local frame), found after the
+base fit by a pattern search on the texel's objective: a coarse pattern (rings at 1/3, 2/3
+and all of ``normal_search_deg`` around +z: 30 normals, each scored at the texel's α and
+at 2, ½ and ¼ times it), then compass steps of 1/6, 1/12, 1/24 and 1/48 of it (6 normals
+around the best so far, scored at α and α·e^±0.35, each step repeated while it moves some
+texel, at most twice). A candidate's score is one accumulation pass and the exact NNLS (the
+reflectance box only where the NNLS objective could still beat the texel's best: the box
+optimum is no lower). A tilt is kept only where it pays for its two unknowns, by the BIC
+test of the lobes: ``gain > normal_penalty · 2 ln(3 n_t) σ̂²``. Then the whole base fit runs
+again with every sample in its texel's refined frame (:func:`normal_frames`: ``t'`` the
+local x axis made orthogonal to ``n'``, ``b' = n' × t'``); ``predict`` takes directions in
+the texel map's frames and turns them into the refined ones itself.
+
+Measured (``bench/fidelity.py``, Mitsuba captures, CI size, ``normal_penalty`` 4, the
+default; 1 gave the same normals but more spurious tilts): on the dome's registered
+geometry the metal's normals go from 18.7° to 6.6° off (texels with ≥ 6 samples), the BRDF
+error from 28.8 to 25.3 % and the held-out relighting from 95.7 to 91.9 %; on the true
+geometry it tilts normals that were right (relighting 30.8 → 36.2 %), and on the coaxial
+scanner, whose single light sits at the lens (normal and lobe confounded), the held-out
+relighting gets worse (82.7 → 114 %). Hence off by default; about 3–5× the base fit's time.
+
 Residual
 --------
 ``residual_components > 0`` fits ``fitting.ssf.SSF(components=...,
@@ -107,6 +133,7 @@ construction.
 
 from __future__ import annotations
 
+import copy
 import math
 import numbers
 import time
@@ -130,7 +157,9 @@ I64 = NDArray[np.int64]
 Callback = Callable[[int, dict[str, Any]], Any]
 
 FORMAT = "matacq.microfacet"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+#: the version a material without refined normals is written as (readable by v1 readers)
+FORMAT_VERSION_PLAIN = 1
 INV_PI = 1.0 / math.pi
 GOLDEN = 0.3819660112501051
 #: prior used when no texel is well determined: F0, F90, roughness
@@ -158,36 +187,111 @@ def _directions(w: ArrayLike) -> NDArray[np.floating]:
     return np.ascontiguousarray(arr.reshape(-1, 3))
 
 
+@numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _geometry_row(ix: float, iy: float, iz: float, ox: float, oy: float, oz: float,
+                  out: F64, n: int) -> None:  # pragma: no cover
+    li = np.sqrt(ix * ix + iy * iy + iz * iz)
+    lo = np.sqrt(ox * ox + oy * oy + oz * oz)
+    li = 1.0 / max(li, 1e-30)
+    lo = 1.0 / max(lo, 1e-30)
+    ix, iy, iz = ix * li, iy * li, iz * li
+    ox, oy, oz = ox * lo, oy * lo, oz * lo
+    hx, hy, hz = ix + ox, iy + oy, iz + oz
+    lh = 1.0 / max(np.sqrt(hx * hx + hy * hy + hz * hz), 1e-30)
+    hx, hy, hz = hx * lh, hy * lh, hz * lh
+    if iz > 0.0 and oz > 0.0:
+        out[n, 0] = iz
+        out[n, 1] = oz
+        out[n, 3] = max(1.0 - iz * iz, 0.0) / (iz * iz)
+        out[n, 4] = max(1.0 - oz * oz, 0.0) / (oz * oz)
+    else:
+        out[n, 0] = 0.0
+        out[n, 1] = 1.0
+        out[n, 3] = 0.0
+        out[n, 4] = 0.0
+    c = min(max(hz, 0.0), 1.0)
+    out[n, 2] = c * c
+    d = 1.0 - min(max(ix * hx + iy * hy + iz * hz, 0.0), 1.0)
+    out[n, 5] = d * d * d * d * d
+
+
 @numba.njit(cache=True, nogil=True, error_model="numpy")
 def _geometry(
     wi: NDArray[np.floating], wo: NDArray[np.floating], out: F64
 ) -> None:  # pragma: no cover
     for n in range(wi.shape[0]):
-        ix, iy, iz = float(wi[n, 0]), float(wi[n, 1]), float(wi[n, 2])
-        ox, oy, oz = float(wo[n, 0]), float(wo[n, 1]), float(wo[n, 2])
-        li = np.sqrt(ix * ix + iy * iy + iz * iz)
-        lo = np.sqrt(ox * ox + oy * oy + oz * oz)
-        li = 1.0 / max(li, 1e-30)
-        lo = 1.0 / max(lo, 1e-30)
-        ix, iy, iz = ix * li, iy * li, iz * li
-        ox, oy, oz = ox * lo, oy * lo, oz * lo
-        hx, hy, hz = ix + ox, iy + oy, iz + oz
-        lh = 1.0 / max(np.sqrt(hx * hx + hy * hy + hz * hz), 1e-30)
-        hx, hy, hz = hx * lh, hy * lh, hz * lh
-        if iz > 0.0 and oz > 0.0:
-            out[n, 0] = iz
-            out[n, 1] = oz
-            out[n, 3] = max(1.0 - iz * iz, 0.0) / (iz * iz)
-            out[n, 4] = max(1.0 - oz * oz, 0.0) / (oz * oz)
-        else:
-            out[n, 0] = 0.0
-            out[n, 1] = 1.0
-            out[n, 3] = 0.0
-            out[n, 4] = 0.0
-        c = min(max(hz, 0.0), 1.0)
-        out[n, 2] = c * c
-        d = 1.0 - min(max(ix * hx + iy * hy + iz * hz, 0.0), 1.0)
-        out[n, 5] = d * d * d * d * d
+        _geometry_row(float(wi[n, 0]), float(wi[n, 1]), float(wi[n, 2]),
+                      float(wo[n, 0]), float(wo[n, 1]), float(wo[n, 2]), out, n)
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _geometry_framed(
+    texel: I64, frames: F64, wi: NDArray[np.floating], wo: NDArray[np.floating], out: F64
+) -> None:  # pragma: no cover
+    """``_geometry`` of the directions taken into each sample's texel frame first
+    (``frames[t]`` rows: tangent, bitangent, normal in the sample's own local frame)."""
+    for n in range(wi.shape[0]):
+        f = frames[texel[n]]
+        a0, a1, a2 = float(wi[n, 0]), float(wi[n, 1]), float(wi[n, 2])
+        b0, b1, b2 = float(wo[n, 0]), float(wo[n, 1]), float(wo[n, 2])
+        _geometry_row(f[0, 0] * a0 + f[0, 1] * a1 + f[0, 2] * a2,
+                      f[1, 0] * a0 + f[1, 1] * a1 + f[1, 2] * a2,
+                      f[2, 0] * a0 + f[2, 1] * a1 + f[2, 2] * a2,
+                      f[0, 0] * b0 + f[0, 1] * b1 + f[0, 2] * b2,
+                      f[1, 0] * b0 + f[1, 1] * b1 + f[1, 2] * b2,
+                      f[2, 0] * b0 + f[2, 1] * b1 + f[2, 2] * b2, out, n)
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _rotate(texel: I64, frames: F64, w: NDArray[np.floating],
+            out: NDArray[np.floating]) -> None:  # pragma: no cover
+    for n in range(w.shape[0]):
+        f = frames[texel[n]]
+        a0, a1, a2 = float(w[n, 0]), float(w[n, 1]), float(w[n, 2])
+        for r in range(3):
+            out[n, r] = f[r, 0] * a0 + f[r, 1] * a1 + f[r, 2] * a2
+
+
+def normal_frames(normal: ArrayLike) -> F64:
+    """(T, 3, 3) rows ``t, b, n``: the frame whose +z is the local unit ``normal`` (a
+    texel's refined normal in its own frame), ``t`` the local x axis made orthogonal to ``n``
+    (the y axis where x is within 0.1 of parallel to it), ``b = n × t``. The identity for
+    ``n = +z``. The viewer and the package readers build the same frame."""
+    n = np.asarray(normal, dtype=np.float64).reshape(-1, 3)
+    n = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+    use_y = np.abs(n[:, 0]) > 0.9
+    axis = np.zeros_like(n)
+    axis[~use_y, 0] = 1.0
+    axis[use_y, 1] = 1.0
+    t = axis - np.sum(axis * n, axis=1, keepdims=True) * n
+    t /= np.linalg.norm(t, axis=1, keepdims=True)
+    return np.ascontiguousarray(np.stack([t, np.cross(n, t), n], axis=1))
+
+
+def framed_geometry(texel: ArrayLike, frames: F64 | None, wi: ArrayLike, wo: ArrayLike) -> F64:
+    """:func:`geometry` of ``(wi, wo)`` in the texels' frames (``frames`` None: as given)."""
+    if frames is None:
+        return geometry(wi, wo)
+    i = _directions(wi)
+    o = _directions(wo)
+    if i.shape != o.shape:
+        raise ValueError(f"wi and wo shapes differ: {i.shape}, {o.shape}")
+    out = np.empty((i.shape[0], _GEO))
+    if i.dtype != o.dtype:
+        i = i.astype(np.float64)
+        o = o.astype(np.float64)
+    t = np.ascontiguousarray(np.asarray(texel, dtype=np.int64).reshape(-1))
+    _geometry_framed(t, np.ascontiguousarray(frames, dtype=np.float64), i, o, out)
+    return out
+
+
+def rotate(texel: ArrayLike, frames: F64, w: ArrayLike) -> NDArray[np.float32]:
+    """Directions ``w`` (N, 3) in their texels' ``frames`` (float32, as samples hold them)."""
+    d = _directions(w)
+    out = np.empty(d.shape, dtype=np.float32)
+    t = np.ascontiguousarray(np.asarray(texel, dtype=np.int64).reshape(-1))
+    _rotate(t, np.ascontiguousarray(frames, dtype=np.float64), d, out)
+    return out
 
 
 def geometry(wi: ArrayLike, wo: ArrayLike) -> F64:
@@ -429,7 +533,6 @@ class _Problem:
         self.wo = samples.wo
         self.weight = np.ascontiguousarray(weight)
         self.value = np.ascontiguousarray(value)
-        self.geo = np.ascontiguousarray(geometry(samples.wi, samples.wo))
         self.n_texels = n_texels
         t = n_texels
         w = self.weight
@@ -439,7 +542,19 @@ class _Problem:
         self.n_eff = np.where(
             self.w2sum > 0, self.wsum**2 / np.where(self.w2sum > 0, self.w2sum, 1.0), 0.0
         )
-        ci = self.geo[:, 0]
+        self._set_geometry(np.ascontiguousarray(geometry(samples.wi, samples.wo)))
+        self.total_w = float(w.sum())
+        self.total_yy = float(self.yy.sum())
+        # weight of one typical sample of the texel (global mean where it has none)
+        has = self.n_eff > 0
+        glob_w = self.total_w / max(float(self.n_eff.sum()), 1e-300)
+        self.mean_w: F64 = np.where(has, self.wsum / np.where(has, self.n_eff, 1.0), glob_w)
+
+    def _set_geometry(self, geo: F64) -> None:
+        """The per-pair terms and what depends on them: each texel's best diffuse-only fit."""
+        self.geo = geo
+        t, w, texel, value = self.n_texels, self.weight, self.texel, self.value
+        ci = geo[:, 0]
         den = np.bincount(texel, w * ci * ci, t)
         num = np.stack([np.bincount(texel, w * ci * value[:, k], t) for k in range(3)], 1)
         self.lambert = np.where(den[:, None] > 0, num / np.where(den > 0, den, 1.0)[:, None], 0.0)
@@ -448,12 +563,20 @@ class _Problem:
             den[:, None] > 0, pos * pos / np.where(den > 0, den, 1.0)[:, None], 0.0
         )
         self.lambert_loss = np.maximum(self.yy - explained, 0.0).sum(1)  # best diffuse-only fit
-        self.total_w = float(w.sum())
-        self.total_yy = float(self.yy.sum())
-        # weight of one typical sample of the texel (global mean where it has none)
-        has = self.n_eff > 0
-        glob_w = self.total_w / max(float(self.n_eff.sum()), 1e-300)
-        self.mean_w: F64 = np.where(has, self.wsum / np.where(has, self.n_eff, 1.0), glob_w)
+
+    def framed(self, frames: F64) -> _Problem:
+        """The same samples with their directions in the texels' ``frames`` (a shallow copy:
+        only the geometry and the diffuse-only fits are new)."""
+        other = copy.copy(self)
+        other._set_geometry(framed_geometry(self.texel, frames, self.wi, self.wo))
+        return other
+
+    def with_geometry_only(self, frames: F64) -> _Problem:
+        """As :meth:`framed`, without the diffuse-only fits (a search pass needs only the
+        geometry)."""
+        other = copy.copy(self)
+        other.geo = framed_geometry(self.texel, frames, self.wi, self.wo)
+        return other
 
     def normal_equations(self, alpha: F64, active: NDArray[np.bool_]) -> tuple[F64, F64]:
         """Per-texel A (T, 6) and b (T, 3, 3) at per-texel α (0 for inactive texels)."""
@@ -518,8 +641,12 @@ class _Prior:
         return A2, b2, c2, pen
 
 
+#: ln α offsets from a texel's current α at which the normal search scores a candidate
+NORMAL_ALPHA_STEPS = (0.0, -0.7, -1.4, 0.7)
+#: ... and in the compass steps after the coarse pattern
+NORMAL_FINE_ALPHA_STEPS = (0.0, -0.35, 0.35)
 #: stages whose reports are not iterates (a grid value's state): no ``snapshot``
-_SEARCH_STAGES = frozenset({"grid", "grid-prior"})
+_SEARCH_STAGES = frozenset({"grid", "grid-prior", "normals"})
 
 
 class _Stop(Exception):
@@ -569,6 +696,11 @@ class Microfacet:
     lobe_penalty : scale of the BIC test that keeps a texel's lobe (0: always keep).
     edge_weight : pull of F90 towards 1 (physical Schlick), in typical samples
         of the Fresnel basis, on every texel (0: F90 free).
+    refine_normals : search each well-determined texel's normal (module docstring,
+        "Normals") and fit its lobe in the refined frame; the material stores the normals.
+    normal_search_deg : the widest tilt the normal search tries, degrees.
+    normal_penalty : scale of the BIC test that keeps a texel's tilted normal (0: keep
+        every improvement).
     max_reflectance : upper bound of the diffuse albedo ``a``, F0 ``b`` and F90 ``c``
         (1: physically plausible, energy-conserving lobes; None: only ``≥ 0``). Without
         it a texel whose samples hold one mixed-pixel highlight fits a mirror-sharp lobe
@@ -591,6 +723,9 @@ class Microfacet:
         tol: float = 1e-3,
         lobe_penalty: float = 1.0,
         edge_weight: float = 0.0,
+        refine_normals: bool = False,
+        normal_search_deg: float = 30.0,
+        normal_penalty: float = 4.0,
         max_reflectance: float | None = 1.0,
         seed: int = 0,
     ) -> None:
@@ -606,6 +741,9 @@ class Microfacet:
         self.tol = tol
         self.lobe_penalty = lobe_penalty
         self.edge_weight = edge_weight
+        self.refine_normals = refine_normals
+        self.normal_search_deg = normal_search_deg
+        self.normal_penalty = normal_penalty
         self.max_reflectance = max_reflectance
         self.seed = seed
 
@@ -649,6 +787,9 @@ class Microfacet:
             ("residual_components", lambda v: _number(v) and v >= 0, "an integer >= 0"),
             ("max_iter", lambda v: _number(v) and v >= 0, "an integer >= 0"),
             ("tol", lambda v: _number(v) and v > 0, "a number > 0"),
+            ("refine_normals", lambda v: isinstance(v, bool), "true or false"),
+            ("normal_search_deg", lambda v: _number(v) and 0 < v <= 60, "a number in (0, 60]"),
+            ("normal_penalty", lambda v: _number(v) and v >= 0, "a number >= 0"),
             ("max_reflectance", lambda v: v is None or (_number(v) and v > 0),
              "a number > 0 (or null)"),
         )
@@ -710,24 +851,25 @@ class Microfacet:
         self.residual_: SSF | None = None
         self.borrowed_ = np.zeros(n_texels, dtype=bool)
         self.lobeless_ = np.zeros(n_texels, dtype=bool)
+        self.normal_: F64 | None = None
+        self._frames: F64 | None = None
         self._data = np.zeros(n_texels)
         state: _State | None = None
+        self._log_grid = log_grid
         try:
-            # 1. grid search without prior, every texel (informs the prior)
-            self._log_grid = log_grid
-            self._m_table = np.zeros((log_grid.size, 3))
-            every = np.ones(n_texels, dtype=bool)
-            state = self._grid(prob, log_grid, None, every, "grid", fill=True)
-            prior = None
-            if self.prior_weight > 0:
-                prior = self._make_prior(prob, state, log_grid, self._m_table)
-                if self.borrowed_.any():
-                    # 2. again with the prior, for the texels that borrow
-                    again = self._grid(prob, log_grid, prior, self.borrowed_, "grid-prior")
-                    state.merge(again, self.borrowed_)
-                    self._set_state(state)
-            if self.refine:
-                self._refine(prob, state, log_grid, prior)
+            state = self._base(prob, log_grid)
+            if self.refine_normals:
+                frames = self._search_normals(prob, state)
+                if frames is not None:
+                    # the base fit again, every sample in its texel's refined frame; the
+                    # normals as a package stores them (float32), so a material read back
+                    # builds the very frames it was fitted in
+                    self.normal_ = np.ascontiguousarray(frames[:, 2, :].astype(np.float32),
+                                                        dtype=np.float64)
+                    self._frames = normal_frames(self.normal_)
+                    prob = prob.framed(self._frames)
+                    state = None  # (a stop inside leaves the arrays _base last set)
+                    state = self._base(prob, log_grid)
         except _Stop:
             self.stopped_ = True
         if self.lobe_penalty > 0 and state is not None:
@@ -737,6 +879,85 @@ class Microfacet:
             self._fit_residual(samples, n_texels, prob, backend, threads)
         self.seconds_ = time.perf_counter() - t0
         return self
+
+    def _base(self, prob: _Problem, log_grid: F64) -> _State:
+        """Grid search, the prior and the α refinement: the lobe of every texel."""
+        # 1. grid search without prior, every texel (informs the prior)
+        self._m_table = np.zeros((log_grid.size, 3))
+        every = np.ones(prob.n_texels, dtype=bool)
+        state = self._grid(prob, log_grid, None, every, "grid", fill=True)
+        prior = None
+        if self.prior_weight > 0:
+            prior = self._make_prior(prob, state, log_grid, self._m_table)
+            if self.borrowed_.any():
+                # 2. again with the prior, for the texels that borrow
+                again = self._grid(prob, log_grid, prior, self.borrowed_, "grid-prior")
+                state.merge(again, self.borrowed_)
+                self._set_state(state)
+        if self.refine:
+            self._refine(prob, state, log_grid, prior)
+        return state
+
+    def _search_normals(self, prob: _Problem, state: _State) -> F64 | None:
+        """Each well-determined texel's normal by pattern search at its fitted α (module
+        docstring, "Normals"); the texels' frames, or None where no tilt passes the test."""
+        t = prob.n_texels
+        eligible = (~self.borrowed_) & (prob.wsum > 0) & (prob.n_eff >= float(self.min_samples))
+        if not eligible.any():
+            return None
+        f0 = state.f.copy()
+        best = f0.copy()
+        log_alpha = state.log_alpha.copy()
+        best_la = log_alpha.copy()
+        up = np.zeros((t, 3))
+        up[:, 2] = 1.0
+        normal = up.copy()
+        wide = math.radians(float(self.normal_search_deg))
+        # a coarse pattern once (scored at α and 2×, ½×, ¼× α), then compass steps of 1/6,
+        # 1/12, 1/24, 1/48 of it (scored at α and α·e^±0.35), each repeated (moving the
+        # centre) while it still improves some texel, at most twice
+        coarse = ((wide / 3, 6, 0.0), (2 * wide / 3, 12, 0.5), (wide, 12, 0.0))
+        stages: list[tuple[tuple[tuple[float, int, float], ...], tuple[float, ...], bool]] = [
+            (coarse, NORMAL_ALPHA_STEPS, False)]
+        for level in range(4):
+            ring = ((wide / (6 * 2**level), 6, 0.5 * (level % 2)),)
+            stages += [(ring, NORMAL_FINE_ALPHA_STEPS, False), (ring, NORMAL_FINE_ALPHA_STEPS, True)]
+        moved = True
+        for rings, steps, repeat in stages:
+            if repeat and not moved:
+                continue  # a repeat of a compass step that moved nothing
+            before = best.copy()
+            frame = normal_frames(normal)
+            e1, e2 = frame[:, 0], frame[:, 1]
+            centre = normal.copy()
+            for tilt, m, shift in rings:
+                for k in range(m):
+                    phi = 2.0 * math.pi * (k + shift) / m
+                    cand = math.cos(tilt) * centre + math.sin(tilt) * (
+                        math.cos(phi) * e1 + math.sin(phi) * e2)
+                    cand[~eligible] = up[~eligible]
+                    p = prob.with_geometry_only(normal_frames(cand))
+                    for step in steps:
+                        la = np.clip(log_alpha + step, self._log_grid[0], self._log_grid[-1])
+                        _, f, _, _ = self._solve_at(p, la, None, eligible, bound=best)
+                        better = eligible & (f < best)
+                        normal[better] = cand[better]
+                        best_la = np.where(better, la, best_la)
+                        best = np.where(better, f, best)
+            log_alpha = best_la.copy()
+            moved = bool(np.any(best < before))
+            self._report(prob, "normals", extra={
+                "tilted": int(np.count_nonzero(eligible & (normal[:, 2] < 1.0)))})
+        # a tilt keeps only where it pays for its two unknowns (BIC, as the lobe test)
+        n_values = 3.0 * prob.n_eff
+        dof = n_values - 12.0
+        sigma2 = best / np.where(dof > 0, dof, 1.0)
+        penalty = float(self.normal_penalty) * 2.0 * np.log(np.maximum(n_values, math.e)) * sigma2
+        keep = eligible & (dof > 0) & (f0 - best > penalty)
+        if not keep.any():
+            return None
+        normal[~keep] = up[~keep]
+        return normal_frames(normal)
 
     def _unsupported_lobes(self, prob: _Problem, data: F64) -> NDArray[np.bool_]:
         """Texels whose lobe lowers the data loss less than the BIC penalty."""
@@ -773,8 +994,14 @@ class Microfacet:
         prior: _Prior | None,
         active: NDArray[np.bool_],
         grid_row: int | None = None,
+        bound: F64 | None = None,
     ) -> tuple[F64, F64, F64, F64]:
-        """θ, full objective, data objective (T,) at per-texel ``ln α``; and A (T, 6)."""
+        """θ, full objective, data objective (T,) at per-texel ``ln α``; and A (T, 6).
+
+        ``bound`` (T,): only a texel whose unconstrained (NNLS) objective is below it can
+        be of use to the caller, so the reflectance box is solved only for those; the others
+        that leave the box get an infinite objective (the box's optimum is no lower than the
+        NNLS one, so none of them could have reached the bound)."""
         A, b = prob.normal_equations(np.exp(log_alpha), active)
         if grid_row is not None:  # the global M_j(α) of this grid value
             self._m_table[grid_row] = [
@@ -796,6 +1023,10 @@ class Microfacet:
         theta, obj = nnls3(A2, b2, c2)
         if self.max_reflectance is not None:  # the box only where the NNLS optimum leaves it
             over = np.any(theta > float(self.max_reflectance), axis=(1, 2))
+            if bound is not None:
+                hopeless = over & (obj.sum(1) >= bound)
+                obj[hopeless] = np.inf
+                over &= ~hopeless
             if over.any():
                 theta[over], obj[over] = boxqp3(A2[over], b2[over], c2[over], 0.0,
                                                 float(self.max_reflectance))
@@ -963,14 +1194,14 @@ class Microfacet:
     def _fit_residual(self, samples: Samples, n_texels: int, prob: _Problem,
                       backend: str | None, threads: int | None) -> None:
         base = self._predict_base(samples.texel, samples.wi, samples.wo, brdf=False)
-        res = Samples.from_arrays(
-            samples.texel, samples.wi, samples.wo, samples.value - base, samples.weight
-        )
+        wi, wo = self._local(samples.texel, samples.wi, samples.wo)
+        res = Samples.from_arrays(samples.texel, wi, wo, samples.value - base, samples.weight)
         ev = self._eval_set
         ev_res = None
         if ev is not None and len(ev):
             ev_base = self._predict_base(ev.texel, ev.wi, ev.wo, brdf=False)
-            ev_res = Samples.from_arrays(ev.texel, ev.wi, ev.wo, ev.value - ev_base, ev.weight)
+            ewi, ewo = self._local(ev.texel, ev.wi, ev.wo)
+            ev_res = Samples.from_arrays(ev.texel, ewi, ewo, ev.value - ev_base, ev.weight)
         # the residual's SER is relative to its own power: rescale to the value's
         w = samples.weight.astype(np.float64)
         res_power = float((w[:, None] * (res.value.astype(np.float64) ** 2)).sum())
@@ -1039,6 +1270,18 @@ class Microfacet:
             raise ValueError(f"texel index out of range [0, {self.roughness_.shape[0]})")
         return t
 
+    def _local(self, texel: ArrayLike, wi: ArrayLike, wo: ArrayLike
+               ) -> tuple[NDArray[Any], NDArray[Any]]:
+        """``(wi, wo)`` in the texels' refined frames (as given without refined normals)."""
+        frames = getattr(self, "_frames", None)
+        if frames is None:
+            return np.asarray(wi), np.asarray(wo)
+        return rotate(texel, frames, wi), rotate(texel, frames, wo)
+
+    def _geometry(self, texel: I64, wi: ArrayLike, wo: ArrayLike) -> F64:
+        """:func:`geometry` in the texels' refined frames."""
+        return framed_geometry(texel, getattr(self, "_frames", None), wi, wo)
+
     def _predict_base(self, texel: ArrayLike, wi: ArrayLike, wo: ArrayLike, brdf: bool) -> F64:
         self._check_fitted()
         t = self._texels(texel, wi, wo)
@@ -1047,7 +1290,8 @@ class Microfacet:
         for start in range(0, t.shape[0], block):
             sl = slice(start, start + block)
             tt = t[sl]
-            geo = geometry(np.asarray(wi).reshape(-1, 3)[sl], np.asarray(wo).reshape(-1, 3)[sl])
+            geo = self._geometry(tt, np.asarray(wi).reshape(-1, 3)[sl],
+                                 np.asarray(wo).reshape(-1, 3)[sl])
             x = brdf_basis(geo, self.roughness_[tt] ** 2)
             if not brdf:
                 x *= geo[:, :1]
@@ -1063,8 +1307,9 @@ class Microfacet:
         base = self._predict_base(texel, wi, wo, brdf=True)
         if self.residual_ is None:
             return base
-        res = self.residual_.predict_brdf(texel, wi, wo)
-        geo = geometry(wi, wo)
+        t = self._texels(texel, wi, wo)
+        res = self.residual_.predict_brdf(t, *self._local(t, wi, wo))
+        geo = self._geometry(t, wi, wo)
         res = np.where(geo[:, :1] > 0, res, 0.0)
         return np.asarray(np.maximum(base + res, 0.0))
 
@@ -1073,7 +1318,7 @@ class Microfacet:
         if getattr(self, "residual_", None) is None:
             return self._predict_base(texel, wi, wo, brdf=False)
         rho = self.predict_brdf(texel, wi, wo)
-        return np.asarray(rho * geometry(wi, wo)[:, :1])
+        return np.asarray(rho * self._geometry(self._texels(texel, wi, wo), wi, wo)[:, :1])
 
     # ------------------------------------------------------------------ storage
 
@@ -1089,16 +1334,21 @@ class Microfacet:
         )
         if self.residual_ is not None:
             n += self.residual_.nbytes
+        normal = getattr(self, "normal_", None)
+        if normal is not None:
+            n += normal.nbytes
         return int(n)
 
     def to_arrays(self) -> dict[str, Any]:
         """The material: ``diffuse``, ``specular`` (F0), ``edge`` (F90) (T, 3),
-        ``roughness`` (T,) (α = roughness²), the residual SSF's arrays prefixed
-        ``residual/``, and a JSON-able ``meta``."""
+        ``roughness`` (T,) (α = roughness²), with refined normals ``normal`` (T, 3) (each
+        texel's normal in its own local frame; version 2), the residual SSF's arrays prefixed
+        ``residual/`` (in the refined frames), and a JSON-able ``meta``."""
         self._check_fitted()
+        normal = getattr(self, "normal_", None)
         meta: dict[str, Any] = {
             "format": FORMAT,
-            "version": FORMAT_VERSION,
+            "version": FORMAT_VERSION if normal is not None else FORMAT_VERSION_PLAIN,
             "model": "microfacet",
             "lobe": "ggx isotropic, height-correlated Smith G2, Schlick Fresnel F0/F90",
             "roughness": "alpha = roughness**2",
@@ -1113,6 +1363,8 @@ class Microfacet:
             "edge": self.edge_.copy(),
             "roughness": self.roughness_.copy(),
         }
+        if normal is not None:
+            out["normal"] = normal.copy()
         if self.residual_ is not None:
             res = self.residual_.to_arrays()
             meta["residual"] = res.pop("meta")
@@ -1139,6 +1391,13 @@ class Microfacet:
         model.specular_ = np.array(arrays["specular"], dtype=np.float64)
         model.edge_ = np.array(arrays["edge"], dtype=np.float64)
         model.roughness_ = np.array(arrays["roughness"], dtype=np.float64)
+        model.normal_, model._frames = None, None
+        if "normal" in arrays:
+            model.normal_ = np.ascontiguousarray(np.array(arrays["normal"], dtype=np.float64))
+            if model.normal_.shape != (model.roughness_.shape[0], 3):
+                raise ValueError(f"normal must be ({model.roughness_.shape[0]}, 3), got "
+                                 f"{model.normal_.shape}")
+            model._frames = normal_frames(model.normal_)
         model.n_iter_ = int(meta.get("n_iter", 0))
         model.history_ = []
         model.residual_ = None

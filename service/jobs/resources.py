@@ -238,7 +238,7 @@ def _fit(f: JobFacts, lim: Limits) -> Resources:
     arrays of the final size, ``SampleStore.read_all(weighted=True)``) plus its per-sample
     working arrays in float64 (≈ 2× the samples; 2 M samples of 20 000 texels peaked at
     141 B a sample by tracemalloc, against 197 B when the store was read whole and then
-    filtered twice); a dense model: what the job holds
+    filtered twice; with ``refine_normals`` one more copy); a dense model: what the job holds
     beside it (:data:`DENSE_JOB_BYTES` an entry) and the model's own estimate of its peak
     from the tensor's shape (:func:`dense_fit`; a rank-[4, 4, 16, 3] Tucker fit of a
     37 MiB 8 × 8 × 50 000 × 3 tensor peaked 545 MiB above its imports)."""
@@ -264,9 +264,13 @@ def _fit(f: JobFacts, lim: Limits) -> Resources:
                          f"{SAMPLE_BYTES} B + {per_texel} B × {texels} texels "
                          f"({comps} components)")
     if entry is not None and entry.consumes == "samples":  # a per-texel lobe (microfacet)
-        mem = base + 4 * SAMPLE_BYTES * n + 512 * texels
+        # the normal search holds a candidate's per-sample terms beside the fit's own (1 M
+        # samples of 10 000 texels: 112 → 179 B a sample above the samples, tracemalloc)
+        copies = 5 if params.get("refine_normals") is True else 4
+        mem = base + copies * SAMPLE_BYTES * n + 512 * texels
         return Resources(mem, None,
-                         f"256 MiB + 4 × {n} samples × {SAMPLE_BYTES} B + 512 B × {texels} texels")
+                         f"256 MiB + {copies} × {n} samples × {SAMPLE_BYTES} B + 512 B × "
+                         f"{texels} texels")
     c = f.capture or CaptureFacts()
     return dense_fit(model, params, (c.views, c.lights, texels, 3))[0]
 

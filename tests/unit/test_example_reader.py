@@ -62,6 +62,33 @@ def test_numpy_reader_matches_the_model_at_random_points() -> None:
     np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-12)
 
 
+def test_numpy_reader_applies_refined_normals() -> None:
+    """A microfacet version-2 package (a refined normal per texel) evaluates as the model."""
+    rng = np.random.default_rng(9)
+    t = 200
+    n = rng.normal(size=(t, 3)) * [0.3, 0.3, 0.0] + [0.0, 0.0, 1.0]
+    n[:5] = [0.95, 0.05, 0.3]  # the y-axis branch of the frame
+    model = Microfacet.from_arrays({
+        "diffuse": rng.uniform(0, 0.9, (t, 3)), "specular": rng.uniform(0.02, 0.9, (t, 3)),
+        "edge": rng.uniform(0.5, 1.0, (t, 3)), "roughness": rng.uniform(0.08, 1.0, t),
+        "normal": n / np.linalg.norm(n, axis=1, keepdims=True),
+        "meta": {"format": "matacq.microfacet", "version": 2,
+                 "params": Microfacet().get_params()}})
+    arrays, meta = split_model_arrays(model.to_arrays())
+    data = package_bytes(model="microfacet", arrays=arrays, meta=jsonable(meta))
+    header, stored = read_package(data)
+    ours = load_model("microfacet", {**stored, **header["meta"]}, {})
+    m = 1000
+    texel = rng.integers(0, t, m)
+    wi, wo = rng.normal(size=(m, 3)), rng.normal(size=(m, 3))
+    wi[:, 2], wo[:, 2] = np.abs(wi[:, 2]), np.abs(wo[:, 2])
+    want = ours.predict(texel, wi, wo)
+    _, arr = _example().read_package(data)
+    got = _example().microfacet_value(arr, texel, wi, wo)
+    assert (want > 0).any(axis=1).sum() > 700
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-12)
+
+
 def test_numpy_reader_evaluates_an_ssf_of_either_layout() -> None:
     """ssf arrays v2 (``coefficients/<c>``, today's writer) and v1 (the stored fixture's
     texel-major ``coefficients``) against ``SSF.predict`` of the package read back."""

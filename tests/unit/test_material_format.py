@@ -65,6 +65,22 @@ def test_microfacet_arrays_match_the_documented_schema() -> None:
     assert header["meta"]["meta"]["n_texels"] == t
 
 
+def test_microfacet_normal_array_is_documented() -> None:
+    """A material with refined normals adds exactly the documented ``normal`` array and is
+    written as version 2 (documented in the meta table)."""
+    t = 6
+    arrays = _model(t).to_arrays()
+    arrays["normal"] = np.tile([0.1, 0.0, 0.995], (t, 1))
+    arrays["meta"]["version"] = 2
+    model = Microfacet.from_arrays(arrays)
+    out, _ = split_model_arrays(model.to_arrays())
+    plain = {r[0].strip("`") for r in _table("schema:microfacet")}
+    extra = {r[0].strip("`"): (_shape(r[1], t), r[2]) for r in _table("schema:microfacet-normal")}
+    assert set(out) == plain | set(extra)
+    assert list(out["normal"].shape) == extra["normal"][0]
+    assert model.to_arrays()["meta"]["version"] == 2
+
+
 def test_documented_formula_is_predict_brdf() -> None:
     """The formula on the page, written out in numpy, is the model's predict_brdf."""
     m = _model(5)
@@ -91,6 +107,35 @@ def test_documented_formula_is_predict_brdf() -> None:
         m.specular_[tex] * (1 - s) + m.edge_[tex] * s)
     rho = np.where(((ci > 0) & (co > 0))[:, None], rho, 0.0)
     np.testing.assert_allclose(m.predict_brdf(tex, wi, wo), rho, rtol=1e-9, atol=1e-12)
+
+
+def test_documented_refined_frame_is_the_models() -> None:
+    """With ``normal``, the page's frame (x axis made orthogonal to n', y where |n'_x| > 0.9)
+    applied by hand, then the plain formula, is the version-2 model's predict."""
+    t = 5
+    plain = _model(t)
+    arrays = plain.to_arrays()
+    n = np.array([[0.0, 0, 1], [0.3, 0.1, 0.95], [-0.2, 0.4, 0.9], [0.95, 0.0, 0.31],
+                  [0.0, -0.5, 0.87]])
+    arrays["normal"] = n / np.linalg.norm(n, axis=1, keepdims=True)
+    arrays["meta"]["version"] = 2
+    refined = Microfacet.from_arrays(arrays)
+    rng = np.random.default_rng(4)
+    wi, wo = rng.normal(size=(300, 3)), rng.normal(size=(300, 3))
+    wi /= np.linalg.norm(wi, axis=1, keepdims=True)
+    wo /= np.linalg.norm(wo, axis=1, keepdims=True)
+    tex = rng.integers(0, t, 300)
+    nn = arrays["normal"][tex]
+    axis = np.where((np.abs(nn[:, 0]) > 0.9)[:, None], [0.0, 1, 0], [1.0, 0, 0])
+    tt = axis - np.sum(axis * nn, axis=1, keepdims=True) * nn
+    tt /= np.linalg.norm(tt, axis=1, keepdims=True)
+    bb = np.cross(nn, tt)
+
+    def local(w: Any) -> Any:
+        return np.stack([np.sum(tt * w, 1), np.sum(bb * w, 1), np.sum(nn * w, 1)], 1)
+
+    np.testing.assert_allclose(refined.predict(tex, wi, wo),
+                               plain.predict(tex, local(wi), local(wo)), rtol=1e-6, atol=1e-9)
 
 
 # ------------------------------------------------------------------ ssf

@@ -484,3 +484,138 @@ def test_snapshots_are_the_iterates_the_callback_judged(sparse: dict[str, Any]) 
             assert got == pytest.approx(err, rel=1e-6), stage
         else:
             assert got == pytest.approx(err, rel=1e-9), stage
+
+
+# ============================================================================ normals
+
+
+def tilted(brdf: Any, normal: F64) -> Any:
+    """``brdf`` of a surface whose true normal is ``normal[texel]`` (unit, in the samples'
+    local frame): the directions are taken into a frame around the true normal (built by
+    Rodrigues' rotation here, not the model's own construction); 0 below its horizon."""
+    z = np.array([0.0, 0.0, 1.0])
+    rot = np.empty((normal.shape[0], 3, 3))
+    for t, n in enumerate(normal):
+        v, c = np.cross(n, z), float(n @ z)
+        s = float(np.linalg.norm(v))
+        k = v / s if s > 1e-12 else z
+        K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+        rot[t] = np.eye(3) + s * K + (1 - c) * K @ K  # takes n to +z
+
+    def value(texel: NDArray[np.int64], wi: F64, wo: F64) -> F64:
+        gi = np.einsum("nij,nj->ni", rot[texel], wi)
+        go = np.einsum("nij,nj->ni", rot[texel], wo)
+        out = np.zeros((wi.shape[0], 3))
+        up = (gi[:, 2] > 1e-6) & (go[:, 2] > 1e-6)
+        out[up] = brdf(texel[up], gi[up], go[up]) * (gi[up, 2:3] / np.maximum(wi[up, 2:3], 1e-12))
+        return out  # so that value · wi_z = ρ(true frame) · cos θi(true)
+
+    return value
+
+
+def random_tilts(rng: np.random.Generator, n: int, max_deg: float) -> F64:
+    tilt = np.radians(rng.uniform(0.0, max_deg, n))
+    phi = rng.uniform(0.0, 2 * np.pi, n)
+    return np.stack([np.sin(tilt) * np.cos(phi), np.sin(tilt) * np.sin(phi), np.cos(tilt)], 1)
+
+
+def angle_deg(a: F64, b: F64) -> F64:
+    a = a / np.linalg.norm(a, axis=1, keepdims=True)
+    b = b / np.linalg.norm(b, axis=1, keepdims=True)
+    return np.asarray(np.degrees(np.arccos(np.clip((a * b).sum(1), -1.0, 1.0))))
+
+
+@pytest.fixture(scope="module")
+def tilted_gold() -> dict[str, Any]:
+    """Mitsuba's principled gold (its own ``bsdf.eval``) on texels whose true normals are
+    up to 25° off the samples' frame, 60 samples each."""
+    gold = mitsuba_principled(
+        {"base_color": {"type": "rgb", "value": [1.0, 0.78, 0.34]}, "metallic": 1.0,
+         "roughness": 0.3})
+    rng = np.random.default_rng(21)
+    t = 24
+    normal = random_tilts(rng, t, 25.0)
+    brdf = tilted(gold, normal)
+    train, _ = capture(rng, brdf, t, 60, noise=0.01)
+    texel = np.repeat(np.arange(t), 40)
+    wi, wo = directions(rng, texel.size)
+    flat = Microfacet().fit(train, t)
+    refined = Microfacet(refine_normals=True).fit(train, t)
+    return {"normal": normal, "brdf": brdf, "flat": flat, "refined": refined,
+            "held": (texel, wi, wo), "train": train, "n_texels": t}
+
+
+def test_normal_search_recovers_tilted_metal_normals(tilted_gold: dict[str, Any]) -> None:
+    """The lobe of a metal tilted up to 25° is far from the registered normal: the search
+    finds the true normal to within 4° (median within 1°; measured 0.46° median, 2.5° the
+    worst of 24) and the held-out relative RMS falls by more than 2.5× against the lobe
+    fitted in the given frame (measured 0.79 → 0.28)."""
+    d = tilted_gold
+    model = d["refined"]
+    assert model.normal_ is not None
+    err = angle_deg(model.normal_, d["normal"])
+    assert np.median(err) < 1.0 and err.max() < 4.0, err
+    texel, wi, wo = d["held"]
+    ref = d["brdf"](texel, wi, wo) * wi[:, 2:3]
+    got = model.predict(texel, wi, wo)
+    before = d["flat"].predict(texel, wi, wo)
+    assert rel_rms(got, ref) < rel_rms(before, ref) / 2.5
+    assert np.median(np.abs(model.roughness_ - 0.3)) < 0.03
+
+
+def test_normal_search_leaves_untilted_texels_alone() -> None:
+    """Truth in the given frame (the renderer's plastic and matte): the BIC test keeps
+    (nearly) every normal at +z, and the held-out error is within 2 % of the flat fit's."""
+    rng = np.random.default_rng(3)
+    t = 200
+    brdf, _, _ = renderer_scene(rng, t, ("matte", "plastic"))
+    train, _ = capture(rng, brdf, t, 60, noise=0.01)
+    flat = Microfacet().fit(train, t)
+    refined = Microfacet(refine_normals=True).fit(train, t)
+    texel = np.repeat(np.arange(t), 30)
+    wi, wo = directions(rng, texel.size)
+    ref = brdf(texel, wi, wo) * wi[:, 2:3]
+    e_flat = rel_rms(flat.predict(texel, wi, wo), ref)
+    e_ref = rel_rms(refined.predict(texel, wi, wo), ref)
+    assert e_ref < 1.02 * e_flat + 1e-4, (e_ref, e_flat)
+    n = refined.normal_ if refined.normal_ is not None else np.tile([0.0, 0, 1], (t, 1))
+    assert np.percentile(angle_deg(n, np.tile([0.0, 0, 1], (t, 1))), 90) < 3.0
+
+
+def test_normals_round_trip_and_version(tilted_gold: dict[str, Any]) -> None:
+    """A refined material stores its normals (format version 2) and predicts the same after
+    ``from_arrays``; one without them is still written as version 1."""
+    d = tilted_gold
+    arrays = d["refined"].to_arrays()
+    assert arrays["meta"]["version"] == 2 and arrays["normal"].shape == (d["n_texels"], 3)
+    again = Microfacet.from_arrays(arrays)
+    texel, wi, wo = d["held"]
+    np.testing.assert_array_equal(again.predict(texel, wi, wo), d["refined"].predict(texel, wi, wo))
+    plain = d["flat"].to_arrays()
+    assert plain["meta"]["version"] == 1 and "normal" not in plain
+    assert d["refined"].nbytes == d["flat"].nbytes + d["n_texels"] * 3 * 8
+
+
+def test_normal_frames_are_orthonormal_and_identity_at_up() -> None:
+    from fitting.microfacet import normal_frames
+
+    rng = np.random.default_rng(0)
+    n = np.concatenate([random_tilts(rng, 500, 89.0), [[0.0, 0, 1]], [[0.999, 0, 0.0447]]])
+    f = normal_frames(n)
+    np.testing.assert_allclose(np.einsum("tij,tkj->tik", f, f), np.broadcast_to(np.eye(3), f.shape),
+                               atol=1e-12)
+    np.testing.assert_allclose(np.linalg.det(f), 1.0, atol=1e-12)
+    np.testing.assert_allclose(f[:, 2], n / np.linalg.norm(n, axis=1, keepdims=True), atol=1e-12)
+    np.testing.assert_array_equal(f[-2], np.eye(3))
+
+
+def test_residual_is_fitted_in_the_refined_frames(tilted_gold: dict[str, Any]) -> None:
+    """With a residual SSF the refined material predicts as well as without it (the residual
+    sees the directions in the same frames the lobe does)."""
+    d = tilted_gold
+    model = Microfacet(refine_normals=True, residual_components=1,
+                       residual_params={"max_iter": 3}).fit(d["train"], d["n_texels"])
+    texel, wi, wo = d["held"]
+    ref = d["brdf"](texel, wi, wo) * wi[:, 2:3]
+    assert rel_rms(model.predict(texel, wi, wo), ref) < 1.2 * rel_rms(
+        d["refined"].predict(texel, wi, wo), ref) + 0.01

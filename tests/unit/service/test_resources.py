@@ -120,3 +120,53 @@ def test_a_job_bigger_than_every_worker_is_named_with_the_largest() -> None:
     # a worker without a memory limit is bounded by threads alone
     assert Admission(slots((1, 4 * GiB), (1, None)), 0.8).never_fits(Resources(99 * GiB)) is None
     assert Admission({}, 0.8).never_fits(Resources(99 * GiB)) is None  # no worker known yet
+
+
+def test_microfacet_estimate_covers_its_traced_peak() -> None:
+    """The admission formula's per-sample part (``copies × 48 B``) covers what a
+    ``microfacet`` fit holds per sample (tracemalloc, the samples included), with and
+    without the normal search, on a sample-heavy capture (100 samples a texel), so the
+    256 MiB constant is not what makes it fit."""
+    import tracemalloc
+
+    import numpy as np
+
+    from acquisition.synthetic import MATERIALS, evaluate_brdf
+    from fitting.microfacet import Microfacet
+    from fitting.samples import Samples
+
+    rng = np.random.default_rng(0)
+    t, per = 2000, 100
+    names = [m["name"] for m in MATERIALS]
+    weights = np.zeros((t, len(MATERIALS)))
+    weights[np.arange(t), rng.choice([names.index("matte"), names.index("plastic")], t)] = 1
+    albedo = rng.uniform(0.1, 0.9, (t, 3))
+    for refine in (False, True):
+        # numba's compiler (or its cache loader) allocates through Python: not the fit's
+        small = np.repeat(np.arange(20), 30)
+        dirs = np.tile([[0.3, 0.1, 0.95]], (small.size, 1)) + rng.normal(0, 0.1, (small.size, 3))
+        Microfacet(refine_normals=refine).fit(Samples.from_arrays(
+            small, dirs, dirs[:, [1, 0, 2]], np.full((small.size, 3), 0.2)), 20)
+        tracemalloc.start()
+        texel = np.repeat(np.arange(t), per)
+        wi = rng.normal(size=(t * per, 3))
+        wo = rng.normal(size=(t * per, 3))
+        wi[:, 2], wo[:, 2] = np.abs(wi[:, 2]) + 0.05, np.abs(wo[:, 2]) + 0.05
+        wi /= np.linalg.norm(wi, axis=1, keepdims=True)
+        wo /= np.linalg.norm(wo, axis=1, keepdims=True)
+        value = evaluate_brdf(albedo[texel], weights[texel], wi, wo) * wi[:, 2:3]
+        f32 = np.float32  # as the sample store holds them
+        samples = Samples(texel, wi.astype(f32), wo.astype(f32), value.astype(f32),
+                          np.ones(len(texel), f32))
+        del wi, wo, value
+        base = tracemalloc.get_traced_memory()[0] - samples.nbytes
+        tracemalloc.reset_peak()
+        Microfacet(refine_normals=refine).fit(samples, t)
+        peak = tracemalloc.get_traced_memory()[1] - base
+        tracemalloc.stop()
+        copies = 5 if refine else 4
+        budget = copies * jobres.SAMPLE_BYTES * len(samples) + 512 * t
+        print(f"refine_normals={refine}: {peak / len(samples):.0f} B a sample traced, "
+              f"budget {budget / len(samples):.0f}")
+        assert peak < budget, (refine, peak, budget)
+        del samples
