@@ -53,6 +53,11 @@ def fit_fn(name: str) -> F.FitFn:
         from fitting.microfacet import Microfacet
 
         return lambda train, n: Microfacet().fit(train, n_texels=n)
+    if name.startswith("microfacet-slack-"):  # "microfacet-slack-S": roughness_slack S
+        from fitting.microfacet import Microfacet
+
+        slack = float(name.split("-")[2])
+        return lambda train, n: Microfacet(roughness_slack=slack).fit(train, n_texels=n)
     if name.startswith("microfacet-normals"):  # "microfacet-normals[-PENALTY]"
         from fitting.microfacet import Microfacet
 

@@ -95,31 +95,50 @@ penalty: ``gain > lobe_penalty · 7 ln(3 n_t) σ̂²`` (7 more unknowns: α and
 diffuse-only fit, roughness the top of the range); ``lobeless_`` marks them.
 Borrowing texels are not tested (their prior decides).
 
+Unseen peaks
+------------
+A texel's samples often miss its lobe's peak: few views and lights, and on a registered
+mesh the normal is off, so the highlight lands between them. Its objective is then nearly
+flat along a ridge of (α, F0): a sharp, tall lobe fits the tail as well as a wide, low one,
+and the fit takes whichever the noise favours. A sharp one predicts, at a held-out pair
+near the mirror direction, hundreds of times what the texel ever showed (the tiny
+synthetic dome of ``test_pipeline``, registered: one texel predicted 126 where the photo
+held 0.26, and ten texels made 99.96 % of the held-out error, SER 452). So a texel whose
+lobe predicts, at the mirror direction of one of its own lights, more than
+:data:`PEAK_RATIO` times the largest value it observed takes the roughest grid value whose
+objective is within ``roughness_slack · σ̂²`` of its best (``σ̂²`` its loss per degree of
+freedom, as the lobe test's): the widest lobe its samples cannot tell from the best.
+Measured (held-out SER, default microfacet → with the rule): that dome 452 → 0.29, the
+tiny dome of seed 1 0.35 → 0.28; the planar and coaxial captures unchanged (0.480, 0.282).
+
 Normals
 -------
 The registered mesh's normals can be far off (Mitsuba dome, hull + MVS: 18.7° median on
 the metal, 4–5° elsewhere), and a sharp lobe in a wrong frame is wrong everywhere. With
 ``refine_normals`` each texel that is well determined (not borrowing, ``n_eff ≥
 min_samples``) gets its own normal ``n'`` (``normal_``, in its local frame), found after the
-base fit by a pattern search on the texel's objective: a coarse pattern (rings at 1/3, 2/3
-and all of ``normal_search_deg`` around +z: 30 normals, each scored at the texel's α and
-at 2, ½ and ¼ times it), then compass steps of 1/6, 1/12, 1/24 and 1/48 of it (6 normals
-around the best so far, scored at α and α·e^±0.35, each step repeated while it moves some
-texel, at most twice). A candidate's score is one accumulation pass and the exact NNLS (the
-reflectance box only where the NNLS objective could still beat the texel's best: the box
-optimum is no lower). A tilt is kept only where it pays for its two unknowns, by the BIC
-test of the lobes: ``gain > normal_penalty · 2 ln(3 n_t) σ̂²``. Then the whole base fit runs
-again with every sample in its texel's refined frame (:func:`normal_frames`: ``t'`` the
-local x axis made orthogonal to ``n'``, ``b' = n' × t'``); ``predict`` takes directions in
-the texel map's frames and turns them into the refined ones itself.
+grid search by a pattern search on the texel's objective: a coarse pattern (rings at 1/3,
+2/3 and all of ``normal_search_deg`` around +z: 30 normals, each scored at the texel's α
+and at 2, ½ and ¼ times it), then compass steps of 1/6, 1/12, 1/24 and 1/48 of it (6
+normals around the best so far, scored at α and α·e^±0.35, each step repeated while it
+moves some texel, at most twice). A candidate's score is one accumulation pass and the
+exact NNLS (the reflectance box only where the NNLS objective could still beat the texel's
+best: the box optimum is no lower). A tilt is kept only where it beats the untilted lobe at
+its refined α by more than its two unknowns are worth, by the BIC test of the lobes:
+``gain > normal_penalty · 2 ln(3 n_t) σ̂²``. Then the prior, the α refinement and the rest
+run with every sample in its texel's refined frame (:func:`normal_frames`: ``t'`` the local
+x axis made orthogonal to ``n'``, ``b' = n' × t'``); ``predict`` takes directions in the
+texel map's frames and turns them into the refined ones itself. The α refinement waits for
+the search (its iterates are what a job's early stopping judges).
 
-Measured (``bench/fidelity.py``, Mitsuba captures, CI size, ``normal_penalty`` 4, the
-default; 1 gave the same normals but more spurious tilts): on the dome's registered
-geometry the metal's normals go from 18.7° to 6.6° off (texels with ≥ 6 samples), the BRDF
-error from 28.8 to 25.3 % and the held-out relighting from 95.7 to 91.9 %; on the true
-geometry it tilts normals that were right (relighting 30.8 → 36.2 %), and on the coaxial
-scanner, whose single light sits at the lens (normal and lobe confounded), the held-out
-relighting gets worse (82.7 → 114 %). Hence off by default; about 3–5× the base fit's time.
+Measured (``bench/README.md``, "Refined normals"): on the Mitsuba captures' registered
+geometry it helps — dome BRDF error 28.9 → 25.1 %, held-out relighting 94.1 → 88.5 %;
+coaxial 33.5 → 29.7 % and 83.6 → 73.4 %; the dome metal's normals 18.7° → 6.6° — but on
+true geometry it tilts normals that were right (dome relighting 32.9 → 35.9 %), and on the
+project's own synthetic captures (registered, ≈ 8 samples a texel, the planar one
+anisotropic) the held-out SER gets worse: dome 0.28 → 0.33, coaxial 0.28 → 0.34, planar
+0.48 → 0.85 (tilts standing in for the anisotropy). Hence off by default; 3–5× the lobe
+fit's time.
 
 Residual
 --------
@@ -139,7 +158,7 @@ import numbers
 import time
 from collections.abc import Callable
 from functools import partial
-from typing import Any
+from typing import Any, ClassVar
 
 import numba
 import numpy as np
@@ -270,18 +289,12 @@ def normal_frames(normal: ArrayLike) -> F64:
 
 def framed_geometry(texel: ArrayLike, frames: F64 | None, wi: ArrayLike, wo: ArrayLike) -> F64:
     """:func:`geometry` of ``(wi, wo)`` in the texels' frames (``frames`` None: as given)."""
+    i, o, out = _pairs(wi, wo)
     if frames is None:
-        return geometry(wi, wo)
-    i = _directions(wi)
-    o = _directions(wo)
-    if i.shape != o.shape:
-        raise ValueError(f"wi and wo shapes differ: {i.shape}, {o.shape}")
-    out = np.empty((i.shape[0], _GEO))
-    if i.dtype != o.dtype:
-        i = i.astype(np.float64)
-        o = o.astype(np.float64)
-    t = np.ascontiguousarray(np.asarray(texel, dtype=np.int64).reshape(-1))
-    _geometry_framed(t, np.ascontiguousarray(frames, dtype=np.float64), i, o, out)
+        _geometry(i, o, out)
+    else:
+        t = np.ascontiguousarray(np.asarray(texel, dtype=np.int64).reshape(-1))
+        _geometry_framed(t, np.ascontiguousarray(frames, dtype=np.float64), i, o, out)
     return out
 
 
@@ -294,20 +307,26 @@ def rotate(texel: ArrayLike, frames: F64, w: ArrayLike) -> NDArray[np.float32]:
     return out
 
 
+def _pairs(wi: ArrayLike, wo: ArrayLike
+           ) -> tuple[NDArray[np.floating], NDArray[np.floating], F64]:
+    """``wi``, ``wo`` as (N, 3) arrays of one float dtype, and the (N, 6) output."""
+    i = _directions(wi)
+    o = _directions(wo)
+    if i.shape != o.shape:
+        raise ValueError(f"wi and wo shapes differ: {i.shape}, {o.shape}")
+    if i.dtype != o.dtype:
+        i = i.astype(np.float64)
+        o = o.astype(np.float64)
+    return i, o, np.empty((i.shape[0], _GEO))
+
+
 def geometry(wi: ArrayLike, wo: ArrayLike) -> F64:
     """Per-pair terms (N, 6): cos θi, cos θo, cos²θh, tan²θi, tan²θo, s (float64).
 
     Pairs with a direction at or below the horizon get cos θi = 0, which
     makes every basis function 0 there.
     """
-    i = _directions(wi)
-    o = _directions(wo)
-    if i.shape != o.shape:
-        raise ValueError(f"wi and wo shapes differ: {i.shape}, {o.shape}")
-    out = np.empty((i.shape[0], _GEO))
-    if i.dtype != o.dtype:
-        i = i.astype(np.float64)
-        o = o.astype(np.float64)
+    i, o, out = _pairs(wi, wo)
     _geometry(i, o, out)
     return out
 
@@ -641,6 +660,9 @@ class _Prior:
         return A2, b2, c2, pen
 
 
+#: a lobe predicting, at the mirror direction of one of its texel's lights, more than this
+#: many times the largest value the texel observed has a peak its samples never saw
+PEAK_RATIO = 10.0
 #: ln α offsets from a texel's current α at which the normal search scores a candidate
 NORMAL_ALPHA_STEPS = (0.0, -0.7, -1.4, 0.7)
 #: ... and in the compass steps after the coarse pattern
@@ -701,12 +723,20 @@ class Microfacet:
     normal_search_deg : the widest tilt the normal search tries, degrees.
     normal_penalty : scale of the BIC test that keeps a texel's tilted normal (0: keep
         every improvement).
+    roughness_slack : how much worse (in units of the texel's σ̂²) a wider lobe may fit
+        where the texel's own lobe has a peak its samples never saw ("Unseen peaks"; 0:
+        keep the best α).
     max_reflectance : upper bound of the diffuse albedo ``a``, F0 ``b`` and F90 ``c``
         (1: physically plausible, energy-conserving lobes; None: only ``≥ 0``). Without
         it a texel whose samples hold one mixed-pixel highlight fits a mirror-sharp lobe
         with F0 ≈ 1e5 that lights up held-out images (measured on the Mitsuba dome).
     seed : seed of the residual SSF (the base fit is deterministic).
     """
+
+    #: JSON Schema bounds of the parameters (``GET /v1/models``), as :meth:`check_params`
+    param_bounds: ClassVar[dict[str, dict[str, float]]] = {
+        "normal_search_deg": {"exclusiveMinimum": 0, "maximum": 60},
+        "normal_penalty": {"minimum": 0}, "roughness_slack": {"minimum": 0}}
 
     def __init__(
         self,
@@ -723,6 +753,7 @@ class Microfacet:
         tol: float = 1e-3,
         lobe_penalty: float = 1.0,
         edge_weight: float = 0.0,
+        roughness_slack: float = 16.0,
         refine_normals: bool = False,
         normal_search_deg: float = 30.0,
         normal_penalty: float = 4.0,
@@ -741,6 +772,7 @@ class Microfacet:
         self.tol = tol
         self.lobe_penalty = lobe_penalty
         self.edge_weight = edge_weight
+        self.roughness_slack = roughness_slack
         self.refine_normals = refine_normals
         self.normal_search_deg = normal_search_deg
         self.normal_penalty = normal_penalty
@@ -788,6 +820,7 @@ class Microfacet:
             ("max_iter", lambda v: _number(v) and v >= 0, "an integer >= 0"),
             ("tol", lambda v: _number(v) and v > 0, "a number > 0"),
             ("refine_normals", lambda v: isinstance(v, bool), "true or false"),
+            ("roughness_slack", lambda v: _number(v) and v >= 0, "a number >= 0"),
             ("normal_search_deg", lambda v: _number(v) and 0 < v <= 60, "a number in (0, 60]"),
             ("normal_penalty", lambda v: _number(v) and v >= 0, "a number >= 0"),
             ("max_reflectance", lambda v: v is None or (_number(v) and v > 0),
@@ -851,15 +884,19 @@ class Microfacet:
         self.residual_: SSF | None = None
         self.borrowed_ = np.zeros(n_texels, dtype=bool)
         self.lobeless_ = np.zeros(n_texels, dtype=bool)
+        self.widened_ = np.zeros(n_texels, dtype=bool)
         self.normal_: F64 | None = None
         self._frames: F64 | None = None
         self._data = np.zeros(n_texels)
-        state: _State | None = None
+        self._live: _State | None = None  # the state _base works on (a stop keeps it)
         self._log_grid = log_grid
         try:
-            state = self._base(prob, log_grid)
-            if self.refine_normals:
-                frames = self._search_normals(prob, state)
+            # with the normal search the α refinement waits for the refined frames (its
+            # iterates are what a job's early stopping judges: a stop there would end the
+            # fit before the search)
+            self._base(prob, log_grid, refine=self.refine and not self.refine_normals)
+            if self.refine_normals and self._live is not None:
+                frames = self._search_normals(prob, self._live)
                 if frames is not None:
                     # the base fit again, every sample in its texel's refined frame; the
                     # normals as a package stores them (float32), so a material read back
@@ -868,10 +905,15 @@ class Microfacet:
                                                         dtype=np.float64)
                     self._frames = normal_frames(self.normal_)
                     prob = prob.framed(self._frames)
-                    state = None  # (a stop inside leaves the arrays _base last set)
-                    state = self._base(prob, log_grid)
+                    self._live = None  # a stop inside the grid: the arrays _base last set
+                    self._base(prob, log_grid)
+                elif self.refine:
+                    self._refine(prob, self._live, log_grid, self._prior)
         except _Stop:
             self.stopped_ = True
+        state = self._live
+        if self.roughness_slack > 0 and state is not None:
+            self._widen(prob, state, log_grid)
         if self.lobe_penalty > 0 and state is not None:
             self._select_lobes(prob, state, float(hi))
         self._report(prob, "base", extra={"seconds_total": time.perf_counter() - t0}, force=True)
@@ -880,12 +922,15 @@ class Microfacet:
         self.seconds_ = time.perf_counter() - t0
         return self
 
-    def _base(self, prob: _Problem, log_grid: F64) -> _State:
-        """Grid search, the prior and the α refinement: the lobe of every texel."""
+    def _base(self, prob: _Problem, log_grid: F64, refine: bool | None = None) -> None:
+        """Grid search, the prior and the α refinement: the lobe of every texel, in
+        ``self._live`` from the end of the grid on (the later stages change it in place, so
+        a stop inside them leaves the state they reached)."""
         # 1. grid search without prior, every texel (informs the prior)
         self._m_table = np.zeros((log_grid.size, 3))
         every = np.ones(prob.n_texels, dtype=bool)
         state = self._grid(prob, log_grid, None, every, "grid", fill=True)
+        self._live = state
         prior = None
         if self.prior_weight > 0:
             prior = self._make_prior(prob, state, log_grid, self._m_table)
@@ -894,9 +939,9 @@ class Microfacet:
                 again = self._grid(prob, log_grid, prior, self.borrowed_, "grid-prior")
                 state.merge(again, self.borrowed_)
                 self._set_state(state)
-        if self.refine:
+        self._prior = prior
+        if self.refine if refine is None else refine:
             self._refine(prob, state, log_grid, prior)
-        return state
 
     def _search_normals(self, prob: _Problem, state: _State) -> F64 | None:
         """Each well-determined texel's normal by pattern search at its fitted α (module
@@ -905,12 +950,23 @@ class Microfacet:
         eligible = (~self.borrowed_) & (prob.wsum > 0) & (prob.n_eff >= float(self.min_samples))
         if not eligible.any():
             return None
-        f0 = state.f.copy()
-        best = f0.copy()
-        log_alpha = state.log_alpha.copy()
-        best_la = log_alpha.copy()
         up = np.zeros((t, 3))
         up[:, 2] = 1.0
+        # the untilted normal at its refined α (no callback: these are not iterates a
+        # caller judges, and a stop here would end the fit before the search): a tilt must
+        # beat that optimum, not the grid's
+        base = _State(state.theta.copy(), state.log_alpha.copy(), state.f.copy(),
+                      state.data.copy(), state.g.copy(), state.f_all.copy())
+        if self.refine:
+            callback, self._callback = self._callback, None
+            try:
+                self._refine(prob, base, self._log_grid, self._prior)
+            finally:
+                self._callback = callback
+        f0 = base.f
+        best = f0.copy()
+        log_alpha = base.log_alpha.copy()
+        best_la = log_alpha.copy()
         normal = up.copy()
         wide = math.radians(float(self.normal_search_deg))
         # a coarse pattern once (scored at α and 2×, ½×, ¼× α), then compass steps of 1/6,
@@ -958,6 +1014,56 @@ class Microfacet:
             return None
         normal[~keep] = up[~keep]
         return normal_frames(normal)
+
+    def _peak_ratio(self, prob: _Problem, state: _State) -> F64:
+        """Per texel: the largest value its lobe predicts at the mirror direction of any of
+        its training lights, over the largest value it observed (0 without samples)."""
+        t = prob.n_texels
+        peak = np.zeros(t)
+        alpha = np.exp(state.log_alpha)
+        frames = self._frames
+        block = 1 << 14  # ≈ 150 B a sample of temporaries: a few MiB
+        for a in range(0, prob.texel.shape[0], block):
+            tt = prob.texel[a:a + block]
+            wi = np.asarray(prob.wi[a:a + block], dtype=np.float64)
+            if frames is not None:
+                wi = rotate(tt, frames, wi).astype(np.float64)
+            geo = geometry(wi, wi * np.array([-1.0, -1.0, 1.0]))
+            x = brdf_basis(geo, alpha[tt]) * geo[:, :1]
+            v = np.einsum("nj,njk->nk", x, state.theta[tt]).max(axis=1)
+            np.maximum.at(peak, tt, np.where(prob.weight[a:a + block] > 0, v, 0.0))
+        seen = np.zeros(t)
+        np.maximum.at(seen, prob.texel, prob.value.max(axis=1))
+        return np.asarray(np.where(seen > 0, peak / np.where(seen > 0, seen, 1.0), 0.0))
+
+    def _widen(self, prob: _Problem, state: _State, log_grid: F64) -> None:
+        """For a texel whose lobe peaks far above anything it observed (:meth:`_peak_ratio`
+        over ``PEAK_RATIO``), the roughest grid value whose objective is within
+        ``roughness_slack · σ̂²`` of its best (module docstring, "Unseen peaks")."""
+        n_values = 3.0 * prob.n_eff
+        dof = n_values - 10.0
+        ok = (dof > 0) & ~self.borrowed_
+        if not ok.any():
+            return
+        ok &= self._peak_ratio(prob, state) > PEAK_RATIO
+        if not ok.any():
+            return
+        sigma2 = np.where(ok, state.data / np.where(dof > 0, dof, 1.0), 0.0)
+        near = state.f_all <= (state.f + float(self.roughness_slack) * sigma2)[None, :]
+        g = log_grid.size
+        last = g - 1 - np.argmax(near[::-1], axis=0)  # the roughest grid value within it
+        move = ok & near.any(axis=0) & (log_grid[last] > state.log_alpha)
+        if not move.any():
+            return
+        la = np.where(move, log_grid[last], state.log_alpha)
+        th, f, d, _ = self._solve_at(prob, la, None, move)
+        state.theta[move] = th[move]
+        state.f = np.where(move, f, state.f)
+        state.data = np.where(move, d, state.data)
+        state.log_alpha = la
+        state.g = np.where(move, last, state.g)
+        self.widened_ = move
+        self._set_state(state)
 
     def _unsupported_lobes(self, prob: _Problem, data: F64) -> NDArray[np.bool_]:
         """Texels whose lobe lowers the data loss less than the BIC penalty."""

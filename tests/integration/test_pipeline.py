@@ -137,3 +137,31 @@ def test_dome_with_known_poses_and_ssf(embedded: Deployment, tmp_path: Path) -> 
     assert job["result"]["heldout"]["ser"] is not None
     # and of the material a viewer draws between the captured directions (directional.py)
     assert job["result"]["heldout"]["interpolated"]["ser"] is not None
+
+    # the default lobe, and with refined normals, through the job. Lobes whose peaks no
+    # training sample saw once made this capture's held-out SER 267 (one texel predicted
+    # 126 where the photo held 0.26; fitting/microfacet.py, "Unseen peaks"): measured 0.32
+    # since. The normals' package carries them (microfacet version 2); on this dome (≈ 8
+    # samples a texel) they cost held-out error (measured 0.40), not a blow-up.
+    results = {}
+    with embedded.client() as c:
+        for refine in (False, True):
+            r = c.post(f"/v1/captures/{cap_id}/fits", json={
+                "model": "microfacet", "params": {"refine_normals": refine}})
+            assert r.status_code == 202, r.text
+            job = embedded.wait_state(r.json()["id"], {"succeeded", "failed"}, timeout=300)
+            assert job["state"] == "succeeded", job["error"]
+            results[refine] = job
+        header, arrays = read_package(c_pkg(embedded, results[True]["id"]))
+    flat, refined = (results[k]["result"]["heldout"]["ser"] for k in (False, True))
+    print("dome microfacet held-out SER flat", flat, "refined normals", refined)
+    assert flat < 0.45 and refined < 0.55
+    meta = header["meta"]["meta"]
+    assert meta["params"]["refine_normals"] is True
+    if "normal" in arrays:
+        assert meta["version"] == 2
+        n = np.asarray(arrays["normal"], dtype=np.float64)
+        np.testing.assert_allclose(np.linalg.norm(n, axis=1), 1.0, atol=1e-5)
+        assert (n[:, 2] < 0.9999).any()  # some texel tilted
+    else:
+        assert meta["version"] == 1

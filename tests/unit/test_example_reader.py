@@ -37,18 +37,27 @@ def test_the_example_imports_no_project_code() -> None:
     assert names <= {"__future__", "json", "struct", "sys", "typing", "numpy"}, names
 
 
+def _microfacet_package(rng: np.random.Generator, t: int, normal: np.ndarray | None = None
+                        ) -> tuple[bytes, Microfacet]:
+    """A random microfacet material (with refined normals: version 2) as package bytes, and
+    the model the project reads back from them."""
+    arrays: dict[str, object] = {
+        "diffuse": rng.uniform(0, 0.9, (t, 3)), "specular": rng.uniform(0.02, 0.9, (t, 3)),
+        "edge": rng.uniform(0.5, 1.0, (t, 3)), "roughness": rng.uniform(0.08, 1.0, t),
+        "meta": {"format": "matacq.microfacet", "version": 1 if normal is None else 2,
+                 "params": Microfacet().get_params()}}
+    if normal is not None:
+        arrays["normal"] = normal / np.linalg.norm(normal, axis=1, keepdims=True)
+    out, meta = split_model_arrays(Microfacet.from_arrays(arrays).to_arrays())
+    data = package_bytes(model="microfacet", arrays=out, meta=jsonable(meta))
+    header, stored = read_package(data)
+    return data, load_model("microfacet", {**stored, **header["meta"]}, {})
+
+
 def test_numpy_reader_matches_the_model_at_random_points() -> None:
     rng = np.random.default_rng(7)
     t = 300
-    model = Microfacet.from_arrays({
-        "diffuse": rng.uniform(0, 0.9, (t, 3)), "specular": rng.uniform(0.02, 0.9, (t, 3)),
-        "edge": rng.uniform(0.5, 1.0, (t, 3)), "roughness": rng.uniform(0.08, 1.0, t),
-        "meta": {"format": "matacq.microfacet", "version": 1,
-                 "params": Microfacet().get_params()}})
-    arrays, meta = split_model_arrays(model.to_arrays())
-    data = package_bytes(model="microfacet", arrays=arrays, meta=jsonable(meta))
-    header, stored = read_package(data)
-    ours = load_model("microfacet", {**stored, **header["meta"]}, {})
+    data, ours = _microfacet_package(rng, t)
     n = 1000
     texel = rng.integers(0, t, n)
     wi, wo = rng.normal(size=(n, 3)), rng.normal(size=(n, 3))
@@ -56,7 +65,7 @@ def test_numpy_reader_matches_the_model_at_random_points() -> None:
     want = ours.predict(texel, wi, wo)
     ex = _example()
     hdr, arr = ex.read_package(data)
-    assert hdr == header
+    assert hdr == read_package(data)[0]
     got = ex.microfacet_value(arr, texel, wi, wo)
     assert (want > 0).any(axis=1).sum() > 800 and (want == 0).all(axis=1).sum() > 20
     np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-12)
@@ -68,16 +77,7 @@ def test_numpy_reader_applies_refined_normals() -> None:
     t = 200
     n = rng.normal(size=(t, 3)) * [0.3, 0.3, 0.0] + [0.0, 0.0, 1.0]
     n[:5] = [0.95, 0.05, 0.3]  # the y-axis branch of the frame
-    model = Microfacet.from_arrays({
-        "diffuse": rng.uniform(0, 0.9, (t, 3)), "specular": rng.uniform(0.02, 0.9, (t, 3)),
-        "edge": rng.uniform(0.5, 1.0, (t, 3)), "roughness": rng.uniform(0.08, 1.0, t),
-        "normal": n / np.linalg.norm(n, axis=1, keepdims=True),
-        "meta": {"format": "matacq.microfacet", "version": 2,
-                 "params": Microfacet().get_params()}})
-    arrays, meta = split_model_arrays(model.to_arrays())
-    data = package_bytes(model="microfacet", arrays=arrays, meta=jsonable(meta))
-    header, stored = read_package(data)
-    ours = load_model("microfacet", {**stored, **header["meta"]}, {})
+    data, ours = _microfacet_package(rng, t, n)
     m = 1000
     texel = rng.integers(0, t, m)
     wi, wo = rng.normal(size=(m, 3)), rng.normal(size=(m, 3))

@@ -444,6 +444,26 @@ def test_callback_reports_every_stage_and_can_stop(sparse: dict[str, Any]) -> No
     assert np.all(np.isfinite(stopped.roughness_))
 
 
+def test_a_stop_during_the_refinement_keeps_the_final_stages(sparse: dict[str, Any]) -> None:
+    """A caller's stop at the first α refinement step (a job's early stopping) ends the
+    search, not the fit's last stages: the material is the one a fit limited to that one
+    step makes, with its lobe test and widening applied."""
+    train, t = sparse["train"], sparse["n_texels"]
+
+    def first_refine(_: int, info: dict[str, Any]) -> bool:
+        return bool(info["stage"] == "refine")
+
+    stopped = Microfacet().fit(train, t, callback=first_refine)
+    one = Microfacet(max_iter=1).fit(train, t)
+    assert stopped.stopped_ and stopped.n_iter_ == 1
+    np.testing.assert_array_equal(stopped.lobeless_, one.lobeless_)
+    np.testing.assert_array_equal(stopped.widened_, one.widened_)
+    rng = np.random.default_rng(0)
+    wi, wo = directions(rng, 500)
+    texel = rng.integers(0, t, 500)
+    np.testing.assert_array_equal(stopped.predict(texel, wi, wo), one.predict(texel, wi, wo))
+
+
 def test_rejects_bad_input(sparse: dict[str, Any]) -> None:
     train = sparse["train"]
     with pytest.raises(ValueError, match="out of range"):
@@ -619,3 +639,45 @@ def test_residual_is_fitted_in_the_refined_frames(tilted_gold: dict[str, Any]) -
     ref = d["brdf"](texel, wi, wo) * wi[:, 2:3]
     assert rel_rms(model.predict(texel, wi, wo), ref) < 1.2 * rel_rms(
         d["refined"].predict(texel, wi, wo), ref) + 0.01
+
+
+# ============================================================================ unseen peaks
+
+
+def test_a_peak_no_sample_saw_is_not_made_up() -> None:
+    """Mitsuba's principled metal (roughness 0.45, its own ``bsdf.eval``) sampled only where
+    the half vector is more than 30° off the normal, 10 % noise: the lobe's peak is never
+    seen. Keeping the best α, the fit predicts up to 3.8× the true peak (held-out relative
+    RMS at mirror pairs 1.53, measured); the roughest lobe within the slack predicts it to
+    within 2× (measured 1.06×, relative RMS 0.72) for a training loss at most 1.5× the
+    best fit's (measured 1.33×: the slack is 16 σ̂² on texels of about 10 samples)."""
+    brdf = mitsuba_principled(
+        {"base_color": {"type": "rgb", "value": [0.6, 0.5, 0.4]}, "metallic": 1.0,
+         "roughness": 0.45})
+    rng = np.random.default_rng(2)
+    t = 40
+    texel = np.repeat(np.arange(t), 20)
+    wi, wo = hemisphere(rng, texel.size, 0.3), hemisphere(rng, texel.size, 0.3)
+    h = wi + wo
+    keep = h[:, 2] / np.linalg.norm(h, axis=1) < np.cos(np.radians(30))
+    texel, wi, wo = texel[keep], wi[keep], wo[keep]
+    value = brdf(texel, wi, wo) * wi[:, 2:3]
+    value = np.maximum(value * (1 + 0.1 * rng.standard_normal(value.shape)), 0)
+    train = Samples.from_arrays(texel, wi, wo, value)
+    ht = np.repeat(np.arange(t), 10)
+    hwi = hemisphere(rng, ht.size, 0.5)
+    hwo = hwi * [-1.0, -1.0, 1.0]  # the mirror direction: the lobe's peak
+    ref = brdf(ht, hwi, hwo) * hwi[:, 2:3]
+    best = Microfacet(roughness_slack=0.0).fit(train, t)
+    model = Microfacet().fit(train, t)  # the default slack
+    e_best = rel_rms(best.predict(ht, hwi, hwo), ref)
+    e = rel_rms(model.predict(ht, hwi, hwo), ref)
+    over = (model.predict(ht, hwi, hwo).max(1) / ref.max(1)).max()
+    assert e_best > 1.0 and e < 0.6 * e_best, (e, e_best)
+    assert over < 2.0
+    assert model.widened_.any() and not best.widened_.any()
+
+    def loss(m: Microfacet) -> float:
+        return float(((m.predict(train.texel, train.wi, train.wo) - train.value) ** 2).sum())
+
+    assert loss(model) < 1.5 * loss(best)

@@ -106,16 +106,8 @@ def test_ksvd_recovers_a_planted_dictionary_in_float32(seed: int, floor: float) 
     # minimum on some draws. Measured (40 sweeps): 25/30, 25/30, 30/30 atoms, SER to the
     # clean signals 0.024 / 0.019 / 0.0026; the one-atom-at-a-time update this replaced:
     # 24, 22, 30 atoms, 0.025 / 0.035 / 0.0026
-    rng = np.random.default_rng(seed)
     d, n, k, S = 20, 30, 3, 3000
-    D = rng.standard_normal((d, n))
-    D /= np.linalg.norm(D, axis=0)
-    X = np.zeros((n, S))
-    for j in range(S):
-        X[rng.choice(n, k, replace=False), j] = rng.standard_normal(k) + np.sign(rng.standard_normal(k))
-    clean = D @ X
-    noise = rng.standard_normal(clean.shape) * np.sqrt(1e-4 * np.mean(clean**2))
-    Y = (clean + noise).astype(np.float32)
+    D, clean, Y = _planted(seed, S, d, n, k)
     Dh, idx, val, errors = sparse.ksvd(np.ascontiguousarray(Y.T), n, k, n_iter=40, rng=np.random.default_rng(0))
     assert Dh.shape == (d, n) and idx.shape == (S, k)
     np.testing.assert_allclose(np.linalg.norm(Dh, axis=0), 1.0, rtol=1e-6)
