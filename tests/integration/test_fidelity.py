@@ -67,18 +67,20 @@ def _microfacet(train: Any, n: int) -> Any:
 #: coaxial scanner's chain is bounded by registration at this size (surface 1.2 % of the
 #: object off, normals 18°: the metal's highlights land elsewhere). Registration is
 #: reproducible at 1 thread with the chart atlas (issue 12; dome chain 29 %, 94 % with it).
+#: Measured 2026-12-24 with the unseen-peak rule (``roughness_slack``; before it: dome
+#: extraction 15.7 %, 31 %, coaxial 14.9 %, 47 %, and held-out p90 outliers up to 265 %).
 BOUNDS: dict[str, dict[str, Any]] = {
     "dome": {"oracle": 0.09,                  # 5.4 %
-             "capacity": (0.07, 0.34),        # 3.8 %, 27 %
-             "extraction": (0.21, 0.40),      # 15.7 %, 31 %
-             "chain": (0.42, 1.1)},           # 31 %, 94–95 %
+             "capacity": (0.07, 0.34),        # 3.8 %, 26 %
+             "extraction": (0.21, 0.40),      # 16.3 %, 33 %
+             "chain": (0.42, 1.1)},           # 29 %, 94 %
     "planar": {"oracle": 0.09,                # 5.4 %
                "capacity": (0.03, 0.28),      # 0.8 %, 22.4 %
                "extraction": (0.09, 0.28),    # 5.7 %, 22.9 %
                "chain": (0.09, 0.29)},        # 5.7 %, 23.2 %
     "coaxial": {"oracle": 0.12,
                 "capacity": (0.05, 0.48),     # 1.6 %, 37 %
-                "extraction": (0.21, 0.58),   # 15.3 %, 48 %
+                "extraction": (0.21, 0.58),   # 16.1 %, 52 %
                 "chain": (0.45, 1.2)},        # 31–33 %, 84–97 % (registration varies by run)
 }
 
