@@ -353,14 +353,17 @@ def refine_with_points(mesh: Mesh, points: F64, radius: float, max_inward: float
     v, n = mesh.vertices, mesh.vertex_normals
     dist, idx = tree.query(v, k=16, distance_upper_bound=radius)
     valid = np.isfinite(dist)
-    idx = np.where(valid, idx, 0)
-    off = np.einsum("vkd,vd->vk", points[idx] - v[:, None, :], n)
+    # only the vertices with ≥ 3 points in reach can move: the weights for those alone
+    # (about half of a Poisson mesh's vertices; row by row the same arithmetic)
+    some = np.flatnonzero(valid.sum(axis=1) >= 3)
+    dist, valid = dist[some], valid[some]
+    idx = np.where(valid, idx[some], 0)
+    off = np.einsum("vkd,vd->vk", points[idx] - v[some, None, :], n[some])
     lateral2 = np.maximum(dist**2 - off**2, 0.0)
     w = np.where(valid, np.exp(-lateral2 / (0.5 * radius) ** 2), 0.0)
-    cnt = valid.sum(axis=1)
     wsum = w.sum(axis=1)
-    move = np.where((cnt >= 3) & (wsum > 1e-6), (w * off).sum(axis=1) / np.maximum(wsum, 1e-12),
-                    0.0)
+    move = np.zeros(v.shape[0])
+    move[some] = np.where(wsum > 1e-6, (w * off).sum(axis=1) / np.maximum(wsum, 1e-12), 0.0)
     move = np.clip(move, -max_inward, max_outward)
     legacy = mesh.to_legacy()
     legacy.vertices = o3d.utility.Vector3dVector(v + move[:, None] * n)
