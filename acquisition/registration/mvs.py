@@ -47,7 +47,7 @@ from acquisition.o3dtensor import tensor
 from acquisition.registration.geometry import (
     Mesh,
     _pixel,
-    _project,  # noqa: F401  (the sweep's projection, tested here as mvs._project)
+    _project,  # (the sweep's projection, tested here as mvs._project)
     box_object_size,
     hull_samples,
     poisson,
@@ -62,8 +62,10 @@ F64 = NDArray[np.float64]
 PATCH_HALF = 3  # 7×7 patches
 NEIGHBOURS = 4
 MIN_BASELINE_DEG, MAX_BASELINE_DEG = 5.0, 45.0
-#: Coarse depth step in pixel footprints (about a pixel of disparity at 18° baselines).
-COARSE_STEP = 3.0
+#: Coarse depth step: pixels of disparity in the widest-baseline neighbour
+#: (:func:`coarse_step`), and its bound in pixel footprints.
+COARSE_DISPARITY = 1.4
+COARSE_STEP_MIN, COARSE_STEP_MAX = 3.0, 6.0
 
 
 @dataclass(frozen=True)
@@ -320,20 +322,31 @@ def _sweep_threads(threads: int, centre: F64, dirs: F64, fac: F64, ref: F64, z_l
     return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
 
 
-def _neighbours(cams: list[Camera], centre: F64) -> list[NDArray[np.int64]]:
+def _neighbours(cams: list[Camera], centre: F64
+                ) -> tuple[list[NDArray[np.int64]], list[float]]:
     """Per view, up to NEIGHBOURS other views whose directions to the object centre are
-    MIN..MAX_BASELINE_DEG apart from its own, nearest first (−1 pads)."""
+    MIN..MAX_BASELINE_DEG apart from its own, nearest first (−1 pads), and the widest of
+    those baselines in degrees (0 where none)."""
     d = np.array([c.centre - centre for c in cams])
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     ang = np.degrees(np.arccos(np.clip(d @ d.T, -1.0, 1.0)))
-    out = []
+    out, widest = [], []
     for i in range(len(cams)):
         ok = (ang[i] >= MIN_BASELINE_DEG) & (ang[i] <= MAX_BASELINE_DEG)
         ok[i] = False
         idx = np.flatnonzero(ok)
         idx = idx[np.argsort(ang[i, idx])][:NEIGHBOURS]
         out.append(np.concatenate([idx, -np.ones(NEIGHBOURS - len(idx), dtype=np.int64)]))
-    return out
+        widest.append(float(ang[i, idx].max()) if idx.size else 0.0)
+    return out, widest
+
+
+def coarse_step(widest_deg: float) -> float:
+    """The coarse sweep's depth step in pixel footprints: COARSE_DISPARITY pixels of
+    disparity in the widest-baseline neighbour (a depth change of one footprint moves the
+    point by about sin(baseline) pixels there), at most COARSE_STEP_MAX footprints."""
+    s = np.sin(np.radians(max(widest_deg, MIN_BASELINE_DEG)))
+    return float(np.clip(COARSE_DISPARITY / s, COARSE_STEP_MIN, COARSE_STEP_MAX))
 
 
 def _slant(dirs: F64, centre_dir: F64, normal: F64) -> F64:
@@ -370,7 +383,7 @@ def depth_maps(hull: Mesh, cams: dict[str, Camera], images: dict[str, ViewImage]
     kernel = [c.kernel_intrinsics() for c in cl]
     kmat = np.array([k for k, _ in kernel])
     dist = np.array([d for _, d in kernel])  # OpenCV k1 k2 p1 p2 k3 k4 k5 k6, "distorted" flag
-    nbrs = _neighbours(cl, hull.vertices.mean(axis=0))
+    nbrs, widest = _neighbours(cl, hull.vertices.mean(axis=0))
     scene = hull.scene()
     off = np.arange(-PATCH_HALF, PATCH_HALF + 1, dtype=np.float64)
     du, dv = np.meshgrid(off, off)
@@ -435,7 +448,7 @@ def depth_maps(hull: Mesh, cams: dict[str, Camera], images: dict[str, ViewImage]
         with timer.kernel():
             z, s = _sweep_threads(
                 opts.threads, cam.centre.astype(np.float64), np.ascontiguousarray(dirs), fac,
-                np.ascontiguousarray(ref), z_lo, z_hi, COARSE_STEP * foot, coarse, nbrs[i],
+                np.ascontiguousarray(ref), z_lo, z_hi, coarse_step(widest[i]) * foot, coarse, nbrs[i],
                 rot, trans, kmat, dist, stack, sizes)
         rays_total += len(rr)
         good = np.isfinite(z) & (s >= opts.min_ncc)
@@ -449,39 +462,93 @@ def depth_maps(hull: Mesh, cams: dict[str, Camera], images: dict[str, ViewImage]
     return maps, {"rays": rays_total, "views": len(maps)}
 
 
-def _lookup(dm: DepthMap, cam: Camera, x: F64) -> F64:
-    """The depth map's depth at the projection of ``x`` (NaN where it has none) and the
-    point's own depth in that camera, as (N,2)."""
-    uv, z = cam.project(x)
-    r = np.floor(uv[:, 1] / dm.stride + 0.5).astype(np.int64) * dm.stride
-    c = np.floor(uv[:, 0] / dm.stride + 0.5).astype(np.int64) * dm.stride
-    ok = (r >= 0) & (c >= 0) & (r < cam.height) & (c < cam.width) & (z > 0)
-    out = np.full(len(x), np.nan)
-    out[ok] = dm.grid[r[ok] // dm.stride, c[ok] // dm.stride]
-    return np.stack([out, z], axis=1)
+@numba.njit(cache=True, nogil=True)
+def _agreeing(points: F64, foot: F64, depth: F64, own: int, tol: float, grids: F64,
+              strides: NDArray[np.int64], rot: F64, trans: F64, kmat: F64, dist: F64,
+              sizes: NDArray[np.int64]) -> NDArray[np.bool_]:
+    """Per point of depth map ``own``: whether some other map's depth at the point's
+    projection agrees with the point's own depth there within ``tol`` · footprint (scaled
+    to that view's depth). Each map's depth is the grid cell nearest to the projection
+    (:class:`DepthMap` ``grid``, NaN padded to one stack); the first agreeing map ends the
+    search."""
+    out = np.zeros(points.shape[0], dtype=np.bool_)
+    for i in range(points.shape[0]):
+        x, y, z = points[i, 0], points[i, 1], points[i, 2]
+        for c in range(rot.shape[0]):
+            if c == own:
+                continue
+            u, v, good = _project(x, y, z, rot[c], trans[c], kmat[c], dist[c])
+            zc = rot[c, 2, 0] * x + rot[c, 2, 1] * y + rot[c, 2, 2] * z + trans[c, 2]
+            if not good or not zc > 0.0:
+                continue
+            s = strides[c]
+            r = int(np.floor(v / s + 0.5)) * s
+            q = int(np.floor(u / s + 0.5)) * s
+            if r < 0 or q < 0 or r >= sizes[c, 0] or q >= sizes[c, 1]:
+                continue
+            d = grids[c, r // s, q // s]
+            if abs(d - zc) <= tol * foot[i] * zc / max(depth[i], 1e-12):
+                out[i] = True
+                break
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _behind_surface(samples: F64, margin: F64, grids: F64, strides: NDArray[np.int64],
+                    rot: F64, trans: F64, kmat: F64, dist: F64, sizes: NDArray[np.int64]
+                    ) -> NDArray[np.bool_]:
+    """Per sample: whether some depth map sees a surface behind it (its depth at the
+    sample's projection deeper than the sample's by more than ``margin``)."""
+    out = np.zeros(samples.shape[0], dtype=np.bool_)
+    for i in range(samples.shape[0]):
+        x, y, z = samples[i, 0], samples[i, 1], samples[i, 2]
+        for c in range(rot.shape[0]):
+            u, v, good = _project(x, y, z, rot[c], trans[c], kmat[c], dist[c])
+            zc = rot[c, 2, 0] * x + rot[c, 2, 1] * y + rot[c, 2, 2] * z + trans[c, 2]
+            if not good or not zc > 0.0:
+                continue
+            s = strides[c]
+            r = int(np.floor(v / s + 0.5)) * s
+            q = int(np.floor(u / s + 0.5)) * s
+            if r < 0 or q < 0 or r >= sizes[c, 0] or q >= sizes[c, 1]:
+                continue
+            d = grids[c, r // s, q // s]
+            if np.isfinite(d) and zc < d - margin[i]:
+                out[i] = True
+                break
+    return out
+
+
+def _map_stack(maps: list[DepthMap], cams: dict[str, Camera]) -> tuple[Any, ...]:
+    """The depth maps' grids (NaN padded to one stack), strides, poses, intrinsics and
+    image sizes as the kernels of :func:`fuse` and :func:`carve` take them."""
+    gh = max(m.grid.shape[0] for m in maps)
+    gw = max(m.grid.shape[1] for m in maps)
+    grids = np.full((len(maps), gh, gw), np.nan)
+    for k, m in enumerate(maps):
+        grids[k, :m.grid.shape[0], :m.grid.shape[1]] = m.grid
+    cl = [cams[m.view] for m in maps]
+    kernel = [c.kernel_intrinsics() for c in cl]
+    return (grids, np.array([m.stride for m in maps], dtype=np.int64),
+            np.ascontiguousarray(np.stack([c.cam_from_world[:, :3] for c in cl]), np.float64),
+            np.ascontiguousarray(np.stack([c.cam_from_world[:, 3] for c in cl]), np.float64),
+            np.array([k for k, _ in kernel]), np.array([d for _, d in kernel]),
+            np.array([(c.height, c.width) for c in cl], dtype=np.int64))
 
 
 def fuse(maps: list[DepthMap], cams: dict[str, Camera], opts: MvsOptions
          ) -> tuple[F64, F64]:
     """Consistent MVS points (N,3) and their scores: each point agrees with the depth map
     of at least one other view that sees it."""
+    if not maps:
+        return np.zeros((0, 3)), np.zeros(0)
+    stack = _map_stack(maps, cams)
     pts, scores = [], []
-    for m in maps:
-        agree = np.zeros(len(m.depth), dtype=bool)
-        for other in maps:
-            if other.view == m.view:
-                continue
-            todo = np.flatnonzero(~agree)  # points no view has confirmed yet
-            if todo.size == 0:
-                break
-            zz = _lookup(other, cams[other.view], m.points[todo])
-            tol = opts.consistency * m.footprint[todo] * zz[:, 1] / np.maximum(m.depth[todo],
-                                                                              1e-12)
-            agree[todo] = np.abs(zz[:, 0] - zz[:, 1]) <= tol
+    for k, m in enumerate(maps):
+        agree = _agreeing(np.ascontiguousarray(m.points, dtype=np.float64), m.footprint,
+                          m.depth, k, opts.consistency, *stack)
         pts.append(m.points[agree])
         scores.append(m.score[agree])
-    if not pts:
-        return np.zeros((0, 3)), np.zeros(0)
     return np.concatenate(pts), np.concatenate(scores)
 
 
@@ -489,14 +556,11 @@ def carve(samples: F64, maps: list[DepthMap], cams: dict[str, Camera], margin: F
           ) -> NDArray[np.bool_]:
     """True for hull samples in observed free space: some depth map sees a surface behind
     them (deeper by more than ``margin`` metres)."""
-    carved = np.zeros(samples.shape[0], dtype=bool)
-    per_sample = np.ndim(margin) > 0
-    for m in maps:
-        todo = np.flatnonzero(~carved)  # samples no depth map has carved yet
-        zz = _lookup(m, cams[m.view], samples[todo])
-        mg = np.asarray(margin)[todo] if per_sample else margin
-        carved[todo] = np.isfinite(zz[:, 0]) & (zz[:, 1] < zz[:, 0] - mg)
-    return carved
+    if not maps:
+        return np.zeros(samples.shape[0], dtype=bool)
+    mg = np.broadcast_to(np.asarray(margin, dtype=np.float64), (samples.shape[0],))
+    return _behind_surface(np.ascontiguousarray(samples, dtype=np.float64),
+                           np.ascontiguousarray(mg), *_map_stack(maps, cams))
 
 
 def oriented_normals(points: F64, toward: F64, k: int = 16) -> F64:

@@ -1,6 +1,8 @@
 """The compiled registration kernels against independent references: the visual-hull field
-against the numpy/scipy projection and lookup it replaced, and the plane sweep (branch and
-bound, hill-climbed fine steps) on a textured plane rendered here by exact ray casting."""
+against the numpy/scipy projection and lookup it replaced, fusion's and carving's depth-map
+lookups against the numpy versions they replaced, the coarse step from the baselines, and
+the plane sweep (branch and bound, hill-climbed fine steps) on a textured plane rendered
+here by exact ray casting."""
 
 from __future__ import annotations
 
@@ -141,3 +143,86 @@ def test_plane_sweep_finds_a_tilted_textured_plane() -> None:
     # fused: within 1.5 mm (one footprint at 0.45 m) of the plane but for a few (measured
     # 1.6 %, and 2.2 % with the kernel before)
     assert np.mean(np.abs(pts @ n) > 0.0015) < 0.04, np.mean(np.abs(pts @ n) > 0.0015)
+
+
+def _reference_lookup(dm: mvs.DepthMap, cam: geo.Camera, x: np.ndarray) -> np.ndarray:
+    """A depth map's depth at the projections of ``x`` (NaN where none) and the points' own
+    depths, (N,2), as numpy computed it before the kernels (Camera.project)."""
+    uv, z = cam.project(x)
+    r = np.floor(uv[:, 1] / dm.stride + 0.5).astype(np.int64) * dm.stride
+    c = np.floor(uv[:, 0] / dm.stride + 0.5).astype(np.int64) * dm.stride
+    ok = (r >= 0) & (c >= 0) & (r < cam.height) & (c < cam.width) & (z > 0)
+    out = np.full(len(x), np.nan)
+    out[ok] = dm.grid[r[ok] // dm.stride, c[ok] // dm.stride]
+    return np.stack([out, z], axis=1)
+
+
+def test_fuse_and_carve_kernels_match_the_numpy_lookups() -> None:
+    """Depth maps of a sphere (depths with noise, holes, two strides, one distorted lens):
+    the fused points and the carved samples equal those of the per-view numpy lookups."""
+    rng = np.random.default_rng(5)
+    k = np.array([[280.0, 0.0, 96.4], [0.0, 285.0, 88.2], [0.0, 0.0, 1.0]])
+    cams: dict[str, geo.Camera] = {}
+    maps: list[mvs.DepthMap] = []
+    for i in range(6):
+        a = 2 * np.pi * i / 6
+        d = np.array([-0.08, 0.01, 0.0, 0.0]) if i == 2 else np.zeros(4)
+        cam = geo.Camera(k, d, _look_at(0.6 * np.array([np.sin(a), 0.3, np.cos(a)]),
+                                        np.zeros(3)), 192, 176)
+        view = f"v{i}"
+        cams[view] = cam
+        stride = 3 if i % 2 else 4
+        rr, cc = np.mgrid[0:176:stride, 0:192:stride]
+        rr, cc = rr.ravel(), cc.ravel()
+        xy = cam.cam_from_img(pixel_centres(rr, cc))
+        dirs = np.concatenate([xy, np.ones((len(xy), 1))], 1) @ cam.cam_from_world[:, :3]
+        # the ray's first hit on a sphere of radius 0.15 at the origin, in camera z
+        o = cam.centre
+        b = dirs @ o
+        disc = b**2 - np.sum(dirs**2, 1) * (o @ o - 0.15**2)
+        hit = disc > 0
+        t = (-b[hit] - np.sqrt(disc[hit])) / np.sum(dirs[hit] ** 2, 1)
+        depth = t * (1.0 + rng.normal(0.0, 0.004, t.size))  # z = t: dirs have unit camera z
+        keep = rng.uniform(size=t.size) > 0.15  # holes
+        rr, cc, depth = rr[hit][keep], cc[hit][keep], depth[keep]
+        pts = o + depth[:, None] * dirs[hit][keep]
+        grid = np.full((176 // stride + 2, 192 // stride + 2), np.nan)
+        grid[rr // stride, cc // stride] = depth
+        maps.append(mvs.DepthMap(view, rr, cc, depth, rng.uniform(0.6, 1.0, depth.size), pts,
+                                 depth / k[0, 0], stride, grid))
+    opts = mvs.MvsOptions()
+    want_pts, want_scores = [], []
+    for m in maps:
+        agree = np.zeros(len(m.depth), dtype=bool)
+        for other in maps:
+            if other.view != m.view:
+                zz = _reference_lookup(other, cams[other.view], m.points)
+                tol = opts.consistency * m.footprint * zz[:, 1] / m.depth
+                agree |= np.abs(zz[:, 0] - zz[:, 1]) <= tol
+        want_pts.append(m.points[agree])
+        want_scores.append(m.score[agree])
+    got_pts, got_scores = mvs.fuse(maps, cams, opts)
+    want = np.concatenate(want_pts)
+    assert 0.2 * sum(len(m.depth) for m in maps) < len(want) < sum(len(m.depth) for m in maps)
+    np.testing.assert_array_equal(got_pts, want)
+    np.testing.assert_array_equal(got_scores, np.concatenate(want_scores))
+    samples = rng.uniform(-0.2, 0.2, (20000, 3))
+    margin = rng.uniform(0.0, 0.01, len(samples))
+    for mg in (margin, 0.004):
+        carved = np.zeros(len(samples), dtype=bool)
+        for m in maps:
+            zz = _reference_lookup(m, cams[m.view], samples)
+            carved |= np.isfinite(zz[:, 0]) & (zz[:, 1] < zz[:, 0] - mg)
+        assert 0.05 < carved.mean() < 0.95
+        np.testing.assert_array_equal(mvs.carve(samples, maps, cams, mg), carved)
+
+
+def test_coarse_step_is_a_fixed_disparity_in_the_widest_neighbour() -> None:
+    """1.4 px of disparity in the widest-baseline neighbour, bounded to 3–6 footprints."""
+    for deg in (14.0, 20.0, 27.0):
+        step = mvs.coarse_step(deg)
+        assert mvs.COARSE_STEP_MIN <= step <= mvs.COARSE_STEP_MAX
+        if mvs.COARSE_STEP_MIN < step < mvs.COARSE_STEP_MAX:
+            assert abs(step * np.sin(np.radians(deg)) - mvs.COARSE_DISPARITY) < 1e-12
+    assert mvs.coarse_step(45.0) == mvs.COARSE_STEP_MIN  # wide baselines: never finer…
+    assert mvs.coarse_step(0.0) == mvs.COARSE_STEP_MAX  # … narrow ones: bounded
