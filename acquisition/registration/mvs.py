@@ -10,9 +10,11 @@ fronto-parallel patch of the reference image is compared with its projection int
 nearest neighbouring views by normalised cross-correlation (NCC, blind to gain and offset,
 so the dome's view-dependent shading and a coaxial light that moves with the camera do
 not matter); with ``slanted`` the patch is also tried on the plane of the hull's normal
-where the ray enters (the hull is right near the rims, where surfaces are oblique). A coarse sweep (three pixel footprints a step, 16 of the patch's
-pixels, branch and bound over the neighbours: a depth stops being scored as soon as its
-mean NCC cannot beat the best so far) is followed by a fine one around its best depth
+where the ray enters (the hull is right near the rims, where surfaces are oblique). A
+coarse sweep (steps of about 1.4 px of disparity in the widest-baseline neighbour, 3–6
+pixel footprints; 16 of the patch's pixels; branch and bound over the neighbours: a depth
+stops being scored as soon as its mean NCC cannot beat the best so far) is followed by a
+fine one around its best depth
 (the whole patch; a hill climb over quarter steps within ±1 step, parabolic peak). The
 projection of a patch pixel into a neighbour is linear in the depth up to the division
 (the ray and the reference centre are rotated into each neighbour's frame once per ray).
