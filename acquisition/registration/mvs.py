@@ -447,11 +447,12 @@ def depth_maps(hull: Mesh, cams: dict[str, Camera], images: dict[str, ViewImage]
                             _slant(dirs, centre_dir, hn)], axis=1)
         else:
             fac = np.ones((len(rr), 1, dirs.shape[1]))
+        dz = coarse_step(widest[i]) * foot
         with timer.kernel():
             z, s = _sweep_threads(
                 opts.threads, cam.centre.astype(np.float64), np.ascontiguousarray(dirs), fac,
-                np.ascontiguousarray(ref), z_lo, z_hi, coarse_step(widest[i]) * foot, coarse, nbrs[i],
-                rot, trans, kmat, dist, stack, sizes)
+                np.ascontiguousarray(ref), z_lo, z_hi, dz, coarse, nbrs[i], rot, trans, kmat,
+                dist, stack, sizes)
         rays_total += len(rr)
         good = np.isfinite(z) & (s >= opts.min_ncc)
         pts = cam.centre + z[good, None] * centre_dir[good]
