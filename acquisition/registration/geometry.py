@@ -125,7 +125,16 @@ def _signed_pixel_distance(mask: NDArray[np.bool_]) -> NDArray[np.float32]:
     # scipy's exact EDT, not OpenCV's (3–4× faster, but it made two runs of one capture in
     # two processes give different meshes: tests/integration/test_determinism.py)
     outside = ndimage.distance_transform_edt(~mask)
-    inside = ndimage.distance_transform_edt(mask)
+    # inside distances within the mask's bounding box and a one-pixel background frame
+    # (clipped at the image border): the nearest background pixel of an inside pixel is
+    # never farther than that frame, so the values are exactly those of the whole image
+    inside = np.zeros(mask.shape)
+    rows = np.flatnonzero(mask.any(axis=1))
+    if rows.size:
+        cols = np.flatnonzero(mask.any(axis=0))
+        r0, r1 = max(rows[0] - 1, 0), min(rows[-1] + 2, mask.shape[0])
+        c0, c1 = max(cols[0] - 1, 0), min(cols[-1] + 2, mask.shape[1])
+        inside[r0:r1, c0:c1] = ndimage.distance_transform_edt(mask[r0:r1, c0:c1])
     return np.where(mask, -(inside - 0.5), outside - 0.5).astype(np.float32)
 
 

@@ -128,3 +128,20 @@ def test_kernel_projection_matches_opencv(distortion: tuple[float, ...]) -> None
     r, t = cam.cam_from_world[:, :3].copy(), cam.cam_from_world[:, 3].copy()
     got = np.array([mvs._project(*p, r, t, kv, d)[:2] for p in x])
     np.testing.assert_allclose(got, want, atol=1e-6)
+
+
+def test_signed_pixel_distance_equals_the_whole_image_transforms() -> None:
+    """The inside distances come from the mask's bounding box: the same values as scipy's
+    exact transforms of the whole image, for masks that touch the border, fill the image,
+    are empty or speckled."""
+    from scipy import ndimage
+
+    rng = np.random.default_rng(2)
+    corner = np.zeros((50, 60), dtype=bool)
+    corner[:20, 30:] = True
+    masks = [_disc(64, 20), corner, np.ones((30, 40), dtype=bool), np.zeros((30, 40), dtype=bool),
+             rng.uniform(size=(70, 50)) > 0.4, _disc(64, 40)]
+    for m in masks:
+        want = np.where(m, -(ndimage.distance_transform_edt(m) - 0.5),
+                        ndimage.distance_transform_edt(~m) - 0.5).astype(np.float32)
+        np.testing.assert_array_equal(geo._signed_pixel_distance(m), want)
