@@ -198,12 +198,13 @@ def _fine(z: float, a: F64, b: F64, ref: F64, ref_norm: float, nb: NDArray[np.in
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")  # 1/0 = inf, no check: vectorises
-def sweep(centre: F64, dirs: F64, fac: F64, ref: F64, z_lo: F64, z_hi: F64, dz: F64,
-          coarse: NDArray[np.int64], nbrs: NDArray[np.int64], rot: F64, trans: F64, kmat: F64,
-          dist: F64, images: NDArray[np.float32], sizes: NDArray[np.int64]
+def sweep(centre: F64, xy: F64, r_cw: F64, fac: F64, ref: F64, z_lo: F64, z_hi: F64,
+          dz: F64, coarse: NDArray[np.int64], nbrs: NDArray[np.int64], rot: F64, trans: F64,
+          kmat: F64, dist: F64, images: NDArray[np.float32], sizes: NDArray[np.int64]
           ) -> tuple[F64, F64]:
-    """Best camera depth and its mean NCC per ray (N,). ``dirs`` (N,P,3): world directions
-    of the patch's pixels scaled to unit camera z; ``fac`` (N,H,P): per slant hypothesis the
+    """Best camera depth and its mean NCC per ray (N,). ``xy`` (N,P,2): the patch's pixels
+    in the reference's normalised camera coordinates (undistorted: the direction of pixel
+    ``q`` is ``r_cw``ᵀ · (x, y, 1), unit camera z); ``fac`` (N,H,P): per slant hypothesis the
     depth of each patch pixel relative to the centre's; ``ref`` (N,P): reference values.
     The coarse sweep (steps ``dz``) scores the patch pixels ``coarse`` only; the fine one
     (a hill climb over quarter steps within ±1 step of the coarse best: half steps −½, 0,
@@ -218,11 +219,15 @@ def sweep(centre: F64, dirs: F64, fac: F64, ref: F64, z_lo: F64, z_hi: F64, dz: 
     nb = nbrs[nbrs >= 0]
     m = nb.shape[0]
     a = np.empty((m, 3))  # the reference centre in each neighbour's camera frame
+    rel = np.empty((m, 3, 3))  # reference camera frame → each neighbour's: rot · r_cwᵀ
     for kk in range(m):
         c = nb[kk]
         for r in range(3):
             a[kk, r] = (rot[c, r, 0] * centre[0] + rot[c, r, 1] * centre[1]
                         + rot[c, r, 2] * centre[2] + trans[c, r])
+            for j in range(3):
+                rel[kk, r, j] = (rot[c, r, 0] * r_cw[j, 0] + rot[c, r, 1] * r_cw[j, 1]
+                                 + rot[c, r, 2] * r_cw[j, 2])
     ncoarse = coarse.shape[0]
     rd = np.empty((m, npatch, 3))  # the ray's patch directions in the neighbours' frames
     b = np.empty((nh, m, 3, npatch))  # … times each hypothesis' slant, x/y/z rows
@@ -239,8 +244,8 @@ def sweep(centre: F64, dirs: F64, fac: F64, ref: F64, z_lo: F64, z_hi: F64, dz: 
             c = nb[kk]
             for q in range(npatch):
                 for r in range(3):
-                    rd[kk, q, r] = (rot[c, r, 0] * dirs[i, q, 0] + rot[c, r, 1] * dirs[i, q, 1]
-                                    + rot[c, r, 2] * dirs[i, q, 2])
+                    rd[kk, q, r] = (rel[kk, r, 0] * xy[i, q, 0] + rel[kk, r, 1] * xy[i, q, 1]
+                                    + rel[kk, r, 2])
         nhi = 1
         for hh in range(nh):
             same = True
@@ -308,16 +313,17 @@ def sweep(centre: F64, dirs: F64, fac: F64, ref: F64, z_lo: F64, z_hi: F64, dz: 
 # ============================================================================ driver
 
 
-def _sweep_threads(threads: int, centre: F64, dirs: F64, fac: F64, ref: F64, z_lo: F64,
-                   z_hi: F64, dz: F64, *rest: Any) -> tuple[F64, F64]:
+def _sweep_threads(threads: int, centre: F64, xy: F64, r_cw: F64, fac: F64, ref: F64,
+                   z_lo: F64, z_hi: F64, dz: F64, *rest: Any) -> tuple[F64, F64]:
     """:func:`sweep` over ray chunks on ``threads`` threads (the kernel releases the GIL;
     rays are independent, so the result does not depend on the thread count)."""
     n = ref.shape[0]
     if threads <= 1 or n < 256:
-        return sweep(centre, dirs, fac, ref, z_lo, z_hi, dz, *rest)
+        return sweep(centre, xy, r_cw, fac, ref, z_lo, z_hi, dz, *rest)
     bounds = np.linspace(0, n, threads + 1).astype(int)
     with ThreadPoolExecutor(threads) as pool:
-        parts = list(pool.map(lambda ab: sweep(centre, dirs[ab[0]:ab[1]], fac[ab[0]:ab[1]],
+        parts = list(pool.map(lambda ab: sweep(centre, xy[ab[0]:ab[1]], r_cw,
+                                               fac[ab[0]:ab[1]],
                                                ref[ab[0]:ab[1]], z_lo[ab[0]:ab[1]],
                                                z_hi[ab[0]:ab[1]], dz[ab[0]:ab[1]], *rest),
                               zip(bounds[:-1], bounds[1:], strict=True)))
@@ -351,12 +357,14 @@ def coarse_step(widest_deg: float) -> float:
     return float(np.clip(COARSE_DISPARITY / s, COARSE_STEP_MIN, COARSE_STEP_MAX))
 
 
-def _slant(dirs: F64, centre_dir: F64, normal: F64) -> F64:
-    """(N,P) depth of each patch pixel's ray on the plane with ``normal`` through the
-    centre pixel's point, relative to the centre's depth (1 = fronto-parallel). Planes
-    seen edge-on or from behind fall back to fronto-parallel."""
+def _slant(xy: F64, r_cw: F64, centre_dir: F64, normal: F64) -> F64:
+    """(N,P) depth of each patch pixel's ray (``xy``: normalised camera coordinates, the
+    camera's rotation ``r_cw``) on the plane with ``normal`` (world) through the centre
+    pixel's point, relative to the centre's depth (1 = fronto-parallel). Planes seen
+    edge-on or from behind fall back to fronto-parallel."""
     num = np.sum(normal * centre_dir, axis=1)
-    den = np.einsum("npd,nd->np", dirs, normal)
+    nc = normal[:, :1] * r_cw[:, 0] + normal[:, 1:2] * r_cw[:, 1] + normal[:, 2:] * r_cw[:, 2]
+    den = xy[:, :, 0] * nc[:, None, 0] + xy[:, :, 1] * nc[:, None, 1] + nc[:, None, 2]
     with np.errstate(divide="ignore", invalid="ignore"):
         f = num[:, None] / den
     facing = num < -0.2 * np.linalg.norm(centre_dir, axis=1)  # within ~78° of the ray
@@ -402,21 +410,22 @@ def depth_maps(hull: Mesh, cams: dict[str, Camera], images: dict[str, ViewImage]
         if rr.size == 0 or np.all(nbrs[i] < 0):
             continue
         uv = pixel_centres(rr, cc)
-        xy = cam.cam_from_img((uv[:, None, :] + patch[None, :, :]).reshape(-1, 2))
-        # world directions R_wc · (x, y, 1), broadcast: no BLAS call (the ``@`` it replaces
-        # measured 0.8 s CPU at 24 views inside the register job on the loaded bench
-        # machine, this 0.06 s)
-        r_cw = cam.cam_from_world[:, :3]  # rows: the camera axes in the world frame
-        dirs = (xy[:, :1] * r_cw[0] + xy[:, 1:] * r_cw[1] + r_cw[2]).reshape(len(rr), -1, 3)
-        centre_dir = dirs[:, PATCH_HALF * (2 * PATCH_HALF + 1) + PATCH_HALF]
+        xy = cam.cam_from_img((uv[:, None, :] + patch[None, :, :]).reshape(-1, 2)).reshape(
+            len(rr), -1, 2)
+        # the centre pixel's world direction R_wc · (x, y, 1), broadcast: no BLAS call (the
+        # ``@`` it once was measured 0.8 s CPU at 24 views on the loaded bench machine); the
+        # patch's directions are rotated in the kernel, straight into the neighbours' frames
+        r_cw = np.ascontiguousarray(cam.cam_from_world[:, :3])  # rows: the camera axes
+        cxy = xy[:, PATCH_HALF * (2 * PATCH_HALF + 1) + PATCH_HALF]
+        centre_dir = cxy[:, :1] * r_cw[0] + cxy[:, 1:] * r_cw[1] + r_cw[2]
         unit = centre_dir / np.linalg.norm(centre_dir, axis=1, keepdims=True)
         o = np.broadcast_to(cam.centre, unit.shape)
         with timer.lib():
             hit = scene.cast_rays(tensor(np.concatenate([o, unit], 1).astype(
                 np.float32)))["t_hit"].numpy().astype(np.float64)
         sel = np.isfinite(hit)  # rays that enter the hull
-        rr, cc, dirs, centre_dir, unit, hit = (a[sel] for a in (rr, cc, dirs, centre_dir, unit,
-                                                                hit))
+        rr, cc, xy, centre_dir, unit, hit = (a[sel] for a in (rr, cc, xy, centre_dir, unit,
+                                                              hit))
         o = o[sel]
         # where the ray leaves the hull: cast again from just inside the entry point
         start = o + (hit[:, None] + 1e-4 * size) * unit
@@ -443,16 +452,16 @@ def depth_maps(hull: Mesh, cams: dict[str, Camera], images: dict[str, ViewImage]
             with timer.lib():
                 hn = np.asarray(scene.compute_closest_points(tensor(
                     entry.astype(np.float32)))["primitive_normals"].numpy(), dtype=np.float64)
-            fac = np.stack([np.ones((len(rr), dirs.shape[1])),
-                            _slant(dirs, centre_dir, hn)], axis=1)
+            fac = np.stack([np.ones((len(rr), xy.shape[1])),
+                            _slant(xy, r_cw, centre_dir, hn)], axis=1)
         else:
-            fac = np.ones((len(rr), 1, dirs.shape[1]))
+            fac = np.ones((len(rr), 1, xy.shape[1]))
         dz = coarse_step(widest[i]) * foot
         with timer.kernel():
             z, s = _sweep_threads(
-                opts.threads, cam.centre.astype(np.float64), np.ascontiguousarray(dirs), fac,
-                np.ascontiguousarray(ref), z_lo, z_hi, dz, coarse, nbrs[i], rot, trans, kmat,
-                dist, stack, sizes)
+                opts.threads, cam.centre.astype(np.float64), np.ascontiguousarray(xy), r_cw,
+                fac, np.ascontiguousarray(ref), z_lo, z_hi, dz, coarse, nbrs[i], rot, trans,
+                kmat, dist, stack, sizes)
         rays_total += len(rr)
         good = np.isfinite(z) & (s >= opts.min_ncc)
         pts = cam.centre + z[good, None] * centre_dir[good]
