@@ -37,6 +37,7 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
+import cv2
 import numba
 import numpy as np
 import open3d as o3d
@@ -62,6 +63,7 @@ from acquisition.registration.timing import Timer
 F64 = NDArray[np.float64]
 
 PATCH_HALF = 3  # 7×7 patches
+CROSS = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
 NEIGHBOURS = 4
 MIN_BASELINE_DEG, MAX_BASELINE_DEG = 5.0, 45.0
 #: Coarse depth step: pixels of disparity in the widest-baseline neighbour
@@ -403,7 +405,10 @@ def depth_maps(hull: Mesh, cams: dict[str, Camera], images: dict[str, ViewImage]
     rays_total = 0
     for i, (view, cam) in enumerate(zip(views, cl, strict=True)):
         stride = opts.stride or max(1, round(max(cam.width, cam.height) / 64))
-        mask = ndimage.binary_erosion(images[view].mask, iterations=PATCH_HALF)
+        # the mask eroded by the patch's half width with the 4-neighbour cross, outside the
+        # image counting as background (scipy's binary_erosion's defaults, the same pixels)
+        mask = cv2.erode(images[view].mask.astype(np.uint8), CROSS, iterations=PATCH_HALF,
+                         borderType=cv2.BORDER_CONSTANT, borderValue=0).astype(bool)
         rr, cc = np.nonzero(mask)
         keep = (rr % stride == 0) & (cc % stride == 0)
         rr, cc = rr[keep], cc[keep]
