@@ -10,9 +10,11 @@ fronto-parallel patch of the reference image is compared with its projection int
 nearest neighbouring views by normalised cross-correlation (NCC, blind to gain and offset,
 so the dome's view-dependent shading and a coaxial light that moves with the camera do
 not matter); with ``slanted`` the patch is also tried on the plane of the hull's normal
-where the ray enters (the hull is right near the rims, where surfaces are oblique). A coarse sweep (three pixel footprints a step, 16 of the patch's
-pixels, branch and bound over the neighbours: a depth stops being scored as soon as its
-mean NCC cannot beat the best so far) is followed by a fine one around its best depth
+where the ray enters (the hull is right near the rims, where surfaces are oblique). A
+coarse sweep (steps of about 1.4 px of disparity in the widest-baseline neighbour, 3–6
+pixel footprints; 16 of the patch's pixels; branch and bound over the neighbours: a depth
+stops being scored as soon as its mean NCC cannot beat the best so far) is followed by a
+fine one around its best depth
 (the whole patch; a hill climb over quarter steps within ±1 step, parabolic peak). The
 projection of a patch pixel into a neighbour is linear in the depth up to the division
 (the ray and the reference centre are rotated into each neighbour's frame once per ray).
@@ -35,6 +37,7 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
+import cv2
 import numba
 import numpy as np
 import open3d as o3d
@@ -47,7 +50,7 @@ from acquisition.o3dtensor import tensor
 from acquisition.registration.geometry import (
     Mesh,
     _pixel,
-    _project,  # noqa: F401  (the sweep's projection, tested here as mvs._project)
+    _project,  # (the sweep's projection, tested here as mvs._project)
     box_object_size,
     hull_samples,
     poisson,
@@ -60,10 +63,13 @@ from acquisition.registration.timing import Timer
 F64 = NDArray[np.float64]
 
 PATCH_HALF = 3  # 7×7 patches
+CROSS = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
 NEIGHBOURS = 4
 MIN_BASELINE_DEG, MAX_BASELINE_DEG = 5.0, 45.0
-#: Coarse depth step in pixel footprints (about a pixel of disparity at 18° baselines).
-COARSE_STEP = 3.0
+#: Coarse depth step: pixels of disparity in the widest-baseline neighbour
+#: (:func:`coarse_step`), and its bound in pixel footprints.
+COARSE_DISPARITY = 1.4
+COARSE_STEP_MIN, COARSE_STEP_MAX = 3.0, 6.0
 
 
 @dataclass(frozen=True)
@@ -194,12 +200,13 @@ def _fine(z: float, a: F64, b: F64, ref: F64, ref_norm: float, nb: NDArray[np.in
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")  # 1/0 = inf, no check: vectorises
-def sweep(centre: F64, dirs: F64, fac: F64, ref: F64, z_lo: F64, z_hi: F64, dz: F64,
-          coarse: NDArray[np.int64], nbrs: NDArray[np.int64], rot: F64, trans: F64, kmat: F64,
-          dist: F64, images: NDArray[np.float32], sizes: NDArray[np.int64]
+def sweep(centre: F64, xy: F64, r_cw: F64, fac: F64, ref: F64, z_lo: F64, z_hi: F64,
+          dz: F64, coarse: NDArray[np.int64], nbrs: NDArray[np.int64], rot: F64, trans: F64,
+          kmat: F64, dist: F64, images: NDArray[np.float32], sizes: NDArray[np.int64]
           ) -> tuple[F64, F64]:
-    """Best camera depth and its mean NCC per ray (N,). ``dirs`` (N,P,3): world directions
-    of the patch's pixels scaled to unit camera z; ``fac`` (N,H,P): per slant hypothesis the
+    """Best camera depth and its mean NCC per ray (N,). ``xy`` (N,P,2): the patch's pixels
+    in the reference's normalised camera coordinates (undistorted: the direction of pixel
+    ``q`` is ``r_cw``ᵀ · (x, y, 1), unit camera z); ``fac`` (N,H,P): per slant hypothesis the
     depth of each patch pixel relative to the centre's; ``ref`` (N,P): reference values.
     The coarse sweep (steps ``dz``) scores the patch pixels ``coarse`` only; the fine one
     (a hill climb over quarter steps within ±1 step of the coarse best: half steps −½, 0,
@@ -214,11 +221,15 @@ def sweep(centre: F64, dirs: F64, fac: F64, ref: F64, z_lo: F64, z_hi: F64, dz: 
     nb = nbrs[nbrs >= 0]
     m = nb.shape[0]
     a = np.empty((m, 3))  # the reference centre in each neighbour's camera frame
+    rel = np.empty((m, 3, 3))  # reference camera frame → each neighbour's: rot · r_cwᵀ
     for kk in range(m):
         c = nb[kk]
         for r in range(3):
             a[kk, r] = (rot[c, r, 0] * centre[0] + rot[c, r, 1] * centre[1]
                         + rot[c, r, 2] * centre[2] + trans[c, r])
+            for j in range(3):
+                rel[kk, r, j] = (rot[c, r, 0] * r_cw[j, 0] + rot[c, r, 1] * r_cw[j, 1]
+                                 + rot[c, r, 2] * r_cw[j, 2])
     ncoarse = coarse.shape[0]
     rd = np.empty((m, npatch, 3))  # the ray's patch directions in the neighbours' frames
     b = np.empty((nh, m, 3, npatch))  # … times each hypothesis' slant, x/y/z rows
@@ -235,8 +246,8 @@ def sweep(centre: F64, dirs: F64, fac: F64, ref: F64, z_lo: F64, z_hi: F64, dz: 
             c = nb[kk]
             for q in range(npatch):
                 for r in range(3):
-                    rd[kk, q, r] = (rot[c, r, 0] * dirs[i, q, 0] + rot[c, r, 1] * dirs[i, q, 1]
-                                    + rot[c, r, 2] * dirs[i, q, 2])
+                    rd[kk, q, r] = (rel[kk, r, 0] * xy[i, q, 0] + rel[kk, r, 1] * xy[i, q, 1]
+                                    + rel[kk, r, 2])
         nhi = 1
         for hh in range(nh):
             same = True
@@ -304,44 +315,58 @@ def sweep(centre: F64, dirs: F64, fac: F64, ref: F64, z_lo: F64, z_hi: F64, dz: 
 # ============================================================================ driver
 
 
-def _sweep_threads(threads: int, centre: F64, dirs: F64, fac: F64, ref: F64, z_lo: F64,
-                   z_hi: F64, dz: F64, *rest: Any) -> tuple[F64, F64]:
+def _sweep_threads(threads: int, centre: F64, xy: F64, r_cw: F64, fac: F64, ref: F64,
+                   z_lo: F64, z_hi: F64, dz: F64, *rest: Any) -> tuple[F64, F64]:
     """:func:`sweep` over ray chunks on ``threads`` threads (the kernel releases the GIL;
     rays are independent, so the result does not depend on the thread count)."""
     n = ref.shape[0]
     if threads <= 1 or n < 256:
-        return sweep(centre, dirs, fac, ref, z_lo, z_hi, dz, *rest)
+        return sweep(centre, xy, r_cw, fac, ref, z_lo, z_hi, dz, *rest)
     bounds = np.linspace(0, n, threads + 1).astype(int)
     with ThreadPoolExecutor(threads) as pool:
-        parts = list(pool.map(lambda ab: sweep(centre, dirs[ab[0]:ab[1]], fac[ab[0]:ab[1]],
+        parts = list(pool.map(lambda ab: sweep(centre, xy[ab[0]:ab[1]], r_cw,
+                                               fac[ab[0]:ab[1]],
                                                ref[ab[0]:ab[1]], z_lo[ab[0]:ab[1]],
                                                z_hi[ab[0]:ab[1]], dz[ab[0]:ab[1]], *rest),
                               zip(bounds[:-1], bounds[1:], strict=True)))
     return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
 
 
-def _neighbours(cams: list[Camera], centre: F64) -> list[NDArray[np.int64]]:
+def _neighbours(cams: list[Camera], centre: F64
+                ) -> tuple[list[NDArray[np.int64]], list[float]]:
     """Per view, up to NEIGHBOURS other views whose directions to the object centre are
-    MIN..MAX_BASELINE_DEG apart from its own, nearest first (−1 pads)."""
+    MIN..MAX_BASELINE_DEG apart from its own, nearest first (−1 pads), and the widest of
+    those baselines in degrees (0 where none)."""
     d = np.array([c.centre - centre for c in cams])
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     ang = np.degrees(np.arccos(np.clip(d @ d.T, -1.0, 1.0)))
-    out = []
+    out, widest = [], []
     for i in range(len(cams)):
         ok = (ang[i] >= MIN_BASELINE_DEG) & (ang[i] <= MAX_BASELINE_DEG)
         ok[i] = False
         idx = np.flatnonzero(ok)
         idx = idx[np.argsort(ang[i, idx])][:NEIGHBOURS]
         out.append(np.concatenate([idx, -np.ones(NEIGHBOURS - len(idx), dtype=np.int64)]))
-    return out
+        widest.append(float(ang[i, idx].max()) if idx.size else 0.0)
+    return out, widest
 
 
-def _slant(dirs: F64, centre_dir: F64, normal: F64) -> F64:
-    """(N,P) depth of each patch pixel's ray on the plane with ``normal`` through the
-    centre pixel's point, relative to the centre's depth (1 = fronto-parallel). Planes
-    seen edge-on or from behind fall back to fronto-parallel."""
+def coarse_step(widest_deg: float) -> float:
+    """The coarse sweep's depth step in pixel footprints: COARSE_DISPARITY pixels of
+    disparity in the widest-baseline neighbour (a depth change of one footprint moves the
+    point by about sin(baseline) pixels there), at most COARSE_STEP_MAX footprints."""
+    s = np.sin(np.radians(max(widest_deg, MIN_BASELINE_DEG)))
+    return float(np.clip(COARSE_DISPARITY / s, COARSE_STEP_MIN, COARSE_STEP_MAX))
+
+
+def _slant(xy: F64, r_cw: F64, centre_dir: F64, normal: F64) -> F64:
+    """(N,P) depth of each patch pixel's ray (``xy``: normalised camera coordinates, the
+    camera's rotation ``r_cw``) on the plane with ``normal`` (world) through the centre
+    pixel's point, relative to the centre's depth (1 = fronto-parallel). Planes seen
+    edge-on or from behind fall back to fronto-parallel."""
     num = np.sum(normal * centre_dir, axis=1)
-    den = np.einsum("npd,nd->np", dirs, normal)
+    nc = normal[:, :1] * r_cw[:, 0] + normal[:, 1:2] * r_cw[:, 1] + normal[:, 2:] * r_cw[:, 2]
+    den = xy[:, :, 0] * nc[:, None, 0] + xy[:, :, 1] * nc[:, None, 1] + nc[:, None, 2]
     with np.errstate(divide="ignore", invalid="ignore"):
         f = num[:, None] / den
     facing = num < -0.2 * np.linalg.norm(centre_dir, axis=1)  # within ~78° of the ray
@@ -370,7 +395,7 @@ def depth_maps(hull: Mesh, cams: dict[str, Camera], images: dict[str, ViewImage]
     kernel = [c.kernel_intrinsics() for c in cl]
     kmat = np.array([k for k, _ in kernel])
     dist = np.array([d for _, d in kernel])  # OpenCV k1 k2 p1 p2 k3 k4 k5 k6, "distorted" flag
-    nbrs = _neighbours(cl, hull.vertices.mean(axis=0))
+    nbrs, widest = _neighbours(cl, hull.vertices.mean(axis=0))
     scene = hull.scene()
     off = np.arange(-PATCH_HALF, PATCH_HALF + 1, dtype=np.float64)
     du, dv = np.meshgrid(off, off)
@@ -380,28 +405,32 @@ def depth_maps(hull: Mesh, cams: dict[str, Camera], images: dict[str, ViewImage]
     rays_total = 0
     for i, (view, cam) in enumerate(zip(views, cl, strict=True)):
         stride = opts.stride or max(1, round(max(cam.width, cam.height) / 64))
-        mask = ndimage.binary_erosion(images[view].mask, iterations=PATCH_HALF)
+        # the mask eroded by the patch's half width with the 4-neighbour cross, outside the
+        # image counting as background (scipy's binary_erosion's defaults, the same pixels)
+        mask = cv2.erode(images[view].mask.astype(np.uint8), CROSS, iterations=PATCH_HALF,
+                         borderType=cv2.BORDER_CONSTANT, borderValue=0).astype(bool)
         rr, cc = np.nonzero(mask)
         keep = (rr % stride == 0) & (cc % stride == 0)
         rr, cc = rr[keep], cc[keep]
         if rr.size == 0 or np.all(nbrs[i] < 0):
             continue
         uv = pixel_centres(rr, cc)
-        xy = cam.cam_from_img((uv[:, None, :] + patch[None, :, :]).reshape(-1, 2))
-        # world directions R_wc · (x, y, 1), broadcast: no BLAS call (the ``@`` it replaces
-        # measured 0.8 s CPU at 24 views inside the register job on the loaded bench
-        # machine, this 0.06 s)
-        r_cw = cam.cam_from_world[:, :3]  # rows: the camera axes in the world frame
-        dirs = (xy[:, :1] * r_cw[0] + xy[:, 1:] * r_cw[1] + r_cw[2]).reshape(len(rr), -1, 3)
-        centre_dir = dirs[:, PATCH_HALF * (2 * PATCH_HALF + 1) + PATCH_HALF]
+        xy = cam.cam_from_img((uv[:, None, :] + patch[None, :, :]).reshape(-1, 2)).reshape(
+            len(rr), -1, 2)
+        # the centre pixel's world direction R_wc · (x, y, 1), broadcast: no BLAS call (the
+        # ``@`` it once was measured 0.8 s CPU at 24 views on the loaded bench machine); the
+        # patch's directions are rotated in the kernel, straight into the neighbours' frames
+        r_cw = np.ascontiguousarray(cam.cam_from_world[:, :3])  # rows: the camera axes
+        cxy = xy[:, PATCH_HALF * (2 * PATCH_HALF + 1) + PATCH_HALF]
+        centre_dir = cxy[:, :1] * r_cw[0] + cxy[:, 1:] * r_cw[1] + r_cw[2]
         unit = centre_dir / np.linalg.norm(centre_dir, axis=1, keepdims=True)
         o = np.broadcast_to(cam.centre, unit.shape)
         with timer.lib():
             hit = scene.cast_rays(tensor(np.concatenate([o, unit], 1).astype(
                 np.float32)))["t_hit"].numpy().astype(np.float64)
         sel = np.isfinite(hit)  # rays that enter the hull
-        rr, cc, dirs, centre_dir, unit, hit = (a[sel] for a in (rr, cc, dirs, centre_dir, unit,
-                                                                hit))
+        rr, cc, xy, centre_dir, unit, hit = (a[sel] for a in (rr, cc, xy, centre_dir, unit,
+                                                              hit))
         o = o[sel]
         # where the ray leaves the hull: cast again from just inside the entry point
         start = o + (hit[:, None] + 1e-4 * size) * unit
@@ -428,15 +457,16 @@ def depth_maps(hull: Mesh, cams: dict[str, Camera], images: dict[str, ViewImage]
             with timer.lib():
                 hn = np.asarray(scene.compute_closest_points(tensor(
                     entry.astype(np.float32)))["primitive_normals"].numpy(), dtype=np.float64)
-            fac = np.stack([np.ones((len(rr), dirs.shape[1])),
-                            _slant(dirs, centre_dir, hn)], axis=1)
+            fac = np.stack([np.ones((len(rr), xy.shape[1])),
+                            _slant(xy, r_cw, centre_dir, hn)], axis=1)
         else:
-            fac = np.ones((len(rr), 1, dirs.shape[1]))
+            fac = np.ones((len(rr), 1, xy.shape[1]))
+        dz = coarse_step(widest[i]) * foot
         with timer.kernel():
             z, s = _sweep_threads(
-                opts.threads, cam.centre.astype(np.float64), np.ascontiguousarray(dirs), fac,
-                np.ascontiguousarray(ref), z_lo, z_hi, COARSE_STEP * foot, coarse, nbrs[i],
-                rot, trans, kmat, dist, stack, sizes)
+                opts.threads, cam.centre.astype(np.float64), np.ascontiguousarray(xy), r_cw,
+                fac, np.ascontiguousarray(ref), z_lo, z_hi, dz, coarse, nbrs[i], rot, trans,
+                kmat, dist, stack, sizes)
         rays_total += len(rr)
         good = np.isfinite(z) & (s >= opts.min_ncc)
         pts = cam.centre + z[good, None] * centre_dir[good]
@@ -449,39 +479,93 @@ def depth_maps(hull: Mesh, cams: dict[str, Camera], images: dict[str, ViewImage]
     return maps, {"rays": rays_total, "views": len(maps)}
 
 
-def _lookup(dm: DepthMap, cam: Camera, x: F64) -> F64:
-    """The depth map's depth at the projection of ``x`` (NaN where it has none) and the
-    point's own depth in that camera, as (N,2)."""
-    uv, z = cam.project(x)
-    r = np.floor(uv[:, 1] / dm.stride + 0.5).astype(np.int64) * dm.stride
-    c = np.floor(uv[:, 0] / dm.stride + 0.5).astype(np.int64) * dm.stride
-    ok = (r >= 0) & (c >= 0) & (r < cam.height) & (c < cam.width) & (z > 0)
-    out = np.full(len(x), np.nan)
-    out[ok] = dm.grid[r[ok] // dm.stride, c[ok] // dm.stride]
-    return np.stack([out, z], axis=1)
+@numba.njit(cache=True, nogil=True)
+def _agreeing(points: F64, foot: F64, depth: F64, own: int, tol: float, grids: F64,
+              strides: NDArray[np.int64], rot: F64, trans: F64, kmat: F64, dist: F64,
+              sizes: NDArray[np.int64]) -> NDArray[np.bool_]:
+    """Per point of depth map ``own``: whether some other map's depth at the point's
+    projection agrees with the point's own depth there within ``tol`` · footprint (scaled
+    to that view's depth). Each map's depth is the grid cell nearest to the projection
+    (:class:`DepthMap` ``grid``, NaN padded to one stack); the first agreeing map ends the
+    search."""
+    out = np.zeros(points.shape[0], dtype=np.bool_)
+    for i in range(points.shape[0]):
+        x, y, z = points[i, 0], points[i, 1], points[i, 2]
+        for c in range(rot.shape[0]):
+            if c == own:
+                continue
+            u, v, good = _project(x, y, z, rot[c], trans[c], kmat[c], dist[c])
+            zc = rot[c, 2, 0] * x + rot[c, 2, 1] * y + rot[c, 2, 2] * z + trans[c, 2]
+            if not good or not zc > 0.0:
+                continue
+            s = strides[c]
+            r = int(np.floor(v / s + 0.5)) * s
+            q = int(np.floor(u / s + 0.5)) * s
+            if r < 0 or q < 0 or r >= sizes[c, 0] or q >= sizes[c, 1]:
+                continue
+            d = grids[c, r // s, q // s]
+            if abs(d - zc) <= tol * foot[i] * zc / max(depth[i], 1e-12):
+                out[i] = True
+                break
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _behind_surface(samples: F64, margin: F64, grids: F64, strides: NDArray[np.int64],
+                    rot: F64, trans: F64, kmat: F64, dist: F64, sizes: NDArray[np.int64]
+                    ) -> NDArray[np.bool_]:
+    """Per sample: whether some depth map sees a surface behind it (its depth at the
+    sample's projection deeper than the sample's by more than ``margin``)."""
+    out = np.zeros(samples.shape[0], dtype=np.bool_)
+    for i in range(samples.shape[0]):
+        x, y, z = samples[i, 0], samples[i, 1], samples[i, 2]
+        for c in range(rot.shape[0]):
+            u, v, good = _project(x, y, z, rot[c], trans[c], kmat[c], dist[c])
+            zc = rot[c, 2, 0] * x + rot[c, 2, 1] * y + rot[c, 2, 2] * z + trans[c, 2]
+            if not good or not zc > 0.0:
+                continue
+            s = strides[c]
+            r = int(np.floor(v / s + 0.5)) * s
+            q = int(np.floor(u / s + 0.5)) * s
+            if r < 0 or q < 0 or r >= sizes[c, 0] or q >= sizes[c, 1]:
+                continue
+            d = grids[c, r // s, q // s]
+            if np.isfinite(d) and zc < d - margin[i]:
+                out[i] = True
+                break
+    return out
+
+
+def _map_stack(maps: list[DepthMap], cams: dict[str, Camera]) -> tuple[Any, ...]:
+    """The depth maps' grids (NaN padded to one stack), strides, poses, intrinsics and
+    image sizes as the kernels of :func:`fuse` and :func:`carve` take them."""
+    gh = max(m.grid.shape[0] for m in maps)
+    gw = max(m.grid.shape[1] for m in maps)
+    grids = np.full((len(maps), gh, gw), np.nan)
+    for k, m in enumerate(maps):
+        grids[k, :m.grid.shape[0], :m.grid.shape[1]] = m.grid
+    cl = [cams[m.view] for m in maps]
+    kernel = [c.kernel_intrinsics() for c in cl]
+    return (grids, np.array([m.stride for m in maps], dtype=np.int64),
+            np.ascontiguousarray(np.stack([c.cam_from_world[:, :3] for c in cl]), np.float64),
+            np.ascontiguousarray(np.stack([c.cam_from_world[:, 3] for c in cl]), np.float64),
+            np.array([k for k, _ in kernel]), np.array([d for _, d in kernel]),
+            np.array([(c.height, c.width) for c in cl], dtype=np.int64))
 
 
 def fuse(maps: list[DepthMap], cams: dict[str, Camera], opts: MvsOptions
          ) -> tuple[F64, F64]:
     """Consistent MVS points (N,3) and their scores: each point agrees with the depth map
     of at least one other view that sees it."""
+    if not maps:
+        return np.zeros((0, 3)), np.zeros(0)
+    stack = _map_stack(maps, cams)
     pts, scores = [], []
-    for m in maps:
-        agree = np.zeros(len(m.depth), dtype=bool)
-        for other in maps:
-            if other.view == m.view:
-                continue
-            todo = np.flatnonzero(~agree)  # points no view has confirmed yet
-            if todo.size == 0:
-                break
-            zz = _lookup(other, cams[other.view], m.points[todo])
-            tol = opts.consistency * m.footprint[todo] * zz[:, 1] / np.maximum(m.depth[todo],
-                                                                              1e-12)
-            agree[todo] = np.abs(zz[:, 0] - zz[:, 1]) <= tol
+    for k, m in enumerate(maps):
+        agree = _agreeing(np.ascontiguousarray(m.points, dtype=np.float64), m.footprint,
+                          m.depth, k, opts.consistency, *stack)
         pts.append(m.points[agree])
         scores.append(m.score[agree])
-    if not pts:
-        return np.zeros((0, 3)), np.zeros(0)
     return np.concatenate(pts), np.concatenate(scores)
 
 
@@ -489,14 +573,11 @@ def carve(samples: F64, maps: list[DepthMap], cams: dict[str, Camera], margin: F
           ) -> NDArray[np.bool_]:
     """True for hull samples in observed free space: some depth map sees a surface behind
     them (deeper by more than ``margin`` metres)."""
-    carved = np.zeros(samples.shape[0], dtype=bool)
-    per_sample = np.ndim(margin) > 0
-    for m in maps:
-        todo = np.flatnonzero(~carved)  # samples no depth map has carved yet
-        zz = _lookup(m, cams[m.view], samples[todo])
-        mg = np.asarray(margin)[todo] if per_sample else margin
-        carved[todo] = np.isfinite(zz[:, 0]) & (zz[:, 1] < zz[:, 0] - mg)
-    return carved
+    if not maps:
+        return np.zeros(samples.shape[0], dtype=bool)
+    mg = np.broadcast_to(np.asarray(margin, dtype=np.float64), (samples.shape[0],))
+    return _behind_surface(np.ascontiguousarray(samples, dtype=np.float64),
+                           np.ascontiguousarray(mg), *_map_stack(maps, cams))
 
 
 def oriented_normals(points: F64, toward: F64, k: int = 16) -> F64:
