@@ -223,6 +223,25 @@ class TensorModel:
     def _gather(self, idx: tuple[NDArray[np.intp], ...]) -> NDArray[np.floating[Any]]:
         raise NotImplementedError
 
+    def decompress_slab(self, mode: int, lo: int, hi: int) -> NDArray[np.floating[Any]]:
+        """The sub-tensor whose index along ``mode`` is in ``lo:hi`` (every other index
+        whole), without forming the rest: ``decompress()[..., lo:hi, ...]``. A model with a
+        cheaper form than :meth:`decompress_at` on that grid overrides
+        :meth:`_decompress_slab` (PCA: rows of its unfolding, one matrix product)."""
+        self._check_fitted()
+        n = len(self.shape_)
+        if not 0 <= mode < n or not 0 <= lo <= hi <= self.shape_[mode]:
+            raise IndexError(f"slab {lo}:{hi} of mode {mode} is outside {self.shape_}")
+        return self._decompress_slab(mode, lo, hi)
+
+    def _decompress_slab(self, mode: int, lo: int, hi: int) -> NDArray[np.floating[Any]]:
+        n = len(self.shape_)
+        grid = tuple(
+            (np.arange(lo, hi) if m == mode else np.arange(s)).reshape(
+                [-1 if k == m else 1 for k in range(n)])
+            for m, s in enumerate(self.shape_))
+        return self.decompress_at(grid)
+
     # --------------------------------------------------------------- storage
     @property
     def nbytes(self) -> int:

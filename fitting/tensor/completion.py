@@ -565,6 +565,9 @@ class EM(TensorModel):
     def _gather(self, idx: tuple[NDArray[np.intp], ...]) -> NDArray[Any]:
         return self.model_._gather(idx)
 
+    def _decompress_slab(self, mode: int, lo: int, hi: int) -> NDArray[Any]:
+        return self.model_._decompress_slab(mode, lo, hi)
+
     def to_arrays(self) -> dict[str, NDArray[Any]]:
         self._check_fitted()
         return self.model_.to_arrays()

@@ -339,6 +339,18 @@ class PCA(TensorModel):
         perm = rows + cols
         return A.reshape([self.shape_[m] for m in perm]).transpose(np.argsort(perm))
 
+    def _decompress_slab(self, mode: int, lo: int, hi: int) -> NDArray[Any]:
+        """Rows ``lo:hi`` of the unfolding when ``mode`` is its one row mode (as
+        ``_decompress`` computes them: ``U[lo:hi] Vᵀ + μ``), else the generic gather."""
+        rows, cols = self._layout(self.shape_)
+        if rows != [mode]:
+            return super()._decompress_slab(mode, lo, hi)
+        dt = self.compute_dtype
+        A = (self.scores_[lo:hi].astype(dt, copy=False) @ self.components_.astype(dt, copy=False).T
+             + self.mean_.astype(dt, copy=False))
+        A = A.reshape([hi - lo] + [self.shape_[m] for m in cols])
+        return A.transpose(np.argsort(rows + cols))
+
     def _gather(self, idx: tuple[NDArray[np.intp], ...]) -> NDArray[Any]:
         dt = self.compute_dtype
         rows, cols = self._layout(self.shape_)

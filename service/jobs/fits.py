@@ -48,8 +48,10 @@ from storage.package import split_model_arrays, write_package
 
 MAX_EVAL_SAMPLES = 500_000
 #: Tensor entries a dense fit's errors are evaluated on at a time (:meth:`_DenseData._entries`):
-#: ``decompress_at`` holds a few index arrays and, for a factor model, a gathered factor row
-#: per entry (a rank-100 PCA: ≈ 900 B an entry, ≈ 60 MiB a slab, inside the job's 256 MiB)
+#: the model's values on the slab (``decompress_slab``: a PCA's rows, 4 B an entry; another
+#: model's ``decompress_at`` on the slab's grid holds a few index arrays and a gathered
+#: factor row per entry, ≈ 900 B an entry at rank 100, ≈ 60 MiB a slab, inside the job's
+#: 256 MiB)
 DENSE_EVAL_ENTRIES = 1 << 16
 #: Held-out evaluations without a new best before a fit stops (a job's
 #: ``early_stopping.patience`` overrides it; 0 turns early stopping off and publishes the
@@ -418,6 +420,17 @@ class _SampleData:
         return split_model_arrays(model.to_arrays())
 
 
+@dataclass(frozen=True)
+class _Slab:
+    """The selected entries of texels ``lo:hi``: their mask ``sel`` (view, light, texel −
+    lo) and their ``(view, light, texel)`` indices ``idx`` (``np.nonzero`` order)."""
+
+    lo: int
+    hi: int
+    sel: NDArray[np.bool_]
+    idx: tuple[NDArray[np.intp], ...]
+
+
 class _DenseData:
     """The dense tensor with its observation mask, split into training and held-out entries."""
 
@@ -459,26 +472,30 @@ class _DenseData:
             return None
         state = type(model).from_arrays(dict(snapshot()), model.get_params())
         sums = Sums()
-        for idx in self._entries(self.hold3):
-            sums.add(self._predict(state, idx), self.X[idx])
+        for slab in self._entries(self.hold3):
+            sums.add(self._predict(state, slab), self.X[slab.idx])
         return sums.ser()
 
-    def _entries(self, sel: NDArray[np.bool_]) -> Iterator[tuple[NDArray[np.intp], ...]]:
-        """The ``(view, light, texel)`` indices where ``sel`` is True, a slab of texels at a
-        time (about :data:`DENSE_EVAL_ENTRIES` tensor entries): the errors are summed
-        slab by slab, never over a reconstruction or a masked copy of the whole tensor."""
+    def _entries(self, sel: NDArray[np.bool_]) -> Iterator[_Slab]:
+        """The entries where ``sel`` is True, a slab of texels at a time (about
+        :data:`DENSE_EVAL_ENTRIES` tensor entries): the errors are summed slab by slab,
+        never over a reconstruction or a masked copy of the whole tensor."""
         V, L, T = sel.shape
         step = max(1, DENSE_EVAL_ENTRIES // max(V * L * self.X.shape[3], 1))
         for t0 in range(0, T, step):
-            v, li, t = np.nonzero(sel[:, :, t0:t0 + step])
+            part = sel[:, :, t0:t0 + step]
+            v, li, t = np.nonzero(part)
             if v.size:
-                yield v, li, t + t0
+                yield _Slab(t0, t0 + part.shape[2], part, (v, li, t + t0))
 
     @staticmethod
-    def _predict(model: Any, idx: tuple[NDArray[np.intp], ...]) -> NDArray[Any]:
-        """The model at entries ``idx`` (view, light, texel), every channel: ``(n, c)``."""
-        v, li, t = (i[:, None] for i in idx)
-        return np.asarray(model.decompress_at((v, li, t, np.arange(model.shape_[3])[None, :])))
+    def _predict(model: Any, slab: _Slab) -> NDArray[Any]:
+        """The model at a slab's entries, every channel: ``(n, c)`` in the order of
+        ``slab.idx``. From the model's values on the slab's texels
+        (:meth:`~fitting.tensor.base.TensorModel.decompress_slab`: a PCA's rows are one
+        matrix product, ≈ 100× faster than gathering each entry's factor rows), the
+        selected entries taken in C order, as ``np.nonzero`` lists them."""
+        return np.asarray(model.decompress_slab(2, slab.lo, slab.hi))[slab.sel]
 
     def fit(self, model: Any, callback: Callback) -> None:
         run = Execution.of(self.ctx)
@@ -506,16 +523,17 @@ class _DenseData:
         if self.hold3.any():
             image = self.dense.image_ids
             sums, groups = Sums(), GroupErrors()
-            for idx in self._entries(self.hold3):
-                pred, want = self._predict(model, idx), X[idx]
+            for slab in self._entries(self.hold3):
+                idx = slab.idx
+                pred, want = self._predict(model, slab), X[idx]
                 sums.add(pred, want)
                 groups.add(pred.reshape(-1, 1), want.reshape(-1, 1),
                            np.repeat(image[idx[0], idx[1]], X.shape[3]))
             heldout = {"ser": sums.ser(), "rms": sums.rms(), "entries": sums.n,
                        "per_image": groups.result()}
         train = Sums()
-        for idx in self._entries(self.train3):
-            train.add(self._predict(model, idx), X[idx])
+        for slab in self._entries(self.train3):
+            train.add(self._predict(model, slab), X[slab.idx])
         return {"ser": train.ser(), "rms": train.rms()}, heldout
 
     def _directional(self, model: Any, heldout: HeldoutErrors | None) -> Params:
@@ -538,7 +556,8 @@ class _DenseData:
             if not sel.any():
                 continue
             sums, groups = Sums(), GroupErrors()
-            for idx in self._entries(sel):
+            for slab in self._entries(sel):
+                idx = slab.idx
                 pred, want = self.material.at_entries(idx, wo, wi), self.X[idx]
                 sums.add(pred, want)
                 if name == "heldout":

@@ -111,3 +111,27 @@ def test_em_around_blocked_pca_follows_the_whole_array_iteration() -> None:
     assert model.n_iter_ == 6
     np.testing.assert_allclose(np.array(seen), np.array(want), rtol=1e-5)
     np.testing.assert_allclose(model.decompress(), Xh, rtol=0, atol=1e-5 * np.abs(Xh).max())
+
+
+@pytest.mark.parametrize("rows", [[2], [0, 1]])
+def test_a_slab_of_texels_is_that_part_of_the_reconstruction(rows: list[int]) -> None:
+    """``decompress_slab`` (the fit job's errors, slab by slab) equals the slab of the whole
+    reconstruction: a PCA with the texels as rows computes its rows as one matrix product,
+    any other layout (and EM around it) falls back to the gather; float32 values computed in
+    another order, so to 1e-6 of the largest."""
+    X = _tensor((6, 5, 300, 3), 4)
+    mask = np.broadcast_to((np.random.default_rng(5).random(X.shape[:3]) > 0.2)[..., None],
+                           X.shape)
+    for model in (PCA(rank=4, row_modes=rows).fit(X),
+                  EM(inner="pca", inner_params={"rank": 4, "row_modes": rows}, max_iter=2
+                     ).fit(X, mask=mask)):
+        whole = model.decompress()
+        for lo, hi in ((0, 300), (17, 150), (299, 300), (40, 40)):
+            got = model.decompress_slab(2, lo, hi)
+            assert got.shape == whole[:, :, lo:hi].shape
+            np.testing.assert_allclose(got, whole[:, :, lo:hi], rtol=0,
+                                       atol=1e-6 * np.abs(whole).max())
+        np.testing.assert_allclose(model.decompress_slab(0, 1, 3), whole[1:3], rtol=0,
+                                   atol=1e-6 * np.abs(whole).max())
+        with pytest.raises(IndexError):
+            model.decompress_slab(2, 10, 301)
