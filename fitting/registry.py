@@ -163,7 +163,8 @@ def check_params(name: str, params: Mapping[str, Any]) -> None:
 def make_dense(name: str, params: Mapping[str, Any], *, complete: bool,
                directions: tuple[Any, Any] | None = None) -> tuple[Any, bool]:
     """The dense model ``name`` to fit to a capture's tensor, and whether it was wrapped in
-    EM (a compression model on a tensor with gaps: ``complete`` is False).
+    EM (a compression model on a tensor with gaps: ``complete`` is False; EM on the model's
+    ``em_defaults``, e.g. ``pca``'s one iteration).
 
     ``directions`` are the capture's local ``(wo[view, texel], wi[light, texel])``; a model
     that needs them and was not given ``wo`` in ``params`` gets them through its
@@ -176,7 +177,8 @@ def make_dense(name: str, params: Mapping[str, Any], *, complete: bool,
     if "directions" in e.needs and "wo" not in spec and directions is not None:
         spec.update(e.cls.directions_params(*directions))  # type: ignore[attr-defined]
     if not complete and not e.cls.handles_missing:  # type: ignore[attr-defined]
-        return EM(inner=name, inner_params=dict(params)), True
+        em_params = dict(e.cls.em_defaults)  # type: ignore[attr-defined]
+        return EM(inner=name, inner_params=dict(params), **em_params), True
     return make_model(name, spec), False
 
 

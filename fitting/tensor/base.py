@@ -83,6 +83,17 @@ class TensorModel:
 
     dtype: str
 
+    #: :class:`~fitting.tensor.completion.EM`'s parameters where a fit job wraps this
+    #: model in EM for a tensor with gaps (:func:`fitting.registry.make_dense`); empty: EM's
+    #: own defaults
+    em_defaults: ClassVar[dict[str, Any]] = {}
+
+    #: Entries of a :meth:`decompress_slab` worth computing at once (what a caller summing
+    #: errors slab by slab takes): the default slab is ``decompress_at`` on its grid (index
+    #: arrays and gathered factor rows, ≈ 900 B an entry at rank 100), so keep it small; a
+    #: model whose slab is one matrix product (PCA: 4 B an entry) says more
+    slab_entries: ClassVar[int] = 1 << 16
+
     #: JSON Schema bounds of numeric parameters (``GET /v1/models`` merges them in)
     param_bounds: ClassVar[dict[str, dict[str, float]]] = {"ratio": RATIO_BOUNDS}
 

@@ -504,6 +504,11 @@ class EM(TensorModel):
         self._make_inner().check_params()
 
     @property
+    def slab_entries(self) -> int:  # type: ignore[override]
+        """The inner model's (its ``decompress_slab`` is EM's)."""
+        return TensorModel.model_class(self.inner).slab_entries
+
+    @property
     def lean_input(self) -> bool:  # type: ignore[override]
         """An inner model with its own bounded-memory EM (``em_fit``) reads the input as
         given, as it does outside EM."""

@@ -89,6 +89,56 @@ class Terms:
         """The reconstruction ``X̂`` (V, L, T, 3)."""
         return (self.B @ self.C.reshape(self.K, -1)).reshape(self.shape)
 
+    def gram(self) -> Array:
+        """``C Cᵀ`` over ``(t, c)``: (K, K)."""
+        C = self.C.reshape(self.K, -1)
+        return np.asarray(C @ C.T)
+
+    def combine(self, M: Array) -> Array:
+        """``Σ_k M[j, k] C[k, t, c]``: (rows of M, T, 3)."""
+        return np.asarray(M @ self.C.reshape(self.K, -1)).reshape(-1, *self.shape[2:])
+
+
+@dataclass(frozen=True)
+class ChannelTerms:
+    """:class:`Terms` whose ``C`` is the same per channel, diagonal in it (a PCA with texel
+    rows, :func:`pca_terms`): ``C[(c', r), t, c] = U[t, r] δ(c, c')``, ``B``'s columns in
+    that ``(c', r)`` order. Held as ``U`` (T, R): ``C`` itself would be ``3 K T`` floats
+    (medium dome: 2.8 GB, and ``C Cᵀ`` over it 55 s), its Gram is ``I₃ ⊗ UᵀU``."""
+
+    B: Array  # (V·L, nc·R)
+    U: Array  # (T, R)
+    shape: tuple[int, int, int, int]
+
+    @property
+    def K(self) -> int:
+        return int(self.B.shape[1])
+
+    @property
+    def C(self) -> Array:
+        """The explicit ``C`` (K, T, 3) (what :class:`Terms` holds)."""
+        nc, (T, R) = self.shape[3], self.U.shape
+        C = np.zeros((nc, R, T, nc))
+        for c in range(nc):
+            C[c, :, :, c] = self.U.T
+        return C.reshape(nc * R, T, nc)
+
+    def tensor(self) -> Array:
+        """The reconstruction ``X̂`` (V, L, T, 3)."""
+        return Terms(self.B, self.C, self.shape).tensor()
+
+    def gram(self) -> Array:
+        """``C Cᵀ = I_nc ⊗ UᵀU``."""
+        return np.asarray(np.kron(np.eye(self.shape[3]), self.U.T @ self.U), np.float64)
+
+    def combine(self, M: Array) -> Array:
+        """``Σ_k M[j, k] C[k, t, c]`` = ``M[:, (c, ·)] Uᵀ`` per channel."""
+        nc, (T, R) = self.shape[3], self.U.shape
+        out = np.empty((M.shape[0], T, nc))
+        for c in range(nc):
+            out[:, :, c] = M[:, c * R:(c + 1) * R] @ self.U.T
+        return out
+
 
 def _shape4(shape: Any) -> tuple[int, int, int, int]:
     s = tuple(int(x) for x in shape)
@@ -108,10 +158,11 @@ def tensor_terms(X: NDArray[Any]) -> Terms:
     return Terms(W, (W.T @ M).reshape(-1, shape[2], shape[3]), shape)
 
 
-def pca_terms(model: Any) -> Terms:
+def pca_terms(model: Any) -> Terms | ChannelTerms:
     """A PCA whose rows are the texels: ``A[t, (v,l,c)] = μ + U Vᵀ``. Per channel ``c'``
     and component ``r`` (the mean as component ``R``): ``B[(v,l), (c', r)] = V'[(v,l,c'), r]``,
-    ``C[(c', r), t, c] = U'[t, r] δ(c, c')``, so ``K = 3 (R + 1)``."""
+    ``C[(c', r), t, c] = U'[t, r] δ(c, c')``, so ``K = 3 (R + 1)`` (held as ``U'``:
+    :class:`ChannelTerms`)."""
     shape = _shape4(model.shape_)
     rows, cols = model._layout(shape)
     if rows != [2] or cols != [0, 1, 3]:
@@ -123,11 +174,7 @@ def pca_terms(model: Any) -> Terms:
     Up = np.hstack([U, np.ones((T, 1))])  # (T, R+1)
     Vp = np.hstack([Vc, mu[:, None]]).reshape(V * L, nc, -1)  # (VL, c', R+1)
     R1 = Up.shape[1]
-    B = Vp.reshape(V * L, nc * R1)
-    C = np.zeros((nc, R1, T, nc))
-    for c in range(nc):
-        C[c, :, :, c] = Up.T
-    return Terms(B, C.reshape(nc * R1, T, nc), shape)
+    return ChannelTerms(Vp.reshape(V * L, nc * R1), Up, shape)
 
 
 def cp_terms(model: Any) -> Terms:
@@ -151,7 +198,7 @@ def tucker_terms(model: Any) -> Terms:
     return Terms(B, C, shape)
 
 
-def model_terms(model: Any) -> Terms:
+def model_terms(model: Any) -> Terms | ChannelTerms:
     """The terms of a fitted dense model, from its own factors where it has a known form
     (an EM wrapper: its inner model's), else from its reconstruction."""
     if isinstance(model, EM):
@@ -167,15 +214,15 @@ def model_terms(model: Any) -> Terms:
     return tensor_terms(model.decompress())
 
 
-def compress(terms: Terms, max_terms: int = MAX_TERMS, rtol: float = 1e-7
+def compress(terms: Terms | ChannelTerms, max_terms: int = MAX_TERMS, rtol: float = 1e-7
              ) -> tuple[Terms, float]:
     """The best ``≤ max_terms``-term approximation of ``terms`` (``B`` orthonormal columns,
     leading terms first; terms below ``rtol`` of the largest singular value dropped too),
     and the relative Frobenius error it leaves. Never forms the tensor: ``B = QR``, then
     the eigenvectors of ``R (C Cᵀ) Rᵀ``."""
-    B, C, shape = terms.B, terms.C.reshape(terms.K, -1), terms.shape
+    B, shape = terms.B, terms.shape
     Q, R = np.linalg.qr(B)
-    S = R @ (C @ C.T) @ R.T
+    S = R @ terms.gram() @ R.T
     w, W = np.linalg.eigh((S + S.T) / 2)
     order = np.argsort(w)[::-1]
     w, W = np.maximum(w[order], 0.0), W[:, order]
@@ -184,7 +231,7 @@ def compress(terms: Terms, max_terms: int = MAX_TERMS, rtol: float = 1e-7
     total = float(w.sum())
     err = float(np.sqrt(w[keep:].sum() / total)) if total > 0 else 0.0
     Wk = W[:, :keep]
-    return Terms(Q @ Wk, (Wk.T @ R @ C).reshape(keep, shape[2], shape[3]), shape), err
+    return Terms(Q @ Wk, terms.combine(Wk.T @ R), shape), err
 
 
 # ======================================================================= angular table

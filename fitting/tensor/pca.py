@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import copy
 from collections.abc import Callable, Iterator
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -178,6 +178,19 @@ class PCA(TensorModel):
     _state = ("scores", "components", "mean")
     #: reads a float32 tensor and a broadcast mask as they are (blocks: module docstring)
     lean_input = True
+    #: One EM iteration where a fit job wraps it in EM (a capture's tensor has gaps): the
+    #: job's held-out entries are whole images, i.e. whole columns ``(view, light, ·)`` of
+    #: the texel-row unfolding, which EM's refills cannot inform (a column missing for every
+    #: texel is refilled from the model itself), so later iterations leave the held-out error
+    #: where it is (medium dome: 0.796724, 0.796737, 0.796751, 0.796763 at iterations 0–3,
+    #: best at 0) at the cost of a Gram pass over the whole tensor each (≈ 100 s there);
+    #: early stopping used to run three of them to publish iteration 0. EM's ``max_iter``
+    #: (default 50) still applies to an ``em`` fit named with ``inner: "pca"``.
+    em_defaults: ClassVar[dict[str, Any]] = {"max_iter": 1}
+    #: a slab of texel rows is one matrix product (float32 output, 4 B an entry): a few
+    #: hundred rows at a time, or the product's per-call cost dominates (medium dome, 37
+    #: rows a slab: 2 ms each, no faster than gathering every entry)
+    slab_entries: ClassVar[int] = 1 << 20
 
     def __init__(
         self,

@@ -53,6 +53,9 @@ MAX_EVAL_SAMPLES = 500_000
 #: factor row per entry, ≈ 900 B an entry at rank 100, ≈ 60 MiB a slab, inside the job's
 #: 256 MiB)
 DENSE_EVAL_ENTRIES = 1 << 16
+#: The most entries a slab may have whatever the model says (its ``slab_entries``: a PCA's
+#: 1 << 20, ≈ 20 B an entry with the selected values, indices and data: ≈ 20 MiB a slab)
+DENSE_EVAL_ENTRIES_MAX = 1 << 20
 #: Held-out evaluations without a new best before a fit stops (a job's
 #: ``early_stopping.patience`` overrides it; 0 turns early stopping off and publishes the
 #: last iterate). An SSF evaluates once per sweep, a microfacet fit once per refinement
@@ -472,16 +475,18 @@ class _DenseData:
             return None
         state = type(model).from_arrays(dict(snapshot()), model.get_params())
         sums = Sums()
-        for slab in self._entries(self.hold3):
+        for slab in self._entries(self.hold3, state.slab_entries):
             sums.add(self._predict(state, slab), self.X[slab.idx])
         return sums.ser()
 
-    def _entries(self, sel: NDArray[np.bool_]) -> Iterator[_Slab]:
-        """The entries where ``sel`` is True, a slab of texels at a time (about
-        :data:`DENSE_EVAL_ENTRIES` tensor entries): the errors are summed slab by slab,
-        never over a reconstruction or a masked copy of the whole tensor."""
+    def _entries(self, sel: NDArray[np.bool_], entries: int = DENSE_EVAL_ENTRIES
+                 ) -> Iterator[_Slab]:
+        """The entries where ``sel`` is True, a slab of texels at a time (about ``entries``
+        tensor entries: a model's ``slab_entries``, else :data:`DENSE_EVAL_ENTRIES`): the
+        errors are summed slab by slab, never over a reconstruction or a masked copy of the
+        whole tensor."""
         V, L, T = sel.shape
-        step = max(1, DENSE_EVAL_ENTRIES // max(V * L * self.X.shape[3], 1))
+        step = max(1, min(entries, DENSE_EVAL_ENTRIES_MAX) // max(V * L * self.X.shape[3], 1))
         for t0 in range(0, T, step):
             part = sel[:, :, t0:t0 + step]
             v, li, t = np.nonzero(part)
@@ -523,7 +528,7 @@ class _DenseData:
         if self.hold3.any():
             image = self.dense.image_ids
             sums, groups = Sums(), GroupErrors()
-            for slab in self._entries(self.hold3):
+            for slab in self._entries(self.hold3, model.slab_entries):
                 idx = slab.idx
                 pred, want = self._predict(model, slab), X[idx]
                 sums.add(pred, want)
@@ -532,7 +537,7 @@ class _DenseData:
             heldout = {"ser": sums.ser(), "rms": sums.rms(), "entries": sums.n,
                        "per_image": groups.result()}
         train = Sums()
-        for slab in self._entries(self.train3):
+        for slab in self._entries(self.train3, model.slab_entries):
             train.add(self._predict(model, slab), X[slab.idx])
         return {"ser": train.ser(), "rms": train.rms()}, heldout
 

@@ -198,3 +198,21 @@ def test_documented_schema_is_the_declared_one() -> None:
         assert doc[name][0] == "(" + ", ".join(map(str, spec.shape)) + ")", name
         assert doc[name][1] == spec.dtype, name
     assert [r[0].strip("`") for r in _table("meta:directional")] == list(d.META_KEYS)
+
+
+def test_pca_terms_compress_as_their_explicit_form() -> None:
+    """A PCA's terms are held as its scores (``ChannelTerms``: ``C`` diagonal in the
+    channel, never formed); compressing them gives what compressing the explicit ``C``
+    gives, to 1e-9 of the largest value (the same products in another order)."""
+    model = _fitted()["em-pca"]
+    terms = d.model_terms(model)
+    assert isinstance(terms, d.ChannelTerms)
+    explicit = d.Terms(terms.B, terms.C, terms.shape)
+    np.testing.assert_allclose(terms.gram(), explicit.gram(), rtol=0,
+                               atol=1e-9 * np.abs(explicit.gram()).max())
+    for k in (2, 4, 64):
+        got, err = d.compress(terms, k)
+        want, err_want = d.compress(explicit, k)
+        assert got.K == want.K and err == pytest.approx(err_want, rel=1e-9, abs=1e-12)
+        scale = np.abs(want.tensor()).max()
+        np.testing.assert_allclose(got.tensor(), want.tensor(), rtol=0, atol=1e-9 * scale)
