@@ -1,7 +1,7 @@
 """The default dense ``pca`` fit job of a capture, profiled stage by stage (bench/README.md,
 *e2e.py*, the pca job's profile).
 
-    PYTHONPATH=. .venv/bin/python bench/pca_job.py extract --store DIR [--rig dome] [--size medium]
+    PYTHONPATH=. .venv/bin/python bench/pca_job.py extract --store DIR [--rig dome] [--size medium] [--seed 0]
     PYTHONPATH=. .venv/bin/python bench/pca_job.py fit --store DIR [--json F] [--profile F]
 
 ``extract``: renders the synthetic capture, starts ``matacq serve`` (its embedded default),
@@ -57,7 +57,7 @@ def extract(args: argparse.Namespace) -> None:
     work = Path(tempfile.mkdtemp(prefix="matacq-bench-pca-"))
     try:
         t0 = time.perf_counter()
-        render_capture(args.rig, work / "capture", size=args.size, seed=0)
+        render_capture(args.rig, work / "capture", size=args.size, seed=args.seed)
         print(f"rendered in {time.perf_counter() - t0:.0f} s", flush=True)
         data = work / "data"
         data.mkdir()
@@ -329,6 +329,7 @@ def main() -> None:
     e.add_argument("--store", type=Path, required=True)
     e.add_argument("--rig", default="dome")
     e.add_argument("--size", default="medium")
+    e.add_argument("--seed", type=int, default=0, help="the capture's (the e2e test: 1)")
     e.add_argument("--timeout", type=float, default=7200.0)
     f = sub.add_parser("fit")
     f.add_argument("--store", type=Path, required=True)

@@ -309,13 +309,13 @@ class DirectionalMaterial:
     def predict_brdf(self, texel: NDArray[Any], wi: NDArray[Any], wo: NDArray[Any]) -> Array:
         """``Σ_k f_k S[t, k, :]`` at ``(texel, ωi, ωo)`` (local frame), ``(N, 3)``."""
         F, _ = self.angular(wi, wo)
-        S = self.coefficients.astype(np.float64)[np.asarray(texel)]
+        S = np.asarray(self.coefficients[np.asarray(texel)], np.float64)
         return np.einsum("nk,nkc->nc", F, S)
 
     def predict(self, texel: NDArray[Any], wi: NDArray[Any], wo: NDArray[Any]) -> Array:
         """The fitted quantity ``cos θi · ρ`` (``Samples.value``), ``(N, 3)``."""
         F, cos_i = self.angular(wi, wo)
-        S = self.coefficients.astype(np.float64)[np.asarray(texel)]
+        S = np.asarray(self.coefficients[np.asarray(texel)], np.float64)
         return cos_i[:, None] * np.einsum("nk,nkc->nc", F, S)
 
     def at_entries(self, index: tuple[NDArray[Any], ...], wo: NDArray[Any],
