@@ -88,11 +88,12 @@ class TensorModel:
     #: own defaults
     em_defaults: ClassVar[dict[str, Any]] = {}
 
-    #: Entries of a :meth:`decompress_slab` worth computing at once (what a caller summing
-    #: errors slab by slab takes): the default slab is ``decompress_at`` on its grid (index
-    #: arrays and gathered factor rows, ≈ 900 B an entry at rank 100), so keep it small; a
-    #: model whose slab is one matrix product (PCA: 4 B an entry) says more
-    slab_entries: ClassVar[int] = 1 << 16
+    #: Entries of a :meth:`decompress_slab` worth computing at once, for a caller that
+    #: needs most of a slab's entries (the fit job's training errors); 0: this model's slab
+    #: is no cheaper than ``decompress_at`` on its grid (index arrays and gathered factor
+    #: rows), so such a caller gathers the entries it needs instead. PCA: one matrix
+    #: product, 4 B an entry
+    slab_entries: ClassVar[int] = 0
 
     #: JSON Schema bounds of numeric parameters (``GET /v1/models`` merges them in)
     param_bounds: ClassVar[dict[str, dict[str, float]]] = {"ratio": RATIO_BOUNDS}

@@ -53,9 +53,15 @@ MAX_EVAL_SAMPLES = 500_000
 #: factor row per entry, ≈ 900 B an entry at rank 100, ≈ 60 MiB a slab, inside the job's
 #: 256 MiB)
 DENSE_EVAL_ENTRIES = 1 << 16
-#: The most entries a slab may have whatever the model says (its ``slab_entries``: a PCA's
-#: 1 << 20, ≈ 20 B an entry with the selected values, indices and data: ≈ 20 MiB a slab)
+#: The most entries a slab reconstructed whole may have, whatever the model says (its
+#: ``slab_entries``: a PCA's 1 << 20, ≈ 20 B an entry with the selected values, indices
+#: and data: ≈ 20 MiB a slab)
 DENSE_EVAL_ENTRIES_MAX = 1 << 20
+#: The least fraction of a slab's entries an error pass must need for the slab to be
+#: reconstructed whole rather than gathered entry by entry. A rank-107 PCA on every 8th
+#: texel of the medium dome: held-out entries (1.8 % of the (view, light, texel) entries)
+#: 0.6–0.8 s gathered, 2.9 s whole; training entries (17.5 %) 4.1 s gathered, 3.8 s whole.
+DENSE_SLAB_DENSITY = 0.05
 #: Held-out evaluations without a new best before a fit stops (a job's
 #: ``early_stopping.patience`` overrides it; 0 turns early stopping off and publishes the
 #: last iterate). An SSF evaluates once per sweep, a microfacet fit once per refinement
@@ -432,6 +438,8 @@ class _Slab:
     hi: int
     sel: NDArray[np.bool_]
     idx: tuple[NDArray[np.intp], ...]
+    #: reconstruct the slab whole (``decompress_slab``) rather than gather its entries
+    whole: bool = False
 
 
 class _DenseData:
@@ -475,32 +483,39 @@ class _DenseData:
             return None
         state = type(model).from_arrays(dict(snapshot()), model.get_params())
         sums = Sums()
-        for slab in self._entries(self.hold3, state.slab_entries):
+        for slab in self._entries(self.hold3, state):
             sums.add(self._predict(state, slab), self.X[slab.idx])
         return sums.ser()
 
-    def _entries(self, sel: NDArray[np.bool_], entries: int = DENSE_EVAL_ENTRIES
-                 ) -> Iterator[_Slab]:
-        """The entries where ``sel`` is True, a slab of texels at a time (about ``entries``
-        tensor entries: a model's ``slab_entries``, else :data:`DENSE_EVAL_ENTRIES`): the
-        errors are summed slab by slab, never over a reconstruction or a masked copy of the
-        whole tensor."""
+    def _entries(self, sel: NDArray[np.bool_], model: Any = None) -> Iterator[_Slab]:
+        """The entries where ``sel`` is True, a slab of texels at a time: the errors are
+        summed slab by slab, never over a reconstruction or a masked copy of the whole
+        tensor. Slabs of about :data:`DENSE_EVAL_ENTRIES` tensor entries whose selected
+        entries :meth:`_predict` gathers, or, where ``model`` has a cheap slab (its
+        ``slab_entries``) and ``sel`` covers at least :data:`DENSE_SLAB_DENSITY` of the
+        entries, slabs of that many that it reconstructs whole."""
         V, L, T = sel.shape
-        step = max(1, min(entries, DENSE_EVAL_ENTRIES_MAX) // max(V * L * self.X.shape[3], 1))
+        whole = bool(model is not None and getattr(model, "slab_entries", 0) > 0
+                     and sel.mean() >= DENSE_SLAB_DENSITY)
+        entries = min(model.slab_entries, DENSE_EVAL_ENTRIES_MAX) if whole else DENSE_EVAL_ENTRIES
+        step = max(1, entries // max(V * L * self.X.shape[3], 1))
         for t0 in range(0, T, step):
             part = sel[:, :, t0:t0 + step]
             v, li, t = np.nonzero(part)
             if v.size:
-                yield _Slab(t0, t0 + part.shape[2], part, (v, li, t + t0))
+                yield _Slab(t0, t0 + part.shape[2], part, (v, li, t + t0), whole)
 
     @staticmethod
     def _predict(model: Any, slab: _Slab) -> NDArray[Any]:
         """The model at a slab's entries, every channel: ``(n, c)`` in the order of
-        ``slab.idx``. From the model's values on the slab's texels
-        (:meth:`~fitting.tensor.base.TensorModel.decompress_slab`: a PCA's rows are one
-        matrix product, ≈ 100× faster than gathering each entry's factor rows), the
-        selected entries taken in C order, as ``np.nonzero`` lists them."""
-        return np.asarray(model.decompress_slab(2, slab.lo, slab.hi))[slab.sel]
+        ``slab.idx``: gathered entry by entry (``decompress_at``), or for a ``whole`` slab
+        taken in C order (as ``np.nonzero`` lists them) from the model's values on the
+        slab's texels (:meth:`~fitting.tensor.base.TensorModel.decompress_slab`: a PCA's
+        rows are one matrix product)."""
+        if slab.whole:
+            return np.asarray(model.decompress_slab(2, slab.lo, slab.hi))[slab.sel]
+        v, li, t = (i[:, None] for i in slab.idx)
+        return np.asarray(model.decompress_at((v, li, t, np.arange(model.shape_[3])[None, :])))
 
     def fit(self, model: Any, callback: Callback) -> None:
         run = Execution.of(self.ctx)
@@ -528,7 +543,7 @@ class _DenseData:
         if self.hold3.any():
             image = self.dense.image_ids
             sums, groups = Sums(), GroupErrors()
-            for slab in self._entries(self.hold3, model.slab_entries):
+            for slab in self._entries(self.hold3, model):
                 idx = slab.idx
                 pred, want = self._predict(model, slab), X[idx]
                 sums.add(pred, want)
@@ -537,7 +552,7 @@ class _DenseData:
             heldout = {"ser": sums.ser(), "rms": sums.rms(), "entries": sums.n,
                        "per_image": groups.result()}
         train = Sums()
-        for slab in self._entries(self.train3, model.slab_entries):
+        for slab in self._entries(self.train3, model):
             train.add(self._predict(model, slab), X[slab.idx])
         return {"ser": train.ser(), "rms": train.rms()}, heldout
 
