@@ -462,6 +462,9 @@ class EM(TensorModel):
     ``fill_modes`` (slices for the initial per-slice means; None = largest mode),
     ``ratio`` (the inner model's budget where ``inner_params`` does not set one; None:
     the inner model's default), ``seed``, ``dtype`` (passed to the inner model).
+
+    A fit job that wraps a compression model in EM (:func:`fitting.registry.make_dense`)
+    overrides these defaults with the model's ``em_defaults`` (``pca``: ``max_iter`` 1).
     """
 
     name = "em"
