@@ -462,6 +462,9 @@ class EM(TensorModel):
     ``fill_modes`` (slices for the initial per-slice means; None = largest mode),
     ``ratio`` (the inner model's budget where ``inner_params`` does not set one; None:
     the inner model's default), ``seed``, ``dtype`` (passed to the inner model).
+
+    A fit job that wraps a compression model in EM (:func:`fitting.registry.make_dense`)
+    overrides these defaults with the model's ``em_defaults`` (``pca``: ``max_iter`` 1).
     """
 
     name = "em"
@@ -502,6 +505,11 @@ class EM(TensorModel):
     def check_params(self) -> None:
         super().check_params()
         self._make_inner().check_params()
+
+    @property
+    def slab_entries(self) -> int:  # type: ignore[override]
+        """The inner model's (its ``decompress_slab`` is EM's)."""
+        return TensorModel.model_class(self.inner).slab_entries
 
     @property
     def lean_input(self) -> bool:  # type: ignore[override]
@@ -564,6 +572,9 @@ class EM(TensorModel):
 
     def _gather(self, idx: tuple[NDArray[np.intp], ...]) -> NDArray[Any]:
         return self.model_._gather(idx)
+
+    def _decompress_slab(self, mode: int, lo: int, hi: int) -> NDArray[Any]:
+        return self.model_._decompress_slab(mode, lo, hi)
 
     def to_arrays(self) -> dict[str, NDArray[Any]]:
         self._check_fitted()
