@@ -479,6 +479,25 @@ def depth_maps(hull: Mesh, cams: dict[str, Camera], images: dict[str, ViewImage]
     return maps, {"rays": rays_total, "views": len(maps)}
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _map_depth(x: float, y: float, z: float, c: int, grids: F64, strides: NDArray[np.int64],
+               rot: F64, trans: F64, kmat: F64, dist: F64, sizes: NDArray[np.int64]
+               ) -> tuple[float, float]:
+    """The point's depth in view ``c`` and that view's depth map at the grid cell nearest
+    its projection; NaN for the map where the point is behind the camera, fails to project
+    or falls outside the image."""
+    u, v, good = _project(x, y, z, rot[c], trans[c], kmat[c], dist[c])
+    zc = rot[c, 2, 0] * x + rot[c, 2, 1] * y + rot[c, 2, 2] * z + trans[c, 2]
+    if not good or not zc > 0.0:
+        return zc, np.nan
+    s = strides[c]
+    r = int(np.floor(v / s + 0.5)) * s
+    q = int(np.floor(u / s + 0.5)) * s
+    if r < 0 or q < 0 or r >= sizes[c, 0] or q >= sizes[c, 1]:
+        return zc, np.nan
+    return zc, grids[c, r // s, q // s]
+
+
 @numba.njit(cache=True, nogil=True)
 def _agreeing(points: F64, foot: F64, depth: F64, own: int, tol: float, grids: F64,
               strides: NDArray[np.int64], rot: F64, trans: F64, kmat: F64, dist: F64,
@@ -494,16 +513,7 @@ def _agreeing(points: F64, foot: F64, depth: F64, own: int, tol: float, grids: F
         for c in range(rot.shape[0]):
             if c == own:
                 continue
-            u, v, good = _project(x, y, z, rot[c], trans[c], kmat[c], dist[c])
-            zc = rot[c, 2, 0] * x + rot[c, 2, 1] * y + rot[c, 2, 2] * z + trans[c, 2]
-            if not good or not zc > 0.0:
-                continue
-            s = strides[c]
-            r = int(np.floor(v / s + 0.5)) * s
-            q = int(np.floor(u / s + 0.5)) * s
-            if r < 0 or q < 0 or r >= sizes[c, 0] or q >= sizes[c, 1]:
-                continue
-            d = grids[c, r // s, q // s]
+            zc, d = _map_depth(x, y, z, c, grids, strides, rot, trans, kmat, dist, sizes)
             if abs(d - zc) <= tol * foot[i] * zc / max(depth[i], 1e-12):
                 out[i] = True
                 break
@@ -520,16 +530,7 @@ def _behind_surface(samples: F64, margin: F64, grids: F64, strides: NDArray[np.i
     for i in range(samples.shape[0]):
         x, y, z = samples[i, 0], samples[i, 1], samples[i, 2]
         for c in range(rot.shape[0]):
-            u, v, good = _project(x, y, z, rot[c], trans[c], kmat[c], dist[c])
-            zc = rot[c, 2, 0] * x + rot[c, 2, 1] * y + rot[c, 2, 2] * z + trans[c, 2]
-            if not good or not zc > 0.0:
-                continue
-            s = strides[c]
-            r = int(np.floor(v / s + 0.5)) * s
-            q = int(np.floor(u / s + 0.5)) * s
-            if r < 0 or q < 0 or r >= sizes[c, 0] or q >= sizes[c, 1]:
-                continue
-            d = grids[c, r // s, q // s]
+            zc, d = _map_depth(x, y, z, c, grids, strides, rot, trans, kmat, dist, sizes)
             if np.isfinite(d) and zc < d - margin[i]:
                 out[i] = True
                 break
