@@ -1000,6 +1000,7 @@ class Microfacet:
                         normal[better] = cand[better]
                         best_la = np.where(better, la, best_la)
                         best = np.where(better, f, best)
+                    del p  # one candidate's per-sample terms at a time, not two
             log_alpha = best_la.copy()
             moved = bool(np.any(best < before))
             self._report(prob, "normals", extra={

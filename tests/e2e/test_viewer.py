@@ -200,40 +200,6 @@ def test_viewer_pixels_are_the_python_model(embedded: Deployment, page: Any,
     assert np.linalg.norm(np.asarray(page.evaluate("window.viewer.eye()")) - EYE) > 0.01
 
 
-def test_viewer_draws_a_materials_refined_normals(embedded: Deployment, page: Any,
-                                                 tmp_path: Path) -> None:
-    """A version-2 microfacet package (``refine_normals``: a normal per texel in its own
-    frame, here tilted up to ~25° across the atlas) is drawn with those normals: the pixels
-    are the Python model's (whose ``predict`` turns the texel map's directions into the
-    refined frames), to the same tolerances as the plain material's."""
-    mesh = _quad()
-    texels = texel_map(mesh, ATLAS)
-    arrays = _model(texels).to_arrays()
-    u, v = texels.uv[:, 0].astype(float), texels.uv[:, 1].astype(float)
-    n = np.stack([0.45 * (u - 0.5), 0.35 * (v - 0.5), np.ones(len(texels))], 1)
-    arrays["normal"] = n / np.linalg.norm(n, axis=1, keepdims=True)
-    arrays["meta"]["version"] = 2
-    model = Microfacet.from_arrays(arrays)
-    flat = _model(texels)
-    mid = publish_material(embedded.services, mesh, texels, model)
-    surface = Surface(mesh.vertices, mesh.triangles, mesh.triangle_uvs, texels)
-    open_viewer(page, embedded.base_url + f"/viewer/{mid}#token={ADMIN}")
-    set_camera(page)
-    for light in LIGHTS:
-        want, inner = expected(surface, model, light)
-        plain, _ = expected(surface, flat, light)
-        assert np.abs(want - plain)[inner].max() > 0.05  # the normals matter to these pixels
-        flt, u8 = render(page, light)
-        err = np.abs(flt - want)[inner]
-        assert err.max() < 3e-3, f"float target off by {err.max():.2g} (light {light})"
-    page.evaluate("window.viewer.resize(512, 384); window.viewer.renderOnce()")
-    shot = tmp_path / "viewer.png"
-    page.locator("#view").screenshot(path=str(shot))
-    assert shot.stat().st_size > 1000
-    assert page.is_visible("#light-dot")  # the light's marker, over the canvas
-    page.screenshot(path=str(tmp_path / "viewer-page.png"))
-
-
 def test_viewer_endpoints_and_links(embedded: Deployment, page: Any,
                                     quad_material: dict[str, Any]) -> None:
     mid = quad_material["id"]
@@ -469,3 +435,39 @@ def test_glb_export_of_a_microfacet_material(embedded: Deployment,
     b2, m2, _ = metallic_roughness(np.array([[0.5, 0.4, 0.3]]), np.full((1, 3), 0.03),
                                    np.array([0.5]))
     assert m2[0] == 0 and np.allclose(b2, [[0.49, 0.39, 0.29]])
+
+
+def test_viewer_draws_a_materials_refined_normals(embedded: Deployment, page: Any,
+                                                 tmp_path: Path) -> None:
+    """(Last in the module: it publishes a material, and the tests above take the quad's
+    as the newest.) A version-2 microfacet package (``refine_normals``: a normal per texel in its own
+    frame, here tilted up to ~25° across the atlas) is drawn with those normals: the pixels
+    are the Python model's (whose ``predict`` turns the texel map's directions into the
+    refined frames), to the same tolerances as the plain material's."""
+    mesh = _quad()
+    texels = texel_map(mesh, ATLAS)
+    arrays = _model(texels).to_arrays()
+    u, v = texels.uv[:, 0].astype(float), texels.uv[:, 1].astype(float)
+    n = np.stack([0.45 * (u - 0.5), 0.35 * (v - 0.5), np.ones(len(texels))], 1)
+    arrays["normal"] = n / np.linalg.norm(n, axis=1, keepdims=True)
+    arrays["meta"]["version"] = 2
+    model = Microfacet.from_arrays(arrays)
+    flat = _model(texels)
+    mid = publish_material(embedded.services, mesh, texels, model)
+    surface = Surface(mesh.vertices, mesh.triangles, mesh.triangle_uvs, texels)
+    open_viewer(page, embedded.base_url + f"/viewer/{mid}#token={ADMIN}")
+    set_camera(page)
+    for light in LIGHTS:
+        want, inner = expected(surface, model, light)
+        plain, _ = expected(surface, flat, light)
+        assert np.abs(want - plain)[inner].max() > 0.05  # the normals matter to these pixels
+        flt, u8 = render(page, light)
+        err = np.abs(flt - want)[inner]
+        assert err.max() < 3e-3, f"float target off by {err.max():.2g} (light {light})"
+    page.evaluate("window.viewer.resize(512, 384); window.viewer.renderOnce()")
+    shot = tmp_path / "viewer.png"
+    page.locator("#view").screenshot(path=str(shot))
+    assert shot.stat().st_size > 1000
+    assert page.is_visible("#light-dot")  # the light's marker, over the canvas
+    page.screenshot(path=str(tmp_path / "viewer-page.png"))
+

@@ -143,10 +143,14 @@ def test_microfacet_estimate_covers_its_traced_peak() -> None:
     albedo = rng.uniform(0.1, 0.9, (t, 3))
     for refine in (False, True):
         # numba's compiler (or its cache loader) allocates through Python: not the fit's
+        # (in the dtypes measured below: a kernel compiled for another signature there
+        # would be counted)
         small = np.repeat(np.arange(20), 30)
-        dirs = np.tile([[0.3, 0.1, 0.95]], (small.size, 1)) + rng.normal(0, 0.1, (small.size, 3))
-        Microfacet(refine_normals=refine).fit(Samples.from_arrays(
-            small, dirs, dirs[:, [1, 0, 2]], np.full((small.size, 3), 0.2)), 20)
+        dirs = (np.tile([[0.3, 0.1, 0.95]], (small.size, 1))
+                + rng.normal(0, 0.1, (small.size, 3))).astype(np.float32)
+        Microfacet(refine_normals=refine).fit(Samples(
+            small, dirs, dirs[:, [1, 0, 2]], np.full((small.size, 3), 0.2, np.float32),
+            np.ones(small.size, np.float32)), 20)
         tracemalloc.start()
         texel = np.repeat(np.arange(t), per)
         wi = rng.normal(size=(t * per, 3))
