@@ -73,24 +73,13 @@ class _Store:
 
 def _context(tmp: str) -> Any:
     """A running fit job's context on a fresh SQLite database."""
-    from service.jobs import JobContext
-    from service.jobs.context import WorkerConfig
-    from storage import jobs as jobrepo
     from storage import migrate
     from storage.db import Database
+    from tests.support.jobctx import running_ctx
 
     url = f"sqlite:///{Path(tmp) / 'matacq.db'}"
     migrate.upgrade(url)
-    db = Database(url)
-    with db.session() as s:
-        job_id = jobrepo.create_job(s, "fit").id
-    att = jobrepo.claim(db, job_id, 0, "tcp://w:1")
-    assert att == 1
-    with db.session() as s:
-        job = jobrepo.get_job(s, job_id)
-    cfg = WorkerConfig(database_url=url, data_dir=tmp, heartbeat_s=5.0, progress_interval_s=0.0,
-                       retry_backoff_s=0.0)
-    return JobContext(job, att, cfg, db, "tcp://w:1", threads=1)
+    return running_ctx(Database(url), url, Path(tmp), heartbeat_s=5.0, kind="fit")
 
 
 def _measure(tmp: str) -> tuple[int, int, int, float]:

@@ -7,22 +7,10 @@ from pathlib import Path
 
 import pytest
 
-from service.jobs import JobCancelled, JobContext
-from service.jobs.context import WorkerConfig
+from service.jobs import JobCancelled
 from storage import jobs as jobrepo
 from storage.db import Database
-
-
-def running_ctx(db: Database, db_url: str, tmp_path: Path, heartbeat_s: float = 0.05) -> JobContext:
-    with db.session() as s:
-        job_id = jobrepo.create_job(s, "k").id
-    att = jobrepo.claim(db, job_id, 0, "tcp://w:1")
-    assert att == 1
-    with db.session() as s:
-        job = jobrepo.get_job(s, job_id)
-    cfg = WorkerConfig(database_url=db_url, data_dir=str(tmp_path), heartbeat_s=heartbeat_s,
-                       progress_interval_s=0.0, retry_backoff_s=0.0)
-    return JobContext(job, att, cfg, db, "tcp://w:1", threads=1)
+from tests.support.jobctx import running_ctx
 
 
 def test_inner_loop_sees_cancel_without_a_progress_call(db: Database, db_url: str, tmp_path: Path) -> None:
