@@ -36,8 +36,8 @@ from typing import Any
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from bench.blas import machine, uptime
-from bench.tucker import btf
+from bench.blas import uptime
+from bench.tucker import btf, pinned_btf, tensor_args
 from fitting.metrics import ser
 from fitting.tensor import make_model
 from fitting.tensor.cp import cp_rank, cp_to_tensor
@@ -114,12 +114,7 @@ def run(X: np.ndarray, rank: int, iters: int, anchors: list[str], before: str
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--views", type=int, default=64)
-    ap.add_argument("--lights", type=int, default=64)
-    ap.add_argument("--side", type=int, default=64, help="texels = side²")
-    ap.add_argument("--ratio", type=float, default=150)
-    ap.add_argument("--iters", type=int, default=15)
-    ap.add_argument("--threads", type=int, default=1)
+    tensor_args(ap, iters=15)
     ap.add_argument("--anchors", default="pyttb")
     ap.add_argument("--before", default="", help="cp.py of another checkout, timed as 'before'")
     ap.add_argument("--scaling", action="store_true")
@@ -127,9 +122,7 @@ def main(argv: list[str] | None = None) -> None:
     anchors = [a for a in args.anchors.split(",") if a]
 
     with threadpool_limits(limits=args.threads):
-        print(machine())
-        print(f"BLAS threads pinned to {args.threads} for every method")
-        X = btf(args.views, args.lights, args.side)
+        X = pinned_btf(args)
         rank = cp_rank(X.shape, None, 1 / args.ratio)
         print(f"tensor {list(X.shape)} float32, {X.nbytes / 1e6:.0f} MB, rank {rank} "
               f"(1:{args.ratio:g}), {args.iters} sweeps, no early stop\n")

@@ -179,15 +179,29 @@ def access(X: np.ndarray, ratio: float, sets: dict[str, list[int]], n: int = 10_
     return out
 
 
-def main(argv: list[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def tensor_args(ap: argparse.ArgumentParser, iters: int) -> None:
+    """The options of the issue's tensor and run that ``tucker.py`` and ``cp.py`` share:
+    its size, the compression ratio, the sweep count and the BLAS threads."""
     ap.add_argument("--views", type=int, default=64)
     ap.add_argument("--lights", type=int, default=64)
     ap.add_argument("--side", type=int, default=64, help="texels = side²")
     ap.add_argument("--ratio", type=float, default=150)
-    ap.add_argument("--iters", type=int, default=10)
-    ap.add_argument("--tol", type=float, default=1e-6)
+    ap.add_argument("--iters", type=int, default=iters)
     ap.add_argument("--threads", type=int, default=1)
+
+
+def pinned_btf(args: argparse.Namespace) -> np.ndarray:
+    """The machine line, the BLAS pinning line and the tensor of ``tensor_args``' options
+    (call it inside ``threadpool_limits(args.threads)``)."""
+    print(machine())
+    print(f"BLAS threads pinned to {args.threads} for every method")
+    return btf(args.views, args.lights, args.side)
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    tensor_args(ap, iters=10)
+    ap.add_argument("--tol", type=float, default=1e-6)
     ap.add_argument("--anchors", default="pyttb,pyttb-random,tensorly,numpy")
     ap.add_argument("--sets", default="greedy,budget")
     ap.add_argument("--greedy-ranks", default="",
@@ -199,9 +213,7 @@ def main(argv: list[str] | None = None) -> None:
     anchors = [a for a in args.anchors.split(",") if a]
 
     with threadpool_limits(limits=args.threads):
-        print(machine())
-        print(f"BLAS threads pinned to {args.threads} for every method")
-        X = btf(args.views, args.lights, args.side)
+        X = pinned_btf(args)
         print(f"tensor {list(X.shape)} float32, {X.nbytes / 1e6:.0f} MB, ratio 1:{args.ratio:g}, "
               f"{args.iters} sweeps max, tol {args.tol:g}\n")
         sets = {}
