@@ -17,11 +17,13 @@ The output starts with :func:`machine` (``uptime``, the BLAS pools threadpoolctl
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import os
 import statistics
 import subprocess
 import time
 from collections.abc import Callable
+from types import ModuleType
 from typing import Any
 
 import numpy as np
@@ -50,6 +52,17 @@ def machine() -> str:
                      f"arch={p.get('architecture', '-')} threads={p.get('num_threads')} "
                      f"{os.path.basename(str(p.get('filepath')))}")
     return "\n".join(lines)
+
+
+def module_before(path: str, name: str) -> ModuleType:
+    """Another checkout's ``fitting/tensor`` module at ``path``, loaded beside this one as
+    ``fitting.tensor.<name>`` (its relative imports resolve to this ``fitting.tensor``): the
+    "before" rows of the benchmarks' ``--before``."""
+    spec = importlib.util.spec_from_file_location(f"fitting.tensor.{name}", path)
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
 
 
 def time_at(fn: Callable[[], Any], threads: int) -> float:

@@ -27,7 +27,6 @@ time should grow linearly.
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import time
 import tracemalloc
 from collections.abc import Callable, Iterator
@@ -36,7 +35,7 @@ from typing import Any
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from bench.blas import uptime
+from bench.blas import module_before, uptime
 from bench.tucker import btf, pinned_btf, tensor_args
 from fitting.metrics import ser
 from fitting.tensor import make_model
@@ -65,11 +64,7 @@ def score(X: np.ndarray, weights: Any, factors: Any) -> float:
 
 def before_als(path: str) -> Callable[..., Any]:
     """``cp_als`` of another checkout's ``fitting/tensor/cp.py``, loaded beside this one."""
-    spec = importlib.util.spec_from_file_location("fitting.tensor._cp_before", path)
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    fn: Callable[..., Any] = mod.cp_als
+    fn: Callable[..., Any] = module_before(path, "_cp_before").cp_als
     return fn
 
 

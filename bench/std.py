@@ -57,7 +57,6 @@ bench's tensor. Sizes: ``default`` 24 × 24 × 4096 × 3 (28 MB), ``issue`` 64 �
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import time
 from collections.abc import Callable
 from typing import Any
@@ -65,7 +64,7 @@ from typing import Any
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from bench.blas import machine, uptime
+from bench.blas import machine, module_before, uptime
 from bench.btf import ggx_lobe, hemisphere, make_btf
 from fitting.metrics import ser
 from fitting.tensor import make_model
@@ -210,10 +209,7 @@ def load_before(path: str) -> type[TensorModel]:
     """``STD`` of another checkout's sparse.py, loaded beside this one (its relative imports
     resolve to this ``fitting.tensor``); the registry keeps this checkout's ``std``."""
     keep = dict(TensorModel._by_name)
-    spec = importlib.util.spec_from_file_location("fitting.tensor._sparse_before", path)
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    mod = module_before(path, "_sparse_before")
     TensorModel._by_name.clear()
     TensorModel._by_name.update(keep)
     cls: type[TensorModel] = mod.STD

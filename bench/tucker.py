@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import importlib.util
 import io
 import time
 from collections.abc import Callable
@@ -40,7 +39,7 @@ from typing import Any
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from bench.blas import machine, uptime
+from bench.blas import machine, module_before, uptime
 from bench.btf import make_btf
 from bench.compression import tucker_ranks
 from fitting.metrics import ser
@@ -86,11 +85,7 @@ def numpy_st_hosvd(X: np.ndarray, ranks: list[int]) -> tuple[np.ndarray, list[np
 def old_hooi(path: str) -> Callable[..., Any]:
     """``hooi`` of another checkout's ``fitting/tensor/tucker.py`` (``git archive`` of main),
     loaded beside this one: its relative imports resolve to this ``fitting.tensor``."""
-    spec = importlib.util.spec_from_file_location("fitting.tensor._tucker_before", path)
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    fn: Callable[..., Any] = mod.hooi
+    fn: Callable[..., Any] = module_before(path, "_tucker_before").hooi
     return fn
 
 
